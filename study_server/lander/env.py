@@ -1,0 +1,422 @@
+"""AvE Lunar Lander: the stock gymnasium LunarLander physics with a landing pad that moves.
+
+This is the task of the AvE user study (Du et al. 2020, after Reddy et al. 2018). The physics,
+bodies and constants are gymnasium 1.4's ``LunarLander``; what differs is listed here, and this
+docstring is the spec that ``tests/test_lander_env.py`` checks rule by rule.
+
+## Terrain and pad
+The terrain has ``CHUNKS = 11`` chunks over ``W = 20 m`` (``chunk_x[i] = 2 m * i``). Each reset
+draws the pad chunk ``c`` uniformly from ``1..9`` **from the env's seeded RNG**; the pad spans
+``chunk_x[c-1] .. chunk_x[c+1]`` (4 m wide, centred at ``2c m``), and the terrain heights
+``c-2 .. c+2`` are flattened to ``H / 4``. The flags stand at the pad's two ends.
+
+## Action space: ``Discrete(6)``
+Each action maps onto the continuous engines at throttle ``THROTTLE = 0.75``:
+
+| action | main engine          | side engine                             |
+|--------|----------------------|-----------------------------------------|
+| 0      | off                  | pushes left, turns counter-clockwise    |
+| 1      | off                  | off (noop)                              |
+| 2      | off                  | pushes right, turns clockwise           |
+| 3      | on (power 0.875)     | pushes left, turns counter-clockwise    |
+| 4      | on (power 0.875)     | off                                     |
+| 5      | on (power 0.875)     | pushes right, turns clockwise           |
+
+``main = +0.75 if a >= 3 else -0.75``; ``side = (-0.75, 0, +0.75)[a % 3]``. With the stock
+continuous mapping the main engine then fires at power ``(0.75 + 1) / 2 = 0.875`` and a side engine
+at ``0.75``. So the human's Left key (push left) is side -0.75 and Right is side +0.75.
+
+## Observation space: ``Box(9,)``
+| index | meaning                                                            |
+|-------|--------------------------------------------------------------------|
+| 0     | x relative to the screen centre, ``(x - W/2) / (W/2)``              |
+| 1     | y relative to the pad height, ``(y - (H/4 + LEG_DOWN/SCALE)) / (H/2)`` |
+| 2, 3  | linear velocity, stock normalisation                                |
+| 4     | angle (rad)                                                          |
+| 5     | angular velocity, stock normalisation (``20 * omega / FPS``)         |
+| 6, 7  | left / right leg ground contact (0 or 1)                             |
+| 8     | pad centre x normalised like index 0: ``(2c - 10) / 10``             |
+
+The copilot never sees index 8 (it is masked to 0, see ``study_server.copilot.observation``).
+
+## Rewards
+Shaping potential ``phi = -100 |v| - 100 |angle| + 10 leg_l + 10 leg_r`` where ``|v|`` is the
+norm of observation 2..3; in ``solo`` mode (a pilot that may know the pad) ``phi`` also has
+``-100 * dist(lander, pad)`` with the distance in observation units,
+``sqrt((o0 - o8)^2 + o1^2)``. Step reward ``r_t = phi_t - phi_{t-1} - fuel`` with
+``fuel = 0.3 * main_power + 0.03 * side_power``. At episode end the **terminal reward replaces
+the step reward**: +100 for success, -100 for crash, off_screen and timeout; a lander asleep off
+the pad keeps its shaped step reward.
+
+## Episode end and ``info["outcome"]``
+Checked after each physics step, in this order:
+- ``crash``: the lander body (not a leg) touched the ground.
+- ``off_screen``: ``|o0| >= 1``.
+- ``success``: both legs in ground contact with the lander's centre x between the flags, for more
+  than ``SUCCESS_STEPS = 3`` consecutive steps (so a lander at rest on the pad succeeds on its 4th
+  step). The original code reads "both legs down inside the flags"; the centre-x reading is the
+  one of Reddy et al.'s ``at_site`` test.
+- ``asleep_off_pad``: Box2D put the lander to sleep (at rest) without a success.
+- ``timeout``: ``max_steps`` steps taken (1000 in simulation, 500 in the human study); this is a
+  truncation in gymnasium's terms, every other outcome a termination.
+``info["outcome"]`` is ``None`` while the episode runs. ``info`` also has ``pad_chunk``,
+``steps`` and ``main_power`` / ``side_power`` of the step.
+
+## Arguments
+``AveLunarLander(solo=False, max_steps=1000)``: ``solo`` adds the pad-distance term to the
+shaping (the full pilot trains with it; copilots train without it).
+
+## Registered id
+``study_server/AveLunarLander-v0`` (``gymnasium.make("study_server/AveLunarLander-v0")``).
+
+## Version history
+- v0: this spec. Differences from the original AvE code: the pad chunk is drawn from the seeded
+  RNG (the original used the unseeded global numpy RNG), timeout is an outcome of its own (the
+  original lumped it with crash).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import Box2D
+import gymnasium as gym
+import numpy as np
+from Box2D.b2 import edgeShape, fixtureDef, polygonShape, revoluteJointDef
+from gymnasium import spaces
+from gymnasium.envs.box2d.lunar_lander import (
+    FPS,
+    INITIAL_RANDOM,
+    LANDER_POLY,
+    LEG_AWAY,
+    LEG_DOWN,
+    LEG_H,
+    LEG_SPRING_TORQUE,
+    LEG_W,
+    MAIN_ENGINE_POWER,
+    MAIN_ENGINE_Y_LOCATION,
+    SCALE,
+    SIDE_ENGINE_AWAY,
+    SIDE_ENGINE_HEIGHT,
+    SIDE_ENGINE_POWER,
+    VIEWPORT_H,
+    VIEWPORT_W,
+    ContactDetector,
+)
+
+ENV_ID = "study_server/AveLunarLander-v0"
+
+W = VIEWPORT_W / SCALE  # 20 m: world width
+H = VIEWPORT_H / SCALE  # 13.33 m: world height
+CHUNKS = 11
+CHUNK_X = [W / (CHUNKS - 1) * i for i in range(CHUNKS)]  # m
+PAD_Y = H / 4  # m: height of the flattened pad
+PAD_CHUNKS = range(1, 10)  # the pad centre chunk c is drawn uniformly from these
+THROTTLE = 0.75  # the discrete actions' engine command magnitude
+MAIN_POWER = (THROTTLE + 1.0) * 0.5  # 0.875: stock continuous mapping of main = +0.75
+SIDE_POWER = THROTTLE  # 0.75
+SUCCESS_STEPS = 3  # success needs more than this many consecutive steps landed in the flags
+N_ACTIONS = 6
+NOOP = 1
+OBS_DIM = 9
+PAD_OBS_INDEX = 8
+TERMINAL_REWARD = 100.0
+OUTCOMES = ("success", "crash", "off_screen", "timeout", "asleep_off_pad")
+
+
+def action_to_engines(action: int) -> tuple[float, float]:
+    """(main, side) continuous engine commands of a discrete action."""
+    main = THROTTLE if action >= 3 else -THROTTLE
+    side = (-THROTTLE, 0.0, THROTTLE)[action % 3]
+    return main, side
+
+
+def pad_center_obs(chunk: int) -> float:
+    """Observation index 8 for pad chunk ``chunk``: the pad centre x normalised like x."""
+    return (CHUNK_X[chunk] - W / 2) / (W / 2)
+
+
+@dataclass(frozen=True)
+class BodyState:
+    """Everything Box2D lets us read and set of one body."""
+
+    position: tuple[float, float]
+    angle: float
+    linear_velocity: tuple[float, float]
+    angular_velocity: float
+    awake: bool
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """The game state the empowerment rollouts start from (lander, legs, contacts)."""
+
+    lander: BodyState
+    legs: tuple[BodyState, BodyState]
+    leg_contacts: tuple[bool, bool]
+    game_over: bool
+
+
+def _body_state(body: Any) -> BodyState:
+    p, v = body.position, body.linearVelocity
+    return BodyState(
+        (float(p[0]), float(p[1])), float(body.angle), (float(v[0]), float(v[1])),
+        float(body.angularVelocity), bool(body.awake),
+    )  # fmt: skip
+
+
+def _set_body_state(body: Any, s: BodyState) -> None:
+    body.position = s.position
+    body.angle = s.angle
+    body.linearVelocity = s.linear_velocity
+    body.angularVelocity = s.angular_velocity
+    body.awake = s.awake
+
+
+class AveLunarLander(gym.Env):
+    """The AvE Lunar Lander task; see the module docstring for the full spec."""
+
+    metadata = {"render_modes": [], "render_fps": FPS}
+
+    def __init__(self, solo: bool = False, max_steps: int = 1000):
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        self.solo = solo
+        self.max_steps = max_steps
+        self.action_space = spaces.Discrete(N_ACTIONS)
+        low = np.array([-2.5, -2.5, -10, -10, -2 * math.pi, -10, 0, 0, -1], dtype=np.float32)
+        high = np.array([2.5, 2.5, 10, 10, 2 * math.pi, 10, 1, 1, 1], dtype=np.float32)
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.world: Any = None
+        self.lander: Any = None
+        self.legs: list[Any] = []
+        self.game_over = False
+        self.pad_chunk = 5
+        self.terrain: list[tuple[float, float]] = []
+        self.steps = 0
+        self._landed_steps = 0
+        self._prev_shaping: float | None = None
+
+    # ---- geometry the renderer and rollouts read ----
+    @property
+    def helipad_x1(self) -> float:
+        return CHUNK_X[self.pad_chunk - 1]
+
+    @property
+    def helipad_x2(self) -> float:
+        return CHUNK_X[self.pad_chunk + 1]
+
+    def render_state(self) -> dict[str, Any]:
+        """Poses for drawing: world metres, angles in radians."""
+        return {
+            "lander": (*self.lander.position, self.lander.angle),
+            "legs": [(*leg.position, leg.angle) for leg in self.legs],
+        }
+
+    # ---- gymnasium API ----
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._build_world(self.np_random)
+        self.steps = 0
+        self._landed_steps = 0
+        self._prev_shaping = None
+        # As the stock env does, one engine-off physics step makes the first observation; it is
+        # not counted as a step of the episode.
+        obs, _, _ = self._physics_step(NOOP)
+        self._prev_shaping = self._shaping(obs)
+        return obs, {"pad_chunk": self.pad_chunk, "outcome": None, "steps": 0}
+
+    def step(self, action):
+        if self.lander is None:
+            raise RuntimeError("call reset() before step()")
+        action = int(action)
+        if not 0 <= action < N_ACTIONS:
+            raise ValueError(f"action must be in 0..{N_ACTIONS - 1}, got {action}")
+        obs, m_power, s_power = self._physics_step(action)
+        self.steps += 1
+        shaping = self._shaping(obs)
+        reward = shaping - self._prev_shaping - 0.3 * m_power - 0.03 * s_power
+        self._prev_shaping = shaping
+        outcome = self._outcome(obs)
+        if outcome == "success":
+            reward = TERMINAL_REWARD
+        elif outcome in ("crash", "off_screen", "timeout"):
+            reward = -TERMINAL_REWARD
+        terminated = outcome is not None and outcome != "timeout"
+        truncated = outcome == "timeout"
+        info = {
+            "outcome": outcome,
+            "pad_chunk": self.pad_chunk,
+            "steps": self.steps,
+            "main_power": m_power,
+            "side_power": s_power,
+        }
+        return obs, float(reward), terminated, truncated, info
+
+    # ---- internals ----
+    def _build_world(self, rng: np.random.Generator) -> None:
+        """Create terrain, lander and legs; the same RNG state gives the same world."""
+        self.world = Box2D.b2World(gravity=(0, -10.0))
+        # ContactDetector only reads .lander, .legs and writes .game_over / ground_contact.
+        self.world.contactListener_keepref = ContactDetector(self)
+        self.world.contactListener = self.world.contactListener_keepref
+        self.game_over = False
+
+        self.pad_chunk = int(rng.integers(PAD_CHUNKS.start, PAD_CHUNKS.stop))
+        height = rng.uniform(0, H / 2, size=(CHUNKS + 1,))
+        c = self.pad_chunk
+        for i in range(c - 2, c + 3):
+            height[i] = PAD_Y  # c - 2 may be -1: the original flattens height[-1] then, as do we
+        smooth_y = [0.33 * (height[i - 1] + height[i] + height[i + 1]) for i in range(CHUNKS)]
+        self.terrain = [(CHUNK_X[i], smooth_y[i]) for i in range(CHUNKS)]
+        moon = self.world.CreateStaticBody(shapes=edgeShape(vertices=[(0, 0), (W, 0)]))
+        for p1, p2 in zip(self.terrain[:-1], self.terrain[1:], strict=True):
+            moon.CreateEdgeFixture(vertices=[p1, p2], density=0, friction=0.1)
+
+        initial_x, initial_y = W / 2, H
+        self.lander = self.world.CreateDynamicBody(
+            position=(initial_x, initial_y),
+            angle=0.0,
+            fixtures=fixtureDef(
+                shape=polygonShape(vertices=[(x / SCALE, y / SCALE) for x, y in LANDER_POLY]),
+                density=5.0,
+                friction=0.1,
+                categoryBits=0x0010,
+                maskBits=0x001,
+                restitution=0.0,
+            ),
+        )
+        self.lander.ApplyForceToCenter(
+            (rng.uniform(-INITIAL_RANDOM, INITIAL_RANDOM), rng.uniform(-INITIAL_RANDOM, INITIAL_RANDOM)),
+            True,
+        )  # fmt: skip
+        self.legs = []
+        for i in (-1, +1):
+            leg = self.world.CreateDynamicBody(
+                position=(initial_x - i * LEG_AWAY / SCALE, initial_y),
+                angle=i * 0.05,
+                fixtures=fixtureDef(
+                    shape=polygonShape(box=(LEG_W / SCALE, LEG_H / SCALE)),
+                    density=1.0,
+                    restitution=0.0,
+                    categoryBits=0x0020,
+                    maskBits=0x001,
+                ),
+            )
+            leg.ground_contact = False
+            rjd = revoluteJointDef(
+                bodyA=self.lander,
+                bodyB=leg,
+                localAnchorA=(0, 0),
+                localAnchorB=(i * LEG_AWAY / SCALE, LEG_DOWN / SCALE),
+                enableMotor=True,
+                enableLimit=True,
+                maxMotorTorque=LEG_SPRING_TORQUE,
+                motorSpeed=+0.3 * i,
+            )
+            if i == -1:
+                rjd.lowerAngle, rjd.upperAngle = 0.9 - 0.5, 0.9
+            else:
+                rjd.lowerAngle, rjd.upperAngle = -0.9, -0.9 + 0.5
+            leg.joint = self.world.CreateJoint(rjd)
+            self.legs.append(leg)
+
+    def _physics_step(self, action: int) -> tuple[np.ndarray, float, float]:
+        """Fire the engines of ``action`` (with the env RNG's dispersion) and step Box2D once."""
+        dispersion = self.np_random.uniform(-1.0, 1.0, size=2) / SCALE
+        m_power, s_power = apply_engines(self.lander, action, dispersion[0], dispersion[1])
+        self.world.Step(1.0 / FPS, 6 * 30, 2 * 30)
+        return self._observe(), m_power, s_power
+
+    def _observe(self) -> np.ndarray:
+        pos, vel = self.lander.position, self.lander.linearVelocity
+        return np.array(
+            [
+                (pos.x - W / 2) / (W / 2),
+                (pos.y - (PAD_Y + LEG_DOWN / SCALE)) / (H / 2),
+                vel.x * (W / 2) / FPS,
+                vel.y * (H / 2) / FPS,
+                self.lander.angle,
+                20.0 * self.lander.angularVelocity / FPS,
+                1.0 if self.legs[0].ground_contact else 0.0,
+                1.0 if self.legs[1].ground_contact else 0.0,
+                pad_center_obs(self.pad_chunk),
+            ],
+            dtype=np.float32,
+        )
+
+    def _shaping(self, obs: np.ndarray) -> float:
+        o = obs.astype(np.float64)
+        phi = -100 * math.hypot(o[2], o[3]) - 100 * abs(o[4]) + 10 * o[6] + 10 * o[7]
+        if self.solo:
+            phi -= 100 * math.hypot(o[0] - o[8], o[1])
+        return phi
+
+    def _outcome(self, obs: np.ndarray) -> str | None:
+        if self.game_over:
+            return "crash"
+        if abs(obs[0]) >= 1.0:
+            return "off_screen"
+        in_flags = self.helipad_x1 <= self.lander.position.x <= self.helipad_x2
+        both_legs = self.legs[0].ground_contact and self.legs[1].ground_contact
+        self._landed_steps = self._landed_steps + 1 if (in_flags and both_legs) else 0
+        if self._landed_steps > SUCCESS_STEPS:
+            return "success"
+        if not self.lander.awake:
+            return "asleep_off_pad"
+        if self.steps >= self.max_steps:
+            return "timeout"
+        return None
+
+    # ---- state transfer, for exact empowerment rollouts on a shadow copy ----
+    def snapshot(self) -> Snapshot:
+        """The dynamic state of the game (what a rollout needs to continue from here)."""
+        return Snapshot(
+            lander=_body_state(self.lander),
+            legs=(_body_state(self.legs[0]), _body_state(self.legs[1])),
+            leg_contacts=(bool(self.legs[0].ground_contact), bool(self.legs[1].ground_contact)),
+            game_over=self.game_over,
+        )
+
+    def restore(self, snap: Snapshot) -> None:
+        """Set the bodies of *this* world from ``snap`` (used on a shadow env, never the game)."""
+        _set_body_state(self.lander, snap.lander)
+        for leg, s, contact in zip(self.legs, snap.legs, snap.leg_contacts, strict=True):
+            _set_body_state(leg, s)
+            leg.ground_contact = contact
+        self.game_over = snap.game_over
+
+
+def apply_engines(lander: Any, action: int, d0: float, d1: float) -> tuple[float, float]:
+    """Apply the impulses of a discrete action to ``lander``, as the stock continuous env does.
+
+    ``d0, d1`` are the two dispersion numbers, uniform in [-1/SCALE, 1/SCALE]. Returns the
+    (main, side) powers for the fuel cost. Shared by the env and the lean empowerment rollouts so
+    that both move the lander identically.
+    """
+    angle = lander.angle
+    tip0, tip1 = math.sin(angle), math.cos(angle)
+    side0, side1 = -tip1, tip0
+    px, py = lander.position
+    m_power = 0.0
+    if action >= 3:
+        m_power = MAIN_POWER
+        k = MAIN_ENGINE_Y_LOCATION / SCALE + 2 * d0
+        ox = tip0 * k + side0 * d1
+        oy = -tip1 * k - side1 * d1
+        f = MAIN_ENGINE_POWER * m_power
+        lander.ApplyLinearImpulse((-ox * f, -oy * f), (px + ox, py + oy), True)
+    s_power = 0.0
+    r = action % 3
+    if r != 1:
+        direction = -1.0 if r == 0 else 1.0
+        s_power = SIDE_POWER
+        k = 3 * d1 + direction * SIDE_ENGINE_AWAY / SCALE
+        ox = tip0 * d0 + side0 * k
+        oy = -tip1 * d0 - side1 * k
+        f = SIDE_ENGINE_POWER * s_power
+        pos = (px + ox - tip0 * 17 / SCALE, py + oy + tip1 * SIDE_ENGINE_HEIGHT / SCALE)
+        lander.ApplyLinearImpulse((-ox * f, -oy * f), pos, True)
+    return m_power, s_power
