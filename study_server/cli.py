@@ -11,10 +11,10 @@ import tyro
 
 def _commands() -> dict[str, type]:
     # Imported here so `study-server --help` stays the only place that loads every command.
-    from study_server.simulation.demo import DemoConfig
+    from study_server.bench import BenchConfig
 
     return {
-        "demo": DemoConfig,
+        "bench": BenchConfig,
     }
 
 
