@@ -1,0 +1,1 @@
+"""The study server: protocol, participant storage, recording, session and game loop."""

@@ -1,0 +1,166 @@
+"""`study-server participant new|list` and `study-server export`: the experimenter's commands.
+
+``participant new`` creates a pseudonymous participant (P001, P002, ...) with a condition order
+and prints its id and secret link; nothing identifying is asked for or stored.
+``export`` writes one CSV row per ``episode_end`` event of every participant.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from study_server.server.protocol import ProtocolError, load_protocol
+from study_server.server.storage import (
+    ParticipantStore,
+    atomic_write_bytes,
+    read_jsonl,
+    status_from_events,
+)
+
+EXPORT_COLUMNS = (
+    "participant",
+    "block",
+    "condition",
+    "copilot_label",
+    "episode",
+    "attempt",
+    "outcome",
+    "steps",
+    "return",
+    "copilot_sha256",
+    "episode_key",
+    "seed",
+)
+
+
+def participant_link(base_url: str, token: str) -> str:
+    """The link a participant opens: ``BASE/?p=TOKEN`` (token_urlsafe needs no escaping)."""
+    return f"{base_url.rstrip('/')}/?p={token}"
+
+
+@dataclass
+class ParticipantNew:
+    """Create a participant: assigns the condition order and prints its id and link."""
+
+    data: Path = Path("participants")
+    """Folder holding all participants' data."""
+    protocol: Path = Path("protocols/ave_lunar_lander.toml")
+    """The protocol this participant will run (validated, hashed and copied beside the data)."""
+    base_url: str = "http://127.0.0.1:8080"
+    """Address of the running server as the participant's browser reaches it."""
+    allow_missing_checkpoints: bool = False
+    """Create the participant even if a copilot checkpoint does not exist yet (texts must)."""
+
+    def run(self) -> None:
+        try:
+            protocol = load_protocol(self.protocol, check_files=not self.allow_missing_checkpoints)
+            missing = [k for k, text in protocol.texts.items() if not text]
+            if missing:  # check_files=False lets texts be missing too; participants need them
+                raise ProtocolError(f"{self.protocol}: texts.{missing[0]}: file missing or empty")
+        except ProtocolError as e:
+            raise SystemExit(f"error: {e}") from None
+        record, token = ParticipantStore(self.data).create(protocol)
+        print(f"{record.id} {participant_link(self.base_url, token)}")
+        print(
+            "The link is shown only once (only a hash of its token is stored); "
+            "give it to the participant and keep no other copy.",
+            file=sys.stderr,
+        )
+
+
+@dataclass
+class ParticipantList:
+    """List participants: id, condition order, status, episodes done, created."""
+
+    data: Path = Path("participants")
+    """Folder holding all participants' data."""
+
+    def run(self) -> None:
+        print(format_participants(self.data))
+
+
+def format_participants(data: Path) -> str:
+    """The ``participant list`` table (Markdown-style, one row per participant)."""
+    store = ParticipantStore(data)
+    rows = ["| id | order | status | episodes | created | protocol |", "|---|---|---|---|---|---|"]
+    for rec in store.list():
+        events, _ = read_jsonl(store.dir(rec.id) / "events.jsonl")
+        done = sum(1 for e in events if e.get("type") == "episode_end")
+        total = _total_episodes(store.dir(rec.id) / "protocol.toml")
+        order = " -> ".join(f"{c} ({rec.labels[c]})" for c in rec.order)
+        rows.append(
+            f"| {rec.id} | {order} | {status_from_events(events)} | {done}/{total} "
+            f"| {rec.created} | {rec.protocol_name} |"
+        )
+    return "\n".join(rows)
+
+
+def _total_episodes(protocol_copy: Path) -> str:
+    try:
+        p = load_protocol(protocol_copy, check_files=False)
+    except ProtocolError:
+        return "?"
+    return str(p.practice.episodes + len(p.conditions) * p.condition_block.episodes)
+
+
+@dataclass
+class ParticipantCommand:
+    """Create participants (prints each one's link) or list them."""
+
+    cmd: Annotated[
+        Annotated[ParticipantNew, tyro.conf.subcommand("new")]
+        | Annotated[ParticipantList, tyro.conf.subcommand("list")],
+        tyro.conf.arg(name=""),
+        tyro.conf.OmitSubcommandPrefixes,
+    ]
+
+    def run(self) -> None:
+        self.cmd.run()
+
+
+def export_rows(data: Path) -> list[dict]:
+    """One dict per episode_end event: participants by number, then in event order."""
+    store = ParticipantStore(data)
+    rows = []
+    for rec in store.list():
+        events, _ = read_jsonl(store.dir(rec.id) / "events.jsonl")
+        for e in sorted(events, key=lambda e: e.get("seq", 0)):
+            if e.get("type") != "episode_end":
+                continue
+            row = {k: e.get(k) for k in EXPORT_COLUMNS}
+            row["participant"] = rec.id
+            row["copilot_label"] = e.get("label")
+            rows.append(row)
+    return rows
+
+
+def export_csv(data: Path) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(EXPORT_COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for row in export_rows(data):
+        w.writerow({k: "" if v is None else v for k, v in row.items()})
+    return buf.getvalue()
+
+
+@dataclass
+class ExportConfig:
+    """Write one tidy CSV row per finished episode of every participant."""
+
+    out: Path
+    """CSV file to write (replaced atomically)."""
+    data: Path = Path("participants")
+    """Folder holding all participants' data."""
+
+    def run(self) -> None:
+        text = export_csv(self.data)
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(self.out, text.encode("utf-8"))
+        print(f"{self.out}: {text.count(chr(10)) - 1} episodes")

@@ -1,0 +1,403 @@
+"""Participant data on disk: atomic writes, the append-only event log, participant records.
+
+Layout (``docs/data-format.md`` has every field)::
+
+    <root>/.lock                  fcntl lock held while a participant is created
+    <root>/assignments.json       id -> order for every participant (a convenience copy)
+    <root>/P001/participant.json  the ParticipantRecord (written first, before anything else)
+    <root>/P001/protocol.toml     exact bytes of the protocol
+    <root>/P001/events.jsonl      append-only, one JSON object per line, fsynced per line
+
+Crash safety: every whole-file write goes to a temp file in the same directory, is fsynced,
+renamed over the target and the directory is fsynced, so a reader sees the old or the new file,
+never half of one. The event log is only ever appended to, one fsynced line at a time; a torn
+last line (power loss mid-write) is ignored by the reader and reported.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import hmac
+import json
+import logging
+import os
+import re
+import secrets
+import subprocess
+import tempfile
+import threading
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from study_server.server.protocol import Protocol
+
+log = logging.getLogger(__name__)
+
+PID_RE = re.compile(r"^P(\d{3,})$")
+SEED_NAMES = ("env", "pilot", "copilot", "empowerment")
+EVENTS = "events.jsonl"
+RECORD = "participant.json"
+
+
+# ---------------------------------------------------------------- atomic writes
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a rename or file creation in ``path`` durable."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that the file is either the old one or the complete new one."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    fsync_dir(path.parent)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    if isinstance(o, (set, frozenset, tuple)):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def dumps(obj: Any, **kw) -> str:
+    """JSON with numpy scalars/arrays and Paths allowed (what the recorder is handed)."""
+    return json.dumps(obj, default=_json_default, ensure_ascii=False, **kw)
+
+
+def atomic_write_json(path: str | Path, obj: Any) -> None:
+    """``atomic_write_bytes`` of ``obj`` as indented JSON."""
+    atomic_write_bytes(path, (dumps(obj, indent=2, sort_keys=True) + "\n").encode("utf-8"))
+
+
+# ---------------------------------------------------------------- the event log
+
+
+def read_jsonl(path: str | Path) -> tuple[list[dict], list[str]]:
+    """(records, warnings) of a JSON-lines file. A torn last line is skipped with a warning.
+
+    A malformed line that is not the last one is also skipped and reported (it cannot come from
+    our writer, which fsyncs whole lines; it means someone edited the file).
+    """
+    path = Path(path)
+    if not path.exists():
+        return [], []
+    raw = path.read_bytes()
+    lines = raw.split(b"\n")
+    out: list[dict] = []
+    warnings: list[str] = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        last = i == len(lines) - 1  # no trailing newline: the write was cut short
+        try:
+            obj = json.loads(line)
+            if not isinstance(obj, dict):
+                raise ValueError("not an object")
+        except ValueError as e:
+            what = "torn last line" if last else f"malformed line {i + 1}"
+            warnings.append(f"{path}: {what} ignored ({len(line)} bytes): {e}")
+            continue
+        if last:
+            # A complete JSON object but no newline: the newline was lost, the record was not.
+            warnings.append(f"{path}: last line has no newline (kept)")
+        out.append(obj)
+    for w in warnings:
+        log.warning(w)
+    return out, warnings
+
+
+class EventLog:
+    """Append-only JSON-lines log; each ``append`` is one line written and fsynced.
+
+    Thread-safe. ``seq`` continues from the last record on disk, so a resumed session keeps one
+    gap-free numbering. If the file ends in a torn line (the process died mid-write), a newline
+    is added first so the next record starts on its own line.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        records, self.warnings = read_jsonl(self.path)
+        self._seq = max((int(r.get("seq", -1)) for r in records), default=-1) + 1
+        new = not self.path.exists()
+        self._f = open(self.path, "ab")  # held open for the session
+        if self._f.tell() > 0:
+            with open(self.path, "rb") as f:
+                f.seek(-1, os.SEEK_END)
+                if f.read(1) != b"\n":
+                    self._f.write(b"\n")
+                    self._f.flush()
+                    os.fsync(self._f.fileno())
+        if new:
+            fsync_dir(self.path.parent)
+
+    def append(self, type: str, **fields: Any) -> dict:
+        """Write ``{"t", "seq", "type", **fields}`` as one fsynced line and return it."""
+        with self._lock:
+            rec = {"t": time.time(), "seq": self._seq, "type": type, **fields}
+            line = (dumps(rec) + "\n").encode("utf-8")
+            self._f.write(line)
+            self._f.flush()
+            os.fsync(self._f.fileno())
+            self._seq += 1
+            return rec
+
+    def close(self) -> None:
+        with self._lock:
+            if not self._f.closed:
+                self._f.close()
+
+
+# ---------------------------------------------------------------- participants
+
+
+@dataclass(frozen=True)
+class ParticipantRecord:
+    """What ``participant.json`` holds; written once at creation, never changed."""
+
+    id: str
+    token_sha256: str
+    order: tuple[str, ...]
+    labels: dict[str, str]
+    seeds: dict[str, int]
+    protocol_sha256: str
+    protocol_name: str
+    code_version: str
+    created: str
+
+    @property
+    def number(self) -> int:
+        """The participant's number: 7 for ``P007``."""
+        return int(self.id[1:])
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["order"] = list(self.order)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> ParticipantRecord:
+        return cls(
+            id=d["id"],
+            token_sha256=d["token_sha256"],
+            order=tuple(d["order"]),
+            labels=dict(d["labels"]),
+            seeds={k: int(v) for k, v in d["seeds"].items()},
+            protocol_sha256=d["protocol_sha256"],
+            protocol_name=d["protocol_name"],
+            code_version=d["code_version"],
+            created=d["created"],
+        )
+
+
+def hash_token(token: str) -> str:
+    return hashlib.sha256(token.encode("utf-8")).hexdigest()
+
+
+def participant_seeds(protocol_seed: int, number: int) -> dict[str, int]:
+    """Independent 32-bit seeds for each random stream, from the protocol seed and the number."""
+    ss = np.random.SeedSequence(entropy=protocol_seed, spawn_key=(number,))
+    values = ss.generate_state(len(SEED_NAMES), dtype=np.uint32)
+    return {name: int(v) for name, v in zip(SEED_NAMES, values, strict=True)}
+
+
+def status_from_events(events: list[dict]) -> str:
+    """ "new" (only created), the last phase entered ("consent" ... "done"), or "withdrawn"."""
+    status = "new"
+    for e in events:
+        if e.get("type") == "phase" and isinstance(e.get("phase"), str):
+            status = e["phase"]
+        elif e.get("type") == "withdrawn":
+            return "withdrawn"
+    return status
+
+
+def choose_order(
+    protocol: Protocol, number: int, others: list[tuple[tuple[str, ...], str]]
+) -> tuple[str, ...]:
+    """The condition order for participant ``number`` given ``others`` as (order, status).
+
+    Balanced on completed participants (status "done"): the order with fewer completions wins;
+    a tie goes to the order fewer in-progress participants have (withdrawn ones are ignored:
+    they will never complete); a remaining tie alternates with (protocol seed + number).
+    """
+    orders = protocol.orders()
+    done = Counter(o for o, s in others if s == "done")
+    running = Counter(o for o, s in others if s not in ("done", "withdrawn"))
+    key = {o: (done[o], running[o]) for o in orders}
+    best = min(key.values())
+    tied = [o for o in orders if key[o] == best]
+    return tied[(protocol.seed + number) % len(tied)]
+
+
+class ParticipantStore:
+    """All participants under ``root`` (e.g. ``participants/``)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def dir(self, pid: str) -> Path:
+        if not PID_RE.match(pid):
+            raise ValueError(f"not a participant id: {pid!r}")
+        return self.root / pid
+
+    @contextlib.contextmanager
+    def _locked(self):
+        # fcntl locks are per open file description and released when the process dies, so a
+        # killed `participant new` can never leave the store locked.
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / ".lock", "a+") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+    def _numbers(self) -> list[int]:
+        if not self.root.exists():
+            return []
+        return sorted(int(m.group(1)) for p in self.root.iterdir() if (m := PID_RE.match(p.name)))
+
+    def create(self, protocol: Protocol) -> tuple[ParticipantRecord, str]:
+        """A new participant with its order assigned; returns (record, secret token).
+
+        The token is shown once (in the link) and only its sha256 is stored.
+        """
+        with self._locked():
+            numbers = self._numbers()
+            number = (numbers[-1] + 1) if numbers else 1
+            pid = f"P{number:03d}"
+            others = [
+                (r.order, self.status(r.id))
+                for r in self.list()
+                if r.protocol_name == protocol.name
+            ]
+            order = choose_order(protocol, number, others)
+            token = secrets.token_urlsafe(16)
+            record = ParticipantRecord(
+                id=pid,
+                token_sha256=hash_token(token),
+                order=order,
+                # Labels follow block position: the first copilot met is "A", the second "B".
+                labels={c: protocol.labels[i] for i, c in enumerate(order)},
+                seeds=participant_seeds(protocol.seed, number),
+                protocol_sha256=protocol.sha256,
+                protocol_name=protocol.name,
+                code_version=code_version(),
+                created=datetime.now(UTC).isoformat(timespec="seconds"),
+            )
+            pdir = self.root / pid
+            pdir.mkdir()
+            fsync_dir(self.root)
+            # The order is on disk before anything else about this participant exists.
+            atomic_write_json(pdir / RECORD, record.to_json())
+            self._write_assignments()
+            atomic_write_bytes(pdir / "protocol.toml", protocol.text.encode("utf-8"))
+            events = EventLog(pdir / EVENTS)
+            events.append(
+                "created",
+                participant=pid,
+                order=list(order),
+                labels=record.labels,
+                protocol_sha256=protocol.sha256,
+                protocol_name=protocol.name,
+                code_version=record.code_version,
+            )
+            events.close()
+            return record, token
+
+    def _write_assignments(self) -> None:
+        data = {
+            r.id: {"order": list(r.order), "protocol_name": r.protocol_name, "created": r.created}
+            for r in self.list()
+        }
+        atomic_write_json(self.root / "assignments.json", data)
+
+    def load(self, pid: str) -> ParticipantRecord | None:
+        path = self.dir(pid) / RECORD
+        if not path.is_file():
+            return None
+        return ParticipantRecord.from_json(json.loads(path.read_text(encoding="utf-8")))
+
+    def list(self) -> list[ParticipantRecord]:
+        """Every participant, by number. A folder without participant.json (a creation killed
+        between mkdir and the first write) is skipped; its number is never reused."""
+        out = []
+        for n in self._numbers():
+            rec = self.load(f"P{n:03d}")
+            if rec is not None:
+                out.append(rec)
+        return out
+
+    def by_token(self, token: str) -> ParticipantRecord | None:
+        """The participant whose link carries ``token``; None for an unknown token."""
+        if not token:
+            return None
+        digest = hash_token(token)
+        for rec in self.list():
+            if hmac.compare_digest(rec.token_sha256, digest):
+                return rec
+        return None
+
+    def events(self, pid: str) -> list[dict]:
+        return read_jsonl(self.dir(pid) / EVENTS)[0]
+
+    def status(self, pid: str) -> str:
+        """Derived from events.jsonl: "new", "consent", ..., "done", or "withdrawn"."""
+        return status_from_events(self.events(pid))
+
+
+def code_version() -> str:
+    """``git rev-parse HEAD`` (+ "-dirty" with uncommitted changes), else the package version."""
+    repo = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=5
+        )
+        if head.returncode == 0:
+            status = subprocess.run(
+                ["git", "status", "--porcelain"],
+                cwd=repo,
+                capture_output=True,
+                text=True,
+                timeout=10,
+            )
+            dirty = status.returncode != 0 or bool(status.stdout.strip())
+            return head.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.TimeoutExpired):
+        pass
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("study-server")
+    except PackageNotFoundError:
+        return "unknown"
