@@ -1,0 +1,174 @@
+"""``study-server bot``: a scripted participant that runs a whole protocol headless.
+
+The bot is created like a real participant (``ParticipantStore.create``, as ``participant new``
+does: balanced order, seeds, token), gets its ``Session`` from a ``SessionRegistry`` by token as
+the web app does, and then uses only what the browser uses: ``accept_consent``,
+``finish_instructions``, ``press_start`` at each break once the view says ``can_start``, keys
+through the ``set_keys`` path (``PilotKeys``: the scripted pilot's action -> key mask), survey
+answers (seeded random Likert values) and ``finish_debrief``. So a bot run exercises the real
+session, game loop, copilot, fine-tuning and recorder, and leaves the same files a person would.
+
+By default the clock is accelerated (no sleeping: a smoke protocol takes seconds); ``--realtime``
+plays at 50 Hz like a person.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from study_server.lander.pilots import make_pilot
+from study_server.server.game_loop import AcceleratedClock, PilotKeys, RealClock
+from study_server.server.protocol import load_protocol
+from study_server.server.registry import SessionRegistry
+from study_server.server.session import Phase, Session
+from study_server.server.storage import ParticipantStore
+
+
+@dataclass
+class BotResult:
+    """What a bot run did: the participant and every episode's (block, label, outcome)."""
+
+    participant_id: str
+    order: tuple[str, ...]
+    labels: dict[str, str]
+    outcomes: list[tuple[int, str | None, str]]
+    seconds: float
+    pdir: Path
+
+    def summary(self) -> str:
+        lines = [
+            f"participant {self.participant_id}: order {' -> '.join(self.order)} "
+            f"({', '.join(f'{c} = {lab}' for c, lab in self.labels.items())}), "
+            f"{len(self.outcomes)} episodes in {self.seconds:.1f} s, data in {self.pdir}"
+        ]
+        by_label = {lab: c for c, lab in self.labels.items()}
+        blocks = sorted({b for b, _, _ in self.outcomes})
+        for b in blocks:
+            rows = [(lab, o) for bb, lab, o in self.outcomes if bb == b]
+            label = rows[0][0]
+            name = "practice (solo)" if label is None else f"block {b}: copilot {label} "
+            name += "" if label is None else f"({by_label[label]})"
+            counts = Counter(o for _, o in rows)
+            n_ok = counts.get("success", 0)
+            detail = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+            lines.append(f"  {name:<28} {n_ok}/{len(rows)} landed   [{detail}]")
+        return "\n".join(lines)
+
+
+def survey_answers(items, rng: np.random.Generator) -> dict[str, int]:
+    """Scripted Likert answers: uniform over each item's scale, from the bot's seeded RNG."""
+    return {it.id: int(rng.integers(1, it.scale + 1)) for it in items}
+
+
+def drive(
+    session: Session,
+    rng: np.random.Generator,
+    timeout_s: float = 600.0,
+    stop: threading.Event | None = None,
+) -> None:
+    """Take ``session`` from wherever it is to DONE (or until ``stop``) through the browser's
+    calls only."""
+    changed = threading.Condition()
+    generation = [0]
+
+    def on_event(kind: str, payload: object) -> None:
+        if kind == "view":
+            with changed:
+                generation[0] += 1
+                changed.notify_all()
+
+    unsubscribe = session.add_listener(on_event)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while True:
+            with changed:
+                seen = generation[0]
+            v = session.view()
+            acted = False
+            if v.phase == Phase.CONSENT:
+                acted = session.accept_consent()
+            elif v.phase == Phase.INSTRUCTIONS:
+                acted = session.finish_instructions()
+            elif v.phase == Phase.BREAK and v.can_start:
+                acted = session.press_start()
+            elif v.phase == Phase.SURVEY:
+                acted = session.submit_survey(survey_answers(v.survey, rng))
+            elif v.phase == Phase.DEBRIEF:
+                acted = session.finish_debrief()
+            elif v.phase == Phase.DONE:
+                return
+            if stop is not None and stop.is_set():
+                return
+            if session.error is not None:
+                raise RuntimeError(f"{session.participant_id}: session failed") from session.error
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{session.participant_id}: stuck in {v.phase} ({v.message!r})")
+            if not acted:  # wait for the next view (the backstop timeout covers a lost race)
+                with changed:
+                    changed.wait_for(lambda s=seen: generation[0] != s, timeout=0.5)
+    finally:
+        unsubscribe()
+
+
+@dataclass
+class BotConfig:
+    """Run one scripted participant through a whole protocol (headless, same Session API)."""
+
+    pilot: Literal["laggy", "noisy", "full", "noop", "sensor"]
+    """The simulated pilot whose actions become key presses."""
+    protocol: str = "protocols/smoke.toml"
+    """Protocol file to run."""
+    data: str = "participants"
+    """Participant data folder (the bot is created there like any participant)."""
+    realtime: bool = False
+    """Play at 50 Hz on the wall clock (default: accelerated clock, no sleeping)."""
+    seed: int = 0
+    """Seed of the pilot's and the survey answers' randomness."""
+    full_pilot: str = "checkpoints/full_pilot.pt"
+    """The full pilot's checkpoint (laggy, noisy and full degrade or are it)."""
+    timeout_s: float = 600.0
+    """Give up when the session makes no progress to DONE within this many seconds."""
+
+    def run(self) -> BotResult:
+        result = run_bot(self)
+        print(result.summary(), flush=True)
+        return result
+
+
+def run_bot(cfg: BotConfig) -> BotResult:
+    t0 = time.perf_counter()
+    protocol = load_protocol(cfg.protocol)
+    store = ParticipantStore(cfg.data)
+    record, token = store.create(protocol)
+    registry = SessionRegistry(
+        store, protocol, clock_factory=RealClock if cfg.realtime else AcceleratedClock
+    )
+    pilot = make_pilot(cfg.pilot, cfg.full_pilot, cfg.seed)
+    try:
+        session = registry.get(token, keys=PilotKeys(pilot))
+        assert session is not None  # the token was just created
+        drive(session, np.random.default_rng(cfg.seed), cfg.timeout_s)
+        outcomes = session.outcomes()
+    finally:
+        registry.close_all()  # waits for the last fine-tune and the session.rrd rebuild
+    return BotResult(
+        participant_id=record.id,
+        order=record.order,
+        labels=record.labels,
+        outcomes=outcomes,
+        seconds=time.perf_counter() - t0,
+        pdir=store.dir(record.id),
+    )
+
+
+if __name__ == "__main__":  # `python -m study_server.server.bot` = `study-server bot`
+    import tyro
+
+    tyro.cli(BotConfig).run()

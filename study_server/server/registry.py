@@ -1,0 +1,113 @@
+"""``SessionRegistry``: a participant's token -> their one live ``Session``.
+
+A reload of the page (or a second tab) gets the same ``Session`` object back, so there is only
+ever one game loop and one recorder per participant. A fresh server process has no live sessions:
+the first ``get`` rebuilds the participant's ``Session`` from disk (``Session`` reads
+``events.jsonl`` and resumes where the participant was; see ``session.py``).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+from collections.abc import Callable
+
+import torch
+
+from study_server.server.game_loop import Clock, KeySource, RealClock
+from study_server.server.protocol import Protocol, ProtocolError, load_protocol
+from study_server.server.session import Session
+from study_server.server.storage import ParticipantRecord, ParticipantStore
+
+log = logging.getLogger(__name__)
+
+SWITCH_INTERVAL_S = 0.001
+
+
+class SessionRegistry:
+    """Live sessions of one server process, by participant id; thread-safe."""
+
+    def __init__(
+        self,
+        store: ParticipantStore,
+        protocol: Protocol,
+        *,
+        clock_factory: Callable[[], Clock] = RealClock,
+    ):
+        self.store = store
+        self.protocol = protocol
+        self.clock_factory = clock_factory
+        self._sessions: dict[str, Session] = {}
+        self._lock = threading.Lock()
+        # Acting is one 129-input forward and fine-tuning batch-32 updates: intra-op threads only
+        # add synchronisation, and the cores are shared by every session's loop.
+        torch.set_num_threads(1)
+        # Every torch op releases and re-takes the GIL; with another session's fine-tune (pure
+        # Python between ops) holding it, a game loop waits up to the switch interval each time.
+        # 1 ms instead of the default 5 ms keeps the loops on their 20 ms deadlines.
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        # The first torch optimizer of a process imports torch._dynamo (3-5 s here): pay it now,
+        # in the background, not when a participant's first copilot block is being prepared.
+        threading.Thread(target=_warm_up_torch, name="torch-warm-up", daemon=True).start()
+
+    def get(self, token: str, *, keys: KeySource | None = None) -> Session | None:
+        """The participant's live Session (built or resumed on first use); None: unknown token.
+
+        ``keys`` is used only when the Session is built here (bots pass ``PilotKeys``); a browser
+        session reads ``LatestKeys`` fed by ``Session.set_keys``.
+        """
+        record = self.store.by_token(token)
+        if record is None:
+            return None
+        return self.session_for(record, keys=keys)
+
+    def session_for(self, record: ParticipantRecord, *, keys: KeySource | None = None) -> Session:
+        with self._lock:
+            session = self._sessions.get(record.id)
+            if session is None:
+                session = Session(
+                    self.store.dir(record.id),
+                    record,
+                    self._protocol_of(record),
+                    clock=self.clock_factory(),
+                    keys=keys,
+                )
+                self._sessions[record.id] = session
+            return session
+
+    def _protocol_of(self, record: ParticipantRecord) -> Protocol:
+        """The protocol the participant was created under: a participant whose study changed
+        protocol since (another file or an edit) goes on with the exact copy beside their data."""
+        if record.protocol_sha256 == self.protocol.sha256:
+            return self.protocol
+        copy = self.store.dir(record.id) / "protocol.toml"
+        log.warning(
+            "%s was created under protocol %s (%s), not %s: using %s",
+            record.id, record.protocol_name, record.protocol_sha256[:12], self.protocol.name, copy,
+        )  # fmt: skip
+        protocol = load_protocol(copy, root=self.protocol.root)
+        if protocol.sha256 != record.protocol_sha256:
+            raise ProtocolError(f"{copy}: sha256 does not match participant.json")
+        return protocol
+
+    def live(self) -> list[Session]:
+        with self._lock:
+            return list(self._sessions.values())
+
+    def drop(self, participant_id: str) -> None:
+        """Close and forget one session (the next ``get`` rebuilds it from disk)."""
+        with self._lock:
+            session = self._sessions.pop(participant_id, None)
+        if session is not None:
+            session.close()
+
+    def close_all(self) -> None:
+        with self._lock:
+            sessions, self._sessions = list(self._sessions.values()), {}
+        for s in sessions:
+            s.close()
+
+
+def _warm_up_torch() -> None:
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)], foreach=True)

@@ -1,0 +1,102 @@
+"""Bots: Laggy and Noisy scripted participants complete the smoke protocol through the Session
+API, leave complete and consistent files, and several bots in a row get balanced orders."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+from test_session import full_pilot, smoke_protocol
+
+from study_server.server.bot import BotConfig
+from study_server.server.commands import export_rows
+from study_server.server.protocol import load_protocol
+from study_server.server.recorder import read_events, read_rrd_steps
+from study_server.server.storage import ParticipantStore
+
+PILOTS = ("laggy", "noisy", "noop", "sensor")
+
+
+@pytest.fixture(scope="module")
+def bots(tmp_path_factory):
+    """Four bots in a row in one data folder: (data dir, protocol, [BotResult], printed)."""
+    tmp = tmp_path_factory.mktemp("bots")
+    protocol = smoke_protocol(tmp)
+    data = tmp / "participants"
+    results, printed = [], []
+    for i, pilot in enumerate(PILOTS):
+        cfg = BotConfig(
+            pilot=pilot, protocol=str(protocol), data=str(data), seed=i,
+            full_pilot=str(full_pilot(tmp)),
+        )  # fmt: skip
+        results.append(cfg.run())
+        printed.append(results[-1].summary())
+    return data, load_protocol(protocol), results, printed
+
+
+def sha256(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.mark.parametrize("index", [0, 1], ids=["laggy", "noisy"])
+def test_bot_completes_the_protocol_with_consistent_files(bots, index):
+    data, protocol, results, _ = bots
+    r = results[index]
+    n = protocol.practice.episodes + 2 * protocol.condition_block.episodes
+    pdir = data / r.participant_id
+    store = ParticipantStore(data)
+    assert store.status(r.participant_id) == "done"
+    assert len(r.outcomes) == n
+
+    events = read_events(pdir)
+    ends = [e for e in events if e["type"] == "episode_end"]
+    assert len(ends) == n and all(e["attempt"] == 1 for e in ends)
+    assert [e["block"] for e in ends] == [0, 0, 1, 1, 2, 2]
+    assert [e["condition"] for e in ends[2:]] == [r.order[0]] * 2 + [r.order[1]] * 2
+    assert [e["label"] for e in ends] == [None, None, "A", "A", "B", "B"]
+
+    # The recording read back has the same episodes with the same step counts.
+    df = read_rrd_steps(pdir / "session.rrd")
+    per_episode = df.groupby("episode_key", sort=False).size()
+    assert list(per_episode.index) == [e["episode_key"] for e in ends]
+    assert list(per_episode) == [e["steps"] for e in ends]
+    # ... as have the export rows and the transitions.
+    rows = [row for row in export_rows(data) if row["participant"] == r.participant_id]
+    assert [row["episode_key"] for row in rows] == [e["episode_key"] for e in ends]
+    for e in ends:
+        with np.load(pdir / e["transitions"]) as z:
+            assert len(z["executed_action"]) == e["steps"]
+            assert np.allclose(z["reward"].sum(), e["return"], atol=1e-3)
+        assert sha256(pdir / e["rrd"]) == e["rrd_sha256"]
+
+    # Every fine-tune left its checkpoint, and each episode ran with the latest one.
+    fts = [e for e in events if e["type"] == "finetune"]
+    assert len(fts) == 2 * protocol.condition_block.episodes
+    for ft in fts:
+        assert sha256(pdir / ft["checkpoint"]) == ft["checkpoint_sha256"]
+    for cond in r.order:
+        mine = [e for e in ends if e["condition"] == cond]
+        tuned = [ft for ft in fts if ft["condition"] == cond]
+        assert mine[0]["copilot_sha256"] == sha256(protocol.conditions[cond].checkpoint)
+        assert [e["copilot_sha256"] for e in mine[1:]] == [
+            ft["checkpoint_sha256"] for ft in tuned[:-1]
+        ]
+    survey = json.loads((pdir / "survey.json").read_text())
+    assert set(survey["answers"]) == {it.id for it in protocol.survey_items(r.labels)}
+
+
+def test_bots_in_a_row_get_balanced_orders(bots):
+    _, protocol, results, _ = bots
+    orders = [r.order for r in results]
+    assert set(orders) == set(protocol.orders())
+    assert orders[0] != orders[1] and orders[2] != orders[3]  # balanced on completions
+
+
+def test_bot_summary_names_the_outcomes_per_block(bots):
+    _, _, results, printed = bots
+    text = printed[0]
+    assert results[0].participant_id in text
+    for line in ("practice (solo)", "block 1: copilot A", "block 2: copilot B"):
+        assert line in text

@@ -1,0 +1,182 @@
+"""Resume: a bot killed (SIGKILL) mid-episode continues from disk in a fresh Session; completed
+episodes stay intact and the interrupted one is replayed as attempt 2 with the restored copilot.
+Also: a crash between an episode's end and its fine-tune, and the registry's token lookup."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from test_session import REPO, full_pilot, smoke_protocol, wait_for
+
+from study_server.lander.pilots import make_pilot
+from study_server.server.bot import drive
+from study_server.server.commands import export_rows
+from study_server.server.game_loop import AcceleratedClock, PilotKeys
+from study_server.server.protocol import load_protocol
+from study_server.server.recorder import read_events, read_rrd_steps
+from study_server.server.registry import SessionRegistry
+from study_server.server.session import Phase
+from study_server.server.storage import ParticipantStore
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def resume(data: Path, protocol_path: Path, pid: str, pilot: str, fp: Path):
+    store = ParticipantStore(data)
+    registry = SessionRegistry(store, load_protocol(protocol_path), clock_factory=AcceleratedClock)
+    keys = PilotKeys(make_pilot(pilot, fp, seed=1))
+    return registry, registry.session_for(store.load(pid), keys=keys)
+
+
+def wait_event(pdir: Path, pred, proc: subprocess.Popen, timeout: float = 90.0) -> dict:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if (pdir / "events.jsonl").exists():
+            for e in read_events(pdir):
+                if pred(e):
+                    return e
+        assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+        time.sleep(0.05)
+    raise TimeoutError("event not seen")
+
+
+def test_sigkill_mid_episode_then_resume(tmp_path):
+    protocol_path = smoke_protocol(tmp_path)
+    fp = full_pilot(tmp_path)
+    data = tmp_path / "participants"
+    # `python -m study_server.server.bot` is `study-server bot` without loading every other command.
+    cmd = [
+        sys.executable, "-m", "study_server.server.bot", "--pilot", "laggy", "--realtime",
+        "--protocol", str(protocol_path), "--data", str(data), "--full-pilot", str(fp),
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    pdir = data / "P001"
+    try:
+        # Second episode of block 1: the copilot has been fine-tuned once, its buffer is not empty.
+        wait_event(pdir, lambda e: e.get("episode_key") == "b1e02a1", proc)
+        time.sleep(0.5)  # 60 steps take 1.2 s at 50 Hz: we are mid-episode
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    before = read_events(pdir)
+    assert before[-1]["type"] == "episode_start" and before[-1]["episode_key"] == "b1e02a1"
+    done_before = [e for e in before if e["type"] == "episode_end"]
+    assert [e["episode_key"] for e in done_before] == ["b0e01a1", "b0e02a1", "b1e01a1"]
+    files = {e["episode_key"]: (sha256(pdir / e["rrd"]), sha256(pdir / e["transitions"]))
+             for e in done_before}  # fmt: skip
+    ft_before = [e for e in before if e["type"] == "finetune"]
+    assert [e["episode_key"] for e in ft_before] == ["b1e01a1"]
+
+    registry, s = resume(data, protocol_path, "P001", "laggy", fp)
+    try:
+        v = wait_for(s, lambda v: v.can_start)
+        assert (v.phase, v.block_index, v.episode) == (Phase.BREAK, 1, 2)  # the same episode
+        assert s.terrain().episode_key == "b1e02a2"
+        drive(s, np.random.default_rng(0), timeout_s=120)
+        s.wait_idle(30)
+    finally:
+        registry.close_all()
+
+    events = read_events(pdir)
+    assert events[: len(before)] == before  # the log was only appended to
+    aborted = [e for e in events if e["type"] == "episode_aborted"]
+    assert len(aborted) == 1
+    assert (aborted[0]["episode_key"], aborted[0]["reason"]) == ("b1e02a1", "server_restart")
+    starts = {e["episode_key"]: e for e in events if e["type"] == "episode_start"}
+    assert starts["b1e02a2"]["attempt"] == 2
+    assert starts["b1e02a2"]["seed"] == starts["b1e02a1"]["seed"]  # the same terrain again
+    ends = [e for e in events if e["type"] == "episode_end"]
+    keys = [e["episode_key"] for e in ends]
+    assert keys == ["b0e01a1", "b0e02a1", "b1e01a1", "b1e02a2", "b2e01a1", "b2e02a1"]
+    for key, (rrd_sha, tr_sha) in files.items():  # completed episodes untouched
+        e = next(e for e in ends if e["episode_key"] == key)
+        assert (sha256(pdir / e["rrd"]), sha256(pdir / e["transitions"])) == (rrd_sha, tr_sha)
+    # The replay ran with the restored copilot, whose buffer held the earlier episode.
+    replay = ends[3]
+    assert replay["copilot_sha256"] == ft_before[0]["checkpoint_sha256"]
+    ft = next(e for e in events if e["type"] == "finetune" and e["episode_key"] == "b1e02a2")
+    assert ft["buffer"] == ends[2]["steps"] + replay["steps"]
+    # Files agree: events, recording and export.
+    df = read_rrd_steps(pdir / "session.rrd")
+    assert list(df.groupby("episode_key", sort=False).size().index) == keys
+    assert [r["episode_key"] for r in export_rows(data)] == keys
+    assert (pdir / "rrd" / "b1e02a1.aborted.jsonl").exists()  # the lost steps are kept aside
+    assert ParticipantStore(data).status("P001") == "done"
+
+
+def test_crash_before_finetune_reruns_it(tmp_path):
+    """Cut the log right after an episode_end (what a kill during fine-tuning leaves): the
+    fine-tune is run again before the next episode can start."""
+    protocol_path = smoke_protocol(tmp_path)
+    fp = full_pilot(tmp_path)
+    data = tmp_path / "participants"
+    registry, s = resume_new(data, protocol_path, fp)
+    try:
+        s.accept_consent()
+        s.finish_instructions()
+        for _ in range(3):
+            v = wait_for(s, lambda v: v.can_start)
+            n = len(s.outcomes())
+            s.press_start()
+            wait_for(s, lambda v, n=n: len(s.outcomes()) > n)
+        s.wait_idle(30)
+    finally:
+        registry.close_all()
+    pdir = data / "P001"
+    lines = (pdir / "events.jsonl").read_text().splitlines(keepends=True)
+    cut = max(i for i, line in enumerate(lines) if '"episode_end"' in line)
+    assert '"finetune"' in "".join(lines[cut + 1 :])
+    (pdir / "events.jsonl").write_text("".join(lines[: cut + 1]))
+
+    registry, s = resume(data, protocol_path, "P001", "noop", fp)
+    try:
+        v = wait_for(s, lambda v: v.can_start)
+        assert (v.block_index, v.episode) == (1, 2)
+        events = read_events(pdir)
+        ft = [e for e in events if e["type"] == "finetune"]
+        assert [e["episode_key"] for e in ft] == ["b1e01a1"]
+        first = s.protocol.conditions[s.record.order[0]]
+        assert ft[0]["previous_sha256"] == sha256(first.checkpoint)
+        assert not any(e["type"] == "episode_aborted" for e in events)
+    finally:
+        registry.close_all()
+
+
+def resume_new(data: Path, protocol_path: Path, fp: Path):
+    protocol = load_protocol(protocol_path)
+    store = ParticipantStore(data)
+    _, token = store.create(protocol)
+    registry = SessionRegistry(store, protocol, clock_factory=AcceleratedClock)
+    return registry, registry.get(token, keys=PilotKeys(make_pilot("noop", fp, seed=0)))
+
+
+def test_registry_one_session_per_token_and_rebuild_from_disk(tmp_path):
+    protocol = load_protocol(smoke_protocol(tmp_path))
+    store = ParticipantStore(tmp_path / "participants")
+    rec, token = store.create(protocol)
+    registry = SessionRegistry(store, protocol, clock_factory=AcceleratedClock)
+    try:
+        assert registry.get("not-a-token") is None
+        assert registry.get("") is None
+        s = registry.get(token)
+        assert registry.get(token) is s  # a page reload finds the same Session
+        s.accept_consent()
+    finally:
+        registry.close_all()
+    fresh = SessionRegistry(store, protocol, clock_factory=AcceleratedClock)
+    try:
+        s2 = fresh.get(token)
+        assert s2 is not s and s2.view().phase == Phase.INSTRUCTIONS
+    finally:
+        fresh.close_all()
