@@ -66,6 +66,14 @@ Checked after each physics step, in this order:
 ``AveLunarLander(solo=False, max_steps=1000)``: ``solo`` adds the pad-distance term to the
 shaping (the full pilot trains with it; copilots train without it).
 
+## State transfer and shadow copies (for the empowerment rollouts)
+``snapshot()`` reads the dynamic state (pose, velocities and awake flag of the lander and both
+legs, the leg contact flags, ``game_over``); ``restore(snap)`` sets it on *another* env.
+``shadow()`` returns a second env with this env's terrain and pad (``from_terrain(pad_chunk,
+terrain)`` builds one from recorded terrain): rollouts run on it, so the game's world and RNG are
+never touched. ``restore`` cannot set Box2D's hidden joint and contact warm-start impulses, so a
+shadow continues a snapshot closely (see ``tests/test_empowerment.py``), not bit for bit.
+
 ## Registered id
 ``study_server/AveLunarLander-v0`` (``gymnasium.make("study_server/AveLunarLander-v0")``).
 
@@ -78,6 +86,7 @@ shaping (the full pilot trains with it; copilots train without it).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -105,6 +114,7 @@ from gymnasium.envs.box2d.lunar_lander import (
     VIEWPORT_W,
     ContactDetector,
 )
+from gymnasium.utils import seeding
 
 ENV_ID = "study_server/AveLunarLander-v0"
 
@@ -117,6 +127,9 @@ PAD_CHUNKS = range(1, 10)  # the pad centre chunk c is drawn uniformly from thes
 THROTTLE = 0.75  # the discrete actions' engine command magnitude
 MAIN_POWER = (THROTTLE + 1.0) * 0.5  # 0.875: stock continuous mapping of main = +0.75
 SIDE_POWER = THROTTLE  # 0.75
+TIME_STEP = 1.0 / FPS  # s: one physics step; these three are the stock env's world.Step arguments
+VELOCITY_ITERATIONS = 6 * 30
+POSITION_ITERATIONS = 2 * 30
 SUCCESS_STEPS = 3  # success needs more than this many consecutive steps landed in the flags
 N_ACTIONS = 6
 NOOP = 1
@@ -168,8 +181,9 @@ def _body_state(body: Any) -> BodyState:
 
 
 def _set_body_state(body: Any, s: BodyState) -> None:
-    body.position = s.position
-    body.angle = s.angle
+    # One SetTransform for position and angle: setting .position then .angle ends in the same pose
+    # but costs three times as much (rollouts restore three bodies ten times per game step).
+    body.transform = (s.position, s.angle)
     body.linearVelocity = s.linear_velocity
     body.angularVelocity = s.angular_velocity
     body.awake = s.awake
@@ -215,6 +229,42 @@ class AveLunarLander(gym.Env):
             "legs": [(*leg.position, leg.angle) for leg in self.legs],
         }
 
+    @classmethod
+    def from_terrain(
+        cls,
+        pad_chunk: int,
+        terrain: Sequence[tuple[float, float]],
+        *,
+        solo: bool = False,
+        max_steps: int = 1000,
+        seed: int | None = None,
+    ) -> AveLunarLander:
+        """An env on a given (e.g. recorded) terrain and pad, lander and legs at their start pose.
+
+        The world is built exactly as ``reset`` builds it, but no RNG is drawn: the lander gets no
+        initial push and no engine-off first step is taken. Meant for ``restore()`` (shadow
+        rollouts, constructed test states); ``step()`` works too, ``seed`` seeding its engine
+        dispersion.
+        """
+        if pad_chunk not in PAD_CHUNKS:
+            raise ValueError(f"pad_chunk must be in 1..9, got {pad_chunk}")
+        if len(terrain) != CHUNKS:
+            raise ValueError(f"terrain must have {CHUNKS} points, got {len(terrain)}")
+        env = cls(solo=solo, max_steps=max_steps)
+        if seed is not None:
+            env.np_random = seeding.np_random(seed)[0]
+        env._create_world(pad_chunk, [(float(x), float(y)) for x, y in terrain], None)
+        env._prev_shaping = env._shaping(env._observe())
+        return env
+
+    def shadow(self) -> AveLunarLander:
+        """A second env with this env's terrain and pad: rollouts on it never touch the game."""
+        if self.lander is None:
+            raise RuntimeError("call reset() before shadow()")
+        return type(self).from_terrain(
+            self.pad_chunk, self.terrain, solo=self.solo, max_steps=self.max_steps
+        )
+
     # ---- gymnasium API ----
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -258,19 +308,34 @@ class AveLunarLander(gym.Env):
     # ---- internals ----
     def _build_world(self, rng: np.random.Generator) -> None:
         """Create terrain, lander and legs; the same RNG state gives the same world."""
+        pad_chunk = int(rng.integers(PAD_CHUNKS.start, PAD_CHUNKS.stop))
+        height = rng.uniform(0, H / 2, size=(CHUNKS + 1,))
+        c = pad_chunk
+        for i in range(c - 2, c + 3):
+            height[i] = PAD_Y  # c - 2 may be -1: the original flattens height[-1] then, as do we
+        smooth_y = [0.33 * (height[i - 1] + height[i] + height[i + 1]) for i in range(CHUNKS)]
+        terrain = [(CHUNK_X[i], smooth_y[i]) for i in range(CHUNKS)]
+        push = (
+            rng.uniform(-INITIAL_RANDOM, INITIAL_RANDOM),
+            rng.uniform(-INITIAL_RANDOM, INITIAL_RANDOM),
+        )
+        self._create_world(pad_chunk, terrain, push)
+
+    def _create_world(
+        self, pad_chunk: int, terrain: list[tuple[float, float]], push: tuple[float, float] | None
+    ) -> None:
+        """Build the Box2D world on ``terrain``; ``push`` is the lander's initial random force.
+
+        ``reset`` and ``from_terrain`` (shadow copies) share this, so both build the same bodies,
+        fixtures and joints in the same order.
+        """
         self.world = Box2D.b2World(gravity=(0, -10.0))
         # ContactDetector only reads .lander, .legs and writes .game_over / ground_contact.
         self.world.contactListener_keepref = ContactDetector(self)
         self.world.contactListener = self.world.contactListener_keepref
         self.game_over = False
-
-        self.pad_chunk = int(rng.integers(PAD_CHUNKS.start, PAD_CHUNKS.stop))
-        height = rng.uniform(0, H / 2, size=(CHUNKS + 1,))
-        c = self.pad_chunk
-        for i in range(c - 2, c + 3):
-            height[i] = PAD_Y  # c - 2 may be -1: the original flattens height[-1] then, as do we
-        smooth_y = [0.33 * (height[i - 1] + height[i] + height[i + 1]) for i in range(CHUNKS)]
-        self.terrain = [(CHUNK_X[i], smooth_y[i]) for i in range(CHUNKS)]
+        self.pad_chunk = pad_chunk
+        self.terrain = terrain
         moon = self.world.CreateStaticBody(shapes=edgeShape(vertices=[(0, 0), (W, 0)]))
         for p1, p2 in zip(self.terrain[:-1], self.terrain[1:], strict=True):
             moon.CreateEdgeFixture(vertices=[p1, p2], density=0, friction=0.1)
@@ -288,10 +353,8 @@ class AveLunarLander(gym.Env):
                 restitution=0.0,
             ),
         )
-        self.lander.ApplyForceToCenter(
-            (rng.uniform(-INITIAL_RANDOM, INITIAL_RANDOM), rng.uniform(-INITIAL_RANDOM, INITIAL_RANDOM)),
-            True,
-        )  # fmt: skip
+        if push is not None:
+            self.lander.ApplyForceToCenter(push, True)
         self.legs = []
         for i in (-1, +1):
             leg = self.world.CreateDynamicBody(
@@ -327,7 +390,7 @@ class AveLunarLander(gym.Env):
         """Fire the engines of ``action`` (with the env RNG's dispersion) and step Box2D once."""
         dispersion = self.np_random.uniform(-1.0, 1.0, size=2) / SCALE
         m_power, s_power = apply_engines(self.lander, action, dispersion[0], dispersion[1])
-        self.world.Step(1.0 / FPS, 6 * 30, 2 * 30)
+        self.world.Step(TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS)
         return self._observe(), m_power, s_power
 
     def _observe(self) -> np.ndarray:
@@ -396,10 +459,13 @@ def apply_engines(lander: Any, action: int, d0: float, d1: float) -> tuple[float
     (main, side) powers for the fuel cost. Shared by the env and the lean empowerment rollouts so
     that both move the lander identically.
     """
+    if action == NOOP:  # nothing fires: skip reading the body (rollouts take this path often)
+        return 0.0, 0.0
     angle = lander.angle
     tip0, tip1 = math.sin(angle), math.cos(angle)
     side0, side1 = -tip1, tip0
-    px, py = lander.position
+    p = lander.position
+    px, py = p.x, p.y  # unpacking the b2Vec2 itself costs twice as much
     m_power = 0.0
     if action >= 3:
         m_power = MAIN_POWER

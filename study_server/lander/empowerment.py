@@ -1,0 +1,452 @@
+"""The empowerment bonus of AvE (Du et al. 2020, Algorithm 1), computed exactly and fast.
+
+From the game's current state, roll out ``n_rollouts`` (N, default 10) trajectories of
+``horizon`` (T, default 5) uniformly random actions (``Discrete(6)``), collect the N final
+lander positions and return their variance. The copilot's reward is then ``r + c_emp * bonus``.
+
+## Positions: observation units
+The final positions are the observation's x and y (indices 0 and 1, normalised: x relative to
+the screen centre in half-widths, y relative to the pad height in half-heights), as in the
+paper's code, which took them from the normalised state. They are computed in float64 with the
+observation's formulas (the observation itself is float32). Metres would scale ``trace`` by
+about 100 in x and 44 in y.
+
+## Estimators (``EmpowermentConfig.estimator``)
+- ``pooled`` (paper-literal): ``np.var`` of the flattened N x 2 array of final (x, y).
+- ``trace``: ``var_x + var_y`` (population variances): the spread of the final positions, the
+  diversity of reachable states that the paper means.
+
+The pooled variance of the 2N numbers decomposes as
+``pooled = (var_x + var_y) / 2 + ((mean_x - mean_y) / 2) ** 2`` (reference spec section 5): the
+second term measures where the lander is (its x against its height), not how far it can get.
+Measured on the same rollouts from every state of 10 random-play and 10 noop episodes
+(``python -m study_server.lander.empowerment``: N=10, T=5, seeds 0..9; ``docs/empowerment.md``):
+
+| play   | states | pooled: median (p10..p90) | trace: median (p10..p90)   | pooled / trace |
+|--------|--------|---------------------------|----------------------------|----------------|
+| random | 1142   | 0.44 (0.074..0.79)        | 1.0e-05 (4.9e-06..1.8e-05) | 3.8e4          |
+| noop   | 805    | 0.23 (0.010..0.52)        | 1.1e-05 (5.2e-06..1.9e-05) | 2.2e4          |
+
+(pooled / trace: median of the per-state ratio.) The position term is 99.998-99.999% of
+``pooled`` (median over states). So ``trace`` is four to five orders of magnitude smaller and a
+``trace`` run needs its own ``c_emp``: about 20-40 gives the typical size that ``pooled`` has with
+the study's 0.001, but the two signals differ (``pooled`` follows the lander's position), so
+sweep it rather than convert it.
+
+## Exactness: a shadow env
+The rollouts never touch the game: they run on a *shadow* env (``AveLunarLander.shadow()``: same
+terrain and pad, its own Box2D world) whose three bodies and contact flags are set from
+``env.snapshot()`` before every rollout. The game's world, its RNG and its bookkeeping are only
+read, so an episode is bit-identical with and without the bonus. The shadow is rebuilt when the
+env's terrain changes (a reset to a new terrain): it is cached under ``(pad_chunk, terrain)``.
+Box2D's joint and contact warm-start impulses (and which contacts exist) cannot be set from
+Python, so a shadow rollout follows the real env's continuation under the same actions and
+dispersion closely, not bit for bit. Measured (``python -m study_server.lander.empowerment``,
+metres, 464 rollouts of random, falling and landing play): in flight identical in most cases,
+p90 1e-6, max 7e-6; with a leg on the ground median 4e-7, p90 2e-5, max 5e-3; ending in a crash
+or off screen (both stop there) median 0, max 9e-3. In contact the physics itself depends that
+much on the hidden solver state, which no observation determines. A bonus therefore depends in
+its last digits on the shadow's earlier rollouts: the same calls in the same order reproduce it
+exactly.
+
+## Speed: a lean loop
+Per call all random numbers (actions and both engine dispersions for N x T steps) are drawn in
+one numpy call; per rollout the shadow is restored, then per step only ``apply_engines`` (shared
+with the env, so engines act identically) and ``world.Step`` run: no observation arrays, reward
+or info; the off-screen test is skipped when the lander is too far from both edges to reach one
+within T steps. Box2D's own 50 ``world.Step`` calls (180 velocity iterations each) are most of
+the cost; ``study-server bench --sections sim`` measures it beside the naive approach.
+
+## Terminal states inside a rollout
+A rollout stops early where the real episode would end physically: when the lander body touches
+the ground (``game_over``, a crash) or the lander leaves the screen (``|x| >= 1``). Its final
+position is the one where it stopped (a crashed lander's further tumbling, or a lander flying on
+off-screen, is no state the game can be in). Success, sleep and timeout do not stop a rollout:
+success needs the env's landed-step counter (not in a snapshot) and a landed lander barely moves
+within T steps; a lander cannot fall asleep within T steps of a rollout (Box2D waits 0.5 s), and a
+timeout is not physical. A rollout from a state that is already over (``game_over`` or off
+screen) takes no step at all.
+
+## Naive approach (``naive_bonus``), for the benchmark only
+The original code rolled out on the live env through gymnasium's ``step`` and restored it in
+place (``naive_bonus(step="gymnasium")``; ``step="env"`` uses our leaner env step instead). That
+is FLAWED: it draws the game's RNG, and in-place restore cannot reset Box2D's hidden contact and
+warm-start state, so every bonus perturbs the real game. It is kept only to measure the speed-up.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+from gymnasium.envs.box2d.lunar_lander import LunarLander as GymnasiumLunarLander
+
+from study_server.lander.env import (
+    LEG_DOWN,
+    N_ACTIONS,
+    PAD_Y,
+    POSITION_ITERATIONS,
+    SCALE,
+    TIME_STEP,
+    VELOCITY_ITERATIONS,
+    AveLunarLander,
+    H,
+    Snapshot,
+    W,
+    action_to_engines,
+    apply_engines,
+)
+
+ESTIMATORS = ("pooled", "trace")
+# Final positions in observation units, with the formulas of AveLunarLander._observe.
+_X0, _X_HALF = W / 2, W / 2
+_Y0, _Y_HALF = PAD_Y + LEG_DOWN / SCALE, H / 2
+# A lander cannot change its speed by this much within a rollout (the engines add at most about
+# 0.5 m/s per step, contacts do not speed it up), so one farther than T steps at (speed + this)
+# from both edges cannot leave the screen, and the rollouts skip the per-step off-screen test.
+_SPEED_MARGIN = 20.0  # m/s
+
+TerrainSource = AveLunarLander | tuple[int, Sequence[tuple[float, float]]]
+"""An env (its current terrain) or a recorded ``(pad_chunk, terrain)`` pair."""
+
+
+@dataclass(frozen=True)
+class EmpowermentConfig:
+    """How the empowerment bonus is computed (record it with every run that uses one)."""
+
+    n_rollouts: int = 10
+    """N: random-action rollouts from the current state (paper: 10)."""
+    horizon: int = 5
+    """T: steps per rollout (paper: 5)."""
+    estimator: Literal["pooled", "trace"] = "pooled"
+    """pooled: variance of the flattened N x 2 final (x, y), paper-literal; trace: var_x + var_y,
+    about 1e4 times smaller (see the module docstring), so it needs its own c_emp."""
+
+    def __post_init__(self) -> None:
+        if self.n_rollouts < 2:
+            raise ValueError(f"n_rollouts must be >= 2 for a variance, got {self.n_rollouts}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
+
+
+def estimate(positions: np.ndarray | Sequence[Sequence[float]], estimator: str) -> float:
+    """The bonus from N x 2 final (x, y): ``pooled`` or ``trace`` (see the module docstring).
+
+    ``pooled`` is ``np.var(positions)``, ``trace`` is ``np.var(positions, axis=0).sum()``
+    (population variances), computed in plain Python: for 20 numbers that is several times
+    faster than numpy's reductions and agrees with them to rounding.
+    """
+    rows = positions.tolist() if isinstance(positions, np.ndarray) else positions
+    xs = [float(r[0]) for r in rows]
+    ys = [float(r[1]) for r in rows]
+    if estimator == "pooled":
+        return _variance(xs + ys)
+    if estimator == "trace":
+        return _variance(xs) + _variance(ys)
+    raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+
+
+def _variance(values: list[float]) -> float:
+    mean = sum(values) / len(values)
+    return sum([(v - mean) * (v - mean) for v in values]) / len(values)
+
+
+def _terrain_key(source: TerrainSource) -> tuple[int, tuple[tuple[float, float], ...]]:
+    if isinstance(source, AveLunarLander):
+        if source.lander is None:
+            raise RuntimeError("the env has no world yet: call reset() first")
+        return source.pad_chunk, tuple(source.terrain)
+    pad_chunk, terrain = source
+    return int(pad_chunk), tuple((float(x), float(y)) for x, y in terrain)
+
+
+class EmpowermentBonus:
+    """The bonus at an env's current state, from shadow rollouts; the env is left bit-identical.
+
+    ``seed`` seeds this object's own numpy Generator, the only source of the rollouts' actions
+    and engine dispersion. Calls on the same states in the same order give the same values.
+    """
+
+    def __init__(self, config: EmpowermentConfig, seed: int):
+        self.config = config
+        self.rng = np.random.default_rng(seed)
+        self._shadow: AveLunarLander | None = None
+        self._shadow_key: tuple | None = None
+
+    def __call__(self, env: AveLunarLander) -> float:
+        """The bonus at ``env``'s current state (``env`` is only read)."""
+        return self.from_snapshot(env, env.snapshot())
+
+    def from_snapshot(self, terrain_source: TerrainSource, snap: Snapshot) -> float:
+        """The bonus at a recorded state: ``snap`` on the terrain of ``terrain_source``.
+
+        ``terrain_source`` is an env (its current terrain) or a ``(pad_chunk, terrain)`` pair as
+        the env's ``pad_chunk`` / ``terrain`` give them: for computing bonuses later, off the game
+        loop, from recorded snapshots. ``self(env)`` is ``self.from_snapshot(env,
+        env.snapshot())``.
+        """
+        return estimate(self._final(terrain_source, snap), self.config.estimator)
+
+    def final_positions(self, env: AveLunarLander) -> np.ndarray:
+        """The N x 2 final (x, y), in observation units, of N fresh rollouts from ``env``'s state.
+
+        Draws this object's RNG exactly as a bonus call does: ``estimate(final_positions(env),
+        estimator)`` is the bonus that the same call of ``self(env)`` would have returned.
+        """
+        return np.array(self._final(env, env.snapshot()))
+
+    def final_positions_from_snapshot(
+        self, terrain_source: TerrainSource, snap: Snapshot
+    ) -> np.ndarray:
+        """``final_positions`` for a recorded state (see ``from_snapshot``)."""
+        return np.array(self._final(terrain_source, snap))
+
+    def shadow_for(self, terrain_source: TerrainSource) -> AveLunarLander:
+        """The shadow env for ``terrain_source``'s terrain, rebuilt when the terrain changed."""
+        key = _terrain_key(terrain_source)
+        if self._shadow is None or key != self._shadow_key:
+            pad_chunk, terrain = key
+            self._shadow = AveLunarLander.from_terrain(pad_chunk, terrain)
+            self._shadow_key = key
+        return self._shadow
+
+    @property
+    def shadow(self) -> AveLunarLander | None:
+        """The current shadow env (None before the first call)."""
+        return self._shadow
+
+    def _final(self, terrain_source: TerrainSource, snap: Snapshot) -> list[tuple[float, float]]:
+        shadow = self.shadow_for(terrain_source)
+        n, horizon = self.config.n_rollouts, self.config.horizon
+        # One draw for the whole call: an action and the two dispersion numbers per step.
+        u = self.rng.random((n, horizon, 3))
+        actions = (u[:, :, 0] * N_ACTIONS).astype(np.int64)
+        dispersion = (-1.0 + 2.0 * u[:, :, 1:]) / SCALE  # as the env: uniform(-1, 1) / SCALE
+        return _rollouts(shadow, snap, actions.tolist(), dispersion.tolist())
+
+
+def rollout_final_positions(
+    shadow: AveLunarLander, snap: Snapshot, actions: np.ndarray, dispersion: np.ndarray
+) -> np.ndarray:
+    """Final (x, y) in observation units of rollouts on ``shadow`` from ``snap``: the lean loop.
+
+    ``actions`` is N x T (ints in 0..5), ``dispersion`` N x T x 2 (the env's two dispersion
+    numbers per step, uniform in [-1/SCALE, 1/SCALE]). Row i starts from ``snap`` and takes
+    ``actions[i]``; it stops early at a crash or off screen (see the module docstring).
+    """
+    actions_l, dispersion_l = np.asarray(actions).tolist(), np.asarray(dispersion).tolist()
+    return np.array(_rollouts(shadow, snap, actions_l, dispersion_l))
+
+
+def _rollouts(
+    shadow: AveLunarLander,
+    snap: Snapshot,
+    actions: list[list[int]],
+    dispersion: list[list[list[float]]],
+) -> list[tuple[float, float]]:
+    # Python lists and floats throughout: numpy scalars in this loop would cost more than the
+    # bookkeeping of the physics itself.
+    lander, restore, step = shadow.lander, shadow.restore, shadow.world.Step
+    dt, v_iters, p_iters = TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS
+    (x, _), (vx, vy) = snap.lander.position, snap.lander.linear_velocity
+    reach = len(actions[0]) * dt * (math.hypot(vx, vy) + _SPEED_MARGIN)
+    check_edges = not reach < x < W - reach
+    out = []
+    for acts, disps in zip(actions, dispersion, strict=True):
+        restore(snap)
+        for a, (d0, d1) in zip(acts, disps, strict=True):
+            # Checked before each step, so a state that is already over takes no step at all.
+            # Off screen is the env's |obs x| >= 1, i.e. x <= 0 or x >= W.
+            if shadow.game_over or (check_edges and not 0.0 < lander.position.x < W):
+                break
+            apply_engines(lander, a, d0, d1)
+            step(dt, v_iters, p_iters)
+        p = lander.position
+        out.append(((p.x - _X0) / _X_HALF, (p.y - _Y0) / _Y_HALF))
+    return out
+
+
+class _GymnasiumStepOnLiveWorld(GymnasiumLunarLander):
+    """gymnasium's own ``LunarLander.step`` (continuous engines) acting on the game's live world.
+
+    This is how the original code stepped its rollouts: a copy of gymnasium's continuous
+    LunarLander, engines commanded with the (main, side) pair of each discrete action. Bodies,
+    world, RNG and the crash flag are the game env's, so the cost measured is gymnasium's step on
+    the same states. It skips ``LunarLander.__init__`` on purpose: that would build a world of its
+    own.
+    """
+
+    def __init__(self, env: AveLunarLander):
+        self._env = env
+        self.continuous, self.enable_wind, self.render_mode = True, False, None
+        self.particles, self.prev_shaping, self.helipad_y = [], None, PAD_Y
+
+    world = property(lambda self: self._env.world)
+    lander = property(lambda self: self._env.lander)
+    legs = property(lambda self: self._env.legs)
+    np_random = property(lambda self: self._env.np_random)
+    game_over = property(
+        lambda self: self._env.game_over, lambda self, v: setattr(self._env, "game_over", v)
+    )
+
+
+_ENGINES = [np.array(action_to_engines(a), dtype=np.float64) for a in range(N_ACTIONS)]
+
+
+def naive_bonus(
+    env: AveLunarLander,
+    config: EmpowermentConfig,
+    rng: np.random.Generator,
+    step: Literal["gymnasium", "env"] = "gymnasium",
+) -> float:
+    """FLAWED ORIGINAL APPROACH, for the benchmark only: roll out on the live env and restore it.
+
+    Rollouts run on the game's own world, then the bodies (and the step counters) are restored in
+    place, as the original code did. ``step="gymnasium"`` steps with gymnasium's own
+    ``LunarLander.step`` (the original's code path); ``step="env"`` with our leaner
+    ``AveLunarLander.step``. Either draws the env's RNG for the engine dispersion and leaves
+    Box2D's hidden contact and warm-start state changed, so the game does not continue as it
+    would have: never use it to train or play.
+    """
+    snap = env.snapshot()
+    counters = (env.steps, env._landed_steps, env._prev_shaping)
+    if step == "gymnasium":
+        stock = _GymnasiumStepOnLiveWorld(env)
+
+        def do(a: int):
+            return stock.step(_ENGINES[a])
+    else:
+        do = env.step
+    final = np.empty((config.n_rollouts, 2))
+    for i in range(config.n_rollouts):
+        env.restore(snap)
+        env.steps, env._landed_steps, env._prev_shaping = counters
+        for _ in range(config.horizon):
+            obs, _, terminated, truncated, _ = do(int(rng.integers(N_ACTIONS)))
+            if terminated or truncated or abs(obs[0]) >= 1.0:
+                break
+        final[i] = obs[:2]
+    env.restore(snap)
+    env.steps, env._landed_steps, env._prev_shaping = counters
+    return estimate(final, config.estimator)
+
+
+def _seeds(seed: int, episodes: int) -> str:
+    return f"seeds {seed}..{seed + episodes - 1}"
+
+
+def _magnitudes(episodes: int = 10, seed: int = 0) -> None:
+    """Print pooled vs trace on the same rollouts from the states of random and noop play."""
+    config = EmpowermentConfig()
+    seeds = _seeds(seed, episodes)
+    print(f"N={config.n_rollouts} T={config.horizon}; {episodes} episodes per play, {seeds}")
+    print("both estimators on the same rollouts from every state")
+    header = ("play", "states", "pooled median (p10..p90)", "trace median (p10..p90)")
+    header += ("pooled / trace, median", "position term / pooled, median")
+    print("| " + " | ".join(header) + " |")
+    print("|---|---|---|---|---|---|")
+    for play in ("random", "noop"):
+        bonus = EmpowermentBonus(config, seed)
+        pilot = np.random.default_rng(seed)
+        rows = []
+        for ep in range(episodes):
+            env = AveLunarLander()
+            env.reset(seed=seed + ep)
+            done = False
+            while not done:
+                p = bonus.final_positions(env)
+                pooled, trace = estimate(p, "pooled"), estimate(p, "trace")
+                position_term = ((p[:, 0].mean() - p[:, 1].mean()) / 2) ** 2
+                if not math.isclose(pooled, trace / 2 + position_term, rel_tol=1e-9):
+                    raise AssertionError("the decomposition of the pooled variance failed")
+                rows.append((pooled, trace, position_term))
+                action = int(pilot.integers(N_ACTIONS)) if play == "random" else 1
+                _, _, terminated, truncated, _ = env.step(action)
+                done = terminated or truncated
+        pooled, trace, position_term = np.array(rows).T
+        flying = trace > 0  # a rollout set from a finished state has no spread
+
+        def q(a: np.ndarray) -> str:
+            lo, med, hi = np.percentile(a, [10, 50, 90])
+            return f"{med:.2g} ({lo:.2g}..{hi:.2g})"
+
+        ratio = np.median(pooled[flying] / trace[flying])
+        share = np.median(position_term / pooled)
+        cells = (play, str(len(rows)), q(pooled), q(trace), f"{ratio:.2g}", f"{100 * share:.3f}%")
+        print("| " + " | ".join(cells) + " |")
+
+
+def _agreement(episodes: int = 10, seed: int = 0) -> None:
+    """Print how far shadow rollouts land from the real continuation (same actions, dispersion).
+
+    Three kinds of play in chunks of T steps: random actions; noops with a random action one time
+    in five (falls onto the terrain); the same from a lander put 30 cm above the pad (touches
+    down, slides, lands). Before each chunk a shadow rollout (warm, as in play) predicts where the
+    chunk's actions take the lander; the real env then takes them.
+    """
+    config = EmpowermentConfig()
+    bonus = EmpowermentBonus(config, seed)
+    pilot = np.random.default_rng(seed)
+    kinds = ("flight", "leg contact", "crash or off screen")
+    errors: dict[str, list[float]] = {kind: [] for kind in kinds}
+    for play in ("random", "falling", "landing"):
+        for ep in range(episodes):
+            env = AveLunarLander()
+            env.reset(seed=seed + ep)
+            if play == "landing":
+                for _ in range(20):  # the legs swing to their joint limits first
+                    env.step(1)
+                env.restore(_dropped(env.snapshot(), 2.0 * env.pad_chunk + pilot.uniform(-2, 2)))
+            done = False
+            while not done:
+                bonus(env)
+                snap = env.snapshot()
+                actions = pilot.integers(N_ACTIONS, size=(1, config.horizon))
+                if play != "random":
+                    actions[pilot.random(actions.shape) < 0.8] = 1
+                g = copy.deepcopy(env.np_random)  # the env's next dispersion numbers
+                dispersion = np.array([[g.uniform(-1.0, 1.0, size=2) / SCALE for _ in actions[0]]])
+                x, y = rollout_final_positions(bonus.shadow_for(env), snap, actions, dispersion)[0]
+                touched, outcome = any(snap.leg_contacts), None
+                for a in actions[0]:
+                    _, _, terminated, truncated, info = env.step(int(a))
+                    touched = touched or any(env.snapshot().leg_contacts)
+                    done, outcome = terminated or truncated, info["outcome"]
+                    if done:
+                        break
+                if outcome in ("success", "asleep_off_pad", "timeout"):
+                    continue  # the game stops here, a rollout goes on (see the module docstring)
+                p = env.lander.position
+                error = max(abs(x * _X_HALF + _X0 - p.x), abs(y * _Y_HALF + _Y0 - p.y))
+                errors[kinds[2] if done else kinds[1] if touched else kinds[0]].append(error)
+    seeds = _seeds(seed, episodes)
+    print(f"shadow vs real continuation (metres), 3 x {episodes} episodes, {seeds}")
+    print("| rollouts | n | median | p90 | max |")
+    print("|---|---|---|---|---|")
+    for kind, e in errors.items():
+        med, p90, top = np.median(e), np.percentile(e, 90), np.max(e)
+        print(f"| {kind} | {len(e)} | {med:.1g} | {p90:.1g} | {top:.1g} |")
+
+
+def _dropped(snap: Snapshot, x: float) -> Snapshot:
+    """``snap``'s three bodies moved together to 30 cm above landing height at ``x``, at rest."""
+    dx = x - snap.lander.position[0]
+    dy = PAD_Y + LEG_DOWN / SCALE + 0.3 - snap.lander.position[1]
+
+    def moved(b):
+        position = (b.position[0] + dx, b.position[1] + dy)
+        return replace(b, position=position, linear_velocity=(0.0, 0.0), angular_velocity=0.0)
+
+    lander = replace(moved(snap.lander), angle=0.0)
+    return replace(snap, lander=lander, legs=(moved(snap.legs[0]), moved(snap.legs[1])))
+
+
+if __name__ == "__main__":
+    _magnitudes()
+    _agreement()
