@@ -1,0 +1,406 @@
+"""Read a ``participants/`` folder into tidy rows, with every exclusion named.
+
+Only files on disk are read (participant.json, protocol.toml, events.jsonl, survey.json,
+session.rrd); nothing here imports the server's live objects. A participant is *included* when
+the session finished ("done"), every block has its episodes, the survey is complete and the
+recording reads back with the steps the event log announces. Anything else becomes an
+``Exclusion`` with the reason, which the report lists: nobody disappears silently.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from study_server.server.protocol import Protocol, ProtocolError, load_protocol
+from study_server.server.storage import PID_RE, ParticipantRecord, read_jsonl, status_from_events
+
+PRACTICE = "practice"  # the condition name of the solo practice block in the tidy rows
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One finished episode, from its ``episode_end`` event."""
+
+    pid: str
+    block: int  # 0 = practice, 1, 2 = copilot blocks in play order
+    condition: str  # "practice" or the protocol's condition name (never the neutral label)
+    label: str | None  # the neutral name the participant saw (None in practice)
+    episode: int  # 1-based within its block
+    attempt: int
+    outcome: str
+    steps: int
+    ret: float | None
+    seed: int | None
+    key: str | None  # the recording's episode key, e.g. "b1e07a0"
+    copilot_sha256: str | None = None  # the copilot weights the episode ran with (None: solo)
+
+    @property
+    def success(self) -> bool:
+        return self.outcome == "success"
+
+
+@dataclass
+class Participant:
+    """An included participant: record, protocol copy, episodes (play order), survey answers."""
+
+    pid: str
+    record: ParticipantRecord
+    protocol: Protocol
+    status: str
+    events: list[dict]
+    episodes: list[Episode]
+    survey: dict[str, int]  # answer per survey item id as the participant saw it
+    rrd: Path
+    rrd_sha256: str
+    warnings: list[str] = field(default_factory=list)
+    step_files: dict[str, Path] = field(default_factory=dict)  # episode key -> its .rrd
+
+    @property
+    def dir(self) -> Path:
+        return self.rrd.parent
+
+    def rrd_for(self, key: str) -> Path:
+        """The recording holding episode ``key``'s steps (session.rrd unless it lacked them)."""
+        return self.step_files.get(key, self.rrd)
+
+
+@dataclass(frozen=True)
+class Exclusion:
+    pid: str
+    kind: str  # "corrupt", "withdrawn", "incomplete", "other protocol"
+    reason: str
+
+
+@dataclass
+class Dataset:
+    root: Path
+    protocol: Protocol | None  # the protocol the included participants ran (None: nobody)
+    included: list[Participant]
+    excluded: list[Exclusion]
+    warnings: list[str]
+
+
+class _Excluded(Exception):
+    def __init__(self, kind: str, reason: str):
+        super().__init__(reason)
+        self.kind, self.reason = kind, reason
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def participant_dirs(root: Path) -> list[Path]:
+    """Every ``P<digits>`` folder under ``root``, by number."""
+    if not root.is_dir():
+        return []
+    dirs = [p for p in root.iterdir() if p.is_dir() and PID_RE.match(p.name)]
+    return sorted(dirs, key=lambda p: int(p.name[1:]))
+
+
+def load_dataset(
+    root: str | Path, protocol_sha256: str | None = None, read_steps: bool = True
+) -> Dataset:
+    """All participants under ``root``; ``protocol_sha256`` picks which protocol to analyse.
+
+    By default the protocol most complete participants ran is analysed (ties: the smallest
+    hash), and participants of any other protocol are excluded with a reason saying so.
+    ``read_steps=False`` skips reading every recording back (faster; then a corrupt .rrd is not
+    detected).
+    """
+    root = Path(root)
+    good: list[Participant] = []
+    excluded: list[Exclusion] = []
+    warnings: list[str] = []
+    for pdir in participant_dirs(root):
+        try:
+            good.append(load_participant(pdir, read_steps=read_steps))
+        except _Excluded as e:
+            excluded.append(Exclusion(pdir.name, e.kind, e.reason))
+    for p in good:
+        warnings.extend(f"{p.pid}: {w}" for w in p.warnings)
+
+    chosen = protocol_sha256
+    if chosen is not None:  # a prefix is enough, as with git hashes
+        chosen = next(
+            (s for s in sorted({p.record.protocol_sha256 for p in good}) if s.startswith(chosen)),
+            chosen,
+        )
+    elif good:
+        counts = Counter(p.record.protocol_sha256 for p in good)
+        chosen = min(counts, key=lambda s: (-counts[s], s))
+    included = [p for p in good if p.record.protocol_sha256 == chosen]
+    for p in good:
+        if p.record.protocol_sha256 != chosen:
+            excluded.append(
+                Exclusion(
+                    p.pid,
+                    "other protocol",
+                    f"ran protocol {p.record.protocol_name!r} {p.record.protocol_sha256[:12]}, "
+                    f"the analysis uses {str(chosen)[:12]} (choose with --protocol-sha256)",
+                )
+            )
+    excluded.sort(key=lambda e: int(e.pid[1:]))
+    protocol = included[0].protocol if included else None
+    return Dataset(root, protocol, included, excluded, warnings)
+
+
+def load_participant(pdir: Path, read_steps: bool = True) -> Participant:
+    """One participant's files, checked; raises ``_Excluded`` naming the first problem."""
+    pid = pdir.name
+    record = _record(pdir)
+    if record.id != pid:
+        raise _Excluded("corrupt", f"participant.json says id {record.id!r} in folder {pid}")
+    events, warnings = _events(pdir)
+    status = status_from_events(events)
+    protocol = _protocol(pdir, record)
+    episodes = episodes_from_events(pid, events, record)
+
+    if status == "withdrawn":
+        why = next((e.get("reason") for e in events if e.get("type") == "withdrawn"), None)
+        raise _Excluded("withdrawn", "withdrew" + (f": {why}" if why else "") + _progress(episodes))
+    if status != "done":
+        raise _Excluded("incomplete", f"session stopped in phase {status!r}" + _progress(episodes))
+    _check_blocks(episodes, protocol, record)
+    survey = _survey(pdir, protocol, record)
+
+    rrd = pdir / "session.rrd"
+    if not rrd.is_file():
+        raise _Excluded("corrupt", "session.rrd missing")
+    sources: dict[str, Path] = {}
+    if read_steps:
+        sources, more = _check_recording(pdir, rrd, episodes, events)
+        warnings = warnings + more
+    return Participant(
+        pid,
+        record,
+        protocol,
+        status,
+        events,
+        episodes,
+        survey,
+        rrd,
+        sha256_file(rrd),
+        warnings,
+        sources,
+    )
+
+
+def _record(pdir: Path) -> ParticipantRecord:
+    path = pdir / "participant.json"
+    if not path.is_file():
+        raise _Excluded("corrupt", "participant.json missing (creation interrupted?)")
+    try:
+        return ParticipantRecord.from_json(json.loads(path.read_text(encoding="utf-8")))
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise _Excluded("corrupt", f"participant.json unreadable: {e!r}") from None
+
+
+def _events(pdir: Path) -> tuple[list[dict], list[str]]:
+    path = pdir / "events.jsonl"
+    if not path.is_file():
+        raise _Excluded("corrupt", "events.jsonl missing")
+    events, warnings = read_jsonl(path)
+    # A torn *last* line is what a crash leaves and the session resumes past it; a malformed
+    # line in the middle means the file was edited, so its numbers cannot be trusted.
+    bad = [w for w in warnings if "malformed line" in w]
+    if bad:
+        raise _Excluded("corrupt", f"events.jsonl: {bad[0].split(': ', 1)[1]}")
+    return events, [w.replace(str(path), "events.jsonl") for w in warnings]
+
+
+def _protocol(pdir: Path, record: ParticipantRecord) -> Protocol:
+    path = pdir / "protocol.toml"
+    if not path.is_file():
+        raise _Excluded("corrupt", "protocol.toml missing")
+    try:
+        # check_files=False: the copy is read for its structure (blocks, conditions, survey);
+        # checkpoints and texts are not needed to analyse.
+        protocol = load_protocol(path, check_files=False, root=pdir)
+    except ProtocolError as e:
+        raise _Excluded("corrupt", f"protocol.toml invalid: {e}") from None
+    if protocol.sha256 != record.protocol_sha256:
+        raise _Excluded(
+            "corrupt",
+            f"protocol.toml sha256 {protocol.sha256[:12]} differs from participant.json's "
+            f"{record.protocol_sha256[:12]}",
+        )
+    return protocol
+
+
+def episodes_from_events(pid: str, events: list[dict], record: ParticipantRecord) -> list[Episode]:
+    """Finished episodes in play order. A repeated (block, episode) keeps its last attempt."""
+    by_slot: dict[tuple[int, int], Episode] = {}
+    label_to_cond = {v: k for k, v in record.labels.items()}
+    for e in events:
+        if e.get("type") != "episode_end":
+            continue
+        block = int(e["block"])
+        cond = e.get("condition") or (PRACTICE if block == 0 else None)
+        label = e.get("label")
+        if cond is None and label in label_to_cond:
+            cond = label_to_cond[label]
+        if cond is None:
+            cond = record.order[block - 1] if 0 < block <= len(record.order) else "?"
+        ret = e.get("return")
+        seed = e.get("seed")
+        ep = Episode(
+            pid=pid,
+            block=block,
+            condition=str(cond) if block else PRACTICE,
+            label=label if block else None,
+            episode=int(e["episode"]),
+            attempt=int(e.get("attempt", 0)),
+            outcome=str(e["outcome"]),
+            steps=int(e["steps"]),
+            ret=None if ret is None else float(ret),
+            seed=None if seed is None else int(seed),
+            key=e.get("episode_key") or e.get("key"),
+            copilot_sha256=e.get("copilot_sha256"),
+        )
+        by_slot[(ep.block, ep.episode)] = ep
+    return [by_slot[k] for k in sorted(by_slot)]
+
+
+def _progress(episodes: list[Episode]) -> str:
+    if not episodes:
+        return " (no episode finished)"
+    last = episodes[-1]
+    n = len(episodes)
+    return (
+        f" ({n} episode{'' if n == 1 else 's'} finished; last: block {last.block} "
+        f"episode {last.episode})"
+    )
+
+
+def _check_blocks(episodes: list[Episode], protocol: Protocol, record: ParticipantRecord) -> None:
+    expected = [(0, PRACTICE, protocol.practice.episodes)] + [
+        (i + 1, c, protocol.condition_block.episodes) for i, c in enumerate(record.order)
+    ]
+    for block, cond, n in expected:
+        got = [e for e in episodes if e.block == block]
+        if len(got) != n or {e.episode for e in got} != set(range(1, n + 1)):
+            raise _Excluded(
+                "incomplete", f"block {block} ({cond}): {len(got)} of {n} episodes recorded"
+            )
+        wrong = [e for e in got if e.condition != cond]
+        if wrong:
+            raise _Excluded(
+                "corrupt",
+                f"block {block}: episode {wrong[0].episode} logged condition "
+                f"{wrong[0].condition!r}, participant.json's order says {cond!r}",
+            )
+
+
+def survey_ids(protocol: Protocol, record: ParticipantRecord) -> list[str]:
+    return [it.id for it in protocol.survey_items(record.labels)]
+
+
+def _survey(pdir: Path, protocol: Protocol, record: ParticipantRecord) -> dict[str, int]:
+    path = pdir / "survey.json"
+    if not path.is_file():
+        raise _Excluded("incomplete", "survey.json missing")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except ValueError as e:
+        raise _Excluded("corrupt", f"survey.json unreadable: {e}") from None
+    answers = data.get("answers", data) if isinstance(data, dict) else None
+    if not isinstance(answers, dict):
+        raise _Excluded("corrupt", "survey.json has no answers object")
+    out: dict[str, int] = {}
+    items = protocol.survey_items(record.labels)
+    for it in items:
+        v = answers.get(it.id)
+        if v is None:
+            raise _Excluded("incomplete", f"survey item {it.id!r} unanswered")
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= it.scale:
+            raise _Excluded("corrupt", f"survey item {it.id!r}: {v!r} is not in 1..{it.scale}")
+        out[it.id] = v
+    return out
+
+
+def _check_recording(
+    pdir: Path, rrd: Path, episodes: list[Episode], events: list[dict]
+) -> tuple[dict[str, Path], list[str]]:
+    """Where each episode's steps are, checking their count against the event log.
+
+    ``session.rrd`` is rebuilt after every episode on a worker thread; a server killed between an
+    episode's end and that rebuild leaves it one episode short while ``rrd/<key>.rrd`` (written
+    before the ``episode_end`` event, its sha256 in the event) is complete. Such episodes are
+    read from their own file, with a warning; an episode in neither file is corruption.
+    """
+    from study_server.analysis.steps import StepsError, episode_step_counts
+
+    try:
+        counts = episode_step_counts(rrd)
+    except StepsError as e:
+        raise _Excluded("corrupt", f"session.rrd unreadable: {e}") from None
+    ends = {e.get("episode_key"): e for e in events if e.get("type") == "episode_end"}
+    sources: dict[str, Path] = {}
+    warnings: list[str] = []
+    for ep in episodes:
+        where = f"episode {ep.key} (block {ep.block} episode {ep.episode})"
+        if ep.key is None:
+            raise _Excluded(
+                "corrupt",
+                f"episode_end of block {ep.block} episode {ep.episode} has no episode_key",
+            )
+        got, src = counts.get(ep.key), rrd
+        if got is None:
+            rel = ends.get(ep.key, {}).get("rrd")
+            own = pdir / rel if rel else None
+            if own is None or not own.is_file():
+                raise _Excluded("corrupt", f"no recorded steps of {where}")
+            if sha256_file(own) != ends[ep.key].get("rrd_sha256"):
+                raise _Excluded("corrupt", f"{rel}: sha256 differs from its episode_end event")
+            try:
+                got = episode_step_counts(own).get(ep.key)
+            except StepsError as e:
+                raise _Excluded("corrupt", f"{rel} unreadable: {e}") from None
+            src = own
+            warnings.append(f"session.rrd lacks {where} (not rebuilt?); read from {rel}")
+        if got != ep.steps:
+            raise _Excluded(
+                "corrupt", f"{src.name} has {got} steps of {where}, events.jsonl says {ep.steps}"
+            )
+        sources[ep.key] = src
+    return sources, warnings
+
+
+@dataclass
+class SessionFiles:
+    """A participant's record and finished episodes, complete or not (for ``replay``)."""
+
+    pid: str
+    dir: Path
+    record: ParticipantRecord
+    status: str
+    events: list[dict]
+    episodes: list[Episode]  # play order
+
+
+def load_session(pdir: Path) -> SessionFiles:
+    """Read one participant folder without the completeness checks of the analysis.
+
+    Raises ``ValueError`` with the reason when the record or the event log cannot be read.
+    """
+    try:
+        record = _record(pdir)
+        events, _ = _events(pdir)
+    except _Excluded as e:
+        raise ValueError(f"{pdir.name}: {e.reason}") from None
+    episodes = episodes_from_events(pdir.name, events, record)
+    # Play order = order of the episode_end events (the rrd's `episode` timeline).
+    order = {
+        e.get("episode_key"): i for i, e in enumerate(events) if e.get("type") == "episode_end"
+    }
+    episodes.sort(key=lambda ep: order.get(ep.key, len(order)))
+    return SessionFiles(pdir.name, pdir, record, status_from_events(events), events, episodes)

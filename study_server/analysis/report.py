@@ -1,0 +1,470 @@
+"""``study-server analyze``: every user-study result of the paper from a ``participants/`` folder.
+
+Writes, under ``--out``: ``report.md`` (tables, figure links, exclusions, exact inputs), one CSV
+per table (byte-identical on rerun over the same data: fixed formatting, sorted rows, no
+timestamps) and ``figures/*.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from study_server.analysis import figures, tables
+from study_server.analysis.load import PRACTICE, Dataset, Participant, load_dataset
+from study_server.analysis.stats import fmt
+from study_server.analysis.steps import (
+    episode_steps,
+    terrain_for_seed,
+    terrain_matches,
+)
+from study_server.server.storage import atomic_write_bytes, code_version
+
+
+@dataclass
+class AnalyzeConfig:
+    """Analyse the user study: the paper's Tables 3 and 4, outcome rates, figures, report.md."""
+
+    out: Path
+    """Output folder (e.g. reports/pilot1): report.md, *.csv, figures/."""
+    data: Path = Path("participants")
+    """Folder holding all participants' data."""
+    protocol_sha256: str | None = None
+    """Analyse participants of this protocol (default: the one most included participants ran)."""
+    simulation: Path = Path("docs/results/simulation.csv")
+    """`study-server simulate` output to render beside the paper's simulation table."""
+    trajectory_participant: str | None = None
+    """Whose episodes the trajectory figure overlays (default: the first included)."""
+    trajectory_episodes: int = 4
+    """Episodes per condition in the trajectory figure (spread evenly over the block)."""
+    window: int = 5
+    """Moving-average window (episodes) of the learning curves."""
+    skip_rrd_check: bool = False
+    """Do not read every session.rrd back (faster; corrupt recordings then go unnoticed)."""
+
+    def run(self) -> Path:
+        path, ds = analyze_dataset(self)
+        print(f"{len(ds.included)} included: {', '.join(p.pid for p in ds.included) or 'none'}")
+        for e in ds.excluded:
+            print(f"excluded {e.pid} ({e.kind}): {e.reason}")
+        print(f"{path}")
+        return path
+
+
+def analyze(cfg: AnalyzeConfig) -> Path:
+    """Run the analysis; returns the path of report.md."""
+    return analyze_dataset(cfg)[0]
+
+
+def analyze_dataset(cfg: AnalyzeConfig) -> tuple[Path, Dataset]:
+    ds = load_dataset(cfg.data, cfg.protocol_sha256, read_steps=not cfg.skip_rrd_check)
+    out = Path(cfg.out)
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    written: list[tables.Table] = [tables.participants_table(ds)]
+    sections: list[str] = []
+    if ds.protocol is None:
+        sections.append("No participant could be included; see the exclusions above.")
+    else:
+        roles = tables.Roles.of(ds.protocol)
+        per = tables.per_participant_table(ds, roles)
+        t3, t3t = tables.table3(ds, roles)
+        outc = tables.outcomes_table(ds, roles)
+        t4, t4c = tables.table4(ds, roles)
+        eps = tables.episodes_table(ds)
+        written += [per, t3, t3t, outc, t4, t4c, eps]
+        figs = _figures(ds, roles, cfg, out / "figures")
+        sections += _objective_md(ds, roles, t3, t3t, per, outc)
+        sections += _survey_md(ds, roles, t4, t4c)
+        sections += _figures_md(figs, out)
+    sim = simulation_table(cfg.simulation)
+    if sim is not None:
+        written.append(sim)
+    sections += _simulation_md(sim, cfg.simulation)
+    for t in written:
+        atomic_write_bytes(out / f"{t.name}.csv", t.csv_bytes())
+    md = _header_md(ds, cfg) + sections + _files_md(written)
+    report = out / "report.md"
+    atomic_write_bytes(report, ("\n\n".join(md).rstrip() + "\n").encode("utf-8"))
+    return report, ds
+
+
+# ------------------------------------------------------------------ figures
+
+
+def _names(roles: tables.Roles, ds: Dataset) -> dict[str, str]:
+    return {
+        PRACTICE: "practice (solo)",
+        roles.treatment: roles.treatment,
+        roles.baseline: roles.baseline,
+    }
+
+
+def _figures(ds: Dataset, roles: tables.Roles, cfg: AnalyzeConfig, fdir: Path) -> list[Path]:
+    names = _names(roles, ds)
+    conds = [PRACTICE, *roles.conditions]
+    out = []
+    rates = {
+        p.pid: {c: v for c in conds if (v := tables.success_pct(p, c)) is not None}
+        for p in ds.included
+    }
+    out.append(figures.success_by_condition(rates, conds, names, fdir / "success_by_condition.png"))
+    succ = {
+        c: {p.pid: [e.success for e in tables.block_episodes(p, c)] for p in ds.included}
+        for c in conds
+    }
+    out.append(
+        figures.learning_curves(succ, conds, names, fdir / "learning_curves.png", cfg.window)
+    )
+    proto = ds.protocol
+    items = [(it.id, it.text) for it in proto.survey_per_copilot]
+    comp = [(it.id, it.text) for it in proto.survey_comparison]
+    out.append(
+        figures.survey_answers(
+            items,
+            tables.survey_by_condition(ds),
+            list(roles.conditions),
+            names,
+            comp,
+            tables.comparison_answers(ds),
+            fdir / "survey.png",
+            scale=proto.survey_per_copilot[0].scale if items else 7,
+        )
+    )
+    who = _trajectory_participant(ds, cfg.trajectory_participant)
+    if who is not None and not cfg.skip_rrd_check:
+        rows = []
+        for c in conds:
+            eps = tables.block_episodes(who, c)
+            picks = _spread(len(eps), cfg.trajectory_episodes)
+            label = names[c] + (f" ({eps[0].label})" if eps and eps[0].label else "")
+            rows.append((label, [episode_path(who, eps[i]) for i in picks]))
+        out.append(
+            figures.trajectories(
+                rows,
+                f"{who.pid}: episodes per condition (frames along the path; colour = time)",
+                fdir / f"trajectories_{who.pid}.png",
+            )
+        )
+    return out
+
+
+def _trajectory_participant(ds: Dataset, pid: str | None) -> Participant | None:
+    if not ds.included:
+        return None
+    if pid is None:
+        return ds.included[0]
+    for p in ds.included:
+        if p.pid == pid:
+            return p
+    raise SystemExit(f"error: --trajectory-participant {pid} is not an included participant")
+
+
+def _spread(n: int, k: int) -> list[int]:
+    """``k`` indices spread evenly over ``range(n)``, first and last included."""
+    if n <= k:
+        return list(range(n))
+    return sorted({int(round(v)) for v in np.linspace(0, n - 1, k)})
+
+
+def episode_path(p: Participant, ep) -> figures.Path2D:
+    """One recorded episode as a drawable path, with its terrain rebuilt from the env seed."""
+    st = episode_steps(p.rrd_for(ep.key), ep.key)
+    terrain = terrain_for_seed(ep.seed) if ep.seed is not None else None
+    if terrain is not None and not terrain_matches(terrain, st.pad_x_obs):
+        terrain = (
+            None  # the env changed since the recording: draw no ground rather than a wrong one
+        )
+    title = f"ep {ep.episode}: {ep.outcome} ({ep.steps} steps)"
+    return figures.Path2D(
+        title,
+        st.x,
+        st.y,
+        st.angle,
+        ep.outcome,
+        terrain.polyline if terrain else None,
+        terrain.flags if terrain else None,
+        terrain.pad_y if terrain else None,
+    )
+
+
+# ------------------------------------------------------------------ simulation
+
+
+def simulation_table(path: Path) -> tables.Table | None:
+    """`study-server simulate`'s CSV averaged per (pilot, condition), beside the paper's."""
+    if not Path(path).is_file():
+        return None
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    cells: dict[tuple[str, str], list[float]] = {}
+    for r in rows:
+        cells.setdefault((r["pilot"], r["condition"]), []).append(float(r["success_pct"]))
+    order = ["full", "noop", "laggy", "noisy", "sensor"]
+    pilots = sorted({p for p, _ in cells}, key=lambda p: (order.index(p) if p in order else 99, p))
+    out = []
+    for pilot in pilots:
+        for i, cond in enumerate(("none", "noemp", "emp")):
+            vals = cells.get((pilot, cond))
+            paper = tables.PAPER_SIMULATION.get(pilot, (None, None, None))[i]
+            if not vals and paper is None:
+                continue
+            v = np.array(vals or [], dtype=float)
+            out.append(
+                (
+                    pilot,
+                    cond,
+                    str(v.size),
+                    fmt(v.mean() if v.size else None, 1),
+                    fmt(v.std(ddof=1) if v.size > 1 else None, 1),
+                    fmt(paper, 1),
+                )
+            )
+    cols = ("pilot", "condition", "seeds", "success_pct_mean", "success_pct_sd", "paper_pct")
+    return tables.Table("simulation", cols, out)
+
+
+# ------------------------------------------------------------------ markdown
+
+
+def _header_md(ds: Dataset, cfg: AnalyzeConfig) -> list[str]:
+    proto = ds.protocol
+    lines = [
+        "# User study report" + (f": protocol `{proto.name}`" if proto else ""),
+        "Generated by `study-server analyze` from the recordings on disk (the paper: Du et al. "
+        "2020, *AvE: Assistance via Empowerment*, user study, Tables 3 and 4).",
+    ]
+    found = len(ds.included) + len(ds.excluded)
+    inputs = [
+        "## Inputs",
+        f"- Data folder: `{cfg.data}` ({found} participant folders; {len(ds.included)} included, "
+        f"{len(ds.excluded)} excluded).",
+        "- Included: " + (", ".join(p.pid for p in ds.included) or "none") + ".",
+    ]
+    if proto is not None:
+        inputs.append(f"- Protocol: `{proto.name}` sha256 `{proto.sha256}`.")
+        versions: dict[str, list[str]] = {}
+        for p in ds.included:
+            versions.setdefault(p.record.code_version, []).append(p.pid)
+        for v, pids in sorted(versions.items()):
+            inputs.append(f"- Sessions' code version `{v}`: {', '.join(pids)}.")
+        roles = tables.Roles.of(proto)
+        inputs.append(
+            f"- Conditions: `{roles.treatment}` (c_emp = "
+            f"{proto.conditions[roles.treatment].c_emp:g}) is the paper's *Emp*, "
+            f"`{roles.baseline}` (c_emp = {proto.conditions[roles.baseline].c_emp:g}) its "
+            "*No-Emp*; "
+            "participants saw neutral labels, mapped back per participant from participant.json."
+        )
+        for cond in roles.conditions:
+            # Episode 1 of a block runs the protocol's pretrained checkpoint (later ones the
+            # participant's fine-tuned copies), so this names the copilot each block started from.
+            starts = sorted(
+                {
+                    e.copilot_sha256 or "?"
+                    for p in ds.included
+                    for e in p.episodes
+                    if e.condition == cond and e.episode == 1
+                }
+            )
+            inputs.append(
+                f"- `{cond}` copilot at block start (checkpoint sha256): "
+                + ", ".join(f"`{s}`" for s in starts)
+                + "."
+            )
+    inputs.append(f"- Analysis code version `{code_version()}`.")
+    inputs.append(
+        "- Per participant (order, labels, protocol and recording sha256): `participants.csv`."
+    )
+    lines.append("\n".join(inputs))
+    excl = ["## Excluded participants"]
+    if ds.excluded:
+        excl.append("| participant | kind | reason |\n|---|---|---|")
+        excl[-1] += "".join(
+            f"\n| {e.pid} | {e.kind} | {e.reason.replace('|', '/')} |" for e in ds.excluded
+        )
+    else:
+        excl.append("None.")
+    if ds.warnings:
+        excl.append("Warnings (data kept):\n" + "\n".join(f"- {w}" for w in ds.warnings))
+    lines.append("\n\n".join(excl))
+    return lines
+
+
+def _objective_md(ds, roles, t3, t3t, per, outc) -> list[str]:
+    b, t = roles.baseline, roles.treatment
+    rows = {r[0]: r for r in t3.rows}
+    head = "| | " + " | ".join(f"{c}" for c in (PRACTICE, b, t)) + " |\n|---|---|---|---|"
+    ours = (
+        "| ours: success % (mean ± sd) | "
+        + " | ".join(f"{rows[c][3]} ± {rows[c][4]} (n = {rows[c][2]})" for c in (PRACTICE, b, t))
+        + " |"
+    )
+    paper = (
+        f"| paper (20 participants) | | {rows[b][5]} ± {rows[b][6]} | {rows[t][5]} ± {rows[t][6]} |"
+    )
+    tt = dict(zip(t3t.columns, t3t.rows[0], strict=True))
+    test = (
+        f"Paired two-sample t-test of per-participant success % ({tt['comparison']}): "
+        f"n = {tt['n']}, mean difference {tt['mean_diff_pct']} ± {tt['sd_diff_pct']} points, "
+        f"t = {tt['t']}, df = {tt['df']}, p = {tt['p']}"
+        + (f" ({tt['note']})" if tt["note"] else "")
+        + f". Paper: p {tt['paper_p']}."
+    )
+    wide = _per_participant_md(ds, roles, per)
+    ocols = [
+        "condition",
+        "participants",
+        "episodes",
+        "success_pct_mean",
+        "crash_pct_mean",
+        "off_screen_pct_mean",
+        "timeout_pct_mean",
+        "asleep_off_pad_pct_mean",
+        "crash_or_timeout_pct_mean",
+        "landings",
+        "mean_steps_to_land",
+    ]
+    oheads = [
+        "condition",
+        "participants",
+        "episodes",
+        "success %",
+        "crash %",
+        "off screen %",
+        "timeout %",
+        "asleep off pad %",
+        "crash or timeout %",
+        "landings",
+        "mean steps to land",
+    ]
+    return [
+        "## Objective results (paper Table 3)\n\nSuccessful landings per participant and "
+        "condition, then mean ± sd over participants (`table3_success.csv`, "
+        "`table3_ttest.csv`).\n\n" + "\n".join([head, ours, paper]) + "\n\n" + test,
+        "### Per participant\n\nSuccess count / episodes (%) per block; `per_participant.csv` "
+        "has every outcome count and the mean steps to land.\n\n" + wide,
+        "### Outcomes and steps to land\n\nOutcome rates are means over participants of each "
+        "participant's rate (sd in `outcomes.csv`); the original AvE code counted a timeout as a "
+        "crash, *crash or timeout* gives that grouping. Steps to land: mean over all successful "
+        "episodes of the condition.\n\n" + outc.markdown(ocols, oheads),
+    ]
+
+
+def _per_participant_md(ds, roles, per) -> str:
+    idx = {c: i for i, c in enumerate(per.columns)}
+    cells: dict[str, dict[str, str]] = {}
+    for r in per.rows:
+        lab = f" [{r[idx['label']]}]" if r[idx["label"]] else ""
+        cells.setdefault(r[0], {"order": r[idx["order"]]})[r[idx["condition"]]] = (
+            f"{r[idx['success']]}/{r[idx['episodes']]} ({r[idx['success_pct']]}){lab}"
+        )
+    conds = (PRACTICE, *roles.conditions)
+    lines = ["| participant | order | " + " | ".join(conds) + " |", "|---|---|" + "---|" * 3]
+    for pid in sorted(cells, key=lambda s: int(s[1:])):
+        c = cells[pid]
+        lines.append(f"| {pid} | {c['order']} | " + " | ".join(c.get(k, "") for k in conds) + " |")
+    return "\n".join(lines)
+
+
+def _survey_md(ds, roles, t4, t4c) -> list[str]:
+    t, b = roles.treatment, roles.baseline
+    cols = [
+        "text",
+        f"mean_{t}",
+        f"mean_{b}",
+        "p",
+        "p_bonferroni",
+        "paper_mean_emp",
+        "paper_mean_noemp",
+        "paper_p",
+        "paper_p_bonferroni",
+    ]
+    heads = ["item", t, b, "p", "p*", "paper emp", "paper no-emp", "paper p", "paper p*"]
+    notes = sorted({r[t4.columns.index("note")] for r in t4.rows} - {""})
+    m = len(t4.rows)
+    per_item = (
+        f"## Survey (paper Table 4)\n\nMean answer per copilot (1 = strongly disagree, 7 = "
+        f"strongly agree; labels mapped back to conditions per participant), paired t-test p and "
+        f"Bonferroni-corrected p* (x {m}); sd and t in `table4_survey.csv`.\n\n"
+        + t4.markdown(cols, heads)
+        + ("\n\nUndefined tests: " + "; ".join(notes) + "." if notes else "")
+    )
+    ccols = (
+        "item text favours n mean sd mode_ties cronbach_alpha paper_alpha paper_mean paper_sd "
+        "paper_mode"
+    ).split()
+    cheads = [
+        "item",
+        "wording (labels filled in per participant)",
+        "high = favours",
+        "n",
+        "mean",
+        "sd",
+        "mode",
+        "Cronbach's α",
+        "paper α",
+        "paper mean",
+        "paper sd",
+        "paper mode",
+    ]
+    cnote = [r[t4c.columns.index("note")] for r in t4c.rows if r[t4c.columns.index("note")]]
+    comp = (
+        "### Comparison items\n\nAsked once; each item's wording puts the condition named first "
+        "in its *favours* column, so a high answer favours it whichever label the participant "
+        "saw. Row *all*: Cronbach's α of the pair and mean ± sd / mode over all answers to both "
+        "(the paper's one row).\n\n"
+        + t4c.markdown(ccols, cheads)
+        + ("\n\n" + "; ".join(cnote) + "." if cnote else "")
+    )
+    return [per_item, comp]
+
+
+def _figures_md(figs: list[Path], out: Path) -> list[str]:
+    captions = {
+        "success_by_condition": "Success per condition, one line per participant, mean ± sd.",
+        "learning_curves": "Success over episodes within each block (participants landing, %).",
+        "survey": "Survey answers per item and copilot (lines join one participant's answers).",
+        "trajectories": "One participant's episodes per condition: lander frames along the path "
+        "(as the paper's Figure 3; overlapping frames = slow motion), terrain rebuilt from each "
+        "episode's env seed, x = where the episode ended.",
+    }
+    lines = ["## Figures"]
+    for f in figs:
+        key = next((k for k in captions if f.stem.startswith(k)), f.stem)
+        rel = f.relative_to(out).as_posix()
+        lines.append(f"![{f.stem}]({rel})\n\n*{captions.get(key, '')}*")
+    return ["\n\n".join(lines)]
+
+
+def _simulation_md(sim: tables.Table | None, path: Path) -> list[str]:
+    if sim is None:
+        return [
+            f"## Simulation (paper Table 2)\n\n`{path}` not found: run `study-server "
+            "simulate` to produce it; the paper's numbers are in the reference spec, "
+            "section 7."
+        ]
+    cells = {(r[0], r[1]): r for r in sim.rows}
+    pilots = list(dict.fromkeys(r[0] for r in sim.rows))
+    lines = ["| pilot | no copilot | copilot, no emp | copilot, emp |", "|---|---|---|---|"]
+    for p in pilots:
+
+        def cell(c: str, p: str = p) -> str:
+            r = cells.get((p, c))
+            if r is None:
+                return ""
+            ours = "—" if r[3] == "n/a" else r[3] + ("" if r[4] == "n/a" else f" ± {r[4]}")
+            return f"{ours} (paper {r[5]})" if r[5] != "n/a" else ours
+
+        lines.append(f"| {p} | {cell('none')} | {cell('noemp')} | {cell('emp')} |")
+    return [
+        f"## Simulation (paper Table 2)\n\nSuccess % of simulated pilots from `{path}` (mean ± sd "
+        "over seeds; seeds per cell in `simulation.csv`), the paper's number in brackets.\n\n"
+        + "\n".join(lines)
+    ]
+
+
+def _files_md(written: list[tables.Table]) -> list[str]:
+    return ["## Files\n\n" + "\n".join(f"- `{t.name}.csv`" for t in written) + "\n- `figures/`"]

@@ -1,0 +1,256 @@
+"""Synthetic participant folders for tests and the example report, made by the project's code.
+
+Two kinds, never hand-edited files:
+
+- ``run_bots``: real scripted participants (``study-server bot``'s code path: Session, game loop,
+  copilot fine-tuning, recorder) on a copy of a protocol.
+- ``write_participant``: a participant created by ``ParticipantStore`` whose episodes are written
+  through the real ``Recorder`` with outcomes chosen by the caller, and whose survey is written in
+  the session's ``survey.json`` format. Effects are then known exactly, which is what the
+  statistics tests need (bots' outcomes are whatever the pilots achieve).
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from collections.abc import Mapping, Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from study_server.server.protocol import Protocol, load_protocol
+from study_server.server.storage import ParticipantRecord, ParticipantStore, atomic_write_json
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def protocol_root(
+    dst: Path,
+    protocol: Path = REPO / "protocols" / "smoke.toml",
+    practice_episodes: int | None = None,
+    block_episodes: int | None = None,
+    max_steps: int | None = None,
+    trained: bool | None = None,
+) -> Path:
+    """A self-contained repository root under ``dst`` for running ``protocol``; returns the
+    protocol path inside it.
+
+    Without overrides the protocol file is a byte copy (same sha256 as the repository's). Texts
+    are copied. Copilot checkpoints: the repository's trained ones (``trained=True``; None: when
+    every condition has one, so both copilots are alike), else untrained networks with fixed
+    seeds (tests check the mechanics, not the skill).
+    """
+    from study_server.copilot.agent import Copilot
+
+    text = Path(protocol).read_text(encoding="utf-8")
+    text = _override(text, "practice", practice_episodes, max_steps)
+    text = _override(text, "condition_block", block_episodes, max_steps)
+    out = dst / "protocols" / Path(protocol).name
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(text.encode("utf-8"))
+    shutil.copytree(REPO / "web_assets", dst / "web_assets", dirs_exist_ok=True)
+    proto = load_protocol(out, check_files=False)
+    rels = [c.checkpoint.relative_to(dst) for c in proto.conditions.values()]
+    if trained is None:
+        trained = all((REPO / rel).is_file() for rel in rels)
+    for i, rel in enumerate(rels):
+        ckpt = dst / rel
+        if ckpt.exists():
+            continue
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
+        if trained:
+            shutil.copyfile(REPO / rel, ckpt)
+        else:
+            Copilot(seed=100 + i).save(ckpt)
+    return out
+
+
+def _override(text: str, table: str, episodes: int | None, max_steps: int | None) -> str:
+    """Replace ``episodes`` / ``max_steps`` inside ``[table]`` of a protocol's TOML text."""
+    m = re.search(rf"^\[{table}\][^\n]*\n(.*?)(?=^\[)", text, flags=re.S | re.M)
+    if m is None:
+        raise ValueError(f"no [{table}] table")
+    body = m.group(1)
+    for key, value in (("episodes", episodes), ("max_steps", max_steps)):
+        if value is not None:
+            body, n = re.subn(rf"^{key}\s*=\s*\d+", f"{key} = {int(value)}", body, flags=re.M)
+            if n != 1:
+                raise ValueError(f"[{table}] has no single {key}")
+    return text[: m.start(1)] + body + text[m.end(1) :]
+
+
+def full_pilot_checkpoint(dst: Path) -> Path:
+    """The trained full pilot when there is one, else an untrained network saved in ``dst``."""
+    trained = REPO / "checkpoints" / "full_pilot.pt"
+    if trained.is_file():
+        return trained
+    import torch
+
+    from study_server.copilot.checkpoint import save_qnet
+    from study_server.copilot.network import DuelingQNet
+    from study_server.lander.env import N_ACTIONS, OBS_DIM
+
+    path = dst / "full_pilot.pt"
+    if not path.exists():
+        torch.manual_seed(0)
+        save_qnet(path, DuelingQNet(OBS_DIM, N_ACTIONS))
+    return path
+
+
+def run_bots(protocol: Path, data: Path, pilots: Sequence[tuple[str, int]], full_pilot: Path):
+    """Run one bot per (pilot, seed) into ``data``, in order; returns their ``BotResult``s."""
+    from study_server.server.bot import BotConfig, run_bot
+
+    return [
+        run_bot(
+            BotConfig(
+                pilot=pilot,
+                protocol=str(protocol),
+                data=str(data),
+                seed=seed,
+                full_pilot=str(full_pilot),
+            )
+        )
+        for pilot, seed in pilots
+    ]
+
+
+# ------------------------------------------------------------------ written participants
+
+
+def write_participant(
+    store: ParticipantStore,
+    protocol: Protocol,
+    outcomes: Mapping[str, Sequence[str]],
+    survey: Mapping[str, Mapping[str, int]] | None,
+    comparison: Mapping[str, int] | None = None,
+    steps_of: Mapping[str, int] | None = None,
+    stop_after: int | None = None,
+    withdraw: bool = False,
+) -> ParticipantRecord:
+    """A participant with the given episode ``outcomes`` per condition (``"practice"`` too).
+
+    ``survey[condition][item id]`` are the per-copilot answers (mapped to the participant's
+    labels here, as the page does), ``comparison[item id]`` the comparison answers. The session
+    stops after ``stop_after`` episodes (then no survey), or with a ``withdrawn`` event.
+    Episode lengths: ``steps_of[outcome]`` (default 40 for a success, 30 otherwise).
+    """
+    from study_server.server.recorder import Recorder
+    from study_server.server.session import derive_seed, episode_plan
+
+    record, _ = store.create(protocol)
+    pdir = store.dir(record.id)
+    rec = Recorder(pdir, record, protocol)
+    lengths = {"success": 40, **(steps_of or {})}
+    phase = _Phases(rec)
+    phase.go("consent", "connect")
+    phase.go("instructions", "accept_consent")
+    played = 0
+    for slot in episode_plan(protocol, record):
+        if stop_after is not None and played >= stop_after:
+            break
+        phase.go("break", "episode_end" if played else "finish_instructions")
+        phase.go("playing", "press_start")
+        cond = slot.condition or "practice"
+        outcome = outcomes[cond][slot.episode - 1]
+        n = lengths.get(outcome, 30)
+        key = slot.key(1)
+        seed = derive_seed(record.seeds["env"], slot.block, slot.episode)
+        info = {
+            "block": slot.block,
+            "condition": slot.condition,
+            "label": slot.label,
+            "episode": slot.episode,
+            "attempt": 1,
+            "seed": seed,
+            "copilot_sha256": None,
+        }
+        rec.event("episode_start", episode_key=key, max_steps=slot.max_steps, **info)
+        for st in _falling_steps(n, seed):
+            rec.log_step(key, st)
+        summary = {
+            **info,
+            "outcome": outcome,
+            "steps": n,
+            "return": 100.0 if outcome == "success" else -100.0,
+            "copilot_return": 0.0,
+        }
+        rec.end_episode(key, summary, {})
+        played += 1
+    if stop_after is None:
+        phase.go("survey", "last_episode_end")
+        if survey is not None:
+            answers = {}
+            for cond, label in record.labels.items():
+                for item, v in survey[cond].items():
+                    answers[f"{label}.{item}"] = int(v)
+            answers.update({k: int(v) for k, v in (comparison or {}).items()})
+            _write_survey(pdir, protocol, record, answers)
+            rec.event("survey", answers=answers)
+            phase.go("debrief", "submit_survey")
+            phase.go("done", "finish_debrief")
+    if withdraw:
+        rec.event("withdrawn", reason="asked to stop")
+    rec.close()
+    return record
+
+
+class _Phases:
+    def __init__(self, rec):
+        self.rec, self.prev = rec, None
+
+    def go(self, phase: str, by: str) -> None:
+        self.rec.event("phase", phase=phase, prev=self.prev, by=by)
+        self.prev = phase
+
+
+def _falling_steps(n: int, seed: int):
+    from study_server.server.recorder import StepRecord
+
+    rng = np.random.default_rng(seed)
+    drift = rng.uniform(-0.01, 0.01)
+    for i in range(n):
+        obs = np.zeros(9)
+        obs[0], obs[1], obs[4] = drift * i, 1.4 - 1.4 * i / max(n, 1), 0.01 * i
+        yield StepRecord(
+            step=i,
+            frame_seq=i,
+            client_ms=float("nan"),
+            obs=obs,
+            keys=0,
+            human_action=1,
+            copilot_action=None,
+            executed_action=1,
+            reward=0.0,
+            emp_bonus=None,
+            copilot_reward=None,
+            server_t=1.0e9 + i / 50,
+        )
+
+
+def _write_survey(pdir: Path, protocol: Protocol, record: ParticipantRecord, answers) -> None:
+    # The same document Session.submit_survey writes (docs/data-format.md, survey.json).
+    by_label = {label: cond for cond, label in record.labels.items()}
+    items = protocol.survey_items(record.labels)
+    atomic_write_json(
+        pdir / "survey.json",
+        {
+            "participant": record.id,
+            "protocol_sha256": protocol.sha256,
+            "submitted": datetime.now(UTC).isoformat(timespec="seconds"),
+            "labels": record.labels,
+            "answers": answers,
+            "items": [
+                {
+                    "id": it.id,
+                    "text": it.text,
+                    "scale": it.scale,
+                    "about": it.about,
+                    "condition": by_label.get(it.about) if it.about else None,
+                }
+                for it in items
+            ],
+        },
+    )
