@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SECTIONS = ("sim", "dqn", "server")
+SECTIONS = ("sim", "dqn", "server", "browser")
 
 
 @dataclass

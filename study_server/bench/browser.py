@@ -1,0 +1,202 @@
+"""Key-to-server latency through a real browser (headless Debian Chromium, driven by playwright).
+
+The page stamps each key event with ``performance.timeOrigin + performance.now()`` (ms since the
+epoch) and the server stamps its receipt in the key callback with ``time.time()``: same machine,
+same clock, so the difference is the whole path (browser event -> keys.js -> viser websocket ->
+server event loop). The participant is in a practice episode meanwhile, so the page renders the
+game at 50 Hz as in the study. Also here: the helpers the browser tests share (launching
+Chromium, a running app, the smoke protocol, driving the page).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from study_server.bench import Row
+from study_server.server.protocol import Protocol, load_protocol
+from study_server.server.storage import ParticipantStore
+
+REPO = Path(__file__).resolve().parents[2]
+SMOKE = REPO / "protocols" / "smoke.toml"
+CHROMIUM = Path("/usr/bin/chromium")
+# Headless, no GPU, loopback only: nothing may download or phone home.
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+def chromium_missing() -> str | None:
+    """Why the browser parts cannot run here, or None."""
+    if not CHROMIUM.exists():
+        return f"{CHROMIUM} not found (apt-get install chromium)"
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "the playwright package is not installed"
+    return None
+
+
+def launch(playwright) -> object:
+    """Debian's Chromium (never a downloaded one), headless."""
+    return playwright.chromium.launch(
+        executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+    )
+
+
+def smoke_protocol() -> Protocol:
+    """``protocols/smoke.toml``: the study's shape in seconds (2 + 2 + 2 short episodes)."""
+    return load_protocol(SMOKE)
+
+
+@contextlib.contextmanager
+def running_app(protocol: Protocol, data: Path) -> Iterator[object]:
+    """A StudyApp on a free loopback port, stopped (sessions closed) on exit."""
+    from study_server.web.app import StudyApp
+
+    app = StudyApp(protocol, ParticipantStore(data), host="127.0.0.1", port=0)
+    try:
+        yield app
+    finally:
+        app.stop()
+
+
+def wait_for(pred: Callable[[], object], timeout: float = 20.0, what: str = "condition") -> object:
+    """Poll ``pred`` until it returns something truthy; TimeoutError naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def open_session(page, app, token: str):
+    """Open the participant's link; returns the ClientApp once it is attached to the session."""
+    page.goto(app.url(token))
+    session = app.registry.get(token)
+    return wait_for(lambda: app.client_for(session.participant_id), 60, "the page to attach")
+
+
+def click(page, name: str, timeout: float = 30.0) -> None:
+    page.get_by_role("button", name=name, exact=True).click(timeout=timeout * 1e3)
+
+
+def start_practice(page, app, token: str):
+    """Consent, instructions, Space: returns (client, session) with an episode playing."""
+    client = open_session(page, app, token)
+    session = client.session
+    click(page, "I agree")
+    wait_for(lambda: session.view().phase == "instructions", what="instructions")
+    click(page, "Start practice")
+    wait_for(lambda: session.view().can_start, 60, "the first episode to be ready")
+    page.keyboard.press("Space")
+    wait_for(lambda: session.view().phase == "playing", what="the episode to start")
+    return client, session
+
+
+def measure_latency(n: int, workdir: Path) -> dict[str, np.ndarray]:
+    """Press and release ArrowLeft ``n`` times during a practice episode; latencies in ms."""
+    from playwright.sync_api import sync_playwright
+
+    protocol = smoke_protocol()
+    data = workdir / "participants"
+    _, token = ParticipantStore(data).create(protocol)
+    with running_app(protocol, data) as app, sync_playwright() as pw:
+        browser = launch(pw)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 720})
+            client, session = start_practice(page, app, token)
+            frames = "window.__viserTestpoints.rendererInfo.render.frame"
+            f0, t0 = page.evaluate(frames), time.perf_counter()
+            time.sleep(1.0)
+            fps = (page.evaluate(frames) - f0) / (time.perf_counter() - t0)
+            first = len(client.key_log)
+            for _ in range(n):
+                # Left alone keeps the lander mostly in view (Up would fly it off screen).
+                page.keyboard.down("ArrowLeft")
+                time.sleep(0.01)
+                page.keyboard.up("ArrowLeft")
+                time.sleep(0.01)
+            wait_for(lambda: len(client.key_log) >= first + 2 * n, 10, "every key payload")
+            log = np.array(list(client.key_log)[first : first + 2 * n])
+            handler = log[:, 3] - log[:, 2]  # keys.js handler -> server
+            event = log[:, 3] - log[:, 1]  # the key event itself -> server
+            client.rtt_ms.clear()
+            for _ in range(n // 4):
+                client.bridge.ping()
+                time.sleep(0.02)
+            wait_for(lambda: len(client.rtt_ms) >= n // 4, 10, "every pong")
+            rtt = np.array(client.rtt_ms)
+        finally:
+            browser.close()
+    return {"latency": handler, "event": event, "rtt": rtt, "fps": np.array([fps])}
+
+
+def measure(cfg) -> list[Row]:
+    if cfg.extra.get("browser", "1") == "0":
+        return []
+    reason = chromium_missing()
+    if reason is not None:
+        return [Row("browser", "key -> server (real browser)", "ms", float("nan"), note=reason)]
+    n = 20 if cfg.quick else 200
+    workdir = Path(tempfile.mkdtemp(prefix="bench-browser-"))
+    try:
+        res = measure_latency(n, workdir)
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+    lat, event, rtt = res["latency"], res["event"], res["rtt"]
+    rows = [
+        Row(
+            "browser",
+            "key -> server (real browser)",
+            "ms",
+            float(np.median(lat)),
+            float(np.percentile(lat, 99)),
+            f"{len(lat)} key changes (down + up): keys.js handler to server callback; "
+            "headless Chromium, software GL, loopback",
+        ),
+        Row(
+            "browser",
+            "key event -> server (incl. page busy)",
+            "ms",
+            float(np.median(event)),
+            float(np.percentile(event, 99)),
+            "from the DOM event's own timestamp: adds the wait for the page's main thread",
+        ),
+    ]
+    rows.append(
+        Row(
+            "browser",
+            "page frames rendered per second",
+            "fps",
+            float(res["fps"][0]),
+            None,
+            "WebGL frames the page drew in 1 s of play (the server sends 50 updates/s)",
+        )
+    )
+    if len(rtt):
+        rows.append(
+            Row(
+                "browser",
+                "server -> page -> server round trip",
+                "ms",
+                float(np.median(rtt)),
+                float(np.percentile(rtt, 99)),
+                f"{len(rtt)} pings during play (RunJavascript -> pong)",
+            )
+        )
+    return rows

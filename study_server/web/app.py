@@ -1,0 +1,398 @@
+"""`study-server serve`: the participant-facing web app (a viser server).
+
+One ``ClientApp`` per browser connection, created on connect and dropped on disconnect. It owns
+that browser's key bridge, scene renderer and pages, and one worker thread that does everything
+slow or order-sensitive for it: session calls, GUI rebuilds, scene pushes. Nothing about a
+participant lives here: the ``Session`` (found through the ``SessionRegistry`` by the token in
+the link, ``?p=<token>``) is the authority, so a reloaded page asks the session's view and
+resumes wherever the participant was.
+
+Threads, and what each may do:
+- viser's event loop runs the key callback (in arrival order): it calls ``Session.set_keys``
+  (trivial by contract) and posts anything else to the worker;
+- the session's threads call our listener: it stores the latest frame or posts the event and
+  returns at once, so a slow browser never slows the game loop;
+- viser's thread pool runs button callbacks: they only post to the worker;
+- the worker pushes at most one scene update per incoming frame (the game runs at 50 Hz).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import viser
+
+from study_server.server.protocol import Protocol, load_protocol
+from study_server.server.registry import SessionRegistry
+from study_server.server.session import Phase, Session, SurveyError
+from study_server.server.storage import ParticipantStore
+from study_server.web.keys import KeyBridge, KeyMessage
+from study_server.web.pages import Pages
+from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
+
+log = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_PROTOCOL = REPO / "protocols" / "ave_lunar_lander.toml"
+
+
+class ClientApp:
+    """One connected browser: its key bridge, renderer, pages and worker thread."""
+
+    def __init__(self, app: StudyApp, client: viser.ClientHandle):
+        self.app = app
+        self.client = client
+        self.session: Session | None = None
+        self.token = ""
+        self.rtt_ms: deque[float] = deque(maxlen=50)
+        # (seq, event_ms, client_ms, server_ms) of the last key payloads; the bench reads it.
+        self.key_log: deque[tuple[int, float, float, float]] = deque(maxlen=10_000)
+        self._tasks: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        self._wake = threading.Event()
+        self._closed = threading.Event()
+        self._frame: Any = None  # latest undrawn frame (the listener only replaces it)
+        self._frame_lock = threading.Lock()
+        self._unsubscribe: Callable[[], None] | None = None
+        self._phase: str | None = None  # last phase shown; read by the key callback
+        self._mask = 0
+        self._last_view: Any = None
+        self._hello_info: dict[str, Any] = {}
+
+        configure_client(client)
+        client.camera.on_update(self._on_camera)
+        self.renderer = SceneRenderer(client)
+        self.pages = Pages(client, self, self.post)
+        self.pages.show_connecting()
+        self.bridge = KeyBridge(client, self._on_key)
+        self._thread = threading.Thread(
+            target=self._run, name=f"web-client-{client.client_id}", daemon=True
+        )
+        self._thread.start()
+
+    # ---- called from other threads: trivial ----
+    def post(self, fn: Callable[[], None]) -> None:
+        self._tasks.put(fn)
+        self._wake.set()
+
+    def _on_key(self, msg: KeyMessage) -> None:
+        """viser's event loop, in arrival order."""
+        session = self.session
+        if msg.kind == "keys":
+            self._log_key(msg)
+            rising = msg.mask & ~self._mask
+            self._mask = msg.mask
+            if session is not None:
+                session.set_keys(msg.mask, msg.seq, msg.client_ms)
+                # The instructions say an arrow key starts the next episode, too.
+                if rising and self._phase == Phase.BREAK:
+                    self.post(session.press_start)
+        elif msg.kind == "start":
+            self._log_key(msg)
+            if session is not None and self._phase == Phase.BREAK:
+                self.post(session.press_start)
+        elif msg.kind == "hello":
+            self.post(lambda: self._hello(msg))
+        elif msg.kind == "pong" and msg.sent_ms is not None:
+            rtt = msg.server_ms - msg.sent_ms
+            self.rtt_ms.append(rtt)
+            self.post(lambda: self._record("browser_rtt", rtt_ms=round(rtt, 3)))
+
+    def _log_key(self, msg: KeyMessage) -> None:
+        te = msg.event_ms if msg.event_ms is not None else msg.client_ms
+        self.key_log.append((msg.seq, te, msg.client_ms, msg.server_ms))
+
+    def _listener(self, kind: str, payload: object) -> None:
+        """The session's threads (the game loop for frames): copy and return."""
+        if kind == "frame":
+            with self._frame_lock:
+                self._frame = payload
+            self._wake.set()
+            return
+        # A frame still undrawn came first: it goes before this event (else the episode's last
+        # frame could relight the flames on the break screen).
+        frame = self._take_frame()
+        if frame is not None:
+            self.post(lambda: self._draw(frame))
+        if kind == "view":
+            self.post(lambda: self._show(payload))
+        elif kind == "terrain":
+            self.post(lambda: self._terrain(payload))
+
+    def _take_frame(self) -> Any:
+        with self._frame_lock:
+            frame, self._frame = self._frame, None
+        return frame
+
+    def _on_camera(self, camera: viser.CameraHandle) -> None:
+        # The window was resized: keep the whole world in view.
+        fov = fit_fov(camera.aspect)
+        if abs(fov - camera.fov) > 1e-3:
+            camera.fov = fov
+
+    # ---- the worker ----
+    def _run(self) -> None:
+        while not self._closed.is_set():
+            self._wake.wait(0.5)
+            self._wake.clear()
+            try:
+                while True:
+                    try:
+                        task = self._tasks.get_nowait()
+                    except queue.Empty:
+                        break
+                    task()
+                    if self._closed.is_set():
+                        return
+                frame = self._take_frame()
+                if frame is not None:
+                    self._draw(frame)
+            except Exception:  # one bad update must not kill this browser's page
+                log.exception("client %s: worker task failed", self.client.client_id)
+
+    def _hello(self, msg: KeyMessage) -> None:
+        if self.session is not None:
+            return  # a repeated hello (e.g. the page re-ran keys.js): already attached
+        self._hello_info = dict(msg.extra)
+        self._attach(msg.token)
+
+    def _attach(self, token: str) -> str | None:
+        """Find the participant for ``token``; show them where they are. Error text or None."""
+        session = self.app.registry.get(token) if token else None
+        if session is None:
+            if self.pages.page != "code":
+                self.pages.show_code_entry(token)
+            return "This code is not recognised. Please check it and try again."
+        self.token = token
+        self.app.claim(session.participant_id, self)
+        self.session = session
+        self._record("browser_connected", client=self.client.client_id, **self._hello_info)
+        self._unsubscribe = session.add_listener(self._listener)
+        terrain = session.terrain()
+        if terrain is not None:
+            self._terrain(terrain)
+        self._show(session.view())
+        log.info("client %s: participant %s", self.client.client_id, session.participant_id)
+        return None
+
+    def _show(self, view: Any) -> None:
+        if self.session is None:
+            return
+        self._last_view = view
+        entering = view.phase != self._phase
+        self._phase = view.phase
+        # The lander shows only around episodes (the next frame shows it again); the terrain
+        # stays as a backdrop.
+        if view.phase not in (Phase.BREAK, Phase.PLAYING):
+            self.renderer.set_bodies_visible(False)
+        if view.phase == Phase.BREAK:
+            self.renderer.flames_off()
+            if entering:
+                self.bridge.ping()  # one round trip per break: cheap, and the page is idle
+        self.pages.show(view)
+
+    def _terrain(self, terrain: Any) -> None:
+        self.renderer.set_terrain(
+            terrain.polyline, terrain.flag_x, terrain.pad_y, key=terrain.episode_key
+        )
+
+    def _draw(self, frame: Any) -> None:
+        if self._phase not in (Phase.BREAK, Phase.PLAYING):
+            return  # a late frame of the last episode: the survey shows no lander
+        if frame.episode_key != self.renderer.terrain_key and self.session is not None:
+            terrain = self.session.terrain()  # joined mid-episode, or a terrain event pending
+            if terrain is not None and terrain.episode_key == frame.episode_key:
+                self._terrain(terrain)
+        self.renderer.draw(frame.lander, frame.legs, frame.main_on, frame.side)
+
+    def _record(self, type: str, **fields: Any) -> None:
+        """An event in the participant's log: which browser, how far away (design: screen and
+        record the connection). Never fatal: the session may be closing."""
+        session = self.session
+        if session is None:
+            return
+        try:
+            session.recorder.event(type, **fields)
+        except Exception:
+            log.warning("client %s: could not record %s", self.client.client_id, type)
+
+    def detach(self, show_elsewhere: bool) -> None:
+        """Stop following the session (another window took it over, or we disconnected)."""
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+            self._unsubscribe = None
+        if self.session is not None:
+            reason = "other_window" if show_elsewhere else "disconnected"
+            self._record("browser_detached", client=self.client.client_id, reason=reason)
+        session, self.session = self.session, None
+        if session is not None and self._mask:
+            # Never leave an engine burning for a browser that is gone.
+            session.set_keys(0, 2**31 - 1, time.time() * 1e3)
+            self._mask = 0
+        if show_elsewhere:
+            self.pages.show_elsewhere()
+
+    # ---- Controller, for the pages (worker thread) ----
+    def accept_consent(self) -> None:
+        if self.session is not None:
+            self.session.accept_consent()
+
+    def finish_instructions(self) -> None:
+        if self.session is not None:
+            self.session.finish_instructions()
+
+    def submit_survey(self, answers: dict[str, int]) -> str | None:
+        if self.session is None:
+            return "The session is not connected; please reload the page."
+        try:
+            self.session.submit_survey(answers)
+        except SurveyError as e:
+            items = [it.id for it in self._last_view.survey] if self._last_view else []
+            nums = [str(items.index(i) + 1) if i in items else i for i in e.missing]
+            if not nums:
+                return str(e)
+            return "Please answer every question. Still unanswered: " + ", ".join(nums) + "."
+        return None
+
+    def finish_debrief(self) -> None:
+        if self.session is not None:
+            self.session.finish_debrief()
+
+    def submit_code(self, code: str) -> str | None:
+        if not code:
+            return "Please type your participant code."
+        err = self._attach(code)
+        if err is None:
+            self.bridge.remember_token(code)
+        return err
+
+    def close(self) -> None:
+        self.post(lambda: self.detach(show_elsewhere=False))
+        self.post(self._closed.set)
+
+
+class StudyApp:
+    """The viser server with one ClientApp per connected browser."""
+
+    def __init__(
+        self,
+        protocol: Protocol,
+        store: ParticipantStore,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        verbose: bool = False,
+    ):
+        self.protocol = protocol
+        self.store = store
+        self.registry = SessionRegistry(store, protocol)
+        self.server = viser.ViserServer(host=host, port=port, label="Lunar Lander", verbose=verbose)
+        self.server.gui.configure_theme(
+            show_logo=False, show_share_button=False, control_width="medium"
+        )
+        # The first frame already shows the world, before the per-client camera arrives.
+        cam = self.server.initial_camera
+        cam.up = (0.0, 1.0, 0.0)
+        cam.position = (CENTER[0], CENTER[1], CAMERA_Z)
+        cam.look_at = (CENTER[0], CENTER[1], 0.0)
+        cam.fov = fit_fov(16 / 9)
+        self.clients: dict[int, ClientApp] = {}
+        self._owner: dict[str, ClientApp] = {}  # participant id -> the browser showing it
+        self._lock = threading.Lock()
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    def url(self, token: str | None = None) -> str:
+        base = f"http://{self.server.get_host()}:{self.port}/"
+        return base + (f"?p={token}" if token else "")
+
+    # async: viser awaits these in order on its event loop, so a quick reconnect can never see
+    # its disconnect handled before its connect.
+    async def _connect(self, client: viser.ClientHandle) -> None:
+        c = ClientApp(self, client)
+        with self._lock:
+            self.clients[client.client_id] = c
+
+    async def _disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            c = self.clients.pop(client.client_id, None)
+            if c is not None:
+                for pid, owner in list(self._owner.items()):
+                    if owner is c:
+                        del self._owner[pid]
+        if c is not None:
+            c.close()
+
+    def claim(self, participant_id: str, client: ClientApp) -> None:
+        """``client`` now shows this participant; a window that showed them before lets go."""
+        with self._lock:
+            old = self._owner.get(participant_id)
+            self._owner[participant_id] = client
+        if old is not None and old is not client:
+            old.post(lambda: old.detach(show_elsewhere=True))
+
+    def client_for(self, participant_id: str) -> ClientApp | None:
+        with self._lock:
+            return self._owner.get(participant_id)
+
+    def stop(self) -> None:
+        with self._lock:
+            clients = list(self.clients.values())
+        for c in clients:
+            c.close()
+        for c in clients:  # their last events (browser_detached) go in before the logs close
+            c._thread.join(timeout=5.0)
+        self.server.stop()
+        self.registry.close_all()
+
+    def serve_forever(self) -> None:
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.stop()
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+@dataclass
+class ServeConfig:
+    """Serve the study to participants' browsers (open the link `participant new` printed)."""
+
+    protocol: Path = DEFAULT_PROTOCOL
+    """Protocol file (blocks, copilots, survey, texts)."""
+    data: Path = Path("participants")
+    """Participant data folder (one sub-folder per participant)."""
+    host: str = "127.0.0.1"
+    """Address to listen on; 0.0.0.0 to accept other machines on the lab network."""
+    port: int = 8080
+    """Port to listen on (the next free one is taken if it is busy)."""
+
+    def run(self) -> None:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+        protocol = load_protocol(self.protocol)
+        app = StudyApp(protocol, ParticipantStore(self.data), self.host, self.port)
+        # A service manager stops us with SIGTERM: close the sessions as Ctrl-C does.
+        signal.signal(signal.SIGTERM, _interrupt)
+        print(
+            f"study-server: protocol {protocol.name} ({protocol.path}), data in {self.data}\n"
+            f"Open {app.url()}?p=<token> (the link `study-server participant new` prints). "
+            "Ctrl-C stops.",
+            flush=True,
+        )
+        app.serve_forever()

@@ -1,0 +1,124 @@
+"""Server side of the browser key bridge (the browser side is ``web_assets/keys.js``).
+
+viser 1.1.1 has no key-event API. Each client gets a hidden, client-scoped text input; the server
+queues ``keys.js`` to that one client as a ``RunJavascriptMessage`` together with the input's
+uuid, and the page then writes JSON payloads into the input with
+``window.__viserMutable.sendMessage(GuiUpdateMessage)``. The input's ``on_update`` callback is
+``async`` so viser runs it on its event loop, in arrival order (plain callbacks go to a thread
+pool and may reorder); it must stay trivial: parse, stamp the receipt time, hand over.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import viser
+from viser import _messages  # internal: RunJavascriptMessage (viser is pinned exactly)
+
+KEYS_JS = Path(__file__).resolve().parents[2] / "web_assets" / "keys.js"
+KINDS = ("hello", "keys", "start", "pong")
+MASK_BITS = 0b111  # ArrowUp = 1, ArrowLeft = 2, ArrowRight = 4
+MAX_TOKEN_CHARS = 200
+
+
+@dataclass(frozen=True)
+class KeyMessage:
+    """One payload from the page, parsed and checked (the page is not trusted)."""
+
+    kind: str  # one of KINDS
+    seq: int  # the page's counter, +1 per payload; restarts at 1 on a page reload
+    client_ms: float  # page clock, ms since the epoch, when the key event happened
+    server_ms: float  # server clock, ms since the epoch, when the payload arrived
+    mask: int = 0  # "keys": the held-key mask
+    token: str = ""  # "hello": the participant token from the link (?p=...), may be ""
+    event_ms: float | None = None  # "keys"/"start": the key event's own timestamp (page clock)
+    sent_ms: float | None = None  # "pong": the server time the ping carried
+    extra: dict[str, Any] = field(default_factory=dict)  # "hello": window size, user agent
+
+
+def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
+    """The KeyMessage in a hidden-input value, or None when it is not one of ours."""
+    try:
+        data = json.loads(value)
+    except (ValueError, TypeError):
+        return None
+    if not isinstance(data, dict) or data.get("k") not in KINDS:
+        return None
+    seq, t = data.get("seq"), data.get("t")
+    if not isinstance(seq, int) or isinstance(seq, bool) or not _finite(t):
+        return None
+    kind = data["k"]
+    mask = data.get("mask", 0)
+    if kind == "keys" and (not isinstance(mask, int) or isinstance(mask, bool)):
+        return None
+    token = data.get("token", "")
+    token = token[:MAX_TOKEN_CHARS] if isinstance(token, str) else ""
+    sent, te = data.get("sent"), data.get("te")
+    extra = {k: data[k] for k in ("width", "height", "ua") if k in data}
+    return KeyMessage(
+        kind=kind,
+        seq=seq,
+        client_ms=float(t),
+        server_ms=server_ms,
+        mask=int(mask) & MASK_BITS if kind == "keys" else 0,
+        token=token.strip() if kind == "hello" else "",
+        event_ms=float(te) if _finite(te) else None,
+        sent_ms=float(sent) if kind == "pong" and _finite(sent) else None,
+        extra=extra,
+    )
+
+
+def _finite(x: object) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+@functools.cache
+def _keys_js() -> str:
+    return KEYS_JS.read_text(encoding="utf-8")
+
+
+def run_js(client: viser.ClientHandle, source: str) -> None:
+    """Run ``source`` in this one client's page (viser internals, pinned)."""
+    client._websock_connection.queue_message(_messages.RunJavascriptMessage(source=source))
+    client.flush()
+
+
+class KeyBridge:
+    """The key channel of one connected client.
+
+    ``handler`` is called on viser's event loop for every payload, in order: it must return at
+    once (set a value, queue work for another thread).
+    """
+
+    def __init__(self, client: viser.ClientHandle, handler: Callable[[KeyMessage], None]):
+        self.client = client
+        self._handler = handler
+        # Hidden: never drawn, but its uuid is a valid target for the page's GuiUpdateMessages.
+        self._input = client.gui.add_text("keys", "", visible=False)
+        self._input.on_update(self._on_update)
+        self.uuid = self._input._impl.uuid  # internal, pinned viser
+        attach = f"window.__aveKeys.attach({json.dumps({'uuid': self.uuid})});"
+        run_js(client, _keys_js() + "\n" + attach)
+
+    async def _on_update(self, event: viser.GuiEvent) -> None:
+        msg = parse_payload(self._input.value, time.time() * 1e3)
+        if msg is not None:
+            self._handler(msg)
+
+    def ping(self) -> None:
+        """Ask the page for a pong carrying our clock; the pong's arrival gives the round trip."""
+        run_js(self.client, f"window.__aveKeys && window.__aveKeys.ping({time.time() * 1e3:.3f});")
+
+    def remember_token(self, token: str) -> None:
+        """Put a typed participant code into the page's URL (?p=...) so a reload resumes."""
+        run_js(self.client, f"window.__aveKeys && window.__aveKeys.remember({json.dumps(token)});")
+
+    def remove(self) -> None:
+        self._input.remove()

@@ -1,0 +1,215 @@
+"""Draws one participant's Lunar Lander with viser scene nodes (not images).
+
+The world is the env's: x in [0, W = 20 m], y in [0, H = 13.33 m], drawn in viser's x-y plane
+(z = 0) and looked at from z = CAMERA_Z with a narrow field of view, which looks flat (viser
+1.1.1 has no orthographic camera). Terrain and flags are sent once per episode; each frame only
+moves the lander and its two legs (separate bodies, as in Box2D) by position / wxyz inside
+``client.atomic()`` and then flushes, and flips a flame's visibility only when it changes. That
+costs the server about 0.5 ms per frame; sending rendered images would cost ten times more.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import viser
+from gymnasium.envs.box2d.lunar_lander import (
+    LANDER_POLY,
+    LEG_H,
+    LEG_W,
+    SCALE,
+    SIDE_ENGINE_AWAY,
+    SIDE_ENGINE_HEIGHT,
+)
+
+from study_server.lander.env import H, W
+
+CAMERA_Z = 80.0  # m: far enough that the perspective is negligible
+MIN_FOV = 0.19  # rad: shows 15.2 m vertically from CAMERA_Z, the world's 13.33 m with a margin
+MARGIN = 1.06  # the world plus 6 % fits the window whatever its aspect
+CENTER = (W / 2, H / 2)
+
+SKY = (10, 10, 18)
+EDGE = (70, 70, 90)  # the screen's left and right edges (leaving them ends the episode)
+EDGE_W = 0.06  # m
+GROUND = (215, 215, 215)
+LANDER = (128, 102, 230)
+LEG = (110, 90, 205)
+POLE = (235, 235, 235)
+FLAG = (204, 204, 0)
+FLAME = (255, 140, 30)
+AMBIENT = 2.6  # with tone mapping, about this shows a mesh at its own colour
+
+# Draw order along z (towards the camera), so nothing z-fights.
+Z_EDGE, Z_GROUND, Z_FLAG, Z_LEG, Z_LANDER = -0.1, 0.0, 0.05, 0.1, 0.2
+FLAG_POLE_H = 50 / SCALE  # as gymnasium draws them
+FLAG_W, FLAG_H = 25 / SCALE, 10 / SCALE
+POLE_W = 0.06  # m
+
+
+def fit_fov(aspect: float) -> float:
+    """Vertical field of view (rad) showing the whole world (with MARGIN) at this aspect."""
+    half_h = max(H * MARGIN / 2, W * MARGIN / (2 * max(aspect, 1e-3)))
+    return max(MIN_FOV, 2 * math.atan(half_h / CAMERA_Z))
+
+
+def quat_z(angle: float) -> tuple[float, float, float, float]:
+    """wxyz of a rotation by ``angle`` (rad, counter-clockwise) in the x-y plane."""
+    return (math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2))
+
+
+def _fan(points: Sequence[tuple[float, float]], z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and faces of a convex polygon as a triangle fan."""
+    v = np.array([(x, y, z) for x, y in points], dtype=np.float32)
+    f = np.array([(0, i, i + 1) for i in range(1, len(points) - 1)], dtype=np.uint32)
+    return v, f
+
+
+def ground_mesh(polyline: Sequence[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """The area between y = 0 and the terrain polyline, two triangles per chunk."""
+    verts, faces = [], []
+    for (x1, y1), (x2, y2) in zip(polyline[:-1], polyline[1:], strict=True):
+        i = len(verts)
+        verts += [(x1, 0.0, 0.0), (x1, y1, 0.0), (x2, y2, 0.0), (x2, 0.0, 0.0)]
+        faces += [(i, i + 2, i + 1), (i, i + 3, i + 2)]
+    return np.array(verts, dtype=np.float32), np.array(faces, dtype=np.uint32)
+
+
+# Flames in the lander's frame (m). A "push left" (side = -1) fires the thruster on the right
+# side, pointing right, as gymnasium's particles do; "push right" is its mirror image.
+_MAIN_FLAME = [(-0.22, -0.36), (0.0, -1.15), (0.22, -0.36)]
+_SIDE_X = SIDE_ENGINE_AWAY / SCALE + 0.17
+_SIDE_Y = SIDE_ENGINE_HEIGHT / SCALE - 0.12
+_RIGHT_FLAME = [(_SIDE_X, _SIDE_Y - 0.1), (_SIDE_X + 0.45, _SIDE_Y), (_SIDE_X, _SIDE_Y + 0.1)]
+
+
+def configure_client(client: viser.ClientHandle) -> None:
+    """Fixed flat camera on the world and a plain look; the page blocks camera input."""
+    client.scene.configure_default_lights(enabled=False, cast_shadow=False)
+    client.scene.configure_environment_map(hdri=None)
+    # Ambient light only: meshes show their own colours, unshaded.
+    client.scene.add_light_ambient("/light", intensity=AMBIENT)
+    client.scene.set_background_image(np.full((2, 2, 3), SKY, dtype=np.uint8))
+    camera = client.camera
+    camera.up_direction = (0.0, 1.0, 0.0)
+    camera.position = (CENTER[0], CENTER[1], CAMERA_Z)
+    camera.look_at = (CENTER[0], CENTER[1], 0.0)
+    camera.fov = fit_fov(camera.aspect)
+    camera.near, camera.far = 1.0, 500.0
+
+
+# Every node: flat, both sides drawn, no shadows, and the toon material, which costs about 30 %
+# less per pixel than "standard" on a software-rendered page and shows the same flat colours
+# under our single ambient light.
+_LOOK = {"side": "double", "cast_shadow": False, "receive_shadow": False, "material": "toon3"}
+
+
+def _mesh(scene: Any, name: str, v: np.ndarray, f: np.ndarray, color, **kw) -> Any:
+    return scene.add_mesh_simple(name, v, f, color=color, **_LOOK, **kw)
+
+
+def _box(scene: Any, name: str, color, dimensions, **kw) -> Any:
+    return scene.add_box(name, color=color, dimensions=dimensions, **_LOOK, **kw)
+
+
+class SceneRenderer:
+    """The scene nodes of one client; call from one thread at a time."""
+
+    def __init__(self, client: viser.ClientHandle):
+        self.client = client
+        scene = client.scene
+        # The sky is the background (a full-window sky mesh halves the frame rate of a
+        # software-rendered page: its cost is per pixel); thin lines mark the screen's sides.
+        for i, x in enumerate((0.0, W)):
+            _box(scene, f"/edge{i}", EDGE, (EDGE_W, H, 0.01), position=(x, H / 2, Z_EDGE))
+        v, f = _fan([(x / SCALE, y / SCALE) for x, y in LANDER_POLY])
+        self.lander = _mesh(scene, "/lander", v, f, LANDER, visible=False)
+        leg_box = (2 * LEG_W / SCALE, 2 * LEG_H / SCALE, 0.05)
+        self.legs = [_box(scene, f"/leg{i}", LEG, leg_box, visible=False) for i in (0, 1)]
+        # Children of /lander: they move with it, only their visibility ever changes.
+        v, f = _fan(_MAIN_FLAME, -0.05)
+        self.main_flame = _mesh(scene, "/lander/main_flame", v, f, FLAME, visible=False)
+        v, f = _fan(_RIGHT_FLAME, -0.05)
+        mirrored = v * np.array([-1.0, 1.0, 1.0], dtype=np.float32)
+        self.side_flames = {
+            -1: _mesh(scene, "/lander/flame_push_left", v, f, FLAME, visible=False),
+            +1: _mesh(scene, "/lander/flame_push_right", mirrored, f, FLAME, visible=False),
+        }
+        self._main_on = False
+        self._side = 0
+        self._bodies_visible = False
+        self.terrain_key: object = None
+        self.frames_drawn = 0
+
+    def set_terrain(
+        self,
+        polyline: Sequence[tuple[float, float]],
+        flag_x: tuple[float, float],
+        pad_y: float,
+        key: object = None,
+    ) -> None:
+        """Ground and flags of an episode; a no-op when ``key`` is the one already drawn."""
+        if key is not None and key == self.terrain_key:
+            return
+        self.terrain_key = key
+        scene = self.client.scene
+        v, f = ground_mesh([(float(x), float(y)) for x, y in polyline])
+        v[:, 2] = Z_GROUND
+        _mesh(scene, "/ground", v, f, GROUND)
+        for i, x in enumerate(flag_x):
+            pole = (x, pad_y + FLAG_POLE_H / 2, Z_FLAG)
+            _box(scene, f"/flag{i}/pole", POLE, (POLE_W, FLAG_POLE_H, 0.02), position=pole)
+            top = pad_y + FLAG_POLE_H
+            v, f = _fan([(x, top), (x, top - FLAG_H), (x + FLAG_W, top - FLAG_H / 2)], Z_FLAG)
+            _mesh(scene, f"/flag{i}/cloth", v, f, FLAG)
+        self.client.flush()
+
+    def draw(
+        self,
+        lander: tuple[float, float, float],
+        legs: Sequence[tuple[float, float, float]],
+        main_on: bool,
+        side: int,
+    ) -> None:
+        """Move the bodies to one frame's poses; one atomic batch, flushed at once."""
+        with self.client.atomic():
+            x, y, a = lander
+            self.lander.position = (x, y, Z_LANDER)
+            self.lander.wxyz = quat_z(a)
+            for node, (lx, ly, la) in zip(self.legs, legs, strict=True):
+                node.position = (lx, ly, Z_LEG)
+                node.wxyz = quat_z(la)
+            self.set_bodies_visible(True)
+            if main_on != self._main_on:
+                self._main_on = main_on
+                self.main_flame.visible = main_on
+            if side != self._side:
+                if self._side in self.side_flames:
+                    self.side_flames[self._side].visible = False
+                if side in self.side_flames:
+                    self.side_flames[side].visible = True
+                self._side = side
+        self.client.flush()
+        self.frames_drawn += 1
+
+    def set_bodies_visible(self, visible: bool) -> None:
+        """Show or hide the lander (hidden before the first frame, and outside the game)."""
+        if visible == self._bodies_visible:
+            return
+        self._bodies_visible = visible
+        self.lander.visible = visible
+        for leg in self.legs:
+            leg.visible = visible
+
+    def flames_off(self) -> None:
+        """Between episodes no engine burns, whatever the last frame showed."""
+        if self._main_on:
+            self._main_on = False
+            self.main_flame.visible = False
+        if self._side in self.side_flames:
+            self.side_flames[self._side].visible = False
+        self._side = 0
+        self.client.flush()
