@@ -11,10 +11,30 @@ import tyro
 
 def _commands() -> dict[str, type]:
     # Imported here so `study-server --help` stays the only place that loads every command.
+    from study_server.analysis.replay import ReplayConfig
+    from study_server.analysis.report import AnalyzeConfig
     from study_server.bench import BenchConfig
+    from study_server.copilot.simulate import SimulateConfig
+    from study_server.copilot.train import PretrainConfig, TrainPilotConfig
+    from study_server.gridworld.experiment import GridworldConfig
+    from study_server.pendulum.landscape import PendulumConfig
+    from study_server.server.bot import BotConfig
+    from study_server.server.commands import ExportConfig, ParticipantCommand
+    from study_server.web.app import ServeConfig
 
     return {
+        "analyze": AnalyzeConfig,
+        "replay": ReplayConfig,
         "bench": BenchConfig,
+        "train-pilot": TrainPilotConfig,
+        "pretrain": PretrainConfig,
+        "simulate": SimulateConfig,
+        "participant": ParticipantCommand,
+        "export": ExportConfig,
+        "bot": BotConfig,
+        "gridworld": GridworldConfig,
+        "pendulum": PendulumConfig,
+        "serve": ServeConfig,
     }
 
 

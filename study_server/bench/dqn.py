@@ -1,0 +1,193 @@
+"""Bench section ``dqn``: copilot acting, one DQN update (ours vs plain), pretraining throughput.
+
+- ``copilot act``: ``Copilot.act`` end to end (history push, 129-dim obs, forward, sharing), the
+  call a 50 Hz game loop makes every step.
+- ``DQN update``: one double-DQN gradient step on batch 32, ours (``DQNLearner.update``) and a
+  plain cleanrl-style update doing the same math (numpy replay, tensors made per step, three
+  forward passes, default Adam, default threads), measured in alternating blocks so that load
+  from other processes hits both alike; the note gives the speed-up.
+- ``pretrain``: env steps per second of the real training loop (``run_copilot_episode`` with
+  learning on), with and without the empowerment bonus.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from study_server.bench import Row, summarize, time_calls
+from study_server.copilot.agent import Copilot
+from study_server.copilot.dqn import DQNConfig, DQNLearner
+from study_server.copilot.observation import COPILOT_OBS_DIM
+from study_server.lander.env import N_ACTIONS, OBS_DIM, AveLunarLander
+
+# torch's default intra-op thread count, read before anything in this process changes it.
+DEFAULT_THREADS = torch.get_num_threads()
+FULL_PILOT = Path(__file__).resolve().parents[2] / "checkpoints" / "full_pilot.pt"
+
+
+class PlainDuelingQNet(torch.nn.Module):
+    """The same network written the usual way (Sequentials called as modules, as cleanrl does)."""
+
+    def __init__(self, obs_dim: int):
+        super().__init__()
+        nn = torch.nn
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh())
+        self.advantage = nn.Sequential(nn.Linear(64, 256), nn.ReLU(), nn.Linear(256, N_ACTIONS))
+        self.value = nn.Sequential(nn.Linear(64, 256), nn.ReLU(), nn.Linear(256, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.trunk(x)
+        adv = self.advantage(h)
+        return self.value(h) + adv - adv.mean(dim=1, keepdim=True)
+
+
+class PlainUpdate:
+    """The cleanrl ``dqn.py`` way (plus double DQN, Huber and clipping, to match our math)."""
+
+    def __init__(self, obs_dim: int, seed: int, cfg: DQNConfig):
+        torch.manual_seed(seed)
+        self.cfg = cfg
+        self.q = PlainDuelingQNet(obs_dim)
+        self.target = PlainDuelingQNet(obs_dim)
+        self.target.load_state_dict(self.q.state_dict())
+        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.lr)
+        rng = np.random.default_rng(seed)
+        n = 5000
+        self.obs = rng.standard_normal((n, obs_dim)).astype(np.float32)
+        self.next_obs = rng.standard_normal((n, obs_dim)).astype(np.float32)
+        self.actions = rng.integers(0, N_ACTIONS, n)
+        self.rewards = rng.standard_normal(n).astype(np.float32)
+        self.dones = (rng.random(n) < 0.01).astype(np.float32)
+        self.rng = rng
+
+    def update(self) -> float:
+        idx = self.rng.integers(0, len(self.obs), self.cfg.batch_size)
+        obs = torch.tensor(self.obs[idx])
+        next_obs = torch.tensor(self.next_obs[idx])
+        actions = torch.tensor(self.actions[idx])
+        rewards = torch.tensor(self.rewards[idx])
+        dones = torch.tensor(self.dones[idx])
+        with torch.no_grad():
+            next_actions = self.q(next_obs).argmax(dim=1, keepdim=True)
+            next_q = self.target(next_obs).gather(1, next_actions).squeeze(1)
+            td_target = rewards + self.cfg.gamma * next_q * (1 - dones)
+        q_sa = self.q(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
+        loss = F.smooth_l1_loss(q_sa, td_target)
+        self.optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.q.parameters(), self.cfg.max_grad_norm)
+        self.optimizer.step()
+        return loss.item()
+
+
+def _ours(obs_dim: int, seed: int, cfg: DQNConfig) -> DQNLearner:
+    learner = DQNLearner(obs_dim, N_ACTIONS, cfg, seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(5000):
+        obs, next_obs = rng.standard_normal(obs_dim), rng.standard_normal(obs_dim)
+        action, reward = int(rng.integers(N_ACTIONS)), float(rng.standard_normal())
+        learner.buffer.add(obs, action, reward, next_obs, bool(rng.random() < 0.01))
+    return learner
+
+
+def _updates(seed: int, rounds: int, per_round: int) -> list[Row]:
+    cfg = DQNConfig()
+    rows = []
+    for obs_dim, label in ((COPILOT_OBS_DIM, "copilot 129-dim"), (OBS_DIM, "full pilot 9-dim")):
+        plain, ours = PlainUpdate(obs_dim, seed, cfg), _ours(obs_dim, seed, cfg)
+        plain_s, plain1_s, ours_s = [], [], []
+        # Many short rounds, each timing all three, so that load from other processes (the
+        # cores are shared) falls on all three alike.
+        for _ in range(rounds):
+            torch.set_num_threads(DEFAULT_THREADS)
+            plain_s.append(time_calls(plain.update, per_round, warmup=3))
+            # Ours runs single-threaded, as train/eval set it: batch-32 matmuls lose more to
+            # thread synchronisation than they gain. Let the multi-threaded pool's spinning
+            # workers go idle before timing single-threaded code.
+            torch.set_num_threads(1)
+            time.sleep(0.05)
+            for _ in range(2):  # interleave the two single-threaded ones call by call
+                plain1_s.append(time_calls(plain.update, per_round // 2, warmup=1))
+                ours_s.append(time_calls(ours.update, per_round // 2, warmup=1))
+        p, p1, o = np.concatenate(plain_s), np.concatenate(plain1_s), np.concatenate(ours_s)
+        rows.append(
+            summarize(
+                "dqn", f"DQN update, plain cleanrl-style ({label})", p,
+                f"batch 32, tensors per step, 3 forwards, default Adam, {DEFAULT_THREADS} threads",
+            )
+        )  # fmt: skip
+        rows.append(summarize("dqn", f"DQN update, plain, 1 thread ({label})", p1, "same code"))
+        rows.append(
+            summarize(
+                "dqn", f"DQN update, ours ({label})", o,
+                f"{np.median(p) / np.median(o):.2f}x faster than plain "
+                f"({np.median(p1) / np.median(o):.2f}x than plain at 1 thread), median",
+            )
+        )  # fmt: skip
+    return rows
+
+
+def _act(seed: int, n: int) -> Row:
+    torch.set_num_threads(1)
+    copilot = Copilot(seed=seed)
+    env = AveLunarLander()
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    actions = rng.integers(0, N_ACTIONS, n + 10)
+    it = iter(actions)
+    s = time_calls(lambda: copilot.act(obs, int(next(it)), 0.7), n)
+    return summarize("dqn", "copilot act (history + obs + Q + sharing)", s, "inference_mode")
+
+
+def _throughput(seed: int, steps: int, c_emp: float) -> Row:
+    from study_server.copilot.train import make_bonus, run_copilot_episode
+    from study_server.lander.pilots import make_pilot
+
+    torch.set_num_threads(1)
+    name = "laggy" if FULL_PILOT.exists() else "sensor"
+    pilot = make_pilot(name, FULL_PILOT if name == "laggy" else None, seed)
+    copilot = Copilot(seed=seed)
+    bonus = make_bonus(c_emp, "pooled", 10, 5, seed)
+    env = AveLunarLander(max_steps=1000)
+    learning_starts = min(1000, steps // 4)
+    # Warm the buffer (this part is not timed), then time episodes with one update per step.
+    done, ep = 0, 0
+    while done < learning_starts:
+        rec = run_copilot_episode(
+            env, pilot, copilot, 0.7, seed + ep, seed + ep, c_emp, bonus, learn=True,
+            learning_starts=10**9,
+        )  # fmt: skip
+        done += rec["steps"]
+        ep += 1
+    t0, done = time.perf_counter(), 0
+    while done < steps:
+        rec = run_copilot_episode(
+            env, pilot, copilot, 0.7, seed + ep, seed + ep, c_emp, bonus, learn=True,
+            learning_starts=0,
+        )  # fmt: skip
+        done += rec["steps"]
+        ep += 1
+    rate = done / (time.perf_counter() - t0)
+    label = "with emp (pooled, 10x5)" if c_emp > 0 else "without emp"
+    return Row("dqn", f"pretrain throughput {label}", "steps/s", rate, None, f"{name} pilot")
+
+
+def measure(cfg) -> list[Row]:
+    quick = cfg.quick
+    # Few calls per block: on a loaded machine a multi-threaded plain update can take 100x its
+    # idle time (threads spin against other processes), and the bench must still finish.
+    rows = _updates(cfg.seed, rounds=3 if quick else 25, per_round=20 if quick else 40)
+    rows.insert(0, _act(cfg.seed, 200 if quick else 3000))
+    steps = 500 if quick else 3000
+    rows.append(_throughput(cfg.seed, steps, 0.0))
+    try:
+        rows.append(_throughput(cfg.seed, steps, 0.001))
+    except ImportError as e:
+        rows.append(Row("dqn", "pretrain throughput with emp", "steps/s", float("nan"), None,
+                        f"not measured: {e}"))  # fmt: skip
+    return rows

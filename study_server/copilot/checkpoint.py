@@ -1,0 +1,137 @@
+"""Checkpoints: a Q-network's weights in one small ``.pt`` file plus a JSON manifest beside it.
+
+- The ``.pt`` file is ``torch.save`` of a plain dict (format tag, network shape, state dict, a
+  little metadata), so ``torch.load(weights_only=True)`` reads it without running pickled code.
+- Writes are atomic: bytes go to a temp file in the same folder, are fsync'ed, then renamed over
+  the target (and the folder fsync'ed), so a crash leaves either the old file or the new one.
+- The sha256 of the file's bytes names the weights; the manifest (``x.pt`` -> ``x.json``) records
+  it together with whatever the writer wants to keep (command line, config, code version, ...).
+  ``load_checkpoint`` checks the hash against the manifest when there is one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from study_server.copilot.network import DuelingQNet
+
+FORMAT = "study_server.qnet/1"
+
+
+def manifest_path(path: str | os.PathLike) -> Path:
+    return Path(path).with_suffix(".json")
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    return sha256_bytes(Path(path).read_bytes())
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the whole new one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)  # make the rename itself durable
+    finally:
+        os.close(dir_fd)
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def qnet_bytes(net: DuelingQNet, meta: dict | None = None) -> bytes:
+    """The checkpoint file's bytes for ``net``: the same weights give the same bytes."""
+    payload = {
+        "format": FORMAT,
+        "obs_dim": net.obs_dim,
+        "n_actions": net.n_actions,
+        "state_dict": {k: v.detach().clone() for k, v in net.state_dict().items()},
+        "meta": meta or {},
+    }
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    return buf.getvalue()
+
+
+def save_qnet(path: str | os.PathLike, net: DuelingQNet, manifest: dict | None = None) -> str:
+    """Atomically write ``net`` to ``path`` and, if given, ``manifest`` (+ the sha256) beside it.
+
+    Returns the sha256 hex digest of the written file.
+    """
+    data = qnet_bytes(net)
+    digest = sha256_bytes(data)
+    atomic_write_bytes(path, data)
+    if manifest is not None:
+        atomic_write_json(manifest_path(path), {**manifest, "checkpoint_sha256": digest})
+    return digest
+
+
+def load_qnet(path: str | os.PathLike, verify: bool = True) -> tuple[DuelingQNet, str]:
+    """Load a network saved by ``save_qnet``; returns ``(net, sha256 of the file)``.
+
+    With ``verify`` and a manifest beside the file, a hash mismatch is an error (the weights are
+    not the ones the manifest describes).
+    """
+    data = Path(path).read_bytes()
+    digest = sha256_bytes(data)
+    mpath = manifest_path(path)
+    if verify and mpath.exists():
+        expected = json.loads(mpath.read_text()).get("checkpoint_sha256")
+        if expected is not None and expected != digest:
+            raise ValueError(f"{path}: sha256 {digest} does not match its manifest ({expected})")
+    payload = torch.load(io.BytesIO(data), weights_only=True)
+    if payload.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a {FORMAT} checkpoint (format={payload.get('format')!r})")
+    net = DuelingQNet(int(payload["obs_dim"]), int(payload["n_actions"]))
+    net.load_state_dict(payload["state_dict"])
+    return net, digest
+
+
+def code_version() -> dict:
+    """``git rev-parse HEAD`` of the checkout this code runs from, and whether it is dirty."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = bool(
+            subprocess.run(
+                ["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True
+            ).stdout.strip()
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": head, "dirty": dirty}
+
+
+def command_line() -> list[str]:
+    return list(sys.argv)

@@ -1,0 +1,390 @@
+"""Training commands: ``train-pilot`` (the full pilot) and ``pretrain`` (a copilot with a simulated
+pilot). cleanrl ``dqn.py`` style: a typed config, one flat loop per command.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from study_server.copilot.agent import Copilot
+from study_server.copilot.checkpoint import code_version, command_line, manifest_path, save_qnet
+from study_server.copilot.dqn import DQNConfig, DQNLearner
+from study_server.copilot.network import DuelingQNet, QEvaluator
+from study_server.lander.env import N_ACTIONS, OBS_DIM, AveLunarLander
+from study_server.lander.pilots import Pilot, make_pilot
+
+# Seeds of the episodes that select the full pilot's checkpoint, and disjoint ones for the
+# figure we report (selecting and reporting on the same episodes would overstate its skill).
+PILOT_SELECT_SEED = 1_000_000
+PILOT_TEST_SEED = 2_000_000
+# alpha (pilot tolerance) per simulated pilot, from the original's simulation configs.
+DEFAULT_ALPHA = {"noop": 0.0, "laggy": 0.7, "noisy": 0.3, "sensor": 0.1, "full": 1.0}
+# Streams of per-episode seeds, so that training and evaluation episodes never share one.
+TRAIN_STREAM, EVAL_STREAM = 0, 1
+
+
+def episode_seed(seed: int, episode: int, stream: int, role: int) -> int:
+    """A reproducible seed for one episode's env (role 0) or pilot (role 1)."""
+    return int(np.random.SeedSequence([seed, stream, episode, role]).generate_state(1)[0])
+
+
+def set_threads() -> None:
+    # Batch-32 matmuls are far too small to gain from intra-op threads (they cost more in
+    # synchronisation than they save), and the machine's 2 cores are shared with other jobs.
+    torch.set_num_threads(1)
+
+
+def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
+    slope = (end - start) / max(duration, 1)
+    return max(slope * t + start, end)
+
+
+def evaluate_solo_pilot(
+    net: DuelingQNet, episodes: int, seed0: int, max_steps: int = 1000
+) -> dict[str, int]:
+    """Greedy episodes of ``net`` on the solo env with seeds ``seed0 .. seed0 + episodes - 1``."""
+    env = AveLunarLander(solo=True, max_steps=max_steps)
+    policy = QEvaluator(net)
+    counts: dict[str, int] = {}
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed0 + i)
+        while True:
+            obs, _, terminated, truncated, info = env.step(policy.greedy(obs))
+            if terminated or truncated:
+                counts[info["outcome"]] = counts.get(info["outcome"], 0) + 1
+                break
+    return counts
+
+
+@dataclass
+class TrainPilotConfig:
+    """Train the full pilot: the DQN on the solo env (pad visible), kept by greedy evaluation."""
+
+    steps: int = 400_000
+    """Env steps of training (the original: 500k)."""
+    seed: int = 0
+    """Seed of the env, the network init, exploration and replay sampling."""
+    out: str = "checkpoints/full_pilot.pt"
+    """Where to write the best checkpoint (a JSON manifest goes beside it)."""
+    lr: float = 3e-4
+    """Adam learning rate (1e-3 is the original's; 3e-4 reached higher success here)."""
+    eval_every: int = 20_000
+    """Greedy evaluation every this many steps; the best one so far is written to --out."""
+    eval_episodes: int = 100
+    """Episodes per selection evaluation (fixed seeds, the same at every evaluation)."""
+    test_episodes: int = 100
+    """Episodes of the final report of the kept checkpoint, on seeds disjoint from selection."""
+    exploration_fraction: float = 0.1
+    """Epsilon goes 1 -> final_epsilon over this fraction of the steps."""
+    final_epsilon: float = 0.02
+    """Epsilon after the exploration phase."""
+    learning_starts: int = 1000
+    """Env steps before the first update."""
+    max_steps: int = 1000
+    """Episode step limit."""
+
+    def run(self) -> None:
+        set_threads()
+        t_start = time.time()
+        dqn_cfg = DQNConfig(lr=self.lr, learning_starts=self.learning_starts)
+        learner = DQNLearner(OBS_DIM, N_ACTIONS, dqn_cfg, seed=self.seed)
+        policy = QEvaluator(learner.q)
+        rng = np.random.default_rng(self.seed)
+        env = AveLunarLander(solo=True, max_steps=self.max_steps)
+        obs, _ = env.reset(seed=self.seed)  # later resets continue the env's seeded RNG
+        outcomes: list[str] = []
+        evals: list[dict] = []
+        best = {"success": -1.0}
+        best_net: DuelingQNet | None = None
+        losses: list[float] = []
+        bar = tqdm(range(self.steps), desc="train-pilot", mininterval=2.0, smoothing=0.05)
+        for step in bar:
+            eps = linear_schedule(
+                1.0, self.final_epsilon, int(self.exploration_fraction * self.steps), step
+            )
+            action = int(rng.integers(N_ACTIONS)) if rng.random() < eps else policy.greedy(obs)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            # Bootstrap through truncation (timeout) but not through a real episode end.
+            learner.buffer.add(obs, action, reward, next_obs, terminated)
+            obs = next_obs
+            if terminated or truncated:
+                outcomes.append(info["outcome"])
+                obs, _ = env.reset()
+                recent = outcomes[-100:]
+                bar.set_postfix(
+                    episode=len(outcomes),
+                    success=f"{recent.count('success') / len(recent):.2f}",
+                    eps=f"{eps:.2f}",
+                    loss=f"{np.mean(losses[-1000:]) if losses else 0:.3f}",
+                )
+            if step >= self.learning_starts:
+                losses.append(learner.update())
+            if (step + 1) % self.eval_every == 0 or step + 1 == self.steps:
+                counts = evaluate_solo_pilot(
+                    learner.q, self.eval_episodes, PILOT_SELECT_SEED, self.max_steps
+                )
+                success = counts.get("success", 0) / self.eval_episodes
+                evals.append({"step": step + 1, "success": success, "outcomes": counts})
+                kept = success > best["success"]
+                if kept:
+                    best = evals[-1]
+                    best_net = copy.deepcopy(learner.q)
+                    self._write(best_net, best, evals, outcomes, t_start, final=None)
+                tqdm.write(
+                    f"eval step {step + 1}: success {success:.2f} {counts}"
+                    + (" (kept)" if kept else f" (best {best['success']:.2f} @ {best['step']})")
+                )
+        assert best_net is not None
+        test = evaluate_solo_pilot(best_net, self.test_episodes, PILOT_TEST_SEED, self.max_steps)
+        final = {
+            "step": best["step"],
+            "episodes": self.test_episodes,
+            "seed0": PILOT_TEST_SEED,
+            "success": test.get("success", 0) / self.test_episodes,
+            "outcomes": test,
+        }
+        digest = self._write(best_net, best, evals, outcomes, t_start, final=final)
+        print(
+            f"kept step {best['step']}: selection success {best['success']:.2f}, "
+            f"test success {final['success']:.2f} on {self.test_episodes} fresh episodes; "
+            f"wrote {self.out} (sha256 {digest[:12]}) and {manifest_path(self.out)}"
+        )
+
+    def _write(self, net, best, evals, outcomes, t_start, final) -> str:
+        manifest = {
+            "kind": "full_pilot",
+            "command": command_line(),
+            "code_version": code_version(),
+            "config": asdict(self),
+            "dqn": DQNConfig(lr=self.lr, learning_starts=self.learning_starts).to_dict(),
+            "obs_dim": OBS_DIM,
+            "env": {"solo": True, "max_steps": self.max_steps},
+            "selected": best,
+            "selection_seed0": PILOT_SELECT_SEED,
+            "evaluations": evals,
+            "test": final,  # None while training runs (the file is rewritten at each new best)
+            "train_episodes": len(outcomes),
+            "train_success_rate": outcomes.count("success") / max(len(outcomes), 1),
+            "wall_seconds": round(time.time() - t_start, 1),
+        }
+        return save_qnet(self.out, net, manifest)
+
+
+def make_bonus(c_emp: float, estimator: str, n_rollouts: int, horizon: int, seed: int):
+    """The empowerment bonus (None without one)."""
+    if c_emp <= 0:
+        return None
+    from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
+
+    cfg = EmpowermentConfig(n_rollouts=n_rollouts, horizon=horizon, estimator=estimator)
+    return EmpowermentBonus(cfg, seed=seed)
+
+
+def run_copilot_episode(
+    env: AveLunarLander,
+    pilot: Pilot,
+    copilot: Copilot | None,
+    alpha: float,
+    env_seed: int,
+    pilot_seed: int,
+    c_emp: float = 0.0,
+    bonus=None,
+    learn: bool = False,
+    learning_starts: int = 0,
+) -> dict:
+    """One episode of ``pilot`` (+ ``copilot`` sharing control); optionally stores and learns.
+
+    The copilot's reward is the env's (non-solo) reward plus ``c_emp`` * the empowerment bonus of
+    the state the step reached; the terminal reward replaces the bonus on the last step. With
+    ``learn``, one gradient step follows every env step once the buffer holds
+    ``learning_starts`` transitions (counted over the copilot's whole life).
+    """
+    obs, _ = env.reset(seed=env_seed)
+    pilot.reset(seed=pilot_seed)
+    if copilot is not None:
+        copilot.reset_episode()
+    pending = None  # (obs129, action, reward) of the previous step, waiting for its next obs
+    ret, bonus_sum, overrides, losses = 0.0, 0.0, 0, []
+    while True:
+        pilot_action = pilot.act(obs)  # the only query of the pilot this step
+        if copilot is None:
+            action = pilot_action
+        else:
+            action = copilot.act(obs, pilot_action, alpha)
+            obs129 = copilot.observation()
+            if learn and pending is not None:
+                copilot.add_transition(*pending, obs129, False)
+        overrides += int(action != pilot_action)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        if bonus is not None and not done:
+            b = bonus(env)
+            bonus_sum += b
+            reward += c_emp * b
+        ret += reward
+        if copilot is not None and learn:
+            if done:
+                final129 = copilot.observation_for(next_obs)
+                copilot.add_transition(obs129, action, reward, final129, terminated)
+            else:
+                pending = (obs129, action, reward)
+            if len(copilot.learner.buffer) >= learning_starts:
+                losses.append(copilot.train_step())
+        obs = next_obs
+        if done:
+            steps = info["steps"]
+            return {
+                "outcome": info["outcome"],
+                "steps": steps,
+                "return": round(ret, 3),
+                "mean_bonus": round(bonus_sum / max(steps - 1, 1), 6),
+                "override_rate": round(overrides / steps, 4),
+                "loss": float(np.mean(losses)) if losses else None,
+            }
+
+
+def evaluate_with_copilot(
+    pilot: Pilot,
+    copilot: Copilot | None,
+    alpha: float,
+    episodes: int,
+    seed: int,
+    max_steps: int = 1000,
+) -> list[dict]:
+    """Frozen evaluation: ``episodes`` episodes on evaluation seeds, no learning, no bonus."""
+    env = AveLunarLander(solo=False, max_steps=max_steps)
+    return [
+        run_copilot_episode(
+            env, pilot, copilot, alpha,
+            env_seed=episode_seed(seed, i, EVAL_STREAM, 0),
+            pilot_seed=episode_seed(seed, i, EVAL_STREAM, 1),
+        )
+        for i in range(episodes)
+    ]  # fmt: skip
+
+
+@dataclass
+class PretrainConfig:
+    """Pretrain a copilot with a simulated pilot (non-solo env: the pad is not in its reward)."""
+
+    pilot: Literal["laggy", "noisy", "noop", "sensor", "full"] = "laggy"
+    """Simulated pilot to train with."""
+    c_emp: float = 0.001
+    """Empowerment bonus coefficient (0 = the no-emp copilot; the study's emp copilot: 0.001)."""
+    episodes: int = 500
+    """Training episodes (the paper: 500)."""
+    seed: int = 0
+    """Seed of the network init, replay sampling, the episodes' envs and pilots, the bonus."""
+    out: str = "checkpoints/copilot.pt"
+    """Checkpoint path; the JSON manifest goes beside it (x.pt -> x.json)."""
+    estimator: Literal["pooled", "trace"] = "pooled"
+    """Empowerment estimator: pooled (the paper's literal formula) or trace (var_x + var_y)."""
+    alpha: float | None = None
+    """Pilot tolerance for control sharing; default per pilot: noop 0, laggy 0.7, noisy 0.3,
+    sensor 0.1."""
+    full_pilot: str = "checkpoints/full_pilot.pt"
+    """Full-pilot checkpoint (the laggy and noisy pilots degrade it)."""
+    max_steps: int = 1000
+    """Episode step limit (1000 in simulation, 500 in the human study)."""
+    steps: int | None = None
+    """Optional cap on total env steps (stops after the episode that reaches it)."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    learning_starts: int = 1000
+    """Transitions in the buffer before the first gradient step."""
+    n_rollouts: int = 10
+    """Empowerment: random rollouts per step."""
+    horizon: int = 5
+    """Empowerment: rollout length."""
+    save_every: int = 50
+    """Also write the checkpoint and manifest every this many episodes (a killed run keeps them)."""
+    quiet: bool = False
+    """No progress bar."""
+
+    def resolved_alpha(self) -> float:
+        return DEFAULT_ALPHA[self.pilot] if self.alpha is None else self.alpha
+
+    def dqn(self) -> DQNConfig:
+        return DQNConfig(lr=self.lr, learning_starts=self.learning_starts)
+
+    def train(self, write: bool = True) -> tuple[Copilot, dict]:
+        """Train; returns the copilot and its manifest (written beside --out with ``write``)."""
+        set_threads()
+        t_start = time.time()
+        alpha = self.resolved_alpha()
+        needs_full = self.pilot in ("laggy", "noisy", "full")
+        pilot = make_pilot(self.pilot, self.full_pilot if needs_full else None, self.seed)
+        copilot = Copilot(seed=self.seed, dqn=self.dqn())
+        bonus = make_bonus(self.c_emp, self.estimator, self.n_rollouts, self.horizon, self.seed)
+        env = AveLunarLander(solo=False, max_steps=self.max_steps)
+        episodes: list[dict] = []
+        total_steps = 0
+        bar = tqdm(
+            range(self.episodes), desc=f"pretrain {self.pilot} c_emp={self.c_emp}",
+            mininterval=2.0, disable=self.quiet,
+        )  # fmt: skip
+        manifest: dict = {}
+        for ep in bar:
+            rec = run_copilot_episode(
+                env, pilot, copilot, alpha,
+                env_seed=episode_seed(self.seed, ep, TRAIN_STREAM, 0),
+                pilot_seed=episode_seed(self.seed, ep, TRAIN_STREAM, 1),
+                c_emp=self.c_emp, bonus=bonus, learn=True, learning_starts=self.learning_starts,
+            )  # fmt: skip
+            episodes.append(rec)
+            total_steps += rec["steps"]
+            recent = [e["outcome"] for e in episodes[-100:]]
+            elapsed = time.time() - t_start
+            bar.set_postfix(
+                success=f"{recent.count('success') / len(recent):.2f}",
+                steps=total_steps,
+                sps=f"{total_steps / elapsed:.0f}",
+            )
+            last = ep + 1 == self.episodes or (self.steps is not None and total_steps >= self.steps)
+            if write and (last or (ep + 1) % self.save_every == 0):
+                manifest = self._manifest(pilot, copilot, episodes, total_steps, t_start, last)
+                copilot.save(self.out, manifest)
+            if last:
+                break
+        manifest = self._manifest(pilot, copilot, episodes, total_steps, t_start, True)
+        manifest["checkpoint_sha256"] = copilot.sha256
+        return copilot, manifest
+
+    def _manifest(self, pilot, copilot, episodes, total_steps, t_start, complete) -> dict:
+        outcomes = [e["outcome"] for e in episodes]
+        recent = outcomes[-100:]
+        return {
+            "kind": "copilot",
+            "command": command_line(),
+            "code_version": code_version(),
+            "seed": self.seed,
+            "config": {**asdict(self), "alpha": self.resolved_alpha()},
+            "dqn": self.dqn().to_dict(),
+            "finetune_learning_starts": copilot.finetune_learning_starts,
+            "obs_dim": copilot.learner.q.obs_dim,
+            "env": {"solo": False, "max_steps": self.max_steps},
+            "full_pilot_sha256": pilot.sha256,
+            "complete": complete,
+            "episodes_done": len(episodes),
+            "env_steps": total_steps,
+            "updates": copilot.learner.n_updates,
+            "success_rate": outcomes.count("success") / max(len(outcomes), 1),
+            "success_rate_last_100": recent.count("success") / max(len(recent), 1),
+            "wall_seconds": round(time.time() - t_start, 1),
+            "episodes": episodes,
+        }
+
+    def run(self) -> None:
+        copilot, manifest = self.train(write=True)
+        print(
+            f"{manifest['episodes_done']} episodes, {manifest['env_steps']} steps, success "
+            f"{manifest['success_rate']:.3f} (last 100: {manifest['success_rate_last_100']:.2f}); "
+            f"wrote {self.out} (sha256 {copilot.sha256[:12]}) and {manifest_path(self.out)}"
+        )

@@ -1,0 +1,140 @@
+"""Tiny-budget real training through the real code paths (CLI subprocesses and in-process)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from study_server.copilot.agent import Copilot
+from study_server.copilot.checkpoint import load_qnet, sha256_file
+from study_server.copilot.dqn import DQNConfig, DQNLearner
+from study_server.copilot.train import TrainPilotConfig, run_copilot_episode
+from study_server.lander.env import AveLunarLander
+from study_server.lander.pilots import SensorPilot
+
+torch.set_num_threads(1)  # tiny nets: threads only add overhead, and the cores are shared
+CLI = [sys.executable, "-m", "study_server.cli"]
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    out = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out
+
+
+def test_train_pilot_then_pretrain_cli_smoke_with_emp(tmp_path):
+    # train-pilot in process (the same config object the CLI builds), pretrain as a real CLI
+    # subprocess: one process start-up (importing every command) is enough for the smoke test.
+    full = tmp_path / "full.pt"
+    TrainPilotConfig(
+        steps=400, learning_starts=100, eval_every=200, eval_episodes=2, test_episodes=2,
+        max_steps=100, seed=1, out=str(full),
+    ).run()  # fmt: skip
+    pilot_manifest = json.loads(full.with_suffix(".json").read_text())
+    assert pilot_manifest["checkpoint_sha256"] == sha256_file(full)
+    assert [e["step"] for e in pilot_manifest["evaluations"]] == [200, 400]
+    assert pilot_manifest["test"]["episodes"] == 2
+    assert load_qnet(full)[0].obs_dim == 9  # the full pilot sees the pad, no history
+
+    out = tmp_path / "cop.pt"
+    _cli(
+        "pretrain", "--pilot", "laggy", "--c-emp", "0.001", "--estimator", "pooled",
+        "--episodes", "2", "--max-steps", "80", "--learning-starts", "50", "--seed", "3",
+        "--full-pilot", str(full), "--out", str(out),
+    )  # fmt: skip
+    m = json.loads(out.with_suffix(".json").read_text())
+    assert m["checkpoint_sha256"] == sha256_file(out)
+    assert m["full_pilot_sha256"] == pilot_manifest["checkpoint_sha256"]
+    assert m["episodes_done"] == 2 and len(m["episodes"]) == 2 and m["complete"]
+    assert m["config"]["alpha"] == 0.7 and m["config"]["c_emp"] == 0.001
+    assert m["config"]["estimator"] == "pooled" and m["seed"] == 3
+    assert m["updates"] > 0 and m["code_version"]["commit"]
+    assert all(e["outcome"] is not None for e in m["episodes"])
+    assert all(e["mean_bonus"] > 0 for e in m["episodes"])  # the bonus was really added
+    assert "pretrain" in m["command"]
+    cop = Copilot.load(out, seed=0)
+    assert cop.sha256 == m["checkpoint_sha256"]
+
+
+def test_dqn_updates_lower_td_loss_on_real_transitions():
+    env = AveLunarLander()
+    learner = DQNLearner(9, 6, DQNConfig(lr=1e-3), seed=0)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    for _ in range(600):
+        a = int(rng.integers(6))
+        nxt, r, term, trunc, _ = env.step(a)
+        learner.buffer.add(obs, a, r, nxt, term)
+        obs = nxt if not (term or trunc) else env.reset()[0]
+    before = [p.detach().clone() for p in learner.q.parameters()]
+
+    def td_loss_on_whole_buffer() -> float:
+        n, b = len(learner.buffer), learner.buffer
+        with torch.no_grad():
+            q_sa = learner.q(b.obs[:n]).gather(1, b.actions[:n])[:, 0]
+            a2 = learner.q(b.next_obs[:n]).argmax(1)
+            q2 = learner.target(b.next_obs[:n]).gather(1, a2[:, None])[:, 0]
+            y = b.rewards[:n] + 0.99 * (1 - b.dones[:n]) * q2
+            return float(torch.nn.functional.smooth_l1_loss(q_sa, y))
+
+    loss0 = td_loss_on_whole_buffer()
+    for _ in range(400):  # the target stays fixed: fewer than 500 updates
+        learner.update()
+    assert td_loss_on_whole_buffer() < 0.7 * loss0
+    assert all(not torch.equal(a, b) for a, b in zip(before, learner.q.parameters(), strict=True))
+    learner.update()
+    learner.n_updates = 499
+    learner.update()  # the 500th update copies online -> target
+    x = torch.randn(3, 9)
+    assert torch.equal(learner.target(x), learner.q(x))
+
+
+def test_copilot_pretraining_loop_learns_and_terminal_is_not_bootstrapped():
+    cop = Copilot(seed=0, dqn=DQNConfig(learning_starts=50))
+    w0 = cop.learner.q.trunk[0].weight.detach().clone()
+    env = AveLunarLander(max_steps=120)
+    recs = [
+        run_copilot_episode(
+            env, SensorPilot(), cop, 0.1, env_seed=i, pilot_seed=i, learn=True, learning_starts=50
+        )
+        for i in range(2)
+    ]
+    n = sum(r["steps"] for r in recs)
+    buf = cop.learner.buffer
+    assert len(buf) == n  # one transition per step, the last ones included
+    # A step's transition is stored one step late (it needs the next pilot action), so the
+    # buffer first holds 50 transitions at step 51: one update per step from there on.
+    assert cop.learner.n_updates == n - 50
+    assert not torch.equal(w0, cop.learner.q.trunk[0].weight)
+    dones = buf.dones[: len(buf)].numpy()
+    ends = np.cumsum([r["steps"] for r in recs]) - 1
+    # done flags only at the episode ends, and only for terminations (a timeout bootstraps)
+    assert set(np.flatnonzero(dones)) <= set(ends)
+    for r, end in zip(recs, ends, strict=True):
+        assert dones[end] == float(r["outcome"] != "timeout")
+    # each stored next_obs is the following step's obs (same episode)
+    np.testing.assert_array_equal(buf.next_obs[: ends[0]].numpy(), buf.obs[1 : ends[0] + 1].numpy())
+
+
+def test_simulate_tiny(tmp_path):
+    from study_server.copilot.simulate import SimulateConfig
+
+    full = Path(__file__).resolve().parents[1] / "checkpoints" / "full_pilot.pt"
+    if not full.exists():
+        pytest.skip("no shipped full pilot")
+    out = tmp_path / "sim.md"
+    SimulateConfig(
+        pilots=("sensor",), seeds=(0,), train_episodes=2, eval_episodes=2, max_steps=60,
+        full_pilot=str(full), checkpoint_dir=str(tmp_path / "ck"), out=str(out), quiet=True,
+    ).run()  # fmt: skip
+    text = out.read_text()
+    assert "| sensor |" in text and "| full |" in text and "58.2" in text
+    rows = out.with_suffix(".csv").read_text().splitlines()
+    assert len(rows) == 1 + 4  # full alone + sensor x {none, noemp, emp}
+    assert (tmp_path / "ck" / "sensor_emp_s0.pt").exists()
