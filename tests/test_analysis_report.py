@@ -26,7 +26,8 @@ from scipy import stats
 from study_server.analysis import stats as st
 from study_server.analysis.load import load_dataset
 from study_server.analysis.replay import ReplayConfig, load_session, open_viewer, pick_episode
-from study_server.analysis.report import AnalyzeConfig, analyze
+from study_server.analysis.report import AnalyzeConfig, analyze, episode_path
+from study_server.analysis.steps import episode_steps, episode_terrain, terrain_for_seed
 from study_server.analysis.synthetic import (
     full_pilot_checkpoint,
     protocol_root,
@@ -34,6 +35,7 @@ from study_server.analysis.synthetic import (
     write_participant,
 )
 from study_server.analysis.tables import success_pct
+from study_server.lander.env import AveLunarLander
 from study_server.server.commands import export_rows
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
@@ -215,6 +217,21 @@ def test_rerun_gives_identical_tables(written, tmp_path):
         assert (again / "figures" / png.name).read_bytes() == png.read_bytes(), png.name
 
 
+def test_written_participants_use_the_fallback_terrain(written):
+    # write_participant's episodes carry no pose and no scene, like recordings made before those
+    # were recorded: the path is the observations (body only) and the terrain is rebuilt.
+    data, _, _ = written
+    p = load_dataset(data).included[0]
+    for ep in p.episodes:
+        st = episode_steps(p.rrd_for(ep.key), ep.key)
+        assert st.terrain is None and st.legs is None and not st.final_pose
+        assert len(st.x) == st.steps == ep.steps
+        terrain, source = episode_terrain(st, ep.seed)
+        assert source == "rebuilt from seed" and terrain == terrain_for_seed(ep.seed)
+        path = episode_path(p, ep)
+        assert path.legs is None and path.terrain == terrain.polyline
+
+
 def test_one_participant_gives_na_not_a_crash(tmp_path):
     protocol = load_protocol(protocol_root(tmp_path / "repo", block_episodes=2, trained=False))
     store = ParticipantStore(tmp_path / "participants")
@@ -318,6 +335,45 @@ def test_bots_end_to_end_report_counts_equal_export(bots, tmp_path):
     assert {r["order"] for r in parts} == {"emp>noemp", "noemp>emp"}  # balanced, both present
     for png in (out / "figures").glob("*.png"):
         assert png.stat().st_size > 5_000
+
+
+def _replay(seed: int, actions) -> np.ndarray:
+    """The poses (lander, legs[0], legs[1]) after each action, from a fresh env on ``seed``."""
+    env = AveLunarLander(solo=False)
+    env.reset(seed=seed)
+    out = []
+    for a in actions:
+        env.step(int(a))
+        st = env.render_state()
+        out.append([*st["lander"], *st["legs"][0], *st["legs"][1]])
+    return np.array(out, dtype=np.float64)
+
+
+def test_bot_recordings_give_terrain_legs_and_final_pose(bots):
+    # Read back from the real .rrd files: the recorded scene and the pose after every step, which
+    # must be exactly what the env does with the recorded actions on the episode's seed.
+    data, results = bots
+    p = next(q for q in load_dataset(data).included if q.pid == results[0].participant_id)
+    starts = {e["episode_key"]: e for e in p.events if e.get("type") == "episode_start"}
+    for ep in p.episodes:
+        st = episode_steps(p.rrd_for(ep.key), ep.key)
+        assert st.final_pose and st.steps == ep.steps and len(st.x) == ep.steps + 1
+        assert st.legs.shape == (ep.steps + 1, 2, 3) and not np.isnan(st.legs).any()
+        terrain, source = episode_terrain(st, ep.seed)
+        assert source == "recorded" and terrain == terrain_for_seed(ep.seed)
+        start = starts[ep.key]
+        assert [list(pt) for pt in terrain.polyline] == start["terrain"]
+        assert list(terrain.flags) == start["flag_x"] and terrain.pad_y == start["pad_y"]
+        # Pose 0 is the start (before the first step), pose i the one after step i.
+        poses = np.column_stack([st.x, st.y, st.angle, st.legs.reshape(-1, 6)])
+        np.testing.assert_array_equal(poses[0], start["start_pose"])
+        np.testing.assert_array_equal(poses[1:], _replay(ep.seed, st.executed_action))
+        with np.load(p.dir / "transitions" / f"{ep.key}.npz") as z:
+            np.testing.assert_array_equal(z["pose"], poses[1:].astype(np.float32))
+        path = episode_path(p, ep)
+        np.testing.assert_array_equal(path.legs, st.legs)
+        assert path.terrain == terrain.polyline
+        assert path.steps == ep.steps and (path.x[-1], path.y[-1]) == (st.x[-1], st.y[-1])
 
 
 def test_replay_png_and_viewer_command(bots, tmp_path, monkeypatch, capsys):

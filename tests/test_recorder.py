@@ -1,4 +1,5 @@
-"""Recorder: episodes written with it read back exactly, a killed writer loses no episode."""
+"""Recorder: episodes written with it read back exactly (steps, poses, scene, 2D geometry and
+blueprint), a killed writer loses no episode."""
 
 from __future__ import annotations
 
@@ -14,14 +15,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from study_server.lander.env import AveLunarLander
+from study_server.lander.geometry import body_outlines, flag_strips, leg_outlines
+from study_server.server.game_loop import read_pose
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import (
     OBS_NAMES,
+    POSE_NAMES,
     Recorder,
     StepRecord,
     read_events,
     read_events_checked,
     read_rrd_steps,
+    read_rrd_world,
 )
 from study_server.server.storage import ParticipantStore, read_jsonl
 
@@ -47,9 +53,23 @@ def make_steps(seed: int, n: int, solo: bool) -> list[StepRecord]:
                 emp_bonus=None if solo or k == n - 1 else float(rng.uniform()),
                 copilot_reward=None if solo else float(rng.normal()),
                 server_t=1.7e9 + seed + k * 0.02,
+                pose=tuple(float(v) for v in rng.uniform(-1, 15, size=9)),
             )
         )
     return out
+
+
+def make_world(seed: int) -> dict:
+    """An episode's scene as the session records it: the env's terrain and start pose."""
+    env = AveLunarLander()
+    env.reset(seed=seed)
+    return {
+        "terrain": [[float(x), float(y)] for x, y in env.terrain],
+        "flag_x": [env.helipad_x1, env.helipad_x2],
+        "pad_y": 10 / 3,
+        "pad_chunk": env.pad_chunk,
+        "start_pose": list(read_pose(env)),
+    }
 
 
 def record(store, rec, protocol, episodes):
@@ -62,7 +82,8 @@ def record(store, rec, protocol, episodes):
         for st in steps:
             r.log_step(key, st)
         obs = np.stack([st.obs for st in steps])
-        ev = r.end_episode(key, {"block": 0, "outcome": "crash", "steps": n}, {"obs": obs})
+        summary = {"block": 0, "outcome": "crash", "steps": n}
+        ev = r.end_episode(key, summary, {"obs": obs}, make_world(seed))
         assert ev["type"] == "episode_end" and ev["episode_key"] == key
         played[key] = steps
     r.close()
@@ -72,6 +93,8 @@ def record(store, rec, protocol, episodes):
 def expected_row(st: StepRecord) -> dict:
     none = float("nan")
     row = dict(zip(OBS_NAMES, st.obs.astype(np.float64), strict=True))
+    pose = st.pose if st.pose is not None else (none,) * len(POSE_NAMES)
+    row.update(zip(POSE_NAMES, pose, strict=True))
     row.update(
         episode_step=st.step,
         keys=st.keys,
@@ -130,19 +153,118 @@ def test_episodes_read_back_exactly(participant):
     assert leftovers == []
 
 
+def _views(reader) -> dict[str, tuple[str, str, str]]:
+    """The recording's default blueprint: {view name: (class, origin, contents query)}."""
+    (entry,) = reader.blueprints()
+    df = reader.stream(store=entry).collect().reader("blueprint", contents="/view/**").to_pandas()
+    parts: dict[str, dict[str, str]] = {}
+    for col in df.columns:
+        if col.startswith("/view/"):
+            view, field = col.split("/")[2].split(":")[0], col.rsplit(":", 1)[1]
+            vals = [v for v in df[col] if v is not None]
+            if vals:
+                parts.setdefault(view, {})[field] = str(vals[0][0])
+    return {
+        v["display_name"]: (v["class_identifier"], v["space_origin"], v.get("query", ""))
+        for v in parts.values()
+    }
+
+
 def test_static_metadata_and_blueprint_are_in_the_recording(participant):
     import rerun as rr
 
     store, rec, protocol = participant
     record(store, rec, protocol, [("b0e01a0", 1, 5, True)])
-    reader = rr.chunk.RrdReader(store.dir(rec.id) / "session.rrd")
-    (entry,) = reader.recordings()
-    assert (entry.application_id, entry.recording_id) == ("study-server", rec.id)
-    assert len(reader.blueprints()) == 1
+    for path in (store.dir(rec.id) / "session.rrd", store.dir(rec.id) / "rrd" / "b0e01a0.rrd"):
+        reader = rr.chunk.RrdReader(path)
+        (entry,) = reader.recordings()
+        assert (entry.application_id, entry.recording_id) == ("study-server", rec.id)
+        views = _views(reader)
+        # The game in 2D (origin "/" so that /world's y-flip applies) beside the time series.
+        assert views["game"] == ("2D", "/", "/world/**")
+        for name, origin in (
+            ("observation", "/obs"),
+            ("actions", "/action"),
+            ("reward", "/reward"),
+        ):
+            assert views[name][:2] == ("TimeSeries", origin)
     meta = reader.stream().collect().reader(None, contents="/meta").to_pandas()
     assert meta["/meta:participant_id"][0].tolist() == [rec.id]
     assert meta["/meta:order"][0].tolist() == list(rec.order)
     assert meta["/meta:protocol_sha256"][0].tolist() == [protocol.sha256]
+
+
+def _strips(cell) -> list[np.ndarray]:
+    return [np.stack(list(strip)).astype(np.float64) for strip in cell]
+
+
+def test_scene_pose_and_2d_geometry_read_back(participant):
+    import rerun as rr
+
+    store, rec, protocol = participant
+    episodes = [("b0e01a0", 4, 9, True), ("b1e01a0", 5, 6, False)]
+    played = record(store, rec, protocol, episodes)
+    path = store.dir(rec.id) / "session.rrd"
+    # The scene, exactly (JSON floats), per episode.
+    worlds = read_rrd_world(path)
+    assert worlds == {key: make_world(seed) for key, seed, *_ in episodes}
+    assert read_rrd_world(store.dir(rec.id) / "rrd" / "b1e01a0.rrd") == {"b1e01a0": make_world(5)}
+    # The pose after each step, exactly.
+    df = read_rrd_steps(path)
+    for key, steps in played.items():
+        got = df[df["episode_key"] == key][list(POSE_NAMES)].to_numpy()
+        np.testing.assert_array_equal(got, [st.pose for st in steps])
+
+    store_ = rr.chunk.RrdReader(path).stream().collect()
+    static = store_.reader(None, contents="/world").to_pandas()
+    assert static["/world:Transform3D:scale"][0].tolist()[0].tolist() == [1.0, -1.0, 1.0]
+    scene = store_.reader("step", contents="/world/**").to_pandas()
+    step0 = 0
+    for (_, seed, n, _), steps in zip(episodes, played.values(), strict=True):
+        w = make_world(seed)
+        rows = scene[(scene["step"] >= step0) & (scene["step"] < step0 + n)]
+        first = rows[rows["step"] == step0].iloc[0]
+        # Terrain, pad and flags at the episode's first step (rerun stores points as float32).
+        (terrain,) = _strips(first["/world/terrain:LineStrips2D:strips"])
+        np.testing.assert_allclose(terrain, w["terrain"], rtol=1e-6)
+        (pad,) = _strips(first["/world/pad:LineStrips2D:strips"])
+        np.testing.assert_allclose(
+            pad, [[w["flag_x"][0], w["pad_y"]], [w["flag_x"][1], w["pad_y"]]]
+        )
+        flags = _strips(first["/world/flags:LineStrips2D:strips"])
+        want = flag_strips(tuple(w["flag_x"]), w["pad_y"])
+        assert len(flags) == 4 and all(
+            np.allclose(a, b, rtol=1e-6) for a, b in zip(flags, want, strict=True)
+        )
+        # The lander body and both legs at every step, from that step's pose.
+        poses = np.array([st.pose for st in steps])
+        assert len(rows) == n
+        for k, (_, row) in enumerate(rows.iterrows()):
+            (body,) = _strips(row["/world/lander:LineStrips2D:strips"])
+            np.testing.assert_allclose(body, body_outlines(poses[k : k + 1])[0], atol=2e-5)
+            legs = _strips(row["/world/legs:LineStrips2D:strips"])
+            np.testing.assert_allclose(legs, leg_outlines(poses[k : k + 1])[0], atol=2e-5)
+        step0 += n
+
+
+def test_steps_without_pose_or_scene_still_read(participant):
+    # What an older recording (or a caller without poses) gives: NaN poses, no scene, no bodies.
+    import rerun as rr
+
+    store, rec, protocol = participant
+    pdir = store.dir(rec.id)
+    r = Recorder(pdir, rec, protocol)
+    for st in make_steps(3, 4, True):
+        st.pose = None
+        r.log_step("b0e01a0", st)
+    r.end_episode("b0e01a0", {"steps": 4}, {})
+    r.close()
+    df = read_rrd_steps(pdir / "session.rrd")
+    assert len(df) == 4 and df[list(POSE_NAMES)].isna().all().all()
+    assert read_rrd_world(pdir / "session.rrd") == {}
+    contents = rr.chunk.RrdReader(pdir / "session.rrd").stream().collect()
+    scene = contents.reader("step", contents="/world/**").to_pandas()
+    assert len(scene) == 0
 
 
 def test_resume_continues_steps_and_sequence(participant):
@@ -243,6 +365,7 @@ def test_sigkill_mid_episode_keeps_every_completed_episode(participant):
         assert len(read_rrd_steps(pdir / e["rrd"])) == 40
     partial, _ = read_jsonl(pdir / "rrd" / "b0e03a0.partial.jsonl")
     assert [p["step"] for p in partial] == list(range(40))
+    assert partial[-1]["pose"] == list(make_steps(2, 40, True)[-1].pose)
     # The next server start keeps the cut-off episode aside and rebuilds session.rrd.
     r = Recorder(pdir, rec, protocol)
     assert r.aborted == ["b0e03a0"]

@@ -19,6 +19,8 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
+from study_server.lander.geometry import BODY, FLAG_POLE_M, PENNANT, leg_outlines  # noqa: E402
+
 # Colours per condition role, fixed so every figure agrees (colour-blind safe pair + grey).
 COLOURS = {"practice": "#7f7f7f", "noemp": "#d95f02", "emp": "#1b9e77"}
 FALLBACK = ("#7570b3", "#e7298a", "#66a61e", "#e6ab02")
@@ -37,7 +39,7 @@ PNG_METADATA = {"Software": None}
 
 # Lunar Lander geometry (gymnasium's constants, in pixels at SCALE 30 px/m) for drawing frames.
 SCALE = 30.0
-LANDER_POLY = np.array([(-14, 17), (-17, 0), (-17, -10), (17, -10), (17, 0), (14, 17)]) / SCALE
+LANDER_POLY = BODY[:-1]  # the body polygon (m), body coordinates
 WORLD_W, WORLD_H = 600 / SCALE, 400 / SCALE
 
 
@@ -222,7 +224,12 @@ def _wrap(text: str, width: int) -> str:
 
 @dataclass(frozen=True)
 class Path2D:
-    """One episode's lander path in world metres, for the trajectory overlays."""
+    """One episode's lander path in world metres, for the trajectory overlays.
+
+    One row per pose (after 0, 1, ... steps; with a recorded pose the last row is the pose after
+    the last step). ``legs`` (rows, 2, 3): both legs' (x, y, angle), NaN where unknown; None for
+    recordings without them (then only the body is drawn).
+    """
 
     title: str
     x: np.ndarray
@@ -233,6 +240,16 @@ class Path2D:
     flags: tuple[float, float] | None = None  # pad x1, x2 (m)
     pad_y: float | None = None
     extra: dict = field(default_factory=dict)
+    legs: np.ndarray | None = None
+    steps: int | None = None  # steps taken (default: one per row)
+
+    def upto(self, i: int, title: str) -> Path2D:
+        """The path up to and including pose ``i``, no outcome (a filmstrip snapshot)."""
+        legs = self.legs[: i + 1] if self.legs is not None else None
+        return Path2D(
+            title, self.x[: i + 1], self.y[: i + 1], self.angle[: i + 1], "", self.terrain,
+            self.flags, self.pad_y, legs=legs,
+        )  # fmt: skip
 
 
 def lander_outline(x: float, y: float, angle: float) -> np.ndarray:
@@ -240,6 +257,15 @@ def lander_outline(x: float, y: float, angle: float) -> np.ndarray:
     c, s = math.cos(angle), math.sin(angle)
     rot = np.array([[c, -s], [s, c]])
     return LANDER_POLY @ rot.T + np.array([x, y])
+
+
+def leg_polygons(legs: np.ndarray) -> list[np.ndarray]:
+    """Both legs' boxes (m) of one pose's ``legs`` (2, 3); none when a leg's pose is unknown."""
+    legs = np.asarray(legs, dtype=np.float64)
+    if np.isnan(legs).any():
+        return []
+    pose = np.concatenate([[0.0, 0.0, 0.0], legs.reshape(-1)])
+    return list(leg_outlines(pose[None])[0])
 
 
 def draw_episode(
@@ -261,13 +287,8 @@ def draw_episode(
     if ep.flags is not None:
         fy = ep.pad_y if ep.pad_y is not None else WORLD_H / 4
         for fx in ep.flags:
-            ax.plot([fx, fx], [fy, fy + 50 / SCALE], color="0.2", lw=1, zorder=2)
-            ax.fill(
-                [fx, fx, fx + 25 / SCALE],
-                [fy + 50 / SCALE, fy + 40 / SCALE, fy + 45 / SCALE],
-                color="#e6ab02",
-                zorder=2,
-            )
+            ax.plot([fx, fx], [fy, fy + FLAG_POLE_M], color="0.2", lw=1, zorder=2)
+            ax.fill(PENNANT[:-1, 0] + fx, PENNANT[:-1, 1] + fy, color="#e6ab02", zorder=2)
     n = len(ep.x)
     if n == 0:
         return
@@ -282,11 +303,17 @@ def draw_episode(
         idx = [n - 1] if only_last else list(range(0, n, max(1, every)))
         if idx[-1] != n - 1:
             idx.append(n - 1)
-        polys = [lander_outline(ep.x[i], ep.y[i], ep.angle[i]) for i in idx]
-        # Older frames fainter, the last one solid: overlap shows where the lander was slow.
-        alphas = np.linspace(0.15, 0.9, len(polys)) if len(polys) > 1 else np.array([0.9])
-        face = [(0.5, 0.4, 0.8, a * 0.5) for a in alphas]
-        edge = [(0.2, 0.1, 0.5, a) for a in alphas]
+        # Older frames fainter, the last one (the final pose) solid: overlap shows where the
+        # lander was slow. Each frame is the body and, when recorded, both legs at their poses.
+        alphas = np.linspace(0.15, 0.9, len(idx)) if len(idx) > 1 else np.array([0.9])
+        polys, face, edge = [], [], []
+        for i, a in zip(idx, alphas, strict=True):
+            parts = [lander_outline(ep.x[i], ep.y[i], ep.angle[i])]
+            if ep.legs is not None:
+                parts += leg_polygons(ep.legs[i])
+            polys += parts
+            face += [(0.5, 0.4, 0.8, a * 0.5)] * len(parts)
+            edge += [(0.2, 0.1, 0.5, a)] * len(parts)
         ax.add_collection(PolyCollection(polys, facecolors=face, edgecolors=edge, lw=0.6, zorder=4))
     if ep.outcome:
         ax.plot(
@@ -326,8 +353,13 @@ def trajectories(rows: Sequence[tuple[str, Sequence[Path2D]]], title: str, path:
 
 
 def filmstrip(ep: Path2D, frames: int, title: str, path: Path, ncol: int = 4) -> Path:
-    """An episode as ``frames`` snapshots (lander pose, path so far) plus the whole overlay."""
+    """An episode as ``frames`` snapshots (lander pose, path so far) plus the whole overlay.
+
+    Snapshot ``i`` is the pose after ``i`` steps, captioned with the actions of the step that
+    led to it; with a recorded final pose the last snapshot is where the episode ended.
+    """
     n = len(ep.x)
+    steps = ep.steps if ep.steps is not None else n
     k = max(1, min(frames, n))
     picks = sorted({int(round(v)) for v in np.linspace(0, max(n - 1, 0), k)})
     panels = len(picks) + 1
@@ -337,24 +369,13 @@ def filmstrip(ep: Path2D, frames: int, title: str, path: Path, ncol: int = 4) ->
     flat = axes.ravel()
     human, executed = ep.extra.get("human_action"), ep.extra.get("executed_action")
     for ax, i in zip(flat, picks, strict=False):
-        acts = ""
-        if human is not None and executed is not None:
-            acts = (
-                f"\nhuman {ACTION_NAMES[int(human[i])]}, executed {ACTION_NAMES[int(executed[i])]}"
-            )
-        sub = Path2D(
-            f"step {i + 1}{acts}",
-            ep.x[: i + 1],
-            ep.y[: i + 1],
-            ep.angle[: i + 1],
-            "",
-            ep.terrain,
-            ep.flags,
-            ep.pad_y,
-        )
-        draw_episode(ax, sub, only_last=True)
+        acts = "\n(start)"
+        if human is not None and executed is not None and 1 <= i <= len(human):
+            h, e = ACTION_NAMES[int(human[i - 1])], ACTION_NAMES[int(executed[i - 1])]
+            acts = f"\nhuman {h}, executed {e}"
+        draw_episode(ax, ep.upto(i, f"after {i} steps{acts}"), only_last=True)
     whole = Path2D(
-        f"all {n} steps: {ep.outcome}",
+        f"all {steps} steps: {ep.outcome}",
         ep.x,
         ep.y,
         ep.angle,
@@ -362,6 +383,7 @@ def filmstrip(ep: Path2D, frames: int, title: str, path: Path, ncol: int = 4) ->
         ep.terrain,
         ep.flags,
         ep.pad_y,
+        legs=ep.legs,
     )
     draw_episode(flat[len(picks)], whole)
     for ax in flat[panels:]:

@@ -6,7 +6,9 @@ own ``rrd/<key>.rrd``. When no viewer can be started (no ``rerun`` executable, n
 spawn fails) it prints the exact command to run on a machine that has one.
 
 ``--png`` draws a filmstrip of the episode headless (matplotlib Agg) from the per-step data in
-the recording, with the terrain rebuilt from the episode's env seed.
+the recording: lander and legs at each snapshot up to the pose after the last step, on the
+recorded terrain (for older recordings without it: rebuilt from the episode's env seed, and
+only the body, up to the last step's start).
 """
 
 from __future__ import annotations
@@ -25,12 +27,7 @@ import tyro
 
 from study_server.analysis import figures
 from study_server.analysis.load import Episode, SessionFiles, load_session
-from study_server.analysis.steps import (
-    StepsError,
-    episode_steps,
-    terrain_for_seed,
-    terrain_matches,
-)
+from study_server.analysis.steps import StepsError, episode_steps, episode_terrain
 
 SPAWN_GRACE_S = 3.0  # a viewer that dies within this long (no GPU, no display) did not open
 
@@ -118,9 +115,7 @@ def write_filmstrip(s: SessionFiles, ep: Episode, out: Path, frames: int) -> Pat
         st = episode_steps(src, ep.key)
     except StepsError as e:
         raise SystemExit(f"error: {e}") from None
-    terrain = terrain_for_seed(ep.seed) if ep.seed is not None else None
-    if terrain is not None and not terrain_matches(terrain, st.pad_x_obs):
-        terrain = None
+    terrain, source = episode_terrain(st, ep.seed)
     path = figures.Path2D(
         ep.key,
         st.x,
@@ -131,12 +126,16 @@ def write_filmstrip(s: SessionFiles, ep: Episode, out: Path, frames: int) -> Pat
         terrain.flags if terrain else None,
         terrain.pad_y if terrain else None,
         {"human_action": st.human_action, "executed_action": st.executed_action},
+        legs=st.legs,
+        steps=st.steps,
     )
     cond = ep.condition + (f" (copilot {ep.label})" if ep.label else "")
     title = (
         f"{s.pid} episode {s.episodes.index(ep) + 1} ({ep.key}): block {ep.block} {cond}, "
         f"{ep.outcome} after {ep.steps} steps"
     )
+    if source != "recorded":  # an older recording: say what the picture is made of
+        title += f" [terrain: {source}]"
     return figures.filmstrip(path, frames, title, out)
 
 

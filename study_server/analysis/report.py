@@ -16,11 +16,7 @@ import numpy as np
 from study_server.analysis import figures, tables
 from study_server.analysis.load import PRACTICE, Dataset, Participant, load_dataset
 from study_server.analysis.stats import fmt
-from study_server.analysis.steps import (
-    episode_steps,
-    terrain_for_seed,
-    terrain_matches,
-)
+from study_server.analysis.steps import episode_steps, episode_terrain
 from study_server.server.storage import atomic_write_bytes, code_version
 
 
@@ -170,13 +166,13 @@ def _spread(n: int, k: int) -> list[int]:
 
 
 def episode_path(p: Participant, ep) -> figures.Path2D:
-    """One recorded episode as a drawable path, with its terrain rebuilt from the env seed."""
+    """One recorded episode as a drawable path (legs, final pose) on its recorded terrain.
+
+    Recordings made before terrain and poses were recorded get the terrain rebuilt from the env
+    seed (``steps.episode_terrain``; none when its pad disagrees) and a body-only path.
+    """
     st = episode_steps(p.rrd_for(ep.key), ep.key)
-    terrain = terrain_for_seed(ep.seed) if ep.seed is not None else None
-    if terrain is not None and not terrain_matches(terrain, st.pad_x_obs):
-        terrain = (
-            None  # the env changed since the recording: draw no ground rather than a wrong one
-        )
+    terrain, _ = episode_terrain(st, ep.seed)
     title = f"ep {ep.episode}: {ep.outcome} ({ep.steps} steps)"
     return figures.Path2D(
         title,
@@ -187,6 +183,8 @@ def episode_path(p: Participant, ep) -> figures.Path2D:
         terrain.polyline if terrain else None,
         terrain.flags if terrain else None,
         terrain.pad_y if terrain else None,
+        legs=st.legs,
+        steps=st.steps,
     )
 
 
@@ -427,9 +425,10 @@ def _figures_md(figs: list[Path], out: Path) -> list[str]:
         "success_by_condition": "Success per condition, one line per participant, mean ± sd.",
         "learning_curves": "Success over episodes within each block (participants landing, %).",
         "survey": "Survey answers per item and copilot (lines join one participant's answers).",
-        "trajectories": "One participant's episodes per condition: lander frames along the path "
-        "(as the paper's Figure 3; overlapping frames = slow motion), terrain rebuilt from each "
-        "episode's env seed, x = where the episode ended.",
+        "trajectories": "One participant's episodes per condition: lander frames (body and legs) "
+        "along the path (as the paper's Figure 3; overlapping frames = slow motion), on each "
+        "episode's recorded terrain (rebuilt from its env seed for older recordings); the solid "
+        "frame and x = the pose after the last step.",
     }
     lines = ["## Figures"]
     for f in figs:

@@ -1,10 +1,15 @@
 """Per-step data of recorded episodes, from ``session.rrd`` (via the recorder's reader).
 
-The recording holds each step's observation *before* the step (normalised units); the drawing
-code wants world metres, so ``EpisodeSteps`` converts with the env's own constants. The terrain
-is not in the recording, but it is a pure function of the episode's env seed (the ``seed`` of
-its ``episode_end`` event), so ``terrain_for_seed`` rebuilds it exactly with the env itself and
-checks it against the pad position the recording does hold.
+Recordings hold, per step, the observation *before* the step (normalised units) and the pose of
+the lander and both legs *after* it (metres), and per episode its scene: terrain polyline, flags,
+pad and the start pose (``docs/data-format.md``). ``EpisodeSteps`` gives the path as poses in
+world metres: the start pose, then the pose after every step, so it ends where the lander did.
+
+Older recordings (made before pose and scene were recorded) still read: their path is the
+pre-step observations converted with the env's constants (one pose short, no legs), and their
+terrain is *rebuilt* from the episode's env seed (``terrain_for_seed``) and accepted only when
+its pad is where the recorded observation says it was. ``episode_terrain`` picks the recorded
+terrain first and falls back to the rebuilt one only for such recordings.
 """
 
 from __future__ import annotations
@@ -26,45 +31,66 @@ class StepsError(Exception):
 
 
 @dataclass(frozen=True)
+class TerrainInfo:
+    polyline: tuple[tuple[float, float], ...]
+    flags: tuple[float, float]
+    pad_y: float
+
+
+@dataclass(frozen=True)
 class EpisodeSteps:
     key: str
     ordinal: int  # the rrd's `episode` timeline value (0-based among completed episodes)
+    # The path, one pose per row: after 0, 1, ... steps. With a recorded pose that is steps + 1
+    # rows ending at the final pose (``final_pose``); for older recordings ``steps`` rows.
     x: np.ndarray  # m
     y: np.ndarray  # m
     angle: np.ndarray  # rad
     pad_x_obs: float  # observation index 8 (pad centre, normalised)
-    human_action: np.ndarray
+    human_action: np.ndarray  # per step: action i moved the lander from pose i to pose i + 1
     executed_action: np.ndarray
     keys: np.ndarray
+    legs: np.ndarray | None = None  # (rows, 2, 3): env.legs[0], [1] (x m, y m, angle); NaN unknown
+    terrain: TerrainInfo | None = None  # as recorded with the episode; None in older recordings
+    final_pose: bool = False  # the path includes the pose after the last step
 
     @property
     def steps(self) -> int:
-        return int(self.x.size)
+        return int(self.human_action.size)
 
 
 @functools.lru_cache(maxsize=4)
 def _read(path: str, mtime_ns: int, size: int):
     # Keyed on (path, mtime, size): the analysis reads each recording for the check and again
     # for the figures; a changed file is read afresh.
-    from study_server.server.recorder import read_rrd_steps
+    from study_server.server.recorder import read_rrd
 
     try:
         with warnings.catch_warnings():
             # rerun warns before failing on a file cut short; the error says it once, better.
             warnings.simplefilter("ignore")
-            return read_rrd_steps(path)
+            return read_rrd(path)
     except Exception as e:  # rerun raises assorted types for truncated / foreign files
         raise StepsError(f"{type(e).__name__}: {e}") from None
 
 
-def read_steps(rrd: str | Path):
-    """The recorder's per-step DataFrame of ``rrd`` (cached), or ``StepsError``."""
+def _read_both(rrd: str | Path):
     p = Path(rrd)
     try:
         st = p.stat()
     except OSError as e:
         raise StepsError(f"cannot stat {p}: {e.strerror}") from None
     return _read(str(p.resolve()), st.st_mtime_ns, st.st_size)
+
+
+def read_steps(rrd: str | Path):
+    """The recorder's per-step DataFrame of ``rrd`` (cached), or ``StepsError``."""
+    return _read_both(rrd)[0]
+
+
+def read_world(rrd: str | Path) -> dict[str, dict]:
+    """The recorder's per-episode scenes of ``rrd`` (cached; older recordings have none)."""
+    return _read_both(rrd)[1]
 
 
 def episode_step_counts(rrd: str | Path) -> dict[str, int]:
@@ -75,35 +101,81 @@ def episode_step_counts(rrd: str | Path) -> dict[str, int]:
 
 
 def episode_steps(rrd: str | Path, key: str) -> EpisodeSteps:
-    """One episode's path in world metres and its actions."""
+    """One episode's path in world metres (with legs and final pose when recorded), actions."""
+    from study_server.server.recorder import POSE_NAMES
+
     df = read_steps(rrd)
     rows = df[df["episode_key"] == key]
     if rows.empty:
         raise StepsError(f"{rrd}: no steps of episode {key}")
     rows = rows.sort_values("episode_step", kind="stable")
+    world = read_world(rrd).get(key)
+    pose = rows[list(POSE_NAMES)].to_numpy(np.float64)
+    if not np.isnan(pose).any():
+        start = np.asarray(world["start_pose"], dtype=np.float64) if world else None
+        if start is None or start.shape != (len(POSE_NAMES),):
+            start = np.full(len(POSE_NAMES), np.nan)  # only the lander, from the observation
+            start[:3] = _obs_pose(rows.iloc[:1])[0]
+        poses = np.vstack([start, pose])
+        x, y, angle = poses[:, 0], poses[:, 1], poses[:, 2]
+        legs, final = poses[:, 3:].reshape(-1, 2, 3), True
+    else:  # recorded before the pose was: the pre-step observations, no legs
+        x, y, angle = _obs_pose(rows).T
+        legs, final = None, False
+    terrain = None
+    if world is not None:
+        terrain = TerrainInfo(
+            tuple((float(a), float(b)) for a, b in world["terrain"]),
+            (float(world["flag_x"][0]), float(world["flag_x"][1])),
+            float(world["pad_y"]),
+        )
     return EpisodeSteps(
         key=key,
         ordinal=int(rows["episode"].iloc[0]),
-        x=rows["x"].to_numpy(np.float64) * (W / 2) + W / 2,
-        y=rows["y"].to_numpy(np.float64) * (H / 2) + PAD_Y + LEG_DOWN_M,
-        angle=rows["angle"].to_numpy(np.float64),
+        x=x,
+        y=y,
+        angle=angle,
         pad_x_obs=float(rows["pad_x"].iloc[0]),
         human_action=rows["human_action"].to_numpy(np.int64),
         executed_action=rows["executed_action"].to_numpy(np.int64),
         keys=rows["keys"].to_numpy(np.int64),
+        legs=legs,
+        terrain=terrain,
+        final_pose=final,
     )
 
 
-@dataclass(frozen=True)
-class TerrainInfo:
-    polyline: tuple[tuple[float, float], ...]
-    flags: tuple[float, float]
-    pad_y: float
+def _obs_pose(rows) -> np.ndarray:
+    """(n, 3) lander x, y (m), angle from observation rows (normalised units)."""
+    return np.column_stack(
+        [
+            rows["x"].to_numpy(np.float64) * (W / 2) + W / 2,
+            rows["y"].to_numpy(np.float64) * (H / 2) + PAD_Y + LEG_DOWN_M,
+            rows["angle"].to_numpy(np.float64),
+        ]
+    )
+
+
+def episode_terrain(st: EpisodeSteps, seed: int | None) -> tuple[TerrainInfo | None, str]:
+    """(terrain, where it came from) of an episode: ``"recorded"``; for recordings made before
+    the terrain was recorded ``"rebuilt from seed"`` (checked against the recorded pad), or
+    ``"none"`` when that check fails (the env changed since: no ground beats a wrong one)."""
+    if st.terrain is not None:
+        return st.terrain, "recorded"
+    if seed is None:
+        return None, "none"
+    rebuilt = terrain_for_seed(seed)
+    if terrain_matches(rebuilt, st.pad_x_obs):
+        return rebuilt, "rebuilt from seed"
+    return None, "none"
 
 
 @functools.lru_cache(maxsize=512)
 def terrain_for_seed(seed: int) -> TerrainInfo:
-    """The terrain the env builds for ``seed`` (the same call the session makes per episode)."""
+    """The terrain the env builds for ``seed`` (the same call the session makes per episode).
+
+    Only a fallback for recordings without a recorded terrain (``episode_terrain``).
+    """
     env = AveLunarLander(solo=False)
     env.reset(seed=int(seed))
     info = TerrainInfo(

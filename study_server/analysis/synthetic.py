@@ -7,7 +7,10 @@ Two kinds, never hand-edited files:
 - ``write_participant``: a participant created by ``ParticipantStore`` whose episodes are written
   through the real ``Recorder`` with outcomes chosen by the caller, and whose survey is written in
   the session's ``survey.json`` format. Effects are then known exactly, which is what the
-  statistics tests need (bots' outcomes are whatever the pilots achieve).
+  statistics tests need (bots' outcomes are whatever the pilots achieve). Their made-up falling
+  paths have no physical poses, so these episodes carry neither pose nor scene: they read like
+  recordings made before those were recorded, which keeps the analysis' fallback (terrain
+  rebuilt from the env seed) tested; bots' recordings have both.
 """
 
 from __future__ import annotations
@@ -168,7 +171,7 @@ def write_participant(
             "copilot_sha256": None,
         }
         rec.event("episode_start", episode_key=key, max_steps=slot.max_steps, **info)
-        for st in _falling_steps(n, seed):
+        for st in _falling_steps(n, seed, _pad_obs(seed)):
             rec.log_step(key, st)
         summary = {
             **info,
@@ -206,7 +209,16 @@ class _Phases:
         self.prev = phase
 
 
-def _falling_steps(n: int, seed: int):
+def _pad_obs(env_seed: int) -> float:
+    """Observation index 8 of the episode with this env seed (as the real game records it)."""
+    from study_server.analysis.steps import terrain_for_seed
+    from study_server.lander.env import W
+
+    x1, x2 = terrain_for_seed(env_seed).flags
+    return ((x1 + x2) / 2 - W / 2) / (W / 2)
+
+
+def _falling_steps(n: int, seed: int, pad_obs: float = 0.0):
     from study_server.server.recorder import StepRecord
 
     rng = np.random.default_rng(seed)
@@ -214,6 +226,7 @@ def _falling_steps(n: int, seed: int):
     for i in range(n):
         obs = np.zeros(9)
         obs[0], obs[1], obs[4] = drift * i, 1.4 - 1.4 * i / max(n, 1), 0.01 * i
+        obs[8] = pad_obs
         yield StepRecord(
             step=i,
             frame_seq=i,

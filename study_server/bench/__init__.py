@@ -58,7 +58,7 @@ class BenchConfig:
     """Measure speed: env step, empowerment bonus, copilot, DQN update, game loop, latency."""
 
     sections: tuple[str, ...] = SECTIONS
-    """Which sections to run (sim, dqn, server)."""
+    """Which sections to run (sim, dqn, server, browser)."""
     quick: bool = False
     """Fewer repetitions (for smoke tests); the figures are noisier."""
     seed: int = 0

@@ -11,7 +11,8 @@ Per step, in this order (reference-spec section 2):
    action is executed;
 4. ``env.step``; the empowerment bonus of the new state when the condition has ``c_emp > 0`` (about
    1 ms on the loop, measured in ``study-server bench``; the terminal reward replaces it);
-5. ``Recorder.log_step`` (it only queues) and one ``Frame`` to the listeners.
+5. the pose after the step (lander and legs, ``read_pose``), read once for both of:
+6. ``Recorder.log_step`` (it only queues) and one ``Frame`` to the listeners.
 
 Transitions are kept in memory and handed over at episode end: the session feeds them to the
 copilot with the same code that restores them from disk on resume, so a resumed copilot sees
@@ -184,18 +185,37 @@ class Frame:
     keys: int
 
 
-def make_frame(env: AveLunarLander, episode_key: str, step: int, action: int, keys: int) -> Frame:
-    pose = env.render_state()
-    legs = pose["legs"]
+Pose = tuple[float, float, float, float, float, float, float, float, float]
+
+
+def read_pose(env: AveLunarLander) -> Pose:
+    """The lander's and both legs' (x, y, angle) in metres and radians, ``env.legs`` order.
+
+    Box2D keeps single precision, so these 9 floats are exact in float32 too. Read once per step
+    and shared by the frame and the recorder (``StepRecord.pose``).
+    """
+    st = env.render_state()
+    (x, y, a), (l0, l1) = st["lander"], st["legs"]
+    return (
+        float(x), float(y), float(a), float(l0[0]), float(l0[1]), float(l0[2]),
+        float(l1[0]), float(l1[1]), float(l1[2]),
+    )  # fmt: skip
+
+
+def frame_from_pose(pose: Pose, episode_key: str, step: int, action: int, keys: int) -> Frame:
     return Frame(
         episode_key=episode_key,
         step=step,
-        lander=tuple(float(v) for v in pose["lander"]),
-        legs=(tuple(float(v) for v in legs[0]), tuple(float(v) for v in legs[1])),
+        lander=pose[0:3],
+        legs=(pose[3:6], pose[6:9]),
         main_on=action >= 3,
         side=(-1, 0, 1)[action % 3],
         keys=keys,
     )
+
+
+def make_frame(env: AveLunarLander, episode_key: str, step: int, action: int, keys: int) -> Frame:
+    return frame_from_pose(read_pose(env), episode_key, step, action, keys)
 
 
 @dataclass
@@ -260,6 +280,7 @@ _DTYPES = {
     "key_seq": np.int64,
     "client_ms": np.float64,
     "server_t": np.float64,
+    "pose": np.float32,  # lossless: Box2D is single precision
 }
 
 
@@ -309,6 +330,8 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
         bonus = float(emp(env)) if use_emp and not ended else None
         copilot_reward = reward + setup.c_emp * (bonus or 0.0) if copilot is not None else None
         server_t = time.time()
+        # The pose after the step: the recording's path then ends where the lander did.
+        pose = read_pose(env)
 
         if setup.recorder is not None:
             setup.recorder.log_step(
@@ -326,12 +349,13 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
                     emp_bonus=bonus,
                     copilot_reward=copilot_reward,
                     server_t=server_t,
+                    pose=pose,
                 ),
             )
         cols.add(
             obs=obs, next_obs=next_obs, keys=ks.mask, human_action=human,
             executed_action=executed, reward=reward, done=terminated, key_seq=ks.seq,
-            client_ms=ks.client_ms, server_t=server_t,
+            client_ms=ks.client_ms, server_t=server_t, pose=pose,
             emp_bonus=np.nan if bonus is None else bonus,
         )  # fmt: skip
         if copilot is not None:
@@ -339,7 +363,7 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
             copilot_return += copilot_reward
         env_return += reward
         if setup.on_frame is not None:
-            setup.on_frame(make_frame(env, setup.key, k + 1, executed, ks.mask))
+            setup.on_frame(frame_from_pose(pose, setup.key, k + 1, executed, ks.mask))
         costs.append(clock.now() - now)
         obs = next_obs
         k += 1
@@ -398,6 +422,8 @@ __all__ = [
     "RealClock",
     "action_to_mask",
     "copilot_transitions",
+    "frame_from_pose",
     "make_frame",
+    "read_pose",
     "run_episode",
 ]

@@ -14,15 +14,27 @@ Crash safety (nothing completed is lost when the server is killed):
   the next start (or when another episode starts without this one ending) such a file is renamed
   to ``<episode_key>.aborted.jsonl`` and listed in ``Recorder.aborted``.
 
-``log_step`` only puts the record on a queue (about a microsecond); the worker thread does the
-JSON journal. ``end_episode`` waits for the worker to write the episode's ``.rrd`` (about 15 ms for
-500 steps: the steps are sent as columns), then writes the transitions and the event.
+``log_step`` only puts the record on a queue (about 1.5 us with the StepRecord built); the worker
+thread does the JSON journal (about 9 us a step). ``end_episode`` waits for the worker to write
+the episode's ``.rrd`` (about 25 ms for 500 steps: the steps are sent as columns, the 2D
+geometry is computed there with numpy), then writes the transitions and the event.
 
 Rerun layout (``docs/data-format.md``): entity paths ``/meta`` (static), ``/episode``,
-``/obs``, ``/action``, ``/reward``, ``/emp_bonus``, ``/timing``; timelines ``step`` (global step
-counter over the participant's episodes), ``episode`` (0-based ordinal of the episode among the
-participant's completed episodes), ``episode_step`` (the step within the episode) and
-``server_time``.
+``/obs``, ``/pose``, ``/action``, ``/reward``, ``/emp_bonus``, ``/timing``, and the game in 2D
+under ``/world`` (``terrain``, ``pad``, ``flags`` at each episode's first step; ``lander`` and
+``legs`` at every step); timelines ``step`` (global step counter over the participant's
+episodes), ``episode`` (0-based ordinal of the episode among the participant's completed
+episodes), ``episode_step`` (the step within the episode) and ``server_time``.
+
+Threads: rerun never drops a Python-made ``RecordingStream`` on its own (rerun issue #2116: it
+is only disconnected and parked, with its batcher and sink threads), and a stream saved with a
+``default_blueprint`` keeps its blueprint stream alive through a reference cycle. Both cost two
+OS threads per stream, i.e. about 50 per bot participant; ``_save_with_blueprint`` and
+``_release_streams`` give them back after every file (rerun-sdk is pinned for this). The
+release flushes every stream of the process and, run while another thread was creating one,
+deadlocked (seen with 4 sessions in one process), so every rerun job of every recorder runs
+under one process-wide gate (``_GATE``): an episode file waits at most for another's (tens of
+ms), and a session.rrd rebuild gives the gate up to any episode file that is waiting.
 """
 
 from __future__ import annotations
@@ -30,6 +42,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import io
+import json
 import logging
 import os
 import queue
@@ -37,12 +50,14 @@ import tempfile
 import threading
 import time
 from concurrent.futures import Future
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from study_server.lander.env import H, W
+from study_server.lander.geometry import body_outlines, flag_strips, leg_outlines
 from study_server.server.protocol import Protocol
 from study_server.server.storage import (
     EVENTS,
@@ -58,10 +73,31 @@ log = logging.getLogger(__name__)
 
 APPLICATION_ID = "study-server"
 OBS_NAMES = ("x", "y", "vx", "vy", "angle", "angular_velocity", "leg_left", "leg_right", "pad_x")
+# After the step, metres / radians (game_loop.read_pose); leg0 = env.legs[0], on the +x side.
+POSE_NAMES = (
+    "lander_x", "lander_y", "lander_angle", "leg0_x", "leg0_y", "leg0_angle",
+    "leg1_x", "leg1_y", "leg1_angle",
+)  # fmt: skip
 ACTION_NAMES = ("keys", "human_action", "copilot_action", "executed_action")
 REWARD_NAMES = ("reward", "copilot_reward")
 TIMING_NAMES = ("frame_seq", "client_ms", "server_t")
-STEP_ENTITIES = ("/obs", "/action", "/reward", "/emp_bonus", "/timing")
+STEP_ENTITIES = ("/obs", "/pose", "/action", "/reward", "/emp_bonus", "/timing")
+SERIES = (
+    ("/obs", OBS_NAMES),
+    ("/pose", POSE_NAMES),
+    ("/action", ACTION_NAMES),
+    ("/reward", REWARD_NAMES),
+    ("/emp_bonus", ("emp_bonus",)),
+    ("/timing", TIMING_NAMES),
+)
+# Colours of the 2D view (those of the page, web/scene.py).
+WORLD_STYLE = {
+    "/world/terrain": ((215, 215, 215), 0.04),
+    "/world/pad": ((230, 171, 2), 0.06),
+    "/world/flags": ((230, 171, 2), 0.03),
+    "/world/lander": ((128, 102, 230), 0.03),
+    "/world/legs": ((110, 90, 205), 0.02),
+}
 _FLUSH_EVERY_S = 1.0  # how often the partial-episode journal reaches the OS
 _END_TIMEOUT_S = 60.0  # longest end_episode waits for the episode's .rrd
 
@@ -82,6 +118,8 @@ class StepRecord:
     emp_bonus: float | None  # raw empowerment bonus (before c_emp); None when not computed
     copilot_reward: float | None  # reward the copilot trains on; None without a copilot
     server_t: float  # unix time (s) at which the step was taken
+    # Lander and legs (x, y, angle) *after* the step (POSE_NAMES); None: not known (NaN in rrd).
+    pose: tuple[float, ...] | None = None
 
 
 def _f(x: float | None) -> float:
@@ -89,22 +127,100 @@ def _f(x: float | None) -> float:
 
 
 def blueprint():
-    """The default view: observation, actions, rewards and empowerment bonus over time."""
+    """The default view: the game in 2D beside observation, actions, rewards and bonus over time."""
     import rerun.blueprint as rrb
 
     return rrb.Blueprint(
-        rrb.Vertical(
-            rrb.TimeSeriesView(origin="/obs", name="observation"),
-            rrb.TimeSeriesView(origin="/action", name="actions"),
-            rrb.Horizontal(
-                rrb.TimeSeriesView(origin="/reward", name="reward"),
-                rrb.TimeSeriesView(origin="/emp_bonus", name="empowerment bonus"),
+        rrb.Horizontal(
+            # Origin "/" so that /world's y-flip applies (rerun's 2D views draw y down).
+            rrb.Spatial2DView(
+                origin="/",
+                contents="/world/**",
+                name="game",
+                visual_bounds=rrb.VisualBounds2D(x_range=[-0.5, W + 0.5], y_range=[-2.0, H + 0.5]),
             ),
-            row_shares=[2, 1, 1],
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/obs", name="observation"),
+                rrb.TimeSeriesView(origin="/action", name="actions"),
+                rrb.Horizontal(
+                    rrb.TimeSeriesView(origin="/reward", name="reward"),
+                    rrb.TimeSeriesView(origin="/emp_bonus", name="empowerment bonus"),
+                ),
+                row_shares=[2, 1, 1],
+            ),
+            column_shares=[1, 1],
         ),
         rrb.TimePanel(timeline="step"),
         collapse_panels=False,
     )
+
+
+def _save_with_blueprint(stream, path: Path, application_id: str = APPLICATION_ID) -> None:
+    """``stream.save(path, default_blueprint=blueprint())`` without leaking the blueprint stream.
+
+    rerun's own ``save`` builds the blueprint in a memory-sink stream that references itself
+    through its sink and so is never freed (two OS threads per file); this is the same sequence
+    (rerun 0.41's ``sinks.save`` + ``create_in_memory_blueprint``) plus the disconnect that
+    breaks the cycle once the file sink has taken the blueprint.
+    """
+    import rerun as rr
+    from rerun import bindings
+
+    bp = rr.RecordingStream._from_native(
+        bindings.new_blueprint(
+            application_id=application_id,
+            make_default=False,
+            make_thread_default=False,
+            default_enabled=True,
+        )
+    )
+    bp.set_time("blueprint", sequence=0)
+    blueprint()._log_to_stream(bp)
+    storage = bindings.memory_recording(recording=bp.to_native())
+    bindings.save(path=str(path), default_blueprint=storage, recording=stream.to_native())
+    bp.disconnect()
+
+
+def _release_streams() -> None:
+    """Free the threads of every RecordingStream nothing references any more (see module doc).
+
+    This is what ``rr.init`` does first. It flushes every stream of the process, so call it only
+    holding ``_GATE``, after the job's own streams went out of scope.
+    """
+    from rerun import bindings
+
+    bindings.flush_and_cleanup_orphaned_recordings()
+
+
+class _Gate:
+    """One rerun job at a time in this process; ``urgent`` waiters can make a rebuild yield."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._urgent = 0  # threads waiting with urgent=True (episode files, warm-up)
+        self._count = threading.Lock()
+
+    @contextlib.contextmanager
+    def held(self, urgent: bool):
+        if urgent:
+            with self._count:
+                self._urgent += 1
+        try:
+            self._lock.acquire()
+        finally:
+            if urgent:
+                with self._count:
+                    self._urgent -= 1
+        try:
+            yield
+        finally:
+            self._lock.release()
+
+    def urgent_waiting(self) -> bool:
+        return self._urgent > 0
+
+
+_GATE = _Gate()
 
 
 class Recorder:
@@ -149,15 +265,23 @@ class Recorder:
         self._q.put(("step", episode_key, step))
 
     def end_episode(
-        self, episode_key: str, summary: dict, transitions: dict[str, np.ndarray]
+        self,
+        episode_key: str,
+        summary: dict,
+        transitions: dict[str, np.ndarray],
+        world: dict | None = None,
     ) -> dict:
         """Finish an episode: its .rrd, then ``transitions/<key>.npz``, then the episode_end event.
 
+        ``world``: the episode's static scene, ``{"terrain": [[x, y], ...], "flag_x": [x1, x2],
+        "pad_y": y, "pad_chunk": c, "start_pose": [9 floats]}`` (metres; ``start_pose`` as
+        ``POSE_NAMES``, before the first step), recorded in the .rrd (``/episode``'s ``world``
+        and ``/world/*``).
         Each file is complete on disk before the event that points at it is written, so an
         ``episode_end`` in the log always means its data is there. Returns the event.
         """
         done: Future = Future()
-        self._q.put(("end", episode_key, summary, done))
+        self._q.put(("end", episode_key, summary, world, done))
         extra: dict[str, Any] = {"episode_key": episode_key}
         try:
             # Bounded: a stuck rerun write must not freeze the session; the event still lands.
@@ -218,15 +342,15 @@ class Recorder:
             except queue.Empty:
                 item = None
             try:
-                if self._handle(item, buffers, journals):
-                    return
+                stop = self._handle(item, buffers, journals)
             except Exception as e:  # never die: end_episode and flush wait on this thread
                 log.exception("recorder %s: %r failed", self.record.id, item and item[0])
                 fut = item[-1] if item else None
                 if isinstance(fut, Future) and not fut.done():
                     fut.set_exception(e)
-                if item and item[0] == "stop":
-                    return
+                stop = bool(item and item[0] == "stop")
+            if stop:
+                return
             now = time.monotonic()
             if now - last_flush >= _FLUSH_EVERY_S:
                 for f in journals.values():
@@ -252,10 +376,10 @@ class Recorder:
             buffers[key].append(step)
             journals[key].write(dumps(_step_json(step)) + "\n")
         elif kind == "end":
-            _, key, summary, done = item
+            _, key, summary, world, done = item
             steps = buffers.pop(key, [])
             try:
-                done.set_result(self._write_episode(key, steps, summary))
+                done.set_result(self._write_episode(key, steps, summary, world))
             except Exception as e:
                 done.set_exception(e)
             f = journals.pop(key, None)
@@ -293,7 +417,7 @@ class Recorder:
         import rerun as rr
 
         s = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=self.record.id)
-        s.save(path, default_blueprint=blueprint())
+        _save_with_blueprint(s, path)
         r, p = self.record, self.protocol
         s.log(
             "/meta",
@@ -310,17 +434,28 @@ class Recorder:
             ),
             static=True,
         )
-        for entity, names in (
-            ("/obs", OBS_NAMES),
-            ("/action", ACTION_NAMES),
-            ("/reward", REWARD_NAMES),
-            ("/emp_bonus", ("emp_bonus",)),
-            ("/timing", TIMING_NAMES),
-        ):
+        for entity, names in SERIES:
             s.log(entity, rr.SeriesLines(names=list(names)), static=True)
+        # World metres, y up; rerun's 2D views draw y down, so the view (origin "/") flips it.
+        s.log(
+            "/world", rr.Transform3D(translation=[0.0, H, 0.0], scale=[1.0, -1.0, 1.0]), static=True
+        )
+        for entity, (colour, radius) in WORLD_STYLE.items():
+            s.log(entity, rr.LineStrips2D.from_fields(colors=[colour], radii=[radius]), static=True)
         return s
 
-    def _write_episode(self, key: str, steps: list[StepRecord], summary: dict) -> dict:
+    def _write_episode(
+        self, key: str, steps: list[StepRecord], summary: dict, world: dict | None = None
+    ) -> dict:
+        with _GATE.held(urgent=True):
+            try:
+                return self._write_episode_file(key, steps, summary, world)
+            finally:
+                _release_streams()  # the file's stream went out of scope with the call
+
+    def _write_episode_file(
+        self, key: str, steps: list[StepRecord], summary: dict, world: dict | None
+    ) -> dict:
         import rerun as rr
 
         rel = f"rrd/{key}.rrd"
@@ -331,26 +466,35 @@ class Recorder:
         step0 = self._next_step
         s = self._stream(tmp)
         gsteps = np.arange(step0, step0 + n, dtype=np.int64)
-        index = [rr.TimeColumn("step", sequence=gsteps)]
         first = [rr.TimeColumn("step", sequence=gsteps[:1] if n else [step0])]
         first.append(rr.TimeColumn("episode", sequence=[ordinal]))
-        s.send_columns(
-            "/episode",
-            indexes=first,
-            columns=rr.AnyValues.columns(
-                episode_key=[key],
-                summary=[dumps({k: v for k, v in summary.items() if _is_plain(v)})],
-            ),
-        )
+        values = {
+            "episode_key": [key],
+            "summary": [dumps({k: v for k, v in summary.items() if _is_plain(v)})],
+        }
+        if world is not None:
+            values["world"] = [dumps(world)]
+            self._send_scene(s, first, world)
+        s.send_columns("/episode", indexes=first, columns=rr.AnyValues.columns(**values))
         if n:
-            index += [
-                rr.TimeColumn("episode", sequence=np.full(n, ordinal, dtype=np.int64)),
-                rr.TimeColumn("episode_step", sequence=[st.step for st in steps]),
-                rr.TimeColumn("server_time", timestamp=[st.server_t for st in steps]),
-            ]
+            ep_steps = np.array([st.step for st in steps], dtype=np.int64)
+            server_t = np.array([st.server_t for st in steps], dtype=np.float64)
+
+            def at(sel=slice(None)) -> list:
+                return [
+                    rr.TimeColumn("step", sequence=gsteps[sel]),
+                    rr.TimeColumn("episode", sequence=np.full(n, ordinal, dtype=np.int64)[sel]),
+                    rr.TimeColumn("episode_step", sequence=ep_steps[sel]),
+                    rr.TimeColumn("server_time", timestamp=server_t[sel]),
+                ]
+
+            index = at()
             obs = np.stack([np.asarray(st.obs, dtype=np.float64).reshape(-1) for st in steps])
+            nan_pose = (float("nan"),) * len(POSE_NAMES)
+            pose = np.array([st.pose or nan_pose for st in steps], dtype=np.float64)
             cols = {
                 "/obs": obs,
+                "/pose": pose,
                 "/action": np.array(
                     [
                         (st.keys, st.human_action, _f(st.copilot_action), st.executed_action)
@@ -373,6 +517,22 @@ class Recorder:
                     indexes=index,
                     columns=rr.Scalars.columns(scalars=arr.reshape(-1)).partition([width] * n),
                 )
+            known = np.flatnonzero(~np.isnan(pose).any(axis=1))
+            if known.size:  # the bodies for the 2D view, at the steps whose pose was recorded
+                m = int(known.size)
+                # One (strips, points, 2) array each: 40 times faster in rerun than a list.
+                bodies = body_outlines(pose[known])
+                legs = leg_outlines(pose[known]).reshape(2 * m, -1, 2)
+                for entity, strips, per_step in (
+                    ("/world/lander", bodies, 1),
+                    ("/world/legs", legs, 2),
+                ):
+                    lengths = np.full(m, per_step, dtype=np.int32)
+                    s.send_columns(
+                        entity,
+                        indexes=at(known),
+                        columns=rr.LineStrips2D.columns(strips=strips).partition(lengths),
+                    )
         s.flush()
         s.disconnect()  # writes the footer and closes the file
         with open(tmp, "rb") as f:
@@ -390,24 +550,50 @@ class Recorder:
             "episode_ordinal": ordinal,
         }
 
+    @staticmethod
+    def _send_scene(s, first: list, world: dict) -> None:
+        """Terrain, pad and flags of one episode at its first step (the 2D view's backdrop)."""
+        import rerun as rr
+
+        (x1, x2), pad_y = world["flag_x"], float(world["pad_y"])
+        scene = {
+            "/world/terrain": [np.asarray(world["terrain"], dtype=np.float64)],
+            "/world/pad": [np.array([(x1, pad_y), (x2, pad_y)], dtype=np.float64)],
+            "/world/flags": flag_strips((x1, x2), pad_y),
+        }
+        for entity, strips in scene.items():
+            s.send_columns(
+                entity,
+                indexes=first,
+                columns=rr.LineStrips2D.columns(strips=strips).partition([len(strips)]),
+            )
+
     def _rebuild_session(self, abortable: bool = False) -> bool:
         """session.rrd = every completed episode's .rrd merged, written atomically.
 
         ``abortable``: give up (returning False, to retry later) as soon as anything is queued,
-        e.g. the first step of the next episode, so that the rebuild never competes with play.
+        e.g. the first step of the next episode, so that the rebuild never competes with play,
+        or as soon as another recorder waits to write an episode file.
         """
-        import rerun as rr
-
         if not self._episodes or self._built == len(self._episodes):
             return True
+        with _GATE.held(urgent=False):
+            try:
+                return self._rebuild_file(abortable)
+            finally:
+                _release_streams()
+
+    def _rebuild_file(self, abortable: bool) -> bool:
+        import rerun as rr
+
         t0 = time.perf_counter()
         final = self.pdir / "session.rrd"
         tmp = self.pdir / ".session.rrd.tmp"
         try:
             s = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=self.record.id)
-            s.save(tmp, default_blueprint=blueprint())
+            _save_with_blueprint(s, tmp)
             for rel in self._episodes:
-                if abortable and not self._q.empty():
+                if abortable and (not self._q.empty() or _GATE.urgent_waiting()):
                     s.disconnect()
                     tmp.unlink(missing_ok=True)
                     return False
@@ -436,15 +622,24 @@ class Recorder:
 def _warm_up_rerun() -> None:
     # The first RecordingStream.save in a process costs ~0.4 s; pay it here, not in end_episode.
     try:
-        import rerun as rr
-
-        with tempfile.TemporaryDirectory(prefix="rr-warmup-") as d:
-            s = rr.RecordingStream(application_id=APPLICATION_ID + "-warmup")
-            s.save(Path(d) / "warmup.rrd", default_blueprint=blueprint())  # the slow part
-            s.flush()
-            s.disconnect()
+        with _GATE.held(urgent=True):
+            try:
+                _warm_up_once()
+            finally:
+                _release_streams()
     except Exception:  # pragma: no cover - the real write will report the problem
         log.exception("rerun warm-up failed")
+
+
+def _warm_up_once() -> None:
+    import rerun as rr
+
+    with tempfile.TemporaryDirectory(prefix="rr-warmup-") as d:
+        app = APPLICATION_ID + "-warmup"
+        s = rr.RecordingStream(application_id=app)
+        _save_with_blueprint(s, Path(d) / "warmup.rrd", app)  # the slow part
+        s.flush()
+        s.disconnect()
 
 
 def _is_plain(v: Any) -> bool:
@@ -452,9 +647,14 @@ def _is_plain(v: Any) -> bool:
 
 
 def _step_json(st: StepRecord) -> dict:
-    d = asdict(st)
+    # Field by field, not dataclasses.asdict: its recursive deep copy was most of the worker's
+    # per-step time, and that time holds the GIL the game loop needs.
+    d = {name: getattr(st, name) for name in _STEP_FIELDS}
     d["obs"] = np.asarray(st.obs, dtype=np.float64).tolist()
     return d
+
+
+_STEP_FIELDS = tuple(f.name for f in fields(StepRecord))
 
 
 def read_events(pdir: str | Path) -> list[dict]:
@@ -474,14 +674,36 @@ def read_rrd_steps(path: str | Path):
     """Per-step rows of a recording (a ``session.rrd`` or one ``rrd/<key>.rrd``), as pandas.
 
     Columns: ``step``, ``episode``, ``episode_step``, ``episode_key``, one column per
-    observation dimension (``x`` ... ``pad_x``), ``keys``, ``human_action``, ``copilot_action``,
-    ``executed_action``, ``reward``, ``copilot_reward``, ``emp_bonus``, ``frame_seq``,
-    ``client_ms``, ``server_t``. Rows are sorted by ``step``; missing values are NaN.
+    observation dimension (``x`` ... ``pad_x``), the pose after the step (``lander_x`` ...
+    ``leg1_angle``; NaN in recordings made before it was recorded), ``keys``, ``human_action``,
+    ``copilot_action``, ``executed_action``, ``reward``, ``copilot_reward``, ``emp_bonus``,
+    ``frame_seq``, ``client_ms``, ``server_t``. Rows are sorted by ``step``; missing values NaN.
     """
-    import pandas as pd
+    return read_rrd(path)[0]
+
+
+def read_rrd_world(path: str | Path) -> dict[str, dict]:
+    """Each episode's recorded scene, by episode key: ``terrain`` ([[x, y], ...] m), ``flag_x``
+    ([x1, x2]), ``pad_y``, ``pad_chunk``, ``start_pose`` (``POSE_NAMES``, before the first step).
+
+    Episodes recorded before the scene was (older recordings) are absent from the dict.
+    """
+    return read_rrd(path)[1]
+
+
+def read_rrd(path: str | Path):
+    """(``read_rrd_steps``, ``read_rrd_world``) of one recording, read from disk once."""
     import rerun as rr
 
     store = rr.chunk.RrdReader(path).stream().collect()
+    episodes = _episode_values(store)
+    world = {k: json.loads(w) for k, w in episodes.values() if w is not None}
+    return _steps_frame(store, {e: k for e, (k, _) in episodes.items()}), world
+
+
+def _steps_frame(store, keys: dict[int, str]):
+    import pandas as pd
+
     df = store.reader("step", contents=list(STEP_ENTITIES)).to_pandas()
     out = pd.DataFrame(
         {
@@ -490,22 +712,32 @@ def read_rrd_steps(path: str | Path):
             "episode_step": df["episode_step"].to_numpy(np.int64),
         }
     )
-    for entity, names in (
-        ("/obs", OBS_NAMES),
-        ("/action", ACTION_NAMES),
-        ("/reward", REWARD_NAMES),
-        ("/emp_bonus", ("emp_bonus",)),
-        ("/timing", TIMING_NAMES),
-    ):
-        col = df[f"{entity}:Scalars:scalars"]
-        values = np.stack([np.asarray(v, dtype=np.float64) for v in col])
+    for entity, names in SERIES:
+        name = f"{entity}:Scalars:scalars"
+        # An entity missing (older recordings have no /pose) or missing at some rows: NaN.
+        col = df[name] if name in df.columns else [None] * len(df)
+        values = np.full((len(df), len(names)), np.nan)
+        for r, v in enumerate(col):
+            if not _missing(v):
+                values[r] = np.asarray(v, dtype=np.float64)
         for i, name in enumerate(names):
             out[name] = values[:, i]
     for name in ("keys", "human_action", "executed_action", "frame_seq"):
         out[name] = out[name].astype(np.int64)
-    ep = store.reader("episode", contents="/episode").to_pandas()
-    keys = {
-        int(e): str(k[0]) for e, k in zip(ep["episode"], ep["/episode:episode_key"], strict=True)
-    }
     out.insert(3, "episode_key", out["episode"].map(keys))
     return out.sort_values("step", kind="stable").reset_index(drop=True)
+
+
+def _episode_values(store) -> dict[int, tuple[str, str | None]]:
+    """{episode ordinal: (episode_key, world JSON or None)} from the ``/episode`` entity."""
+    ep = store.reader("episode", contents="/episode").to_pandas()
+    worlds = ep["/episode:world"] if "/episode:world" in ep.columns else [None] * len(ep)
+    out = {}
+    for e, k, w in zip(ep["episode"], ep["/episode:episode_key"], worlds, strict=True):
+        out[int(e)] = (str(k[0]), None if _missing(w) else str(w[0]))
+    return out
+
+
+def _missing(v: Any) -> bool:
+    # pandas gives None or a float NaN for a row without the component.
+    return v is None or (isinstance(v, float) and np.isnan(v))

@@ -56,6 +56,7 @@ from study_server.server.game_loop import (
     RealClock,
     copilot_transitions,
     make_frame,
+    read_pose,
     run_episode,
 )
 from study_server.server.protocol import ConditionSpec, Protocol, SurveyItem
@@ -564,7 +565,17 @@ class Session:
             "seed": self._env_seed(slot),
             "copilot_sha256": sha,
         }
-        self.recorder.event("episode_start", max_steps=slot.max_steps, **info)
+        terrain = prep.terrain
+        # The scene as recorded (episode_start and the episode's .rrd): the analysis and the rerun
+        # viewer need not rebuild it from the seed. The env is reset, not yet stepped.
+        world = {
+            "terrain": [list(pt) for pt in terrain.polyline],
+            "flag_x": list(terrain.flag_x),
+            "pad_y": terrain.pad_y,
+            "pad_chunk": int(prep.env.pad_chunk),
+            "start_pose": list(read_pose(prep.env)),
+        }
+        self.recorder.event("episode_start", max_steps=slot.max_steps, **world, **info)
         self.keys.reset(derive_seed(self.record.seeds["pilot"], slot.block, slot.episode))
         setup = EpisodeSetup(
             key=key,
@@ -595,7 +606,7 @@ class Session:
             "late_steps": result.late_steps,
             "reanchors": result.reanchors,
         }
-        self.recorder.end_episode(key, summary, result.transitions)
+        self.recorder.end_episode(key, summary, result.transitions, world)
         pending = None
         if cond is not None and cond.finetune:
             self._feed(self._copilot(cond.name), [result.transitions])
