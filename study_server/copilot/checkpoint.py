@@ -15,15 +15,14 @@ import hashlib
 import io
 import json
 import os
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from study_server.copilot.network import DuelingQNet
+from study_server.provenance import atomic_write_bytes
 
 FORMAT = "study_server.qnet/1"
 
@@ -38,30 +37,6 @@ def sha256_bytes(data: bytes) -> str:
 
 def sha256_file(path: str | os.PathLike) -> str:
     return sha256_bytes(Path(path).read_bytes())
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the whole new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)  # make the rename itself durable
-    finally:
-        os.close(dir_fd)
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
@@ -114,23 +89,6 @@ def load_qnet(path: str | os.PathLike, verify: bool = True) -> tuple[DuelingQNet
     net = DuelingQNet(int(payload["obs_dim"]), int(payload["n_actions"]))
     net.load_state_dict(payload["state_dict"])
     return net, digest
-
-
-def code_version() -> dict:
-    """``git rev-parse HEAD`` of the checkout this code runs from, and whether it is dirty."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
-        ).stdout.strip()
-        dirty = bool(
-            subprocess.run(
-                ["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True
-            ).stdout.strip()
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": None, "dirty": None}
-    return {"commit": head, "dirty": dirty}
 
 
 def command_line() -> list[str]:

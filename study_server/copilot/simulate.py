@@ -21,11 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from study_server.copilot.agent import Copilot
-from study_server.copilot.checkpoint import (
-    atomic_write_bytes,
-    code_version,
-    command_line,
-)
+from study_server.copilot.checkpoint import command_line
 from study_server.copilot.train import (
     DEFAULT_ALPHA,
     PretrainConfig,
@@ -33,6 +29,7 @@ from study_server.copilot.train import (
     set_threads,
 )
 from study_server.lander.pilots import make_pilot
+from study_server.provenance import atomic_write_bytes, git_version
 
 # Paper (AvE, Lunar Lander, best copilot, % successful landings in 100 episodes, 10 seeds).
 PAPER = {
@@ -187,7 +184,7 @@ class SimulateConfig:
         def paper(v) -> str:
             return "" if v is None else f"{v:.1f}"
 
-        version = code_version()
+        version = git_version()
         lines = [
             "# Simulation: simulated pilots with and without a copilot (Lunar Lander)",
             "",

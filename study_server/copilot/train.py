@@ -14,11 +14,12 @@ import torch
 from tqdm import tqdm
 
 from study_server.copilot.agent import Copilot
-from study_server.copilot.checkpoint import code_version, command_line, manifest_path, save_qnet
+from study_server.copilot.checkpoint import command_line, manifest_path, save_qnet
 from study_server.copilot.dqn import DQNConfig, DQNLearner
 from study_server.copilot.network import DuelingQNet, QEvaluator
 from study_server.lander.env import N_ACTIONS, OBS_DIM, AveLunarLander
 from study_server.lander.pilots import Pilot, make_pilot
+from study_server.provenance import git_version
 
 # Seeds of the episodes that select the full pilot's checkpoint, and disjoint ones for the
 # figure we report (selecting and reporting on the same episodes would overstate its skill).
@@ -161,7 +162,7 @@ class TrainPilotConfig:
         manifest = {
             "kind": "full_pilot",
             "command": command_line(),
-            "code_version": code_version(),
+            "code_version": git_version(),
             "config": asdict(self),
             "dqn": DQNConfig(lr=self.lr, learning_starts=self.learning_starts).to_dict(),
             "obs_dim": OBS_DIM,
@@ -363,7 +364,7 @@ class PretrainConfig:
         return {
             "kind": "copilot",
             "command": command_line(),
-            "code_version": code_version(),
+            "code_version": git_version(),
             "seed": self.seed,
             "config": {**asdict(self), "alpha": self.resolved_alpha()},
             "dqn": self.dqn().to_dict(),

@@ -25,8 +25,6 @@ import logging
 import os
 import re
 import secrets
-import subprocess
-import tempfile
 import threading
 import time
 from collections import Counter
@@ -37,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from study_server.provenance import atomic_write_bytes, code_version, fsync_dir
 from study_server.server.protocol import Protocol
 
 log = logging.getLogger(__name__)
@@ -48,32 +47,6 @@ RECORD = "participant.json"
 
 
 # ---------------------------------------------------------------- atomic writes
-
-
-def fsync_dir(path: Path) -> None:
-    """Make a rename or file creation in ``path`` durable."""
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that the file is either the old one or the complete new one."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    fsync_dir(path.parent)
 
 
 def _json_default(o: Any) -> Any:
@@ -374,30 +347,3 @@ class ParticipantStore:
     def status(self, pid: str) -> str:
         """Derived from events.jsonl: "new", "consent", ..., "done", or "withdrawn"."""
         return status_from_events(self.events(pid))
-
-
-def code_version() -> str:
-    """``git rev-parse HEAD`` (+ "-dirty" with uncommitted changes), else the package version."""
-    repo = Path(__file__).resolve().parents[2]
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=5
-        )
-        if head.returncode == 0:
-            status = subprocess.run(
-                ["git", "status", "--porcelain"],
-                cwd=repo,
-                capture_output=True,
-                text=True,
-                timeout=10,
-            )
-            dirty = status.returncode != 0 or bool(status.stdout.strip())
-            return head.stdout.strip() + ("-dirty" if dirty else "")
-    except (OSError, subprocess.TimeoutExpired):
-        pass
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("study-server")
-    except PackageNotFoundError:
-        return "unknown"

@@ -1,0 +1,78 @@
+"""Durable files and where results came from: atomic writes and the code version.
+
+Used by every writer of data (participant records, checkpoints, reports) so that all of them
+are crash-safe the same way and name the same code version.
+
+Crash safety: a whole-file write goes to a temp file in the same directory, is fsynced, renamed
+over the target, and the directory is fsynced; a reader sees the old file or the whole new one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Make a rename or file creation in ``path`` durable."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that the file is either the old one or the complete new one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    fsync_dir(path.parent)
+
+
+def git_version() -> dict:
+    """``{"commit": HEAD sha or None, "dirty": bool or None}`` of the checkout we run from."""
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=5
+        )
+        if head.returncode != 0:
+            return {"commit": None, "dirty": None}
+        status = subprocess.run(
+            ["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True, timeout=10
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return {"commit": None, "dirty": None}
+    dirty = status.returncode != 0 or bool(status.stdout.strip())
+    return {"commit": head.stdout.strip(), "dirty": dirty}
+
+
+def code_version() -> str:
+    """HEAD sha (+ "-dirty" with uncommitted changes), else the installed package version."""
+    v = git_version()
+    if v["commit"]:
+        return v["commit"] + ("-dirty" if v["dirty"] else "")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("study-server")
+    except PackageNotFoundError:
+        return "unknown"
