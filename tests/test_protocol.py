@@ -129,6 +129,8 @@ def test_missing_checkpoint_is_reported_unless_skipped(tmp_path):
         ("pause_s = 1.5", "pause_s = 1.5\ncolour = 'red'", "colour: unknown key"),
         ("seed = 2020\n", "", "seed: missing"),
         ("horizon = 5", "", "empowerment.horizon: missing"),
+        # One rollout has no spread: the bonus would be 0 on every step.
+        ("n_rollouts = 10", "n_rollouts = 1", "empowerment.n_rollouts: must be >= 2, got 1"),
         ('counterbalance = "abba"', 'counterbalance = "latin"', "counterbalance: must be one of"),
         ('labels = ["A", "B"]', 'labels = ["A", "A"]', "labels: must be unique"),
         ('labels = ["A", "B"]', 'labels = ["A"]', "labels: needs one label per condition"),

@@ -295,7 +295,7 @@ def load_protocol(
     condition_block = _block(top.sub("condition_block"), "condition")
 
     emp_t = top.sub("empowerment")
-    empowerment = EmpowermentConfig(emp_t.integer("n_rollouts", lo=1), emp_t.integer("horizon", 1))
+    empowerment = EmpowermentConfig(emp_t.integer("n_rollouts", lo=2), emp_t.integer("horizon", 1))
     emp_t.done()
 
     cond_t = top.sub("conditions")
