@@ -14,7 +14,7 @@ import torch
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import load_qnet, sha256_file
 from study_server.copilot.dqn import DQNConfig, DQNLearner
-from study_server.copilot.train import TrainPilotConfig, run_copilot_episode
+from study_server.copilot.train import PretrainConfig, TrainPilotConfig, run_copilot_episode
 from study_server.lander.env import AveLunarLander
 from study_server.lander.pilots import SensorPilot
 
@@ -138,3 +138,26 @@ def test_simulate_tiny(tmp_path):
     rows = out.with_suffix(".csv").read_text().splitlines()
     assert len(rows) == 1 + 4  # full alone + sensor x {none, noemp, emp}
     assert (tmp_path / "ck" / "sensor_emp_s0.pt").exists()
+
+
+def test_pretrain_keeps_the_best_evaluated_weights(tmp_path):
+    # Frozen selection evaluations do not disturb training (their own seeds, no learning), so the
+    # weights a 4-episode run selected at episode 2 are exactly those a 2-episode run ends with.
+    def run(episodes: int) -> dict:
+        cfg = PretrainConfig(
+            pilot="laggy", c_emp=0.0, episodes=episodes, eval_every=2, eval_episodes=2,
+            max_steps=80, learning_starts=40, seed=5, out=str(tmp_path / f"c{episodes}.pt"),
+            quiet=True,
+        )  # fmt: skip
+        _, manifest = cfg.train(write=True)
+        return manifest
+
+    long, short = run(4), run(2)
+    sel = long["selection"]
+    assert [e["episodes_trained"] for e in sel["evaluations"]] == [2, 4]
+    picked = sel["selected_episodes_trained"]
+    assert sel["selected_success"] == max(e["success"] for e in sel["evaluations"])
+    if picked == 2:
+        assert long["checkpoint_sha256"] == short["checkpoint_sha256"]
+    else:  # the later weights won: they differ from the 2-episode ones
+        assert long["checkpoint_sha256"] != short["checkpoint_sha256"]

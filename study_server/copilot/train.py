@@ -29,6 +29,9 @@ PILOT_TEST_SEED = 2_000_000
 DEFAULT_ALPHA = {"noop": 0.0, "laggy": 0.7, "noisy": 0.3, "sensor": 0.1, "full": 1.0}
 # Streams of per-episode seeds, so that training and evaluation episodes never share one.
 TRAIN_STREAM, EVAL_STREAM = 0, 1
+# Pretraining selects its checkpoint on episodes of its own stream, never on simulate's
+# evaluation episodes (that would select on the test set).
+SELECT_STREAM = 2
 
 
 def episode_seed(seed: int, episode: int, stream: int, role: int) -> int:
@@ -258,14 +261,15 @@ def evaluate_with_copilot(
     episodes: int,
     seed: int,
     max_steps: int = 1000,
+    stream: int = EVAL_STREAM,
 ) -> list[dict]:
     """Frozen evaluation: ``episodes`` episodes on evaluation seeds, no learning, no bonus."""
     env = AveLunarLander(solo=False, max_steps=max_steps)
     return [
         run_copilot_episode(
             env, pilot, copilot, alpha,
-            env_seed=episode_seed(seed, i, EVAL_STREAM, 0),
-            pilot_seed=episode_seed(seed, i, EVAL_STREAM, 1),
+            env_seed=episode_seed(seed, i, stream, 0),
+            pilot_seed=episode_seed(seed, i, stream, 1),
         )
         for i in range(episodes)
     ]  # fmt: skip
@@ -306,6 +310,12 @@ class PretrainConfig:
     """Empowerment: rollout length."""
     save_every: int = 50
     """Also write the checkpoint and manifest every this many episodes (a killed run keeps them)."""
+    eval_every: int = 0
+    """Every this many episodes, a frozen greedy evaluation with the same pilot; the best
+    evaluated weights are the ones written at the end (0 = keep the last weights). Plain DQN
+    oscillates on this task, so the last weights are often not the best ones."""
+    eval_episodes: int = 50
+    """Episodes per selection evaluation (seeds disjoint from training and from simulate's)."""
     quiet: bool = False
     """No progress bar."""
 
@@ -332,6 +342,8 @@ class PretrainConfig:
             mininterval=2.0, disable=self.quiet,
         )  # fmt: skip
         manifest: dict = {}
+        selection: list[dict] = []
+        best: tuple[float, int, dict] | None = None  # (success, episodes trained, weights)
         for ep in bar:
             rec = run_copilot_episode(
                 env, pilot, copilot, alpha,
@@ -349,14 +361,43 @@ class PretrainConfig:
                 sps=f"{total_steps / elapsed:.0f}",
             )
             last = ep + 1 == self.episodes or (self.steps is not None and total_steps >= self.steps)
+            if self.eval_every > 0 and ((ep + 1) % self.eval_every == 0 or last):
+                evals = evaluate_with_copilot(
+                    pilot, copilot, alpha, self.eval_episodes, self.seed, self.max_steps,
+                    stream=SELECT_STREAM,
+                )  # fmt: skip
+                success = sum(e["outcome"] == "success" for e in evals) / len(evals)
+                selection.append({"episodes_trained": ep + 1, "success": success})
+                if best is None or success > best[0]:
+                    weights = copy.deepcopy(copilot.learner.q.state_dict())
+                    best = (success, ep + 1, weights)
+            if last and best is not None:
+                copilot.learner.q.load_state_dict(best[2])
+                copilot.learner.sync_target()
+                copilot._sha256 = None
             if write and (last or (ep + 1) % self.save_every == 0):
                 manifest = self._manifest(pilot, copilot, episodes, total_steps, t_start, last)
+                manifest["selection"] = self._selection(selection, best)
                 copilot.save(self.out, manifest)
             if last:
                 break
         manifest = self._manifest(pilot, copilot, episodes, total_steps, t_start, True)
+        manifest["selection"] = self._selection(selection, best)
         manifest["checkpoint_sha256"] = copilot.sha256
         return copilot, manifest
+
+    def _selection(self, selection: list[dict], best) -> dict:
+        """What the manifest says about checkpoint selection."""
+        if self.eval_every <= 0:
+            return {"method": "last weights"}
+        return {
+            "method": f"best of frozen evaluations every {self.eval_every} episodes",
+            "eval_episodes": self.eval_episodes,
+            "stream": SELECT_STREAM,
+            "evaluations": selection,
+            "selected_episodes_trained": best[1] if best else None,
+            "selected_success": best[0] if best else None,
+        }
 
     def _manifest(self, pilot, copilot, episodes, total_steps, t_start, complete) -> dict:
         outcomes = [e["outcome"] for e in episodes]
