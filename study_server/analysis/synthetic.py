@@ -18,13 +18,13 @@ from __future__ import annotations
 import re
 import shutil
 from collections.abc import Mapping, Sequence
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 
 from study_server.server.protocol import Protocol, load_protocol
-from study_server.server.storage import ParticipantRecord, ParticipantStore, atomic_write_json
+from study_server.server.session import write_survey
+from study_server.server.storage import ParticipantRecord, ParticipantStore
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -244,26 +244,5 @@ def _falling_steps(n: int, seed: int, pad_obs: float = 0.0):
 
 
 def _write_survey(pdir: Path, protocol: Protocol, record: ParticipantRecord, answers) -> None:
-    # The same document Session.submit_survey writes (docs/data-format.md, survey.json).
-    by_label = {label: cond for cond, label in record.labels.items()}
-    items = protocol.survey_items(record.labels)
-    atomic_write_json(
-        pdir / "survey.json",
-        {
-            "participant": record.id,
-            "protocol_sha256": protocol.sha256,
-            "submitted": datetime.now(UTC).isoformat(timespec="seconds"),
-            "labels": record.labels,
-            "answers": answers,
-            "items": [
-                {
-                    "id": it.id,
-                    "text": it.text,
-                    "scale": it.scale,
-                    "about": it.about,
-                    "condition": by_label.get(it.about) if it.about else None,
-                }
-                for it in items
-            ],
-        },
-    )
+    # The same document a live Session writes.
+    write_survey(pdir, protocol, record, answers, protocol.survey_items(record.labels))

@@ -131,6 +131,38 @@ class SurveyError(ValueError):
         super().__init__("; ".join(parts))
 
 
+def write_survey(
+    pdir: Path,
+    protocol: Protocol,
+    record: ParticipantRecord,
+    answers: dict[str, int],
+    items: tuple[SurveyItem, ...],
+) -> None:
+    """Write ``survey.json`` atomically: the answers with every item's text, label and condition
+    (so the file is readable without the protocol; docs/data-format.md)."""
+    by_label = {label: cond for cond, label in record.labels.items()}
+    atomic_write_json(
+        pdir / "survey.json",
+        {
+            "participant": record.id,
+            "protocol_sha256": protocol.sha256,
+            "submitted": datetime.now(UTC).isoformat(timespec="seconds"),
+            "labels": record.labels,
+            "answers": answers,
+            "items": [
+                {
+                    "id": it.id,
+                    "text": it.text,
+                    "scale": it.scale,
+                    "about": it.about,
+                    "condition": by_label.get(it.about) if it.about else None,
+                }
+                for it in items
+            ],
+        },
+    )
+
+
 @dataclass(frozen=True)
 class SessionView:
     """Everything the page shows; condition names never appear here (only neutral labels)."""
@@ -327,28 +359,8 @@ class Session:
                     invalid.append(f"{it.id}={v!r} (must be 1..{it.scale})")
             if missing or invalid:
                 raise SurveyError(missing, invalid)
-            by_label = {label: cond for cond, label in self.record.labels.items()}
             clean = {it.id: int(answers[it.id]) for it in self.survey_items}
-            atomic_write_json(
-                self.pdir / "survey.json",
-                {
-                    "participant": self.participant_id,
-                    "protocol_sha256": self.protocol.sha256,
-                    "submitted": datetime.now(UTC).isoformat(timespec="seconds"),
-                    "labels": self.record.labels,
-                    "answers": clean,
-                    "items": [
-                        {
-                            "id": it.id,
-                            "text": it.text,
-                            "scale": it.scale,
-                            "about": it.about,
-                            "condition": by_label.get(it.about) if it.about else None,
-                        }
-                        for it in self.survey_items
-                    ],
-                },
-            )
+            write_survey(self.pdir, self.protocol, self.record, clean, self.survey_items)
             self.recorder.event("survey", answers=clean)
             return self._fire(Event.SUBMIT_SURVEY)
 
