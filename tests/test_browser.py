@@ -17,7 +17,6 @@ import pytest
 from study_server.bench.browser import (
     chromium_missing,
     click,
-    launch,
     open_session,
     running_app,
     smoke_protocol,
@@ -38,24 +37,6 @@ ARTIFACTS = REPO / "tests" / "artifacts"
 @pytest.fixture(scope="module")
 def protocol():
     return smoke_protocol()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = launch(pw)
-        yield b
-        b.close()
-
-
-@pytest.fixture
-def page(browser):
-    context = browser.new_context(viewport={"width": 1280, "height": 720})
-    p = context.new_page()
-    yield p
-    context.close()
 
 
 class FrameLog:

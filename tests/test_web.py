@@ -20,9 +20,7 @@ import numpy as np
 import pytest
 
 from study_server.bench.browser import (
-    chromium_missing,
     click,
-    launch,
     open_session,
     running_app,
     smoke_protocol,
@@ -181,26 +179,6 @@ def test_server_serves_the_viser_page(protocol, tmp_path):
 
 
 # ---------------------------------------------------------------- the bridge in a browser
-
-
-@pytest.fixture(scope="module")
-def browser():
-    if chromium_missing() is not None:  # the browser tests need it; the rest above do not
-        pytest.skip(str(chromium_missing()))
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = launch(pw)
-        yield b
-        b.close()
-
-
-@pytest.fixture
-def page(browser):
-    context = browser.new_context(viewport={"width": 1280, "height": 720})
-    p = context.new_page()
-    yield p
-    context.close()
 
 
 CAMERA_JS = """() => { const c = window.__viserMutable.camera;

@@ -252,6 +252,18 @@ class Path2D:
         )  # fmt: skip
 
 
+def path_from_steps(title: str, outcome: str, st, terrain, extra: dict | None = None) -> Path2D:
+    """The drawable path of an episode's recorded steps (``steps.EpisodeSteps``) on ``terrain``
+    (``steps.TerrainInfo`` or None when unknown)."""
+    return Path2D(
+        title, st.x, st.y, st.angle, outcome,
+        terrain.polyline if terrain else None,
+        terrain.flags if terrain else None,
+        terrain.pad_y if terrain else None,
+        extra or {}, legs=st.legs, steps=st.steps,
+    )  # fmt: skip
+
+
 def lander_outline(x: float, y: float, angle: float) -> np.ndarray:
     """The lander body polygon (m) at pose (x, y, angle), as Box2D places it."""
     c, s = math.cos(angle), math.sin(angle)

@@ -116,19 +116,8 @@ def write_filmstrip(s: SessionFiles, ep: Episode, out: Path, frames: int) -> Pat
     except StepsError as e:
         raise SystemExit(f"error: {e}") from None
     terrain, source = episode_terrain(st, ep.seed)
-    path = figures.Path2D(
-        ep.key,
-        st.x,
-        st.y,
-        st.angle,
-        ep.outcome,
-        terrain.polyline if terrain else None,
-        terrain.flags if terrain else None,
-        terrain.pad_y if terrain else None,
-        {"human_action": st.human_action, "executed_action": st.executed_action},
-        legs=st.legs,
-        steps=st.steps,
-    )
+    actions = {"human_action": st.human_action, "executed_action": st.executed_action}
+    path = figures.path_from_steps(ep.key, ep.outcome, st, terrain, actions)
     cond = ep.condition + (f" (copilot {ep.label})" if ep.label else "")
     title = (
         f"{s.pid} episode {s.episodes.index(ep) + 1} ({ep.key}): block {ep.block} {cond}, "

@@ -174,18 +174,7 @@ def episode_path(p: Participant, ep) -> figures.Path2D:
     st = episode_steps(p.rrd_for(ep.key), ep.key)
     terrain, _ = episode_terrain(st, ep.seed)
     title = f"ep {ep.episode}: {ep.outcome} ({ep.steps} steps)"
-    return figures.Path2D(
-        title,
-        st.x,
-        st.y,
-        st.angle,
-        ep.outcome,
-        terrain.polyline if terrain else None,
-        terrain.flags if terrain else None,
-        terrain.pad_y if terrain else None,
-        legs=st.legs,
-        steps=st.steps,
-    )
+    return figures.path_from_steps(title, ep.outcome, st, terrain)
 
 
 # ------------------------------------------------------------------ simulation

@@ -1,0 +1,29 @@
+"""Fixtures shared by the real-browser tests (tests/test_web.py, tests/test_browser.py)."""
+
+from __future__ import annotations
+
+import pytest
+
+from study_server.bench.browser import chromium_missing, launch
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """Headless Debian chromium driven by playwright; skips where it is not installed."""
+    if chromium_missing() is not None:
+        pytest.skip(str(chromium_missing()))
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = launch(pw)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser):
+    """A fresh 1280 x 720 page in its own context (no cookies or storage shared)."""
+    context = browser.new_context(viewport={"width": 1280, "height": 720})
+    p = context.new_page()
+    yield p
+    context.close()
