@@ -60,6 +60,12 @@ class SimulateConfig:
     """Training episodes per copilot (the paper: 500)."""
     train_steps: int | None = None
     """Optional cap on each copilot's training env steps (stops after that episode)."""
+    train_eval_every: int = 0
+    """Select each copilot by a frozen evaluation every this many training episodes (pretrain's
+    --eval-every; 0 = keep the last weights)."""
+    train_eval_episodes: int = 50
+    """Episodes per selection evaluation (pretrain's --eval-episodes; seeds disjoint from the
+    table's)."""
     eval_episodes: int = 100
     """Frozen evaluation episodes per (pilot, condition, seed)."""
     c_emp: float = 0.001
@@ -118,6 +124,7 @@ class SimulateConfig:
                 pilot=pilot, c_emp=self.c_emp if condition == "emp" else 0.0,
                 episodes=self.train_episodes, steps=self.train_steps, seed=seed, out=str(path),
                 estimator=self.estimator, full_pilot=self.full_pilot, max_steps=self.max_steps,
+                eval_every=self.train_eval_every, eval_episodes=self.train_eval_episodes,
                 quiet=self.quiet,
             )  # fmt: skip
             copilot, manifest = cfg.train(write=True)
