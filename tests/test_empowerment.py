@@ -12,10 +12,22 @@ from study_server.lander.empowerment import (
     EmpowermentBonus,
     EmpowermentConfig,
     estimate,
+    is_settled,
     naive_bonus,
     rollout_final_positions,
 )
-from study_server.lander.env import LEG_DOWN, PAD_Y, SCALE, AveLunarLander, H, W
+from study_server.lander.env import (
+    LEG_DOWN,
+    PAD_Y,
+    POSITION_ITERATIONS,
+    SCALE,
+    TIME_STEP,
+    VELOCITY_ITERATIONS,
+    AveLunarLander,
+    H,
+    W,
+    apply_engines,
+)
 
 
 def _play(seed: int, bonus: EmpowermentBonus | None, max_steps: int = 150, landing: bool = False):
@@ -269,3 +281,110 @@ def test_config_is_validated():
         EmpowermentConfig(n_rollouts=1)
     with pytest.raises(ValueError):
         EmpowermentConfig(horizon=0)
+
+
+def _play_states(episodes: int, seed: int = 0):
+    """(env, snapshot) of every state of random-play episodes (half noops, to fall slowly)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for ep in range(episodes):
+        env = AveLunarLander()
+        env.reset(seed=seed + ep)
+        done = False
+        while not done:
+            out.append((env, env.snapshot()))
+            action = 1 if rng.random() < 0.5 else int(rng.integers(6))
+            _, _, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+    return out
+
+
+def test_settled_rollouts_match_the_stock_physics():
+    """From settled states the fast path lands where 180 velocity iterations land, to the 2e-6 m
+    that rollouts scatter by anyway; with a single iteration it would not."""
+    states = _play_states(4)
+    settled = [is_settled(snap, env.terrain, 5) for env, snap in states]
+    assert 0.4 < np.mean(settled) < 0.95  # the fast path is the common case, not the only one
+    worst = {}
+    for iters in (10, 1):
+        fast = EmpowermentBonus(EmpowermentConfig(settled_velocity_iterations=iters), seed=3)
+        stock = EmpowermentBonus(EmpowermentConfig(settled_velocity_iterations=180), seed=3)
+        errors = []
+        for (env, snap), s in zip(states, settled, strict=True):
+            a = fast.final_positions_from_snapshot(env, snap)
+            b = stock.final_positions_from_snapshot(env, snap)
+            if s:
+                errors.append(np.abs(_to_metres(a.T) - _to_metres(b.T)).max())
+        worst[iters] = max(errors)
+    assert worst[10] < 1e-5  # metres; measured 1.9e-6
+    assert worst[1] > 1e-4  # one iteration does not solve the joints: the setting is used
+
+
+def test_settled_states_never_reach_the_ground():
+    """The clearance test is conservative: stock rollouts with full-power random actions from
+    settled states never touch the ground (the env's own contact listener watches)."""
+    rng = np.random.default_rng(1)
+    checked = 0
+    for env, snap in _play_states(3, seed=10):
+        if not is_settled(snap, env.terrain, 5):
+            continue
+        shadow = env.shadow()  # with the env's contact listener
+        for _ in range(3):
+            shadow.restore(snap)
+            for a in rng.integers(6, size=5):
+                shadow.step(int(a))
+                assert not shadow.game_over
+                assert not any(leg.ground_contact for leg in shadow.legs)
+        checked += 1
+    assert checked > 100
+
+
+def test_not_settled_while_legs_swing_or_near_the_ground():
+    env = AveLunarLander()
+    env.reset(seed=0)
+    assert not is_settled(env.snapshot(), env.terrain, 5)  # legs swing out after the reset
+    for _ in range(40):
+        env.step(1)
+    snap = env.snapshot()
+    assert is_settled(snap, env.terrain, 5)
+    # The same lander 1 m above the pad, falling at 2 m/s: a leg may touch within 5 steps.
+    dy = PAD_Y + 1.0 - snap.lander.position[1]
+    assert not is_settled(_moved(snap, 0.0, dy, (0.0, -2.0)), env.terrain, 5)
+    # Still settled 4 m up, a long horizon is not.
+    high = _moved(snap, 0.0, PAD_Y + 6.0 - snap.lander.position[1], (0.0, -2.0))
+    assert is_settled(high, env.terrain, 5)
+    assert not is_settled(high, env.terrain, 50)
+
+
+def test_polled_crash_matches_the_contact_listener():
+    """The rollouts poll the lander's contacts; the env's listener sets game_over on the same
+    step (falling states of many episodes, stock iterations on both)."""
+    rng = np.random.default_rng(2)
+    compared = crashed = 0
+    for seed in range(6):
+        env = AveLunarLander()
+        env.reset(seed=seed)
+        done = False
+        while not done:
+            snap = env.snapshot()
+            if snap.lander.position[1] < PAD_Y + 2.0 and not snap.game_over:
+                actions = rng.integers(6, size=(1, 5))
+                dispersion = rng.uniform(-1.0, 1.0, size=(1, 5, 2)) / SCALE
+                polled = AveLunarLander.from_terrain(env.pad_chunk, env.terrain)
+                polled.world.contactListener = None
+                end = rollout_final_positions(polled, snap, actions, dispersion)[0]
+                listened = AveLunarLander.from_terrain(env.pad_chunk, env.terrain)
+                listened.restore(snap)
+                for a, (d0, d1) in zip(actions[0], dispersion[0], strict=True):
+                    if listened.game_over:
+                        break
+                    apply_engines(listened.lander, int(a), d0, d1)
+                    listened.world.Step(TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS)
+                crashed += listened.game_over
+                ref = np.array(listened.lander.position)
+                np.testing.assert_allclose(_to_metres(end), ref, rtol=0, atol=1e-9)
+                compared += 1
+            action = 1 if rng.random() < 0.7 else int(rng.integers(6))
+            _, _, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+    assert compared > 50 and crashed > 3

@@ -48,6 +48,7 @@ def test_real_protocol_is_the_papers_study():
     assert noemp.checkpoint == REPO / "checkpoints" / "copilot_laggy_noemp.pt"
     assert p.labels == ("A", "B") and p.counterbalance == "abba"
     assert (p.empowerment.n_rollouts, p.empowerment.horizon) == (10, 5)
+    assert p.empowerment.settled_velocity_iterations == 10
     assert len(p.survey_per_copilot) == 7 and len(p.survey_comparison) == 2
     assert all(it.scale == 7 for it in p.survey_per_copilot + p.survey_comparison)
     assert p.survey_per_copilot[0].anchors == ("strongly disagree", "strongly agree")
@@ -131,6 +132,11 @@ def test_missing_checkpoint_is_reported_unless_skipped(tmp_path):
         ("horizon = 5", "", "empowerment.horizon: missing"),
         # One rollout has no spread: the bonus would be 0 on every step.
         ("n_rollouts = 10", "n_rollouts = 1", "empowerment.n_rollouts: must be >= 2, got 1"),
+        (
+            "settled_velocity_iterations = 10",
+            "settled_velocity_iterations = 0",
+            "empowerment.settled_velocity_iterations: must be >= 1, got 0",
+        ),
         ('counterbalance = "abba"', 'counterbalance = "latin"', "counterbalance: must be one of"),
         ('labels = ["A", "B"]', 'labels = ["A", "A"]', "labels: must be unique"),
         ('labels = ["A", "B"]', 'labels = ["A"]', "labels: needs one label per condition"),
@@ -164,3 +170,14 @@ def test_malformed_protocols_name_the_file_and_key(tmp_path, old, new, message):
 def test_unreadable_file(tmp_path):
     with pytest.raises(ProtocolError, match="nope.toml: cannot read"):
         load_protocol(tmp_path / "nope.toml")
+
+
+def test_settled_velocity_iterations_is_optional(tmp_path):
+    p = load_protocol(make_repo(tmp_path, edited("settled_velocity_iterations = 10\n", "")))
+    assert p.empowerment.settled_velocity_iterations == 10
+    (tmp_path / "b").mkdir()
+    stock = edited("settled_velocity_iterations = 10", "settled_velocity_iterations = 180")
+    assert (
+        load_protocol(make_repo(tmp_path / "b", stock)).empowerment.settled_velocity_iterations
+        == 180
+    )

@@ -181,13 +181,23 @@ class TrainPilotConfig:
         return save_qnet(self.out, net, manifest)
 
 
-def make_bonus(c_emp: float, estimator: str, n_rollouts: int, horizon: int, seed: int):
+def make_bonus(
+    c_emp: float,
+    estimator: str,
+    n_rollouts: int,
+    horizon: int,
+    seed: int,
+    settled_velocity_iterations: int = 10,
+):
     """The empowerment bonus (None without one)."""
     if c_emp <= 0:
         return None
     from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
 
-    cfg = EmpowermentConfig(n_rollouts=n_rollouts, horizon=horizon, estimator=estimator)
+    cfg = EmpowermentConfig(
+        n_rollouts=n_rollouts, horizon=horizon, estimator=estimator,
+        settled_velocity_iterations=settled_velocity_iterations,
+    )  # fmt: skip
     return EmpowermentBonus(cfg, seed=seed)
 
 
@@ -308,6 +318,9 @@ class PretrainConfig:
     """Empowerment: random rollouts per step."""
     horizon: int = 5
     """Empowerment: rollout length."""
+    settled_velocity_iterations: int = 10
+    """Empowerment: Box2D velocity iterations of rollouts from settled flight (180 = the stock
+    physics everywhere, as the copilots made before this option were trained)."""
     save_every: int = 50
     """Also write the checkpoint and manifest every this many episodes (a killed run keeps them)."""
     eval_every: int = 0
@@ -333,7 +346,10 @@ class PretrainConfig:
         needs_full = self.pilot in ("laggy", "noisy", "full")
         pilot = make_pilot(self.pilot, self.full_pilot if needs_full else None, self.seed)
         copilot = Copilot(seed=self.seed, dqn=self.dqn())
-        bonus = make_bonus(self.c_emp, self.estimator, self.n_rollouts, self.horizon, self.seed)
+        bonus = make_bonus(
+            self.c_emp, self.estimator, self.n_rollouts, self.horizon, self.seed,
+            self.settled_velocity_iterations,
+        )  # fmt: skip
         env = AveLunarLander(solo=False, max_steps=self.max_steps)
         episodes: list[dict] = []
         total_steps = 0

@@ -54,8 +54,28 @@ Per call all random numbers (actions and both engine dispersions for N x T steps
 one numpy call; per rollout the shadow is restored, then per step only ``apply_engines`` (shared
 with the env, so engines act identically) and ``world.Step`` run: no observation arrays, reward
 or info; the off-screen test is skipped when the lander is too far from both edges to reach one
-within T steps. Box2D's own 50 ``world.Step`` calls (180 velocity iterations each) are most of
-the cost; ``study-server bench --sections sim`` measures it beside the naive approach.
+within T steps. A crash is found by polling the lander's contacts after each step (Box2D's
+``touching``, what the env's listener reacts to); the shadow has no contact listener, whose
+Python callbacks cost a fifth of a bonus in contact states. ``study-server bench --sections
+sim`` measures all of it beside the naive approach.
+
+## Velocity iterations: fewer only where they change nothing
+Box2D's ``world.Step`` with the stock 180 velocity iterations is most of the cost: in flight one
+step takes about nine times as long as with 10 iterations. They solve the two leg joints and any
+ground contacts. From a
+*settled* state (``is_settled``: both legs resting at their joint limits, turning less than
+1e-3 rad/s against the lander, and no point of any body able to reach the terrain within T steps
+even at its speed plus 20 m/s) there are only the two resting joints, already warm-started, and
+``EmpowermentConfig.settled_velocity_iterations`` (default 10) iterations are used; every other
+state gets the stock 180. Measured on 1293 settled states of 20 random-play episodes, random
+rollouts: 3 to 60 iterations all land within 1.9e-6 m of 180, which is also how far two runs of
+180 iterations land apart (the warm-start state a previous rollout leaves behind); 2 iterations
+within 3.8e-6 m, 1 iteration 1e-3 m. In states that are not settled, fewer iterations do matter:
+while the legs swing out after a reset, 30 iterations move a rollout by up to 2.4e-4 m, and with
+a leg on the ground 10 iterations change ``trace`` by 160 % (median). About 60 % of the states of
+random play are settled; ``tests/test_empowerment.py`` checks the 1e-5 m agreement and that the
+clearance test is conservative. ``settled_velocity_iterations=180`` gives the stock physics
+everywhere (the study copilots shipped before this option were trained that way).
 
 ## Terminal states inside a rollout
 A rollout stops early where the real episode would end physically: when the lander body touches
@@ -110,6 +130,14 @@ _Y0, _Y_HALF = PAD_Y + LEG_DOWN / SCALE, H / 2
 # from both edges cannot leave the screen, and the rollouts skip the per-step off-screen test.
 _SPEED_MARGIN = 20.0  # m/s
 
+# Legs rest in flight where their joint motors hold them, at a joint limit (the env's lower 0.4
+# for legs[0], upper -0.4 for legs[1]); as relative angles (leg minus lander) those are offset by
+# the -/+0.05 rad each leg was built turned by. Settled legs sit 0.002-0.006 rad inside the limit.
+_LEG_REST = (0.4 - 0.05, -0.4 + 0.05)  # rad
+_LEG_REST_TOLERANCE = 0.01  # rad
+_LEG_SETTLED_SPIN = 1e-3  # rad/s relative to the lander
+_BODY_REACH = 1.0  # m: no point of the lander's or a leg's polygon lies farther from its origin
+
 TerrainSource = AveLunarLander | tuple[int, Sequence[tuple[float, float]]]
 """An env (its current terrain) or a recorded ``(pad_chunk, terrain)`` pair."""
 
@@ -125,6 +153,11 @@ class EmpowermentConfig:
     estimator: Literal["pooled", "trace"] = "pooled"
     """pooled: variance of the flattened N x 2 final (x, y), paper-literal; trace: var_x + var_y,
     about 1e4 times smaller (see the module docstring), so it needs its own c_emp."""
+    settled_velocity_iterations: int = 10
+    """Box2D velocity iterations of the rollouts from a *settled* state: both legs resting at
+    their joint limits and no body able to reach the ground within T steps (the stock 180
+    everywhere else). From such states 3 or more reproduce the stock positions to 2e-6 m, the
+    scatter of the rollouts themselves (module docstring). 180 = the stock physics everywhere."""
 
     def __post_init__(self) -> None:
         if self.n_rollouts < 2:
@@ -133,6 +166,10 @@ class EmpowermentConfig:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
+        if self.settled_velocity_iterations < 1:
+            raise ValueError(
+                f"settled_velocity_iterations must be >= 1, got {self.settled_velocity_iterations}"
+            )
 
 
 def estimate(positions: np.ndarray | Sequence[Sequence[float]], estimator: str) -> float:
@@ -213,6 +250,9 @@ class EmpowermentBonus:
         if self._shadow is None or key != self._shadow_key:
             pad_chunk, terrain = key
             self._shadow = AveLunarLander.from_terrain(pad_chunk, terrain)
+            # The rollouts poll the lander's contacts instead: the listener's Python callbacks
+            # cost a fifth of a bonus in contact states.
+            self._shadow.world.contactListener = None
             self._shadow_key = key
         return self._shadow
 
@@ -228,20 +268,58 @@ class EmpowermentBonus:
         u = self.rng.random((n, horizon, 3))
         actions = (u[:, :, 0] * N_ACTIONS).astype(np.int64)
         dispersion = (-1.0 + 2.0 * u[:, :, 1:]) / SCALE  # as the env: uniform(-1, 1) / SCALE
-        return _rollouts(shadow, snap, actions.tolist(), dispersion.tolist())
+        settled = is_settled(snap, shadow.terrain, horizon)
+        v_iters = self.config.settled_velocity_iterations if settled else VELOCITY_ITERATIONS
+        return _rollouts(
+            shadow, snap, actions.tolist(), dispersion.tolist(), v_iters, poll=not settled
+        )
+
+
+def is_settled(snap: Snapshot, terrain: Sequence[tuple[float, float]], horizon: int) -> bool:
+    """Whether rollouts of ``horizon`` steps from ``snap`` may use fewer velocity iterations.
+
+    True when both legs rest at their joint limits (within 0.01 rad, turning less than 1e-3 rad/s
+    against the lander) and no point of any body can reach the terrain within ``horizon`` steps,
+    even at its current speed plus ``_SPEED_MARGIN``: then the solver has only the two resting
+    joints to solve and no contact can begin (module docstring, "Velocity iterations").
+    """
+    lander = snap.lander
+    if snap.game_over or any(snap.leg_contacts):
+        return False
+    for leg, rest in zip(snap.legs, _LEG_REST, strict=True):
+        if abs(leg.angle - lander.angle - rest) > _LEG_REST_TOLERANCE:
+            return False
+        if abs(leg.angular_velocity - lander.angular_velocity) > _LEG_SETTLED_SPIN:
+            return False
+    bodies = (lander, *snap.legs)
+    speed = max(math.hypot(*b.linear_velocity) for b in bodies)
+    speed += abs(lander.angular_velocity) * _BODY_REACH + _SPEED_MARGIN
+    reach = horizon * TIME_STEP * speed + _BODY_REACH
+    x_lo = min(b.position[0] for b in bodies) - reach
+    x_hi = max(b.position[0] for b in bodies) + reach
+    top = 0.0  # the world's bottom edge
+    for (x1, y1), (x2, y2) in zip(terrain[:-1], terrain[1:], strict=True):
+        if x2 >= x_lo and x1 <= x_hi:
+            top = max(top, y1, y2)
+    return min(b.position[1] for b in bodies) - reach > top
 
 
 def rollout_final_positions(
-    shadow: AveLunarLander, snap: Snapshot, actions: np.ndarray, dispersion: np.ndarray
+    shadow: AveLunarLander,
+    snap: Snapshot,
+    actions: np.ndarray,
+    dispersion: np.ndarray,
+    velocity_iterations: int = VELOCITY_ITERATIONS,
 ) -> np.ndarray:
     """Final (x, y) in observation units of rollouts on ``shadow`` from ``snap``: the lean loop.
 
     ``actions`` is N x T (ints in 0..5), ``dispersion`` N x T x 2 (the env's two dispersion
     numbers per step, uniform in [-1/SCALE, 1/SCALE]). Row i starts from ``snap`` and takes
-    ``actions[i]``; it stops early at a crash or off screen (see the module docstring).
+    ``actions[i]``; it stops early at a crash or off screen (see the module docstring). Box2D
+    steps with ``velocity_iterations`` (the stock 180 unless given).
     """
     actions_l, dispersion_l = np.asarray(actions).tolist(), np.asarray(dispersion).tolist()
-    return np.array(_rollouts(shadow, snap, actions_l, dispersion_l))
+    return np.array(_rollouts(shadow, snap, actions_l, dispersion_l, velocity_iterations))
 
 
 def _rollouts(
@@ -249,24 +327,32 @@ def _rollouts(
     snap: Snapshot,
     actions: list[list[int]],
     dispersion: list[list[list[float]]],
+    v_iters: int,
+    poll: bool = True,
 ) -> list[tuple[float, float]]:
     # Python lists and floats throughout: numpy scalars in this loop would cost more than the
-    # bookkeeping of the physics itself.
+    # bookkeeping of the physics itself. ``poll``: test for a crash after each step (not needed
+    # when no contact can begin, see is_settled).
     lander, restore, step = shadow.lander, shadow.restore, shadow.world.Step
-    dt, v_iters, p_iters = TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS
+    dt, p_iters = TIME_STEP, POSITION_ITERATIONS
     (x, _), (vx, vy) = snap.lander.position, snap.lander.linear_velocity
     reach = len(actions[0]) * dt * (math.hypot(vx, vy) + _SPEED_MARGIN)
     check_edges = not reach < x < W - reach
     out = []
     for acts, disps in zip(actions, dispersion, strict=True):
         restore(snap)
+        crashed = snap.game_over
         for a, (d0, d1) in zip(acts, disps, strict=True):
             # Checked before each step, so a state that is already over takes no step at all.
             # Off screen is the env's |obs x| >= 1, i.e. x <= 0 or x >= W.
-            if shadow.game_over or (check_edges and not 0.0 < lander.position.x < W):
+            if crashed or (check_edges and not 0.0 < lander.position.x < W):
                 break
             apply_engines(lander, a, d0, d1)
             step(dt, v_iters, p_iters)
+            if poll:
+                # The env's crash: the lander body touches the ground (its fixture collides
+                # with nothing else). ``touching`` is what Box2D's BeginContact reports.
+                crashed = any(edge.contact.touching for edge in lander.contacts)
         p = lander.position
         out.append(((p.x - _X0) / _X_HALF, (p.y - _Y0) / _Y_HALF))
     return out

@@ -111,6 +111,9 @@ class EmpowermentConfig:
 
     n_rollouts: int
     horizon: int
+    settled_velocity_iterations: int = 10
+    """Box2D velocity iterations of rollouts from settled flight (optional key, default 10; see
+    ``study_server.lander.empowerment.EmpowermentConfig``)."""
 
 
 @dataclass(frozen=True)
@@ -201,8 +204,8 @@ class _Table:
             raise self.fail(name, f"must be in [{lo_s}, {hi_s}], got {_fmt(value)}")
         return value
 
-    def integer(self, name: str, lo: int | None = None) -> int:
-        value = self.get(name, int)
+    def integer(self, name: str, lo: int | None = None, **kw) -> int:
+        value = self.get(name, int, **kw)
         if lo is not None and value < lo:
             raise self.fail(name, f"must be >= {lo}, got {value}")
         return value
@@ -295,7 +298,11 @@ def load_protocol(
     condition_block = _block(top.sub("condition_block"), "condition")
 
     emp_t = top.sub("empowerment")
-    empowerment = EmpowermentConfig(emp_t.integer("n_rollouts", lo=2), emp_t.integer("horizon", 1))
+    empowerment = EmpowermentConfig(
+        emp_t.integer("n_rollouts", lo=2),
+        emp_t.integer("horizon", 1),
+        emp_t.integer("settled_velocity_iterations", 1, default=10),
+    )
     emp_t.done()
 
     cond_t = top.sub("conditions")

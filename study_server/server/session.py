@@ -645,6 +645,7 @@ class Session:
             n_rollouts=self.protocol.empowerment.n_rollouts,
             horizon=self.protocol.empowerment.horizon,
             estimator=cond.estimator,
+            settled_velocity_iterations=self.protocol.empowerment.settled_velocity_iterations,
         )
         return EmpowermentBonus(
             cfg, derive_seed(self.record.seeds["empowerment"], slot.block, slot.episode)
