@@ -6,7 +6,9 @@
   ``LunarLander.step`` as the original did, and with our leaner ``env.step``, at N=10, T=5,
   on the SAME states in the same run, called alternately so that load from other processes hits
   both alike; the naive one runs on a second env on the same terrain, set to each state first,
-  so the game itself stays exact. The note gives the speed-up. Also both at rest on the pad.
+  so the game itself stays exact. The note gives the speed-up and the share of settled states
+  (where ours uses 10 velocity iterations, see ``empowerment.is_settled``); a row beside it runs
+  ours with the stock 180 everywhere. Also both at rest on the pad.
 - ``Box2D world.Step``: one physics step alone (the bonus takes 50 of them), in flight (the
   play states without ground contact) and with both legs at rest on the pad.
 """
@@ -20,7 +22,12 @@ from dataclasses import replace
 import numpy as np
 
 from study_server.bench import Row, summarize, time_calls
-from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig, naive_bonus
+from study_server.lander.empowerment import (
+    EmpowermentBonus,
+    EmpowermentConfig,
+    is_settled,
+    naive_bonus,
+)
 from study_server.lander.env import (
     CHUNK_X,
     LEG_DOWN,
@@ -86,6 +93,8 @@ def measure(cfg) -> list[Row]:
     config = EmpowermentConfig()
     n, h = config.n_rollouts, config.horizon
     ours = EmpowermentBonus(config, seed=cfg.seed)
+    # The same loop with the stock 180 velocity iterations from every state.
+    ours_stock = EmpowermentBonus(replace(config, settled_velocity_iterations=180), seed=cfg.seed)
     naive_rng = np.random.default_rng(cfg.seed)
 
     def naive(live: AveLunarLander) -> float:
@@ -96,6 +105,7 @@ def measure(cfg) -> list[Row]:
 
     pilot = np.random.default_rng(cfg.seed + 1)
     t_env, t_ours, t_naive, t_naive_env, t_flight = [], [], [], [], []
+    t_stock, settled = [], []
     for ep in range(episodes):
         env = AveLunarLander()
         env.reset(seed=cfg.seed + ep)
@@ -105,13 +115,18 @@ def measure(cfg) -> list[Row]:
         if ep == 0:  # warm-up, untimed
             for _ in range(5):
                 ours(env)
+                ours_stock(env)
                 naive(live)
                 naive_env(live)
         done = False
         while not done:
             snap = env.snapshot()
             live.restore(snap)
-            calls = [(t_ours, ours, env), (t_naive, naive, live), (t_naive_env, naive_env, live)]
+            settled.append(is_settled(snap, env.terrain, h))
+            calls = [
+                (t_ours, ours, env), (t_stock, ours_stock, env),
+                (t_naive, naive, live), (t_naive_env, naive_env, live),
+            ]  # fmt: skip
             # Alternate the order so that none always runs with a warmer cache.
             for out, fn, arg in calls if len(t_ours) % 2 == 0 else calls[::-1]:
                 live.restore(snap)
@@ -142,6 +157,7 @@ def measure(cfg) -> list[Row]:
     # Paired per state (both timed back to back): robust to load that drifts during the run.
     ratio = np.median(np.array(t_naive) / np.array(t_ours))
     ratio_env = np.median(np.array(t_naive_env) / np.array(t_ours))
+    ratio_stock = np.median(np.array(t_naive) / np.array(t_stock))
     ratio_rest = np.median(t_rest_naive) / np.median(t_rest_ours)
     floor, floor_rest = 50e3 * np.median(t_flight), 50e3 * np.median(t_contact)
     bound = 1e3 * np.median(t_naive_env) / floor
@@ -154,8 +170,15 @@ def measure(cfg) -> list[Row]:
             SECTION,
             f"empowerment bonus N={n} T={h}, ours (shadow, lean loop)",
             t_ours,
-            f"{play}; {ratio:.2f}x less than naive with gymnasium's step, {ratio_env:.2f}x less"
-            " than naive with our env.step (medians of per-state ratios)",
+            f"{play}, {100 * np.mean(settled):.0f}% of them settled (10 velocity iterations);"
+            f" {ratio:.2f}x less than naive with gymnasium's step, {ratio_env:.2f}x less than"
+            " naive with our env.step (medians of per-state ratios)",
+        ),
+        summarize(
+            SECTION,
+            "empowerment bonus, ours with the stock 180 velocity iterations everywhere",
+            t_stock,
+            f"same states; {ratio_stock:.2f}x less than naive with gymnasium's step",
         ),
         summarize(
             SECTION,
@@ -168,7 +191,7 @@ def measure(cfg) -> list[Row]:
             "empowerment bonus, naive in place, our env.step",
             t_naive_env,
             f"same states; naive env.step / (50 x world.Step) = {bound:.2f}: the most any"
-            " loop over Box2D could gain",
+            " loop over Box2D's stock step could gain",
         ),
         summarize(
             SECTION,
