@@ -71,9 +71,9 @@ rollouts: 3 to 60 iterations all land within 1.9e-6 m of 180, which is also how 
 180 iterations land apart (the warm-start state a previous rollout leaves behind); 2 iterations
 within 3.8e-6 m, 1 iteration 1e-3 m. In states that are not settled, fewer iterations do matter:
 while the legs swing out after a reset, 30 iterations move a rollout by up to 2.4e-4 m, and with
-a leg on the ground 10 iterations change ``trace`` by 160 % (median). About two thirds of the states
-of random play are settled; ``tests/test_empowerment.py`` checks the 1e-5 m agreement and that the
-clearance test is conservative. ``settled_velocity_iterations=180`` gives the stock physics
+a leg on the ground 10 iterations change ``trace`` by 160 % (median). About two thirds of the
+states of random play are settled; ``tests/test_empowerment.py`` checks the 1e-5 m agreement and
+that the clearance test is conservative. ``settled_velocity_iterations=180`` gives the stock physics
 everywhere (the study copilots shipped before this option were trained that way).
 
 ## Terminal states inside a rollout
