@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -129,15 +130,22 @@ def test_simulate_tiny(tmp_path):
     if not full.exists():
         pytest.skip("no shipped full pilot")
     out = tmp_path / "sim.md"
-    SimulateConfig(
+    cfg = SimulateConfig(
         pilots=("sensor",), seeds=(0,), train_episodes=2, eval_episodes=2, max_steps=60,
+        train_eval_every=1, train_eval_episodes=1,
         full_pilot=str(full), checkpoint_dir=str(tmp_path / "ck"), out=str(out), quiet=True,
-    ).run()  # fmt: skip
+    )  # fmt: skip
+    cfg.run()
     text = out.read_text()
     assert "| sensor |" in text and "| full |" in text and "58.2" in text
+    assert "| sensor | emp |" in text  # the outcome table
+    assert "best of frozen evaluations every 1 episodes" in text
     rows = out.with_suffix(".csv").read_text().splitlines()
     assert len(rows) == 1 + 4  # full alone + sensor x {none, noemp, emp}
     assert (tmp_path / "ck" / "sensor_emp_s0.pt").exists()
+    # Reusing copilots trained with another c_emp would mislabel the table: refused.
+    with pytest.raises(SystemExit, match=r"sensor_emp_s0.pt: trained differently .*c_emp"):
+        replace(cfg, c_emp=0.01).run()
 
 
 def test_pretrain_keeps_the_best_evaluated_weights(tmp_path):

@@ -116,12 +116,14 @@ class SimulateConfig:
 
     def _copilot(self, pilot: str, condition: str, seed: int) -> tuple[Copilot, dict]:
         path = copilot_path(self.checkpoint_dir, pilot, condition, seed)
+        c_emp = self.c_emp if condition == "emp" else 0.0
         if self.reuse and path.exists():
             copilot = Copilot.load(path, seed=seed)
             manifest = json.loads(path.with_suffix(".json").read_text())
+            self._check_reused(path, manifest, pilot, c_emp, seed)
         else:
             cfg = PretrainConfig(
-                pilot=pilot, c_emp=self.c_emp if condition == "emp" else 0.0,
+                pilot=pilot, c_emp=c_emp,
                 episodes=self.train_episodes, steps=self.train_steps, seed=seed, out=str(path),
                 estimator=self.estimator, full_pilot=self.full_pilot, max_steps=self.max_steps,
                 eval_every=self.train_eval_every, eval_episodes=self.train_eval_episodes,
@@ -134,10 +136,31 @@ class SimulateConfig:
             "train_success_last_100": manifest["success_rate_last_100"],
             "c_emp": manifest["config"]["c_emp"],
             "estimator": manifest["config"]["estimator"],
+            "selection": manifest.get("selection", {}).get("method", "last weights"),
+            "selected_episodes_trained": manifest.get("selection", {}).get(
+                "selected_episodes_trained"
+            ),
             "checkpoint": str(path),
             "checkpoint_sha256": copilot.sha256,
         }
         return copilot, info
+
+    def _check_reused(self, path: Path, manifest: dict, pilot: str, c_emp: float, seed: int):
+        """A reused copilot must have been trained as this command would train it."""
+        config = manifest["config"]
+        want = {
+            "pilot": pilot, "c_emp": c_emp, "seed": seed, "max_steps": self.max_steps,
+            "full_pilot": self.full_pilot,
+        }  # fmt: skip
+        if c_emp > 0:
+            want["estimator"] = self.estimator
+        wrong = {k: (config.get(k), v) for k, v in want.items() if config.get(k) != v}
+        if wrong:
+            detail = ", ".join(f"{k} is {have!r}, not {v!r}" for k, (have, v) in wrong.items())
+            raise SystemExit(
+                f"{path}: trained differently from what this command asks ({detail}); "
+                "pass another --checkpoint-dir or --no-reuse"
+            )
 
     def _row(self, pilot: str, condition: str, seed: int, episodes: list[dict], train) -> dict:
         outcomes = [e["outcome"] for e in episodes]
@@ -210,7 +233,32 @@ class SimulateConfig:
                 f"| {p} | {cell(p, 'none')} | {cell(p, 'noemp')} | {cell(p, 'emp')} | "
                 f"{paper(pn[0])} / {paper(pn[1])} / {paper(pn[2])} |"
             )
+        lines += [
+            "",
+            "How the episodes ended (% of episodes, mean over seeds) and how often the executed"
+            " action was not the pilot's:",
+            "",
+            "| pilot | copilot | success | crash | off screen | timeout | asleep off pad |"
+            " overrides |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for p in ("full", *self.pilots):
+            for condition in ("none", "noemp", "emp"):
+                sel = [r for r in rows if r["pilot"] == p and r["condition"] == condition]
+                if not sel:
+                    continue
+                cells = [
+                    f"{np.mean([r[k] for r in sel]):.1f}"
+                    for k in (
+                        "success_pct", "crash_pct", "off_screen_pct", "timeout_pct",
+                        "asleep_off_pad_pct",
+                    )
+                ]  # fmt: skip
+                overrides = f"{np.mean([r['override_rate'] for r in sel]):.2f}"
+                lines.append(f"| {p} | {condition} | {' | '.join(cells)} | {overrides} |")
         trained = [r for r in rows if r["condition"] != "none"]
+        selections = sorted({r["selection"] for r in trained})
+        picked = sorted({r["selected_episodes_trained"] for r in trained} - {None})
 
         def span(values) -> str:
             lo, hi = min(values), max(values)
@@ -234,6 +282,9 @@ class SimulateConfig:
             " alpha per pilot: "
             + ", ".join(f"{p} {DEFAULT_ALPHA[p]}" for p in self.pilots)
             + ". Evaluation is frozen (no learning, no bonus) on seeds disjoint from training.",
+            f"- Copilot weights: {'; '.join(selections)}"
+            + (f" (selected after {', '.join(map(str, picked))} episodes)" if picked else "")
+            + ".",
             f"- Episodes up to {self.max_steps} steps.",
             f"- Code: {version['commit']} (dirty: {version['dirty']}). Wall time {seconds / 60:.1f}"
             " min for this command (reused copilots were trained before it).",
