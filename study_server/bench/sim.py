@@ -170,7 +170,8 @@ def measure(cfg) -> list[Row]:
             SECTION,
             f"empowerment bonus N={n} T={h}, ours (shadow, lean loop)",
             t_ours,
-            f"{play}, {100 * np.mean(settled):.0f}% of them settled (10 velocity iterations);"
+            f"{play}, {100 * np.mean(settled):.0f}% of them settled"
+            f" ({config.settled_velocity_iterations} velocity iterations);"
             f" {ratio:.2f}x less than naive with gymnasium's step, {ratio_env:.2f}x less than"
             " naive with our env.step (medians of per-state ratios)",
         ),
