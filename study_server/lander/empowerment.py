@@ -62,19 +62,19 @@ sim`` measures all of it beside the naive approach.
 ## Velocity iterations: fewer only where they change nothing
 Box2D's ``world.Step`` with the stock 180 velocity iterations is most of the cost: in flight one
 step takes about nine times as long as with 10 iterations. They solve the two leg joints and any
-ground contacts. From a *settled* state (``is_settled``: both legs resting at their joint
-limits, turning less than 1e-3 rad/s against the lander, and no point of any body able to reach
-the terrain within T steps even at its speed plus 20 m/s) there are only the two resting joints,
-already warm-started, and ``EmpowermentConfig.settled_velocity_iterations`` (default 10)
-iterations are used; every other state gets the stock 180. Measured on 1293 settled states of 20 random-play episodes, random
-rollouts: 3 to 60 iterations all land within 1.9e-6 m of 180, which is also how far two runs of
-180 iterations land apart (the warm-start state a previous rollout leaves behind); 2 iterations
-within 3.8e-6 m, 1 iteration 1e-3 m. In states that are not settled, fewer iterations do matter:
-while the legs swing out after a reset, 30 iterations move a rollout by up to 2.4e-4 m, and with
-a leg on the ground 10 iterations change ``trace`` by 160 % (median). About two thirds of the
-states of random play are settled; ``tests/test_empowerment.py`` checks the 1e-5 m agreement and
-that the clearance test is conservative. ``settled_velocity_iterations=180`` gives the stock physics
-everywhere (the study copilots shipped before this option were trained that way).
+ground contacts. From a *settled* state (``is_settled``: both legs resting at their joint limits,
+turning less than 1e-3 rad/s against the lander, and no point of any body able to reach the terrain
+within T steps even at its speed plus 20 m/s) there are only the two resting joints, already
+warm-started, and ``EmpowermentConfig.settled_velocity_iterations`` (default 10) iterations are
+used; every other state gets the stock 180. Measured on 1293 settled states of 20 random-play
+episodes, random rollouts: 3 to 60 iterations all land within 1.9e-6 m of 180, which is also how
+far two runs of 180 iterations land apart (the warm-start state a previous rollout leaves behind);
+2 iterations within 3.8e-6 m, 1 iteration 1e-3 m. In states that are not settled, fewer iterations
+do matter: while the legs swing out after a reset, 30 iterations move a rollout by up to 2.4e-4 m,
+and with a leg on the ground 10 iterations change ``trace`` by 160 % (median). About two thirds of
+the states of random play are settled; ``tests/test_empowerment.py`` checks the 1e-5 m agreement
+and that the clearance test is conservative. ``settled_velocity_iterations=180`` gives the stock
+physics everywhere (the study copilots shipped before this option were trained that way).
 
 ## Terminal states inside a rollout
 A rollout stops early where the real episode would end physically: when the lander body touches
