@@ -281,6 +281,8 @@ def test_config_is_validated():
         EmpowermentConfig(n_rollouts=1)
     with pytest.raises(ValueError):
         EmpowermentConfig(horizon=0)
+    with pytest.raises(ValueError, match="settled_velocity_iterations"):
+        EmpowermentConfig(settled_velocity_iterations=0)
 
 
 def _play_states(episodes: int, seed: int = 0):
