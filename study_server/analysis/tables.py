@@ -38,8 +38,8 @@ PAPER_TABLE4 = {
     "The copilot's actions made parts of the task easier.": (6.4, 5.55, 0.001, 0.007),
     "The copilot's assistance increased my performance at the task.": (6.4, 5.6, 0.032, 0.21),
 }
-# Simulation table (% success, 100 episodes, 10 seeds): no copilot, copilot no-emp, emp. The
-# same numbers as study_server.copilot.simulate.PAPER, repeated so the analysis need not import
+# Simulation table (% success, 100 episodes, 10 seeds): no copilot, copilot no-emp, emp. Kept
+# here, not in study_server.copilot.simulate (which uses it), so the analysis need not import
 # torch (7 s on a loaded machine) just to print them.
 PAPER_SIMULATION = {
     "full": (58.2, None, None),

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from study_server.analysis.tables import PAPER_SIMULATION
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import command_line
 from study_server.copilot.train import (
@@ -31,14 +32,6 @@ from study_server.copilot.train import (
 from study_server.lander.pilots import make_pilot
 from study_server.provenance import atomic_write_bytes, git_version
 
-# Paper (AvE, Lunar Lander, best copilot, % successful landings in 100 episodes, 10 seeds).
-PAPER = {
-    "full": (58.2, None, None),
-    "noop": (0.0, 5.9, 9.7),
-    "laggy": (11.9, 38.4, 37.3),
-    "noisy": (11.6, 8.5, 30.7),
-    "sensor": (0.0, 2.8, 10.8),
-}
 CONDITIONS = ("none", "noemp", "emp")
 
 
@@ -226,9 +219,9 @@ class SimulateConfig:
             "|---|---|---|---|---|",
         ]
         full_cell = cell("full", "none")
-        lines.append(f"| full | {full_cell} | | | {paper(PAPER['full'][0])} / / |")
+        lines.append(f"| full | {full_cell} | | | {paper(PAPER_SIMULATION['full'][0])} / / |")
         for p in self.pilots:
-            pn = PAPER.get(p, (None, None, None))
+            pn = PAPER_SIMULATION.get(p, (None, None, None))
             lines.append(
                 f"| {p} | {cell(p, 'none')} | {cell(p, 'noemp')} | {cell(p, 'emp')} | "
                 f"{paper(pn[0])} / {paper(pn[1])} / {paper(pn[2])} |"
