@@ -210,7 +210,8 @@ def test_unknown_and_missing_token(protocol, page, tmp_path):
         client = wait_for(lambda: app.client_for(record.id), 30, "the typed code to attach")
         page.get_by_role("button", name="I agree").wait_for()
         # The code went into the URL: a reload resumes without typing it again.
-        assert f"p={token}" in page.url
+        # The page runs the server's script asynchronously to drawing the GUI: wait, don't race.
+        page.wait_for_url(f"**/?p={token}", timeout=10_000)
         page.reload()
         wait_for(lambda: (c := app.client_for(record.id)) is not client and c, 60, "reload")
         page.get_by_role("button", name="I agree").wait_for()

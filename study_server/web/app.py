@@ -269,10 +269,11 @@ class ClientApp:
     def submit_code(self, code: str) -> str | None:
         if not code:
             return "Please type your participant code."
-        err = self._attach(code)
-        if err is None:
+        # The URL learns the code before the next page is drawn, so a reload as soon as that page
+        # shows resumes it; an unknown code never reaches the URL.
+        if self.app.store.by_token(code) is not None:
             self.bridge.remember_token(code)
-        return err
+        return self._attach(code)
 
     def close(self) -> None:
         self.post(lambda: self.detach(show_elsewhere=False))
