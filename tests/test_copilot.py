@@ -11,6 +11,7 @@ import torch
 
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import load_qnet, manifest_path, save_qnet, sha256_file
+from study_server.copilot.dqn import DQNConfig, DQNLearner
 from study_server.copilot.network import DuelingQNet, QEvaluator
 from study_server.copilot.observation import COPILOT_OBS_DIM, HISTORY, CopilotObservation
 from study_server.copilot.replay import ReplayBuffer
@@ -134,8 +135,6 @@ def test_learner_matches_a_plain_per_tensor_update():
     """Flat parameters, fused Adam, the 2B-row forward: the same numbers as the plain way."""
     import torch.nn.functional as F
 
-    from study_server.copilot.dqn import DQNConfig, DQNLearner
-
     cfg = DQNConfig(target_update_every=7, max_grad_norm=0.05)  # small: clipping binds
     learner = DQNLearner(9, 6, cfg, seed=0)
     ref_q, ref_t = DuelingQNet(9, seed=0), DuelingQNet(9, seed=0)
@@ -249,3 +248,44 @@ def test_copilot_finetune_waits_for_a_batch_then_trains_within_budget():
     assert r["updates"] == 10 and r["loss"] > 0 and cop.sha256 != sha0
     r = cop.finetune(10**6, 0.05)  # the time budget binds
     assert 0 < r["updates"] < 10**6 and r["seconds"] < 0.5
+
+
+def test_copilot_saved_with_its_learner_trains_on_as_if_never_stopped(tmp_path):
+    """Stop after fine-tune 1 (weights + learner state to disk), rebuild from disk with the same
+    transitions, fine-tune again: bit-identical to the copilot that never stopped. Rebuilt
+    without the learner state (fresh Adam, target, sampler) it is not."""
+    rng = np.random.default_rng(0)
+    episodes = [
+        [(rng.standard_normal(129), int(rng.integers(6)), float(rng.standard_normal()),
+          rng.standard_normal(129), bool(rng.random() < 0.05)) for _ in range(n)]
+        for n in (80, 120)
+    ]  # fmt: skip
+    base = tmp_path / "pretrained.pt"
+    Copilot(seed=3).save(base)
+    # target_update_every 50: the target copy falls between the two fine-tunes.
+    dqn = DQNConfig(target_update_every=50)
+
+    def fed(copilot, eps):
+        for ep in eps:
+            for t in ep:
+                copilot.add_transition(*t)
+        return copilot
+
+    live = fed(Copilot.load(base, seed=7, dqn=dqn), episodes[:1])
+    assert live.finetune(70, 60.0)["updates"] == 70
+    live.save(tmp_path / "ft1.pt")
+    learner_sha = live.save_learner(tmp_path / "ft1.learner.pt")
+    fed(live, episodes[1:])
+    live.finetune(70, 60.0)
+
+    resumed = fed(Copilot.load(tmp_path / "ft1.pt", seed=7, dqn=dqn), episodes)
+    resumed.load_learner(tmp_path / "ft1.learner.pt", learner_sha)
+    resumed.finetune(70, 60.0)
+    assert resumed.sha256 == live.sha256
+    assert torch.equal(resumed.learner._flat_target, live.learner._flat_target)
+
+    fresh = fed(Copilot.load(tmp_path / "ft1.pt", seed=7, dqn=dqn), episodes)
+    fresh.finetune(70, 60.0)
+    assert fresh.sha256 != live.sha256
+    with pytest.raises(ValueError, match="sha256"):
+        resumed.load_learner(tmp_path / "ft1.learner.pt", "0" * 64)

@@ -153,6 +153,65 @@ def test_crash_before_finetune_reruns_it(tmp_path):
         registry.close_all()
 
 
+def test_rerun_finetune_after_a_crash_is_bit_identical(tmp_path):
+    """A kill during a condition's second fine-tune: the rerun after the restart writes the very
+    checkpoint and learner state the killed run wrote (weights, target, Adam, update count and
+    sampler all restored). A folder from before learner states resumes too, with a fresh Adam,
+    and then trains to other weights: the comparison has teeth."""
+    budget = "finetune_budget_s = 0.2"
+    protocol_path = smoke_protocol(tmp_path, **{budget: "finetune_budget_s = 60"})
+    fp = full_pilot(tmp_path)
+    data = tmp_path / "participants"
+    registry, s = resume_new(data, protocol_path, fp)
+    try:
+        s.accept_consent()
+        s.finish_instructions()
+        for _ in range(4):  # practice x 2, then the first condition twice
+            wait_for(s, lambda v: v.can_start)
+            n = len(s.outcomes())
+            s.press_start()
+            wait_for(s, lambda v, n=n: len(s.outcomes()) > n)
+        s.wait_idle(30)
+    finally:
+        registry.close_all()
+    pdir = data / "P001"
+    log = pdir / "events.jsonl"
+    lines = log.read_text().splitlines(keepends=True)
+    ft = [e for e in read_events(pdir) if e["type"] == "finetune"]
+    assert [e["episode_key"] for e in ft] == ["b1e01a1", "b1e02a1"]
+    assert all(e["updates"] == e["requested_updates"] for e in ft)  # no budget cut: comparable
+    killed = ft[1]
+    cut = max(i for i, line in enumerate(lines) if '"type": "episode_end"' in line)
+    assert '"b1e02a1"' in lines[cut] and '"finetune"' in "".join(lines[cut + 1 :])
+
+    def rerun(prefix: list[str]) -> dict:
+        log.write_text("".join(prefix))
+        registry, s = resume(data, protocol_path, "P001", "noop", fp)
+        try:
+            wait_for(s, lambda v: v.can_start)
+        finally:
+            registry.close_all()
+        return [e for e in read_events(pdir) if e["type"] == "finetune"][-1]
+
+    again = rerun(lines[: cut + 1])
+    assert again["episode_key"] == "b1e02a1"
+    assert again["previous_sha256"] == ft[0]["checkpoint_sha256"]
+    assert again["checkpoint_sha256"] == killed["checkpoint_sha256"]
+    assert again["learner_state_sha256"] == killed["learner_state_sha256"]
+    assert again["loss"] == killed["loss"]
+
+    # The same folder as an older server wrote it: no learner state in the first fine-tune.
+    old = [
+        line.replace(f', "learner_state": "{ft[0]["learner_state"]}"', "")
+        if '"finetune"' in line else line
+        for line in lines[: cut + 1]
+    ]  # fmt: skip
+    assert sum('"learner_state"' in line for line in old) == 0
+    fresh = rerun(old)
+    assert fresh["previous_sha256"] == ft[0]["checkpoint_sha256"]
+    assert fresh["checkpoint_sha256"] != killed["checkpoint_sha256"]
+
+
 def resume_new(data: Path, protocol_path: Path, fp: Path):
     protocol = load_protocol(protocol_path)
     store = ParticipantStore(data)

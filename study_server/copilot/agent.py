@@ -14,12 +14,14 @@ does exactly this.
 Fine-tuning (the human study): ``Copilot.load`` really loads the pretrained weights (the
 original's loader re-initialised them), the target network starts as a copy of them, and the
 replay buffer starts empty, so it holds only this participant's transitions. Adam starts fresh
-(its moments belong to the pretraining data). ``finetune`` trains once the buffer holds one batch
-(``finetune_learning_starts = batch_size = 32``), not after 1000 steps as pretraining does: the
-1000-step warm-up exists to give a *random* network something to fit, while a pretrained one can
-learn from the first episode, and a participant's first episode may be well under 1000 (or even
-500) steps. Not thread-safe: do not ``act`` while ``finetune`` runs (the study runs it between
-episodes).
+(its moments belong to the pretraining data). After that, a fine-tuned copilot saved with
+``save_learner`` and brought back by ``load`` + the same transitions + ``load_learner``
+continues training bit for bit as if it had never stopped (what a server restart needs).
+``finetune`` trains once the buffer holds one batch (``finetune_learning_starts = batch_size =
+32``), not after 1000 steps as pretraining does: the 1000-step warm-up exists to give a *random*
+network something to fit, while a pretrained one can learn from the first episode, and a
+participant's first episode may be well under 1000 (or even 500) steps. Not thread-safe: do
+not ``act`` while ``finetune`` runs (the study runs it between episodes).
 """
 
 from __future__ import annotations
@@ -29,7 +31,14 @@ import time
 
 import numpy as np
 
-from study_server.copilot.checkpoint import load_qnet, qnet_bytes, save_qnet, sha256_bytes
+from study_server.copilot.checkpoint import (
+    load_learner_state,
+    load_qnet,
+    qnet_bytes,
+    save_learner_state,
+    save_qnet,
+    sha256_bytes,
+)
 from study_server.copilot.dqn import DQNConfig, DQNLearner
 from study_server.copilot.network import DuelingQNet, QEvaluator
 from study_server.copilot.observation import COPILOT_OBS_DIM, CopilotObservation
@@ -87,6 +96,14 @@ class Copilot:
         digest = save_qnet(path, self.learner.q, manifest)
         self._sha256 = digest
         return digest
+
+    def save_learner(self, path: str | os.PathLike) -> str:
+        """Atomically write the training state beside the weights; returns the file's sha256."""
+        return save_learner_state(path, self.learner.training_state())
+
+    def load_learner(self, path: str | os.PathLike, expected_sha256: str | None = None) -> None:
+        """Restore target, Adam, update count and sampler saved by ``save_learner``."""
+        self.learner.load_training_state(load_learner_state(path, expected_sha256))
 
     # ---- acting ----
     def reset_episode(self) -> None:

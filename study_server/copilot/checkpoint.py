@@ -7,6 +7,8 @@
 - The sha256 of the file's bytes names the weights; the manifest (``x.pt`` -> ``x.json``) records
   it together with whatever the writer wants to keep (command line, config, code version, ...).
   ``load_checkpoint`` checks the hash against the manifest when there is one.
+- A learner-state file (``save_learner_state``) holds the rest of a training run in progress
+  (target weights, Adam, update count, sampler RNG), so a resumed fine-tune continues exactly.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from study_server.copilot.network import DuelingQNet
 from study_server.provenance import atomic_write_bytes
 
 FORMAT = "study_server.qnet/1"
+LEARNER_FORMAT = "study_server.learner/1"
 
 
 def manifest_path(path: str | os.PathLike) -> Path:
@@ -89,6 +92,32 @@ def load_qnet(path: str | os.PathLike, verify: bool = True) -> tuple[DuelingQNet
     net = DuelingQNet(int(payload["obs_dim"]), int(payload["n_actions"]))
     net.load_state_dict(payload["state_dict"])
     return net, digest
+
+
+def learner_bytes(state: dict) -> bytes:
+    """The bytes of a learner-state file (``DQNLearner.training_state``): same state, same bytes."""
+    buf = io.BytesIO()
+    torch.save({"format": LEARNER_FORMAT, "state": state}, buf)
+    return buf.getvalue()
+
+
+def save_learner_state(path: str | os.PathLike, state: dict) -> str:
+    """Atomically write a learner state; returns the file's sha256."""
+    data = learner_bytes(state)
+    atomic_write_bytes(path, data)
+    return sha256_bytes(data)
+
+
+def load_learner_state(path: str | os.PathLike, expected_sha256: str | None = None) -> dict:
+    """Read a learner state written by ``save_learner_state`` (hash checked when given)."""
+    data = Path(path).read_bytes()
+    digest = sha256_bytes(data)
+    if expected_sha256 is not None and digest != expected_sha256:
+        raise ValueError(f"{path}: sha256 {digest} != {expected_sha256} recorded")
+    payload = torch.load(io.BytesIO(data), weights_only=True)
+    if payload.get("format") != LEARNER_FORMAT:
+        raise ValueError(f"{path}: not a {LEARNER_FORMAT} file (format={payload.get('format')!r})")
+    return payload["state"]
 
 
 def command_line() -> list[str]:

@@ -20,6 +20,7 @@ Where the time of one update goes, and what this module does about it (``study-s
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
 
 import torch
@@ -93,6 +94,25 @@ class DQNLearner:
             cfg.buffer_size, obs_dim, cfg.batch_size, seed=seed + 1, gamma=cfg.gamma
         )
         self.n_updates = 0
+
+    def training_state(self) -> dict:
+        """What training needs, beyond the online weights and the buffer's contents, to go on
+        exactly as if never stopped: target weights, Adam's moments, the update count (it times
+        the target copies) and the batch sampler's RNG."""
+        return {
+            "target": self._flat_target.detach().clone(),
+            "optimizer": self.optimizer.state_dict(),
+            "n_updates": self.n_updates,
+            "sampler": json.dumps(self.buffer.rng.bit_generator.state),
+        }
+
+    def load_training_state(self, state: dict) -> None:
+        """Undo ``training_state``; the online weights and the buffer are loaded separately."""
+        with torch.no_grad():
+            self._flat_target.copy_(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.n_updates = int(state["n_updates"])
+        self.buffer.rng.bit_generator.state = json.loads(state["sampler"])
 
     def sync_target(self) -> None:
         with torch.no_grad():

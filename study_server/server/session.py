@@ -26,8 +26,10 @@ Resume: a Session built on a participant folder with events reads ``events.jsonl
 the participant was; an episode that started and never ended (the server died) gets an
 ``episode_aborted`` event and is played again with the same number and seed, attempt + 1.
 The copilot of each condition comes back from its latest fine-tuned checkpoint (sha256 checked
-against the ``finetune`` event) and its replay buffer from the saved ``transitions/*.npz``; a
-fine-tune that the crash cut off is run again before the next start.
+against the ``finetune`` event), its replay buffer from the saved ``transitions/*.npz`` and the
+rest of its training (target, Adam, update count, sampler RNG) from the learner state saved with
+that checkpoint, so its training goes on exactly as without the crash; a fine-tune that the crash
+cut off is run again before the next start.
 """
 
 from __future__ import annotations
@@ -230,6 +232,8 @@ class _CopilotState:
     checkpoint: Path  # where it loads from (protocol's, or the latest fine-tuned one)
     expected_sha256: str | None = None
     feed_keys: list[str] = field(default_factory=list)  # episodes whose transitions to replay
+    learner: Path | None = None  # training state of the latest fine-tune (None: fresh Adam)
+    learner_sha256: str | None = None
     copilot: object | None = None  # agent.Copilot once loaded
 
 
@@ -669,6 +673,8 @@ class Session:
                 )
             tr = [self._load_transitions(k) for k in st.feed_keys]
             self._feed(copilot, tr)
+            if st.learner is not None:
+                copilot.load_learner(st.learner, st.learner_sha256)
             st.copilot = copilot
         return st.copilot
 
@@ -691,6 +697,8 @@ class Session:
         rel = Path("checkpoints") / f"{p.condition}_{p.episode_key}.pt"
         (self.pdir / rel.parent).mkdir(exist_ok=True)
         sha = copilot.save(self.pdir / rel)
+        learner_rel = rel.with_suffix(".learner.pt")
+        learner_sha = copilot.save_learner(self.pdir / learner_rel)
         self.recorder.event(
             "finetune",
             condition=p.condition,
@@ -703,9 +711,12 @@ class Session:
             checkpoint=str(rel),
             checkpoint_sha256=sha,
             previous_sha256=before,
+            learner_state=str(learner_rel),
+            learner_state_sha256=learner_sha,
         )
         st = self._copilots[p.condition]
         st.checkpoint, st.expected_sha256 = self.pdir / rel, sha
+        st.learner, st.learner_sha256 = self.pdir / learner_rel, learner_sha
 
     # ------------------------------------------------------------ resume
 
@@ -758,6 +769,10 @@ class Session:
                 if e.get("type") == "finetune":
                     st.checkpoint = self.pdir / e["checkpoint"]
                     st.expected_sha256 = e["checkpoint_sha256"]
+                    # Folders written before learner states existed resume with a fresh Adam.
+                    learner = e.get("learner_state")
+                    st.learner = self.pdir / learner if learner else None
+                    st.learner_sha256 = e.get("learner_state_sha256")
                 elif e.get("type") == "episode_start":
                     st.expected_sha256 = e.get("copilot_sha256")
             cond = self.protocol.conditions[name]
