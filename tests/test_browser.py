@@ -217,6 +217,19 @@ def test_unknown_and_missing_token(protocol, page, tmp_path):
         page.get_by_role("button", name="I agree").wait_for()
 
 
+def test_withdrawn_link_shows_the_end_and_records_nothing(protocol, page, tmp_path):
+    data = tmp_path / "participants"
+    store = ParticipantStore(data)
+    record, token = store.create(protocol)
+    store.withdraw(record.id, reason="test")
+    before = (store.dir(record.id) / "events.jsonl").read_bytes()
+    with running_app(protocol, data) as app:
+        page.goto(app.url(token))
+        page.get_by_text("This session has ended.").wait_for(timeout=60_000)
+        assert app.registry.live() == [] and app.client_for(record.id) is None
+    assert (store.dir(record.id) / "events.jsonl").read_bytes() == before
+
+
 def test_second_window_takes_over(protocol, browser, tmp_path):
     data = tmp_path / "participants"
     _, token = ParticipantStore(data).create(protocol)

@@ -113,7 +113,12 @@ def test_transition_table_is_one_path_from_consent_to_done():
     for event in (Event.SUBMIT_SURVEY, Event.FINISH_DEBRIEF):
         phase = TRANSITIONS[(phase, event)]
     assert phase == Phase.DONE
-    assert not any(p == Phase.DONE for p, _ in TRANSITIONS)  # nothing leaves DONE
+    # Only a withdrawal leaves DONE; it ends any phase but PLAYING; nothing leaves WITHDRAWN.
+    assert [e for p, e in TRANSITIONS if p == Phase.DONE] == [Event.WITHDRAW]
+    withdrawable = {p for p, e in TRANSITIONS if e == Event.WITHDRAW}
+    assert withdrawable == set(Phase) - {Phase.PLAYING, Phase.WITHDRAWN}
+    assert all(TRANSITIONS[(p, Event.WITHDRAW)] == Phase.WITHDRAWN for p in withdrawable)
+    assert not any(p == Phase.WITHDRAWN for p, _ in TRANSITIONS)
 
 
 def test_out_of_order_events_are_refused(tmp_path):

@@ -16,7 +16,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
-from study_server.server.storage import PID_RE, ParticipantRecord, read_jsonl, status_from_events
+from study_server.server.storage import (
+    PID_RE,
+    ParticipantRecord,
+    read_jsonl,
+    read_withdrawal,
+    status_from_events,
+)
 
 PRACTICE = "practice"  # the condition name of the solo practice block in the tidy rows
 
@@ -159,13 +165,19 @@ def load_participant(pdir: Path, read_steps: bool = True) -> Participant:
     record = _record(pdir)
     if record.id != pid:
         raise _Excluded("corrupt", f"participant.json says id {record.id!r} in folder {pid}")
+    marker = read_withdrawal(pdir)
+    if marker is not None and marker.get("data_deleted"):  # nothing left to look at
+        why = marker.get("reason")
+        raise _Excluded("withdrawn", "withdrew" + (f": {why}" if why else "") + ", data deleted")
     events, warnings = _events(pdir)
-    status = status_from_events(events)
+    status = "withdrawn" if marker is not None else status_from_events(events)
     protocol = _protocol(pdir, record)
     episodes = episodes_from_events(pid, events, record)
 
     if status == "withdrawn":
-        why = next((e.get("reason") for e in events if e.get("type") == "withdrawn"), None)
+        why = (marker or {}).get("reason") or next(
+            (e.get("reason") for e in events if e.get("type") == "withdrawn"), None
+        )
         raise _Excluded("withdrawn", "withdrew" + (f": {why}" if why else "") + _progress(episodes))
     if status != "done":
         raise _Excluded("incomplete", f"session stopped in phase {status!r}" + _progress(episodes))
@@ -403,4 +415,5 @@ def load_session(pdir: Path) -> SessionFiles:
         e.get("episode_key"): i for i, e in enumerate(events) if e.get("type") == "episode_end"
     }
     episodes.sort(key=lambda ep: order.get(ep.key, len(order)))
-    return SessionFiles(pdir.name, pdir, record, status_from_events(events), events, episodes)
+    status = "withdrawn" if read_withdrawal(pdir) is not None else status_from_events(events)
+    return SessionFiles(pdir.name, pdir, record, status, events, episodes)

@@ -1,4 +1,5 @@
-"""`study-server participant new|list` and `study-server export`: the experimenter's commands.
+"""`study-server participant new|list|withdraw` and `study-server export`: the experimenter's
+commands.
 
 ``participant new`` creates a pseudonymous participant (P001, P002, ...) with a condition order
 and prints its id and secret link; nothing identifying is asked for or stored.
@@ -18,10 +19,10 @@ import tyro
 
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.storage import (
+    ParticipantBusy,
     ParticipantStore,
     atomic_write_bytes,
     read_jsonl,
-    status_from_events,
 )
 
 EXPORT_COLUMNS = (
@@ -96,7 +97,7 @@ def format_participants(data: Path) -> str:
         total = _total_episodes(store.dir(rec.id) / "protocol.toml")
         order = " -> ".join(f"{c} ({rec.labels[c]})" for c in rec.order)
         rows.append(
-            f"| {rec.id} | {order} | {status_from_events(events)} | {done}/{total} "
+            f"| {rec.id} | {order} | {store.status(rec.id)} | {done}/{total} "
             f"| {rec.created} | {rec.protocol_name} |"
         )
     return "\n".join(rows)
@@ -111,12 +112,52 @@ def _total_episodes(protocol_copy: Path) -> str:
 
 
 @dataclass
+class ParticipantWithdraw:
+    """Withdraw a participant: their link stops working, the analysis leaves them out, and with
+    --delete-data their recordings, events, transitions, checkpoints and survey are deleted.
+
+    Safe while the server runs: a live session ends within a second (after the episode being
+    played, if any) and records why. participant.json stays (pseudonymous: the condition order,
+    which counterbalancing needs) with withdrawn.json beside it.
+    """
+
+    id: str
+    """Participant id, e.g. P003."""
+    data: Path = Path("participants")
+    """Folder holding all participants' data."""
+    reason: str = ""
+    """Why, in a few words (recorded; leave out anything that identifies the person)."""
+    delete_data: bool = False
+    """Also delete everything recorded about them (asked for by the participant)."""
+    wait_s: float = 30.0
+    """How long a deletion waits for a live session to end first."""
+
+    def run(self) -> None:
+        store = ParticipantStore(self.data)
+        try:
+            marker = store.withdraw(self.id, self.reason, self.delete_data, self.wait_s)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
+        except ParticipantBusy as e:
+            raise SystemExit(
+                f"error: {e} after {self.wait_s:.0f} s. {self.id} is withdrawn (the link no longer "
+                "works) but nothing was deleted; run this again to delete."
+            ) from None
+        deleted = marker.get("data_deleted") or []
+        print(
+            f"{self.id} withdrawn"
+            + (f"; deleted: {', '.join(deleted)}" if deleted else "; data kept (--delete-data)")
+        )
+
+
+@dataclass
 class ParticipantCommand:
-    """Create participants (prints each one's link) or list them."""
+    """Create participants (prints each one's link), list or withdraw them."""
 
     cmd: Annotated[
         Annotated[ParticipantNew, tyro.conf.subcommand("new")]
-        | Annotated[ParticipantList, tyro.conf.subcommand("list")],
+        | Annotated[ParticipantList, tyro.conf.subcommand("list")]
+        | Annotated[ParticipantWithdraw, tyro.conf.subcommand("withdraw")],
         tyro.conf.arg(name=""),
         tyro.conf.OmitSubcommandPrefixes,
     ]

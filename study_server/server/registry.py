@@ -18,7 +18,7 @@ import torch
 from study_server.server.game_loop import Clock, KeySource, RealClock
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 from study_server.server.session import Session
-from study_server.server.storage import ParticipantRecord, ParticipantStore
+from study_server.server.storage import ParticipantRecord, ParticipantStore, ParticipantWithdrawn
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,7 @@ class SessionRegistry:
 
     def get(self, token: str, *, keys: KeySource | None = None) -> Session | None:
         """The participant's live Session (built or resumed on first use); None: unknown token.
+        Raises ``ParticipantWithdrawn`` for a withdrawn participant.
 
         ``keys`` is used only when the Session is built here (bots pass ``PilotKeys``); a browser
         session reads ``LatestKeys`` fed by ``Session.set_keys``.
@@ -63,6 +64,11 @@ class SessionRegistry:
         return self.session_for(record, keys=keys)
 
     def session_for(self, record: ParticipantRecord, *, keys: KeySource | None = None) -> Session:
+        """The live Session of ``record``; raises ``ParticipantWithdrawn`` for a withdrawn one
+        (and closes their session if it is still live)."""
+        if self.store.withdrawal(record.id) is not None:
+            self.drop(record.id)
+            raise ParticipantWithdrawn(f"{record.id} has withdrawn")
         with self._lock:
             session = self._sessions.get(record.id)
             if session is None:

@@ -63,12 +63,21 @@ from study_server.server.game_loop import (
 )
 from study_server.server.protocol import ConditionSpec, Protocol, SurveyItem
 from study_server.server.recorder import Recorder, read_events
-from study_server.server.storage import ParticipantRecord, atomic_write_json
+from study_server.server.storage import (
+    ParticipantRecord,
+    ParticipantWithdrawn,
+    SessionLock,
+    atomic_write_json,
+    read_withdrawal,
+)
 
 log = logging.getLogger(__name__)
 
+_WITHDRAWAL_POLL_S = 1.0  # an idle session looks for withdrawn.json this often
+
 __all__ = [
     "TRANSITIONS",
+    "WITHDRAWN_TEXT",
     "Event",
     "Frame",
     "Phase",
@@ -89,6 +98,7 @@ class Phase(StrEnum):
     SURVEY = "survey"
     DEBRIEF = "debrief"
     DONE = "done"
+    WITHDRAWN = "withdrawn"  # the experimenter withdrew the participant (storage: withdraw)
 
 
 class Event(StrEnum):
@@ -99,6 +109,7 @@ class Event(StrEnum):
     LAST_EPISODE_END = "last_episode_end"
     SUBMIT_SURVEY = "submit_survey"
     FINISH_DEBRIEF = "finish_debrief"
+    WITHDRAW = "withdraw"
 
 
 TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
@@ -109,7 +120,16 @@ TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
     (Phase.PLAYING, Event.LAST_EPISODE_END): Phase.SURVEY,
     (Phase.SURVEY, Event.SUBMIT_SURVEY): Phase.DEBRIEF,
     (Phase.DEBRIEF, Event.FINISH_DEBRIEF): Phase.DONE,
+    # From anywhere but mid-episode (the episode ends first, so its data stays whole); from DONE
+    # too: a participant may withdraw after finishing.
+    **{
+        (phase, Event.WITHDRAW): Phase.WITHDRAWN
+        for phase in Phase
+        if phase not in (Phase.PLAYING, Phase.WITHDRAWN)
+    },
 }
+
+WITHDRAWN_TEXT = "**This session has ended.** Thank you for your time; you may close this page."
 
 OUTCOME_TEXT = {
     "success": "Landed between the flags!",
@@ -295,11 +315,21 @@ class Session:
         self.loop_stats: list[EpisodeResult] = []  # last episodes' timing (bench reads it)
         self._closed = False
 
+        marker = read_withdrawal(self.pdir)
+        if marker is not None and marker.get("data_deleted"):
+            raise ParticipantWithdrawn(f"{record.id} withdrew and their data was deleted")
+        self._session_lock = SessionLock(self.pdir)  # one live session per participant
         events = read_events(self.pdir)  # before the recorder appends anything
-        self.recorder = Recorder(self.pdir, record, protocol)
+        try:
+            self.recorder = Recorder(self.pdir, record, protocol)
+        except BaseException:
+            self._session_lock.release()
+            raise
         pending = self._restore(events)
         self._worker = threading.Thread(target=self._work, name=f"session-{record.id}", daemon=True)
         self._worker.start()
+        if self._withdraw_if_marked():
+            return
         if self._phase == Phase.BREAK:
             self._begin_break(pending)
         elif pending is not None:  # died after the last episode, before its fine-tune
@@ -395,6 +425,7 @@ class Session:
         if self._worker.is_alive():
             log.warning("%s: worker still busy after %.0f s", self.participant_id, timeout)
         self.recorder.close()
+        self._session_lock.release()
 
     def wait_idle(self, timeout: float | None = None) -> bool:
         """Block until the worker has no job queued or running (tests and bots)."""
@@ -406,6 +437,8 @@ class Session:
 
     def _fire(self, event: Event, by: str | None = None) -> bool:
         with self._lock:
+            if event != Event.WITHDRAW and self._withdraw_if_marked():
+                return False
             target = TRANSITIONS.get((self._phase, event))
             if target is None:
                 log.debug("%s: %s refused in %s", self.participant_id, event, self._phase)
@@ -420,6 +453,28 @@ class Session:
         if phase not in (Phase.BREAK, Phase.PLAYING):
             self._terrain = None
         self._emit_view()
+
+    def _withdraw_if_marked(self) -> bool:
+        """If the experimenter withdrew the participant, end the session now; True if ended."""
+        with self._lock:
+            if self._phase == Phase.WITHDRAWN:
+                return True
+            if (self._phase, Event.WITHDRAW) not in TRANSITIONS:
+                return False  # mid-episode: checked again when it ends
+            marker = read_withdrawal(self.pdir)
+            if marker is None:
+                return False
+            self.recorder.event("withdrawn", reason=marker.get("reason", ""), by="experimenter")
+            self._ready, self._training = False, False
+            self._fire(Event.WITHDRAW)
+            # Nothing more will be recorded: let go of the participant now (a deletion waits for
+            # it), after any job already queued.
+            self._submit(self._release)
+            return True
+
+    def _release(self) -> None:
+        self.recorder.close()
+        self._session_lock.release()
 
     def _slot(self) -> Slot | None:
         return self.plan[self._pos] if self._pos < len(self.plan) else None
@@ -461,6 +516,8 @@ class Session:
             return "Please answer every question (1 = strongly disagree, 7 = strongly agree)."
         if phase == Phase.DONE:
             return "**Thank you!** The session is complete; you may close this page."
+        if phase == Phase.WITHDRAWN:
+            return WITHDRAWN_TEXT
         if slot is None:
             return ""
         who = "alone" if slot.label is None else f"with copilot **{slot.label}**"
@@ -504,7 +561,11 @@ class Session:
 
     def _work(self) -> None:
         while True:
-            kind, job = self._jobs.get()
+            try:
+                kind, job = self._jobs.get(timeout=_WITHDRAWAL_POLL_S)
+            except queue.Empty:
+                self._withdraw_if_marked()  # one stat per second while idle
+                continue
             if kind is None:
                 return
             if kind == "job" and self._stop.is_set():
@@ -637,7 +698,7 @@ class Session:
             self._training, self._ready = pending is not None, False  # the BREAK view's flags
             last = self._pos >= len(self.plan)
             self._fire(Event.LAST_EPISODE_END if last else Event.EPISODE_END)
-            if not last:
+            if not last and not self._withdraw_if_marked():
                 self._begin_break(pending)
         if last and pending is not None:
             self._finetune(pending)  # keeps the record complete: one checkpoint per episode

@@ -7,6 +7,8 @@ Layout (``docs/data-format.md`` has every field)::
     <root>/P001/participant.json  the ParticipantRecord (written first, before anything else)
     <root>/P001/protocol.toml     exact bytes of the protocol
     <root>/P001/events.jsonl      append-only, one JSON object per line, fsynced per line
+    <root>/P001/.session.lock     fcntl lock held by the participant's live Session
+    <root>/P001/withdrawn.json    present once the participant is withdrawn (``withdraw``)
 
 Crash safety: every whole-file write goes to a temp file in the same directory, is fsynced,
 renamed over the target and the directory is fsynced, so a reader sees the old or the new file,
@@ -25,6 +27,7 @@ import logging
 import os
 import re
 import secrets
+import shutil
 import threading
 import time
 from collections import Counter
@@ -44,6 +47,11 @@ PID_RE = re.compile(r"^P(\d{3,})$")
 SEED_NAMES = ("env", "pilot", "copilot", "empowerment")
 EVENTS = "events.jsonl"
 RECORD = "participant.json"
+WITHDRAWN = "withdrawn.json"
+SESSION_LOCK = ".session.lock"
+# What a withdrawal with data deletion removes; participant.json (the order, for counterbalancing)
+# and withdrawn.json (when, why, what was deleted) stay: neither says anything about the person.
+PARTICIPANT_DATA = (EVENTS, "session.rrd", "survey.json", "rrd", "transitions", "checkpoints")
 
 
 # ---------------------------------------------------------------- atomic writes
@@ -150,6 +158,46 @@ class EventLog:
                 self._f.close()
 
 
+# ---------------------------------------------------------------- one participant's lock
+
+
+class ParticipantBusy(RuntimeError):
+    """Another live session (this process or another server) holds the participant."""
+
+
+class ParticipantWithdrawn(RuntimeError):
+    """The participant is withdrawn: no session is built for them again."""
+
+
+class SessionLock:
+    """An exclusive ``flock`` on ``<participant>/.session.lock`` while a Session is live.
+
+    Two servers on one data folder can then never both record the same participant, and a
+    withdrawal that deletes data knows no server is writing it. The OS drops the lock when the
+    holder dies, so a crash never leaves a participant locked.
+    """
+
+    def __init__(self, pdir: str | Path, wait_s: float = 0.0):
+        self.path = Path(pdir) / SESSION_LOCK
+        self._f = open(self.path, "a+")  # noqa: SIM115 (held for the session's life)
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(self._f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    break
+                time.sleep(0.05)
+        self._f.close()
+        raise ParticipantBusy(f"{Path(pdir).name} is being recorded by a live session")
+
+    def release(self) -> None:
+        if not self._f.closed:
+            fcntl.flock(self._f.fileno(), fcntl.LOCK_UN)
+            self._f.close()
+
+
 # ---------------------------------------------------------------- participants
 
 
@@ -212,6 +260,18 @@ def status_from_events(events: list[dict]) -> str:
         elif e.get("type") == "withdrawn":
             return "withdrawn"
     return status
+
+
+def read_withdrawal(pdir: str | Path) -> dict | None:
+    """The participant's ``withdrawn.json`` if there is one (``ParticipantStore.withdraw``)."""
+    path = Path(pdir) / WITHDRAWN
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None
+    except ValueError:  # not from our atomic writer; its presence still means withdrawn
+        log.warning("%s: unreadable; the participant counts as withdrawn", path)
+        return {"participant": Path(pdir).name, "reason": "", "unreadable": True}
 
 
 def choose_order(
@@ -345,5 +405,61 @@ class ParticipantStore:
         return read_jsonl(self.dir(pid) / EVENTS)[0]
 
     def status(self, pid: str) -> str:
-        """Derived from events.jsonl: "new", "consent", ..., "done", or "withdrawn"."""
+        """ "withdrawn", or derived from events.jsonl: "new", "consent", ..., "done"."""
+        if self.withdrawal(pid) is not None:
+            return "withdrawn"
         return status_from_events(self.events(pid))
+
+    def withdrawal(self, pid: str) -> dict | None:
+        """The content of ``withdrawn.json`` (None: not withdrawn)."""
+        return read_withdrawal(self.dir(pid))
+
+    def withdraw(
+        self, pid: str, reason: str = "", delete_data: bool = False, wait_s: float = 30.0
+    ) -> dict:
+        """Mark ``pid`` withdrawn (``withdrawn.json``, atomic); with ``delete_data`` also remove
+        its recorded data. Returns the marker.
+
+        The marker is a file of its own, not a line in events.jsonl, so it can be written while a
+        server is recording the participant: a live session sees it within a second (or when
+        the episode being played ends), records its ``withdrawn`` event, ends and lets go of the
+        participant. Deleting waits up to ``wait_s`` for that, then raises ``ParticipantBusy``
+        (the participant stays withdrawn; run it again to delete). Withdrawing again only adds
+        the deletion.
+        """
+        pdir = self.dir(pid)
+        if self.load(pid) is None:
+            raise ValueError(f"no participant {pid} in {self.root}")
+        marker = self.withdrawal(pid) or {
+            "participant": pid,
+            "withdrawn": datetime.now(UTC).isoformat(timespec="seconds"),
+            "reason": reason,
+            "data_deleted": [],
+        }
+        if reason and not marker.get("reason"):
+            marker["reason"] = reason
+        if not delete_data:
+            atomic_write_json(pdir / WITHDRAWN, marker)
+            return marker
+        # The marker goes first: it tells a live session to stop, and a crash half-way leaves
+        # a withdrawn participant, never one whose data is half gone without a word.
+        atomic_write_json(pdir / WITHDRAWN, marker)
+        lock = SessionLock(pdir, wait_s=wait_s)
+        try:
+            deleted = []
+            for name in PARTICIPANT_DATA:
+                path = pdir / name
+                if path.is_dir():
+                    shutil.rmtree(path)
+                elif path.exists():
+                    path.unlink()
+                else:
+                    continue
+                deleted.append(name)
+            marker["data_deleted"] = sorted({*marker.get("data_deleted", []), *deleted})
+            marker["data_deleted_at"] = datetime.now(UTC).isoformat(timespec="seconds")
+            atomic_write_json(pdir / WITHDRAWN, marker)
+            fsync_dir(pdir)
+        finally:
+            lock.release()
+        return marker

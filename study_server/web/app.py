@@ -34,7 +34,7 @@ import viser
 from study_server.server.protocol import Protocol, load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session, SurveyError
-from study_server.server.storage import ParticipantStore
+from study_server.server.storage import ParticipantStore, ParticipantWithdrawn
 from study_server.web.keys import KeyBridge, KeyMessage
 from study_server.web.pages import Pages
 from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
@@ -166,7 +166,11 @@ class ClientApp:
 
     def _attach(self, token: str) -> str | None:
         """Find the participant for ``token``; show them where they are. Error text or None."""
-        session = self.app.registry.get(token) if token else None
+        try:
+            session = self.app.registry.get(token) if token else None
+        except ParticipantWithdrawn:
+            self.pages.show_withdrawn()
+            return None  # the page says why; nothing is recorded for a withdrawn participant
         if session is None:
             if self.pages.page != "code":
                 self.pages.show_code_entry(token)

@@ -15,6 +15,7 @@ from typing import Any, Protocol
 import viser
 
 from study_server.server.protocol import SurveyItem
+from study_server.server.session import WITHDRAWN_TEXT
 
 OUTCOME_TEXT = {
     "success": "Landed",
@@ -159,6 +160,12 @@ class Pages:
                 self._error.content = f"**{err}**"
 
         self._button("Continue", submit)
+        self.client.flush()
+
+    def show_withdrawn(self) -> None:
+        self._open("withdrawn", "Session ended")
+        self._md(WITHDRAWN_TEXT)
+        self.hud.content = "**Lunar Lander**"
         self.client.flush()
 
     def show_elsewhere(self) -> None:
