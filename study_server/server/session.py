@@ -8,6 +8,12 @@ Phases and the events that move between them (``TRANSITIONS`` is the whole table
     PLAYING --episode_end--> BREAK             (more episodes to play)
     PLAYING --last_episode_end--> SURVEY       (the last episode of the last block)
     SURVEY --submit_survey--> DEBRIEF --finish_debrief--> DONE
+    any phase but PLAYING --withdraw--> WITHDRAWN   (terminal)
+
+``withdraw`` is not called by the page: the session fires it itself when the experimenter's
+``withdrawn.json`` appears (``storage.ParticipantStore.withdraw``), at its next event, after the
+episode being played, or within a second while idle; it then closes its recorder and releases
+the participant's ``.session.lock``.
 
 The episodes form one plan: the practice block (solo, the human's action is executed), then one
 block per condition in the participant's order, each with this participant's own copy of that
