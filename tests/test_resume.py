@@ -121,19 +121,7 @@ def test_crash_before_finetune_reruns_it(tmp_path):
     protocol_path = smoke_protocol(tmp_path)
     fp = full_pilot(tmp_path)
     data = tmp_path / "participants"
-    registry, s = resume_new(data, protocol_path, fp)
-    try:
-        s.accept_consent()
-        s.finish_instructions()
-        for _ in range(3):
-            v = wait_for(s, lambda v: v.can_start)
-            n = len(s.outcomes())
-            s.press_start()
-            wait_for(s, lambda v, n=n: len(s.outcomes()) > n)
-        s.wait_idle(30)
-    finally:
-        registry.close_all()
-    pdir = data / "P001"
+    pdir = play_new(data, protocol_path, fp, episodes=3)
     lines = (pdir / "events.jsonl").read_text().splitlines(keepends=True)
     cut = max(i for i, line in enumerate(lines) if '"episode_end"' in line)
     assert '"finetune"' in "".join(lines[cut + 1 :])
@@ -162,19 +150,7 @@ def test_rerun_finetune_after_a_crash_is_bit_identical(tmp_path):
     protocol_path = smoke_protocol(tmp_path, **{budget: "finetune_budget_s = 60"})
     fp = full_pilot(tmp_path)
     data = tmp_path / "participants"
-    registry, s = resume_new(data, protocol_path, fp)
-    try:
-        s.accept_consent()
-        s.finish_instructions()
-        for _ in range(4):  # practice x 2, then the first condition twice
-            wait_for(s, lambda v: v.can_start)
-            n = len(s.outcomes())
-            s.press_start()
-            wait_for(s, lambda v, n=n: len(s.outcomes()) > n)
-        s.wait_idle(30)
-    finally:
-        registry.close_all()
-    pdir = data / "P001"
+    pdir = play_new(data, protocol_path, fp, episodes=4)  # practice x 2, first condition x 2
     log = pdir / "events.jsonl"
     lines = log.read_text().splitlines(keepends=True)
     ft = [e for e in read_events(pdir) if e["type"] == "finetune"]
@@ -210,6 +186,23 @@ def test_rerun_finetune_after_a_crash_is_bit_identical(tmp_path):
     fresh = rerun(old)
     assert fresh["previous_sha256"] == ft[0]["checkpoint_sha256"]
     assert fresh["checkpoint_sha256"] != killed["checkpoint_sha256"]
+
+
+def play_new(data: Path, protocol_path: Path, fp: Path, episodes: int) -> Path:
+    """A new participant (noop keys) through consent and ``episodes`` episodes; their folder."""
+    registry, s = resume_new(data, protocol_path, fp)
+    try:
+        s.accept_consent()
+        s.finish_instructions()
+        for _ in range(episodes):
+            wait_for(s, lambda v: v.can_start)
+            n = len(s.outcomes())
+            s.press_start()
+            wait_for(s, lambda v, n=n: len(s.outcomes()) > n)
+        s.wait_idle(30)
+    finally:
+        registry.close_all()
+    return data / s.participant_id
 
 
 def resume_new(data: Path, protocol_path: Path, fp: Path):
