@@ -23,7 +23,7 @@ from study_server.bench.browser import (
     wait_for,
 )
 from study_server.server.recorder import read_events
-from study_server.server.storage import ParticipantStore
+from study_server.server.storage import ParticipantStore, SessionLock
 
 pytestmark = [
     pytest.mark.browser,
@@ -228,6 +228,24 @@ def test_withdrawn_link_shows_the_end_and_records_nothing(protocol, page, tmp_pa
         page.get_by_text("This session has ended.").wait_for(timeout=60_000)
         assert app.registry.live() == [] and app.client_for(record.id) is None
     assert (store.dir(record.id) / "events.jsonl").read_bytes() == before
+
+
+def test_participant_held_by_another_server_is_refused_then_resumes(protocol, page, tmp_path):
+    data = tmp_path / "participants"
+    store = ParticipantStore(data)
+    record, token = store.create(protocol)
+    other_server = SessionLock(store.dir(record.id))
+    before = (store.dir(record.id) / "events.jsonl").read_bytes()
+    with running_app(protocol, data) as app:
+        try:
+            page.goto(app.url(token))
+            page.get_by_text("cannot be opened right now").wait_for(timeout=60_000)
+            assert app.registry.live() == []
+            assert (store.dir(record.id) / "events.jsonl").read_bytes() == before
+        finally:
+            other_server.release()
+        page.reload()
+        page.get_by_role("button", name="I agree").wait_for(timeout=60_000)
 
 
 def test_second_window_takes_over(protocol, browser, tmp_path):

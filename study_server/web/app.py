@@ -34,7 +34,7 @@ import viser
 from study_server.server.protocol import Protocol, load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session, SurveyError
-from study_server.server.storage import ParticipantStore, ParticipantWithdrawn
+from study_server.server.storage import ParticipantBusy, ParticipantStore, ParticipantWithdrawn
 from study_server.web.keys import KeyBridge, KeyMessage
 from study_server.web.pages import Pages
 from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
@@ -171,6 +171,10 @@ class ClientApp:
         except ParticipantWithdrawn:
             self.pages.show_withdrawn()
             return None  # the page says why; nothing is recorded for a withdrawn participant
+        except ParticipantBusy as e:  # another server process records this participant
+            log.error("client %s: %s", self.client.client_id, e)
+            self.pages.show_unavailable()
+            return None
         if session is None:
             if self.pages.page != "code":
                 self.pages.show_code_entry(token)

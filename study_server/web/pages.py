@@ -168,6 +168,15 @@ class Pages:
         self.hud.content = "**Lunar Lander**"
         self.client.flush()
 
+    def show_unavailable(self) -> None:
+        self._open("unavailable", "Session unavailable")
+        self._md(
+            "**Your session cannot be opened right now.** Please contact the experimenter; "
+            "nothing you have done so far is lost."
+        )
+        self.hud.content = "**Lunar Lander**"
+        self.client.flush()
+
     def show_elsewhere(self) -> None:
         self._open("elsewhere", "Opened in another window")
         self._md(
