@@ -143,6 +143,7 @@ def finetune_seconds(repeats: int, seed: int) -> np.ndarray:
             t0 = time.perf_counter()
             stats = copilot.finetune(n_updates=500, time_budget_s=60.0)
             copilot.save(Path(d) / "ft.pt")
+            copilot.save_learner(Path(d) / "ft.learner.pt")  # what the session writes too
             out[i] = time.perf_counter() - t0
             assert stats["updates"] == 500
     return out
@@ -160,8 +161,9 @@ def measure(cfg) -> list[Row]:
                           f"machine jitter alone; load average {load:.1f} on "
                           f"{os.cpu_count()} cores"))  # fmt: skip
     ft = finetune_seconds(1 if cfg.quick else 3, cfg.seed)
+    note = "500 updates + checkpoint and learner-state save; floor <= 2 s"
     rows.append(Row("server", "fine-tune, 500-step episode", "s", float(np.median(ft)),
-                    float(ft.max()), "500 updates + checkpoint save; floor <= 2 s"))  # fmt: skip
+                    float(ft.max()), note))  # fmt: skip
     return rows
 
 
