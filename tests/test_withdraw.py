@@ -79,7 +79,7 @@ def test_withdraw_a_live_session_then_delete_its_data(tmp_path):
 
 
 def test_withdraw_mid_episode_ends_the_episode_first(tmp_path):
-    store, registry, s, pid, _ = live(tmp_path, clock=RealClock)  # 60 steps: 1.2 s of play
+    store, registry, s, pid, token = live(tmp_path, clock=RealClock)  # 60 steps: 1.2 s of play
     try:
         s.accept_consent()
         s.finish_instructions()
@@ -87,6 +87,9 @@ def test_withdraw_mid_episode_ends_the_episode_first(tmp_path):
         assert s.press_start()
         wait_for(s, lambda v: v.phase == Phase.PLAYING)
         store.withdraw(pid)
+        with pytest.raises(ParticipantWithdrawn):  # a reload now: refused, the episode goes on
+            registry.get(token)
+        assert registry.live() == [s] and s.view().phase == Phase.PLAYING
         wait_for(s, lambda v: v.phase == Phase.WITHDRAWN, timeout=10)
     finally:
         registry.close_all()

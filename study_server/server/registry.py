@@ -17,7 +17,7 @@ import torch
 
 from study_server.server.game_loop import Clock, KeySource, RealClock
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
-from study_server.server.session import Session
+from study_server.server.session import Phase, Session
 from study_server.server.storage import ParticipantRecord, ParticipantStore, ParticipantWithdrawn
 
 log = logging.getLogger(__name__)
@@ -64,10 +64,15 @@ class SessionRegistry:
         return self.session_for(record, keys=keys)
 
     def session_for(self, record: ParticipantRecord, *, keys: KeySource | None = None) -> Session:
-        """The live Session of ``record``; raises ``ParticipantWithdrawn`` for a withdrawn one
-        (and closes their session if it is still live)."""
+        """The live Session of ``record``; raises ``ParticipantWithdrawn`` for a withdrawn one.
+
+        A withdrawn participant's live session is forgotten once it has ended by itself (it ends
+        an episode in play first, so it is never closed from here mid-episode)."""
         if self.store.withdrawal(record.id) is not None:
-            self.drop(record.id)
+            with self._lock:
+                live = self._sessions.get(record.id)
+            if live is not None and live.view().phase == Phase.WITHDRAWN:
+                self.drop(record.id)
             raise ParticipantWithdrawn(f"{record.id} has withdrawn")
         with self._lock:
             session = self._sessions.get(record.id)

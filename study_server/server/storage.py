@@ -438,12 +438,11 @@ class ParticipantStore:
         }
         if reason and not marker.get("reason"):
             marker["reason"] = reason
-        if not delete_data:
-            atomic_write_json(pdir / WITHDRAWN, marker)
-            return marker
-        # The marker goes first: it tells a live session to stop, and a crash half-way leaves
-        # a withdrawn participant, never one whose data is half gone without a word.
+        # The marker goes first: it tells a live session to stop, and a crash while deleting
+        # leaves a withdrawn participant, never one whose data is half gone without a word.
         atomic_write_json(pdir / WITHDRAWN, marker)
+        if not delete_data:
+            return marker
         lock = SessionLock(pdir, wait_s=wait_s)
         try:
             deleted = []
