@@ -108,8 +108,26 @@ def main() -> None:
     table = summarise([p.resolve() for p in args.csv], args.pilot)
     if args.out is None:
         print(table, end="")
-    else:
-        atomic_write_bytes(args.out, table.encode())
+        return
+    atomic_write_bytes(args.out, page(args.csv, args.pilot, table, args.out).encode())
+
+
+def page(csvs: list[Path], pilot: str, table: str, out: Path) -> str:
+    """The Markdown file ``--out`` writes: what it is, the table, the command that made it."""
+    rel = [str(p.resolve().relative_to(REPO)) for p in csvs]
+    out = out.resolve()
+    where = out.relative_to(REPO) if out.is_relative_to(REPO) else out
+    command = f"python analysis/cemp_sweep.py --pilot {pilot} --out {where} " + " ".join(rel)
+    return (
+        f"# Simulation: the {pilot.capitalize()} pilot's copilots across c_emp\n\n"
+        "Each row is one `study-server simulate` run (its command is in its own .md beside the "
+        "CSV): the same no-emp copilots, emp copilots trained with that c_emp (estimator "
+        "`pooled`), 100 frozen evaluation episodes per cell; success in %, mean ± sd over seeds. "
+        "The bonus share is c_emp * bonus summed over a training episode / |its return|, median "
+        "over all training episodes of the emp copilots (from their manifests).\n\n"
+        + table
+        + f"\nMade by `{command}`.\n"
+    )
 
 
 if __name__ == "__main__":

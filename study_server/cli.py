@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import tyro
 
+from study_server.provenance import startup_git_version
+
 
 def _commands() -> dict[str, type]:
     # Imported here so `study-server --help` stays the only place that loads every command.
@@ -39,6 +41,9 @@ def _commands() -> dict[str, type]:
 
 
 def main() -> None:
+    # Pin the code version now: a training that runs for an hour must not record the commit
+    # that HEAD has moved to by the time it writes its manifest.
+    startup_git_version()
     config = tyro.extras.subcommand_cli_from_dict(_commands())
     config.run()
 

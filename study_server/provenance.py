@@ -10,6 +10,7 @@ over the target, and the directory is fsynced; a reader sees the old file or the
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import subprocess
 import tempfile
@@ -63,6 +64,13 @@ def git_version() -> dict:
         return {"commit": None, "dirty": None}
     dirty = status.returncode != 0 or bool(status.stdout.strip())
     return {"commit": head.stdout.strip(), "dirty": dirty}
+
+
+@functools.cache
+def startup_git_version() -> dict:
+    """``git_version()`` as it was when this process first asked (``study-server`` asks at
+    start): the code a long run imported, not what HEAD has become by the time it writes."""
+    return git_version()
 
 
 def code_version() -> str:

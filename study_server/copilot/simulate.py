@@ -30,7 +30,7 @@ from study_server.copilot.train import (
     set_threads,
 )
 from study_server.lander.pilots import make_pilot
-from study_server.provenance import atomic_write_bytes, git_version
+from study_server.provenance import atomic_write_bytes, startup_git_version
 
 CONDITIONS = ("none", "noemp", "emp")
 
@@ -207,7 +207,7 @@ class SimulateConfig:
         def paper(v) -> str:
             return "" if v is None else f"{v:.1f}"
 
-        version = git_version()
+        version = startup_git_version()
         lines = [
             "# Simulation: simulated pilots with and without a copilot (Lunar Lander)",
             "",

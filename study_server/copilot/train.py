@@ -19,7 +19,7 @@ from study_server.copilot.dqn import DQNConfig, DQNLearner
 from study_server.copilot.network import DuelingQNet, QEvaluator
 from study_server.lander.env import N_ACTIONS, OBS_DIM, AveLunarLander
 from study_server.lander.pilots import Pilot, make_pilot
-from study_server.provenance import git_version
+from study_server.provenance import startup_git_version
 
 # Seeds of the episodes that select the full pilot's checkpoint, and disjoint ones for the
 # figure we report (selecting and reporting on the same episodes would overstate its skill).
@@ -165,7 +165,7 @@ class TrainPilotConfig:
         manifest = {
             "kind": "full_pilot",
             "command": command_line(),
-            "code_version": git_version(),
+            "code_version": startup_git_version(),
             "config": asdict(self),
             "dqn": DQNConfig(lr=self.lr, learning_starts=self.learning_starts).to_dict(),
             "obs_dim": OBS_DIM,
@@ -421,7 +421,7 @@ class PretrainConfig:
         return {
             "kind": "copilot",
             "command": command_line(),
-            "code_version": git_version(),
+            "code_version": startup_git_version(),
             "seed": self.seed,
             "config": {**asdict(self), "alpha": self.resolved_alpha()},
             "dqn": self.dqn().to_dict(),
