@@ -163,26 +163,28 @@ class Pages:
         self.client.flush()
 
     def show_withdrawn(self) -> None:
-        self._open("withdrawn", "Session ended")
-        self._md(WITHDRAWN_TEXT)
-        self.hud.content = "**Lunar Lander**"
-        self.client.flush()
+        self._notice("withdrawn", "Session ended", WITHDRAWN_TEXT)
 
     def show_unavailable(self) -> None:
-        self._open("unavailable", "Session unavailable")
-        self._md(
+        self._notice(
+            "unavailable",
+            "Session unavailable",
             "**Your session cannot be opened right now.** Please contact the experimenter; "
-            "nothing you have done so far is lost."
+            "nothing you have done so far is lost.",
         )
-        self.hud.content = "**Lunar Lander**"
-        self.client.flush()
 
     def show_elsewhere(self) -> None:
-        self._open("elsewhere", "Opened in another window")
-        self._md(
+        self._notice(
+            "elsewhere",
+            "Opened in another window",
             "Your session continues in another browser window or tab. Please use that one and "
-            "close this one."
+            "close this one.",
         )
+
+    def _notice(self, page: str, title: str, text: str) -> None:
+        """A page that only says something: no session is attached to this browser."""
+        self._open(page, title)
+        self._md(text)
         self.hud.content = "**Lunar Lander**"
         self.client.flush()
 
