@@ -19,9 +19,9 @@ from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 from study_server.server.storage import (
     PID_RE,
     ParticipantRecord,
+    participant_status,
     read_jsonl,
     read_withdrawal,
-    status_from_events,
 )
 
 PRACTICE = "practice"  # the condition name of the solo practice block in the tidy rows
@@ -170,7 +170,7 @@ def load_participant(pdir: Path, read_steps: bool = True) -> Participant:
         why = marker.get("reason")
         raise _Excluded("withdrawn", "withdrew" + (f": {why}" if why else "") + ", data deleted")
     events, warnings = _events(pdir)
-    status = "withdrawn" if marker is not None else status_from_events(events)
+    status = participant_status(pdir, events)
     protocol = _protocol(pdir, record)
     episodes = episodes_from_events(pid, events, record)
 
@@ -415,5 +415,5 @@ def load_session(pdir: Path) -> SessionFiles:
         e.get("episode_key"): i for i, e in enumerate(events) if e.get("type") == "episode_end"
     }
     episodes.sort(key=lambda ep: order.get(ep.key, len(order)))
-    status = "withdrawn" if read_withdrawal(pdir) is not None else status_from_events(events)
+    status = participant_status(pdir, events)
     return SessionFiles(pdir.name, pdir, record, status, events, episodes)

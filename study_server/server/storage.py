@@ -274,6 +274,11 @@ def read_withdrawal(pdir: str | Path) -> dict | None:
         return {"participant": Path(pdir).name, "reason": "", "unreadable": True}
 
 
+def participant_status(pdir: str | Path, events: list[dict]) -> str:
+    """ "withdrawn" once ``withdrawn.json`` exists, else ``status_from_events(events)``."""
+    return "withdrawn" if read_withdrawal(pdir) is not None else status_from_events(events)
+
+
 def choose_order(
     protocol: Protocol, number: int, others: list[tuple[tuple[str, ...], str]]
 ) -> tuple[str, ...]:
@@ -406,9 +411,7 @@ class ParticipantStore:
 
     def status(self, pid: str) -> str:
         """ "withdrawn", or derived from events.jsonl: "new", "consent", ..., "done"."""
-        if self.withdrawal(pid) is not None:
-            return "withdrawn"
-        return status_from_events(self.events(pid))
+        return participant_status(self.dir(pid), self.events(pid))
 
     def withdrawal(self, pid: str) -> dict | None:
         """The content of ``withdrawn.json`` (None: not withdrawn)."""
