@@ -144,10 +144,8 @@ class ParticipantWithdraw:
                 "works) but nothing was deleted; run this again to delete."
             ) from None
         deleted = marker.get("data_deleted") or []
-        print(
-            f"{self.id} withdrawn"
-            + (f"; deleted: {', '.join(deleted)}" if deleted else "; data kept (--delete-data)")
-        )
+        kept = "; data kept (--delete-data deletes it)"
+        print(f"{self.id} withdrawn" + (f"; deleted: {', '.join(deleted)}" if deleted else kept))
 
 
 @dataclass
