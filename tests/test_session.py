@@ -92,6 +92,13 @@ def wait_for(session: Session, pred, timeout: float = 60.0):
     raise TimeoutError(f"still {session.view()}")
 
 
+def ready_to_play(session: Session) -> None:
+    """Through consent and instructions to the first episode's break, once it can start."""
+    session.accept_consent()
+    session.finish_instructions()
+    wait_for(session, lambda v: v.can_start)
+
+
 def play_one(session: Session) -> None:
     """Start the next episode once allowed and wait until it is over."""
     n = len(session.outcomes())

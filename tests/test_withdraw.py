@@ -8,7 +8,7 @@ import subprocess
 import sys
 
 import pytest
-from test_session import REPO, full_pilot, smoke_protocol, wait_for
+from test_session import REPO, full_pilot, ready_to_play, smoke_protocol, wait_for
 
 from study_server.analysis.load import load_dataset
 from study_server.lander.pilots import make_pilot
@@ -39,9 +39,7 @@ def test_withdraw_a_live_session_then_delete_its_data(tmp_path):
     store, registry, s, pid, token = live(tmp_path)
     pdir = store.dir(pid)
     try:
-        s.accept_consent()
-        s.finish_instructions()
-        wait_for(s, lambda v: v.can_start)
+        ready_to_play(s)
         with pytest.raises(ParticipantBusy):  # the live session holds the participant
             SessionLock(pdir)
         store.withdraw(pid, reason="asked to stop")  # from outside, the server running
@@ -81,9 +79,7 @@ def test_withdraw_a_live_session_then_delete_its_data(tmp_path):
 def test_withdraw_mid_episode_ends_the_episode_first(tmp_path):
     store, registry, s, pid, token = live(tmp_path, clock=RealClock)  # 60 steps: 1.2 s of play
     try:
-        s.accept_consent()
-        s.finish_instructions()
-        wait_for(s, lambda v: v.can_start)
+        ready_to_play(s)
         assert s.press_start()
         wait_for(s, lambda v: v.phase == Phase.PLAYING)
         store.withdraw(pid)

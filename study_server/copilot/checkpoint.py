@@ -86,9 +86,7 @@ def load_qnet(path: str | os.PathLike, verify: bool = True) -> tuple[DuelingQNet
         expected = json.loads(mpath.read_text()).get("checkpoint_sha256")
         if expected is not None and expected != digest:
             raise ValueError(f"{path}: sha256 {digest} does not match its manifest ({expected})")
-    payload = torch.load(io.BytesIO(data), weights_only=True)
-    if payload.get("format") != FORMAT:
-        raise ValueError(f"{path}: not a {FORMAT} checkpoint (format={payload.get('format')!r})")
+    payload = _payload(data, path, FORMAT)
     net = DuelingQNet(int(payload["obs_dim"]), int(payload["n_actions"]))
     net.load_state_dict(payload["state_dict"])
     return net, digest
@@ -114,10 +112,15 @@ def load_learner_state(path: str | os.PathLike, expected_sha256: str | None = No
     digest = sha256_bytes(data)
     if expected_sha256 is not None and digest != expected_sha256:
         raise ValueError(f"{path}: sha256 {digest} != {expected_sha256} recorded")
+    return _payload(data, path, LEARNER_FORMAT)["state"]
+
+
+def _payload(data: bytes, path: str | os.PathLike, fmt: str) -> dict:
+    """The dict in a file's bytes, refused unless it is tagged ``fmt`` (no pickled code runs)."""
     payload = torch.load(io.BytesIO(data), weights_only=True)
-    if payload.get("format") != LEARNER_FORMAT:
-        raise ValueError(f"{path}: not a {LEARNER_FORMAT} file (format={payload.get('format')!r})")
-    return payload["state"]
+    if payload.get("format") != fmt:
+        raise ValueError(f"{path}: not a {fmt} file (format={payload.get('format')!r})")
+    return payload
 
 
 def command_line() -> list[str]:
