@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from matplotlib import image as mpimg
 from scipy import stats
+from stat_oracles import paired_ttest_textbook
 
 from study_server.analysis import stats as st
 from study_server.analysis.load import load_dataset
@@ -107,7 +108,7 @@ def test_success_rates_and_ttest_agree_with_scipy(written):
     assert [success_pct(p, "emp") for p in ds.included] == emp
     assert [success_pct(p, "noemp") for p in ds.included] == noemp
     ref = stats.ttest_rel(emp, noemp)
-    ours, book = st.paired_ttest(emp, noemp), st.paired_ttest_textbook(emp, noemp)
+    ours, book = st.paired_ttest(emp, noemp), paired_ttest_textbook(emp, noemp)
     assert abs(ours.p - ref.pvalue) < TOL and abs(book.p - ref.pvalue) < TOL
     assert abs(book.t - ref.statistic) < TOL
 

@@ -7,15 +7,14 @@ import math
 import numpy as np
 import pytest
 from scipy import stats
+from stat_oracles import cronbach_alpha_textbook, paired_ttest_textbook
 
 from study_server.analysis.stats import (
     bonferroni,
     cronbach_alpha,
-    cronbach_alpha_textbook,
     fmt,
     fmt_p,
     paired_ttest,
-    paired_ttest_textbook,
     summarize,
 )
 

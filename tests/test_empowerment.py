@@ -129,7 +129,7 @@ def test_final_positions_are_observation_units():
     obs, *_ = env.step(1)
     # At a state that is already over no step is taken: every rollout ends where the lander is.
     snap = replace(env.snapshot(), game_over=True)
-    p = EmpowermentBonus(EmpowermentConfig(), seed=0).final_positions_from_snapshot(env, snap)
+    p = EmpowermentBonus(EmpowermentConfig(), seed=0).final_positions(env, snap)
     np.testing.assert_allclose(p, np.tile(obs[:2], (10, 1)), rtol=0, atol=1e-6)
     assert estimate(p, "trace") < 1e-25  # zero up to rounding
 
@@ -246,7 +246,7 @@ def test_rollout_stops_off_screen():
     snap = env.snapshot()
     # 5 cm from the right edge, flying right at 5 m/s (10 cm per step): off screen after step 1.
     edge = _moved(snap, W - 0.05 - snap.lander.position[0], 0.0, (5.0, 0.0))
-    p = EmpowermentBonus(EmpowermentConfig(), seed=0).final_positions_from_snapshot(env, edge)
+    p = EmpowermentBonus(EmpowermentConfig(), seed=0).final_positions(env, edge)
     assert np.all(p[:, 0] >= 1.0) and np.all(p[:, 0] < 1.01)  # five steps would reach 1.045
 
 
@@ -313,8 +313,8 @@ def test_settled_rollouts_match_the_stock_physics():
         stock = EmpowermentBonus(EmpowermentConfig(settled_velocity_iterations=180), seed=3)
         errors = []
         for (env, snap), s in zip(states, settled, strict=True):
-            a = fast.final_positions_from_snapshot(env, snap)
-            b = stock.final_positions_from_snapshot(env, snap)
+            a = fast.final_positions(env, snap)
+            b = stock.final_positions(env, snap)
             if s:
                 errors.append(np.abs(_to_metres(a.T) - _to_metres(b.T)).max())
         worst[iters] = max(errors)

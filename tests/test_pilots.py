@@ -9,21 +9,18 @@ import pytest
 import torch
 
 from study_server.copilot.checkpoint import save_qnet
+from study_server.copilot.full_pilot import load_full_pilot, make_pilot
 from study_server.copilot.network import DuelingQNet
-from study_server.copilot.train import run_copilot_episode
+from study_server.copilot.train import control_spec, run_copilot_episode
 from study_server.lander.env import AveLunarLander
+from study_server.lander.keys import KEY_LEFT, KEY_RIGHT, KEY_UP, keys_to_action
 from study_server.lander.pilots import (
-    KEY_LEFT,
-    KEY_RIGHT,
-    KEY_UP,
     FullPilot,
     KeyboardPilot,
     LaggyPilot,
     NoisyPilot,
     NoopPilot,
     SensorPilot,
-    keys_to_action,
-    make_pilot,
     noisy_remap,
 )
 
@@ -91,7 +88,7 @@ def test_noop_pilot():
 
 
 def test_laggy_repeat_rate(full_ckpt):
-    laggy = LaggyPilot(FullPilot(full_ckpt), seed=0)
+    laggy = LaggyPilot(load_full_pilot(full_ckpt), seed=0)
     laggy.reset(seed=1)
     env = AveLunarLander()
     rng = np.random.default_rng(0)
@@ -113,7 +110,7 @@ def test_laggy_repeat_rate(full_ckpt):
 
 
 def test_noisy_corruption_rate_and_seeding(full_ckpt):
-    full = FullPilot(full_ckpt)
+    full = load_full_pilot(full_ckpt)
     noisy = NoisyPilot(full, seed=0)
     rng = np.random.default_rng(1)
     obs = [rng.normal(0, 0.5, 9).astype(np.float32) for _ in range(2000)]
@@ -128,7 +125,7 @@ def test_noisy_corruption_rate_and_seeding(full_ckpt):
 
 
 def test_full_pilot_is_greedy_argmax(full_ckpt):
-    full = FullPilot(full_ckpt)
+    full = load_full_pilot(full_ckpt)
     net = DuelingQNet(9, seed=0)
     o = np.random.default_rng(0).normal(size=9).astype(np.float32)
     assert full.act(o) == int(net(torch.from_numpy(o)[None]).argmax())
@@ -155,15 +152,15 @@ def test_each_pilot_queried_exactly_once_per_step(full_ckpt, name):
             self.calls += 1
             return super().act(obs)
 
-    args = (FullPilot(full_ckpt),) if name in ("laggy", "noisy") else ()
+    args = (load_full_pilot(full_ckpt),) if name in ("laggy", "noisy") else ()
     pilot = Counting(*args, seed=0)
     from study_server.copilot.agent import Copilot
 
     for copilot in (None, Copilot(seed=0)):
         pilot.calls = 0
         rec = run_copilot_episode(
-            AveLunarLander(max_steps=60), pilot, copilot, 0.5, env_seed=1, pilot_seed=2,
-            learn=copilot is not None, learning_starts=10,
+            AveLunarLander(max_steps=60), pilot, copilot, control_spec(0.5), env_seed=1,
+            pilot_seed=2, learn=copilot is not None, learning_starts=10,
         )  # fmt: skip
         assert pilot.calls == rec["steps"]
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from test_session import REPO, full_pilot, smoke_protocol, wait_for
 
-from study_server.lander.pilots import make_pilot
+from study_server.copilot.full_pilot import make_pilot
 from study_server.server.bot import drive
 from study_server.server.commands import export_rows
 from study_server.server.game_loop import AcceleratedClock, PilotKeys

@@ -17,21 +17,28 @@ import torch
 
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import save_qnet
+from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.network import DuelingQNet
 from study_server.lander.env import N_ACTIONS, OBS_DIM, PAD_OBS_INDEX
-from study_server.lander.pilots import keys_to_action, make_pilot
+from study_server.lander.keys import action_to_mask, keys_to_action
 from study_server.server.game_loop import (
     MAX_LAG_S,
     AcceleratedClock,
     PilotKeys,
     RealClock,
-    action_to_mask,
 )
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.registry import SessionRegistry
-from study_server.server.session import TRANSITIONS, Event, Phase, Session, SurveyError
+from study_server.server.session import (
+    FINETUNE_FAILED_TEXT,
+    TRANSITIONS,
+    Event,
+    Phase,
+    Session,
+)
 from study_server.server.storage import ParticipantStore
+from study_server.server.survey import SurveyError
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"
@@ -320,3 +327,68 @@ def test_close_mid_episode_records_the_lost_attempt(tmp_path):
     assert len(aborted) == 1 and aborted[0]["episode_key"] == "b0e01a1"
     assert aborted[0]["reason"] == "closed" and 0 < aborted[0]["steps"] < 60
     assert not any(e["type"] == "episode_end" for e in events)
+
+
+def test_a_failing_finetune_is_recorded_and_the_session_goes_on(tmp_path, monkeypatch):
+    """A fine-tune that raises never leaves the page waiting: an error event with the
+    traceback's last line, a notice on the break page, and the next episode flies the last good
+    copilot, whose replay buffer still holds the episode the failed fine-tune was given."""
+    calls = {"n": 0}
+    real = Copilot.finetune
+
+    def failing_once(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("injected: the disk is on fire")
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(Copilot, "finetune", failing_once)
+    s = new_session(tmp_path, pilot="sensor")
+    try:
+        s.accept_consent()
+        s.finish_instructions()
+        for _ in range(3):  # practice x 2, then block 1's first episode (its fine-tune fails)
+            play_one(s)
+        v = wait_for(s, lambda v: v.can_start)
+        assert v.message == FINETUNE_FAILED_TEXT and not v.failed
+        play_one(s)  # block 1's second episode, with the last good (= the protocol's) weights
+        s.wait_idle(30)
+        events = read_events(s.pdir)
+        (err,) = [e for e in events if e["type"] == "error"]
+        assert err["where"] == "finetune" and err["episode_key"] == "b1e01a1"
+        assert err["message"] == "RuntimeError: injected: the disk is on fire"
+        assert "last good checkpoint" in err["recovery"]
+        starts = [e for e in events if e["type"] == "episode_start" and e["block"] == 1]
+        assert starts[1]["copilot_sha256"] == starts[0]["copilot_sha256"]
+        (ft,) = [e for e in events if e["type"] == "finetune"]
+        ends = [e for e in events if e["type"] == "episode_end" and e["block"] == 1]
+        assert ft["episode_key"] == "b1e02a1" and ft["updates"] > 0
+        assert ft["buffer"] == ends[0]["steps"] + ends[1]["steps"]
+        assert s.view().message == ""  # the notice goes with the next good fine-tune
+        assert s.error is None
+    finally:
+        s.close()
+
+
+def test_survey_instructions_follow_the_protocol_scale(tmp_path):
+    s = new_session(
+        tmp_path, **{"scale = 7": "scale = 5", '"strongly agree"]': '"agree completely"]'}
+    )
+    try:
+        assert s.survey_items[0].scale == 5
+        assert s._message(Phase.SURVEY) == (
+            "Please answer every question (1 = strongly disagree, 5 = agree completely)."
+        )
+    finally:
+        s.close()
+
+
+def test_each_session_records_the_code_version_that_runs_it(tmp_path):
+    from study_server.provenance import code_version
+
+    s = new_session(tmp_path)
+    try:
+        opened = [e for e in read_events(s.pdir) if e["type"] == "session_open"]
+        assert [e["code_version"] for e in opened] == [code_version()]
+    finally:
+        s.close()

@@ -15,7 +15,12 @@ import torch
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import load_qnet, sha256_file
 from study_server.copilot.dqn import DQNConfig, DQNLearner
-from study_server.copilot.train import PretrainConfig, TrainPilotConfig, run_copilot_episode
+from study_server.copilot.train import (
+    PretrainConfig,
+    TrainPilotConfig,
+    control_spec,
+    run_copilot_episode,
+)
 from study_server.lander.env import AveLunarLander
 from study_server.lander.pilots import SensorPilot
 
@@ -102,7 +107,14 @@ def test_copilot_pretraining_loop_learns_and_terminal_is_not_bootstrapped():
     env = AveLunarLander(max_steps=120)
     recs = [
         run_copilot_episode(
-            env, SensorPilot(), cop, 0.1, env_seed=i, pilot_seed=i, learn=True, learning_starts=50
+            env,
+            SensorPilot(),
+            cop,
+            control_spec(0.1),
+            env_seed=i,
+            pilot_seed=i,
+            learn=True,
+            learning_starts=50,
         )
         for i in range(2)
     ]

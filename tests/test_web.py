@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import subprocess
 import sys
 import time
@@ -27,9 +28,17 @@ from study_server.bench.browser import (
     wait_for,
 )
 from study_server.lander.env import OUTCOMES, AveLunarLander, H, W
+from study_server.lander.keys import (
+    ALL_KEYS,
+    KEY_CODES,
+    KEY_LEFT,
+    KEY_RIGHT,
+    KEY_UP,
+    keys_to_action,
+)
 from study_server.server.protocol import SurveyItem
 from study_server.server.storage import ParticipantStore
-from study_server.web.keys import KEYS_JS, MASK_BITS, parse_payload
+from study_server.web.keys import KEYS_JS, parse_payload
 from study_server.web.pages import OUTCOME_TEXT, hud_text, missing_items, outcome_text
 from study_server.web.scene import CAMERA_Z, MIN_FOV, fit_fov, ground_mesh, quat_z
 
@@ -52,7 +61,7 @@ def test_parse_keys_and_hello():
     m = parse_payload(_payload(k="keys", mask=5, te=1.7e12 - 3), server_ms=1.7e12 + 2)
     assert (m.kind, m.mask, m.seq, m.client_ms, m.server_ms) == ("keys", 5, 1, 1.7e12, 1.7e12 + 2)
     assert m.event_ms == 1.7e12 - 3
-    assert parse_payload(_payload(k="keys", mask=0xFF), 0).mask == MASK_BITS  # only 3 bits
+    assert parse_payload(_payload(k="keys", mask=0xFF), 0).mask == ALL_KEYS  # only 3 bits
     h = parse_payload(_payload(k="hello", token="  abc-_  ", width=800), 0)
     assert (h.kind, h.token, h.extra) == ("hello", "abc-_", {"width": 800})
     assert len(parse_payload(_payload(k="hello", token="x" * 10_000), 0).token) == 200
@@ -84,6 +93,17 @@ def test_keys_js_promises():
     assert js.count("{ capture: true }") >= 2  # keydown / keyup before viser's listeners
     for needle in ("ev.repeat", '"blur"', "visibilitychange", "preventDefault", "location.search"):
         assert needle in js
+
+
+def test_keys_js_takes_its_key_bits_from_the_server():
+    """One definition of the key bits (lander.keys): keys.js holds none, the attach call brings
+    them, and they are the ones KeyboardPilot decodes."""
+    js = KEYS_JS.read_text()
+    assert not re.search(r"Arrow(Up|Left|Right)\W{0,3}\s*:\s*\d", js), "keys.js defines key bits"
+    assert "state.bits = cfg.bits" in js
+    assert KEY_CODES == {"ArrowUp": KEY_UP, "ArrowLeft": KEY_LEFT, "ArrowRight": KEY_RIGHT}
+    for code, bit in KEY_CODES.items():
+        assert keys_to_action(bit) == {"ArrowUp": 4, "ArrowLeft": 0, "ArrowRight": 2}[code]
 
 
 # ---------------------------------------------------------------- scene

@@ -11,7 +11,7 @@ import pytest
 from test_session import REPO, full_pilot, ready_to_play, smoke_protocol, wait_for
 
 from study_server.analysis.load import load_dataset
-from study_server.lander.pilots import make_pilot
+from study_server.copilot.full_pilot import make_pilot
 from study_server.server.commands import format_participants
 from study_server.server.game_loop import AcceleratedClock, PilotKeys, RealClock
 from study_server.server.protocol import load_protocol

@@ -1,8 +1,8 @@
 // Browser key bridge of the study server (viser 1.1.1 internals; see study_server/web/keys.py).
 //
 // Injected by the server through a RunJavascriptMessage, followed by a call to
-// window.__aveKeys.attach({uuid}). viser has no key-event API, so the page keeps a bitmask of the
-// held game keys and sends every change as a GuiUpdateMessage for a hidden, client-scoped text
+// window.__aveKeys.attach({uuid, bits}). viser has no key-event API, so the page keeps a bitmask of
+// the held game keys and sends every change as a GuiUpdateMessage for a hidden, client-scoped text
 // input whose uuid the server gives us. Every payload is a JSON string with a fresh `seq`, so the
 // server (which drops unchanged values) sees each one.
 //
@@ -20,7 +20,7 @@
   // new hidden-input uuid, so only the target changes (no duplicate listeners).
   if (window.__aveKeys) return;
 
-  const BITS = { ArrowUp: 1, ArrowLeft: 2, ArrowRight: 4 };
+  // The game keys' bits come from the server (study_server/lander/keys.py KEY_CODES) at attach.
   // Keys viser's camera would react to, or the page would scroll on: never let them through.
   const BLOCKED = new Set([
     "ArrowUp", "ArrowDown", "ArrowLeft", "ArrowRight",
@@ -32,7 +32,7 @@
     "wheel", "dblclick", "contextmenu", "touchstart", "touchmove", "touchend",
   ];
 
-  const state = { uuid: null, mask: 0, seq: 0, held: new Set(), lastRttMs: null };
+  const state = { uuid: null, bits: {}, mask: 0, seq: 0, held: new Set(), lastRttMs: null };
 
   function now() {
     return performance.timeOrigin + performance.now();
@@ -71,7 +71,7 @@
 
   function maskOfHeld() {
     let mask = 0;
-    for (const code of state.held) mask |= BITS[code] || 0;
+    for (const code of state.held) mask |= state.bits[code] || 0;
     return mask;
   }
 
@@ -84,7 +84,7 @@
       ev.stopPropagation();
     }
     if (ev.repeat) return; // auto-repeat: the key is already held
-    if (ev.code in BITS) {
+    if (ev.code in state.bits) {
       state.held.add(ev.code);
       setMask(maskOfHeld(), t, eventTime(ev));
     }
@@ -130,6 +130,7 @@
     state: state,
     attach: function (cfg) {
       state.uuid = cfg.uuid;
+      state.bits = cfg.bits;
       state.held.clear();
       state.mask = 0;
       const token = new URLSearchParams(window.location.search).get("p") || "";

@@ -69,6 +69,13 @@ class Participant:
     def dir(self) -> Path:
         return self.rrd.parent
 
+    @property
+    def session_code_versions(self) -> tuple[str, ...]:
+        """The code versions of the servers that ran this participant's sessions, in order (from
+        ``session_open`` events; older folders have none: then the version that created them)."""
+        versions = [e["code_version"] for e in self.events if e.get("type") == "session_open"]
+        return tuple(dict.fromkeys(versions)) or (self.record.code_version,)
+
     def rrd_for(self, key: str) -> Path:
         """The recording holding episode ``key``'s steps (session.rrd unless it lacked them)."""
         return self.step_files.get(key, self.rrd)

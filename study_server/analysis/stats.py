@@ -4,8 +4,7 @@ Every function takes plain sequences and returns a small frozen result whose fie
 numbers or ``None`` with a ``note`` saying why the number is undefined (n < 2, zero variance):
 with a handful of pilot participants these cases are normal and must not crash the report.
 
-The scipy-based functions are what the report uses; the ``*_textbook`` twins compute the same
-numbers from the formulas in any statistics text, so tests can check one against the other.
+The tests check each against a textbook twin computed from the formula (tests/stat_oracles.py).
 """
 
 from __future__ import annotations
@@ -16,7 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import special, stats
+from scipy import stats
 
 
 @dataclass(frozen=True)
@@ -72,26 +71,6 @@ def paired_ttest(a: Sequence[float], b: Sequence[float]) -> PairedTTest:
     )
 
 
-def paired_ttest_textbook(a: Sequence[float], b: Sequence[float]) -> PairedTTest:
-    """The same test from the formula: t = mean(d) / (sd(d) / sqrt(n)), df = n - 1.
-
-    The two-sided p is P(|T| >= |t|) = I_{df / (df + t^2)}(df / 2, 1 / 2), the regularised
-    incomplete beta function (the Student t tail identity), so no t-distribution code is shared
-    with ``paired_ttest``.
-    """
-    d = _paired(a, b)
-    bad = _undefined(d)
-    if bad is not None:
-        return bad
-    n = d.size
-    mean = math.fsum(d) / n
-    sd = math.sqrt(math.fsum((v - mean) ** 2 for v in d) / (n - 1))
-    t = mean / (sd / math.sqrt(n))
-    df = n - 1
-    p = float(special.betainc(df / 2.0, 0.5, df / (df + t * t)))
-    return PairedTTest(int(n), mean, sd, t, int(df), p, "")
-
-
 def bonferroni(p: float | None, m: int) -> float | None:
     """Bonferroni-corrected p for one of ``m`` comparisons: min(1, m * p)."""
     if m < 1:
@@ -132,25 +111,6 @@ def cronbach_alpha(items: Sequence[Sequence[float]]) -> Alpha:
         return Alpha(k, n, None, "n/a: every respondent has the same total score")
     item_var = float(x.var(axis=1, ddof=1).sum())
     return Alpha(k, n, k / (k - 1) * (1.0 - item_var / total_var), "")
-
-
-def cronbach_alpha_textbook(items: Sequence[Sequence[float]]) -> Alpha:
-    """The covariance form: alpha = k * mean_cov / (mean_var + (k - 1) * mean_cov).
-
-    ``mean_var`` is the mean item variance and ``mean_cov`` the mean of the k(k-1) off-diagonal
-    inter-item covariances; algebraically equal to ``cronbach_alpha``.
-    """
-    x = _item_matrix(items)
-    k, n = x.shape
-    if k < 2 or n < 2:
-        return cronbach_alpha(items)
-    cov = np.cov(x, ddof=1)
-    mean_var = float(np.trace(cov)) / k
-    mean_cov = (float(cov.sum()) - float(np.trace(cov))) / (k * (k - 1))
-    denom = mean_var + (k - 1) * mean_cov
-    if abs(denom) <= 1e-12:
-        return Alpha(k, n, None, "n/a: every respondent has the same total score")
-    return Alpha(k, n, k * mean_cov / denom, "")
 
 
 @dataclass(frozen=True)

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from study_server.server.protocol import Protocol, load_protocol
-from study_server.server.session import write_survey
 from study_server.server.storage import ParticipantRecord, ParticipantStore
+from study_server.server.survey import write_survey
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -140,8 +140,8 @@ def write_participant(
     stops after ``stop_after`` episodes (then no survey), or with a ``withdrawn`` event.
     Episode lengths: ``steps_of[outcome]`` (default 40 for a success, 30 otherwise).
     """
+    from study_server.server.plan import derive_seed, episode_plan
     from study_server.server.recorder import Recorder
-    from study_server.server.session import derive_seed, episode_plan
 
     record, _ = store.create(protocol)
     pdir = store.dir(record.id)

@@ -145,8 +145,8 @@ def _act(seed: int, n: int) -> Row:
 
 
 def _throughput(seed: int, steps: int, c_emp: float) -> Row:
+    from study_server.copilot.full_pilot import make_pilot
     from study_server.copilot.train import make_bonus, run_copilot_episode
-    from study_server.lander.pilots import make_pilot
 
     torch.set_num_threads(1)
     name = "laggy" if FULL_PILOT.exists() else "sensor"

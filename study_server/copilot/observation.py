@@ -51,3 +51,13 @@ class CopilotObservation:
         out[PAD_OBS_INDEX] = 0.0
         out[OBS_DIM:] = self._history.reshape(-1)
         return out.copy()
+
+    @staticmethod
+    def with_env_obs(copilot_obs: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """``copilot_obs`` with its env part replaced by ``obs`` (pad masked), history kept: what
+        ``build(obs)`` gives without a new pilot action (for episodes recorded before their final
+        copilot observation was kept)."""
+        out = np.array(copilot_obs, dtype=np.float32)
+        out[:OBS_DIM] = obs
+        out[PAD_OBS_INDEX] = 0.0
+        return out

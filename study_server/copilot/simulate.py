@@ -23,13 +23,13 @@ import numpy as np
 from study_server.analysis.tables import PAPER_SIMULATION
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import command_line
+from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.train import (
     DEFAULT_ALPHA,
     PretrainConfig,
     evaluate_with_copilot,
     set_threads,
 )
-from study_server.lander.pilots import make_pilot
 from study_server.provenance import atomic_write_bytes, startup_git_version
 
 CONDITIONS = ("none", "noemp", "emp")

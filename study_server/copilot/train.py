@@ -16,9 +16,12 @@ from tqdm import tqdm
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import command_line, manifest_path, save_qnet
 from study_server.copilot.dqn import DQNConfig, DQNLearner
+from study_server.copilot.episode import ControlSpec, Episode
+from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.network import DuelingQNet, QEvaluator
+from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
 from study_server.lander.env import N_ACTIONS, OBS_DIM, AveLunarLander
-from study_server.lander.pilots import Pilot, make_pilot
+from study_server.lander.pilots import Pilot
 from study_server.provenance import startup_git_version
 
 # Seeds of the episodes that select the full pilot's checkpoint, and disjoint ones for the
@@ -41,7 +44,8 @@ def episode_seed(seed: int, episode: int, stream: int, role: int) -> int:
 
 def set_threads() -> None:
     # Batch-32 matmuls are far too small to gain from intra-op threads (they cost more in
-    # synchronisation than they save), and the machine's 2 cores are shared with other jobs.
+    # synchronisation than they save), and the cores are assumed shared with other trainings
+    # and sessions: one thread per training process.
     torch.set_num_threads(1)
 
 
@@ -181,81 +185,50 @@ class TrainPilotConfig:
         return save_qnet(self.out, net, manifest)
 
 
-def make_bonus(
-    c_emp: float,
-    estimator: str,
-    n_rollouts: int,
-    horizon: int,
-    seed: int,
-    settled_velocity_iterations: int = 10,
-):
-    """The empowerment bonus (None without one)."""
-    if c_emp <= 0:
-        return None
-    from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
-
-    cfg = EmpowermentConfig(
-        n_rollouts=n_rollouts, horizon=horizon, estimator=estimator,
-        settled_velocity_iterations=settled_velocity_iterations,
-    )  # fmt: skip
-    return EmpowermentBonus(cfg, seed=seed)
+def control_spec(
+    alpha: float, c_emp: float = 0.0, empowerment: EmpowermentConfig | None = None
+) -> ControlSpec:
+    """A simulated pilot's ControlSpec: it always acts, so ``alpha`` holds at every step."""
+    return ControlSpec(alpha=alpha, c_emp=c_emp, empowerment=empowerment or EmpowermentConfig())
 
 
 def run_copilot_episode(
     env: AveLunarLander,
     pilot: Pilot,
     copilot: Copilot | None,
-    alpha: float,
+    spec: ControlSpec,
     env_seed: int,
     pilot_seed: int,
-    c_emp: float = 0.0,
-    bonus=None,
+    bonus: EmpowermentBonus | None = None,
     learn: bool = False,
     learning_starts: int = 0,
 ) -> dict:
-    """One episode of ``pilot`` (+ ``copilot`` sharing control); optionally stores and learns.
+    """One episode of ``pilot`` (+ ``copilot`` sharing control by ``spec``); optionally learns.
 
-    The copilot's reward is the env's (non-solo) reward plus ``c_emp`` * the empowerment bonus of
-    the state the step reached; the terminal reward replaces the bonus on the last step. With
-    ``learn``, one gradient step follows every env step once the buffer holds
-    ``learning_starts`` transitions (counted over the copilot's whole life).
+    The step is ``copilot.episode.Episode``'s, as in live play; this adds the learning: with
+    ``learn``, each transition goes to the replay buffer as soon as it is complete, and one
+    gradient step follows every env step once the buffer holds ``learning_starts`` transitions
+    (counted over the copilot's whole life). ``bonus`` is ``spec.bonus(seed)``, made once per
+    run so its rollouts' random stream goes on across episodes.
     """
     obs, _ = env.reset(seed=env_seed)
     pilot.reset(seed=pilot_seed)
-    if copilot is not None:
-        copilot.reset_episode()
-    pending = None  # (obs129, action, reward) of the previous step, waiting for its next obs
+    episode = Episode(env, obs, copilot, spec if copilot is not None else None, bonus)
     ret, bonus_sum, overrides, losses = 0.0, 0.0, 0, []
     while True:
-        pilot_action = pilot.act(obs)  # the only query of the pilot this step
-        if copilot is None:
-            action = pilot_action
-        else:
-            action = copilot.act(obs, pilot_action, alpha)
-            obs129 = copilot.observation()
-            if learn and pending is not None:
-                copilot.add_transition(*pending, obs129, False)
-        overrides += int(action != pilot_action)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        done = terminated or truncated
-        if bonus is not None and not done:
-            b = bonus(env)
-            bonus_sum += b
-            reward += c_emp * b
-        ret += reward
+        step = episode.step(pilot.act(episode.obs))  # the only query of the pilot this step
+        overrides += int(step.executed_action != step.pilot_action)
+        bonus_sum += step.emp_bonus or 0.0
+        ret += step.reward if step.copilot_reward is None else step.copilot_reward
         if copilot is not None and learn:
-            if done:
-                final129 = copilot.observation_for(next_obs)
-                copilot.add_transition(obs129, action, reward, final129, terminated)
-            else:
-                pending = (obs129, action, reward)
+            for transition in episode.new_transitions():
+                copilot.add_transition(*transition)
             if len(copilot.learner.buffer) >= learning_starts:
                 losses.append(copilot.train_step())
-        obs = next_obs
-        if done:
-            steps = info["steps"]
+        if step.ended:
+            steps = step.t + 1
             return {
-                "outcome": info["outcome"],
+                "outcome": step.outcome,
                 "steps": steps,
                 "return": round(ret, 3),
                 "mean_bonus": round(bonus_sum / max(steps - 1, 1), 6),
@@ -275,9 +248,10 @@ def evaluate_with_copilot(
 ) -> list[dict]:
     """Frozen evaluation: ``episodes`` episodes on evaluation seeds, no learning, no bonus."""
     env = AveLunarLander(solo=False, max_steps=max_steps)
+    spec = control_spec(alpha)
     return [
         run_copilot_episode(
-            env, pilot, copilot, alpha,
+            env, pilot, copilot, spec,
             env_seed=episode_seed(seed, i, stream, 0),
             pilot_seed=episode_seed(seed, i, stream, 1),
         )
@@ -338,6 +312,17 @@ class PretrainConfig:
     def dqn(self) -> DQNConfig:
         return DQNConfig(lr=self.lr, learning_starts=self.learning_starts)
 
+    def control(self) -> ControlSpec:
+        """How the copilot shares control and is rewarded while it trains."""
+        return control_spec(
+            self.resolved_alpha(),
+            self.c_emp,
+            EmpowermentConfig(
+                n_rollouts=self.n_rollouts, horizon=self.horizon, estimator=self.estimator,
+                settled_velocity_iterations=self.settled_velocity_iterations,
+            ),
+        )  # fmt: skip
+
     def train(self, write: bool = True) -> tuple[Copilot, dict]:
         """Train; returns the copilot and its manifest (written beside --out with ``write``)."""
         set_threads()
@@ -346,10 +331,8 @@ class PretrainConfig:
         needs_full = self.pilot in ("laggy", "noisy", "full")
         pilot = make_pilot(self.pilot, self.full_pilot if needs_full else None, self.seed)
         copilot = Copilot(seed=self.seed, dqn=self.dqn())
-        bonus = make_bonus(
-            self.c_emp, self.estimator, self.n_rollouts, self.horizon, self.seed,
-            self.settled_velocity_iterations,
-        )  # fmt: skip
+        spec = self.control()
+        bonus = spec.bonus(self.seed)
         env = AveLunarLander(solo=False, max_steps=self.max_steps)
         episodes: list[dict] = []
         total_steps = 0
@@ -362,10 +345,10 @@ class PretrainConfig:
         best: tuple[float, int, dict] | None = None  # (success, episodes trained, weights)
         for ep in bar:
             rec = run_copilot_episode(
-                env, pilot, copilot, alpha,
+                env, pilot, copilot, spec,
                 env_seed=episode_seed(self.seed, ep, TRAIN_STREAM, 0),
                 pilot_seed=episode_seed(self.seed, ep, TRAIN_STREAM, 1),
-                c_emp=self.c_emp, bonus=bonus, learn=True, learning_starts=self.learning_starts,
+                bonus=bonus, learn=True, learning_starts=self.learning_starts,
             )  # fmt: skip
             episodes.append(rec)
             total_steps += rec["steps"]

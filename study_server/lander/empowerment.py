@@ -229,18 +229,19 @@ class EmpowermentBonus:
         """
         return estimate(self._final(terrain_source, snap), self.config.estimator)
 
-    def final_positions(self, env: AveLunarLander) -> np.ndarray:
-        """The N x 2 final (x, y), in observation units, of N fresh rollouts from ``env``'s state.
+    def final_positions(
+        self, terrain_source: TerrainSource, snap: Snapshot | None = None
+    ) -> np.ndarray:
+        """The N x 2 final (x, y), in observation units, of N fresh rollouts from an env's
+        current state, or from a recorded ``snap`` on ``terrain_source``'s terrain.
 
         Draws this object's RNG exactly as a bonus call does: ``estimate(final_positions(env),
         estimator)`` is the bonus that the same call of ``self(env)`` would have returned.
         """
-        return np.array(self._final(env, env.snapshot()))
-
-    def final_positions_from_snapshot(
-        self, terrain_source: TerrainSource, snap: Snapshot
-    ) -> np.ndarray:
-        """``final_positions`` for a recorded state (see ``from_snapshot``)."""
+        if snap is None:
+            if not isinstance(terrain_source, AveLunarLander):
+                raise TypeError("a recorded terrain needs the snapshot to roll out from")
+            snap = terrain_source.snapshot()
         return np.array(self._final(terrain_source, snap))
 
     def shadow_for(self, terrain_source: TerrainSource) -> AveLunarLander:

@@ -5,7 +5,8 @@ reseeds its own numpy Generator) and ``act(obs) -> int`` (queried **exactly once
 env's 9-dim observation, pad included: the simulated humans know the goal, the copilot does not).
 No pilot touches global random state.
 
-- ``FullPilot``: greedy argmax of the full-pilot DQN (trained on the solo env; see ``train-pilot``).
+- ``FullPilot``: greedy argmax of the full-pilot DQN (trained on the solo env; see ``train-pilot``;
+  ``study_server.copilot.full_pilot`` loads it from its checkpoint, so this module needs no torch).
 - ``LaggyPilot``: with p = 0.85 repeats its previous action, else asks the full pilot.
 - ``NoisyPilot``: with p = 0.3 corrupts the full pilot's action: ``a' = (a + 3) % 6`` flips the
   main engine, then ``a'' = 3 * (a' // 3) + (a' + k) % 3`` with k uniform in {1, 2} changes the
@@ -14,30 +15,22 @@ No pilot touches global random state.
 - ``SensorPilot``: ``d = o8 - o0`` (pad x minus lander x); 0 if d < -0.1, 2 if d > 0.1, else 1
   (never the main engine). With the env's action table (0 pushes the lander LEFT, 2 RIGHT; checked
   in ``tests/test_pilots.py``), this steers toward the pad: the reference's numbers need no fix.
-- ``KeyboardPilot``: maps the held-key mask (Up = 1, Left = 2, Right = 4) to an action: main engine
-  iff Up; side: Left alone -> a % 3 = 0, Right alone -> a % 3 = 2, both or neither -> a % 3 = 1.
+- ``KeyboardPilot``: maps the held-key mask to an action with ``lander.keys.keys_to_action``.
 """
 
 from __future__ import annotations
 
-import os
+from collections.abc import Callable
 
 import numpy as np
 
 from study_server.lander.env import N_ACTIONS, NOOP, PAD_OBS_INDEX
+from study_server.lander.keys import ALL_KEYS, keys_to_action
 
-KEY_UP, KEY_LEFT, KEY_RIGHT = 1, 2, 4
 LAG_P = 0.85
 NOISE_P = 0.3
 SENSOR_DEADBAND = 0.1
 PILOTS = ("full", "laggy", "noisy", "noop", "sensor")
-
-
-def keys_to_action(mask: int) -> int:
-    """The discrete action of a held-key bitmask (Up = 1, Left = 2, Right = 4)."""
-    left, right = bool(mask & KEY_LEFT), bool(mask & KEY_RIGHT)
-    side = 0 if (left and not right) else 2 if (right and not left) else 1
-    return 3 * int(bool(mask & KEY_UP)) + side
 
 
 def noisy_remap(action: int, k: int) -> int:
@@ -68,16 +61,12 @@ class FullPilot(Pilot):
 
     name = "full"
 
-    def __init__(self, checkpoint: str | os.PathLike, seed: int = 0):
+    def __init__(self, greedy: Callable[[np.ndarray], int], sha256: str | None, seed: int = 0):
         super().__init__(seed)
-        from study_server.copilot.checkpoint import load_qnet
-        from study_server.copilot.network import QEvaluator
-
-        net, self.sha256 = load_qnet(checkpoint)
-        self.policy = QEvaluator(net)
+        self.greedy, self.sha256 = greedy, sha256
 
     def act(self, obs: np.ndarray) -> int:
-        return self.policy.greedy(obs)
+        return int(self.greedy(obs))
 
 
 class LaggyPilot(Pilot):
@@ -155,7 +144,7 @@ class KeyboardPilot(Pilot):
         self.mask = 0
 
     def set_keys(self, mask: int) -> None:
-        self.mask = int(mask) & (KEY_UP | KEY_LEFT | KEY_RIGHT)
+        self.mask = int(mask) & ALL_KEYS
 
     @property
     def any_key_held(self) -> bool:
@@ -166,17 +155,16 @@ class KeyboardPilot(Pilot):
         return keys_to_action(self.mask)
 
 
-def make_pilot(name: str, full_pilot_checkpoint: str | os.PathLike | None, seed: int) -> Pilot:
-    """A simulated pilot by name (``full``, ``laggy``, ``noisy``, ``noop``, ``sensor``)."""
+def simulated_pilot(name: str, full: FullPilot | None, seed: int) -> Pilot:
+    """A simulated pilot by name (``PILOTS``); ``full``, laggy and noisy are built on ``full``."""
     if name == "noop":
         return NoopPilot(seed)
     if name == "sensor":
         return SensorPilot(seed)
     if name not in ("full", "laggy", "noisy"):
         raise ValueError(f"unknown pilot {name!r}; choose from {PILOTS}")
-    if full_pilot_checkpoint is None:
-        raise ValueError(f"the {name} pilot needs the full pilot's checkpoint")
-    full = FullPilot(full_pilot_checkpoint, seed)
+    if full is None:
+        raise ValueError(f"the {name} pilot needs the full pilot")
     if name == "full":
         return full
     return (LaggyPilot if name == "laggy" else NoisyPilot)(full, seed)

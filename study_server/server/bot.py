@@ -23,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 
-from study_server.lander.pilots import make_pilot
+from study_server.copilot.full_pilot import make_pilot
 from study_server.server.game_loop import AcceleratedClock, PilotKeys, RealClock
 from study_server.server.protocol import load_protocol
 from study_server.server.registry import SessionRegistry

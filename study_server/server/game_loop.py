@@ -1,22 +1,21 @@
-"""The game loop of one session: a fixed 50 Hz step of the Lunar Lander, keys in, frames out.
+"""The game loop of one session: the shared-control episode at a fixed 50 Hz, keys in, frames out.
 
-One call of ``run_episode`` plays one episode on the calling thread (the session's worker).
-Per step, in this order (reference-spec section 2):
+One call of ``run_episode`` plays one episode on the calling thread (the session's worker). The
+step itself (pilot action -> control sharing -> ``env.step`` -> reward with the bonus -> the
+copilot's transitions) is ``copilot.episode.Episode``'s, the same code that trains copilots; this
+module adds only what live play needs, per step:
 
-1. the ``KeySource`` is read exactly once -> the held key mask;
-2. ``KeyboardPilot`` turns the mask into the human's discrete action;
-3. with a copilot: ``Copilot.act(obs, human_action, alpha)`` pushes the human's action into the
-   copilot's history *at this step* and applies control sharing (``alpha`` while a key is held,
-   ``alpha_idle`` while none is: the copilot then acts freely); without one (practice) the human's
-   action is executed;
-4. ``env.step``; the empowerment bonus of the new state when the condition has ``c_emp > 0`` (about
-   1 ms on the loop, measured in ``study-server bench``; the terminal reward replaces it);
-5. the pose after the step (lander and legs, ``read_pose``), read once for both of:
-6. ``Recorder.log_step`` (it only queues) and one ``Frame`` to the listeners.
+1. the clock: the step waits for its deadline;
+2. the ``KeySource`` is read exactly once -> the held key mask; ``KeyboardPilot`` turns it into
+   the human's action, and the pilot "acts" (``ControlSpec.alpha``) while a key is held, else
+   ``alpha_idle`` applies;
+3. ``Episode.step``;
+4. the pose after the step (lander and legs, ``read_pose``), read once for both of:
+5. ``Recorder.log_step`` (it only queues) and one ``Frame`` to the listeners.
 
-Transitions are kept in memory and handed over at episode end: the session feeds them to the
-copilot with the same code that restores them from disk on resume, so a resumed copilot sees
-exactly what a live one would have seen.
+The episode's arrays (``Episode.arrays`` plus the keys, their sequence numbers and timestamps, and
+the poses) are handed over at its end; the session feeds them to the copilot through
+``copilot.episode.transitions``, the same function that restores them from disk on resume.
 
 Timing: steps are scheduled by absolute deadlines ``t0 + k / 50`` (not ``sleep(0.02)``), so the
 step cost and the sleep's overshoot never accumulate into drift. After a stall longer than
@@ -31,13 +30,19 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import numpy as np
 
-from study_server.lander.env import NOOP, OBS_DIM, PAD_OBS_INDEX, AveLunarLander
-from study_server.lander.pilots import KEY_LEFT, KEY_RIGHT, KEY_UP, KeyboardPilot
+from study_server.copilot.episode import Columns, ControlSpec, Episode
+from study_server.lander.empowerment import EmpowermentBonus
+from study_server.lander.env import NOOP, AveLunarLander
+from study_server.lander.keys import ALL_KEYS, action_to_mask
+from study_server.lander.pilots import KeyboardPilot, Pilot
 from study_server.server.recorder import Recorder, StepRecord
+
+if TYPE_CHECKING:
+    from study_server.copilot.agent import Copilot
 
 HZ = 50.0
 MAX_LAG_S = 0.25  # a step later than this re-anchors the schedule (no catch-up burst)
@@ -102,12 +107,6 @@ class AcceleratedClock:
 # ---------------------------------------------------------------- key sources
 
 
-def action_to_mask(action: int) -> int:
-    """The held-key mask that ``KeyboardPilot`` turns back into ``action`` (every 0..5 has one)."""
-    side = (KEY_LEFT, 0, KEY_RIGHT)[action % 3]
-    return (KEY_UP if action >= 3 else 0) | side
-
-
 class KeyState(NamedTuple):
     """The held-key mask (bit 1 Up, 2 Left, 4 Right), the sender's sequence number and clock."""
 
@@ -120,7 +119,10 @@ NO_KEYS = KeyState(0, -1, float("nan"))
 
 
 class KeySource(Protocol):
-    """What the loop reads the human's keys from, exactly once per step."""
+    """What the loop reads the human's keys from, exactly once per step, and what the browser's
+    key messages are given to (``set``)."""
+
+    def set(self, mask: int, seq: int, client_ms: float) -> None: ...
 
     def reset(self, seed: int) -> None: ...
 
@@ -138,7 +140,7 @@ class LatestKeys:
         self._state = NO_KEYS
 
     def set(self, mask: int, seq: int, client_ms: float) -> None:
-        self._state = KeyState(int(mask) & 0b111, int(seq), float(client_ms))
+        self._state = KeyState(int(mask) & ALL_KEYS, int(seq), float(client_ms))
 
     def reset(self, seed: int) -> None:
         # A key still held from the break stays held: the participant may start with Up down.
@@ -155,7 +157,7 @@ class PilotKeys(LatestKeys):
     The pilot is queried exactly once per step (in ``read``) and reset with each episode's seed.
     """
 
-    def __init__(self, pilot: Any):
+    def __init__(self, pilot: Pilot):
         super().__init__()
         self.pilot = pilot
         self._seq = 0
@@ -227,11 +229,9 @@ class EpisodeSetup:
     obs: np.ndarray  # the observation reset returned
     keys: KeySource
     recorder: Recorder | None
-    copilot: Any | None = None  # study_server.copilot.agent.Copilot; None = solo (practice)
-    alpha: float = 0.0
-    alpha_idle: float = 0.0
-    emp: Any | None = None  # study_server.lander.empowerment.EmpowermentBonus: emp(env) -> float
-    c_emp: float = 0.0
+    copilot: Copilot | None = None  # None = solo (practice)
+    spec: ControlSpec | None = None  # the condition's; needed with a copilot
+    bonus: EmpowermentBonus | None = None  # spec.bonus(seed) of this episode
     on_frame: Callable[[Frame], None] | None = None
     hz: float = HZ
 
@@ -244,56 +244,19 @@ class EpisodeResult:
     steps: int
     env_return: float
     copilot_return: float
-    transitions: dict[str, np.ndarray]
+    transitions: dict[str, np.ndarray]  # the episode's arrays (its .npz)
     step_times: np.ndarray  # clock time at the start of each step (s)
     late_steps: int  # steps that started more than one period after their deadline
     reanchors: int  # stalls longer than MAX_LAG_S
     step_cost_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # compute per step
 
 
-class _Columns:
-    """Per-step arrays grown by appending; stacked once at episode end."""
-
-    def __init__(self) -> None:
-        self.cols: dict[str, list] = {}
-
-    def add(self, **values: Any) -> None:
-        for k, v in values.items():
-            self.cols.setdefault(k, []).append(v)
-
-    def arrays(self, dtypes: dict[str, Any]) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v, dtype=dtypes.get(k)) for k, v in self.cols.items()}
-
-
-_DTYPES = {
-    "obs": np.float32,
-    "next_obs": np.float32,
-    "keys": np.int8,
-    "human_action": np.int8,
-    "copilot_action": np.int8,  # only with a copilot, as copilot_obs and copilot_reward
-    "executed_action": np.int8,
-    "reward": np.float32,
-    "emp_bonus": np.float32,
-    "copilot_reward": np.float32,
-    "done": np.bool_,
-    "copilot_obs": np.float32,
-    "key_seq": np.int64,
-    "client_ms": np.float64,
-    "server_t": np.float64,
-    "pose": np.float32,  # lossless: Box2D is single precision
-}
-
-
 def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> EpisodeResult:
     """Play one episode at ``setup.hz`` until it ends or ``stop`` is set."""
-    env, copilot, emp = setup.env, setup.copilot, setup.emp
-    use_emp = emp is not None and setup.c_emp > 0.0
+    episode = Episode(setup.env, setup.obs, setup.copilot, setup.spec, setup.bonus)
     keyboard = KeyboardPilot()
     period = 1.0 / setup.hz
-    cols = _Columns()
-    obs = setup.obs
-    if copilot is not None:
-        copilot.reset_episode()
+    live = Columns()  # what only live play has: keys, their timing, poses
     outcome: str | None = None
     env_return = copilot_return = 0.0
     step_times: list[float] = []
@@ -314,25 +277,12 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
             late += 1
         step_times.append(now)
 
-        ks = setup.keys.read(obs)  # exactly once per step
+        ks = setup.keys.read(episode.obs)  # exactly once per step
         keyboard.set_keys(ks.mask)
-        human = int(keyboard.act(obs))
-        if copilot is not None:
-            alpha = setup.alpha if ks.mask else setup.alpha_idle
-            executed = int(copilot.act(obs, human, alpha))
-            copilot_obs = copilot.observation()
-            greedy: int | None = int(np.argmax(copilot.last_q))  # its own choice, for the record
-        else:
-            executed, copilot_obs, greedy = human, None, None
-        next_obs, reward, terminated, truncated, info = env.step(executed)
-        ended = terminated or truncated
-        # The terminal reward replaces the step reward, and with it the bonus (reference-spec 5).
-        bonus = float(emp(env)) if use_emp and not ended else None
-        copilot_reward = reward + setup.c_emp * (bonus or 0.0) if copilot is not None else None
+        step = episode.step(keyboard.act(episode.obs), pilot_active=keyboard.any_key_held)
         server_t = time.time()
         # The pose after the step: the recording's path then ends where the lander did.
-        pose = read_pose(env)
-
+        pose = read_pose(setup.env)
         if setup.recorder is not None:
             setup.recorder.log_step(
                 setup.key,
@@ -340,38 +290,31 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
                     step=k,
                     frame_seq=ks.seq,
                     client_ms=ks.client_ms,
-                    obs=obs,
+                    obs=step.obs,
                     keys=ks.mask,
-                    human_action=human,
-                    copilot_action=greedy,
-                    executed_action=executed,
-                    reward=reward,
-                    emp_bonus=bonus,
-                    copilot_reward=copilot_reward,
+                    human_action=step.pilot_action,
+                    copilot_action=step.copilot_action,
+                    executed_action=step.executed_action,
+                    reward=step.reward,
+                    emp_bonus=step.emp_bonus,
+                    copilot_reward=step.copilot_reward,
                     server_t=server_t,
                     pose=pose,
                 ),
             )
-        cols.add(
-            obs=obs, next_obs=next_obs, keys=ks.mask, human_action=human,
-            executed_action=executed, reward=reward, done=terminated, key_seq=ks.seq,
-            client_ms=ks.client_ms, server_t=server_t, pose=pose,
-            emp_bonus=np.nan if bonus is None else bonus,
-        )  # fmt: skip
-        if copilot is not None:
-            cols.add(copilot_obs=copilot_obs, copilot_action=greedy, copilot_reward=copilot_reward)
-            copilot_return += copilot_reward
-        env_return += reward
+        live.add(keys=ks.mask, key_seq=ks.seq, client_ms=ks.client_ms, server_t=server_t, pose=pose)
+        env_return += step.reward
+        if step.copilot_reward is not None:
+            copilot_return += step.copilot_reward
         if setup.on_frame is not None:
-            setup.on_frame(frame_from_pose(pose, setup.key, k + 1, executed, ks.mask))
+            setup.on_frame(frame_from_pose(pose, setup.key, k + 1, step.executed_action, ks.mask))
         costs.append(clock.now() - now)
-        obs = next_obs
         k += 1
-        if ended:
-            outcome = info["outcome"]
+        if step.ended:
+            outcome = step.outcome
             break
 
-    transitions = cols.arrays(_DTYPES) if k else {}
+    transitions = {**episode.arrays(), **live.arrays()} if k else {}
     return EpisodeResult(
         outcome=outcome,
         steps=k,
@@ -383,28 +326,6 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
         reanchors=reanchors,
         step_cost_s=np.asarray(costs),
     )
-
-
-def copilot_transitions(tr: dict[str, np.ndarray]) -> list[tuple]:
-    """(obs129, action, reward, next_obs129, done) of an episode's recorded arrays.
-
-    The 129-dim observation of step t + 1 holds the pilot's action of step t + 1, so it is only
-    known one step later: ``next_obs129[t] = copilot_obs[t + 1]``. After the last step there is
-    no next pilot action; its next observation is the final env observation with the history as
-    it stood (it only matters for a timeout, where DQN bootstraps from it).
-    """
-    if "copilot_obs" not in tr or len(tr["copilot_obs"]) == 0:
-        return []
-    o = tr["copilot_obs"]
-    last = o[-1].copy()  # = Copilot.observation_for(final obs): pad masked, history unchanged
-    last[:OBS_DIM] = tr["next_obs"][-1]
-    last[PAD_OBS_INDEX] = 0.0
-    nxt = np.concatenate([o[1:], last[None]], axis=0)
-    return [
-        (o[t], int(tr["executed_action"][t]), float(tr["copilot_reward"][t]), nxt[t],
-         bool(tr["done"][t]))
-        for t in range(len(o))
-    ]  # fmt: skip
 
 
 __all__ = [
@@ -420,8 +341,6 @@ __all__ = [
     "LatestKeys",
     "PilotKeys",
     "RealClock",
-    "action_to_mask",
-    "copilot_transitions",
     "frame_from_pose",
     "make_frame",
     "read_pose",

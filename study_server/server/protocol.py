@@ -58,11 +58,13 @@ from __future__ import annotations
 import hashlib
 import string
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-ESTIMATORS = ("pooled", "trace")
+from study_server.copilot.episode import ControlSpec
+from study_server.lander.empowerment import ESTIMATORS, EmpowermentConfig
+
 COUNTERBALANCE = ("abba",)
 TEXT_KEYS = ("consent", "instructions", "debrief")
 
@@ -106,17 +108,6 @@ class SurveyItem:
 
 
 @dataclass(frozen=True)
-class EmpowermentConfig:
-    """The empowerment proxy's rollouts (paper Algorithm 1)."""
-
-    n_rollouts: int
-    horizon: int
-    settled_velocity_iterations: int = 10
-    """Box2D velocity iterations of rollouts from settled flight (optional key, default 10; see
-    ``study_server.lander.empowerment.EmpowermentConfig``)."""
-
-
-@dataclass(frozen=True)
 class Protocol:
     """A validated protocol; ``text`` holds the exact file contents, ``sha256`` their hash."""
 
@@ -133,7 +124,7 @@ class Protocol:
     texts: dict[str, str]
     survey_per_copilot: tuple[SurveyItem, ...]
     survey_comparison: tuple[SurveyItem, ...]
-    empowerment: EmpowermentConfig
+    empowerment: EmpowermentConfig  # the rollouts; each condition names its estimator
     seed: int
     root: Path = field(default=Path("."))
 
@@ -141,6 +132,16 @@ class Protocol:
     def condition_names(self) -> tuple[str, ...]:
         """Condition names in file order (the order "AB" means)."""
         return tuple(self.conditions)
+
+    def control(self, condition: str) -> ControlSpec:
+        """How ``condition``'s copilot shares control and is rewarded (with or without a bonus)."""
+        cond = self.conditions[condition]
+        return ControlSpec(
+            alpha=cond.alpha,
+            alpha_idle=cond.alpha_idle,
+            c_emp=cond.c_emp,
+            empowerment=replace(self.empowerment, estimator=cond.estimator),
+        )
 
     def orders(self) -> tuple[tuple[str, ...], ...]:
         """The condition orders counterbalancing chooses from (AB, BA for "abba")."""
@@ -299,9 +300,11 @@ def load_protocol(
 
     emp_t = top.sub("empowerment")
     empowerment = EmpowermentConfig(
-        emp_t.integer("n_rollouts", lo=2),
-        emp_t.integer("horizon", 1),
-        emp_t.integer("settled_velocity_iterations", 1, default=10),
+        n_rollouts=emp_t.integer("n_rollouts", lo=2),
+        horizon=emp_t.integer("horizon", 1),
+        settled_velocity_iterations=emp_t.integer(
+            "settled_velocity_iterations", 1, default=EmpowermentConfig.settled_velocity_iterations
+        ),
     )
     emp_t.done()
 

@@ -43,17 +43,17 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
-from study_server.lander.empowerment import EmpowermentBonus
-from study_server.lander.empowerment import EmpowermentConfig as EmpRollouts
 from study_server.lander.env import PAD_Y, AveLunarLander
+from study_server.provenance import code_version
+from study_server.server.condition_copilot import ConditionCopilot, PendingFinetune
 from study_server.server.game_loop import (
     Clock,
     EpisodeResult,
@@ -62,20 +62,21 @@ from study_server.server.game_loop import (
     KeySource,
     LatestKeys,
     RealClock,
-    copilot_transitions,
     make_frame,
     read_pose,
     run_episode,
 )
-from study_server.server.protocol import ConditionSpec, Protocol, SurveyItem
+from study_server.server.plan import Slot, derive_seed, episode_plan
+from study_server.server.protocol import Protocol, SurveyItem
 from study_server.server.recorder import Recorder, read_events
 from study_server.server.storage import (
     ParticipantRecord,
     ParticipantWithdrawn,
     SessionLock,
-    atomic_write_json,
+    inside,
     read_withdrawal,
 )
+from study_server.server.survey import check_answers, write_survey
 
 log = logging.getLogger(__name__)
 
@@ -89,10 +90,7 @@ __all__ = [
     "Phase",
     "Session",
     "SessionView",
-    "Slot",
-    "SurveyError",
     "Terrain",
-    "episode_plan",
 ]
 
 
@@ -136,59 +134,12 @@ TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
 }
 
 WITHDRAWN_TEXT = "**This session has ended.** Thank you for your time; you may close this page."
-
-OUTCOME_TEXT = {
-    "success": "Landed between the flags!",
-    "crash": "Crashed.",
-    "off_screen": "Flew off the screen.",
-    "timeout": "Out of time.",
-    "asleep_off_pad": "Came to rest outside the flags.",
-}
-
-
-class SurveyError(ValueError):
-    """Survey answers are incomplete or invalid; ``missing`` / ``invalid`` name the items."""
-
-    def __init__(self, missing: list[str], invalid: list[str]):
-        self.missing, self.invalid = missing, invalid
-        parts = []
-        if missing:
-            parts.append(f"missing answers: {', '.join(missing)}")
-        if invalid:
-            parts.append(f"invalid answers: {', '.join(invalid)}")
-        super().__init__("; ".join(parts))
-
-
-def write_survey(
-    pdir: Path,
-    protocol: Protocol,
-    record: ParticipantRecord,
-    answers: dict[str, int],
-    items: tuple[SurveyItem, ...],
-) -> None:
-    """Write ``survey.json`` atomically: the answers with every item's text, label and condition
-    (so the file is readable without the protocol; docs/data-format.md)."""
-    by_label = {label: cond for cond, label in record.labels.items()}
-    atomic_write_json(
-        pdir / "survey.json",
-        {
-            "participant": record.id,
-            "protocol_sha256": protocol.sha256,
-            "submitted": datetime.now(UTC).isoformat(timespec="seconds"),
-            "labels": record.labels,
-            "answers": answers,
-            "items": [
-                {
-                    "id": it.id,
-                    "text": it.text,
-                    "scale": it.scale,
-                    "about": it.about,
-                    "condition": by_label.get(it.about) if it.about else None,
-                }
-                for it in items
-            ],
-        },
-    )
+# What a participant reads when the server failed them: never a condition name, never a trace.
+FAULT_TEXT = (
+    "**Something went wrong on our side.** What you did so far is saved. Please tell the "
+    "experimenter; you can close this page."
+)
+FINETUNE_FAILED_TEXT = "The copilot could not learn from your last episode; it flies on as before."
 
 
 @dataclass(frozen=True)
@@ -205,8 +156,9 @@ class SessionView:
     last_outcome: str | None
     training: bool
     can_start: bool
-    message: str
+    message: str  # the page's text; in BREAK and PLAYING only a notice (the page draws the rest)
     survey: tuple[SurveyItem, ...] = ()
+    failed: bool = False  # the server failed this session: the page shows ``message`` alone
 
 
 @dataclass(frozen=True)
@@ -219,50 +171,6 @@ class Terrain:
     pad_y: float
 
 
-@dataclass(frozen=True)
-class Slot:
-    """One episode of the plan (any number of attempts share it)."""
-
-    index: int  # position in the plan
-    block: int  # 0 practice, 1.. copilot blocks
-    episode: int  # 1-based within the block
-    episodes: int
-    max_steps: int
-    condition: str | None  # None = practice (solo)
-    label: str | None
-
-    def key(self, attempt: int) -> str:
-        return f"b{self.block}e{self.episode:02d}a{attempt}"
-
-
-def episode_plan(protocol: Protocol, record: ParticipantRecord) -> tuple[Slot, ...]:
-    """Practice, then one block per condition in the participant's order."""
-    slots: list[Slot] = []
-    blocks = [(protocol.practice, None)] + [(protocol.condition_block, c) for c in record.order]
-    for b, (spec, cond) in enumerate(blocks):
-        label = record.labels[cond] if cond is not None else None
-        for e in range(1, spec.episodes + 1):
-            slots.append(Slot(len(slots), b, e, spec.episodes, spec.max_steps, cond, label))
-    return tuple(slots)
-
-
-def derive_seed(base: int, *key: int) -> int:
-    """An independent 32-bit seed for ``key`` (e.g. block, episode) from a participant seed."""
-    return int(np.random.SeedSequence(entropy=base, spawn_key=key).generate_state(1)[0])
-
-
-@dataclass
-class _CopilotState:
-    """What the session knows about one condition's copilot (restored from disk or live)."""
-
-    checkpoint: Path  # where it loads from (protocol's, or the latest fine-tuned one)
-    expected_sha256: str | None = None
-    feed_keys: list[str] = field(default_factory=list)  # episodes whose transitions to replay
-    learner: Path | None = None  # training state of the latest fine-tune (None: fresh Adam)
-    learner_sha256: str | None = None
-    copilot: object | None = None  # agent.Copilot once loaded
-
-
 @dataclass
 class _Prepared:
     slot: Slot
@@ -270,13 +178,6 @@ class _Prepared:
     env: AveLunarLander
     obs: np.ndarray
     terrain: Terrain
-
-
-@dataclass
-class _PendingFinetune:
-    condition: str
-    episode_key: str
-    steps: int
 
 
 class Session:
@@ -315,8 +216,17 @@ class Session:
         self._prepared: _Prepared | None = None
         self._terrain: Terrain | None = None
         self._outcomes: list[tuple[int, str | None, str]] = []  # (block, label, outcome)
-        self._copilots: dict[str, _CopilotState] = {
-            name: _CopilotState(spec.checkpoint) for name, spec in protocol.conditions.items()
+        self._fault: str | None = None  # what the page says after a failed job (see _work)
+        self._finetune_failed = False  # the last fine-tune failed; the BREAK page says so
+        self._copilots = {
+            name: ConditionCopilot(
+                spec,
+                protocol.control(name),
+                self.pdir,
+                seed=derive_seed(record.seeds["copilot"], index),
+                load_arrays=self._load_transitions,
+            )
+            for index, (name, spec) in enumerate(protocol.conditions.items())
         }
         self.loop_stats: list[EpisodeResult] = []  # last episodes' timing (bench reads it)
         self._closed = False
@@ -331,6 +241,9 @@ class Session:
         except BaseException:
             self._session_lock.release()
             raise
+        # The server that runs this session, which may be newer than the one that created the
+        # participant (participant.json's code_version).
+        self.recorder.event("session_open", code_version=code_version())
         pending = self._restore(events)
         self._worker = threading.Thread(target=self._work, name=f"session-{record.id}", daemon=True)
         self._worker.start()
@@ -368,14 +281,17 @@ class Session:
 
     def set_keys(self, mask: int, seq: int, client_ms: float) -> None:
         """The browser's held-key mask; trivial and thread-safe (one atomic tuple store)."""
-        setter = getattr(self.keys, "set", None)
-        if setter is not None:
-            setter(mask, seq, client_ms)
+        self.keys.set(mask, seq, client_ms)
 
     def press_start(self) -> bool:
         """BREAK -> PLAYING when ``can_start``; otherwise ignored (returns False)."""
         with self._lock:
-            if self._phase != Phase.BREAK or not self._ready or self._training:
+            if (
+                self._phase != Phase.BREAK
+                or not self._ready
+                or self._training
+                or self._fault is not None
+            ):
                 log.debug("%s: press_start ignored in %s", self.participant_id, self._phase)
                 return False
             self._ready = False
@@ -389,17 +305,7 @@ class Session:
             if self._phase != Phase.SURVEY:
                 log.debug("%s: survey ignored in %s", self.participant_id, self._phase)
                 return False
-            ids = {it.id for it in self.survey_items}
-            missing = [it.id for it in self.survey_items if it.id not in answers]
-            invalid = [k for k in answers if k not in ids]
-            for it in self.survey_items:
-                v = answers.get(it.id)
-                ok = isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= it.scale
-                if it.id in answers and not ok:
-                    invalid.append(f"{it.id}={v!r} (must be 1..{it.scale})")
-            if missing or invalid:
-                raise SurveyError(missing, invalid)
-            clean = {it.id: int(answers[it.id]) for it in self.survey_items}
+            clean = check_answers(self.survey_items, answers)
             write_survey(self.pdir, self.protocol, self.record, clean, self.survey_items)
             self.recorder.event("survey", answers=clean)
             return self._fire(Event.SUBMIT_SURVEY)
@@ -489,7 +395,9 @@ class Session:
         phase = self._phase
         slot = self._slot() if phase in (Phase.BREAK, Phase.PLAYING) else None
         training = self._training and phase == Phase.BREAK
-        can_start = phase == Phase.BREAK and self._ready and not self._training
+        can_start = (
+            phase == Phase.BREAK and self._ready and not self._training and self._fault is None
+        )
         return SessionView(
             participant_id=self.participant_id,
             phase=phase,
@@ -501,8 +409,9 @@ class Session:
             last_outcome=self._last_outcome,
             training=training,
             can_start=can_start,
-            message=self._message(phase, slot, training, can_start),
+            message=self._message(phase),
             survey=self.survey_items if phase == Phase.SURVEY else (),
+            failed=self._fault is not None,
         )
 
     def _block_title(self, slot: Slot) -> str:
@@ -510,8 +419,10 @@ class Session:
             return "Practice"
         return f"Block {slot.block} of {len(self.record.order)}"
 
-    def _message(self, phase: Phase, slot: Slot | None, training: bool, can_start: bool) -> str:
+    def _message(self, phase: Phase) -> str:
         texts = self.protocol.texts
+        if self._fault is not None:
+            return FAULT_TEXT
         if phase == Phase.CONSENT:
             return texts.get("consent", "")
         if phase == Phase.INSTRUCTIONS:
@@ -519,30 +430,16 @@ class Session:
         if phase == Phase.DEBRIEF:
             return texts.get("debrief", "")
         if phase == Phase.SURVEY:
-            return "Please answer every question (1 = strongly disagree, 7 = strongly agree)."
+            first = self.survey_items[0]
+            lo, hi = first.anchors
+            return f"Please answer every question (1 = {lo}, {first.scale} = {hi})."
         if phase == Phase.DONE:
             return "**Thank you!** The session is complete; you may close this page."
         if phase == Phase.WITHDRAWN:
             return WITHDRAWN_TEXT
-        if slot is None:
-            return ""
-        who = "alone" if slot.label is None else f"with copilot **{slot.label}**"
-        head = f"**{self._block_title(slot)}** ({who}): episode {slot.episode} of {slot.episodes}"
-        if phase == Phase.PLAYING:
-            return head + "\n\nUp: main engine, Left / Right: side engines."
-        lines = []
-        if self._last_outcome is not None:
-            lines.append(f"Last episode: {OUTCOME_TEXT.get(self._last_outcome, '')}")
-        if slot.episode == 1 and slot.label is not None:
-            lines.append(f"A new block starts: you now fly with copilot **{slot.label}**.")
-        lines.append(head)
-        if training:
-            lines.append("The copilot is learning from your last episode, one moment ...")
-        elif can_start:
-            lines.append("Press **Start** when you are ready.")
-        else:
-            lines.append("Take a short break ...")
-        return "\n\n".join(lines)
+        if phase == Phase.BREAK and self._finetune_failed:
+            return FINETUNE_FAILED_TEXT
+        return ""
 
     # ------------------------------------------------------------ listeners
 
@@ -581,9 +478,12 @@ class Session:
             except Exception as e:  # record it; the participant's data so far is safe on disk
                 log.exception("%s: worker job failed", self.participant_id)
                 self.error = e
-                self.recorder.event("error", where=getattr(job, "__name__", "?"), message=repr(e))
+                self.recorder.event("error", where=_job_name(job), message=_last_line(e))
+                with self._lock:
+                    self._fault = _last_line(e)
+                    self._emit_view()
 
-    def _begin_break(self, pending: _PendingFinetune | None) -> None:
+    def _begin_break(self, pending: PendingFinetune | None) -> None:
         """Entering BREAK: fine-tune (if due), prepare the next episode, let the pause pass."""
         with self._lock:
             self._ready = False
@@ -591,7 +491,7 @@ class Session:
             self._emit_view()
         self._submit(lambda: self._break_job(pending))
 
-    def _break_job(self, pending: _PendingFinetune | None) -> None:
+    def _break_job(self, pending: PendingFinetune | None) -> None:
         if pending is not None:
             self._finetune(pending)
         with self._lock:
@@ -612,7 +512,7 @@ class Session:
     def _prepare(self, slot: Slot, attempt: int) -> None:
         """Build and reset the next episode's env (its terrain can be drawn during the break)."""
         if slot.condition is not None:
-            self._copilot(slot.condition)  # load (and restore) it now, not at press_start
+            self._copilots[slot.condition].copilot()  # load (and restore) it now, not at start
         env = AveLunarLander(solo=False, max_steps=slot.max_steps)
         obs, _ = env.reset(seed=self._env_seed(slot))
         key = slot.key(attempt)
@@ -635,9 +535,8 @@ class Session:
         prep = self._prepared
         assert prep is not None, "press_start without a prepared episode"
         slot, key = prep.slot, prep.slot.key(prep.attempt)
-        cond = self.protocol.conditions[slot.condition] if slot.condition else None
-        copilot = self._copilot(slot.condition) if slot.condition else None
-        sha = copilot.sha256 if copilot is not None else None
+        cc = self._copilots[slot.condition] if slot.condition else None
+        copilot = cc.copilot() if cc is not None else None
         info = {
             "episode_key": key,
             "block": slot.block,
@@ -646,7 +545,7 @@ class Session:
             "episode": slot.episode,
             "attempt": prep.attempt,
             "seed": self._env_seed(slot),
-            "copilot_sha256": sha,
+            "copilot_sha256": copilot.sha256 if copilot is not None else None,
         }
         terrain = prep.terrain
         # The scene as recorded (episode_start and the episode's .rrd): the analysis and the rerun
@@ -660,6 +559,7 @@ class Session:
         }
         self.recorder.event("episode_start", max_steps=slot.max_steps, **world, **info)
         self.keys.reset(derive_seed(self.record.seeds["pilot"], slot.block, slot.episode))
+        emp_seed = derive_seed(self.record.seeds["empowerment"], slot.block, slot.episode)
         setup = EpisodeSetup(
             key=key,
             env=prep.env,
@@ -667,10 +567,8 @@ class Session:
             keys=self.keys,
             recorder=self.recorder,
             copilot=copilot,
-            alpha=cond.alpha if cond else 0.0,
-            alpha_idle=cond.alpha_idle if cond else 0.0,
-            emp=self._empowerment(cond, slot) if cond and cond.c_emp > 0 else None,
-            c_emp=cond.c_emp if cond else 0.0,
+            spec=cc.control if cc is not None else None,
+            bonus=cc.control.bonus(emp_seed) if cc is not None else None,
             on_frame=self._emit_frame,
         )
         result = run_episode(setup, self.clock, self._stop)
@@ -684,16 +582,16 @@ class Session:
             "steps": result.steps,
             "return": result.env_return,
             "copilot_return": result.copilot_return,
-            "c_emp": cond.c_emp if cond else 0.0,
-            "estimator": cond.estimator if cond else None,
+            "c_emp": cc.control.c_emp if cc is not None else 0.0,
+            "estimator": cc.spec.estimator if cc is not None else None,
             "late_steps": result.late_steps,
             "reanchors": result.reanchors,
         }
         self.recorder.end_episode(key, summary, result.transitions, world)
         pending = None
-        if cond is not None and cond.finetune:
-            self._feed(self._copilot(cond.name), [result.transitions])
-            pending = _PendingFinetune(cond.name, key, result.steps)
+        if cc is not None and cc.spec.finetune:
+            cc.feed(key, result.transitions)
+            pending = PendingFinetune(cc.name, key, result.steps)
         with self._lock:
             self._outcomes.append((slot.block, slot.label, result.outcome))
             self._last_outcome = result.outcome
@@ -711,107 +609,70 @@ class Session:
             with self._lock:
                 self._training = False
 
-    def _empowerment(self, cond: ConditionSpec, slot: Slot) -> EmpowermentBonus:
-        cfg = EmpRollouts(
-            n_rollouts=self.protocol.empowerment.n_rollouts,
-            horizon=self.protocol.empowerment.horizon,
-            estimator=cond.estimator,
-            settled_velocity_iterations=self.protocol.empowerment.settled_velocity_iterations,
-        )
-        return EmpowermentBonus(
-            cfg, derive_seed(self.record.seeds["empowerment"], slot.block, slot.episode)
-        )
-
     # ------------------------------------------------------------ copilots
 
-    def _copilot(self, condition: str):
-        """This participant's copy of ``condition``'s copilot (loaded on first use)."""
-        from study_server.copilot.agent import Copilot
-
-        st = self._copilots[condition]
-        if st.copilot is None:
-            index = self.protocol.condition_names.index(condition)
-            copilot = Copilot.load(
-                st.checkpoint, seed=derive_seed(self.record.seeds["copilot"], index)
-            )
-            if st.expected_sha256 is not None and copilot.sha256 != st.expected_sha256:
-                raise RuntimeError(
-                    f"{st.checkpoint}: sha256 {copilot.sha256} != {st.expected_sha256} recorded"
-                )
-            tr = [self._load_transitions(k) for k in st.feed_keys]
-            self._feed(copilot, tr)
-            if st.learner is not None:
-                copilot.load_learner(st.learner, st.learner_sha256)
-            st.copilot = copilot
-        return st.copilot
-
     def _load_transitions(self, episode_key: str) -> dict[str, np.ndarray]:
-        with np.load(self.pdir / "transitions" / f"{episode_key}.npz") as z:
+        with np.load(inside(self.pdir, Path("transitions") / f"{episode_key}.npz")) as z:
             return {k: z[k] for k in z.files}
 
-    @staticmethod
-    def _feed(copilot, episodes: list[dict[str, np.ndarray]]) -> None:
-        # The one path into the replay buffer, live and on resume.
-        for tr in episodes:
-            for t in copilot_transitions(tr):
-                copilot.add_transition(*t)
-
-    def _finetune(self, p: _PendingFinetune) -> None:
-        cond = self.protocol.conditions[p.condition]
-        copilot = self._copilot(p.condition)
-        before = copilot.sha256
-        stats = copilot.finetune(n_updates=p.steps, time_budget_s=cond.finetune_budget_s)
-        rel = Path("checkpoints") / f"{p.condition}_{p.episode_key}.pt"
-        (self.pdir / rel.parent).mkdir(exist_ok=True)
-        sha = copilot.save(self.pdir / rel)
-        learner_rel = rel.with_suffix(".learner.pt")
-        learner_sha = copilot.save_learner(self.pdir / learner_rel)
-        self.recorder.event(
-            "finetune",
-            condition=p.condition,
-            episode_key=p.episode_key,
-            updates=stats["updates"],
-            requested_updates=p.steps,
-            seconds=stats["seconds"],
-            loss=stats["loss"],
-            buffer=len(copilot.learner.buffer),
-            checkpoint=str(rel),
-            checkpoint_sha256=sha,
-            previous_sha256=before,
-            learner_state=str(learner_rel),
-            learner_state_sha256=learner_sha,
-        )
-        st = self._copilots[p.condition]
-        st.checkpoint, st.expected_sha256 = self.pdir / rel, sha
-        st.learner, st.learner_sha256 = self.pdir / learner_rel, learner_sha
+    def _finetune(self, p: PendingFinetune) -> None:
+        """Fine-tune ``p``'s copilot; a failure is recorded and the copilot goes on as it was."""
+        cc = self._copilots[p.condition]
+        try:
+            fields = cc.finetune(p)
+        except Exception as e:
+            log.exception("%s: fine-tune of %s failed", self.participant_id, p.episode_key)
+            cc.discard()
+            self.recorder.event(
+                "error", where="finetune", message=_last_line(e), condition=p.condition,
+                episode_key=p.episode_key,
+                recovery=f"goes on with the last good checkpoint {cc.checkpoint.name} "
+                f"(sha256 {cc.expected_sha256 or 'of the protocol checkpoint'})",
+            )  # fmt: skip
+            with self._lock:
+                self._finetune_failed = True
+            return
+        self.recorder.event("finetune", **fields)
+        with self._lock:
+            self._finetune_failed = False
 
     # ------------------------------------------------------------ resume
 
-    def _restore(self, events: list[dict]) -> _PendingFinetune | None:
+    def _restore(self, events: list[dict]) -> PendingFinetune | None:
         """Set the state from a previous run's events; returns a fine-tune the crash cut off."""
-        phase: Phase | None = None
-        for e in events:
-            if e.get("type") == "phase":
-                phase = Phase(e["phase"])
+        phase = _last_phase(events)
         if phase is None:  # first connection of a new participant
             self._enter(Phase.CONSENT, "connect")
             return None
+        self._abort_unfinished(events)
+        self._restore_position(events)
+        pending = None
+        for cc in self._copilots.values():
+            pending = cc.restore(events) or pending
+        self._resume_phase(phase)
+        return pending
 
-        ends = [e for e in events if e.get("type") == "episode_end"]
-        ended_keys = {e["episode_key"] for e in ends}
-        aborted_keys = {e["episode_key"] for e in events if e.get("type") == "episode_aborted"}
-        starts = [e for e in events if e.get("type") == "episode_start"]
-        done_slots = {(e["block"], e["episode"]) for e in ends}
-        pos = 0
-        while pos < len(self.plan) and (self.plan[pos].block, self.plan[pos].episode) in done_slots:
-            pos += 1
-        for e in starts:  # attempts the previous server never finished
-            if e["episode_key"] not in ended_keys and e["episode_key"] not in aborted_keys:
+    def _abort_unfinished(self, events: list[dict]) -> None:
+        """Record every attempt the previous server started and never finished as aborted."""
+        closed = {
+            e["episode_key"] for e in events if e.get("type") in ("episode_end", "episode_aborted")
+        }
+        for e in events:
+            if e.get("type") == "episode_start" and e["episode_key"] not in closed:
                 fields = {k: e[k] for k in ("block", "condition", "label", "episode", "attempt")}
                 self.recorder.event(
                     "episode_aborted", reason="server_restart", episode_key=e["episode_key"],
                     seed=e.get("seed"), copilot_sha256=e.get("copilot_sha256"), **fields,
                 )  # fmt: skip
+
+    def _restore_position(self, events: list[dict]) -> None:
+        """The next episode of the plan, its attempt number and the outcomes so far."""
+        ends = [e for e in events if e.get("type") == "episode_end"]
+        starts = [e for e in events if e.get("type") == "episode_start"]
+        done_slots = {(e["block"], e["episode"]) for e in ends}
+        pos = 0
+        while pos < len(self.plan) and (self.plan[pos].block, self.plan[pos].episode) in done_slots:
+            pos += 1
         self._pos = pos
         if pos < len(self.plan):
             slot = self.plan[pos]
@@ -824,41 +685,33 @@ class Session:
         self._outcomes = [(e["block"], e.get("label"), e["outcome"]) for e in ends]
         self._last_outcome = ends[-1]["outcome"] if ends else None
 
-        pending = None
-        finetunes = [e for e in events if e.get("type") == "finetune"]
-        for name, st in self._copilots.items():
-            mine = [e for e in finetunes if e.get("condition") == name]
-            # The weights this copilot has now: those of its latest fine-tune, or those its
-            # latest episode ran with; a checkpoint file changed since then is refused at load.
-            for e in events:
-                if e.get("condition") != name:
-                    continue
-                if e.get("type") == "finetune":
-                    st.checkpoint = self.pdir / e["checkpoint"]
-                    st.expected_sha256 = e["checkpoint_sha256"]
-                    # Folders written before learner states existed resume with a fresh Adam.
-                    learner = e.get("learner_state")
-                    st.learner = self.pdir / learner if learner else None
-                    st.learner_sha256 = e.get("learner_state_sha256")
-                elif e.get("type") == "episode_start":
-                    st.expected_sha256 = e.get("copilot_sha256")
-            cond = self.protocol.conditions[name]
-            played = [e for e in ends if e.get("condition") == name]
-            if cond.finetune:
-                st.feed_keys = [e["episode_key"] for e in played]
-                tuned = {e["episode_key"] for e in mine}
-                if played and played[-1]["episode_key"] not in tuned:
-                    last = played[-1]
-                    pending = _PendingFinetune(name, last["episode_key"], int(last["steps"]))
-
-        self._phase = phase
+    def _resume_phase(self, recorded: Phase) -> None:
+        """Resume in the recorded phase; mid-game it is a break (or the survey after the last)."""
+        self._phase = recorded
+        phase = recorded
         if phase in (Phase.BREAK, Phase.PLAYING):
-            phase = Phase.SURVEY if pos >= len(self.plan) else Phase.BREAK
+            phase = Phase.SURVEY if self._pos >= len(self.plan) else Phase.BREAK
         self.recorder.event(
-            "resumed", phase=phase.value, recorded_phase=self._phase.value, next_index=pos,
+            "resumed", phase=phase.value, recorded_phase=recorded.value, next_index=self._pos,
             attempt=self._attempt,
         )  # fmt: skip
-        if phase != self._phase:
+        if phase != recorded:
             self._enter(phase, "resume")
         self._pause_until = self.clock.now()
-        return pending
+
+
+def _last_phase(events: list[dict]) -> Phase | None:
+    phase = None
+    for e in events:
+        if e.get("type") == "phase":
+            phase = Phase(e["phase"])
+    return phase
+
+
+def _last_line(e: BaseException) -> str:
+    """The last line of ``e``'s traceback (``Type: message``), for the event log."""
+    return traceback.format_exception_only(e)[-1].strip()
+
+
+def _job_name(job: Callable[[], None]) -> str:
+    return getattr(job, "__name__", "?")

@@ -57,6 +57,20 @@ PARTICIPANT_DATA = (EVENTS, "session.rrd", "survey.json", "rrd", "transitions", 
 # ---------------------------------------------------------------- atomic writes
 
 
+class OutsideFolder(ValueError):
+    """A path built from names (a condition, an episode key) would leave the participant folder."""
+
+
+def inside(pdir: str | Path, rel: str | Path) -> Path:
+    """``pdir / rel``, refused unless it stays inside ``pdir``: names that build paths come from
+    files (protocols, logs) and must never write elsewhere."""
+    root = Path(pdir).resolve()
+    path = (root / rel).resolve()
+    if not path.is_relative_to(root) or path == root:
+        raise OutsideFolder(f"{rel}: not inside the participant folder {pdir}")
+    return Path(pdir) / rel
+
+
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.generic):
         return o.item()

@@ -33,8 +33,9 @@ import viser
 
 from study_server.server.protocol import Protocol, load_protocol
 from study_server.server.registry import SessionRegistry
-from study_server.server.session import Phase, Session, SurveyError
+from study_server.server.session import Phase, Session
 from study_server.server.storage import ParticipantBusy, ParticipantStore, ParticipantWithdrawn
+from study_server.server.survey import SurveyError
 from study_server.web.keys import KeyBridge, KeyMessage
 from study_server.web.pages import Pages
 from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov

@@ -22,9 +22,10 @@ from typing import Any
 import viser
 from viser import _messages  # internal: RunJavascriptMessage (viser is pinned exactly)
 
+from study_server.lander.keys import ALL_KEYS, KEY_CODES
+
 KEYS_JS = Path(__file__).resolve().parents[2] / "web_assets" / "keys.js"
 KINDS = ("hello", "keys", "start", "pong")
-MASK_BITS = 0b111  # ArrowUp = 1, ArrowLeft = 2, ArrowRight = 4
 MAX_TOKEN_CHARS = 200
 
 
@@ -67,7 +68,7 @@ def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
         seq=seq,
         client_ms=float(t),
         server_ms=server_ms,
-        mask=int(mask) & MASK_BITS if kind == "keys" else 0,
+        mask=int(mask) & ALL_KEYS if kind == "keys" else 0,
         token=token.strip() if kind == "hello" else "",
         event_ms=float(te) if _finite(te) else None,
         sent_ms=float(sent) if kind == "pong" and _finite(sent) else None,
@@ -104,7 +105,9 @@ class KeyBridge:
         self._input = client.gui.add_text("keys", "", visible=False)
         self._input.on_update(self._on_update)
         self.uuid = self._input._impl.uuid  # internal, pinned viser
-        attach = f"window.__aveKeys.attach({json.dumps({'uuid': self.uuid})});"
+        # The key bits travel with the attach call: keys.js defines none of its own.
+        cfg = json.dumps({"uuid": self.uuid, "bits": KEY_CODES})
+        attach = f"window.__aveKeys.attach({cfg});"
         run_js(client, _keys_js() + "\n" + attach)
 
     async def _on_update(self, event: viser.GuiEvent) -> None:

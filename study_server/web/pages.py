@@ -193,7 +193,11 @@ class Pages:
         """Bring the GUI to ``view``: rebuild on a new page, otherwise update in place."""
         self.hud.content = hud_text(view)
         phase = str(view.phase)
-        key = (phase, view.block_index, view.episode, view.last_outcome)
+        key = (phase, view.block_index, view.episode, view.last_outcome, view.message)
+        if view.failed:
+            if self.page != "failed":
+                self._notice("failed", "Sorry", view.message)
+            return
         if phase == "playing":
             if self.page != "playing":
                 self._clear()
@@ -230,6 +234,8 @@ class Pages:
         self._md(f"Next: episode {view.episode} of {view.episodes_in_block}, {who}.")
         if view.episode == 1 and view.copilot_label:
             self._md(f"A new block starts: you now fly with copilot **{view.copilot_label}**.")
+        if view.message:  # a notice from the session (e.g. a fine-tune that failed)
+            self._md(f"_{view.message}_")
         # Built from the view's fields, not its message: the key to press is this page's business.
         self._status = self._md(break_status(view))
 
@@ -237,12 +243,7 @@ class Pages:
         self._open("survey", "Questionnaire")
         self._survey = tuple(view.survey)
         self._answers = {}
-        first = self._survey[0] if self._survey else None
-        if view.message:
-            self._md(view.message)
-        elif first is not None:
-            lo, hi = first.anchors
-            self._md(f"Please answer every question (1 = {lo}, {first.scale} = {hi}).")
+        self._md(view.message)  # the session words it from the protocol's scale and anchors
         about = None
         for n, item in enumerate(self._survey, 1):
             if item.about and item.about != about:

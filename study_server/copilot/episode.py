@@ -1,0 +1,261 @@
+"""One episode of shared control: the step that live play and training both run.
+
+Per step, in this order (the AvE paper's Algorithm 1 with Reddy et al.'s control sharing):
+
+1. the pilot's action for the current observation comes in (``Episode.step``'s argument: the
+   human's keys through ``KeyboardPilot``, or a simulated pilot queried once by the caller);
+2. with a copilot, ``Copilot.act(obs, pilot_action, alpha)`` pushes the pilot's action into the
+   copilot's history *at this step* and shares control (``ControlSpec.alpha`` while the pilot
+   acts, ``alpha_idle`` while it does not: a human holding no key); without one (practice, or a
+   pilot alone) the pilot's action is executed;
+3. ``env.step``; the empowerment bonus of the state reached when the spec asks for one, except on
+   the episode's last step: the terminal reward replaces the step reward, and the bonus with it;
+4. the copilot's reward ``r + c_emp * bonus``;
+5. the step's record (``Step``) and its columns (``Episode.arrays``), and the copilot's
+   transitions as each becomes complete.
+
+The transition of step t is ``(o_t, a_t, r_t, o_{t+1}, terminated_t)`` in the copilot's own
+observation (``Copilot.observation``). ``o_{t+1}`` holds the pilot's step t + 1 action, so the
+transition is complete one step later; after the last step there is no next pilot action and
+``o_{t+1}`` is ``Copilot.observation_for(final obs)`` (the history as it stood), which the columns
+keep as ``copilot_final_obs``. ``transitions(arrays)`` reads them back from the columns, so the
+transitions of an episode are the same whether taken live, after it, or from its ``.npz`` on
+disk: one rule, here, and nobody else knows the copilot's observation layout.
+
+What the callers add: live play (``server.game_loop``) the clock, the keys, the recorder and the
+frames; training (``copilot.train``) the replay buffer and the gradient steps. Neither computes any
+part of the step itself.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import numpy as np
+
+from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
+from study_server.lander.env import AveLunarLander
+
+if TYPE_CHECKING:  # the copilot pulls in torch; the protocol and the analysis must not
+    from study_server.copilot.agent import Copilot
+
+
+@dataclass(frozen=True)
+class ControlSpec:
+    """How a condition shares control with its copilot and rewards it: the one place that says
+    whether an empowerment bonus is computed."""
+
+    alpha: float
+    """Pilot tolerance of control sharing while the pilot acts (a key held, or any simulated
+    pilot's action)."""
+    alpha_idle: float | None = None
+    """Pilot tolerance while a human holds no key (None: ``alpha``)."""
+    c_emp: float = 0.0
+    """Weight of the empowerment bonus in the copilot's reward (0: no bonus is computed)."""
+    empowerment: EmpowermentConfig = field(default_factory=EmpowermentConfig)
+    """How the bonus is computed (rollouts, horizon, estimator)."""
+
+    def __post_init__(self) -> None:
+        for name in ("alpha", "alpha_idle"):
+            value = getattr(self, name)
+            if value is not None and not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        if not 0.0 <= self.c_emp < float("inf"):
+            raise ValueError(f"c_emp must be finite and >= 0, got {self.c_emp}")
+
+    @property
+    def uses_bonus(self) -> bool:
+        return self.c_emp > 0.0
+
+    def tolerance(self, pilot_active: bool) -> float:
+        """The alpha that control sharing uses this step."""
+        if pilot_active or self.alpha_idle is None:
+            return self.alpha
+        return self.alpha_idle
+
+    def bonus(self, seed: int) -> EmpowermentBonus | None:
+        """The bonus this spec's copilot is rewarded with (None without one), seeded ``seed``."""
+        return EmpowermentBonus(self.empowerment, seed) if self.uses_bonus else None
+
+
+class Transition(NamedTuple):
+    """One replay transition in the copilot's observation; ``done`` = terminated (a timeout still
+    bootstraps)."""
+
+    obs: np.ndarray
+    action: int
+    reward: float
+    next_obs: np.ndarray
+    done: bool
+
+
+@dataclass(frozen=True)
+class Step:
+    """What one step did."""
+
+    t: int  # step within the episode, 0-based
+    obs: np.ndarray  # (9,) env observation before the step
+    pilot_action: int
+    executed_action: int
+    copilot_action: int | None  # the copilot's own greedy choice; None without a copilot
+    reward: float  # env reward of the step
+    emp_bonus: float | None  # raw bonus (before c_emp); None when not computed
+    copilot_reward: float | None  # what the copilot trains on; None without a copilot
+    next_obs: np.ndarray
+    terminated: bool
+    truncated: bool
+    outcome: str | None  # the env's outcome on the last step, else None
+
+    @property
+    def ended(self) -> bool:
+        return self.terminated or self.truncated
+
+
+# Column dtypes of an episode's arrays (the .npz of docs/data-format.md; pose is float32 without
+# loss: Box2D is single precision).
+DTYPES: dict[str, Any] = {
+    "obs": np.float32,
+    "next_obs": np.float32,
+    "human_action": np.int8,
+    "copilot_action": np.int8,  # only with a copilot, as copilot_obs and copilot_reward
+    "executed_action": np.int8,
+    "reward": np.float32,
+    "emp_bonus": np.float32,
+    "copilot_reward": np.float32,
+    "done": np.bool_,
+    "copilot_obs": np.float32,
+    "copilot_final_obs": np.float32,
+    "keys": np.int8,
+    "key_seq": np.int64,
+    "client_ms": np.float64,
+    "server_t": np.float64,
+    "pose": np.float32,
+}
+
+
+class Columns:
+    """Per-step values grown by appending; stacked once at the episode's end."""
+
+    def __init__(self) -> None:
+        self.cols: dict[str, list] = {}
+
+    def add(self, **values: Any) -> None:
+        for k, v in values.items():
+            self.cols.setdefault(k, []).append(v)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v, dtype=DTYPES.get(k)) for k, v in self.cols.items()}
+
+
+class Episode:
+    """Steps one episode of ``env`` from ``obs`` (what its reset returned); see the module
+    docstring. ``copilot=None`` executes the pilot's actions (``spec`` is then not needed)."""
+
+    def __init__(
+        self,
+        env: AveLunarLander,
+        obs: np.ndarray,
+        copilot: Copilot | None = None,
+        spec: ControlSpec | None = None,
+        bonus: EmpowermentBonus | None = None,
+    ):
+        if copilot is not None and spec is None:
+            raise ValueError("a copilot needs its ControlSpec")
+        uses_bonus = spec is not None and spec.uses_bonus
+        if uses_bonus != (bonus is not None):
+            raise ValueError("pass the bonus that spec.bonus(seed) makes (and only then)")
+        self.env, self.copilot, self.spec, self.bonus = env, copilot, spec, bonus
+        self.obs = obs
+        self.t = 0
+        self.ended = False
+        self.columns = Columns()
+        self._final: np.ndarray | None = None
+        self._handed = 0  # transitions already returned by new_transitions
+        if copilot is not None:
+            copilot.reset_episode()
+
+    def step(self, pilot_action: int, pilot_active: bool = True) -> Step:
+        """One env step with ``pilot_action`` for the current observation."""
+        if self.ended:
+            raise RuntimeError("the episode has ended")
+        obs, copilot, spec = self.obs, self.copilot, self.spec
+        pilot_action = int(pilot_action)
+        if copilot is not None:
+            assert spec is not None
+            executed = int(copilot.act(obs, pilot_action, spec.tolerance(pilot_active)))
+            greedy: int | None = int(np.argmax(copilot.last_q))
+        else:
+            executed, greedy = pilot_action, None
+        next_obs, reward, terminated, truncated, info = self.env.step(executed)
+        ended = bool(terminated or truncated)
+        bonus = float(self.bonus(self.env)) if self.bonus is not None and not ended else None
+        copilot_reward = None
+        if copilot is not None:
+            assert spec is not None
+            copilot_reward = reward + spec.c_emp * (bonus or 0.0)
+        step = Step(
+            t=self.t, obs=obs, pilot_action=pilot_action, executed_action=executed,
+            copilot_action=greedy, reward=float(reward), emp_bonus=bonus,
+            copilot_reward=copilot_reward, next_obs=next_obs, terminated=bool(terminated),
+            truncated=bool(truncated), outcome=info["outcome"] if ended else None,
+        )  # fmt: skip
+        self.columns.add(
+            obs=obs, next_obs=next_obs, human_action=pilot_action, executed_action=executed,
+            reward=reward, done=bool(terminated), emp_bonus=np.nan if bonus is None else bonus,
+        )  # fmt: skip
+        if copilot is not None:
+            self.columns.add(
+                copilot_obs=copilot.observation(), copilot_action=greedy,
+                copilot_reward=copilot_reward,
+            )  # fmt: skip
+            if ended:
+                self._final = copilot.observation_for(next_obs)
+        self.obs, self.t, self.ended = next_obs, self.t + 1, ended
+        return step
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The episode's columns so far (with ``copilot_final_obs`` once it has ended)."""
+        out = self.columns.arrays() if self.t else {}
+        if self._final is not None:
+            out["copilot_final_obs"] = np.asarray(self._final, dtype=np.float32)
+        return out
+
+    def new_transitions(self) -> list[Transition]:
+        """The copilot's transitions completed since the last call (training adds them to its
+        replay buffer step by step)."""
+        cols = self.columns.cols
+        if self.copilot is None or "copilot_obs" not in cols:
+            return []
+        complete = self.t if self.ended else self.t - 1
+        out = [_transition(cols, self._final, t) for t in range(self._handed, complete)]
+        self._handed = max(self._handed, complete)
+        return out
+
+
+def _transition(cols: Mapping[str, Sequence], final: np.ndarray | None, t: int) -> Transition:
+    obs = cols["copilot_obs"]
+    nxt = obs[t + 1] if t + 1 < len(obs) else final
+    if nxt is None:
+        raise ValueError(f"step {t} is the last one and the episode has no copilot_final_obs")
+    return Transition(
+        obs[t], int(cols["executed_action"][t]), float(cols["copilot_reward"][t]), nxt,
+        bool(cols["done"][t]),
+    )  # fmt: skip
+
+
+def transitions(arrays: Mapping[str, np.ndarray]) -> list[Transition]:
+    """The copilot's transitions held by an episode's arrays (live, or read from its ``.npz``).
+
+    Episodes recorded before ``copilot_final_obs`` was kept get it from the copilot's own
+    ``CopilotObservation.with_env_obs`` (the last observation's history, the final env obs).
+    """
+    if "copilot_obs" not in arrays or len(arrays["copilot_obs"]) == 0:
+        return []
+    final = arrays.get("copilot_final_obs")
+    if final is None:
+        from study_server.copilot.observation import CopilotObservation
+
+        final = CopilotObservation.with_env_obs(arrays["copilot_obs"][-1], arrays["next_obs"][-1])
+    return [_transition(arrays, final, t) for t in range(len(arrays["copilot_obs"]))]
