@@ -112,7 +112,7 @@ def test_estimators_match_numpy_on_final_positions():
     pooled, trace = estimate(p, "pooled"), estimate(p, "trace")
     assert pooled == pytest.approx(np.var(p.ravel()), rel=1e-12)
     assert trace == pytest.approx(np.var(p[:, 0]) + np.var(p[:, 1]), rel=1e-12)
-    # Reference spec section 5: pooled = trace / 2 + ((mean_x - mean_y) / 2)^2.
+    # Pooled variance of two equal groups (docs/paper.md): trace / 2 + ((mean_x - mean_y) / 2)^2.
     second = ((p[:, 0].mean() - p[:, 1].mean()) / 2) ** 2
     assert pooled == pytest.approx(trace / 2 + second, rel=1e-9)
     assert second > 0.99 * pooled  # the flaw: position, not diversity, dominates pooled

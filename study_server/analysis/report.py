@@ -431,8 +431,7 @@ def _simulation_md(sim: tables.Table | None, path: Path) -> list[str]:
     if sim is None:
         return [
             f"## Simulation (paper Table 2)\n\n`{path}` not found: run `study-server "
-            "simulate` to produce it; the paper's numbers are in the reference spec, "
-            "section 7."
+            "simulate` to produce it; the paper's numbers (Table 2) are in docs/paper.md."
         ]
     cells = {(r[0], r[1]): r for r in sim.rows}
     pilots = list(dict.fromkeys(r[0] for r in sim.rows))

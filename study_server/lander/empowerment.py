@@ -17,8 +17,8 @@ about 100 in x and 44 in y.
   diversity of reachable states that the paper means.
 
 The pooled variance of the 2N numbers decomposes as
-``pooled = (var_x + var_y) / 2 + ((mean_x - mean_y) / 2) ** 2`` (reference spec section 5): the
-second term measures where the lander is (its x against its height), not how far it can get.
+``pooled = (var_x + var_y) / 2 + ((mean_x - mean_y) / 2) ** 2`` (derived in ``docs/paper.md``):
+the second term measures where the lander is (its x against its height), not how far it can get.
 Measured on the same rollouts from every state of 10 random-play and 10 noop episodes
 (``python -m study_server.lander.empowerment``: N=10, T=5, seeds 0..9; ``docs/empowerment.md``):
 

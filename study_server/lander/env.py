@@ -54,8 +54,9 @@ Checked after each physics step, in this order:
 - ``off_screen``: ``|o0| >= 1``.
 - ``success``: both legs in ground contact with the lander's centre x between the flags, for more
   than ``SUCCESS_STEPS = 3`` consecutive steps (so a lander at rest on the pad succeeds on its 4th
-  step). The original code reads "both legs down inside the flags"; the centre-x reading is the
-  one of Reddy et al.'s ``at_site`` test.
+  step). This is the original code's test (yuqingd/ave
+  ``empowerment_lander/envs/lunar_lander_emp.py:385-393``); Reddy et al.'s tested the centre x
+  alone, at the episode's end.
 - ``asleep_off_pad``: Box2D put the lander to sleep (at rest) without a success.
 - ``timeout``: ``max_steps`` steps taken (1000 in simulation, 500 in the human study); this is a
   truncation in gymnasium's terms, every other outcome a termination.

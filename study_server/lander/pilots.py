@@ -13,7 +13,7 @@ No pilot touches global random state.
 - ``NoopPilot``: always 1.
 - ``SensorPilot``: ``d = o8 - o0`` (pad x minus lander x); 0 if d < -0.1, 2 if d > 0.1, else 1
   (never the main engine). With the env's action table (0 pushes the lander LEFT, 2 RIGHT; checked
-  in ``tests/test_pilots.py``), this steers toward the pad: the reference's numbers need no fix.
+  in ``tests/test_pilots.py``), this steers toward the pad: the original's rule needs no fix.
 - ``KeyboardPilot``: maps the held-key mask (Up = 1, Left = 2, Right = 4) to an action: main engine
   iff Up; side: Left alone -> a % 3 = 0, Right alone -> a % 3 = 2, both or neither -> a % 3 = 1.
 """

@@ -1,7 +1,7 @@
 """The game loop of one session: a fixed 50 Hz step of the Lunar Lander, keys in, frames out.
 
 One call of ``run_episode`` plays one episode on the calling thread (the session's worker).
-Per step, in this order (reference-spec section 2):
+Per step, in this order (paper section 4.2; where the original code differed: ``docs/paper.md``):
 
 1. the ``KeySource`` is read exactly once -> the held key mask;
 2. ``KeyboardPilot`` turns the mask into the human's discrete action;
@@ -326,7 +326,8 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
             executed, copilot_obs, greedy = human, None, None
         next_obs, reward, terminated, truncated, info = env.step(executed)
         ended = terminated or truncated
-        # The terminal reward replaces the step reward, and with it the bonus (reference-spec 5).
+        # The terminal reward replaces the step reward and its bonus, as in the original
+        # (yuqingd/ave empowerment_lander/envs/lunar_lander_emp.py:396-400).
         bonus = float(emp(env)) if use_emp and not ended else None
         copilot_reward = reward + setup.c_emp * (bonus or 0.0) if copilot is not None else None
         server_t = time.time()
