@@ -14,7 +14,7 @@ No pilot touches global random state.
 - ``NoopPilot``: always 1.
 - ``SensorPilot``: ``d = o8 - o0`` (pad x minus lander x); 0 if d < -0.1, 2 if d > 0.1, else 1
   (never the main engine). With the env's action table (0 pushes the lander LEFT, 2 RIGHT; checked
-  in ``tests/test_pilots.py``), this steers toward the pad: the reference's numbers need no fix.
+  in ``tests/test_pilots.py``), this steers toward the pad: the original's rule needs no fix.
 - ``KeyboardPilot``: maps the held-key mask to an action with ``lander.keys.keys_to_action``.
 """
 
