@@ -13,41 +13,40 @@ episodes ended, and the bonus's share of the training return, from the emp copil
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 from pathlib import Path
 
 import numpy as np
 
+from study_server.analysis.simulation import SimulationRow, mean_sd, mean_sd_text, read_rows
 from study_server.analysis.stats import paired_ttest
 from study_server.provenance import atomic_write_bytes
 
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _rows(path: Path, pilot: str) -> dict[str, dict[int, dict]]:
-    with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r["pilot"] == pilot]
-    out: dict[str, dict[int, dict]] = {}
-    for r in rows:
-        out.setdefault(r["condition"], {})[int(r["seed"])] = r
+def _rows(path: Path, pilot: str) -> dict[str, dict[int, SimulationRow]]:
+    out: dict[str, dict[int, SimulationRow]] = {}
+    for r in read_rows(path):
+        if r.pilot == pilot:
+            out.setdefault(r.condition, {})[r.seed] = r
     if not {"noemp", "emp"} <= out.keys():
         raise SystemExit(f"{path}: no noemp/emp rows for pilot {pilot}")
     return out
 
 
-def _manifest(row: dict, csv_path: Path) -> dict:
+def _manifest(row: SimulationRow, csv_path: Path) -> dict:
     """The copilot's manifest: beside its checkpoint, or (a clean clone, checkpoints not in git)
     in the ``<csv name>-copilots/`` folder committed beside the CSV."""
-    beside = (REPO / row["checkpoint"]).with_suffix(".json")
+    beside = (REPO / row.checkpoint).with_suffix(".json")
     committed = csv_path.with_name(f"{csv_path.stem}-copilots") / beside.name
     for path in (beside, committed):
         if path.exists():
             return json.loads(path.read_text())
-    raise SystemExit(f"no manifest for {row['checkpoint']} (looked at {beside}, {committed})")
+    raise SystemExit(f"no manifest for {row.checkpoint} (looked at {beside}, {committed})")
 
 
-def _bonus_share(emp_rows: dict[int, dict], csv_path: Path) -> float:
+def _bonus_share(emp_rows: dict[int, SimulationRow], csv_path: Path) -> float:
     shares = []
     for r in emp_rows.values():
         manifest = _manifest(r, csv_path)
@@ -66,11 +65,11 @@ def summarise(paths: list[Path], pilot: str) -> str:
         seeds = sorted(rows["emp"])
         if sorted(rows["noemp"]) != seeds:
             raise SystemExit(f"{path}: emp and noemp seeds differ")
-        hashes = {s: rows["noemp"][s]["checkpoint_sha256"] for s in seeds}
+        hashes = {s: rows["noemp"][s].checkpoint_sha256 for s in seeds}
         if noemp_hashes is not None and hashes != noemp_hashes:
             raise SystemExit(f"{path}: its no-emp copilots are not the other runs' (sha256)")
         noemp_hashes = hashes
-        c_emp = {float(rows["emp"][s]["c_emp"]) for s in seeds}
+        c_emp = {rows["emp"][s].c_emp for s in seeds}
         if len(c_emp) != 1:
             raise SystemExit(f"{path}: emp copilots with several c_emp values {sorted(c_emp)}")
         runs.append((c_emp.pop(), path, rows, seeds))
@@ -81,18 +80,18 @@ def summarise(paths: list[Path], pilot: str) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for c_emp, path, rows, seeds in runs:
-        emp = np.array([float(rows["emp"][s]["success_pct"]) for s in seeds])
-        noemp = np.array([float(rows["noemp"][s]["success_pct"]) for s in seeds])
+        emp = np.array([rows["emp"][s].success_pct for s in seeds])
+        noemp = np.array([rows["noemp"][s].success_pct for s in seeds])
         test = paired_ttest(emp, noemp)
         p = f"{test.t:+.2f} ({test.p:.2f})" if test.p is not None else test.note
         ends = [
-            np.mean([float(rows["emp"][s][k]) for s in seeds])
+            np.mean([getattr(rows["emp"][s], k) for s in seeds])
             for k in ("crash_pct", "off_screen_pct", "timeout_pct")
         ]
         diffs = ", ".join(f"{d:+.0f}" for d in emp - noemp)
         lines.append(
-            f"| {c_emp:g} | {len(seeds)} | {noemp.mean():.1f} ± {noemp.std(ddof=1):.1f} "
-            f"| {emp.mean():.1f} ± {emp.std(ddof=1):.1f} | {diffs} | {p} "
+            f"| {c_emp:g} | {len(seeds)} | {mean_sd_text(*mean_sd(noemp))} "
+            f"| {mean_sd_text(*mean_sd(emp))} | {diffs} | {p} "
             f"| {ends[0]:.1f} / {ends[1]:.1f} / {ends[2]:.1f} "
             f"| {100 * _bonus_share(rows['emp'], path):.2f} % | `{path.relative_to(REPO)}` |"
         )

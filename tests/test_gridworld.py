@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import tyro
 
+from study_server import paper
 from study_server.gridworld.assistants import (
     Empowerment,
     GoalInference,
@@ -20,7 +21,7 @@ from study_server.gridworld.assistants import (
     help_toward,
     variance_proxy,
 )
-from study_server.gridworld.experiment import PAPER_TABLE_1, ROWS, GridworldConfig
+from study_server.gridworld.experiment import ROWS, GridworldConfig
 from study_server.gridworld.grid import (
     State,
     block_moves,
@@ -196,7 +197,10 @@ def test_table_command_writes_markdown_and_csv_deterministically(tmp_path):
     oracle = [r for r in rows if r["assistant"] == "Oracle"]
     assert all(r["successes"] == "3" for r in oracle)
     assert {r["paper_success_pct"] for r in rows if r["assistant"] == "GI (known)"} == {
-        str(v[0]) for s in PAPER_TABLE_1.values() for k, v in s.items() if k[0] == "GI (known)"
+        str(v.success_pct)
+        for s in paper.GRIDWORLD.values()
+        for (assistant, _), v in s.items()
+        if assistant == "GI (known)"
     }
     again = GridworldConfig(trials=3, seed=7, n_sequences=40, max_steps=60)
     assert [r.successes for r in again.run_scenario("corner")] == [

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import subprocess
 import sys
 
@@ -21,3 +22,33 @@ def test_cemp_sweep_page_is_regenerated_from_the_committed_runs(tmp_path):
     args = [sys.executable, "analysis/cemp_sweep.py", "--pilot", "noisy", "--out", str(out)]
     subprocess.run([*args, *csvs], cwd=REPO, check=True)
     assert out.read_text().splitlines()[:-1] == page.read_text().splitlines()[:-1]
+
+
+def test_simulate_pages_are_rendered_from_their_csv_and_run_record():
+    """Each committed `study-server simulate` page is, byte for byte, what the one renderer makes
+    of its committed CSV and run record (the hand-written reading below it aside)."""
+    from study_server.analysis.simulation import page_of, run_path
+
+    csvs = sorted(p for p in RESULTS.glob("simulation*.csv") if run_path(p).exists())
+    assert [p.name for p in csvs] == [
+        "simulation-cemp0.01.csv",
+        "simulation-cemp0.1.csv",
+        "simulation.csv",
+    ]
+    for csv_path in csvs:
+        committed = csv_path.with_suffix(".md").read_text(encoding="utf-8")
+        rendered = page_of(csv_path)
+        assert committed.startswith(rendered), csv_path.name
+        rest = committed[len(rendered) :]
+        assert rest == "" or rest.startswith("\n## Reading (hand-written"), csv_path.name
+
+
+def test_gridworld_page_quotes_the_papers_table_1():
+    from study_server import paper
+
+    with open(RESULTS / "gridworld.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        cell = paper.GRIDWORLD[r["scenario"]].get((r["assistant"], r["goal_set"]))
+        want = ("", "") if cell is None else (str(cell.success_pct), str(cell.mean_steps))
+        assert (r["paper_success_pct"], r["paper_mean_steps"]) == want, r

@@ -124,6 +124,7 @@ def test_copilot_pretraining_loop_learns_and_terminal_is_not_bootstrapped():
 
 
 def test_simulate_tiny(tmp_path):
+    from study_server.analysis.simulation import SimulationRun, page_of
     from study_server.copilot.simulate import SimulateConfig
 
     full = Path(__file__).resolve().parents[1] / "checkpoints" / "full_pilot.pt"
@@ -142,6 +143,11 @@ def test_simulate_tiny(tmp_path):
     assert "best of frozen evaluations every 1 episodes" in text
     rows = out.with_suffix(".csv").read_text().splitlines()
     assert len(rows) == 1 + 4  # full alone + sensor x {none, noemp, emp}
+    # The page is the renderer's of the two files written beside it, and of nothing else.
+    assert text == page_of(out.with_suffix(".csv"))
+    run = SimulationRun.read(out.with_suffix(".run.json"))
+    assert run.seeds == (0,) and run.eval_episodes == 2 and run.max_steps == 60
+    assert run.full_pilot == str(full) and len(run.full_pilot_sha256) == 64
     assert (tmp_path / "ck" / "sensor_emp_s0.pt").exists()
     # Reusing copilots trained with another c_emp would mislabel the table: refused.
     with pytest.raises(SystemExit, match=r"sensor_emp_s0.pt: trained differently .*c_emp"):

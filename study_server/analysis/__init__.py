@@ -1,7 +1,9 @@
 """Analysis of recorded sessions: ``study-server analyze`` (report.py) and ``replay``.
 
 ``load`` reads participant folders into tidy rows with named exclusions, ``stats`` has the tests
-the paper uses, ``tables`` builds Tables 3 and 4 and the rest, ``figures`` draws them, ``steps``
-reads per-step data back from the rerun recordings, ``synthetic`` makes test folders with the
-project's own bots and writers.
+the paper uses, ``tables`` builds Tables 3 and 4 and the rest, ``simulation`` reads
+``study-server simulate``'s data and draws the simulation table (Table 2) for its page and the
+report, ``figures`` draws the figures, ``steps`` reads per-step data back from the rerun
+recordings, ``synthetic`` makes test folders with the project's own bots and writers. The
+paper's own numbers are in ``study_server.paper``.
 """

@@ -7,15 +7,14 @@ timestamps) and ``figures/*.png``.
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from study_server.analysis import figures, tables
+from study_server import paper
+from study_server.analysis import figures, simulation, tables
 from study_server.analysis.load import PRACTICE, Dataset, Participant, load_dataset
-from study_server.analysis.stats import fmt
 from study_server.analysis.steps import episode_steps, episode_terrain
 from study_server.server.storage import atomic_write_bytes, code_version
 
@@ -75,8 +74,9 @@ def analyze_dataset(cfg: AnalyzeConfig) -> tuple[Path, Dataset]:
         sections += _objective_md(ds, roles, t3, t3t, per, outc)
         sections += _survey_md(ds, roles, t4, t4c)
         sections += _figures_md(figs, out)
-    sim = simulation_table(cfg.simulation)
-    if sim is not None:
+    sim = None
+    if Path(cfg.simulation).is_file():
+        sim = simulation.summary_table(simulation.read_rows(cfg.simulation))
         written.append(sim)
     sections += _simulation_md(sim, cfg.simulation)
     for t in written:
@@ -177,42 +177,6 @@ def episode_path(p: Participant, ep) -> figures.Path2D:
     return figures.path_from_steps(title, ep.outcome, st, terrain)
 
 
-# ------------------------------------------------------------------ simulation
-
-
-def simulation_table(path: Path) -> tables.Table | None:
-    """`study-server simulate`'s CSV averaged per (pilot, condition), beside the paper's."""
-    if not Path(path).is_file():
-        return None
-    with open(path, newline="", encoding="utf-8") as f:
-        rows = list(csv.DictReader(f))
-    cells: dict[tuple[str, str], list[float]] = {}
-    for r in rows:
-        cells.setdefault((r["pilot"], r["condition"]), []).append(float(r["success_pct"]))
-    order = ["full", "noop", "laggy", "noisy", "sensor"]
-    pilots = sorted({p for p, _ in cells}, key=lambda p: (order.index(p) if p in order else 99, p))
-    out = []
-    for pilot in pilots:
-        for i, cond in enumerate(("none", "noemp", "emp")):
-            vals = cells.get((pilot, cond))
-            paper = tables.PAPER_SIMULATION.get(pilot, (None, None, None))[i]
-            if not vals and paper is None:
-                continue
-            v = np.array(vals or [], dtype=float)
-            out.append(
-                (
-                    pilot,
-                    cond,
-                    str(v.size),
-                    fmt(v.mean() if v.size else None, 1),
-                    fmt(v.std(ddof=1) if v.size > 1 else None, 1),
-                    fmt(paper, 1),
-                )
-            )
-    cols = ("pilot", "condition", "seeds", "success_pct_mean", "success_pct_sd", "paper_pct")
-    return tables.Table("simulation", cols, out)
-
-
 # ------------------------------------------------------------------ markdown
 
 
@@ -282,17 +246,20 @@ def _header_md(ds: Dataset, cfg: AnalyzeConfig) -> list[str]:
 
 def _objective_md(ds, roles, t3, t3t, per, outc) -> list[str]:
     b, t = roles.baseline, roles.treatment
-    rows = {r[0]: r for r in t3.rows}
+    rows = t3.by("condition")
+
+    def ours(c: str) -> str:
+        r = rows[c]
+        return f"{r['mean_success_pct']} ± {r['sd_success_pct']} (n = {r['n']})"
+
+    def theirs(c: str) -> str:
+        return f"{rows[c]['paper_mean_pct']} ± {rows[c]['paper_sd_pct']}"
+
     head = "| | " + " | ".join(f"{c}" for c in (PRACTICE, b, t)) + " |\n|---|---|---|---|"
-    ours = (
-        "| ours: success % (mean ± sd) | "
-        + " | ".join(f"{rows[c][3]} ± {rows[c][4]} (n = {rows[c][2]})" for c in (PRACTICE, b, t))
-        + " |"
-    )
-    paper = (
-        f"| paper (20 participants) | | {rows[b][5]} ± {rows[b][6]} | {rows[t][5]} ± {rows[t][6]} |"
-    )
-    tt = dict(zip(t3t.columns, t3t.rows[0], strict=True))
+    ours_md = "| ours: success % (mean ± sd) | " + " | ".join(map(ours, (PRACTICE, b, t))) + " |"
+    participants = paper.USER_STUDY_SUCCESS.participants
+    paper_md = f"| paper ({participants} participants) | | {theirs(b)} | {theirs(t)} |"
+    (tt,) = t3t.rows
     test = (
         f"Paired two-sample t-test of per-participant success % ({tt['comparison']}): "
         f"n = {tt['n']}, mean difference {tt['mean_diff_pct']} ± {tt['sd_diff_pct']} points, "
@@ -330,7 +297,7 @@ def _objective_md(ds, roles, t3, t3t, per, outc) -> list[str]:
     return [
         "## Objective results (paper Table 3)\n\nSuccessful landings per participant and "
         "condition, then mean ± sd over participants (`table3_success.csv`, "
-        "`table3_ttest.csv`).\n\n" + "\n".join([head, ours, paper]) + "\n\n" + test,
+        "`table3_ttest.csv`).\n\n" + "\n".join([head, ours_md, paper_md]) + "\n\n" + test,
         "### Per participant\n\nSuccess count / episodes (%) per block; `per_participant.csv` "
         "has every outcome count and the mean steps to land.\n\n" + wide,
         "### Outcomes and steps to land\n\nOutcome rates are means over participants of each "
@@ -341,12 +308,11 @@ def _objective_md(ds, roles, t3, t3t, per, outc) -> list[str]:
 
 
 def _per_participant_md(ds, roles, per) -> str:
-    idx = {c: i for i, c in enumerate(per.columns)}
     cells: dict[str, dict[str, str]] = {}
     for r in per.rows:
-        lab = f" [{r[idx['label']]}]" if r[idx["label"]] else ""
-        cells.setdefault(r[0], {"order": r[idx["order"]]})[r[idx["condition"]]] = (
-            f"{r[idx['success']]}/{r[idx['episodes']]} ({r[idx['success_pct']]}){lab}"
+        lab = f" [{r['label']}]" if r["label"] else ""
+        cells.setdefault(r["participant"], {"order": r["order"]})[r["condition"]] = (
+            f"{r['success']}/{r['episodes']} ({r['success_pct']}){lab}"
         )
     conds = (PRACTICE, *roles.conditions)
     lines = ["| participant | order | " + " | ".join(conds) + " |", "|---|---|" + "---|" * 3]
@@ -370,7 +336,7 @@ def _survey_md(ds, roles, t4, t4c) -> list[str]:
         "paper_p_bonferroni",
     ]
     heads = ["item", t, b, "p", "p*", "paper emp", "paper no-emp", "paper p", "paper p*"]
-    notes = sorted({r[t4.columns.index("note")] for r in t4.rows} - {""})
+    notes = sorted({r["note"] for r in t4.rows} - {""})
     m = len(t4.rows)
     per_item = (
         f"## Survey (paper Table 4)\n\nMean answer per copilot (1 = strongly disagree, 7 = "
@@ -397,7 +363,7 @@ def _survey_md(ds, roles, t4, t4c) -> list[str]:
         "paper sd",
         "paper mode",
     ]
-    cnote = [r[t4c.columns.index("note")] for r in t4c.rows if r[t4c.columns.index("note")]]
+    cnote = [r["note"] for r in t4c.rows if r["note"]]
     comp = (
         "### Comparison items\n\nAsked once; each item's wording puts the condition named first "
         "in its *favours* column, so a high answer favours it whichever label the participant "
@@ -431,26 +397,12 @@ def _simulation_md(sim: tables.Table | None, path: Path) -> list[str]:
     if sim is None:
         return [
             f"## Simulation (paper Table 2)\n\n`{path}` not found: run `study-server "
-            "simulate` to produce it; the paper's numbers are in the reference spec, "
-            "section 7."
+            "simulate` to produce it; the paper's numbers are in `study_server/paper.py`."
         ]
-    cells = {(r[0], r[1]): r for r in sim.rows}
-    pilots = list(dict.fromkeys(r[0] for r in sim.rows))
-    lines = ["| pilot | no copilot | copilot, no emp | copilot, emp |", "|---|---|---|---|"]
-    for p in pilots:
-
-        def cell(c: str, p: str = p) -> str:
-            r = cells.get((p, c))
-            if r is None:
-                return ""
-            ours = "—" if r[3] == "n/a" else r[3] + ("" if r[4] == "n/a" else f" ± {r[4]}")
-            return f"{ours} (paper {r[5]})" if r[5] != "n/a" else ours
-
-        lines.append(f"| {p} | {cell('none')} | {cell('noemp')} | {cell('emp')} |")
     return [
         f"## Simulation (paper Table 2)\n\nSuccess % of simulated pilots from `{path}` (mean ± sd "
         "over seeds; seeds per cell in `simulation.csv`), the paper's number in brackets.\n\n"
-        + "\n".join(lines)
+        + simulation.success_markdown(sim)
     ]
 
 

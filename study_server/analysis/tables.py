@@ -1,7 +1,8 @@
 """The report's tables, computed from a loaded ``Dataset``: the paper's Tables 3 and 4 and more.
 
 Each table is a list of already formatted string rows (fixed decimals, sorted), so the CSV bytes
-depend only on the data: rerunning the analysis on the same folder gives identical files.
+depend only on the data: rerunning the analysis on the same folder gives identical files. A row
+is a mapping from column name to cell, so code reads ``row["p"]``, never a position.
 Percentages are in % (as the paper prints them); answers on the protocol's Likert scale.
 """
 
@@ -10,9 +11,10 @@ from __future__ import annotations
 import csv
 import io
 import string
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+from study_server import paper
 from study_server.analysis.load import PRACTICE, Dataset, Episode, Participant
 from study_server.analysis.stats import (
     bonferroni,
@@ -25,58 +27,45 @@ from study_server.analysis.stats import (
 from study_server.lander.env import OUTCOMES
 from study_server.server.protocol import Protocol
 
-# Paper numbers (Du et al. 2020). Table 3: success % mean, sd.
-PAPER_TABLE3 = {"noemp": (17.0, 9.0), "emp": (33.0, 7.0)}
-PAPER_TABLE3_P = "< 0.0001"
-# Table 4 per item text: (emp mean, no-emp mean, p, Bonferroni p).
-PAPER_TABLE4 = {
-    "I had sufficient control over the lander's movement.": (4.7, 3.6, 0.025, 0.175),
-    "The copilot often overrode useful controls from me.": (4.5, 5.35, 0.053, 0.371),
-    "The copilot did not provide enough assistance.": (3.0, 3.45, 0.14, 0.98),
-    "The copilot provided too much assistance.": (3.15, 3.95, 0.12, 0.84),
-    "The quality of the copilot improved over time.": (6.25, 5.75, 0.096, 0.672),
-    "The copilot's actions made parts of the task easier.": (6.4, 5.55, 0.001, 0.007),
-    "The copilot's assistance increased my performance at the task.": (6.4, 5.6, 0.032, 0.21),
-}
-# Simulation table (% success, 100 episodes, 10 seeds): no copilot, copilot no-emp, emp. Kept
-# here, not in study_server.copilot.simulate (which uses it), so the analysis need not import
-# torch (7 s on a loaded machine) just to print them.
-PAPER_SIMULATION = {
-    "full": (58.2, None, None),
-    "noop": (0.0, 5.9, 9.7),
-    "laggy": (11.9, 38.4, 37.3),
-    "noisy": (11.6, 8.5, 30.7),
-    "sensor": (0.0, 2.8, 10.8),
-}
-# Table 4 comparison pair: Cronbach's alpha, mean, sd, mode.
-PAPER_COMPARISON = (0.96, 4.9, 2.0, 7)
+Row = Mapping[str, str]
 
 
 @dataclass(frozen=True)
 class Table:
+    """A named table of formatted cells: one mapping per row, keyed by the table's columns."""
+
     name: str  # file stem: <name>.csv
     columns: tuple[str, ...]
-    rows: list[tuple[str, ...]]
+    rows: list[Row]
+
+    def __post_init__(self) -> None:
+        # A misspelt or forgotten column would otherwise surface as a KeyError far from its cause.
+        for r in self.rows:
+            if set(r) != set(self.columns):
+                wrong = sorted(set(r) ^ set(self.columns))
+                raise ValueError(f"table {self.name}: a row's columns differ in {wrong}")
 
     def csv_bytes(self) -> bytes:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(self.columns)
-        w.writerows(self.rows)
+        w.writerows([r[c] for c in self.columns] for r in self.rows)
         return buf.getvalue().encode("utf-8")
 
     def markdown(self, columns: Sequence[str] | None = None, headers: Sequence[str] = ()) -> str:
         cols = list(columns or self.columns)
-        idx = [self.columns.index(c) for c in cols]
         head = list(headers) or cols
         lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for r in self.rows:
-            lines.append("| " + " | ".join(r[i].replace("|", "\\|") for i in idx) + " |")
+            lines.append("| " + " | ".join(r[c].replace("|", "\\|") for c in cols) + " |")
         return "\n".join(lines)
 
-    def column(self, name: str) -> list[str]:
-        i = self.columns.index(name)
-        return [r[i] for r in self.rows]
+    def by(self, column: str) -> dict[str, Row]:
+        """The rows keyed by ``column``, whose values must be unique."""
+        out = {r[column]: r for r in self.rows}
+        if len(out) != len(self.rows):
+            raise ValueError(f"table {self.name}: column {column} repeats a value")
+        return out
 
 
 @dataclass(frozen=True)
@@ -129,25 +118,28 @@ def participants_table(ds: Dataset) -> Table:
         "code_version",
         "rrd_sha256",
     )
-    rows = []
+    rows: list[Row] = []
     for p in ds.included:
         labels = ";".join(f"{c}={lab}" for c, lab in sorted(p.record.labels.items()))
         rows.append(
-            (
-                p.pid,
-                "yes",
-                "",
-                "",
-                ">".join(p.record.order),
-                labels,
-                p.record.protocol_sha256,
-                p.record.code_version,
-                p.rrd_sha256,
-            )
+            {
+                "participant": p.pid,
+                "included": "yes",
+                "exclusion": "",
+                "reason": "",
+                "order": ">".join(p.record.order),
+                "labels": labels,
+                "protocol_sha256": p.record.protocol_sha256,
+                "code_version": p.record.code_version,
+                "rrd_sha256": p.rrd_sha256,
+            }
         )
     for e in ds.excluded:
-        rows.append((e.pid, "no", e.kind, e.reason, "", "", "", "", ""))
-    rows.sort(key=lambda r: int(r[0][1:]))
+        rows.append(
+            dict.fromkeys(cols, "")
+            | {"participant": e.pid, "included": "no", "exclusion": e.kind, "reason": e.reason}
+        )
+    rows.sort(key=lambda r: int(r["participant"][1:]))
     return Table("participants", cols, rows)
 
 
@@ -164,29 +156,26 @@ def per_participant_table(ds: Dataset, roles: Roles) -> Table:
         *OUTCOMES[1:],
         "mean_steps_to_land",
     )
-    rows = []
+    rows: list[Row] = []
     for p in ds.included:
         for cond in (PRACTICE, *roles.conditions):
             eps = block_episodes(p, cond)
             n = len(eps)
             counts = {o: sum(e.outcome == o for e in eps) for o in OUTCOMES}
             landed = [e.steps for e in eps if e.success]
-            steps = summarize(landed).mean
-            block = str(eps[0].block) if eps else ""
-            label = (eps[0].label or "") if eps else ""
             rows.append(
-                (
-                    p.pid,
-                    ">".join(p.record.order),
-                    block,
-                    cond,
-                    label,
-                    str(n),
-                    str(counts["success"]),
-                    fmt(_pct(counts["success"], n), 2),
-                    *(str(counts[o]) for o in OUTCOMES[1:]),
-                    fmt(steps, 1),
-                )
+                {
+                    "participant": p.pid,
+                    "order": ">".join(p.record.order),
+                    "block": str(eps[0].block) if eps else "",
+                    "condition": cond,
+                    "label": (eps[0].label or "") if eps else "",
+                    "episodes": str(n),
+                    "success": str(counts["success"]),
+                    "success_pct": fmt(_pct(counts["success"], n), 2),
+                    **{o: str(counts[o]) for o in OUTCOMES[1:]},
+                    "mean_steps_to_land": fmt(summarize(landed).mean, 1),
+                }
             )
     return Table("per_participant", cols, rows)
 
@@ -202,15 +191,24 @@ def table3(ds: Dataset, roles: Roles) -> tuple[Table, Table]:
         "paper_mean_pct",
         "paper_sd_pct",
     )
-    rows = []
+    ours = paper.USER_STUDY_SUCCESS
+    rows: list[Row] = []
     for cond in (PRACTICE, *roles.conditions):
         vals = [v for p in ds.included if (v := success_pct(p, cond)) is not None]
         s = summarize(vals)
         key = roles.paper_key(cond)
-        paper = PAPER_TABLE3.get(key or "", (None, None))
-        role = {"emp": "treatment", "noemp": "baseline"}.get(key or "", "practice (solo)")
+        theirs = {"emp": ours.emp, "noemp": ours.noemp}.get(key or "")
+        theirs_mean, theirs_sd = (theirs.mean, theirs.sd) if theirs else (None, None)
         rows.append(
-            (cond, role, str(s.n), fmt(s.mean, 2), fmt(s.sd, 2), fmt(paper[0], 1), fmt(paper[1], 1))
+            {
+                "condition": cond,
+                "role": {"emp": "treatment", "noemp": "baseline"}.get(key or "", "practice (solo)"),
+                "n": str(s.n),
+                "mean_success_pct": fmt(s.mean, 2),
+                "sd_success_pct": fmt(s.sd, 2),
+                "paper_mean_pct": fmt(theirs_mean, 1),
+                "paper_sd_pct": fmt(theirs_sd, 1),
+            }
         )
     success = Table("table3_success", cols, rows)
 
@@ -222,44 +220,47 @@ def table3(ds: Dataset, roles: Roles) -> tuple[Table, Table]:
     ]
     t = paired_ttest([a for a, _ in pairs], [b for _, b in pairs])
     tcols = ("comparison", "n", "mean_diff_pct", "sd_diff_pct", "t", "df", "p", "note", "paper_p")
-    trow = (
-        f"{roles.treatment} - {roles.baseline}",
-        str(t.n),
-        fmt(t.mean_diff, 2),
-        fmt(t.sd_diff, 2),
-        fmt(t.t, 4),
-        "n/a" if t.df is None else str(t.df),
-        fmt_p(t.p),
-        t.note,
-        PAPER_TABLE3_P,
-    )
+    trow = {
+        "comparison": f"{roles.treatment} - {roles.baseline}",
+        "n": str(t.n),
+        "mean_diff_pct": fmt(t.mean_diff, 2),
+        "sd_diff_pct": fmt(t.sd_diff, 2),
+        "t": fmt(t.t, 4),
+        "df": "n/a" if t.df is None else str(t.df),
+        "p": fmt_p(t.p),
+        "note": t.note,
+        "paper_p": ours.p,
+    }
     return success, Table("table3_ttest", tcols, [trow])
 
 
 def outcomes_table(ds: Dataset, roles: Roles) -> Table:
     """Outcome rates per condition (mean +/- sd over participants) and steps to land (pooled)."""
+    # The original AvE code counted a timeout as a crash; the crash_or_timeout group gives that.
+    groups = {o: (o,) for o in OUTCOMES} | {"crash_or_timeout": ("crash", "timeout")}
     cols = ["condition", "participants", "episodes"]
-    for o in OUTCOMES:
-        cols += [f"{o}_pct_mean", f"{o}_pct_sd"]
-    # The original AvE code counted a timeout as a crash; this column gives its grouping.
-    cols += [
-        "crash_or_timeout_pct_mean",
-        "crash_or_timeout_pct_sd",
-        "landings",
-        "mean_steps_to_land",
-        "sd_steps_to_land",
-    ]
-    rows = []
+    for g in groups:
+        cols += [f"{g}_pct_mean", f"{g}_pct_sd"]
+    cols += ["landings", "mean_steps_to_land", "sd_steps_to_land"]
+    rows: list[Row] = []
     for cond in (PRACTICE, *roles.conditions):
         per = [block_episodes(p, cond) for p in ds.included]
         per = [eps for eps in per if eps]
-        row = [cond, str(len(per)), str(sum(len(eps) for eps in per))]
-        for group in [(o,) for o in OUTCOMES] + [("crash", "timeout")]:
+        row = {
+            "condition": cond,
+            "participants": str(len(per)),
+            "episodes": str(sum(len(eps) for eps in per)),
+        }
+        for g, group in groups.items():
             s = summarize([_pct(sum(e.outcome in group for e in eps), len(eps)) for eps in per])
-            row += [fmt(s.mean, 2), fmt(s.sd, 2)]
+            row |= {f"{g}_pct_mean": fmt(s.mean, 2), f"{g}_pct_sd": fmt(s.sd, 2)}
         landed = summarize([e.steps for eps in per for e in eps if e.success])
-        row += [str(landed.n), fmt(landed.mean, 1), fmt(landed.sd, 1)]
-        rows.append(tuple(row))
+        row |= {
+            "landings": str(landed.n),
+            "mean_steps_to_land": fmt(landed.mean, 1),
+            "sd_steps_to_land": fmt(landed.sd, 1),
+        }
+        rows.append(row)
     return Table("outcomes", tuple(cols), rows)
 
 
@@ -319,7 +320,7 @@ def table4(ds: Dataset, roles: Roles) -> tuple[Table, Table]:
         "paper_p",
         "paper_p_bonferroni",
     )
-    rows = []
+    rows: list[Row] = []
     for it in items:
         by = answers.get(it.id, {})
         a_by, b_by = by.get(roles.treatment, {}), by.get(roles.baseline, {})
@@ -328,26 +329,25 @@ def table4(ds: Dataset, roles: Roles) -> tuple[Table, Table]:
         t = paired_ttest(a, b)
         sa, sb = summarize(a), summarize(b)
         # Matched on the wording (the protocol's ids are ours, the texts are the paper's).
-        paper = next((v for k, v in PAPER_TABLE4.items() if _norm(k) == _norm(it.text)), None)
-        pe, pn, pp, pb = paper if paper else (None, None, None, None)
+        theirs = next((v for k, v in paper.SURVEY.items() if _norm(k) == _norm(it.text)), None)
         rows.append(
-            (
-                it.id,
-                it.text,
-                str(len(pids)),
-                fmt(sa.mean, 2),
-                fmt(sa.sd, 2),
-                fmt(sb.mean, 2),
-                fmt(sb.sd, 2),
-                fmt(t.t, 4),
-                fmt_p(t.p),
-                fmt_p(bonferroni(t.p, m)),
-                t.note,
-                fmt(pe, 2),
-                fmt(pn, 2),
-                fmt(pp, 3),
-                fmt(pb, 3),
-            )
+            {
+                "item": it.id,
+                "text": it.text,
+                "n": str(len(pids)),
+                f"mean_{roles.treatment}": fmt(sa.mean, 2),
+                f"sd_{roles.treatment}": fmt(sa.sd, 2),
+                f"mean_{roles.baseline}": fmt(sb.mean, 2),
+                f"sd_{roles.baseline}": fmt(sb.sd, 2),
+                "t": fmt(t.t, 4),
+                "p": fmt_p(t.p),
+                "p_bonferroni": fmt_p(bonferroni(t.p, m)),
+                "note": t.note,
+                "paper_mean_emp": fmt(theirs.emp if theirs else None, 2),
+                "paper_mean_noemp": fmt(theirs.noemp if theirs else None, 2),
+                "paper_p": fmt(theirs.p if theirs else None, 3),
+                "paper_p_bonferroni": fmt(theirs.p_bonferroni if theirs else None, 3),
+            }
         )
     per_item = Table("table4_survey", cols, rows)
 
@@ -369,26 +369,21 @@ def table4(ds: Dataset, roles: Roles) -> tuple[Table, Table]:
         "paper_sd",
         "paper_mode",
     )
-    crows = []
+    crows: list[Row] = []
     for it in citems:
         s = summarize([comp.get(it.id, {})[p] for p in sorted(comp.get(it.id, {}))])
         crows.append(
-            (
-                it.id,
-                it.text,
-                comparison_direction(proto, it.id),
-                str(s.n),
-                fmt(s.mean, 2),
-                fmt(s.sd, 2),
-                fmt(s.mode, 0),
-                " ".join(fmt(v, 0) for v in s.mode_ties),
-                "",
-                "",
-                "",
-                "",
-                "",
-                "",
-            )
+            dict.fromkeys(ccols, "")
+            | {
+                "item": it.id,
+                "text": it.text,
+                "favours": comparison_direction(proto, it.id),
+                "n": str(s.n),
+                "mean": fmt(s.mean, 2),
+                "sd": fmt(s.sd, 2),
+                "mode": fmt(s.mode, 0),
+                "mode_ties": " ".join(fmt(v, 0) for v in s.mode_ties),
+            }
         )
     if citems:
         pids = sorted(set.intersection(*[set(comp.get(it.id, {})) for it in citems]))
@@ -396,24 +391,24 @@ def table4(ds: Dataset, roles: Roles) -> tuple[Table, Table]:
         alpha = cronbach_alpha(matrix) if pids else cronbach_alpha([[]] * len(citems))
         # The paper reports one mean +/- sd and mode for the pair: over all answers to both.
         pooled = summarize([v for row in matrix for v in row])
-        pa, pm, ps, pmode = PAPER_COMPARISON
+        theirs = paper.COMPARISON
         crows.append(
-            (
-                "all",
-                "+".join(it.id for it in citems),
-                "",
-                str(len(pids)),
-                fmt(pooled.mean, 2),
-                fmt(pooled.sd, 2),
-                fmt(pooled.mode, 0),
-                " ".join(fmt(v, 0) for v in pooled.mode_ties),
-                fmt(alpha.alpha, 4),
-                alpha.note,
-                fmt(pa, 2),
-                fmt(pm, 1),
-                fmt(ps, 1),
-                str(pmode),
-            )
+            {
+                "item": "all",
+                "text": "+".join(it.id for it in citems),
+                "favours": "",
+                "n": str(len(pids)),
+                "mean": fmt(pooled.mean, 2),
+                "sd": fmt(pooled.sd, 2),
+                "mode": fmt(pooled.mode, 0),
+                "mode_ties": " ".join(fmt(v, 0) for v in pooled.mode_ties),
+                "cronbach_alpha": fmt(alpha.alpha, 4),
+                "note": alpha.note,
+                "paper_alpha": fmt(theirs.alpha, 2),
+                "paper_mean": fmt(theirs.mean, 1),
+                "paper_sd": fmt(theirs.sd, 1),
+                "paper_mode": str(theirs.mode),
+            }
         )
     return per_item, Table("table4_comparison", ccols, crows)
 
@@ -432,20 +427,20 @@ def episodes_table(ds: Dataset) -> Table:
         "seed",
         "episode_key",
     )
-    rows = [
-        (
-            e.pid,
-            str(e.block),
-            e.condition,
-            e.label or "",
-            str(e.episode),
-            str(e.attempt),
-            e.outcome,
-            str(e.steps),
-            fmt(e.ret, 3),
-            "" if e.seed is None else str(e.seed),
-            e.key or "",
-        )
+    rows: list[Row] = [
+        {
+            "participant": e.pid,
+            "block": str(e.block),
+            "condition": e.condition,
+            "label": e.label or "",
+            "episode": str(e.episode),
+            "attempt": str(e.attempt),
+            "outcome": e.outcome,
+            "steps": str(e.steps),
+            "return": fmt(e.ret, 3),
+            "seed": "" if e.seed is None else str(e.seed),
+            "episode_key": e.key or "",
+        }
         for p in ds.included
         for e in p.episodes
     ]

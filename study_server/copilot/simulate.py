@@ -1,18 +1,18 @@
-"""``study-server simulate``: the simulation table of AvE / Reddy et al. (section 7 of the spec).
+"""``study-server simulate``: the paper's simulation table (Table 2, section 4.2; Reddy et al.'s).
 
 For each simulated pilot and seed: the pilot alone, the pilot with a copilot trained without the
 empowerment bonus (c_emp = 0) and with it, each evaluated frozen (no learning, no bonus, no
 exploration) for ``--eval-episodes`` episodes on evaluation seeds disjoint from training. Copilots
 are trained with ``PretrainConfig`` (the ``pretrain`` command's code path) or, with ``--reuse``
 (default on), loaded from ``--checkpoint-dir`` when a checkpoint of that name already exists, so
-``pretrain`` runs launched in parallel can feed one table. Writes Markdown + CSV beside the
-paper's numbers and the full pilot's own success (its skill sets every number in the table).
+``pretrain`` runs launched in parallel can feed one table. Writes the data (a CSV row per pilot,
+condition and seed; a run record beside it) and the page ``study_server.analysis.simulation``
+renders from those two files: the table beside the paper's numbers, how episodes ended, and the
+full pilot's own success (its skill sets every number in the table).
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import time
 from dataclasses import dataclass
@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from study_server.analysis.tables import PAPER_SIMULATION
+from study_server.analysis import simulation
+from study_server.analysis.simulation import SimulationRow, SimulationRun
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import command_line
 from study_server.copilot.train import (
@@ -31,8 +32,6 @@ from study_server.copilot.train import (
 )
 from study_server.lander.pilots import make_pilot
 from study_server.provenance import atomic_write_bytes, startup_git_version
-
-CONDITIONS = ("none", "noemp", "emp")
 
 
 def copilot_path(checkpoint_dir: str, pilot: str, condition: str, seed: int) -> Path:
@@ -74,14 +73,14 @@ class SimulateConfig:
     reuse: bool = True
     """Load a copilot from --checkpoint-dir instead of training it when the file exists."""
     out: str = "docs/results/simulation.md"
-    """Markdown table; the CSV goes beside it (same name, .csv)."""
+    """Markdown page; the CSV and the run record go beside it (same name, .csv and .run.json)."""
     quiet: bool = False
     """No progress bars."""
 
     def run(self) -> None:
         set_threads()
         t0 = time.time()
-        rows: list[dict] = []
+        rows: list[SimulationRow] = []
         full_sha = None
         for s0 in self.seeds:
             s = s0 + self.seed
@@ -155,135 +154,59 @@ class SimulateConfig:
                 "pass another --checkpoint-dir or --no-reuse"
             )
 
-    def _row(self, pilot: str, condition: str, seed: int, episodes: list[dict], train) -> dict:
+    def _row(
+        self, pilot: str, condition: str, seed: int, episodes: list[dict], train
+    ) -> SimulationRow:
         outcomes = [e["outcome"] for e in episodes]
-        row = {
-            "pilot": pilot,
-            "condition": condition,
-            "seed": seed,
-            "alpha": DEFAULT_ALPHA[pilot] if condition != "none" else None,
-            "episodes": len(episodes),
-            "success_pct": 100.0 * outcomes.count("success") / len(outcomes),
-            "crash_pct": 100.0 * outcomes.count("crash") / len(outcomes),
-            "off_screen_pct": 100.0 * outcomes.count("off_screen") / len(outcomes),
-            "timeout_pct": 100.0 * outcomes.count("timeout") / len(outcomes),
-            "asleep_off_pad_pct": 100.0 * outcomes.count("asleep_off_pad") / len(outcomes),
-            "mean_steps": float(np.mean([e["steps"] for e in episodes])),
-            "override_rate": float(np.mean([e["override_rate"] for e in episodes])),
-        }
-        row.update(train or {})
-        return row
 
-    def _log(self, row: dict) -> None:
+        def pct(outcome: str) -> float:
+            return 100.0 * outcomes.count(outcome) / len(outcomes)
+
+        return SimulationRow(
+            pilot=pilot,
+            condition=condition,
+            seed=seed,
+            alpha=DEFAULT_ALPHA[pilot] if condition != "none" else None,
+            episodes=len(episodes),
+            success_pct=pct("success"),
+            crash_pct=pct("crash"),
+            off_screen_pct=pct("off_screen"),
+            timeout_pct=pct("timeout"),
+            asleep_off_pad_pct=pct("asleep_off_pad"),
+            mean_steps=float(np.mean([e["steps"] for e in episodes])),
+            override_rate=float(np.mean([e["override_rate"] for e in episodes])),
+            **(train or {}),
+        )
+
+    def _log(self, row: SimulationRow) -> None:
         print(
-            f"{row['pilot']:>6} {row['condition']:>5} seed {row['seed']}: "
-            f"success {row['success_pct']:.1f}% (crash {row['crash_pct']:.0f}%, "
-            f"timeout {row['timeout_pct']:.0f}%, overrides {row['override_rate']:.2f})",
+            f"{row.pilot:>6} {row.condition:>5} seed {row.seed}: "
+            f"success {row.success_pct:.1f}% (crash {row.crash_pct:.0f}%, "
+            f"timeout {row.timeout_pct:.0f}%, overrides {row.override_rate:.2f})",
             flush=True,
         )
 
-    def _write(self, rows: list[dict], full_sha: str | None, seconds: float) -> None:
+    def _write(self, rows: list[SimulationRow], full_sha: str | None, seconds: float) -> None:
+        """The CSV and the run record, then the page rendered from those files alone."""
         out = Path(self.out)
-        keys: list[str] = []
-        for r in rows:
-            keys += [k for k in r if k not in keys]
-        buf = io.StringIO()
-        writer = csv.DictWriter(buf, fieldnames=keys)
-        writer.writeheader()
-        writer.writerows(rows)
-        atomic_write_bytes(out.with_suffix(".csv"), buf.getvalue().encode())
-
-        def cell(pilot: str, condition: str) -> str:
-            vals = [
-                r["success_pct"]
-                for r in rows
-                if r["pilot"] == pilot and r["condition"] == condition
-            ]
-            if not vals:
-                return ""
-            sd = f" ± {np.std(vals, ddof=1):.1f}" if len(vals) > 1 else ""
-            return f"{np.mean(vals):.1f}{sd}"
-
-        def paper(v) -> str:
-            return "" if v is None else f"{v:.1f}"
-
+        csv_path = out.with_suffix(".csv")
         version = startup_git_version()
-        lines = [
-            "# Simulation: simulated pilots with and without a copilot (Lunar Lander)",
-            "",
-            "Success rate (% of episodes landing on the pad), frozen evaluation of "
-            f"{self.eval_episodes} episodes per cell, mean ± sd over seeds {list(self.seeds)}"
-            f" (offset {self.seed}); the paper's number after each (AvE Table, 10 seeds).",
-            "",
-            "| pilot | no copilot | copilot, no emp | copilot, emp | paper: none / no emp / emp |",
-            "|---|---|---|---|---|",
-        ]
-        full_cell = cell("full", "none")
-        lines.append(f"| full | {full_cell} | | | {paper(PAPER_SIMULATION['full'][0])} / / |")
-        for p in self.pilots:
-            pn = PAPER_SIMULATION.get(p, (None, None, None))
-            lines.append(
-                f"| {p} | {cell(p, 'none')} | {cell(p, 'noemp')} | {cell(p, 'emp')} | "
-                f"{paper(pn[0])} / {paper(pn[1])} / {paper(pn[2])} |"
-            )
-        lines += [
-            "",
-            "How the episodes ended (% of episodes, mean over seeds) and how often the executed"
-            " action was not the pilot's:",
-            "",
-            "| pilot | copilot | success | crash | off screen | timeout | asleep off pad |"
-            " overrides |",
-            "|---|---|---|---|---|---|---|---|",
-        ]
-        for p in ("full", *self.pilots):
-            for condition in ("none", "noemp", "emp"):
-                sel = [r for r in rows if r["pilot"] == p and r["condition"] == condition]
-                if not sel:
-                    continue
-                cells = [
-                    f"{np.mean([r[k] for r in sel]):.1f}"
-                    for k in (
-                        "success_pct", "crash_pct", "off_screen_pct", "timeout_pct",
-                        "asleep_off_pad_pct",
-                    )
-                ]  # fmt: skip
-                overrides = f"{np.mean([r['override_rate'] for r in sel]):.2f}"
-                lines.append(f"| {p} | {condition} | {' | '.join(cells)} | {overrides} |")
-        trained = [r for r in rows if r["condition"] != "none"]
-        selections = sorted({r["selection"] for r in trained})
-        picked = sorted({r["selected_episodes_trained"] for r in trained} - {None})
-
-        def span(values) -> str:
-            lo, hi = min(values), max(values)
-            return f"{lo}" if lo == hi else f"{lo}-{hi}"
-
-        budget = "; ".join(
-            f"{p} {span([r['train_episodes'] for r in trained if r['pilot'] == p])} episodes"
-            f" ({span([r['train_steps'] for r in trained if r['pilot'] == p])} env steps)"
-            for p in self.pilots
-            if any(r["pilot"] == p for r in trained)
+        run = SimulationRun(
+            command=" ".join(["study-server", *command_line()[1:]]),
+            commit=version["commit"],
+            dirty=version["dirty"],
+            wall_minutes=round(seconds / 60, 1),
+            full_pilot=self.full_pilot,
+            full_pilot_sha256=full_sha,
+            seeds=tuple(self.seeds),
+            seed_offset=self.seed,
+            eval_episodes=self.eval_episodes,
+            max_steps=self.max_steps,
+            c_emp=self.c_emp,
+            estimator=self.estimator,
         )
-        lines += [
-            "",
-            "## Setup",
-            f"- Full pilot: `{self.full_pilot}` (sha256 `{full_sha}`), success alone {full_cell} %"
-            " (the paper's: 58.2 %). Every simulated pilot degrades it, so its skill scales every"
-            " row.",
-            f"- Copilots: each trained from scratch with the pilot it is evaluated with: {budget}"
-            f" (the paper: 500 episodes); emp copilot c_emp = {self.c_emp}, estimator"
-            f" `{self.estimator}`;"
-            " alpha per pilot: "
-            + ", ".join(f"{p} {DEFAULT_ALPHA[p]}" for p in self.pilots)
-            + ". Evaluation is frozen (no learning, no bonus) on seeds disjoint from training.",
-            f"- Copilot weights: {'; '.join(selections)}"
-            + (f" (selected after {', '.join(map(str, picked))} episodes)" if picked else "")
-            + ".",
-            f"- Episodes up to {self.max_steps} steps.",
-            f"- Code: {version['commit']} (dirty: {version['dirty']}). Wall time {seconds / 60:.1f}"
-            " min for this command (reused copilots were trained before it).",
-            f"- Command: `{' '.join(['study-server', *command_line()[1:]])}`",
-            f"- Per-cell numbers (outcome breakdown, override rate, training stats, checkpoint"
-            f" hashes): `{out.with_suffix('.csv').name}`.",
-        ]
-        atomic_write_bytes(out, ("\n".join(lines) + "\n").encode())
-        print("\n".join(lines))
+        atomic_write_bytes(csv_path, simulation.csv_bytes(rows))
+        atomic_write_bytes(simulation.run_path(csv_path), run.json_bytes())
+        text = simulation.page_of(csv_path)
+        atomic_write_bytes(out, text.encode())
+        print(text)

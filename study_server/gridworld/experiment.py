@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from study_server import paper
 from study_server.gridworld.assistants import Empowerment, GoalInference, Oracle
 from study_server.gridworld.grid import (
     MAX_STEPS,
@@ -29,7 +30,9 @@ from study_server.gridworld.grid import (
     scenario_start,
 )
 
-# (assistant, goal set) rows of Table 1; LG/SG = large/small goal set, NG = no goal set.
+# (assistant, goal set) rows of Table 1; LG/SG = large/small goal set, NG = no goal set. The
+# paper's numbers (``study_server.paper.GRIDWORLD``) are keyed the same; rows missing there are
+# ours alone.
 ROWS = (
     ("GI (known)", "LG"),
     ("GI (known)", "SG"),
@@ -44,29 +47,6 @@ ESTIMATOR_OF = {
     "Empowerment": "count",
     "Empowerment proxy": "variance",
     "Empowerment proxy (centred)": "centred-variance",
-}
-
-# Table 1 of the paper (its LaTeX source): (success %, mean steps over successful trials). Rows
-# missing here are ours alone.
-PAPER_TABLE_1 = {
-    "corner": {
-        ("GI (known)", "LG"): (90, 4.35),
-        ("GI (known)", "SG"): (100, 4.35),
-        ("GI (unknown)", "LG"): (90, 4.35),
-        ("GI (unknown)", "SG"): (92, 4.51),
-        ("Empowerment", "NG"): (100, 5.24),
-        ("Empowerment proxy", "NG"): (99, 8.79),
-        ("Oracle", "NG"): (100, 4.1),
-    },
-    "centre": {
-        ("GI (known)", "LG"): (50, 2.27),
-        ("GI (known)", "SG"): (100, 2.57),
-        ("GI (unknown)", "LG"): (50, 2.27),
-        ("GI (unknown)", "SG"): (55, 3.3),
-        ("Empowerment", "NG"): (100, 4.8),
-        ("Empowerment proxy", "NG"): (100, 6.71),
-        ("Oracle", "NG"): (100, 1.91),
-    },
 }
 
 SCENARIO_TITLES = {"corner": "Human in corner", "centre": "Human in centre"}
@@ -224,7 +204,8 @@ class GridworldConfig:
             for r in results:
                 if r.scenario != scenario:
                     continue
-                p_ok, p_steps = PAPER_TABLE_1[scenario].get((r.assistant, r.goal_set), ("-", "-"))
+                theirs = paper.GRIDWORLD[scenario].get((r.assistant, r.goal_set))
+                p_ok, p_steps = (theirs.success_pct, theirs.mean_steps) if theirs else ("-", "-")
                 lines.append(
                     f"| {r.assistant} | {r.goal_set} | {r.success_pct:.0f} |"
                     f" {r.mean_steps:.2f} | {p_ok} | {p_steps} |"
@@ -251,7 +232,8 @@ class GridworldConfig:
                 ]
             )
             for r in results:
-                p_ok, p_steps = PAPER_TABLE_1[r.scenario].get((r.assistant, r.goal_set), ("", ""))
+                theirs = paper.GRIDWORLD[r.scenario].get((r.assistant, r.goal_set))
+                p_ok, p_steps = (theirs.success_pct, theirs.mean_steps) if theirs else ("", "")
                 w.writerow(
                     [
                         r.scenario,
