@@ -4,6 +4,8 @@ commands.
 ``participant new`` creates a pseudonymous participant (P001, P002, ...) with a condition order
 and prints its id and secret link; nothing identifying is asked for or stored.
 ``export`` writes one CSV row per ``episode_end`` event of every participant.
+Each of them names, one line each on stderr, any participant folder it had to leave out
+(``ParticipantStore.problems``) and goes on with everyone else.
 """
 
 from __future__ import annotations
@@ -19,9 +21,11 @@ import tyro
 
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.storage import (
+    FolderProblem,
     ParticipantBusy,
     ParticipantStore,
     atomic_write_bytes,
+    event_log_problem,
     read_jsonl,
 )
 
@@ -39,6 +43,12 @@ EXPORT_COLUMNS = (
     "episode_key",
     "seed",
 )
+
+
+def warn_problems(problems: list[FolderProblem]) -> None:
+    """One ``warning:`` line per problem on stderr (stdout stays the command's output)."""
+    for p in problems:
+        print(f"warning: {p}", file=sys.stderr)
 
 
 def participant_link(base_url: str, token: str) -> str:
@@ -67,7 +77,10 @@ class ParticipantNew:
                 raise ProtocolError(f"{self.protocol}: texts.{missing[0]}: file missing or empty")
         except ProtocolError as e:
             raise SystemExit(f"error: {e}") from None
-        record, token = ParticipantStore(self.data).create(protocol)
+        store = ParticipantStore(self.data)
+        # The order is balanced over the participants whose records can be read.
+        warn_problems(store.problems())
+        record, token = store.create(protocol)
         print(f"{record.id} {participant_link(self.base_url, token)}")
         print(
             "The link is shown only once (only a hash of its token is stored); "
@@ -85,10 +98,13 @@ class ParticipantList:
 
     def run(self) -> None:
         print(format_participants(self.data))
+        warn_problems(ParticipantStore(self.data).problems())
 
 
 def format_participants(data: Path) -> str:
-    """The ``participant list`` table (Markdown-style, one row per participant)."""
+    """The ``participant list`` table (Markdown-style, one row per participant whose record can
+    be read; ``ParticipantStore.problems`` names the others). A participant refused a session
+    because their event log is gone (``event_log_problem``) has the status ``refused``."""
     store = ParticipantStore(data)
     rows = ["| id | order | status | episodes | created | protocol |", "|---|---|---|---|---|---|"]
     for rec in store.list():
@@ -96,8 +112,11 @@ def format_participants(data: Path) -> str:
         done = sum(1 for e in events if e.get("type") == "episode_end")
         total = _total_episodes(store.dir(rec.id) / "protocol.toml")
         order = " -> ".join(f"{c} ({rec.labels[c]})" for c in rec.order)
+        status = store.status(rec.id)
+        if status != "withdrawn" and event_log_problem(store.dir(rec.id), events) is not None:
+            status = "refused"
         rows.append(
-            f"| {rec.id} | {order} | {store.status(rec.id)} | {done}/{total} "
+            f"| {rec.id} | {order} | {status} | {done}/{total} "
             f"| {rec.created} | {rec.protocol_name} |"
         )
     return "\n".join(rows)
@@ -170,7 +189,7 @@ def export_rows(data: Path) -> list[dict]:
     rows = []
     for rec in store.list():
         events, _ = read_jsonl(store.dir(rec.id) / "events.jsonl")
-        for e in sorted(events, key=lambda e: e.get("seq", 0)):
+        for e in sorted(events, key=_seq):
             if e.get("type") != "episode_end":
                 continue
             row = {k: e.get(k) for k in EXPORT_COLUMNS}
@@ -178,6 +197,11 @@ def export_rows(data: Path) -> list[dict]:
             row["copilot_label"] = e.get("label")
             rows.append(row)
     return rows
+
+
+def _seq(event: dict) -> int:
+    seq = event.get("seq")  # an edited log may hold anything: such lines keep their place
+    return seq if isinstance(seq, int) else -1
 
 
 def export_csv(data: Path) -> str:
@@ -199,6 +223,7 @@ class ExportConfig:
     """Folder holding all participants' data."""
 
     def run(self) -> None:
+        warn_problems(ParticipantStore(self.data).problems())
         text = export_csv(self.data)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(self.out, text.encode("utf-8"))

@@ -18,7 +18,12 @@ import torch
 from study_server.server.game_loop import Clock, KeySource, RealClock
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 from study_server.server.session import Phase, Session
-from study_server.server.storage import ParticipantRecord, ParticipantStore, ParticipantWithdrawn
+from study_server.server.storage import (
+    ParticipantRecord,
+    ParticipantStore,
+    ParticipantWithdrawn,
+    check_event_log,
+)
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +58,8 @@ class SessionRegistry:
 
     def get(self, token: str, *, keys: KeySource | None = None) -> Session | None:
         """The participant's live Session (built or resumed on first use); None: unknown token.
-        Raises ``ParticipantWithdrawn`` for a withdrawn participant.
+        Raises ``ParticipantWithdrawn`` for a withdrawn participant, ``EventLogMissing`` for one
+        whose event log is gone while their recordings are not (nothing is overwritten).
 
         ``keys`` is used only when the Session is built here (bots pass ``PilotKeys``); a browser
         session reads ``LatestKeys`` fed by ``Session.set_keys``.
@@ -77,6 +83,7 @@ class SessionRegistry:
         with self._lock:
             session = self._sessions.get(record.id)
             if session is None:
+                check_event_log(self.store.dir(record.id))  # raises EventLogMissing
                 session = Session(
                     self.store.dir(record.id),
                     record,

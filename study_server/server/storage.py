@@ -10,6 +10,12 @@ Layout (``docs/data-format.md`` has every field)::
     <root>/P001/.session.lock     fcntl lock held by the participant's live Session
     <root>/P001/withdrawn.json    present once the participant is withdrawn (``withdraw``)
 
+One bad folder never takes the others down: a participant whose ``participant.json`` cannot be
+read (or is gone from a folder holding data) is a ``FolderProblem`` (one line: folder, file,
+problem) and is left out of listing, export, assignment and serving; everyone else goes on. A
+folder whose event log is missing or empty while it holds recordings is refused a session
+(``check_event_log``): starting that participant at consent again would overwrite them.
+
 Crash safety: every whole-file write goes to a temp file in the same directory, is fsynced,
 renamed over the target and the directory is fsynced, so a reader sees the old or the new file,
 never half of one. The event log is only ever appended to, one fsynced line at a time; a torn
@@ -52,6 +58,7 @@ SESSION_LOCK = ".session.lock"
 # What a withdrawal with data deletion removes; participant.json (the order, for counterbalancing)
 # and withdrawn.json (when, why, what was deleted) stay: neither says anything about the person.
 PARTICIPANT_DATA = (EVENTS, "session.rrd", "survey.json", "rrd", "transitions", "checkpoints")
+SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 
 
 # ---------------------------------------------------------------- atomic writes
@@ -169,6 +176,28 @@ class ParticipantWithdrawn(RuntimeError):
     """The participant is withdrawn: no session is built for them again."""
 
 
+class EventLogMissing(RuntimeError):
+    """The participant's event log is missing or empty but their folder holds recordings: no
+    session is built (it would start at consent and overwrite them) until the experimenter acts."""
+
+
+class RecordUnreadable(ValueError):
+    """``participant.json`` exists but is not a valid participant record."""
+
+
+@dataclass(frozen=True)
+class FolderProblem:
+    """One thing wrong in the participants' folder, printed as one line: folder, file, problem."""
+
+    folder: str  # "P003" ("" for a file of the data folder itself)
+    file: str  # "participant.json", "events.jsonl", ... ("" for the folder itself)
+    problem: str
+
+    def __str__(self) -> str:
+        where = "/".join(part for part in (self.folder, self.file) if part)
+        return f"{where}: {self.problem}"
+
+
 class SessionLock:
     """An exclusive ``flock`` on ``<participant>/.session.lock`` while a Session is live.
 
@@ -226,18 +255,41 @@ class ParticipantRecord:
         return d
 
     @classmethod
-    def from_json(cls, d: dict) -> ParticipantRecord:
+    def from_json(cls, d: Any) -> ParticipantRecord:
+        """The record in ``d``; ``ValueError`` naming the first field missing or malformed (so a
+        damaged file is reported, never half-used: its token hash and order decide who is who)."""
+        if not isinstance(d, dict):
+            raise ValueError(f"not a JSON object but {type(d).__name__}")
+
+        def get(name: str, kind: type, ok: Any = None) -> Any:
+            if name not in d:
+                raise ValueError(f"no field {name!r}")
+            v = d[name]
+            if not isinstance(v, kind) or isinstance(v, bool) or (ok is not None and not ok(v)):
+                raise ValueError(f"field {name!r} is malformed: {_short(v)}")
+            return v
+
+        order = get("order", list, lambda v: v and all(isinstance(c, str) for c in v))
+        labels = get("labels", dict, lambda v: all(isinstance(x, str) for x in v.values()))
+        if not set(order) <= set(labels):
+            raise ValueError(f"field 'labels' lacks {sorted(set(order) - set(labels))}")
+        seeds = get("seeds", dict, lambda v: all(isinstance(x, int) for x in v.values()))
         return cls(
-            id=d["id"],
-            token_sha256=d["token_sha256"],
-            order=tuple(d["order"]),
-            labels=dict(d["labels"]),
-            seeds={k: int(v) for k, v in d["seeds"].items()},
-            protocol_sha256=d["protocol_sha256"],
-            protocol_name=d["protocol_name"],
-            code_version=d["code_version"],
-            created=d["created"],
+            id=get("id", str, PID_RE.match),
+            token_sha256=get("token_sha256", str, SHA256_RE.match),
+            order=tuple(order),
+            labels=dict(labels),
+            seeds={k: int(v) for k, v in seeds.items()},
+            protocol_sha256=get("protocol_sha256", str, SHA256_RE.match),
+            protocol_name=get("protocol_name", str),
+            code_version=get("code_version", str),
+            created=get("created", str),
         )
+
+
+def _short(v: Any, n: int = 40) -> str:
+    text = repr(v)
+    return text if len(text) <= n else text[: n - 3] + "..."
 
 
 def hash_token(token: str) -> str:
@@ -279,6 +331,56 @@ def participant_status(pdir: str | Path, events: list[dict]) -> str:
     return "withdrawn" if read_withdrawal(pdir) is not None else status_from_events(events)
 
 
+def recorded_data(pdir: str | Path) -> list[str]:
+    """The names of ``PARTICIPANT_DATA`` other than the log that hold something in ``pdir``."""
+    out = []
+    for name in PARTICIPANT_DATA[1:]:
+        path = Path(pdir) / name
+        if (path.is_dir() and any(path.iterdir())) or (path.is_file() and path.stat().st_size):
+            out.append(name)
+    return out
+
+
+def event_log_problem(pdir: str | Path, events: list[dict] | None = None) -> FolderProblem | None:
+    """The problem when ``pdir``'s event log is missing or holds no event while the folder holds
+    recordings (``recorded_data``); None otherwise. ``events``: the log, if already read.
+
+    Such a participant would look new, start at consent and overwrite their recordings,
+    transitions and checkpoints, so no session is built for them (``check_event_log``).
+    """
+    pdir = Path(pdir)
+    path = pdir / EVENTS
+    if events is None:
+        events = read_jsonl(path)[0] if path.is_file() else []
+    if events:
+        return None
+    data = recorded_data(pdir)
+    if not data:
+        return None
+    if not path.exists():
+        state = "missing"
+    elif path.stat().st_size == 0:
+        state = "empty"
+    else:
+        state = "holds no readable event"
+    return FolderProblem(
+        pdir.name,
+        EVENTS,
+        f"{state}, but the folder holds {', '.join(data)}: their link is refused (a restart at "
+        f"consent would overwrite those) until {EVENTS} is restored from a backup, they are "
+        f"withdrawn (participant withdraw --id {pdir.name} [--delete-data]) or those files are "
+        "moved out of the folder to start over",
+    )
+
+
+def check_event_log(pdir: str | Path) -> None:
+    """Raise ``EventLogMissing`` when ``event_log_problem`` finds one; called before a Session
+    is built for the participant."""
+    problem = event_log_problem(pdir)
+    if problem is not None:
+        raise EventLogMissing(str(problem))
+
+
 def choose_order(
     protocol: Protocol, number: int, others: list[tuple[tuple[str, ...], str]]
 ) -> tuple[str, ...]:
@@ -302,6 +404,7 @@ class ParticipantStore:
 
     def __init__(self, root: str | Path):
         self.root = Path(root)
+        self._told: set[str] = set()  # problems already shown (problems()) or logged
 
     def dir(self, pid: str) -> Path:
         if not PID_RE.match(pid):
@@ -374,34 +477,97 @@ class ParticipantStore:
             return record, token
 
     def _write_assignments(self) -> None:
+        records, problems = self.scan()
         data = {
             r.id: {"order": list(r.order), "protocol_name": r.protocol_name, "created": r.created}
-            for r in self.list()
+            for r in records
         }
-        atomic_write_json(self.root / "assignments.json", data)
+        # A participant whose record cannot be read keeps its previous entry: this copy is then
+        # the only place its order is still written down.
+        path = self.root / "assignments.json"
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            old = {}
+        if isinstance(old, dict):
+            data.update({p.folder: old[p.folder] for p in problems if p.folder in old})
+        atomic_write_json(path, dict(sorted(data.items(), key=lambda kv: int(kv[0][1:]))))
 
     def load(self, pid: str) -> ParticipantRecord | None:
+        """The participant's record; None when the folder has no ``participant.json``. Raises
+        ``RecordUnreadable`` (a ValueError) when the file is there but is not a valid record."""
         path = self.dir(pid) / RECORD
         if not path.is_file():
             return None
-        return ParticipantRecord.from_json(json.loads(path.read_text(encoding="utf-8")))
+        try:
+            rec = ParticipantRecord.from_json(json.loads(path.read_bytes()))
+        except ValueError as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            raise RecordUnreadable(f"unreadable ({e})") from None
+        if rec.id != pid:
+            raise RecordUnreadable(f"says it is {rec.id}, in folder {pid}")
+        return rec
+
+    def scan(self) -> tuple[list[ParticipantRecord], list[FolderProblem]]:
+        """(every readable participant by number, a ``FolderProblem`` per folder left out).
+
+        Left out: a ``participant.json`` that cannot be read, or one missing from a folder that
+        holds data. A folder without participant.json and without data (a creation killed
+        between mkdir and the first write) is skipped without a word; its number is never
+        reused.
+        """
+        records: list[ParticipantRecord] = []
+        problems: list[FolderProblem] = []
+        for n in self._numbers():
+            pid = f"P{n:03d}"
+            pdir = self.root / pid
+            if not pdir.is_dir():
+                problems.append(FolderProblem(pid, "", "not a folder"))
+                continue
+            try:
+                rec = self.load(pid)
+            except RecordUnreadable as e:
+                problems.append(FolderProblem(pid, RECORD, f"{e}; left out until it is restored"))
+                continue
+            if rec is None:
+                data = sorted(p.name for p in pdir.iterdir() if not p.name.startswith("."))
+                if data:
+                    problems.append(
+                        FolderProblem(
+                            pid, RECORD, f"missing (the folder holds {', '.join(data)}); left out"
+                        )
+                    )
+                continue
+            records.append(rec)
+        return records, problems
 
     def list(self) -> list[ParticipantRecord]:
-        """Every participant, by number. A folder without participant.json (a creation killed
-        between mkdir and the first write) is skipped; its number is never reused."""
-        out = []
-        for n in self._numbers():
-            rec = self.load(f"P{n:03d}")
-            if rec is not None:
-                out.append(rec)
-        return out
+        """Every participant whose record can be read, by number (``scan`` says who is not)."""
+        return self.scan()[0]
+
+    def problems(self) -> list[FolderProblem]:
+        """Every folder left out (``scan``) and every participant refused a session because
+        their event log is gone while their recordings are not (``event_log_problem``)."""
+        records, problems = self.scan()
+        for rec in records:
+            if self.withdrawal(rec.id) is not None:
+                continue  # never served again: nothing can be overwritten
+            problem = event_log_problem(self.dir(rec.id))
+            if problem is not None:
+                problems.append(problem)
+        self._told.update(str(p) for p in problems)  # the caller shows them
+        return sorted(problems, key=lambda p: int(p.folder[1:]))
 
     def by_token(self, token: str) -> ParticipantRecord | None:
         """The participant whose link carries ``token``; None for an unknown token."""
         if not token:
             return None
         digest = hash_token(token)
-        for rec in self.list():
+        records, problems = self.scan()
+        for p in problems:  # the server's log names each folder left out, once
+            if str(p) not in self._told:
+                self._told.add(str(p))
+                log.warning("%s: %s", self.root, p)
+        for rec in records:
             if hmac.compare_digest(rec.token_sha256, digest):
                 return rec
         return None
@@ -431,7 +597,8 @@ class ParticipantStore:
         the deletion.
         """
         pdir = self.dir(pid)
-        if self.load(pid) is None:
+        # A record that cannot be read still names a participant who may be withdrawn.
+        if not (pdir / RECORD).is_file():
             raise ValueError(f"no participant {pid} in {self.root}")
         marker = self.withdrawal(pid) or {
             "participant": pid,

@@ -34,7 +34,12 @@ import viser
 from study_server.server.protocol import Protocol, load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session, SurveyError
-from study_server.server.storage import ParticipantBusy, ParticipantStore, ParticipantWithdrawn
+from study_server.server.storage import (
+    EventLogMissing,
+    ParticipantBusy,
+    ParticipantStore,
+    ParticipantWithdrawn,
+)
 from study_server.web.keys import KeyBridge, KeyMessage
 from study_server.web.pages import Pages
 from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
@@ -173,6 +178,14 @@ class ClientApp:
             return None  # the page says why; nothing is recorded for a withdrawn participant
         except ParticipantBusy as e:  # another server process records this participant
             log.error("client %s: %s", self.client.client_id, e)
+            self.pages.show_unavailable()
+            return None
+        except EventLogMissing as e:  # their recordings would be overwritten: the experimenter
+            log.error("client %s: %s", self.client.client_id, e)
+            self.pages.show_refused()
+            return None
+        except Exception:  # a folder the session cannot be built from: only this page fails
+            log.exception("client %s: no session could be built", self.client.client_id)
             self.pages.show_unavailable()
             return None
         if session is None:
@@ -395,7 +408,10 @@ class ServeConfig:
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
         protocol = load_protocol(self.protocol)
-        app = StudyApp(protocol, ParticipantStore(self.data), self.host, self.port)
+        store = ParticipantStore(self.data)
+        for problem in store.problems():  # they are left out; everyone else is served
+            print(f"warning: {problem}", flush=True)
+        app = StudyApp(protocol, store, self.host, self.port)
         # A service manager stops us with SIGTERM: close the sessions as Ctrl-C does.
         signal.signal(signal.SIGTERM, _interrupt)
         print(

@@ -173,6 +173,15 @@ class Pages:
             "nothing you have done so far is lost.",
         )
 
+    def show_refused(self) -> None:
+        self._notice(
+            "refused",
+            "Session unavailable",
+            "**Your session cannot be continued right now.** Part of its record is missing, and "
+            "to keep everything you have done so far safe, nothing more is recorded until the "
+            "experimenter has looked into it. Please contact the experimenter.",
+        )
+
     def show_elsewhere(self) -> None:
         self._notice(
             "elsewhere",
