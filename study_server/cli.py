@@ -22,6 +22,7 @@ def _commands() -> dict[str, type]:
     from study_server.pendulum.landscape import PendulumConfig
     from study_server.server.bot import BotConfig
     from study_server.server.commands import ExportConfig, ParticipantCommand
+    from study_server.server.verify import VerifyConfig
     from study_server.web.app import ServeConfig
 
     return {
@@ -33,6 +34,7 @@ def _commands() -> dict[str, type]:
         "simulate": SimulateConfig,
         "participant": ParticipantCommand,
         "export": ExportConfig,
+        "verify": VerifyConfig,
         "bot": BotConfig,
         "gridworld": GridworldConfig,
         "pendulum": PendulumConfig,
