@@ -89,7 +89,10 @@ def verify_store(root: Path) -> tuple[list[FolderProblem], int]:
         key=lambda p: int(p.name[1:]),
     )
     for pdir in dirs:
-        problems.extend(verify_participant(store, pdir))
+        try:
+            problems.extend(verify_participant(store, pdir))
+        except Exception as e:  # a damage not foreseen here still leaves the others checked
+            problems.append(FolderProblem(pdir.name, "", f"could not be checked: {e!r}"))
     return problems, len(dirs)
 
 
@@ -118,7 +121,8 @@ def verify_participant(store: ParticipantStore, pdir: Path) -> list[FolderProble
             problem(WITHDRAWN, err)
         else:
             marker = json.loads((pdir / WITHDRAWN).read_bytes())
-    deleted = set((marker or {}).get("data_deleted") or []) if isinstance(marker, dict) else set()
+    names = marker.get("data_deleted") if isinstance(marker, dict) else None
+    deleted = {n for n in names if isinstance(n, str)} if isinstance(names, list) else set()
 
     protocol = pdir / "protocol.toml"
     if not protocol.is_file():
