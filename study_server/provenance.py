@@ -16,7 +16,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from study_server.paths import PROJECT as REPO
 
 
 def fsync_dir(path: str | os.PathLike) -> None:

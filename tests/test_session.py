@@ -87,10 +87,14 @@ def new_session(tmp: Path, pilot: str = "noop", clock=None, **replace: str) -> S
     return session
 
 
-def wait_for(session: Session, pred, timeout: float = 60.0):
+def wait_for(session: Session, pred, timeout: float = 60.0, page: bool = True):
+    """Poll the view until ``pred``; ``page``: act as the page, reporting each break on screen."""
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
         v = session.view()
+        if page and v.phase == Phase.BREAK and not v.break_shown:
+            session.break_shown(v.break_id)
+            v = session.view()
         if pred(v):
             return v
         if session.error is not None:
@@ -127,12 +131,18 @@ def test_transition_table_is_one_path_from_consent_to_done():
     for event in (Event.SUBMIT_SURVEY, Event.FINISH_DEBRIEF):
         phase = TRANSITIONS[(phase, event)]
     assert phase == Phase.DONE
-    # Only a withdrawal leaves DONE; it ends any phase but PLAYING; nothing leaves WITHDRAWN.
+    # Only a withdrawal leaves DONE; it ends any phase but PLAYING and the two ends; an abandon
+    # ends any phase but PLAYING and DONE; nothing leaves WITHDRAWN or ABANDONED.
     assert [e for p, e in TRANSITIONS if p == Phase.DONE] == [Event.WITHDRAW]
     withdrawable = {p for p, e in TRANSITIONS if e == Event.WITHDRAW}
-    assert withdrawable == set(Phase) - {Phase.PLAYING, Phase.WITHDRAWN}
+    assert withdrawable == set(Phase) - {Phase.PLAYING, Phase.WITHDRAWN, Phase.ABANDONED}
     assert all(TRANSITIONS[(p, Event.WITHDRAW)] == Phase.WITHDRAWN for p in withdrawable)
-    assert not any(p == Phase.WITHDRAWN for p, _ in TRANSITIONS)
+    abandonable = {p for p, e in TRANSITIONS if e == Event.ABANDON}
+    assert abandonable == withdrawable - {Phase.DONE}
+    assert all(TRANSITIONS[(p, Event.ABANDON)] == Phase.ABANDONED for p in abandonable)
+    assert not any(p in (Phase.WITHDRAWN, Phase.ABANDONED) for p, _ in TRANSITIONS)
+    # An aborted episode goes back to a break (and is played again).
+    assert TRANSITIONS[(Phase.PLAYING, Event.ABORT_EPISODE)] == Phase.BREAK
 
 
 def test_out_of_order_events_are_refused(tmp_path):

@@ -6,10 +6,17 @@
 // input whose uuid the server gives us. Every payload is a JSON string with a fresh `seq`, so the
 // server (which drops unchanged values) sees each one.
 //
-// Payloads: {k: "hello", token, seq, t, ...}   on attach (who is this browser: ?p=<token>)
+// Payloads: {k: "hello", token, nav, seq, t, ...}  on attach (who is this browser: ?p=<token>;
+//                                                nav: how the page was loaded, e.g. "reload")
 //           {k: "keys", mask, seq, t, te}       on every change of the held mask
 //           {k: "start", seq, t, te}            Space / Enter pressed (break screen)
 //           {k: "pong", seq, t, sent}           answer to a server ping (round-trip time)
+//           {k: "shown", id, seq, t}            the break page `id` is on screen (see confirmShown)
+//           {k: "page", state, seq, t}          "hidden" / "visible" (page visibility), "blurred" /
+//                                                "focused" (window focus), "leaving" (pagehide)
+//           {k: "stats", frames, ms, hidden_ms, seq, t}  about once a second: animation frames
+//                                                drawn in the last `ms` of page time, and how much
+//                                                of it the page was hidden
 // `t` is the client clock in ms since the epoch (performance.timeOrigin + performance.now()) when
 // our handler ran; `te` is the key event's own timestamp on the same clock, so te..t is how long
 // the event waited for the page's main thread (busy rendering, say).
@@ -32,7 +39,12 @@
     "wheel", "dblclick", "contextmenu", "touchstart", "touchmove", "touchend",
   ];
 
-  const state = { uuid: null, bits: {}, mask: 0, seq: 0, held: new Set(), lastRttMs: null };
+  const STATS_EVERY_MS = 1000;
+
+  const state = {
+    uuid: null, bits: {}, mask: 0, seq: 0, held: new Set(), lastRttMs: null,
+    frames: 0, statsAt: 0, hiddenMs: 0, hiddenSince: null, confirming: 0,
+  };
 
   function now() {
     return performance.timeOrigin + performance.now();
@@ -118,10 +130,64 @@
   // Capture phase on window: runs before viser's document/canvas listeners.
   window.addEventListener("keydown", onKeyDown, { capture: true });
   window.addEventListener("keyup", onKeyUp, { capture: true });
-  window.addEventListener("blur", releaseAll);
-  document.addEventListener("visibilitychange", function () {
-    if (document.hidden) releaseAll();
+  // The server aborts an episode the page stops showing or stops getting keys for: say so.
+  window.addEventListener("blur", function () {
+    releaseAll();
+    send({ k: "page", state: "blurred" });
   });
+  window.addEventListener("focus", function () {
+    send({ k: "page", state: "focused" });
+  });
+  document.addEventListener("visibilitychange", function () {
+    if (document.hidden) {
+      releaseAll();
+      state.hiddenSince = now();
+    } else if (state.hiddenSince !== null) {
+      state.hiddenMs += now() - state.hiddenSince;
+      state.hiddenSince = null;
+    }
+    send({ k: "page", state: document.hidden ? "hidden" : "visible" });
+  });
+  window.addEventListener("pagehide", function () {
+    send({ k: "page", state: "leaving" });
+  });
+
+  // Frames drawn: one per animation frame (the browser draws the canvas in these; none while
+  // hidden). Reported with the hidden time about once a second (timers are throttled when
+  // hidden, so a report may then cover a longer span).
+  function onFrame() {
+    state.frames += 1;
+    requestAnimationFrame(onFrame);
+  }
+  requestAnimationFrame(onFrame);
+  state.statsAt = now();
+  setInterval(function () {
+    const t = now();
+    let hidden = state.hiddenMs;
+    if (state.hiddenSince !== null) {
+      hidden += t - state.hiddenSince;
+      state.hiddenSince = t;
+    }
+    if (send({ k: "stats", frames: state.frames, ms: t - state.statsAt, hidden_ms: hidden, t: t })) {
+      state.frames = 0;
+      state.statsAt = t;
+      state.hiddenMs = 0;
+    }
+  }, STATS_EVERY_MS);
+
+  function navigationType() {
+    const nav = performance.getEntriesByType && performance.getEntriesByType("navigation")[0];
+    return nav ? nav.type : "";
+  }
+
+  // A dialog (viser's modal) whose text holds every one of `needles` (case-insensitive).
+  function dialogShows(needles) {
+    for (const el of document.querySelectorAll('[role="dialog"]')) {
+      const text = (el.textContent || "").toLowerCase();
+      if (needles.every((n) => text.includes(n.toLowerCase()))) return true;
+    }
+    return false;
+  }
   for (const name of POINTER_EVENTS) {
     window.addEventListener(name, onPointer, { capture: true, passive: false });
   }
@@ -138,6 +204,7 @@
         const sent = send({
           k: "hello",
           token: token,
+          nav: navigationType(),
           width: window.innerWidth,
           height: window.innerHeight,
           ua: navigator.userAgent,
@@ -146,6 +213,24 @@
         if (!sent && triesLeft > 0) setTimeout(() => hello(triesLeft - 1), 50);
       };
       hello(200);
+    },
+    // The server drew break page `id`: report it once its text is in a dialog, the page is
+    // visible and two more frames have been drawn (so it has been painted). A newer request
+    // replaces an older one.
+    confirmShown: function (id, needles) {
+      state.confirming = id;
+      let painted = -1;
+      const check = function () {
+        if (state.confirming !== id) return;
+        if (painted < 0 && !document.hidden && dialogShows(needles)) painted = 0;
+        if (painted >= 0 && ++painted > 2) {
+          state.confirming = 0;
+          send({ k: "shown", id: id });
+          return;
+        }
+        requestAnimationFrame(check);
+      };
+      requestAnimationFrame(check);
     },
     // The server pings with its clock; we answer at once so it can time the round trip.
     ping: function (serverMs) {

@@ -28,6 +28,7 @@ import tyro
 from study_server.analysis import figures
 from study_server.analysis.load import Episode, SessionFiles, load_session
 from study_server.analysis.steps import StepsError, episode_steps, episode_terrain
+from study_server.paths import DATA, REPORTS
 
 SPAWN_GRACE_S = 3.0  # a viewer that dies within this long (no GPU, no display) did not open
 
@@ -41,7 +42,7 @@ class ReplayConfig:
     episode: str | None = None
     """Episode: its number in play order (1 = first practice episode; see --list) or its key
     (e.g. b1e07a1). Default: the whole session."""
-    data: Path = Path("participants")
+    data: Path = DATA
     """Folder holding all participants' data."""
     png: bool = False
     """Write a filmstrip image of the episode instead of opening a viewer (works headless)."""
@@ -69,7 +70,7 @@ class ReplayConfig:
         if self.png:
             if ep is None:
                 raise SystemExit("error: --png needs --episode\n" + episode_list(session))
-            out = self.out or Path("reports/replay") / f"{session.pid}_{ep.key}.png"
+            out = self.out or (REPORTS / "replay") / f"{session.pid}_{ep.key}.png"
             write_filmstrip(session, ep, out, self.frames)
             print(out)
             return 0

@@ -16,6 +16,7 @@ from study_server import paper
 from study_server.analysis import figures, simulation, tables
 from study_server.analysis.load import PRACTICE, Dataset, Participant, load_dataset
 from study_server.analysis.steps import episode_steps, episode_terrain
+from study_server.paths import DATA, RESULTS
 from study_server.server.storage import atomic_write_bytes, code_version
 
 
@@ -25,11 +26,11 @@ class AnalyzeConfig:
 
     out: Path
     """Output folder (e.g. reports/pilot1): report.md, *.csv, figures/."""
-    data: Path = Path("participants")
+    data: Path = DATA
     """Folder holding all participants' data."""
     protocol_sha256: str | None = None
     """Analyse participants of this protocol (default: the one most included participants ran)."""
-    simulation: Path = Path("docs/results/simulation.csv")
+    simulation: Path = RESULTS / "simulation.csv"
     """`study-server simulate` output to render beside the paper's simulation table."""
     trajectory_participant: str | None = None
     """Whose episodes the trajectory figure overlays (default: the first included)."""

@@ -31,6 +31,7 @@ from study_server.copilot.train import (
     evaluate_with_copilot,
     set_threads,
 )
+from study_server.paths import FULL_PILOT, PROJECT, RESULTS
 from study_server.provenance import atomic_write_bytes, startup_git_version
 
 
@@ -64,15 +65,15 @@ class SimulateConfig:
     """Empowerment coefficient of the emp copilot."""
     estimator: str = "pooled"
     """Empowerment estimator of the emp copilot (pooled or trace)."""
-    full_pilot: str = "checkpoints/full_pilot.pt"
+    full_pilot: str = str(FULL_PILOT)
     """Full-pilot checkpoint."""
     max_steps: int = 1000
     """Episode step limit."""
-    checkpoint_dir: str = "runs/simulate"
+    checkpoint_dir: str = str(PROJECT / "runs" / "simulate")
     """Where trained copilots go (and are reused from): <pilot>_<noemp|emp>_s<seed>.pt."""
     reuse: bool = True
     """Load a copilot from --checkpoint-dir instead of training it when the file exists."""
-    out: str = "docs/results/simulation.md"
+    out: str = str(RESULTS / "simulation.md")
     """Markdown page; the CSV and the run record go beside it (same name, .csv and .run.json)."""
     quiet: bool = False
     """No progress bars."""

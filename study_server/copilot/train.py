@@ -22,6 +22,7 @@ from study_server.copilot.network import DuelingQNet, QEvaluator
 from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
 from study_server.lander.env import N_ACTIONS, OBS_DIM, AveLunarLander
 from study_server.lander.pilots import Pilot
+from study_server.paths import CHECKPOINTS, FULL_PILOT
 from study_server.provenance import startup_git_version
 
 # Seeds of the episodes that select the full pilot's checkpoint, and disjoint ones for the
@@ -79,7 +80,7 @@ class TrainPilotConfig:
     """Env steps of training (the original: 500k)."""
     seed: int = 0
     """Seed of the env, the network init, exploration and replay sampling."""
-    out: str = "checkpoints/full_pilot.pt"
+    out: str = str(FULL_PILOT)
     """Where to write the best checkpoint (a JSON manifest goes beside it)."""
     lr: float = 3e-4
     """Adam learning rate (1e-3 is the original's; 3e-4 reached higher success here)."""
@@ -271,14 +272,14 @@ class PretrainConfig:
     """Training episodes (the paper: 500)."""
     seed: int = 0
     """Seed of the network init, replay sampling, the episodes' envs and pilots, the bonus."""
-    out: str = "checkpoints/copilot.pt"
+    out: str = str(CHECKPOINTS / "copilot.pt")
     """Checkpoint path; the JSON manifest goes beside it (x.pt -> x.json)."""
     estimator: Literal["pooled", "trace"] = "pooled"
     """Empowerment estimator: pooled (the paper's literal formula) or trace (var_x + var_y)."""
     alpha: float | None = None
     """Pilot tolerance for control sharing; default per pilot: noop 0, laggy 0.7, noisy 0.3,
     sensor 0.1."""
-    full_pilot: str = "checkpoints/full_pilot.pt"
+    full_pilot: str = str(FULL_PILOT)
     """Full-pilot checkpoint (the laggy and noisy pilots degrade it)."""
     max_steps: int = 1000
     """Episode step limit (1000 in simulation, 500 in the human study)."""

@@ -29,6 +29,7 @@ from study_server.gridworld.grid import (
     run_trial,
     scenario_start,
 )
+from study_server.paths import RESULTS
 
 # (assistant, goal set) rows of Table 1; LG/SG = large/small goal set, NG = no goal set. The
 # paper's numbers (``study_server.paper.GRIDWORLD``) are keyed the same; rows missing there are
@@ -107,9 +108,9 @@ class GridworldConfig:
     """Draw goals as the paper's code did (rows, columns 0..size-2; the start cell allowed)."""
     scenarios: tuple[str, ...] = SCENARIOS
     """Scenarios to run: corner, centre."""
-    out_md: Path = Path("docs/results/gridworld.md")
+    out_md: Path = RESULTS / "gridworld.md"
     """Markdown table (with the paper's numbers and the settings) written here."""
-    out_csv: Path = Path("docs/results/gridworld.csv")
+    out_csv: Path = RESULTS / "gridworld.csv"
     """CSV of the same table written here."""
 
     def assistant(self, row: tuple[str, str], goal: Cell, sets: dict, rng: np.random.Generator):

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 from scipy.special import ndtr
 
+from study_server.paths import RESULTS
 from study_server.pendulum.blahut_arimoto import blahut_arimoto
 from study_server.pendulum.dynamics import (
     GRAVITY,
@@ -101,9 +102,9 @@ class PendulumConfig:
     """Random action sequences per proxy estimate (the same ones at every start state)."""
     proxy_centred: bool = True
     """Centre each final-state coordinate before taking the variance (see module docstring)."""
-    out_png: Path = Path("docs/results/pendulum.png")
+    out_png: Path = RESULTS / "pendulum.png"
     """The two heat maps side by side."""
-    out_md: Path = Path("docs/results/pendulum.md")
+    out_md: Path = RESULTS / "pendulum.md"
     """The text check, the settings and the exact command."""
 
     def grid(self) -> tuple[np.ndarray, np.ndarray]:

@@ -3,9 +3,10 @@
 The bot is created like a real participant (``ParticipantStore.create``, as ``participant new``
 does: balanced order, seeds, token), gets its ``Session`` from a ``SessionRegistry`` by token as
 the web app does, and then uses only what the browser uses: ``accept_consent``,
-``finish_instructions``, ``press_start`` at each break once the view says ``can_start``, keys
-through the ``set_keys`` path (``PilotKeys``: the scripted pilot's action -> key mask), survey
-answers (seeded random Likert values) and ``finish_debrief``. So a bot run exercises the real
+``finish_instructions``, ``break_shown`` at each break (as the page reports it on screen),
+``press_start`` once the view says ``can_start``, keys through the ``set_keys`` path
+(``PilotKeys``: the scripted pilot's action -> key mask), survey answers (seeded random Likert
+values) and ``finish_debrief``. So a bot run exercises the real
 session, game loop, copilot, fine-tuning and recorder, and leaves the same files a person would.
 
 By default the clock is accelerated (no sleeping: a smoke protocol takes seconds); ``--realtime``
@@ -24,6 +25,7 @@ from typing import Literal
 import numpy as np
 
 from study_server.copilot.full_pilot import make_pilot
+from study_server.paths import DATA, FULL_PILOT, SMOKE_PROTOCOL
 from study_server.server.game_loop import AcceleratedClock, PilotKeys, RealClock
 from study_server.server.protocol import load_protocol
 from study_server.server.registry import SessionRegistry
@@ -96,6 +98,8 @@ def drive(
                 acted = session.accept_consent()
             elif v.phase == Phase.INSTRUCTIONS:
                 acted = session.finish_instructions()
+            elif v.phase == Phase.BREAK and not v.break_shown:
+                acted = session.break_shown(v.break_id)  # as a page does once it is drawn
             elif v.phase == Phase.BREAK and v.can_start:
                 acted = session.press_start()
             elif v.phase == Phase.SURVEY:
@@ -123,15 +127,15 @@ class BotConfig:
 
     pilot: Literal["laggy", "noisy", "full", "noop", "sensor"]
     """The simulated pilot whose actions become key presses."""
-    protocol: str = "protocols/smoke.toml"
+    protocol: str = str(SMOKE_PROTOCOL)
     """Protocol file to run."""
-    data: str = "participants"
+    data: str = str(DATA)
     """Participant data folder (the bot is created there like any participant)."""
     realtime: bool = False
     """Play at 50 Hz on the wall clock (default: accelerated clock, no sleeping)."""
     seed: int = 0
     """Seed of the pilot's and the survey answers' randomness."""
-    full_pilot: str = "checkpoints/full_pilot.pt"
+    full_pilot: str = str(FULL_PILOT)
     """The full pilot's checkpoint (laggy, noisy and full degrade or are it)."""
     timeout_s: float = 600.0
     """Give up when the session makes no progress to DONE within this many seconds."""

@@ -19,6 +19,7 @@ from typing import Annotated
 
 import tyro
 
+from study_server.paths import DATA, STUDY_PROTOCOL
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.storage import (
     FolderProblem,
@@ -60,9 +61,9 @@ def participant_link(base_url: str, token: str) -> str:
 class ParticipantNew:
     """Create a participant: assigns the condition order and prints its id and link."""
 
-    data: Path = Path("participants")
+    data: Path = DATA
     """Folder holding all participants' data."""
-    protocol: Path = Path("protocols/ave_lunar_lander.toml")
+    protocol: Path = STUDY_PROTOCOL
     """The protocol this participant will run (validated, hashed and copied beside the data)."""
     base_url: str = "http://127.0.0.1:8080"
     """Address of the running server as the participant's browser reaches it."""
@@ -93,7 +94,7 @@ class ParticipantNew:
 class ParticipantList:
     """List participants: id, condition order, status, episodes done, created."""
 
-    data: Path = Path("participants")
+    data: Path = DATA
     """Folder holding all participants' data."""
 
     def run(self) -> None:
@@ -142,7 +143,7 @@ class ParticipantWithdraw:
 
     id: str
     """Participant id, e.g. P003."""
-    data: Path = Path("participants")
+    data: Path = DATA
     """Folder holding all participants' data."""
     reason: str = ""
     """Why, in a few words (recorded; leave out anything that identifies the person)."""
@@ -219,7 +220,7 @@ class ExportConfig:
 
     out: Path
     """CSV file to write (replaced atomically)."""
-    data: Path = Path("participants")
+    data: Path = DATA
     """Folder holding all participants' data."""
 
     def run(self) -> None:

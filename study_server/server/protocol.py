@@ -10,7 +10,9 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
     seed = 2020                        # root of every per-participant seed
     labels = ["A", "B"]                # neutral copilot names, by block position
     counterbalance = "abba"            # AB / BA orders, balanced on completed participants
-    pause_s = 1.5                      # minimum break between episodes
+    pause_s = 1.5                      # minimum break between episodes (from the page showing it)
+    max_break_s = 1200                 # optional: a longer break ends the session as abandoned
+    max_session_s = 14400              # optional: so does a longer whole session
 
     [texts]                            # Markdown files, relative to the repository root
     consent = "web_assets/consent.md"
@@ -47,6 +49,12 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
     [[survey.comparison]]              # asked once; {condition} is replaced by its label
     id = "prefer"
     text = "I preferred the assistance from copilot {emp} to copilot {noemp}."
+
+    [quality]                          # optional: what `analyze` leaves out (QualityRules)
+    min_fps = 20.0
+    max_rtt_p95_ms = 250.0
+    max_aborted_episodes = 10
+    max_excluded_pct = 20.0
 
 Relative paths (texts, checkpoints) resolve against the repository root, which is the protocol
 file's parent's parent (``protocols/x.toml`` -> ``.``) unless ``root`` is given; a copy of a
@@ -108,6 +116,24 @@ class SurveyItem:
 
 
 @dataclass(frozen=True)
+class QualityRules:
+    """The ``[quality]`` table: which episodes and participants ``analyze`` leaves out, each
+    listed with its reason. A rule whose measurement an episode lacks (no browser measured it:
+    bots, older recordings) does not apply to that episode."""
+
+    min_fps: float = 20.0
+    """An episode whose page drew fewer frames per second than this is excluded."""
+    max_rtt_p95_ms: float = 250.0
+    """An episode whose 95th-percentile server -> page -> server round trip (ms) is longer is
+    excluded."""
+    max_aborted_episodes: int = 10
+    """A participant with more episodes aborted by their page (closed, reloaded, taken over,
+    hidden, left for another window) than this is excluded; server restarts do not count."""
+    max_excluded_pct: float = 20.0
+    """A participant with more than this share (%) of their episodes excluded is excluded."""
+
+
+@dataclass(frozen=True)
 class Protocol:
     """A validated protocol; ``text`` holds the exact file contents, ``sha256`` their hash."""
 
@@ -127,6 +153,9 @@ class Protocol:
     empowerment: EmpowermentConfig  # the rollouts; each condition names its estimator
     seed: int
     root: Path = field(default=Path("."))
+    max_break_s: float = 1200.0  # a break longer than this ends the session as abandoned
+    max_session_s: float = 14400.0  # so does a session longer than this (from consent, wall time)
+    quality: QualityRules = field(default_factory=QualityRules)
 
     @property
     def condition_names(self) -> tuple[str, ...]:
@@ -270,6 +299,8 @@ def load_protocol(
         raise top.fail("name", "must not be empty")
     seed = top.integer("seed", lo=0)
     pause_s = top.number("pause_s", lo=0.0)
+    max_break_s = top.number("max_break_s", lo=1.0, default=Protocol.max_break_s)
+    max_session_s = top.number("max_session_s", lo=1.0, default=Protocol.max_session_s)
     counterbalance = top.get("counterbalance", str)
     if counterbalance not in COUNTERBALANCE:
         raise top.fail("counterbalance", f"must be one of {COUNTERBALANCE}, got {counterbalance!r}")
@@ -332,6 +363,7 @@ def load_protocol(
     if dup:
         raise survey_t.fail("", f"item ids must be unique, duplicated: {', '.join(dup)}")
     survey_t.done()
+    quality = _quality(_Table(file, top.get("quality", dict, default={}), "quality."))
     top.done()
 
     return Protocol(
@@ -351,7 +383,22 @@ def load_protocol(
         empowerment=empowerment,
         seed=seed,
         root=base,
+        max_break_s=max_break_s,
+        max_session_s=max_session_s,
+        quality=quality,
     )
+
+
+def _quality(t: _Table) -> QualityRules:
+    d = QualityRules()
+    rules = QualityRules(
+        min_fps=t.number("min_fps", lo=0.0, default=d.min_fps),
+        max_rtt_p95_ms=t.number("max_rtt_p95_ms", lo=0.0, default=d.max_rtt_p95_ms),
+        max_aborted_episodes=t.integer("max_aborted_episodes", 0, default=d.max_aborted_episodes),
+        max_excluded_pct=t.number("max_excluded_pct", 0.0, 100.0, default=d.max_excluded_pct),
+    )
+    t.done()
+    return rules
 
 
 def _block(t: _Table, kind: Literal["practice", "condition"]) -> BlockSpec:

@@ -11,8 +11,9 @@ Crash safety (nothing completed is lost when the server is killed):
   is always either the previous or the new complete recording.
 - While an episode runs, its steps also go to ``rrd/<episode_key>.partial.jsonl`` (JSON lines,
   flushed about once a second) so that an episode cut off by a crash still has its steps; at
-  the next start (or when another episode starts without this one ending) such a file is renamed
-  to ``<episode_key>.aborted.jsonl`` and listed in ``Recorder.aborted``.
+  the next start (or when the session aborts the episode, or another one starts without this one
+  ending) such a file is renamed to ``<episode_key>.aborted.jsonl`` and listed in
+  ``Recorder.aborted``.
 
 ``log_step`` only puts the record on a queue (about 1.5 us with the StepRecord built); the worker
 thread does the JSON journal (about 9 us a step). ``end_episode`` waits for the worker to write
@@ -300,6 +301,11 @@ class Recorder:
             self._q.put(("rebuild",))
         return event
 
+    def abort_episode(self, episode_key: str) -> None:
+        """The episode will never end (the session aborted it): its steps go aside now, to
+        ``rrd/<episode_key>.aborted.jsonl`` (kept for audit, never part of ``session.rrd``)."""
+        self._q.put(("abort", episode_key))
+
     def flush(self) -> None:
         """Wait until everything queued so far (including a session.rrd rebuild) is on disk."""
         done: Future = Future()
@@ -389,6 +395,8 @@ class Recorder:
                 # caller. Keep the journal if the rrd failed: it is then the only step copy.
                 if done.exception() is None:
                     (self.rrd_dir / f"{key}.partial.jsonl").unlink(missing_ok=True)
+        elif kind == "abort":
+            self._set_aside(item[1], buffers, journals)
         elif kind == "rebuild":
             self._rebuild_pending = True
         elif kind in ("barrier", "stop"):

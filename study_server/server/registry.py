@@ -17,8 +17,9 @@ import torch
 
 from study_server.server.game_loop import Clock, KeySource, RealClock
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
-from study_server.server.session import Phase, Session
+from study_server.server.session import ENDED, Phase, Session
 from study_server.server.storage import (
+    ParticipantAbandoned,
     ParticipantRecord,
     ParticipantStore,
     ParticipantWithdrawn,
@@ -70,16 +71,20 @@ class SessionRegistry:
         return self.session_for(record, keys=keys)
 
     def session_for(self, record: ParticipantRecord, *, keys: KeySource | None = None) -> Session:
-        """The live Session of ``record``; raises ``ParticipantWithdrawn`` for a withdrawn one.
+        """The live Session of ``record``; raises ``ParticipantWithdrawn`` for a withdrawn one,
+        ``ParticipantAbandoned`` for one whose session was abandoned.
 
         A withdrawn participant's live session is forgotten once it has ended by itself (it ends
         an episode in play first, so it is never closed from here mid-episode)."""
+        with self._lock:
+            live = self._sessions.get(record.id)
         if self.store.withdrawal(record.id) is not None:
-            with self._lock:
-                live = self._sessions.get(record.id)
-            if live is not None and live.view().phase == Phase.WITHDRAWN:
+            if live is not None and live.view().phase in ENDED:
                 self.drop(record.id)
             raise ParticipantWithdrawn(f"{record.id} has withdrawn")
+        if live is not None and live.view().phase == Phase.ABANDONED:
+            self.drop(record.id)  # it has let go of the participant; nothing more is recorded
+            raise ParticipantAbandoned(f"{record.id}'s session was abandoned")
         with self._lock:
             session = self._sessions.get(record.id)
             if session is None:

@@ -7,8 +7,10 @@ Phases and the events that move between them (``TRANSITIONS`` is the whole table
     BREAK --press_start (only when can_start)--> PLAYING
     PLAYING --episode_end--> BREAK             (more episodes to play)
     PLAYING --last_episode_end--> SURVEY       (the last episode of the last block)
+    PLAYING --abort_episode--> BREAK           (the page went away: the attempt is replayed)
     SURVEY --submit_survey--> DEBRIEF --finish_debrief--> DONE
     any phase but PLAYING --withdraw--> WITHDRAWN   (terminal)
+    any phase but PLAYING and DONE --abandon--> ABANDONED   (terminal: idle past a limit)
 
 ``withdraw`` is not called by the page: the session fires it itself when the experimenter's
 ``withdrawn.json`` appears (``storage.ParticipantStore.withdraw``), at its next event, after the
@@ -21,6 +23,26 @@ condition's copilot, loaded from the protocol's checkpoint and shown under its n
 Between two episodes the phase is BREAK: the last outcome is shown, the copilot that just played
 is fine-tuned on this participant's transitions (``training=True``), a minimum pause passes, and
 only then ``can_start``; the next episode starts on ``press_start`` only, never on a timer.
+
+A break counts only once it was seen: each break has a ``break_id`` (in the view), the page
+reports ``break_shown(break_id)`` once the break page is on screen, and the minimum pause runs
+from that report, so keys typed at an episode's end cannot start the next one before its page
+was drawn. The first episode of a block (a new copilot, or the practice) also needs a
+deliberate start: ``press_start(deliberate=False)`` (a key held since before the page showed)
+is refused there. Bots and tests act as the page and report the break themselves.
+
+Aborted episodes: ``abort_episode(reason)`` (the web layer calls it when the participant's
+page detached, reloaded, was taken over by another window, or was hidden or lost focus) stops
+the game loop within a step; the attempt is recorded as ``episode_aborted`` with the reason,
+the steps flown and what the page measured, its steps are kept aside by the recorder
+(``rrd/<key>.aborted.jsonl``), it feeds no copilot and counts in no outcome, and the same
+planned episode is played again as attempt + 1 with the same seed; the break page says why.
+
+Limits: a break longer than the protocol's ``max_break_s``, or a session longer than
+``max_session_s`` (wall time since consent, across server restarts), ends it as ABANDONED
+(recorded, the participant's lock released, the page says so), checked within a second while
+idle. ``seen()`` (any message from the page) keeps ``last_seen`` in memory; it is written with
+the phase and episode events and, while idle, at most once a minute in a ``heartbeat`` event.
 
 Threads: the web layer calls the public methods from viser's thread pool; one worker thread per
 session runs everything slow (episodes through ``game_loop.run_episode``, fine-tuning, loading
@@ -43,6 +65,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -66,10 +89,12 @@ from study_server.server.game_loop import (
     read_pose,
     run_episode,
 )
+from study_server.server.page_quality import PageQuality
 from study_server.server.plan import Slot, derive_seed, episode_plan
 from study_server.server.protocol import Protocol, SurveyItem
 from study_server.server.recorder import Recorder, read_events
 from study_server.server.storage import (
+    ParticipantAbandoned,
     ParticipantRecord,
     ParticipantWithdrawn,
     SessionLock,
@@ -83,6 +108,8 @@ log = logging.getLogger(__name__)
 _WITHDRAWAL_POLL_S = 1.0  # an idle session looks for withdrawn.json this often
 
 __all__ = [
+    "ABANDONED_TEXT",
+    "ENDED",
     "TRANSITIONS",
     "WITHDRAWN_TEXT",
     "Event",
@@ -103,6 +130,7 @@ class Phase(StrEnum):
     DEBRIEF = "debrief"
     DONE = "done"
     WITHDRAWN = "withdrawn"  # the experimenter withdrew the participant (storage: withdraw)
+    ABANDONED = "abandoned"  # idle past the protocol's max_break_s or max_session_s
 
 
 class Event(StrEnum):
@@ -114,6 +142,8 @@ class Event(StrEnum):
     SUBMIT_SURVEY = "submit_survey"
     FINISH_DEBRIEF = "finish_debrief"
     WITHDRAW = "withdraw"
+    ABORT_EPISODE = "abort_episode"
+    ABANDON = "abandon"
 
 
 TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
@@ -122,6 +152,7 @@ TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
     (Phase.BREAK, Event.PRESS_START): Phase.PLAYING,
     (Phase.PLAYING, Event.EPISODE_END): Phase.BREAK,
     (Phase.PLAYING, Event.LAST_EPISODE_END): Phase.SURVEY,
+    (Phase.PLAYING, Event.ABORT_EPISODE): Phase.BREAK,
     (Phase.SURVEY, Event.SUBMIT_SURVEY): Phase.DEBRIEF,
     (Phase.DEBRIEF, Event.FINISH_DEBRIEF): Phase.DONE,
     # From anywhere but mid-episode (the episode ends first, so its data stays whole); from DONE
@@ -129,9 +160,17 @@ TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
     **{
         (phase, Event.WITHDRAW): Phase.WITHDRAWN
         for phase in Phase
-        if phase not in (Phase.PLAYING, Phase.WITHDRAWN)
+        if phase not in (Phase.PLAYING, Phase.WITHDRAWN, Phase.ABANDONED)
+    },
+    # Idle past a limit; never mid-episode (the episode ends first) and never after the end.
+    **{
+        (phase, Event.ABANDON): Phase.ABANDONED
+        for phase in Phase
+        if phase not in (Phase.PLAYING, Phase.DONE, Phase.WITHDRAWN, Phase.ABANDONED)
     },
 }
+# Phases after which the session records nothing more.
+ENDED = (Phase.WITHDRAWN, Phase.ABANDONED)
 
 WITHDRAWN_TEXT = "**This session has ended.** Thank you for your time; you may close this page."
 # What a participant reads when the server failed them: never a condition name, never a trace.
@@ -140,6 +179,31 @@ FAULT_TEXT = (
     "experimenter; you can close this page."
 )
 FINETUNE_FAILED_TEXT = "The copilot could not learn from your last episode; it flies on as before."
+ABANDONED_TEXT = (
+    "**This session has ended** because it was left idle for too long. What you did so far is "
+    "saved. Please contact the experimenter; you can close this page."
+)
+# Why the last attempt was cut off, as the break page says it (episode_aborted's reasons).
+RESTART_WHY = {
+    "detached": "the page was closed or lost its connection",
+    "reloaded": "the page was reloaded",
+    "taken_over": "the study was opened in another window",
+    "hidden": "the page was hidden",
+    "blurred": "another window came to the front",
+    "closed": "the server stopped",
+    "server_restart": "the server restarted",
+}
+
+
+def restart_text(reason: str) -> str:
+    why = RESTART_WHY.get(reason, "it was interrupted")
+    return (
+        f"Your last episode was interrupted ({why}), so it does not count: it will be played "
+        "again from the start."
+    )
+
+
+HEARTBEAT_S = 60.0  # while idle, last_seen reaches the log at most this often
 
 
 @dataclass(frozen=True)
@@ -159,6 +223,8 @@ class SessionView:
     message: str  # the page's text; in BREAK and PLAYING only a notice (the page draws the rest)
     survey: tuple[SurveyItem, ...] = ()
     failed: bool = False  # the server failed this session: the page shows ``message`` alone
+    break_id: int = 0  # BREAK: which break this is; the page reports it on screen with it
+    break_shown: bool = False  # BREAK: the page reported this break on screen
 
 
 @dataclass(frozen=True)
@@ -212,7 +278,6 @@ class Session:
         self._last_outcome: str | None = None
         self._training = False
         self._ready = False  # BREAK: next episode prepared, fine-tune done, pause elapsed
-        self._pause_until = 0.0
         self._prepared: _Prepared | None = None
         self._terrain: Terrain | None = None
         self._outcomes: list[tuple[int, str | None, str]] = []  # (block, label, outcome)
@@ -229,13 +294,27 @@ class Session:
             for index, (name, spec) in enumerate(protocol.conditions.items())
         }
         self.loop_stats: list[EpisodeResult] = []  # last episodes' timing (bench reads it)
+        self.quality = PageQuality()  # what the page measures during each episode (web layer)
         self._closed = False
+        self._break_id = 0  # +1 at every break
+        self._break_since = 0.0  # clock time the break began
+        self._shown_at: float | None = None  # clock time the page reported the break on screen
+        self._episode_stop = threading.Event()  # set to stop the episode in play (abort, close)
+        self._abort_reason: str | None = None
+        self._restart_reason: str | None = None  # the last attempt was aborted: the break says so
+        self._last_seen: float | None = None  # unix time of the page's last message
+        self._seen_logged: float | None = None  # the last last_seen written to the log
+        self._heartbeat_at = time.monotonic()
+        self._started_wall = time.time()  # consent (from the log when resumed)
 
         marker = read_withdrawal(self.pdir)
         if marker is not None and marker.get("data_deleted"):
             raise ParticipantWithdrawn(f"{record.id} withdrew and their data was deleted")
         self._session_lock = SessionLock(self.pdir)  # one live session per participant
         events = read_events(self.pdir)  # before the recorder appends anything
+        if _last_phase(events) == Phase.ABANDONED:
+            self._session_lock.release()
+            raise ParticipantAbandoned(f"{record.id}'s session was abandoned")
         try:
             self.recorder = Recorder(self.pdir, record, protocol)
         except BaseException:
@@ -283,14 +362,23 @@ class Session:
         """The browser's held-key mask; trivial and thread-safe (one atomic tuple store)."""
         self.keys.set(mask, seq, client_ms)
 
-    def press_start(self) -> bool:
-        """BREAK -> PLAYING when ``can_start``; otherwise ignored (returns False)."""
+    def press_start(self, break_id: int | None = None, deliberate: bool = True) -> bool:
+        """BREAK -> PLAYING when ``can_start``; otherwise ignored (returns False).
+
+        ``break_id``: the break the page had reported on screen when the key went down (None:
+        the current one); a key typed before the page showed this break names an older one and
+        is ignored. ``deliberate``: no key held since before the page showed the break; the
+        first episode of a block starts only on a deliberate key.
+        """
         with self._lock:
+            slot = self._slot()
             if (
                 self._phase != Phase.BREAK
                 or not self._ready
                 or self._training
                 or self._fault is not None
+                or (break_id is not None and break_id != self._break_id)
+                or (slot is not None and slot.episode == 1 and not deliberate)
             ):
                 log.debug("%s: press_start ignored in %s", self.participant_id, self._phase)
                 return False
@@ -298,6 +386,34 @@ class Session:
             self._fire(Event.PRESS_START)
             self._submit(self._play)
             return True
+
+    def break_shown(self, break_id: int | None = None) -> bool:
+        """The page reports the break ``break_id`` (None: the current one) on screen: the
+        minimum pause starts now. Only the first report of a break counts (returns True)."""
+        with self._lock:
+            if self._phase != Phase.BREAK or self._shown_at is not None:
+                return False
+            if break_id is not None and break_id != self._break_id:
+                return False
+            self._shown_at = self.clock.now()
+            self._emit_view()
+            self._submit(lambda b=self._break_id: self._pause_job(b))
+            return True
+
+    def abort_episode(self, reason: str) -> bool:
+        """Stop the episode in play (the participant's page went away): recorded as
+        ``episode_aborted`` with ``reason`` and replayed. False when no episode is playing."""
+        with self._lock:
+            if self._phase != Phase.PLAYING or self._abort_reason is not None:
+                return False
+            self._abort_reason = reason
+            self._episode_stop.set()
+            log.info("%s: episode aborted (%s)", self.participant_id, reason)
+            return True
+
+    def seen(self) -> None:
+        """The page sent something (any message): trivial, thread-safe, nothing written."""
+        self._last_seen = time.time()
 
     def submit_survey(self, answers: dict[str, int]) -> bool:
         """SURVEY -> DEBRIEF with every item answered; raises SurveyError naming what is wrong."""
@@ -332,6 +448,8 @@ class Session:
                 return
             self._closed = True
         self._stop.set()
+        with self._lock:  # an episode in play stops now (see _play)
+            self._episode_stop.set()
         self._jobs.put((None, None))
         self._worker.join(timeout)
         if self._worker.is_alive():
@@ -361,7 +479,9 @@ class Session:
     def _enter(self, phase: Phase, by: str) -> None:
         # Called with the lock held. The phase event is fsynced before anyone sees the new view.
         prev, self._phase = self._phase, phase
-        self.recorder.event("phase", phase=phase.value, prev=prev.value, by=by)
+        self.recorder.event(
+            "phase", phase=phase.value, prev=prev.value, by=by, last_seen=self._seen_for_log()
+        )
         if phase not in (Phase.BREAK, Phase.PLAYING):
             self._terrain = None
         self._emit_view()
@@ -369,7 +489,7 @@ class Session:
     def _withdraw_if_marked(self) -> bool:
         """If the experimenter withdrew the participant, end the session now; True if ended."""
         with self._lock:
-            if self._phase == Phase.WITHDRAWN:
+            if self._phase in ENDED:
                 return True
             if (self._phase, Event.WITHDRAW) not in TRANSITIONS:
                 return False  # mid-episode: checked again when it ends
@@ -387,6 +507,55 @@ class Session:
     def _release(self) -> None:
         self.recorder.close()
         self._session_lock.release()
+
+    # ------------------------------------------------------------ limits and last_seen
+
+    def _seen_for_log(self) -> float | None:
+        """``last_seen`` for an event being written (unix s, 0.01 s); remembers it was logged."""
+        seen = self._last_seen
+        self._seen_logged = seen
+        return None if seen is None else round(seen, 2)
+
+    def _idle_checks(self) -> None:
+        """The worker's once-a-second chores while idle: withdrawal, limits, heartbeat."""
+        if self._withdraw_if_marked() or self._abandon_if_over():
+            return
+        seen = self._last_seen
+        if (
+            seen is not None
+            and seen != self._seen_logged
+            and time.monotonic() - self._heartbeat_at >= HEARTBEAT_S
+        ):
+            self._heartbeat_at = time.monotonic()
+            with self._lock:
+                if self._phase not in ENDED:
+                    self.recorder.event("heartbeat", last_seen=self._seen_for_log())
+
+    def _abandon_if_over(self) -> bool:
+        """End the session as ABANDONED past ``max_break_s`` or ``max_session_s``; True if so."""
+        with self._lock:
+            if (self._phase, Event.ABANDON) not in TRANSITIONS:
+                return False
+            p = self.protocol
+            session_s = time.time() - self._started_wall
+            break_s = self.clock.now() - self._break_since if self._phase == Phase.BREAK else 0.0
+            if break_s > p.max_break_s:
+                reason, limit, took = "break_limit", p.max_break_s, break_s
+            elif session_s > p.max_session_s:
+                reason, limit, took = "session_limit", p.max_session_s, session_s
+            else:
+                return False
+            self.recorder.event(
+                "abandoned", reason=reason, limit_s=limit, elapsed_s=round(took, 1),
+                phase=self._phase.value, last_seen=self._seen_for_log(),
+            )  # fmt: skip
+            log.info(
+                "%s: abandoned (%s: %.0f s > %.0f s)", self.participant_id, reason, took, limit
+            )
+            self._ready, self._training = False, False
+            self._fire(Event.ABANDON)
+            self._submit(self._release)  # nothing more is recorded: let go of the participant
+            return True
 
     def _slot(self) -> Slot | None:
         return self.plan[self._pos] if self._pos < len(self.plan) else None
@@ -412,6 +581,8 @@ class Session:
             message=self._message(phase),
             survey=self.survey_items if phase == Phase.SURVEY else (),
             failed=self._fault is not None,
+            break_id=self._break_id if phase == Phase.BREAK else 0,
+            break_shown=phase == Phase.BREAK and self._shown_at is not None,
         )
 
     def _block_title(self, slot: Slot) -> str:
@@ -437,6 +608,10 @@ class Session:
             return "**Thank you!** The session is complete; you may close this page."
         if phase == Phase.WITHDRAWN:
             return WITHDRAWN_TEXT
+        if phase == Phase.ABANDONED:
+            return ABANDONED_TEXT
+        if phase == Phase.BREAK and self._restart_reason is not None:
+            return restart_text(self._restart_reason)
         if phase == Phase.BREAK and self._finetune_failed:
             return FINETUNE_FAILED_TEXT
         return ""
@@ -467,7 +642,7 @@ class Session:
             try:
                 kind, job = self._jobs.get(timeout=_WITHDRAWAL_POLL_S)
             except queue.Empty:
-                self._withdraw_if_marked()  # one stat per second while idle
+                self._idle_checks()  # one stat per second while idle
                 continue
             if kind is None:
                 return
@@ -484,10 +659,14 @@ class Session:
                     self._emit_view()
 
     def _begin_break(self, pending: PendingFinetune | None) -> None:
-        """Entering BREAK: fine-tune (if due), prepare the next episode, let the pause pass."""
+        """Entering BREAK: fine-tune (if due), prepare the next episode; the pause runs from
+        the page's report that the break is on screen (``break_shown``)."""
         with self._lock:
             self._ready = False
             self._training = pending is not None
+            self._break_id += 1
+            self._break_since = self.clock.now()
+            self._shown_at = None
             self._emit_view()
         self._submit(lambda: self._break_job(pending))
 
@@ -502,10 +681,18 @@ class Session:
         if slot is None:
             return
         self._prepare(slot, attempt)
-        self.clock.sleep_until(self._pause_until, self._stop)
-        if self._stop.is_set():
-            return
+
+    def _pause_job(self, break_id: int) -> None:
+        """Queued by ``break_shown`` (so after this break's ``_break_job``): the pause from the
+        report on, then ``can_start``."""
         with self._lock:
+            shown_at = self._shown_at
+        if shown_at is None:
+            return
+        self.clock.sleep_until(shown_at + self.protocol.pause_s, self._stop)
+        with self._lock:
+            if self._stop.is_set() or self._phase != Phase.BREAK or self._break_id != break_id:
+                return
             self._ready = True
             self._emit_view()
 
@@ -557,7 +744,21 @@ class Session:
             "pad_chunk": int(prep.env.pad_chunk),
             "start_pose": list(read_pose(prep.env)),
         }
-        self.recorder.event("episode_start", max_steps=slot.max_steps, **world, **info)
+        with self._lock:
+            # A new event per episode: a close() from now on stops this one (see close).
+            self._abort_reason = None
+            stop = self._episode_stop = threading.Event()
+            if self._stop.is_set():
+                stop.set()
+            now = self.clock.now()
+            shown = self._shown_at if self._shown_at is not None else now
+            timing = {
+                "break_s": round(now - self._break_since, 3),  # break began -> this start
+                "break_shown_s": round(shown - self._break_since, 3),  # -> the page showed it
+                "last_seen": self._seen_for_log(),
+            }
+            self._restart_reason = None
+        self.recorder.event("episode_start", max_steps=slot.max_steps, **world, **info, **timing)
         self.keys.reset(derive_seed(self.record.seeds["pilot"], slot.block, slot.episode))
         emp_seed = derive_seed(self.record.seeds["empowerment"], slot.block, slot.episode)
         setup = EpisodeSetup(
@@ -571,10 +772,12 @@ class Session:
             bonus=cc.control.bonus(emp_seed) if cc is not None else None,
             on_frame=self._emit_frame,
         )
-        result = run_episode(setup, self.clock, self._stop)
+        self.quality.begin()
+        result = run_episode(setup, self.clock, stop)
+        quality = self.quality.finish()
         self.loop_stats = [*self.loop_stats[-49:], result]
-        if result.outcome is None:  # close() stopped it: the attempt is lost, replayed later
-            self.recorder.event("episode_aborted", reason="closed", steps=result.steps, **info)
+        if result.outcome is None:  # aborted or closed: the attempt is lost and replayed
+            self._aborted(prep, info, result.steps, quality)
             return
         summary = {
             **{k: v for k, v in info.items() if k != "episode_key"},  # the recorder adds it
@@ -586,6 +789,8 @@ class Session:
             "estimator": cc.spec.estimator if cc is not None else None,
             "late_steps": result.late_steps,
             "reanchors": result.reanchors,
+            **quality,
+            "last_seen": self._seen_for_log(),
         }
         self.recorder.end_episode(key, summary, result.transitions, world)
         pending = None
@@ -598,7 +803,6 @@ class Session:
             self._pos += 1
             self._attempt = 1
             self._prepared = None
-            self._pause_until = self.clock.now() + self.protocol.pause_s
             self._training, self._ready = pending is not None, False  # the BREAK view's flags
             last = self._pos >= len(self.plan)
             self._fire(Event.LAST_EPISODE_END if last else Event.EPISODE_END)
@@ -608,6 +812,28 @@ class Session:
             self._finetune(pending)  # keeps the record complete: one checkpoint per episode
             with self._lock:
                 self._training = False
+
+    def _aborted(self, prep: _Prepared, info: dict, steps: int, quality: dict) -> None:
+        """An attempt stopped before its end: recorded (its steps kept aside), fed to no copilot,
+        counted in no outcome; unless the session is closing, a break, then the same planned
+        episode again as attempt + 1 (same seeds)."""
+        with self._lock:
+            reason = self._abort_reason or "closed"
+        self.recorder.event(
+            "episode_aborted", reason=reason, steps=steps, **info, **quality,
+            last_seen=self._seen_for_log(),
+        )  # fmt: skip
+        self.recorder.abort_episode(info["episode_key"])
+        if reason == "closed":
+            return  # the next session replays it (``_restore_position``)
+        with self._lock:
+            self._attempt = prep.attempt + 1
+            self._prepared = None
+            self._restart_reason = reason
+            self._last_outcome = None
+            self._fire(Event.ABORT_EPISODE)
+            if not self._withdraw_if_marked():
+                self._begin_break(None)
 
     # ------------------------------------------------------------ copilots
 
@@ -644,6 +870,10 @@ class Session:
         if phase is None:  # first connection of a new participant
             self._enter(Phase.CONSENT, "connect")
             return None
+        self._started_wall = next(
+            (float(e["t"]) for e in events if e.get("type") == "phase" and _is_time(e.get("t"))),
+            self._started_wall,
+        )
         self._abort_unfinished(events)
         self._restore_position(events)
         pending = None
@@ -664,6 +894,7 @@ class Session:
                     "episode_aborted", reason="server_restart", episode_key=e["episode_key"],
                     seed=e.get("seed"), copilot_sha256=e.get("copilot_sha256"), **fields,
                 )  # fmt: skip
+                self._restart_reason = "server_restart"
 
     def _restore_position(self, events: list[dict]) -> None:
         """The next episode of the plan, its attempt number and the outcomes so far."""
@@ -684,6 +915,12 @@ class Session:
             self._attempt = max(tried, default=0) + 1
         self._outcomes = [(e["block"], e.get("label"), e["outcome"]) for e in ends]
         self._last_outcome = ends[-1]["outcome"] if ends else None
+        # The last attempt was cut off (here or by the previous server): the break says so.
+        last = [e for e in events if e.get("type") in _EPISODE_EVENTS]
+        if last and last[-1]["type"] == "episode_aborted":
+            self._restart_reason = str(last[-1].get("reason"))
+        if self._restart_reason is not None:
+            self._last_outcome = None
 
     def _resume_phase(self, recorded: Phase) -> None:
         """Resume in the recorded phase; mid-game it is a break (or the survey after the last)."""
@@ -697,7 +934,13 @@ class Session:
         )  # fmt: skip
         if phase != recorded:
             self._enter(phase, "resume")
-        self._pause_until = self.clock.now()
+
+
+_EPISODE_EVENTS = ("episode_start", "episode_end", "episode_aborted")
+
+
+def _is_time(t: object) -> bool:
+    return isinstance(t, int | float) and not isinstance(t, bool)
 
 
 def _last_phase(events: list[dict]) -> Phase | None:

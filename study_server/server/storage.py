@@ -190,6 +190,11 @@ class ParticipantWithdrawn(RuntimeError):
     """The participant is withdrawn: no session is built for them again."""
 
 
+class ParticipantAbandoned(RuntimeError):
+    """The participant's session ended as abandoned (idle past a protocol limit): no session is
+    built for them again."""
+
+
 class EventLogMissing(RuntimeError):
     """The participant's event log is missing or empty but their folder holds recordings: no
     session is built (it would start at consent and overwrite them) until the experimenter acts."""
@@ -401,12 +406,12 @@ def choose_order(
     """The condition order for participant ``number`` given ``others`` as (order, status).
 
     Balanced on completed participants (status "done"): the order with fewer completions wins;
-    a tie goes to the order fewer in-progress participants have (withdrawn ones are ignored:
-    they will never complete); a remaining tie alternates with (protocol seed + number).
+    a tie goes to the order fewer in-progress participants have (withdrawn and abandoned ones are
+    ignored: they will never complete); a remaining tie alternates with (protocol seed + number).
     """
     orders = protocol.orders()
     done = Counter(o for o, s in others if s == "done")
-    running = Counter(o for o, s in others if s not in ("done", "withdrawn"))
+    running = Counter(o for o, s in others if s not in ("done", "withdrawn", "abandoned"))
     key = {o: (done[o], running[o]) for o in orders}
     best = min(key.values())
     tied = [o for o in orders if key[o] == best]

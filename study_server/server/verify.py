@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from study_server.analysis.load import sha256_file
+from study_server.paths import DATA
 from study_server.server.storage import (
     EVENTS,
     PID_RE,
@@ -52,7 +53,7 @@ class VerifyConfig:
     """Check every participant folder (records, event log, recordings, checkpoints, sha256s);
     prints one line per problem and exits with status 1 when there is any."""
 
-    data: Path = Path("participants")
+    data: Path = DATA
     """Folder holding all participants' data."""
 
     def run(self) -> None:

@@ -31,6 +31,7 @@ from typing import Any
 
 import viser
 
+from study_server.paths import DATA, STUDY_PROTOCOL
 from study_server.server.protocol import Protocol, load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session
@@ -47,8 +48,7 @@ from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_cl
 
 log = logging.getLogger(__name__)
 
-REPO = Path(__file__).resolve().parents[2]
-DEFAULT_PROTOCOL = REPO / "protocols" / "ave_lunar_lander.toml"
+DEFAULT_PROTOCOL = STUDY_PROTOCOL
 
 
 class ClientApp:
@@ -399,7 +399,7 @@ class ServeConfig:
 
     protocol: Path = DEFAULT_PROTOCOL
     """Protocol file (blocks, copilots, survey, texts)."""
-    data: Path = Path("participants")
+    data: Path = DATA
     """Participant data folder (one sub-folder per participant)."""
     host: str = "127.0.0.1"
     """Address to listen on; 0.0.0.0 to accept other machines on the lab network."""

@@ -16,16 +16,20 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import viser
 from viser import _messages  # internal: RunJavascriptMessage (viser is pinned exactly)
 
 from study_server.lander.keys import ALL_KEYS, KEY_CODES
+from study_server.paths import WEB_ASSETS
 
-KEYS_JS = Path(__file__).resolve().parents[2] / "web_assets" / "keys.js"
-KINDS = ("hello", "keys", "start", "pong")
+KEYS_JS = WEB_ASSETS / "keys.js"
+KINDS = ("hello", "keys", "start", "pong", "shown", "page", "stats")
+# "page" states: visibility ("hidden", "visible"), window focus ("blurred", "focused"), and
+# "leaving" (pagehide: the page is being closed, reloaded or navigated away).
+PAGE_STATES = ("hidden", "visible", "blurred", "focused", "leaving")
+NAVIGATION_TYPES = ("navigate", "reload", "back_forward", "prerender")
 MAX_TOKEN_CHARS = 200
 
 
@@ -41,7 +45,12 @@ class KeyMessage:
     token: str = ""  # "hello": the participant token from the link (?p=...), may be ""
     event_ms: float | None = None  # "keys"/"start": the key event's own timestamp (page clock)
     sent_ms: float | None = None  # "pong": the server time the ping carried
-    extra: dict[str, Any] = field(default_factory=dict)  # "hello": window size, user agent
+    extra: dict[str, Any] = field(default_factory=dict)  # "hello": window size, user agent, nav
+    break_id: int = 0  # "shown": the break page the page reports on screen
+    state: str = ""  # "page": one of PAGE_STATES
+    frames: int = 0  # "stats": animation frames drawn in the last ``span_ms`` of page time
+    span_ms: float = 0.0  # "stats"
+    hidden_ms: float = 0.0  # "stats": how much of ``span_ms`` the page was hidden
 
 
 def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
@@ -63,6 +72,16 @@ def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
     token = token[:MAX_TOKEN_CHARS] if isinstance(token, str) else ""
     sent, te = data.get("sent"), data.get("te")
     extra = {k: data[k] for k in ("width", "height", "ua") if k in data}
+    if data.get("nav") in NAVIGATION_TYPES:
+        extra["nav"] = data["nav"]
+    break_id, state = data.get("id", 0), data.get("state", "")
+    frames, span, hidden = data.get("frames", 0), data.get("ms", 0.0), data.get("hidden_ms", 0.0)
+    if kind == "shown" and not (_count(break_id) and break_id > 0):
+        return None
+    if kind == "page" and state not in PAGE_STATES:
+        return None
+    if kind == "stats" and not (_count(frames) and _span(span) and _span(hidden)):
+        return None
     return KeyMessage(
         kind=kind,
         seq=seq,
@@ -73,11 +92,26 @@ def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
         event_ms=float(te) if _finite(te) else None,
         sent_ms=float(sent) if kind == "pong" and _finite(sent) else None,
         extra=extra,
+        break_id=break_id if kind == "shown" else 0,
+        state=state if kind == "page" else "",
+        frames=frames if kind == "stats" else 0,
+        span_ms=float(span) if kind == "stats" else 0.0,
+        hidden_ms=min(float(hidden), float(span)) if kind == "stats" else 0.0,
     )
 
 
 def _finite(x: object) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _count(x: object) -> bool:
+    """A non-negative integer (not a bool)."""
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+
+
+def _span(x: object) -> bool:
+    """A finite, non-negative number of milliseconds."""
+    return _finite(x) and x >= 0
 
 
 @functools.cache
@@ -114,6 +148,12 @@ class KeyBridge:
         msg = parse_payload(self._input.value, time.time() * 1e3)
         if msg is not None:
             self._handler(msg)
+
+    def confirm_shown(self, break_id: int, needles: list[str]) -> None:
+        """Ask the page to report break ``break_id`` once a dialog showing every one of
+        ``needles`` is painted (the answer is a "shown" payload)."""
+        args = f"{int(break_id)}, {json.dumps(needles)}"
+        run_js(self.client, f"window.__aveKeys && window.__aveKeys.confirmShown({args});")
 
     def ping(self) -> None:
         """Ask the page for a pong carrying our clock; the pong's arrival gives the round trip."""

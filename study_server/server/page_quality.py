@@ -1,0 +1,98 @@
+"""What the participant's browser measured during one episode: frames drawn, round trips, key
+messages, time hidden, disconnects.
+
+The web layer reports as messages arrive (``keys.js`` sends a ``stats`` message about once a
+second with the frames its ``requestAnimationFrame`` loop counted and the time the page was
+hidden; the server pings the page about twice a second during play and times the pong); the
+session opens a window at each episode's start (``begin``) and closes it at its end
+(``finish``), whose fields go into the ``episode_end`` or ``episode_aborted`` event. Every call
+is O(1) and thread-safe: reports come from viser's event loop, the window from the session's
+worker. Nothing here touches the disk.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+# The fields ``finish`` returns, in the order export writes them; None = not measured (no page
+# reported during the episode: bots, or a page that sent nothing).
+FIELDS = (
+    "fps",
+    "rtt_median_ms",
+    "rtt_p95_ms",
+    "rtt_samples",
+    "key_messages",
+    "hidden_ms",
+    "disconnects",
+)
+
+
+class PageQuality:
+    """Per-episode accumulator of the page's measurements (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._open = False
+        self._reset()
+
+    def _reset(self) -> None:
+        self._frames = 0
+        self._frame_ms = 0.0
+        self._hidden_ms = 0.0
+        self._rtt: list[float] = []
+        self._keys = 0
+        self._disconnects = 0
+        self._reports = 0
+
+    def begin(self) -> None:
+        """An episode starts: measure from now."""
+        with self._lock:
+            self._reset()
+            self._open = True
+
+    def frames(self, frames: int, ms: float, hidden_ms: float) -> None:
+        """``frames`` animation frames drawn in ``ms`` of page time, ``hidden_ms`` of it hidden."""
+        with self._lock:
+            if self._open:
+                self._frames += frames
+                self._frame_ms += ms
+                self._hidden_ms += hidden_ms
+                self._reports += 1
+
+    def rtt(self, ms: float) -> None:
+        with self._lock:
+            if self._open:
+                self._rtt.append(ms)
+                self._reports += 1
+
+    def key_message(self) -> None:
+        with self._lock:
+            if self._open:
+                self._keys += 1
+                self._reports += 1
+
+    def disconnect(self) -> None:
+        with self._lock:
+            if self._open:
+                self._disconnects += 1
+                self._reports += 1
+
+    def finish(self) -> dict[str, float | int | None]:
+        """Close the window; the episode's fields (all None when no page reported anything)."""
+        with self._lock:
+            self._open = False
+            if not self._reports:
+                return dict.fromkeys(FIELDS)
+            rtt = np.asarray(self._rtt)
+            fps = 1e3 * self._frames / self._frame_ms if self._frame_ms > 0 else None
+            return {
+                "fps": None if fps is None else round(fps, 2),
+                "rtt_median_ms": round(float(np.median(rtt)), 3) if len(rtt) else None,
+                "rtt_p95_ms": round(float(np.percentile(rtt, 95)), 3) if len(rtt) else None,
+                "rtt_samples": len(rtt),
+                "key_messages": self._keys,
+                "hidden_ms": round(self._hidden_ms, 1),
+                "disconnects": self._disconnects,
+            }
