@@ -18,7 +18,7 @@ import pytest
 from test_session import full_pilot
 
 from study_server.bench.browser import running_app, smoke_protocol, wait_for
-from study_server.lander.pilots import make_pilot
+from study_server.copilot.full_pilot import make_pilot
 from study_server.server.bot import drive
 from study_server.server.commands import (
     ExportConfig,

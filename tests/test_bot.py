@@ -100,3 +100,16 @@ def test_bot_summary_names_the_outcomes_per_block(bots):
     assert results[0].participant_id in text
     for line in ("practice (solo)", "block 1: copilot A", "block 2: copilot B"):
         assert line in text
+
+
+def test_the_analysis_names_the_code_that_ran_the_sessions(bots):
+    """Each session records the server's code version when it opens (``session_open``), and
+    the report's inputs name those versions, not only the one that created the participant."""
+    from study_server.analysis.load import load_dataset
+    from study_server.provenance import code_version
+
+    data, _, results, _ = bots
+    ds = load_dataset(data, read_steps=False)
+    assert {p.pid for p in ds.included} >= {r.participant_id for r in results}
+    for p in ds.included:
+        assert p.session_code_versions == (code_version(),)

@@ -92,7 +92,7 @@ DAMAGE = {
         lambda p: (p / "events.jsonl").write_text(
             (p / "events.jsonl").read_text().replace('"type": "phase"', '"type": phase', 1)
         ),
-        "P001/events.jsonl: malformed line 2",
+        "P001/events.jsonl: malformed line 3",
         2,  # and the sequence misses that event
     ),
     "log torn": (

@@ -198,7 +198,8 @@ def _header_md(ds: Dataset, cfg: AnalyzeConfig) -> list[str]:
         inputs.append(f"- Protocol: `{proto.name}` sha256 `{proto.sha256}`.")
         versions: dict[str, list[str]] = {}
         for p in ds.included:
-            versions.setdefault(p.record.code_version, []).append(p.pid)
+            for v in p.session_code_versions:
+                versions.setdefault(v, []).append(p.pid)
         for v, pids in sorted(versions.items()):
             inputs.append(f"- Sessions' code version `{v}`: {', '.join(pids)}.")
         roles = tables.Roles.of(proto)

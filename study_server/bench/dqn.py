@@ -146,20 +146,22 @@ def _act(seed: int, n: int) -> Row:
 
 def _throughput(seed: int, steps: int, c_emp: float) -> Row:
     from study_server.copilot.full_pilot import make_pilot
-    from study_server.copilot.train import make_bonus, run_copilot_episode
+    from study_server.copilot.train import control_spec, run_copilot_episode
+    from study_server.lander.empowerment import EmpowermentConfig
 
     torch.set_num_threads(1)
     name = "laggy" if FULL_PILOT.exists() else "sensor"
     pilot = make_pilot(name, FULL_PILOT if name == "laggy" else None, seed)
     copilot = Copilot(seed=seed)
-    bonus = make_bonus(c_emp, "pooled", 10, 5, seed)
+    spec = control_spec(0.7, c_emp, EmpowermentConfig(n_rollouts=10, horizon=5))
+    bonus = spec.bonus(seed)
     env = AveLunarLander(max_steps=1000)
     learning_starts = min(1000, steps // 4)
     # Warm the buffer (this part is not timed), then time episodes with one update per step.
     done, ep = 0, 0
     while done < learning_starts:
         rec = run_copilot_episode(
-            env, pilot, copilot, 0.7, seed + ep, seed + ep, c_emp, bonus, learn=True,
+            env, pilot, copilot, spec, seed + ep, seed + ep, bonus, learn=True,
             learning_starts=10**9,
         )  # fmt: skip
         done += rec["steps"]
@@ -167,7 +169,7 @@ def _throughput(seed: int, steps: int, c_emp: float) -> Row:
     t0, done = time.perf_counter(), 0
     while done < steps:
         rec = run_copilot_episode(
-            env, pilot, copilot, 0.7, seed + ep, seed + ep, c_emp, bonus, learn=True,
+            env, pilot, copilot, spec, seed + ep, seed + ep, bonus, learn=True,
             learning_starts=0,
         )  # fmt: skip
         done += rec["steps"]

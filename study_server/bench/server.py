@@ -107,8 +107,8 @@ def run_sessions(
     return [r for s in sessions for r in s.loop_stats], t_start
 
 
-# A 50 Hz deadline loop doing nothing, in its own process: what the machine's load alone does to
-# timing, to read the session figures against (this machine's 2 cores are shared).
+# A 50 Hz deadline loop doing nothing, in its own process: what the host's load alone does to
+# timing, to read the session figures against (other processes may share the cores).
 _EMPTY_LOOP = """
 import json, sys, time
 n = int(sys.argv[1]); t0 = time.perf_counter(); ts = []

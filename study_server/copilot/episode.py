@@ -135,6 +135,10 @@ DTYPES: dict[str, Any] = {
 }
 
 
+# Arrays that hold one value for the whole episode, not one row per step.
+PER_EPISODE = ("copilot_final_obs",)
+
+
 class Columns:
     """Per-step values grown by appending; stacked once at the episode's end."""
 

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from study_server.analysis.load import sha256_file
+from study_server.copilot.episode import PER_EPISODE
 from study_server.server.storage import (
     EVENTS,
     PID_RE,
@@ -309,7 +310,7 @@ def _json_error(path: Path) -> str | None:
 def _npz_error(path: Path, steps: Any) -> str | None:
     try:
         with np.load(path, allow_pickle=False) as npz:
-            lengths = {name: len(npz[name]) for name in npz.files}
+            lengths = {name: len(npz[name]) for name in npz.files if name not in PER_EPISODE}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         return f"unreadable ({_short(str(e), 80)})"
     if isinstance(steps, int):
