@@ -73,11 +73,14 @@ def save_qnet(path: str | os.PathLike, net: DuelingQNet, manifest: dict | None =
     return digest
 
 
-def load_qnet(path: str | os.PathLike, verify: bool = True) -> tuple[DuelingQNet, str]:
+def load_qnet(
+    path: str | os.PathLike, verify: bool = True, shape: tuple[int, int] | None = None
+) -> tuple[DuelingQNet, str]:
     """Load a network saved by ``save_qnet``; returns ``(net, sha256 of the file)``.
 
     With ``verify`` and a manifest beside the file, a hash mismatch is an error (the weights are
-    not the ones the manifest describes).
+    not the ones the manifest describes). ``shape`` = ``(obs_dim, n_actions)`` refuses a file of
+    another shape before the network is built (a forged ``obs_dim`` must not allocate gigabytes).
     """
     data = Path(path).read_bytes()
     digest = sha256_bytes(data)
@@ -87,7 +90,12 @@ def load_qnet(path: str | os.PathLike, verify: bool = True) -> tuple[DuelingQNet
         if expected is not None and expected != digest:
             raise ValueError(f"{path}: sha256 {digest} does not match its manifest ({expected})")
     payload = _payload(data, path, FORMAT)
-    net = DuelingQNet(int(payload["obs_dim"]), int(payload["n_actions"]))
+    found = (int(payload["obs_dim"]), int(payload["n_actions"]))
+    if shape is not None and found != tuple(shape):
+        raise ValueError(
+            f"{path}: a {found[0]} -> {found[1]} network, not {shape[0]} -> {shape[1]}"
+        )
+    net = DuelingQNet(*found)
     net.load_state_dict(payload["state_dict"])
     return net, digest
 

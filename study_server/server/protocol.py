@@ -1,7 +1,11 @@
 """The study protocol: a TOML file (`protocols/*.toml`) turned into frozen dataclasses.
 
-Everything is validated on load (types, ranges, unknown and missing keys, files that must exist);
-every error names the file, the dotted key and the problem, e.g.
+Everything is validated on load, so that a bad protocol fails before any participant does:
+types, ranges (numbers must be finite; upper bounds are the ``Limit`` constants below, each
+saying what it protects), unknown and missing keys, names (conditions and labels are identifiers:
+they end up in file names), files (texts must be UTF-8 text; checkpoints must load as a
+``COPILOT_OBS_DIM`` -> ``N_ACTIONS`` copilot network with the ``checkpoint_sha256`` the protocol
+gives, if any). Every error names the file, the dotted key and the problem, e.g.
 ``protocols/x.toml: conditions.emp.alpha: must be in [0, 1], got 1.5``.
 
 File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
@@ -35,6 +39,7 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
     alpha = 0.8                        # pilot tolerance while a key is held
     alpha_idle = 0.0                   # ... while no key is held
     checkpoint = "checkpoints/copilot_laggy_emp.pt"
+    checkpoint_sha256 = "5134..."      # optional: the checkpoint must have this sha256
     finetune = true
     finetune_budget_s = 2.0            # wall-clock budget of fine-tuning per episode
 
@@ -50,21 +55,110 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
 
 Relative paths (texts, checkpoints) resolve against the repository root, which is the protocol
 file's parent's parent (``protocols/x.toml`` -> ``.``) unless ``root`` is given; a copy of a
-protocol stored beside participant data is loaded with ``root=`` the repository.
+protocol stored beside participant data is loaded with ``root=`` the repository. Wherever they
+point, texts and checkpoints must lie inside that root, the protocol's own folder or the
+study-server project (``PROJECT_ROOT``), symlinks resolved, unless the experimenter allows
+other places explicitly (``allow_outside=True``: ``serve --allow-outside-paths``), so that a
+protocol cannot show a participant ``/etc/passwd`` as the consent form.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
+import re
 import string
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
+
+from study_server.copilot.observation import COPILOT_OBS_DIM
+from study_server.lander.env import N_ACTIONS, VELOCITY_ITERATIONS
+from study_server.server.paths import within
 
 ESTIMATORS = ("pooled", "trace")
 COUNTERBALANCE = ("abba",)
 TEXT_KEYS = ("consent", "instructions", "debrief")
+# The study-server project: its shipped texts (web_assets/) and copilots (checkpoints/).
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+# Condition names and labels become parts of file names (checkpoints/<condition>_<key>.pt) and
+# of the page: plain identifiers only.
+NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,32}")
+SHA256_RE = re.compile(r"[0-9a-f]{64}")
+
+
+class Limit(NamedTuple):
+    """An upper bound on a protocol number and what it protects (shown in errors and --help)."""
+
+    keys: str
+    value: float
+    protects: str
+    unit: str = ""
+
+
+# Each bound is far above the paper's study (25 + 2 x 50 episodes of up to 500 steps, N = 10
+# rollouts of T = 5, c_emp = 0.001, a short pause) and below what breaks a session.
+MAX_EPISODES = Limit(
+    "practice.episodes, condition_block.episodes",
+    10_000,
+    "a session builds its whole episode plan at start",  # 1e12 was accepted and ate the memory
+)
+MAX_STEPS = Limit(
+    "practice.max_steps, condition_block.max_steps",
+    10_000,  # 200 s of play at 50 Hz
+    "an episode's steps are held in memory until it ends",
+)
+MAX_PAUSE_S = Limit("pause_s", 300.0, "participants wait this long on every break screen", "s")
+MAX_FINETUNE_BUDGET_S = Limit(
+    "conditions.*.finetune_budget_s",
+    60.0,  # the study's 2 s budget: 0.83 s measured (`study-server bench`)
+    "the break screen waits for the copilot's fine-tune before the next episode",
+    "s",
+)
+MAX_C_EMP = Limit(
+    "conditions.*.c_emp",
+    10.0,
+    "the top of the paper's c_emp sweep, 1e-5 to 10: beyond it the bonus swamps the task reward",
+)
+# Measured: N x T = 10 x 5 = 50 rollout steps take 0.7 ms per game step on the 2-core study
+# machine, i.e. 14 us each; 500 take about 7 ms, a third of a 50 Hz step.
+MAX_N_ROLLOUTS = Limit("empowerment.n_rollouts", 100, "rollouts run on every 50 Hz game step")
+MAX_HORIZON = Limit("empowerment.horizon", 50, "rollout steps run on every 50 Hz game step")
+MAX_ROLLOUT_STEPS = Limit(
+    "empowerment.n_rollouts x empowerment.horizon", 500, "the 20 ms of a 50 Hz game step"
+)
+MAX_VELOCITY_ITERATIONS = Limit(
+    "empowerment.settled_velocity_iterations",
+    VELOCITY_ITERATIONS,
+    "the stock Box2D iterations; more only cost time on every game step",
+)
+MAX_SCALE = Limit("survey.scale", 11, "the survey page shows one choice per point")
+MAX_TEXT_BYTES = Limit(
+    "texts.*", 1_000_000, "the page sends each text whole to the participant's browser", "bytes"
+)
+MAX_CHECKPOINT_BYTES = Limit(
+    "conditions.*.checkpoint",
+    16_000_000,
+    "each is read whole at every load; a copilot is 0.2 MB",
+    "bytes",
+)
+LIMITS = (
+    MAX_EPISODES, MAX_STEPS, MAX_PAUSE_S, MAX_FINETUNE_BUDGET_S, MAX_C_EMP, MAX_N_ROLLOUTS,
+    MAX_HORIZON, MAX_ROLLOUT_STEPS, MAX_VELOCITY_ITERATIONS, MAX_SCALE, MAX_TEXT_BYTES,
+    MAX_CHECKPOINT_BYTES,
+)  # fmt: skip
+
+
+def checks_help() -> str:
+    """What loading a protocol checks, limits included, in one paragraph (for --help)."""
+    limits = "; ".join(f"{lim.keys} <= {_limit(lim)} ({lim.protects})" for lim in LIMITS)
+    return (
+        "Checked whole before anyone takes part: finite numbers, identifier names, UTF-8 texts, "
+        f"loadable {COPILOT_OBS_DIM} -> {N_ACTIONS} copilot checkpoints (with the "
+        "checkpoint_sha256 given), every file inside the project or the protocol's folder, and "
+        f"these limits (study_server/server/protocol.py): {limits}."
+    )
 
 
 class ProtocolError(ValueError):
@@ -83,6 +177,8 @@ class ConditionSpec:
     checkpoint: Path
     finetune_budget_s: float
     finetune: bool
+    checkpoint_sha256: str | None = None
+    """The sha256 the protocol requires of the checkpoint (optional key; checked on load)."""
 
 
 @dataclass(frozen=True)
@@ -136,6 +232,9 @@ class Protocol:
     empowerment: EmpowermentConfig
     seed: int
     root: Path = field(default=Path("."))
+    allow_outside: bool = False
+    """Loaded with ``allow_outside=True``: texts and checkpoints may lie anywhere (a copy of
+    this protocol beside participant data must be loaded the same way)."""
 
     @property
     def condition_names(self) -> tuple[str, ...]:
@@ -196,19 +295,33 @@ class _Table:
             raise self.fail(name, f"must be {names}, got {_type_name(type(value))} {value!r}")
         return value
 
-    def number(self, name: str, lo: float | None = None, hi: float | None = None, **kw) -> float:
+    def number(
+        self, name: str, lo: float | None = None, hi: float | Limit | None = None, **kw
+    ) -> float:
         value = self.get(name, float, **kw)
+        if not math.isfinite(value):  # TOML has nan and inf literals
+            raise self.fail(name, f"must be a finite number, got {value}")
+        if isinstance(hi, Limit):
+            self.at_most(name, value, hi)
+            hi = hi.value
         if (lo is not None and value < lo) or (hi is not None and value > hi):
             lo_s = "-inf" if lo is None else _fmt(lo)
             hi_s = "inf" if hi is None else _fmt(hi)
             raise self.fail(name, f"must be in [{lo_s}, {hi_s}], got {_fmt(value)}")
         return value
 
-    def integer(self, name: str, lo: int | None = None, **kw) -> int:
+    def integer(self, name: str, lo: int | None = None, hi: Limit | None = None, **kw) -> int:
         value = self.get(name, int, **kw)
         if lo is not None and value < lo:
             raise self.fail(name, f"must be >= {lo}, got {value}")
+        if hi is not None:
+            self.at_most(name, value, hi)
         return value
+
+    def at_most(self, name: str, value: float, limit: Limit) -> None:
+        if value > limit.value:
+            got = _fmt(value)
+            raise self.fail(name, f"must be <= {_limit(limit)} ({limit.protects}), got {got}")
 
     def sub(self, name: str) -> _Table:
         return _Table(self.file, self.get(name, dict), f"{self.key(name)}.")
@@ -231,7 +344,11 @@ def _type_name(t: type) -> str:
 
 
 def _fmt(x: float) -> str:
-    return f"{x:g}"
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
+def _limit(lim: Limit) -> str:
+    return _fmt(lim.value) + (f" {lim.unit}" if lim.unit else "")
 
 
 def default_root(path: Path) -> Path:
@@ -240,13 +357,19 @@ def default_root(path: Path) -> Path:
 
 
 def load_protocol(
-    path: str | Path, *, check_files: bool = True, root: str | Path | None = None
+    path: str | Path,
+    *,
+    check_files: bool = True,
+    root: str | Path | None = None,
+    allow_outside: bool = False,
 ) -> Protocol:
     """Read and validate a protocol file.
 
-    ``check_files=False`` skips the existence checks of checkpoints (texts must still load when
-    they exist; missing texts become empty strings) so that parsing can be tested without
-    trained copilots. ``root`` overrides the directory relative paths resolve against.
+    ``check_files=False`` skips every check of checkpoints (existence, format, shape, sha256;
+    texts must still load when they exist; missing texts become empty strings) so that parsing
+    can be tested without trained copilots. ``root`` overrides the directory relative paths
+    resolve against. ``allow_outside`` lets texts and checkpoints lie outside the allowed
+    folders (module docstring).
     """
     path = Path(path)
     file = str(path)
@@ -262,21 +385,22 @@ def load_protocol(
     except tomllib.TOMLDecodeError as e:
         raise ProtocolError(f"{file}: TOML syntax error: {e}") from None
     base = Path(root) if root is not None else default_root(path)
+    places = None if allow_outside else allowed_folders(path, base)
 
     top = _Table(file, data)
     name = top.get("name", str)
     if not name.strip():
         raise top.fail("name", "must not be empty")
     seed = top.integer("seed", lo=0)
-    pause_s = top.number("pause_s", lo=0.0)
+    pause_s = top.number("pause_s", 0.0, MAX_PAUSE_S)
     counterbalance = top.get("counterbalance", str)
     if counterbalance not in COUNTERBALANCE:
         raise top.fail("counterbalance", f"must be one of {COUNTERBALANCE}, got {counterbalance!r}")
 
     labels_raw = top.get("labels", list)
     for i, lab in enumerate(labels_raw):
-        if not isinstance(lab, str) or not lab.strip():
-            raise top.fail("labels", f"item {i} must be a non-empty string, got {lab!r}")
+        if not isinstance(lab, str) or not NAME_RE.fullmatch(lab):
+            raise top.fail("labels", f"item {i} must be {_NAME_RULE}, got {lab!r}")
     if len(set(labels_raw)) != len(labels_raw):
         raise top.fail("labels", f"must be unique, got {labels_raw!r}")
     labels = tuple(labels_raw)
@@ -284,10 +408,9 @@ def load_protocol(
     texts_t = top.sub("texts")
     texts: dict[str, str] = {}
     for key in TEXT_KEYS:
-        rel = texts_t.get(key, str)
-        p = base / rel
+        p = _place(texts_t, key, base, places)
         if p.is_file():
-            texts[key] = p.read_text(encoding="utf-8")
+            texts[key] = _read_text(texts_t, key, p)
         elif check_files:
             raise texts_t.fail(key, f"file not found: {p}")
         else:
@@ -299,16 +422,26 @@ def load_protocol(
 
     emp_t = top.sub("empowerment")
     empowerment = EmpowermentConfig(
-        emp_t.integer("n_rollouts", lo=2),
-        emp_t.integer("horizon", 1),
-        emp_t.integer("settled_velocity_iterations", 1, default=10),
+        emp_t.integer("n_rollouts", 2, MAX_N_ROLLOUTS),
+        emp_t.integer("horizon", 1, MAX_HORIZON),
+        emp_t.integer("settled_velocity_iterations", 1, MAX_VELOCITY_ITERATIONS, default=10),
     )
+    steps = empowerment.n_rollouts * empowerment.horizon
+    if steps > MAX_ROLLOUT_STEPS.value:
+        raise emp_t.fail(
+            "", f"n_rollouts x horizon must be <= {_limit(MAX_ROLLOUT_STEPS)} "
+            f"({MAX_ROLLOUT_STEPS.protects}), got {steps}"
+        )  # fmt: skip
     emp_t.done()
 
     cond_t = top.sub("conditions")
     conditions: dict[str, ConditionSpec] = {}
     for cname in list(cond_t.data):
-        conditions[cname] = _condition(cond_t.sub(cname), cname, base, check_files)
+        if not NAME_RE.fullmatch(cname):
+            raise cond_t.fail(
+                "", f"condition names must be {_NAME_RULE} (they name files), got {cname!r}"
+            )
+        conditions[cname] = _condition(cond_t.sub(cname), cname, base, check_files, places)
     if len(conditions) != 2:
         raise cond_t.fail("", f"'abba' needs exactly 2 conditions, got {len(conditions)}")
     if len(labels) != len(conditions):
@@ -317,7 +450,7 @@ def load_protocol(
         )
 
     survey_t = top.sub("survey")
-    scale = survey_t.integer("scale", lo=2)
+    scale = survey_t.integer("scale", 2, MAX_SCALE)
     anchors_raw = survey_t.get("anchors", list, default=["strongly disagree", "strongly agree"])
     if len(anchors_raw) != 2 or not all(isinstance(a, str) for a in anchors_raw):
         raise survey_t.fail("anchors", f"must be two strings (low, high), got {anchors_raw!r}")
@@ -348,35 +481,114 @@ def load_protocol(
         empowerment=empowerment,
         seed=seed,
         root=base,
+        allow_outside=allow_outside,
     )
 
 
+_NAME_RULE = "1 to 32 letters, digits, _ or -"
+
+
+def allowed_folders(path: Path, base: Path) -> tuple[Path, ...]:
+    """Where a protocol's texts and checkpoints may lie: the directory relative paths resolve
+    against, the protocol's own folder and the study-server project. A filesystem root never
+    counts (the default root of ``/x.toml`` would be ``/``)."""
+    folders = [
+        f for f in (base.resolve(), path.resolve().parent, PROJECT_ROOT) if f != Path(f.anchor)
+    ]
+    # A folder inside another adds nothing (protocols/ inside the repository root).
+    return tuple(
+        dict.fromkeys(f for f in folders if not any(f != g and within(f, g) for g in folders))
+    )
+
+
+def _place(t: _Table, key: str, base: Path, places: tuple[Path, ...] | None) -> Path:
+    """The path of file key ``key``, refused when it lies outside ``places`` (None: anywhere)."""
+    p = base / t.get(key, str)
+    if places is not None and not any(within(p, f) for f in places):
+        raise t.fail(
+            key,
+            f"{p} is outside {', '.join(map(str, places))}: move the file there or allow it "
+            "explicitly (--allow-outside-paths)",
+        )
+    return p
+
+
+def _check_size(t: _Table, key: str, p: Path, limit: Limit) -> None:
+    size = p.stat().st_size
+    if size > limit.value:
+        raise t.fail(key, f"{p}: {size} bytes, more than {_limit(limit)} ({limit.protects})")
+
+
+def _read_text(t: _Table, key: str, p: Path) -> str:
+    _check_size(t, key, p, MAX_TEXT_BYTES)
+    try:
+        return p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise t.fail(key, f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise t.fail(key, f"{p}: cannot read: {e.strerror or e}") from None
+
+
 def _block(t: _Table, kind: Literal["practice", "condition"]) -> BlockSpec:
-    block = BlockSpec(kind, t.integer("episodes", lo=1), t.integer("max_steps", lo=1))
+    block = BlockSpec(
+        kind, t.integer("episodes", 1, MAX_EPISODES), t.integer("max_steps", 1, MAX_STEPS)
+    )
     t.done()
     return block
 
 
-def _condition(t: _Table, name: str, base: Path, check_files: bool) -> ConditionSpec:
+def _condition(
+    t: _Table, name: str, base: Path, check_files: bool, places: tuple[Path, ...] | None
+) -> ConditionSpec:
     estimator = t.get("estimator", str)
     if estimator not in ESTIMATORS:
         raise t.fail("estimator", f"must be one of {ESTIMATORS}, got {estimator!r}")
-    rel = t.get("checkpoint", str)
-    checkpoint = base / rel
-    if check_files and not checkpoint.is_file():
-        raise t.fail("checkpoint", f"file not found: {checkpoint} (train the copilot first)")
+    sha256 = t.get("checkpoint_sha256", str, default=None)
+    if sha256 is not None and not SHA256_RE.fullmatch(sha256):
+        raise t.fail("checkpoint_sha256", f"must be 64 lowercase hex digits, got {sha256!r}")
+    if check_files:
+        checkpoint = _place(t, "checkpoint", base, places)
+        _check_checkpoint(t, checkpoint, sha256)
+    else:  # nothing about the file is used: it is not looked at
+        checkpoint = base / t.get("checkpoint", str)
     spec = ConditionSpec(
         name=name,
-        c_emp=t.number("c_emp", lo=0.0),
+        c_emp=t.number("c_emp", 0.0, MAX_C_EMP),
         estimator=estimator,
         alpha=t.number("alpha", 0.0, 1.0),
         alpha_idle=t.number("alpha_idle", 0.0, 1.0),
         checkpoint=checkpoint,
-        finetune_budget_s=t.number("finetune_budget_s", lo=0.0),
+        finetune_budget_s=t.number("finetune_budget_s", 0.0, MAX_FINETUNE_BUDGET_S),
         finetune=t.get("finetune", bool),
+        checkpoint_sha256=sha256,
     )
     t.done()
     return spec
+
+
+def _check_checkpoint(t: _Table, path: Path, sha256: str | None) -> None:
+    """Load ``path`` as a session would: a copilot network of the right shape, finite weights,
+    the manifest's and the protocol's sha256 (a bad file otherwise fails mid-study)."""
+    if not path.is_file():
+        raise t.fail("checkpoint", f"file not found: {path} (train the copilot first)")
+    _check_size(t, "checkpoint", path, MAX_CHECKPOINT_BYTES)
+    import torch  # here: only loads that check checkpoints pay for importing torch
+
+    from study_server.copilot.checkpoint import load_qnet
+
+    try:
+        net, digest = load_qnet(path, shape=(COPILOT_OBS_DIM, N_ACTIONS))
+    except ValueError as e:  # ours: format tag, shape, manifest hash
+        why = str(e).removeprefix(f"{path}: ")
+        raise t.fail("checkpoint", f"{path}: not a usable copilot checkpoint: {why}") from None
+    except Exception as e:  # torch / pickle / zip: their text is long and says nothing useful
+        raise t.fail(
+            "checkpoint", f"{path}: not a saved Q-network ({type(e).__name__} reading it)"
+        ) from None
+    if not all(bool(torch.isfinite(p).all()) for p in net.parameters()):
+        raise t.fail("checkpoint", f"{path}: the network has non-finite weights")
+    if sha256 is not None and digest != sha256:
+        raise t.fail("checkpoint", f"{path}: sha256 is {digest}, the protocol requires {sha256}")
 
 
 def _items(
