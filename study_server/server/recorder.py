@@ -58,6 +58,7 @@ import numpy as np
 
 from study_server.lander.env import H, W
 from study_server.lander.geometry import body_outlines, flag_strips, leg_outlines
+from study_server.server.paths import inside
 from study_server.server.protocol import Protocol
 from study_server.server.storage import (
     EVENTS,
@@ -293,7 +294,7 @@ class Recorder:
             buf = io.BytesIO()
             np.savez(buf, **{k: np.asarray(v) for k, v in transitions.items()})
             rel = f"transitions/{episode_key}.npz"
-            atomic_write_bytes(self.pdir / rel, buf.getvalue())
+            atomic_write_bytes(inside(self.pdir, rel), buf.getvalue())
             extra["transitions"] = rel
         event = self.event("episode_end", **summary, **extra)
         if "rrd" in extra:
@@ -372,7 +373,7 @@ class Recorder:
                 for old in list(buffers):
                     self._set_aside(old, buffers, journals)
                 buffers[key] = []
-                journals[key] = open(self.rrd_dir / f"{key}.partial.jsonl", "a")
+                journals[key] = open(inside(self.rrd_dir, f"{key}.partial.jsonl"), "a")
             buffers[key].append(step)
             journals[key].write(dumps(_step_json(step)) + "\n")
         elif kind == "end":
@@ -459,8 +460,8 @@ class Recorder:
         import rerun as rr
 
         rel = f"rrd/{key}.rrd"
-        final = self.pdir / rel
-        tmp = self.rrd_dir / f".{key}.rrd.tmp"
+        final = inside(self.pdir, rel)
+        tmp = inside(self.rrd_dir, f".{key}.rrd.tmp")
         n = len(steps)
         ordinal = len(self._episodes)
         step0 = self._next_step
@@ -597,7 +598,7 @@ class Recorder:
                     s.disconnect()
                     tmp.unlink(missing_ok=True)
                     return False
-                s.send_chunks(rr.chunk.RrdReader(self.pdir / rel).stream())
+                s.send_chunks(rr.chunk.RrdReader(inside(self.pdir, rel)).stream())
             s.flush()
             s.disconnect()
             with open(tmp, "rb") as f:

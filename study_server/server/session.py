@@ -67,6 +67,7 @@ from study_server.server.game_loop import (
     read_pose,
     run_episode,
 )
+from study_server.server.paths import inside
 from study_server.server.protocol import ConditionSpec, Protocol, SurveyItem
 from study_server.server.recorder import Recorder, read_events
 from study_server.server.storage import (
@@ -746,7 +747,7 @@ class Session:
         return st.copilot
 
     def _load_transitions(self, episode_key: str) -> dict[str, np.ndarray]:
-        with np.load(self.pdir / "transitions" / f"{episode_key}.npz") as z:
+        with np.load(inside(self.pdir, f"transitions/{episode_key}.npz")) as z:
             return {k: z[k] for k in z.files}
 
     @staticmethod
@@ -762,10 +763,10 @@ class Session:
         before = copilot.sha256
         stats = copilot.finetune(n_updates=p.steps, time_budget_s=cond.finetune_budget_s)
         rel = Path("checkpoints") / f"{p.condition}_{p.episode_key}.pt"
-        (self.pdir / rel.parent).mkdir(exist_ok=True)
-        sha = copilot.save(self.pdir / rel)
+        inside(self.pdir, rel).parent.mkdir(exist_ok=True)
+        sha = copilot.save(inside(self.pdir, rel))
         learner_rel = rel.with_suffix(".learner.pt")
-        learner_sha = copilot.save_learner(self.pdir / learner_rel)
+        learner_sha = copilot.save_learner(inside(self.pdir, learner_rel))
         self.recorder.event(
             "finetune",
             condition=p.condition,
@@ -782,8 +783,8 @@ class Session:
             learner_state_sha256=learner_sha,
         )
         st = self._copilots[p.condition]
-        st.checkpoint, st.expected_sha256 = self.pdir / rel, sha
-        st.learner, st.learner_sha256 = self.pdir / learner_rel, learner_sha
+        st.checkpoint, st.expected_sha256 = inside(self.pdir, rel), sha
+        st.learner, st.learner_sha256 = inside(self.pdir, learner_rel), learner_sha
 
     # ------------------------------------------------------------ resume
 
@@ -834,11 +835,11 @@ class Session:
                 if e.get("condition") != name:
                     continue
                 if e.get("type") == "finetune":
-                    st.checkpoint = self.pdir / e["checkpoint"]
+                    st.checkpoint = inside(self.pdir, e["checkpoint"])
                     st.expected_sha256 = e["checkpoint_sha256"]
                     # Folders written before learner states existed resume with a fresh Adam.
                     learner = e.get("learner_state")
-                    st.learner = self.pdir / learner if learner else None
+                    st.learner = inside(self.pdir, learner) if learner else None
                     st.learner_sha256 = e.get("learner_state_sha256")
                 elif e.get("type") == "episode_start":
                     st.expected_sha256 = e.get("copilot_sha256")
