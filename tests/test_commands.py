@@ -146,3 +146,21 @@ def test_new_refuses_an_invalid_protocol_and_creates_nothing(tmp_path):
         ParticipantNew(data=data, protocol=bad.with_name("nope.toml")).run()
     assert "nope.toml: cannot read" in str(e.value)
     assert ParticipantStore(data).list() == []
+
+
+def test_new_refuses_texts_outside_the_project_unless_allowed(tmp_path, capsys):
+    bad = tmp_path / "repo" / "protocols" / "bad.toml"
+    bad.parent.mkdir(parents=True)
+    shutil.copytree(REPO / "web_assets", tmp_path / "repo" / "web_assets")
+    outside = tmp_path / "elsewhere.md"
+    outside.write_text("# Consent kept elsewhere")
+    bad.write_text(SMOKE.read_text().replace('"web_assets/consent.md"', f'"{outside}"'))
+    data = tmp_path / "data"
+    with pytest.raises(SystemExit) as e:
+        ParticipantNew(data=data, protocol=bad, allow_missing_checkpoints=True).run()
+    assert f"error: {bad}: texts.consent: {outside} is outside " in str(e.value)
+    assert ParticipantStore(data).list() == []
+    ParticipantNew(
+        data=data, protocol=bad, allow_missing_checkpoints=True, allow_outside_paths=True
+    ).run()
+    assert capsys.readouterr().out.startswith("P001 ")

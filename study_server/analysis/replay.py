@@ -28,6 +28,7 @@ import tyro
 from study_server.analysis import figures
 from study_server.analysis.load import Episode, SessionFiles, load_session
 from study_server.analysis.steps import StepsError, episode_steps, episode_terrain
+from study_server.server.storage import PID_RE
 
 SPAWN_GRACE_S = 3.0  # a viewer that dies within this long (no GPU, no display) did not open
 
@@ -55,6 +56,8 @@ class ReplayConfig:
     """Try to start the viewer (--no-spawn: only print the command)."""
 
     def run(self) -> int:
+        if not PID_RE.fullmatch(self.participant):  # an id, never a path (../elsewhere/P777)
+            raise SystemExit(f"error: not a participant id: {self.participant!r} (e.g. P003)")
         pdir = self.data / self.participant
         if not pdir.is_dir():
             raise SystemExit(f"error: no participant folder {pdir}")

@@ -25,7 +25,7 @@ import numpy as np
 
 from study_server.lander.pilots import make_pilot
 from study_server.server.game_loop import AcceleratedClock, PilotKeys, RealClock
-from study_server.server.protocol import load_protocol
+from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session
 from study_server.server.storage import ParticipantStore
@@ -137,7 +137,10 @@ class BotConfig:
     """Give up when the session makes no progress to DONE within this many seconds."""
 
     def run(self) -> BotResult:
-        result = run_bot(self)
+        try:
+            result = run_bot(self)
+        except ProtocolError as e:  # the same one line as `participant new`
+            raise SystemExit(f"error: {e}") from None
         print(result.summary(), flush=True)
         return result
 

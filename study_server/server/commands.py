@@ -58,10 +58,16 @@ class ParticipantNew:
     """Address of the running server as the participant's browser reaches it."""
     allow_missing_checkpoints: bool = False
     """Create the participant even if a copilot checkpoint does not exist yet (texts must)."""
+    allow_outside_paths: bool = False
+    """Let the protocol's texts and checkpoints lie anywhere (default: in its project or folder)."""
 
     def run(self) -> None:
         try:
-            protocol = load_protocol(self.protocol, check_files=not self.allow_missing_checkpoints)
+            protocol = load_protocol(
+                self.protocol,
+                check_files=not self.allow_missing_checkpoints,
+                allow_outside=self.allow_outside_paths,
+            )
             missing = [k for k, text in protocol.texts.items() if not text]
             if missing:  # check_files=False lets texts be missing too; participants need them
                 raise ProtocolError(f"{self.protocol}: texts.{missing[0]}: file missing or empty")

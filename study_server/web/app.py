@@ -27,11 +27,12 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import tyro
 import viser
 
-from study_server.server.protocol import Protocol, load_protocol
+from study_server.server.protocol import Protocol, ProtocolError, checks_help, load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session, SurveyError
 from study_server.server.storage import ParticipantBusy, ParticipantStore, ParticipantWithdrawn
@@ -383,18 +384,25 @@ def _interrupt(signum: int, frame: object) -> None:
 class ServeConfig:
     """Serve the study to participants' browsers (open the link `participant new` printed)."""
 
-    protocol: Path = DEFAULT_PROTOCOL
-    """Protocol file (blocks, copilots, survey, texts)."""
+    protocol: Annotated[
+        Path,
+        tyro.conf.arg(help="Protocol file (blocks, copilots, survey, texts). " + checks_help()),
+    ] = DEFAULT_PROTOCOL
     data: Path = Path("participants")
     """Participant data folder (one sub-folder per participant)."""
     host: str = "127.0.0.1"
     """Address to listen on; 0.0.0.0 to accept other machines on the lab network."""
     port: int = 8080
     """Port to listen on (the next free one is taken if it is busy)."""
+    allow_outside_paths: bool = False
+    """Let the protocol's texts and checkpoints lie anywhere (default: in its project or folder)."""
 
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-        protocol = load_protocol(self.protocol)
+        try:
+            protocol = load_protocol(self.protocol, allow_outside=self.allow_outside_paths)
+        except ProtocolError as e:  # the same one line as `participant new`
+            raise SystemExit(f"error: {e}") from None
         app = StudyApp(protocol, ParticipantStore(self.data), self.host, self.port)
         # A service manager stops us with SIGTERM: close the sessions as Ctrl-C does.
         signal.signal(signal.SIGTERM, _interrupt)

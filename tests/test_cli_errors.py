@@ -1,0 +1,73 @@
+"""A bad protocol or a bad participant id gets one line on stderr from every command, through
+the real CLI (`participant new`, `bot`, `serve`, `replay`), never a traceback."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from study_server.analysis.replay import ReplayConfig
+from study_server.server.protocol import load_protocol
+from study_server.server.storage import ParticipantStore
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "protocols" / "smoke.toml"
+
+
+def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "study_server.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=120,
+    )
+
+
+def one_line_error(res: subprocess.CompletedProcess) -> str:
+    assert res.returncode == 1, (res.returncode, res.stdout, res.stderr)
+    assert "Traceback" not in res.stderr and res.stderr.count("\n") == 1, res.stderr
+    assert res.stderr.startswith("error: "), res.stderr
+    return res.stderr
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "problem"),
+    [
+        ("alpha = 0.8 ", "alpha = 1.5 ", "conditions.emp.alpha: must be in [0, 1], got 1.5"),
+        ('"web_assets/consent.md"', '"/etc/passwd"', "texts.consent: /etc/passwd is outside"),
+    ],
+)
+def test_bot_serve_and_new_print_the_same_line_for_a_bad_protocol(tmp_path, old, new, problem):
+    repo = tmp_path / "repo"
+    (repo / "protocols").mkdir(parents=True)
+    shutil.copytree(REPO / "web_assets", repo / "web_assets")
+    shutil.copytree(REPO / "checkpoints", repo / "checkpoints")
+    bad = repo / "protocols" / "bad.toml"
+    bad.write_text(SMOKE.read_text().replace(old, new, 1))
+    data = tmp_path / "data"
+    args = ("--protocol", str(bad), "--data", str(data))
+    new_ = one_line_error(cli("participant", "new", *args, cwd=tmp_path))
+    assert new_.startswith(f"error: {bad}: {problem}"), new_
+    bot = one_line_error(cli("bot", "--pilot", "noop", *args, cwd=tmp_path))
+    serve = one_line_error(cli("serve", "--port", "0", *args, cwd=tmp_path))
+    assert bot == serve == new_
+    assert not data.exists() or ParticipantStore(data).list() == []
+
+
+def test_replay_takes_participant_ids_not_paths(tmp_path):
+    # A complete participant folder outside the data folder: replay must not read it.
+    elsewhere = ParticipantStore(tmp_path / "outside")
+    record, _ = elsewhere.create(load_protocol(SMOKE, check_files=False))
+    (tmp_path / "data").mkdir()
+    for pid in (f"../outside/{record.id}", str(elsewhere.dir(record.id))):
+        err = one_line_error(cli("replay", pid, "--data", "data", "--list", cwd=tmp_path))
+        assert err == f"error: not a participant id: {pid!r} (e.g. P003)\n"
+    for pid in ("P1", "P001\n", "p001", "P001/.."):
+        with pytest.raises(SystemExit, match="not a participant id"):
+            ReplayConfig(pid, data=tmp_path / "outside", list=True).run()
+    assert ReplayConfig(record.id, data=tmp_path / "outside", list=True).run() == 0
