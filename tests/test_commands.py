@@ -164,3 +164,4 @@ def test_new_refuses_texts_outside_the_project_unless_allowed(tmp_path, capsys):
         data=data, protocol=bad, allow_missing_checkpoints=True, allow_outside_paths=True
     ).run()
     assert capsys.readouterr().out.startswith("P001 ")
+    assert "| 0/6 |" in format_participants(data)  # its copy's block sizes are still read

@@ -387,11 +387,8 @@ def test_texts_and_checkpoints_outside_the_project_are_refused_unless_allowed(tm
     outside = tmp_path / "elsewhere"
     outside.mkdir()
     shutil.copyfile(REPO / "checkpoints" / COPILOTS[0], outside / COPILOTS[0])
-    (tmp_path / "b").mkdir()
-    up = with_checkpoint(REAL.read_text(), f"../elsewhere/{COPILOTS[0]}")
-    assert "conditions.emp.checkpoint: " in fails(
-        tmp_path / "b" / "repo", up.replace("../", "../../")
-    )
+    up = with_checkpoint(REAL.read_text(), f"../../elsewhere/{COPILOTS[0]}")  # b/repo/../..
+    assert "conditions.emp.checkpoint: " in fails(tmp_path / "b" / "repo", up)
     (tmp_path / "c").mkdir()
     linked = with_checkpoint(REAL.read_text(), "checkpoints/link.pt")
     path = make_repo(tmp_path / "c", linked)

@@ -111,7 +111,9 @@ def format_participants(data: Path) -> str:
 
 def _total_episodes(protocol_copy: Path) -> str:
     try:
-        p = load_protocol(protocol_copy, check_files=False)
+        # Only the block sizes are read: files the copy names may lie anywhere (a study served
+        # with --allow-outside-paths) without making its participants' totals unknown.
+        p = load_protocol(protocol_copy, check_files=False, allow_outside=True)
     except ProtocolError:
         return "?"
     return str(p.practice.episodes + len(p.conditions) * p.condition_block.episodes)

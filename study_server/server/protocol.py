@@ -2,10 +2,10 @@
 
 Everything is validated on load, so that a bad protocol fails before any participant does:
 types, ranges (numbers must be finite; upper bounds are the ``Limit`` constants below, each
-saying what it protects), unknown and missing keys, names (conditions and labels are identifiers:
-they end up in file names), files (texts must be UTF-8 text; checkpoints must load as a
-``COPILOT_OBS_DIM`` -> ``N_ACTIONS`` copilot network with the ``checkpoint_sha256`` the protocol
-gives, if any). Every error names the file, the dotted key and the problem, e.g.
+saying what it protects), unknown and missing keys, names (condition names and labels are
+identifiers; condition names end up in file names), files (texts must be UTF-8; checkpoints
+load as a ``COPILOT_OBS_DIM`` -> ``N_ACTIONS`` copilot network with the ``checkpoint_sha256``
+the protocol gives, if any). Every error names the file, the dotted key and the problem, e.g.
 ``protocols/x.toml: conditions.emp.alpha: must be in [0, 1], got 1.5``.
 
 File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
