@@ -1,6 +1,6 @@
 """Paths built from names (condition names, episode keys, paths recorded in events.jsonl) stay
-inside the participant's folder: ``inside`` on real files, and the recorder refusing to write an
-episode whose key leads out."""
+inside the participant's folder: ``storage.inside`` on real files, and the recorder refusing to
+write an episode whose key leads out."""
 
 from __future__ import annotations
 
@@ -9,10 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from study_server.server.paths import OutsideFolder, inside, within
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import Recorder, StepRecord
-from study_server.server.storage import ParticipantStore
+from study_server.server.storage import OutsideFolder, ParticipantStore, inside
 
 SMOKE = Path(__file__).resolve().parents[1] / "protocols" / "smoke.toml"
 
@@ -24,14 +23,13 @@ def test_inside_keeps_names_in_the_folder(tmp_path):
     assert inside(pdir, Path("transitions") / "b0e01a1.npz") == pdir / "transitions/b0e01a1.npz"
     assert inside(pdir, "checkpoints/../events.jsonl") == pdir / "checkpoints/../events.jsonl"
     for rel in ("../P002/events.jsonl", "checkpoints/../../x", "/etc/passwd", "../../../../tmp/x"):
-        with pytest.raises(OutsideFolder, match="leads outside"):
+        with pytest.raises(OutsideFolder, match="not inside the participant folder"):
             inside(pdir, rel)
     # A symlink inside the folder that points out of it is outside, too.
     (tmp_path / "elsewhere").mkdir()
     (pdir / "link").symlink_to(tmp_path / "elsewhere")
     with pytest.raises(OutsideFolder):
         inside(pdir, "link/x.pt")
-    assert within(pdir / "checkpoints", pdir) and not within(tmp_path, pdir)
     # A participant folder reached through a symlink is still itself.
     (tmp_path / "alias").symlink_to(pdir)
     assert inside(tmp_path / "alias", "checkpoints/x.pt") == tmp_path / "alias/checkpoints/x.pt"

@@ -17,8 +17,8 @@ about 100 in x and 44 in y.
   diversity of reachable states that the paper means.
 
 The pooled variance of the 2N numbers decomposes as
-``pooled = (var_x + var_y) / 2 + ((mean_x - mean_y) / 2) ** 2`` (reference spec section 5): the
-second term measures where the lander is (its x against its height), not how far it can get.
+``pooled = (var_x + var_y) / 2 + ((mean_x - mean_y) / 2) ** 2`` (derived in ``docs/paper.md``):
+the second term measures where the lander is (its x against its height), not how far it can get.
 Measured on the same rollouts from every state of 10 random-play and 10 noop episodes
 (``python -m study_server.lander.empowerment``: N=10, T=5, seeds 0..9; ``docs/empowerment.md``):
 
@@ -229,18 +229,19 @@ class EmpowermentBonus:
         """
         return estimate(self._final(terrain_source, snap), self.config.estimator)
 
-    def final_positions(self, env: AveLunarLander) -> np.ndarray:
-        """The N x 2 final (x, y), in observation units, of N fresh rollouts from ``env``'s state.
+    def final_positions(
+        self, terrain_source: TerrainSource, snap: Snapshot | None = None
+    ) -> np.ndarray:
+        """The N x 2 final (x, y), in observation units, of N fresh rollouts from an env's
+        current state, or from a recorded ``snap`` on ``terrain_source``'s terrain.
 
         Draws this object's RNG exactly as a bonus call does: ``estimate(final_positions(env),
         estimator)`` is the bonus that the same call of ``self(env)`` would have returned.
         """
-        return np.array(self._final(env, env.snapshot()))
-
-    def final_positions_from_snapshot(
-        self, terrain_source: TerrainSource, snap: Snapshot
-    ) -> np.ndarray:
-        """``final_positions`` for a recorded state (see ``from_snapshot``)."""
+        if snap is None:
+            if not isinstance(terrain_source, AveLunarLander):
+                raise TypeError("a recorded terrain needs the snapshot to roll out from")
+            snap = terrain_source.snapshot()
         return np.array(self._final(terrain_source, snap))
 
     def shadow_for(self, terrain_source: TerrainSource) -> AveLunarLander:

@@ -69,15 +69,15 @@ import math
 import re
 import string
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
+from study_server.copilot.episode import ControlSpec
 from study_server.copilot.observation import COPILOT_OBS_DIM
+from study_server.lander.empowerment import ESTIMATORS, EmpowermentConfig
 from study_server.lander.env import N_ACTIONS, VELOCITY_ITERATIONS
-from study_server.server.paths import within
 
-ESTIMATORS = ("pooled", "trace")
 COUNTERBALANCE = ("abba",)
 TEXT_KEYS = ("consent", "instructions", "debrief")
 # The study-server project: its shipped texts (web_assets/) and copilots (checkpoints/).
@@ -202,17 +202,6 @@ class SurveyItem:
 
 
 @dataclass(frozen=True)
-class EmpowermentConfig:
-    """The empowerment proxy's rollouts (paper Algorithm 1)."""
-
-    n_rollouts: int
-    horizon: int
-    settled_velocity_iterations: int = 10
-    """Box2D velocity iterations of rollouts from settled flight (optional key, default 10; see
-    ``study_server.lander.empowerment.EmpowermentConfig``)."""
-
-
-@dataclass(frozen=True)
 class Protocol:
     """A validated protocol; ``text`` holds the exact file contents, ``sha256`` their hash."""
 
@@ -229,7 +218,7 @@ class Protocol:
     texts: dict[str, str]
     survey_per_copilot: tuple[SurveyItem, ...]
     survey_comparison: tuple[SurveyItem, ...]
-    empowerment: EmpowermentConfig
+    empowerment: EmpowermentConfig  # the rollouts; each condition names its estimator
     seed: int
     root: Path = field(default=Path("."))
     allow_outside: bool = False
@@ -240,6 +229,16 @@ class Protocol:
     def condition_names(self) -> tuple[str, ...]:
         """Condition names in file order (the order "AB" means)."""
         return tuple(self.conditions)
+
+    def control(self, condition: str) -> ControlSpec:
+        """How ``condition``'s copilot shares control and is rewarded (with or without a bonus)."""
+        cond = self.conditions[condition]
+        return ControlSpec(
+            alpha=cond.alpha,
+            alpha_idle=cond.alpha_idle,
+            c_emp=cond.c_emp,
+            empowerment=replace(self.empowerment, estimator=cond.estimator),
+        )
 
     def orders(self) -> tuple[tuple[str, ...], ...]:
         """The condition orders counterbalancing chooses from (AB, BA for "abba")."""
@@ -422,9 +421,14 @@ def load_protocol(
 
     emp_t = top.sub("empowerment")
     empowerment = EmpowermentConfig(
-        emp_t.integer("n_rollouts", 2, MAX_N_ROLLOUTS),
-        emp_t.integer("horizon", 1, MAX_HORIZON),
-        emp_t.integer("settled_velocity_iterations", 1, MAX_VELOCITY_ITERATIONS, default=10),
+        n_rollouts=emp_t.integer("n_rollouts", 2, MAX_N_ROLLOUTS),
+        horizon=emp_t.integer("horizon", 1, MAX_HORIZON),
+        settled_velocity_iterations=emp_t.integer(
+            "settled_velocity_iterations",
+            1,
+            MAX_VELOCITY_ITERATIONS,
+            default=EmpowermentConfig.settled_velocity_iterations,
+        ),
     )
     steps = empowerment.n_rollouts * empowerment.horizon
     if steps > MAX_ROLLOUT_STEPS.value:
@@ -486,6 +490,11 @@ def load_protocol(
 
 
 _NAME_RULE = "1 to 32 letters, digits, _ or -"
+
+
+def within(path: Path, folder: Path) -> bool:
+    """Whether ``path`` is ``folder`` or lies under it, symlinks and ``..`` resolved."""
+    return path.resolve().is_relative_to(folder.resolve())
 
 
 def allowed_folders(path: Path, base: Path) -> tuple[Path, ...]:

@@ -58,7 +58,6 @@ import numpy as np
 
 from study_server.lander.env import H, W
 from study_server.lander.geometry import body_outlines, flag_strips, leg_outlines
-from study_server.server.paths import inside
 from study_server.server.protocol import Protocol
 from study_server.server.storage import (
     EVENTS,
@@ -67,6 +66,7 @@ from study_server.server.storage import (
     atomic_write_bytes,
     dumps,
     fsync_dir,
+    inside,
     read_jsonl,
 )
 
