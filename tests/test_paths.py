@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from study_server.server.condition_copilot import ConditionCopilot
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import Recorder, StepRecord
 from study_server.server.storage import OutsideFolder, ParticipantStore, inside
@@ -51,3 +52,27 @@ def test_recorder_writes_nothing_outside_the_participant_folder(tmp_path):
         r.close()
     after = {p for p in tmp_path.rglob("*") if not p.is_relative_to(pdir)}
     assert after == before, sorted(map(str, after - before))
+
+
+def test_a_resumed_log_cannot_point_a_copilot_outside_the_folder(tmp_path):
+    protocol = load_protocol(SMOKE, check_files=False)
+    pdir = tmp_path / "P001"
+    pdir.mkdir()
+    cc = ConditionCopilot(
+        protocol.conditions["emp"], protocol.control("emp"), pdir, 0, lambda key: {}
+    )
+    fine = {"type": "finetune", "condition": "emp", "episode_key": "b1e01a1",
+            "checkpoint": "checkpoints/emp_b1e01a1.pt",
+            "checkpoint_sha256": "ab" * 32}  # fmt: skip
+    cc.restore([fine])
+    assert cc.checkpoint == pdir / "checkpoints" / "emp_b1e01a1.pt"
+    for bad in ({"checkpoint": "../../outside.pt"}, {"learner_state": "/tmp/x.learner.pt"}):
+        with pytest.raises(OutsideFolder):
+            cc.restore([{**fine, **bad}])
+
+
+def test_a_pinned_checkpoint_sha256_is_what_the_copilot_must_load():
+    protocol = load_protocol(SMOKE.with_name("ave_lunar_lander.toml"))
+    cond = protocol.conditions["emp"]
+    cc = ConditionCopilot(cond, protocol.control("emp"), Path("."), 0, lambda key: {})
+    assert cc.expected_sha256 == cond.checkpoint_sha256 is not None

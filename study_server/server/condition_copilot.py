@@ -49,7 +49,8 @@ class ConditionCopilot:
         self.spec, self.control, self.pdir, self.seed = spec, control, pdir, seed
         self._load_arrays = load_arrays  # an episode's recorded arrays, by episode key
         self.checkpoint: Path = spec.checkpoint  # where its weights load from now
-        self.expected_sha256: str | None = None  # what those weights must hash to
+        # What those weights must hash to (the protocol may pin its checkpoint's).
+        self.expected_sha256: str | None = spec.checkpoint_sha256
         self.learner: Path | None = None  # learner state of the latest fine-tune (None: fresh)
         self.learner_sha256: str | None = None
         self.fed: list[str] = []  # episodes whose transitions its replay buffer holds
