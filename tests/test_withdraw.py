@@ -66,7 +66,7 @@ def test_withdraw_a_live_session_then_delete_its_data(tmp_path):
     assert left == [".session.lock", "participant.json", "protocol.toml", "withdrawn.json"]
     assert store.load(pid).id == pid  # the order stays for counterbalancing
     # A fresh server never builds a session (nor a new log) for them.
-    fresh = SessionRegistry(store, load_protocol(pdir / "protocol.toml"))
+    fresh = SessionRegistry(store, load_protocol(pdir / "protocol.toml", root=tmp_path))
     with pytest.raises(ParticipantWithdrawn):
         fresh.get(token)
     assert not (pdir / "events.jsonl").exists()
