@@ -243,7 +243,7 @@ def _protocol(pdir: Path, record: ParticipantRecord) -> Protocol:
     try:
         # check_files=False: the copy is read for its structure (blocks, conditions, survey);
         # checkpoints and texts are not needed to analyse.
-        protocol = load_protocol(path, check_files=False, root=pdir)
+        protocol = load_protocol(path, check_files=False, root=pdir, allow_outside=True)
     except ProtocolError as e:
         raise _Excluded("corrupt", f"protocol.toml invalid: {e}") from None
     if protocol.sha256 != record.protocol_sha256:

@@ -104,7 +104,9 @@ class SessionRegistry:
             "%s was created under protocol %s (%s), not %s: using %s",
             record.id, record.protocol_name, record.protocol_sha256[:12], self.protocol.name, copy,
         )  # fmt: skip
-        protocol = load_protocol(copy, root=self.protocol.root)
+        protocol = load_protocol(
+            copy, root=self.protocol.root, allow_outside=self.protocol.allow_outside
+        )
         if protocol.sha256 != record.protocol_sha256:
             raise ProtocolError(f"{copy}: sha256 does not match participant.json")
         return protocol
