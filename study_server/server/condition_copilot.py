@@ -49,7 +49,8 @@ class ConditionCopilot:
         self.spec, self.control, self.pdir, self.seed = spec, control, pdir, seed
         self._load_arrays = load_arrays  # an episode's recorded arrays, by episode key
         self.checkpoint: Path = spec.checkpoint  # where its weights load from now
-        self.expected_sha256: str | None = None  # what those weights must hash to
+        # What those weights must hash to (the protocol may pin its checkpoint's).
+        self.expected_sha256: str | None = spec.checkpoint_sha256
         self.learner: Path | None = None  # learner state of the latest fine-tune (None: fresh)
         self.learner_sha256: str | None = None
         self.fed: list[str] = []  # episodes whose transitions its replay buffer holds
@@ -100,7 +101,7 @@ class ConditionCopilot:
         learner_rel = rel.with_suffix(".learner.pt")
         learner_sha = copilot.save_learner(inside(self.pdir, learner_rel))
         self.checkpoint, self.expected_sha256 = path, sha
-        self.learner, self.learner_sha256 = self.pdir / learner_rel, learner_sha
+        self.learner, self.learner_sha256 = inside(self.pdir, learner_rel), learner_sha
         return {
             "condition": self.name,
             "episode_key": pending.episode_key,
@@ -125,11 +126,11 @@ class ConditionCopilot:
             # The weights it has now: those of its latest fine-tune, or those its latest episode
             # ran with; a checkpoint file changed since then is refused at load.
             if e.get("type") == "finetune":
-                self.checkpoint = self.pdir / e["checkpoint"]
+                self.checkpoint = inside(self.pdir, e["checkpoint"])
                 self.expected_sha256 = e["checkpoint_sha256"]
                 # Folders written before learner states existed resume with a fresh Adam.
                 learner = e.get("learner_state")
-                self.learner = self.pdir / learner if learner else None
+                self.learner = inside(self.pdir, learner) if learner else None
                 self.learner_sha256 = e.get("learner_state_sha256")
             elif e.get("type") == "episode_start":
                 self.expected_sha256 = e.get("copilot_sha256")
