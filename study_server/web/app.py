@@ -14,6 +14,14 @@ Threads, and what each may do:
   returns at once, so a slow browser never slows the game loop;
 - viser's thread pool runs button callbacks: they only post to the worker;
 - the worker pushes at most one scene update per incoming frame (the game runs at 50 Hz).
+
+What the page reports beyond keys: it confirms each break page on screen ("shown": the session's
+pause starts then, and a key counts as a start only if it went down after that report), says
+when it is hidden, loses focus or is being unloaded ("page": an episode in play is then aborted,
+as it is when the page detaches or another window takes the participant over), and sends its
+frame count and hidden time about once a second ("stats"); during play the worker also pings it
+twice a second. These go into the session's ``PageQuality`` (per-episode figures in
+``episode_end``), and every message keeps the session's ``last_seen``.
 """
 
 from __future__ import annotations
@@ -38,6 +46,7 @@ from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session
 from study_server.server.storage import (
     EventLogMissing,
+    ParticipantAbandoned,
     ParticipantBusy,
     ParticipantStore,
     ParticipantWithdrawn,
@@ -50,6 +59,9 @@ from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_cl
 log = logging.getLogger(__name__)
 
 DEFAULT_PROTOCOL = STUDY_PROTOCOL
+PING_EVERY_S = 0.5  # round trips measured during play (one RunJavascript each: cheap)
+# "page" states that end an episode in play, and the episode_aborted reason each gives.
+ABORTING_STATES = {"hidden": "hidden", "blurred": "blurred"}
 
 
 class ClientApp:
@@ -73,6 +85,12 @@ class ClientApp:
         self._mask = 0
         self._last_view: Any = None
         self._hello_info: dict[str, Any] = {}
+        self.reloaded = False  # this page was loaded by a reload (its hello says so)
+        self._confirming = 0  # the break this page was asked to confirm on screen
+        self._shown = (0, float("inf"))  # (break id, page ms) the page last reported on screen
+        self._held_before_shown = 0  # keys held when it did, and held ever since
+        self._hidden = self._blurred = self._leaving = False
+        self._next_ping = 0.0
 
         configure_client(client)
         client.camera.on_update(self._on_camera)
@@ -93,25 +111,61 @@ class ClientApp:
     def _on_key(self, msg: KeyMessage) -> None:
         """viser's event loop, in arrival order."""
         session = self.session
+        if session is not None:
+            session.seen()
         if msg.kind == "keys":
             self._log_key(msg)
             rising = msg.mask & ~self._mask
             self._mask = msg.mask
+            self._held_before_shown &= msg.mask
             if session is not None:
                 session.set_keys(msg.mask, msg.seq, msg.client_ms)
+                session.quality.key_message()
                 # The instructions say an arrow key starts the next episode, too.
                 if rising and self._phase == Phase.BREAK:
-                    self.post(session.press_start)
+                    self._start(session, msg)
         elif msg.kind == "start":
             self._log_key(msg)
             if session is not None and self._phase == Phase.BREAK:
-                self.post(session.press_start)
+                self._start(session, msg)
         elif msg.kind == "hello":
             self.post(lambda: self._hello(msg))
         elif msg.kind == "pong" and msg.sent_ms is not None:
             rtt = msg.server_ms - msg.sent_ms
             self.rtt_ms.append(rtt)
-            self.post(lambda: self._record("browser_rtt", rtt_ms=round(rtt, 3)))
+            if session is not None:
+                session.quality.rtt(rtt)
+            if self._phase != Phase.PLAYING:  # one per break; during play only the episode's
+                self.post(lambda: self._record("browser_rtt", rtt_ms=round(rtt, 3)))
+        elif msg.kind == "shown":
+            self._shown = (msg.break_id, msg.client_ms)
+            self._held_before_shown = self._mask
+            if session is not None:
+                self.post(lambda: session.break_shown(msg.break_id))
+        elif msg.kind == "page":
+            self._page_state(session, msg.state)
+        elif msg.kind == "stats" and session is not None:
+            session.quality.frames(msg.frames, msg.span_ms, msg.hidden_ms)
+
+    def _start(self, session: Session, msg: KeyMessage) -> None:
+        """A start key: it counts for the break this page had shown when the key went down
+        (none if it went down before), deliberately if no key was held since then."""
+        down = msg.event_ms if msg.event_ms is not None else msg.client_ms
+        break_id, shown_ms = self._shown
+        seen = break_id if down >= shown_ms else -1
+        deliberate = self._held_before_shown == 0
+        self.post(lambda: session.press_start(seen, deliberate))
+
+    def _page_state(self, session: Session | None, state: str) -> None:
+        if state in ("hidden", "visible"):
+            self._hidden = state == "hidden"
+        elif state in ("blurred", "focused"):
+            self._blurred = state == "blurred"
+        elif state == "leaving":
+            self._leaving = True
+        reason = ABORTING_STATES.get(state)
+        if reason is not None and session is not None:
+            self.post(lambda: session.abort_episode(reason))  # ignored unless playing
 
     def _log_key(self, msg: KeyMessage) -> None:
         te = msg.event_ms if msg.event_ms is not None else msg.client_ms
@@ -162,6 +216,9 @@ class ClientApp:
                 frame = self._take_frame()
                 if frame is not None:
                     self._draw(frame)
+                if self._phase == Phase.PLAYING and time.monotonic() >= self._next_ping:
+                    self._next_ping = time.monotonic() + PING_EVERY_S
+                    self.bridge.ping()
             except Exception:  # one bad update must not kill this browser's page
                 log.exception("client %s: worker task failed", self.client.client_id)
 
@@ -169,6 +226,9 @@ class ClientApp:
         if self.session is not None:
             return  # a repeated hello (e.g. the page re-ran keys.js): already attached
         self._hello_info = dict(msg.extra)
+        if "nav" in self._hello_info:  # how the page was loaded: "navigate", "reload", ...
+            self._hello_info["navigation"] = self._hello_info.pop("nav")
+        self.reloaded = self._hello_info.get("navigation") == "reload"
         self._attach(msg.token)
 
     def _attach(self, token: str) -> str | None:
@@ -178,6 +238,9 @@ class ClientApp:
         except ParticipantWithdrawn:
             self.pages.show_withdrawn()
             return None  # the page says why; nothing is recorded for a withdrawn participant
+        except ParticipantAbandoned:
+            self.pages.show_abandoned()
+            return None  # the same for a participant whose session was abandoned
         except ParticipantBusy as e:  # another server process records this participant
             log.error("client %s: %s", self.client.client_id, e)
             self.pages.show_unavailable()
@@ -191,6 +254,11 @@ class ClientApp:
             self.pages.show_unavailable()
             return None
         if session is None:
+            # One line per refusal, never the code itself (it may be someone's valid token).
+            log.warning(
+                "client %s: %s", self.client.client_id,
+                f"link code not recognised ({len(token)} characters)" if token else "no link code",
+            )  # fmt: skip
             if self.pages.page != "code":
                 self.pages.show_code_entry(token)
             return "This code is not recognised. Please check it and try again."
@@ -221,6 +289,14 @@ class ClientApp:
             if entering:
                 self.bridge.ping()  # one round trip per break: cheap, and the page is idle
         self.pages.show(view)
+        if view.phase == Phase.BREAK and view.break_id != self._confirming:
+            # After the page's GUI messages: the page answers once it has drawn them.
+            self._confirming = view.break_id
+            progress = f"episode {view.episode} of {view.episodes_in_block}"
+            self.bridge.confirm_shown(view.break_id, [view.block_title or "", progress])
+        if view.phase == Phase.PLAYING and (self._hidden or self._blurred):
+            # The episode started as the page went away (the report crossed the start).
+            self.session.abort_episode("hidden" if self._hidden else "blurred")
 
     def _terrain(self, terrain: Any) -> None:
         self.renderer.set_terrain(
@@ -247,14 +323,28 @@ class ClientApp:
         except Exception:
             log.warning("client %s: could not record %s", self.client.client_id, type)
 
-    def detach(self, show_elsewhere: bool) -> None:
-        """Stop following the session (another window took it over, or we disconnected)."""
+    def detach(self, show_elsewhere: bool, abort: str | None = None) -> None:
+        """Stop following the session (another window took it over, or we disconnected); an
+        episode in play is aborted with ``abort`` (default: "taken_over" / "detached")."""
         if self._unsubscribe is not None:
             self._unsubscribe()
             self._unsubscribe = None
         if self.session is not None:
             reason = "other_window" if show_elsewhere else "disconnected"
-            self._record("browser_detached", client=self.client.client_id, reason=reason)
+            # left: the page said it was being unloaded (closed, reloaded, navigated away)
+            # before its connection closed; else the connection was lost.
+            self._record(
+                "browser_detached", client=self.client.client_id, reason=reason, left=self._leaving
+            )
+            self.session.quality.disconnect()
+            if not self.app.stopping:  # a server stop is the session's own "closed"
+                abort = abort or ("taken_over" if show_elsewhere else "detached")
+                self.session.abort_episode(abort)
+            log.info(
+                "client %s: %s %s", self.client.client_id,
+                "gave up to another window:" if show_elsewhere else "disconnected from",
+                self.session.participant_id,
+            )  # fmt: skip
         session, self.session = self.session, None
         if session is not None and self._mask:
             # Never leave an engine burning for a browser that is gone.
@@ -329,6 +419,7 @@ class StudyApp:
         cam.fov = fit_fov(16 / 9)
         self.clients: dict[int, ClientApp] = {}
         self._owner: dict[str, ClientApp] = {}  # participant id -> the browser showing it
+        self.stopping = False
         self._lock = threading.Lock()
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
@@ -364,13 +455,15 @@ class StudyApp:
             old = self._owner.get(participant_id)
             self._owner[participant_id] = client
         if old is not None and old is not client:
-            old.post(lambda: old.detach(show_elsewhere=True))
+            why = "reloaded" if client.reloaded else "taken_over"
+            old.post(lambda: old.detach(show_elsewhere=True, abort=why))
 
     def client_for(self, participant_id: str) -> ClientApp | None:
         with self._lock:
             return self._owner.get(participant_id)
 
     def stop(self) -> None:
+        self.stopping = True
         with self._lock:
             clients = list(self.clients.values())
         for c in clients:

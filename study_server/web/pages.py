@@ -15,7 +15,7 @@ from typing import Any, Protocol
 import viser
 
 from study_server.server.protocol import SurveyItem
-from study_server.server.session import WITHDRAWN_TEXT
+from study_server.server.session import ABANDONED_TEXT, WITHDRAWN_TEXT
 
 OUTCOME_TEXT = {
     "success": "Landed",
@@ -164,6 +164,9 @@ class Pages:
 
     def show_withdrawn(self) -> None:
         self._notice("withdrawn", "Session ended", WITHDRAWN_TEXT)
+
+    def show_abandoned(self) -> None:
+        self._notice("abandoned", "Session ended", ABANDONED_TEXT)
 
     def show_unavailable(self) -> None:
         self._notice(
