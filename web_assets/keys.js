@@ -14,9 +14,10 @@
 //           {k: "shown", id, seq, t}            the break page `id` is on screen (see confirmShown)
 //           {k: "page", state, seq, t}          "hidden" / "visible" (page visibility), "blurred" /
 //                                                "focused" (window focus), "leaving" (pagehide)
-//           {k: "stats", frames, ms, hidden_ms, seq, t}  about once a second: animation frames
-//                                                drawn in the last `ms` of page time, and how much
-//                                                of it the page was hidden
+//           {k: "stats", ep, frames, ms, hidden_ms, seq, t}  about once a second: animation
+//                                                frames drawn in the last `ms` of page time and how
+//                                                much of it the page was hidden, in the span the
+//                                                server named `ep` (an episode key; see segment)
 // `t` is the client clock in ms since the epoch (performance.timeOrigin + performance.now()) when
 // our handler ran; `te` is the key event's own timestamp on the same clock, so te..t is how long
 // the event waited for the page's main thread (busy rendering, say).
@@ -43,7 +44,8 @@
 
   const state = {
     uuid: null, bits: {}, mask: 0, seq: 0, held: new Set(), lastRttMs: null,
-    frames: 0, statsAt: 0, hiddenMs: 0, hiddenSince: null, confirming: 0,
+    frames: 0, statsAt: 0, hiddenMs: 0, hiddenSince: null, confirming: 0, segment: "",
+    statsTimer: null,
   };
 
   function now() {
@@ -160,20 +162,28 @@
     requestAnimationFrame(onFrame);
   }
   requestAnimationFrame(onFrame);
-  state.statsAt = now();
-  setInterval(function () {
+
+  // Report the span since the last report (dropped, not sent, before attach); the next report
+  // is due STATS_EVERY_MS later.
+  function report() {
     const t = now();
     let hidden = state.hiddenMs;
     if (state.hiddenSince !== null) {
       hidden += t - state.hiddenSince;
       state.hiddenSince = t;
     }
-    if (send({ k: "stats", frames: state.frames, ms: t - state.statsAt, hidden_ms: hidden, t: t })) {
-      state.frames = 0;
-      state.statsAt = t;
-      state.hiddenMs = 0;
-    }
-  }, STATS_EVERY_MS);
+    send({
+      k: "stats", ep: state.segment, frames: state.frames, ms: t - state.statsAt,
+      hidden_ms: hidden, t: t,
+    });
+    state.frames = 0;
+    state.statsAt = t;
+    state.hiddenMs = 0;
+    clearTimeout(state.statsTimer);
+    state.statsTimer = setTimeout(report, STATS_EVERY_MS);
+  }
+  state.statsAt = now();
+  state.statsTimer = setTimeout(report, STATS_EVERY_MS);
 
   function navigationType() {
     const nav = performance.getEntriesByType && performance.getEntriesByType("navigation")[0];
@@ -231,6 +241,12 @@
         requestAnimationFrame(check);
       };
       requestAnimationFrame(check);
+    },
+    // The server starts (an episode key) or ends ("") a span of measurement: what was counted
+    // so far is reported under the old span, and counting starts afresh.
+    segment: function (name) {
+      report();
+      state.segment = name;
     },
     // The server pings with its clock; we answer at once so it can time the round trip.
     ping: function (serverMs) {

@@ -3,9 +3,11 @@ messages, time hidden, disconnects.
 
 The web layer reports as messages arrive (``keys.js`` sends a ``stats`` message about once a
 second with the frames its ``requestAnimationFrame`` loop counted and the time the page was
-hidden; the server pings the page about twice a second during play and times the pong); the
-session opens a window at each episode's start (``begin``) and closes it at its end
-(``finish``), whose fields go into the ``episode_end`` or ``episode_aborted`` event. Every call
+hidden, in a span the server starts at each episode's first frame; the server pings the page
+about twice a second during play and times the pong); the session opens a window at each
+episode's start (``begin``) and closes it at its end (``finish``), whose fields go into the
+``episode_end`` or ``episode_aborted`` event. The page's last report of an episode arrives after
+its end and is not counted: ``fps`` covers the episode but for its last second at most. Every call
 is O(1) and thread-safe: reports come from viser's event loop, the window from the session's
 worker. Nothing here touches the disk.
 """
@@ -35,6 +37,7 @@ class PageQuality:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._open = False
+        self._key = ""
         self._reset()
 
     def _reset(self) -> None:
@@ -46,16 +49,19 @@ class PageQuality:
         self._disconnects = 0
         self._reports = 0
 
-    def begin(self) -> None:
-        """An episode starts: measure from now."""
+    def begin(self, episode_key: str) -> None:
+        """Episode ``episode_key`` starts: measure from now."""
         with self._lock:
             self._reset()
             self._open = True
+            self._key = episode_key
 
-    def frames(self, frames: int, ms: float, hidden_ms: float) -> None:
-        """``frames`` animation frames drawn in ``ms`` of page time, ``hidden_ms`` of it hidden."""
+    def frames(self, frames: int, ms: float, hidden_ms: float, segment: str) -> None:
+        """``frames`` animation frames drawn in ``ms`` of page time, ``hidden_ms`` of it hidden,
+        in the page's span ``segment`` (counted only when it is the episode's key: a report of
+        the time before the episode, or a late one, is not the episode's)."""
         with self._lock:
-            if self._open:
+            if self._open and segment == self._key:
                 self._frames += frames
                 self._frame_ms += ms
                 self._hidden_ms += hidden_ms

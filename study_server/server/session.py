@@ -204,6 +204,13 @@ def restart_text(reason: str) -> str:
 
 
 HEARTBEAT_S = 60.0  # while idle, last_seen reaches the log at most this often
+# How telling an abort reason is: a later, higher one replaces an earlier one (see abort_episode).
+ABORT_RANK = {"blurred": 0, "hidden": 1, "detached": 2, "reloaded": 2, "taken_over": 2}
+ABORT_SETTLE_S = 0.25  # how long a "hidden" / "blurred" abort waits for a page-gone reason
+
+
+def _abort_rank(reason: str) -> int:
+    return ABORT_RANK.get(reason, 2)
 
 
 @dataclass(frozen=True)
@@ -301,6 +308,7 @@ class Session:
         self._shown_at: float | None = None  # clock time the page reported the break on screen
         self._episode_stop = threading.Event()  # set to stop the episode in play (abort, close)
         self._abort_reason: str | None = None
+        self._abort_changed = threading.Event()
         self._restart_reason: str | None = None  # the last attempt was aborted: the break says so
         self._last_seen: float | None = None  # unix time of the page's last message
         self._seen_logged: float | None = None  # the last last_seen written to the log
@@ -402,12 +410,20 @@ class Session:
 
     def abort_episode(self, reason: str) -> bool:
         """Stop the episode in play (the participant's page went away): recorded as
-        ``episode_aborted`` with ``reason`` and replayed. False when no episode is playing."""
+        ``episode_aborted`` with ``reason`` and replayed. False when no episode is playing.
+
+        A page being closed is hidden (and blurred) a moment before it goes, so a "hidden" or
+        "blurred" abort waits ``ABORT_SETTLE_S`` for a more telling reason (``ABORT_RANK``)
+        before it is recorded; the game stops at once either way."""
         with self._lock:
-            if self._phase != Phase.PLAYING or self._abort_reason is not None:
+            if self._phase != Phase.PLAYING:
+                return False
+            old = self._abort_reason
+            if old is not None and _abort_rank(reason) <= _abort_rank(old):
                 return False
             self._abort_reason = reason
             self._episode_stop.set()
+            self._abort_changed.set()
             log.info("%s: episode aborted (%s)", self.participant_id, reason)
             return True
 
@@ -772,7 +788,7 @@ class Session:
             bonus=cc.control.bonus(emp_seed) if cc is not None else None,
             on_frame=self._emit_frame,
         )
-        self.quality.begin()
+        self.quality.begin(key)
         result = run_episode(setup, self.clock, stop)
         quality = self.quality.finish()
         self.loop_stats = [*self.loop_stats[-49:], result]
@@ -819,6 +835,13 @@ class Session:
         episode again as attempt + 1 (same seeds)."""
         with self._lock:
             reason = self._abort_reason or "closed"
+            self._abort_changed.clear()
+        while _abort_rank(reason) < ABORT_RANK["detached"] and self._abort_changed.wait(
+            ABORT_SETTLE_S
+        ):
+            with self._lock:
+                reason = self._abort_reason or "closed"
+                self._abort_changed.clear()
         self.recorder.event(
             "episode_aborted", reason=reason, steps=steps, **info, **quality,
             last_seen=self._seen_for_log(),

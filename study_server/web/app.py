@@ -60,8 +60,9 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PROTOCOL = STUDY_PROTOCOL
 PING_EVERY_S = 0.5  # round trips measured during play (one RunJavascript each: cheap)
-# "page" states that end an episode in play, and the episode_aborted reason each gives.
-ABORTING_STATES = {"hidden": "hidden", "blurred": "blurred"}
+# "page" states that end an episode in play, and the episode_aborted reason each gives
+# ("leaving": pagehide, the page is being closed, reloaded or navigated away: it detaches).
+ABORTING_STATES = {"hidden": "hidden", "blurred": "blurred", "leaving": "detached"}
 
 
 class ClientApp:
@@ -145,7 +146,7 @@ class ClientApp:
         elif msg.kind == "page":
             self._page_state(session, msg.state)
         elif msg.kind == "stats" and session is not None:
-            session.quality.frames(msg.frames, msg.span_ms, msg.hidden_ms)
+            session.quality.frames(msg.frames, msg.span_ms, msg.hidden_ms, msg.segment)
 
     def _start(self, session: Session, msg: KeyMessage) -> None:
         """A start key: it counts for the break this page had shown when the key went down
@@ -294,6 +295,10 @@ class ClientApp:
             self._confirming = view.break_id
             progress = f"episode {view.episode} of {view.episodes_in_block}"
             self.bridge.confirm_shown(view.break_id, [view.block_title or "", progress])
+        if entering and view.phase in (Phase.PLAYING, Phase.BREAK):
+            # The page measures each episode on its own (frames, hidden time): see segment.
+            terrain = self.session.terrain() if view.phase == Phase.PLAYING else None
+            self.bridge.segment(terrain.episode_key if terrain is not None else "")
         if view.phase == Phase.PLAYING and (self._hidden or self._blurred):
             # The episode started as the page went away (the report crossed the start).
             self.session.abort_episode("hidden" if self._hidden else "blurred")

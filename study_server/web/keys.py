@@ -51,6 +51,7 @@ class KeyMessage:
     frames: int = 0  # "stats": animation frames drawn in the last ``span_ms`` of page time
     span_ms: float = 0.0  # "stats"
     hidden_ms: float = 0.0  # "stats": how much of ``span_ms`` the page was hidden
+    segment: str = ""  # "stats": the span the server named (an episode key, "" between them)
 
 
 def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
@@ -80,7 +81,10 @@ def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
         return None
     if kind == "page" and state not in PAGE_STATES:
         return None
-    if kind == "stats" and not (_count(frames) and _span(span) and _span(hidden)):
+    segment = data.get("ep", "")
+    if kind == "stats" and not (
+        _count(frames) and _span(span) and _span(hidden) and _segment(segment)
+    ):
         return None
     return KeyMessage(
         kind=kind,
@@ -97,6 +101,7 @@ def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
         frames=frames if kind == "stats" else 0,
         span_ms=float(span) if kind == "stats" else 0.0,
         hidden_ms=min(float(hidden), float(span)) if kind == "stats" else 0.0,
+        segment=segment if kind == "stats" else "",
     )
 
 
@@ -107,6 +112,11 @@ def _finite(x: object) -> bool:
 def _count(x: object) -> bool:
     """A non-negative integer (not a bool)."""
     return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+
+
+def _segment(x: object) -> bool:
+    """A span name the server gave: "" or an episode key (letters and digits, short)."""
+    return isinstance(x, str) and len(x) <= 32 and x.isascii() and (x == "" or x.isalnum())
 
 
 def _span(x: object) -> bool:
@@ -154,6 +164,10 @@ class KeyBridge:
         ``needles`` is painted (the answer is a "shown" payload)."""
         args = f"{int(break_id)}, {json.dumps(needles)}"
         run_js(self.client, f"window.__aveKeys && window.__aveKeys.confirmShown({args});")
+
+    def segment(self, name: str) -> None:
+        """Start the page's span of measurement ``name`` (an episode key; "" ends one)."""
+        run_js(self.client, f"window.__aveKeys && window.__aveKeys.segment({json.dumps(name)});")
 
     def ping(self) -> None:
         """Ask the page for a pong carrying our clock; the pong's arrival gives the round trip."""
