@@ -2,9 +2,12 @@
 
 Only files on disk are read (participant.json, protocol.toml, events.jsonl, survey.json,
 session.rrd); nothing here imports the server's live objects. A participant is *included* when
-the session finished ("done"), every block has its episodes, the survey is complete and the
-recording reads back with the steps the event log announces. Anything else becomes an
-``Exclusion`` with the reason, which the report lists: nobody disappears silently.
+the session finished ("done"), every block has its episodes, the survey is complete, the
+recording reads back with the steps the event log announces and the protocol's quality rules
+keep them (``quality.py``: too many aborted or left-out episodes). Anything else becomes an
+``Exclusion`` with the reason, which the report lists: nobody disappears silently. Episodes are
+the ``episode_end`` events only: an aborted attempt (``episode_aborted``) is never one; an
+episode a quality rule leaves out stays, with ``excluded`` saying why.
 """
 
 from __future__ import annotations
@@ -15,6 +18,12 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from study_server.analysis.quality import (
+    Connection,
+    apply_rules,
+    connection,
+    participant_exclusion,
+)
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 from study_server.server.storage import (
     PID_RE,
@@ -43,10 +52,22 @@ class Episode:
     seed: int | None
     key: str | None  # the recording's episode key, e.g. "b1e07a0"
     copilot_sha256: str | None = None  # the copilot weights the episode ran with (None: solo)
+    # What the participant's page measured (None: not measured; server/page_quality.py).
+    fps: float | None = None
+    rtt_median_ms: float | None = None
+    rtt_p95_ms: float | None = None
+    key_messages: int | None = None
+    hidden_ms: float | None = None
+    disconnects: int | None = None
+    excluded: str = ""  # why the protocol's quality rules leave it out ("" = it counts)
 
     @property
     def success(self) -> bool:
         return self.outcome == "success"
+
+    @property
+    def counted(self) -> bool:
+        return not self.excluded
 
 
 @dataclass
@@ -84,7 +105,7 @@ class Participant:
 @dataclass(frozen=True)
 class Exclusion:
     pid: str
-    kind: str  # "corrupt", "withdrawn", "incomplete", "other protocol"
+    kind: str  # "corrupt", "withdrawn", "abandoned", "incomplete", "quality", "other protocol"
     reason: str
 
 
@@ -95,6 +116,12 @@ class Dataset:
     included: list[Participant]
     excluded: list[Exclusion]
     warnings: list[str]
+    connections: list[Connection] = field(default_factory=list)  # every readable event log
+
+    @property
+    def excluded_episodes(self) -> list[Episode]:
+        """The included participants' episodes the quality rules leave out."""
+        return [e for p in self.included for e in p.episodes if e.excluded]
 
 
 class _Excluded(Exception):
@@ -133,11 +160,14 @@ def load_dataset(
     good: list[Participant] = []
     excluded: list[Exclusion] = []
     warnings: list[str] = []
+    connections: list[Connection] = []
     for pdir in participant_dirs(root):
         try:
             good.append(load_participant(pdir, read_steps=read_steps))
         except _Excluded as e:
             excluded.append(Exclusion(pdir.name, e.kind, e.reason))
+        if (pdir / "events.jsonl").is_file():
+            connections.append(connection(pdir.name, read_jsonl(pdir / "events.jsonl")[0]))
     for p in good:
         warnings.extend(f"{p.pid}: {w}" for w in p.warnings)
 
@@ -163,7 +193,7 @@ def load_dataset(
             )
     excluded.sort(key=lambda e: int(e.pid[1:]))
     protocol = included[0].protocol if included else None
-    return Dataset(root, protocol, included, excluded, warnings)
+    return Dataset(root, protocol, included, excluded, warnings, connections)
 
 
 def load_participant(pdir: Path, read_steps: bool = True) -> Participant:
@@ -186,6 +216,10 @@ def load_participant(pdir: Path, read_steps: bool = True) -> Participant:
             (e.get("reason") for e in events if e.get("type") == "withdrawn"), None
         )
         raise _Excluded("withdrawn", "withdrew" + (f": {why}" if why else "") + _progress(episodes))
+    if status == "abandoned":
+        ev = next((e for e in reversed(events) if e.get("type") == "abandoned"), {})
+        why = f" ({ev.get('reason')}: {ev.get('elapsed_s')} > {ev.get('limit_s')} s)" if ev else ""
+        raise _Excluded("abandoned", f"session abandoned{why}" + _progress(episodes))
     if status != "done":
         raise _Excluded("incomplete", f"session stopped in phase {status!r}" + _progress(episodes))
     _check_blocks(episodes, protocol, record)
@@ -198,6 +232,10 @@ def load_participant(pdir: Path, read_steps: bool = True) -> Participant:
     if read_steps:
         sources, more = _check_recording(pdir, rrd, episodes, events)
         warnings = warnings + more
+    episodes = apply_rules(episodes, protocol.quality)
+    problem = participant_exclusion(episodes, connection(pid, events), protocol.quality)
+    if problem is not None:
+        raise _Excluded("quality", problem)
     return Participant(
         pid,
         record,
@@ -271,6 +309,7 @@ def episodes_from_events(pid: str, events: list[dict], record: ParticipantRecord
             cond = record.order[block - 1] if 0 < block <= len(record.order) else "?"
         ret = e.get("return")
         seed = e.get("seed")
+        measured = {k: _number(e.get(k)) for k in _MEASURED}
         ep = Episode(
             pid=pid,
             block=block,
@@ -284,9 +323,19 @@ def episodes_from_events(pid: str, events: list[dict], record: ParticipantRecord
             seed=None if seed is None else int(seed),
             key=e.get("episode_key") or e.get("key"),
             copilot_sha256=e.get("copilot_sha256"),
+            **measured,
         )
         by_slot[(ep.block, ep.episode)] = ep
     return [by_slot[k] for k in sorted(by_slot)]
+
+
+# Episode fields from the page's measurements (episode_end fields of the same names).
+_MEASURED = ("fps", "rtt_median_ms", "rtt_p95_ms", "key_messages", "hidden_ms", "disconnects")
+
+
+def _number(v: object) -> float | int | None:
+    """A measured number as logged; anything else (null, an edited log's garbage) is None."""
+    return v if isinstance(v, int | float) and not isinstance(v, bool) else None
 
 
 def _progress(episodes: list[Episode]) -> str:

@@ -59,7 +59,8 @@ def analyze_dataset(cfg: AnalyzeConfig) -> tuple[Path, Dataset]:
     ds = load_dataset(cfg.data, cfg.protocol_sha256, read_steps=not cfg.skip_rrd_check)
     out = Path(cfg.out)
     (out / "figures").mkdir(parents=True, exist_ok=True)
-    written: list[tables.Table] = [tables.participants_table(ds)]
+    conn = tables.connections_table(ds)
+    written: list[tables.Table] = [tables.participants_table(ds), conn]
     sections: list[str] = []
     if ds.protocol is None:
         sections.append("No participant could be included; see the exclusions above.")
@@ -70,7 +71,9 @@ def analyze_dataset(cfg: AnalyzeConfig) -> tuple[Path, Dataset]:
         outc = tables.outcomes_table(ds, roles)
         t4, t4c = tables.table4(ds, roles)
         eps = tables.episodes_table(ds)
-        written += [per, t3, t3t, outc, t4, t4c, eps]
+        left_out = tables.excluded_episodes_table(ds)
+        written += [per, t3, t3t, outc, t4, t4c, eps, left_out]
+        sections += _quality_md(ds, left_out)
         figs = _figures(ds, roles, cfg, out / "figures")
         sections += _objective_md(ds, roles, t3, t3t, per, outc)
         sections += _survey_md(ds, roles, t4, t4c)
@@ -82,7 +85,7 @@ def analyze_dataset(cfg: AnalyzeConfig) -> tuple[Path, Dataset]:
     sections += _simulation_md(sim, cfg.simulation)
     for t in written:
         atomic_write_bytes(out / f"{t.name}.csv", t.csv_bytes())
-    md = _header_md(ds, cfg) + sections + _files_md(written)
+    md = _header_md(ds, cfg) + _connections_md(conn) + sections + _files_md(written)
     report = out / "report.md"
     atomic_write_bytes(report, ("\n\n".join(md).rstrip() + "\n").encode("utf-8"))
     return report, ds
@@ -244,6 +247,31 @@ def _header_md(ds: Dataset, cfg: AnalyzeConfig) -> list[str]:
         excl.append("Warnings (data kept):\n" + "\n".join(f"- {w}" for w in ds.warnings))
     lines.append("\n\n".join(excl))
     return lines
+
+
+def _quality_md(ds: Dataset, left_out: tables.Table) -> list[str]:
+    q = ds.protocol.quality
+    rules = (
+        f"The protocol's quality rules (`[quality]`) leave out an episode whose page drew fewer "
+        f"than {q.min_fps:g} frames/s or whose 95th-percentile round trip was over "
+        f"{q.max_rtt_p95_ms:g} ms (a rule applies only where the page measured it), and a "
+        f"participant with more than {q.max_aborted_episodes} episodes aborted by their page or "
+        f"more than {q.max_excluded_pct:g}% of episodes left out (listed above). Left-out "
+        "episodes count in no rate; they stay in `episodes.csv` with the reason. Aborted "
+        "attempts were never episodes: each was played again."
+    )
+    body = left_out.markdown() if left_out.rows else "None."
+    return ["## Excluded episodes\n\n" + rules + "\n\n" + body]
+
+
+def _connections_md(conn: tables.Table) -> list[str]:
+    if not conn.rows:
+        return []
+    return [
+        "## Connection per participant\n\nFrom each event log: episodes aborted (and replayed) "
+        "by reason, page reloads, takeovers by another window and lost or closed connections "
+        "(`connections.csv`).\n\n" + conn.markdown()
+    ]
 
 
 def _objective_md(ds, roles, t3, t3t, per, outc) -> list[str]:

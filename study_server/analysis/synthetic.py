@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import re
 import shutil
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -132,6 +132,8 @@ def write_participant(
     steps_of: Mapping[str, int] | None = None,
     stop_after: int | None = None,
     withdraw: bool = False,
+    measured: Callable[[str, int], Mapping[str, float]] | None = None,
+    events: Sequence[tuple[str, dict]] = (),
 ) -> ParticipantRecord:
     """A participant with the given episode ``outcomes`` per condition (``"practice"`` too).
 
@@ -139,6 +141,8 @@ def write_participant(
     labels here, as the page does), ``comparison[item id]`` the comparison answers. The session
     stops after ``stop_after`` episodes (then no survey), or with a ``withdrawn`` event.
     Episode lengths: ``steps_of[outcome]`` (default 40 for a success, 30 otherwise).
+    ``measured(condition, episode)``: what the page measured, added to that ``episode_end``;
+    ``events``: (type, fields) written after the episodes (aborts, browser events, ...).
     """
     from study_server.server.plan import derive_seed, episode_plan
     from study_server.server.recorder import Recorder
@@ -179,9 +183,12 @@ def write_participant(
             "steps": n,
             "return": 100.0 if outcome == "success" else -100.0,
             "copilot_return": 0.0,
+            **(measured(cond, slot.episode) if measured else {}),
         }
         rec.end_episode(key, summary, {})
         played += 1
+    for kind, fields in events:
+        rec.event(kind, **fields)
     if stop_after is None:
         phase.go("survey", "last_episode_end")
         if survey is not None:

@@ -98,7 +98,8 @@ def _pct(k: int, n: int) -> float | None:
 
 
 def block_episodes(p: Participant, condition: str) -> list[Episode]:
-    return [e for e in p.episodes if e.condition == condition]
+    """``p``'s counted episodes of ``condition`` (the quality rules' left-out ones are not)."""
+    return [e for e in p.episodes if e.condition == condition and e.counted]
 
 
 def success_pct(p: Participant, condition: str) -> float | None:
@@ -426,6 +427,8 @@ def episodes_table(ds: Dataset) -> Table:
         "return",
         "seed",
         "episode_key",
+        *MEASURED,
+        "excluded",
     )
     rows: list[Row] = [
         {
@@ -440,8 +443,66 @@ def episodes_table(ds: Dataset) -> Table:
             "return": fmt(e.ret, 3),
             "seed": "" if e.seed is None else str(e.seed),
             "episode_key": e.key or "",
+            **{m: _measured(getattr(e, m)) for m in MEASURED},
+            "excluded": e.excluded,
         }
         for p in ds.included
         for e in p.episodes
     ]
     return Table("episodes", cols, rows)
+
+
+MEASURED = ("fps", "rtt_median_ms", "rtt_p95_ms", "key_messages", "hidden_ms", "disconnects")
+
+
+def _measured(v: float | int | None) -> str:
+    if v is None:
+        return ""
+    return str(v) if isinstance(v, int) else fmt(v, 2)
+
+
+def excluded_episodes_table(ds: Dataset) -> Table:
+    """Every episode of an included participant that the quality rules leave out, and why."""
+    cols = ("participant", "block", "condition", "episode", "episode_key", "reason")
+    rows: list[Row] = [
+        {
+            "participant": e.pid,
+            "block": str(e.block),
+            "condition": e.condition,
+            "episode": str(e.episode),
+            "episode_key": e.key or "",
+            "reason": e.excluded,
+        }
+        for e in ds.excluded_episodes
+    ]
+    return Table("excluded_episodes", cols, rows)
+
+
+def connections_table(ds: Dataset) -> Table:
+    """Per participant (included or not): aborted episodes by reason, reloads, takeovers and
+    disconnects of their page."""
+    cols = (
+        "participant",
+        "included",
+        "aborted",
+        "aborted_by_page",
+        "aborted_reasons",
+        "reloads",
+        "takeovers",
+        "disconnects",
+    )
+    included = {p.pid for p in ds.included}
+    rows: list[Row] = [
+        {
+            "participant": c.pid,
+            "included": "yes" if c.pid in included else "no",
+            "aborted": str(sum(c.aborted.values())),
+            "aborted_by_page": str(c.page_aborts),
+            "aborted_reasons": " ".join(f"{r}={n}" for r, n in c.aborted.items()),
+            "reloads": str(c.reloads),
+            "takeovers": str(c.takeovers),
+            "disconnects": str(c.disconnects),
+        }
+        for c in sorted(ds.connections, key=lambda c: int(c.pid[1:]))
+    ]
+    return Table("connections", cols, rows)

@@ -3,7 +3,8 @@ commands.
 
 ``participant new`` creates a pseudonymous participant (P001, P002, ...) with a condition order
 and prints its id and secret link; nothing identifying is asked for or stored.
-``export`` writes one CSV row per ``episode_end`` event of every participant.
+``export`` writes one CSV row per ``episode_end`` event of every participant (aborted attempts
+are never rows), with what the participant's page measured during it and the protocol it ran.
 Each of them names, one line each on stderr, any participant folder it had to leave out
 (``ParticipantStore.problems``) and goes on with everyone else.
 """
@@ -20,6 +21,7 @@ from typing import Annotated
 import tyro
 
 from study_server.paths import DATA, STUDY_PROTOCOL
+from study_server.server.page_quality import FIELDS as PAGE_FIELDS
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.storage import (
     FolderProblem,
@@ -43,6 +45,9 @@ EXPORT_COLUMNS = (
     "copilot_sha256",
     "episode_key",
     "seed",
+    *PAGE_FIELDS,  # what the page measured (server/page_quality.py); empty: not measured
+    "protocol_name",
+    "protocol_sha256",
 )
 
 
@@ -204,6 +209,8 @@ def export_rows(data: Path) -> list[dict]:
             row = {k: e.get(k) for k in EXPORT_COLUMNS}
             row["participant"] = rec.id
             row["copilot_label"] = e.get("label")
+            row["protocol_name"] = rec.protocol_name
+            row["protocol_sha256"] = rec.protocol_sha256
             rows.append(row)
     return rows
 

@@ -76,6 +76,7 @@ import numpy as np
 
 from study_server.lander.env import PAD_Y, AveLunarLander
 from study_server.provenance import code_version
+from study_server.server.aborts import restart_text
 from study_server.server.condition_copilot import ConditionCopilot, PendingFinetune
 from study_server.server.game_loop import (
     Clock,
@@ -183,26 +184,6 @@ ABANDONED_TEXT = (
     "**This session has ended** because it was left idle for too long. What you did so far is "
     "saved. Please contact the experimenter; you can close this page."
 )
-# Why the last attempt was cut off, as the break page says it (episode_aborted's reasons).
-RESTART_WHY = {
-    "detached": "the page was closed or lost its connection",
-    "reloaded": "the page was reloaded",
-    "taken_over": "the study was opened in another window",
-    "hidden": "the page was hidden",
-    "blurred": "another window came to the front",
-    "closed": "the server stopped",
-    "server_restart": "the server restarted",
-}
-
-
-def restart_text(reason: str) -> str:
-    why = RESTART_WHY.get(reason, "it was interrupted")
-    return (
-        f"Your last episode was interrupted ({why}), so it does not count: it will be played "
-        "again from the start."
-    )
-
-
 HEARTBEAT_S = 60.0  # while idle, last_seen reaches the log at most this often
 # How telling an abort reason is: a later, higher one replaces an earlier one (see abort_episode).
 ABORT_RANK = {"blurred": 0, "hidden": 1, "detached": 2, "reloaded": 2, "taken_over": 2}
