@@ -5,12 +5,11 @@ from __future__ import annotations
 import csv
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from test_cli_errors import cli as run_cli
 
 from study_server.server.commands import (
     EXPORT_COLUMNS,
@@ -119,13 +118,7 @@ def test_export_has_one_row_per_episode_end_in_a_fixed_order(tmp_path, capsys):
 
 def test_cli_entry_points(tmp_path):
     def cli(*args):
-        return subprocess.run(
-            [sys.executable, "-m", "study_server.cli", *args],
-            capture_output=True,
-            text=True,
-            cwd=REPO,
-            timeout=120,
-        )
+        return run_cli(*args, cwd=REPO)
 
     res = cli("participant", "new", "--data", str(tmp_path), "--protocol", str(SMOKE),
               "--allow-missing-checkpoints")  # fmt: skip
