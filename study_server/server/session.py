@@ -15,9 +15,10 @@ Phases and the events that move between them (``TRANSITIONS`` is the whole table
 episode being played, or within a second while idle; it then closes its recorder and releases
 the participant's ``.session.lock``.
 
-The episodes form one plan: the practice block (solo, the human's action is executed), then one
-block per condition in the participant's order, each with this participant's own copy of that
-condition's copilot, loaded from the protocol's checkpoint and shown under its neutral label.
+The episodes form one plan (``plan.episode_plan``): the practice block (solo, the human's action
+is executed), then one block per condition in the participant's order, each with this
+participant's own copy of that condition's copilot (a ``ConditionCopilot``: loading, replay data,
+fine-tunes and learner state), shown under its neutral label.
 Between two episodes the phase is BREAK: the last outcome is shown, the copilot that just played
 is fine-tuned on this participant's transitions (``training=True``), a minimum pause passes, and
 only then ``can_start``; the next episode starts on ``press_start`` only, never on a timer.
@@ -26,10 +27,13 @@ Threads: the web layer calls the public methods from viser's thread pool; one wo
 session runs everything slow (episodes through ``game_loop.run_episode``, fine-tuning, loading
 copilots, preparing the next episode), so every public call returns at once. State is guarded by
 one re-entrant lock; view events are emitted under it so listeners see them in order. Frames are
-emitted from the worker without the lock (listeners must only copy and return).
+emitted from the worker without the lock (listeners must only copy and return). A job that
+raises is recorded (an ``error`` event with the traceback's last line) and the page says the
+session cannot go on (``SessionView.failed``); a fine-tune that raises only costs that fine-tune:
+the copilot goes on from its last good checkpoint with every transition, and the break says so.
 
-Resume: a Session built on a participant folder with events reads ``events.jsonl`` to find where
-the participant was; an episode that started and never ended (the server died) gets an
+Resume (``_restore``, a list of steps): a Session built on a participant folder with events reads
+``events.jsonl`` to find where the participant was; an episode that started and never ended (the server died) gets an
 ``episode_aborted`` event and is played again with the same number and seed, attempt + 1.
 The copilot of each condition comes back from its latest fine-tuned checkpoint (sha256 checked
 against the ``finetune`` event), its replay buffer from the saved ``transitions/*.npz`` and the
