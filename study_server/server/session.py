@@ -32,9 +32,10 @@ raises is recorded (an ``error`` event with the traceback's last line) and the p
 session cannot go on (``SessionView.failed``); a fine-tune that raises only costs that fine-tune:
 the copilot goes on from its last good checkpoint with every transition, and the break says so.
 
-Resume (``_restore``, a list of steps): a Session built on a participant folder with events reads
-``events.jsonl`` to find where the participant was; an episode that started and never ended (the server died) gets an
-``episode_aborted`` event and is played again with the same number and seed, attempt + 1.
+Resume (``_restore``, a list of steps): a Session built on a participant folder with events
+reads ``events.jsonl`` to find where the participant was; an episode that started and never
+ended (the server died) gets an ``episode_aborted`` event and is played again with the same
+number and seed, attempt + 1.
 The copilot of each condition comes back from its latest fine-tuned checkpoint (sha256 checked
 against the ``finetune`` event), its replay buffer from the saved ``transitions/*.npz`` and the
 rest of its training (target, Adam, update count, sampler RNG) from the learner state saved with
