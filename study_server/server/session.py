@@ -9,7 +9,7 @@ Phases and the events that move between them (``TRANSITIONS`` is the whole table
     PLAYING --last_episode_end--> SURVEY       (the last episode of the last block)
     PLAYING --abort_episode--> BREAK           (the page went away: the attempt is replayed)
     SURVEY --submit_survey--> DEBRIEF --finish_debrief--> DONE
-    any phase but PLAYING --withdraw--> WITHDRAWN   (terminal)
+    any phase but PLAYING and ABANDONED --withdraw--> WITHDRAWN   (terminal)
     any phase but PLAYING and DONE --abandon--> ABANDONED   (terminal: idle past a limit)
 
 ``withdraw`` is not called by the page: the session fires it itself when the experimenter's
