@@ -18,3 +18,12 @@ FULL_PILOT = CHECKPOINTS / "full_pilot.pt"
 RESULTS = PROJECT / "docs" / "results"
 REPORTS = PROJECT / "reports"
 WEB_ASSETS = PROJECT / "web_assets"
+
+
+def shown(path: Path) -> Path:
+    """``path`` as a report names it: relative to the project when it lies inside it (a report
+    stays valid wherever the project is checked out), else as given."""
+    try:
+        return Path(path).resolve().relative_to(PROJECT)
+    except ValueError:
+        return Path(path)

@@ -190,9 +190,11 @@
     return nav ? nav.type : "";
   }
 
-  // A dialog (viser's modal) whose text holds every one of `needles` (case-insensitive).
+  // A dialog (viser's modal) whose text holds every one of `needles` (case-insensitive); the
+  // whole page's text if it has no dialog at all (a break page drawn some other way).
   function dialogShows(needles) {
-    for (const el of document.querySelectorAll('[role="dialog"]')) {
+    const dialogs = document.querySelectorAll('[role="dialog"]');
+    for (const el of dialogs.length ? dialogs : [document.body]) {
       const text = (el.textContent || "").toLowerCase();
       if (needles.every((n) => text.includes(n.toLowerCase()))) return true;
     }

@@ -16,7 +16,7 @@ from study_server import paper
 from study_server.analysis import figures, simulation, tables
 from study_server.analysis.load import PRACTICE, Dataset, Participant, load_dataset
 from study_server.analysis.steps import episode_steps, episode_terrain
-from study_server.paths import DATA, RESULTS
+from study_server.paths import DATA, RESULTS, shown
 from study_server.server.storage import atomic_write_bytes, code_version
 
 
@@ -82,7 +82,7 @@ def analyze_dataset(cfg: AnalyzeConfig) -> tuple[Path, Dataset]:
     if Path(cfg.simulation).is_file():
         sim = simulation.summary_table(simulation.read_rows(cfg.simulation))
         written.append(sim)
-    sections += _simulation_md(sim, cfg.simulation)
+    sections += _simulation_md(sim, shown(cfg.simulation))
     for t in written:
         atomic_write_bytes(out / f"{t.name}.csv", t.csv_bytes())
     md = _header_md(ds, cfg) + _connections_md(conn) + sections + _files_md(written)
@@ -194,8 +194,8 @@ def _header_md(ds: Dataset, cfg: AnalyzeConfig) -> list[str]:
     found = len(ds.included) + len(ds.excluded)
     inputs = [
         "## Inputs",
-        f"- Data folder: `{cfg.data}` ({found} participant folders; {len(ds.included)} included, "
-        f"{len(ds.excluded)} excluded).",
+        f"- Data folder: `{shown(cfg.data)}` ({found} participant folders; "
+        f"{len(ds.included)} included, {len(ds.excluded)} excluded).",
         "- Included: " + (", ".join(p.pid for p in ds.included) or "none") + ".",
     ]
     if proto is not None:

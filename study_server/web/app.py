@@ -43,7 +43,7 @@ import viser
 from study_server.paths import DATA, STUDY_PROTOCOL
 from study_server.server.protocol import Protocol, ProtocolError, checks_help, load_protocol
 from study_server.server.registry import SessionRegistry
-from study_server.server.session import Phase, Session
+from study_server.server.session import ENDED, Phase, Session
 from study_server.server.storage import (
     EventLogMissing,
     ParticipantAbandoned,
@@ -321,7 +321,7 @@ class ClientApp:
         """An event in the participant's log: which browser, how far away (design: screen and
         record the connection). Never fatal: the session may be closing."""
         session = self.session
-        if session is None:
+        if session is None or session.view().phase in ENDED:  # it records nothing more
             return
         try:
             session.recorder.event(type, **fields)
