@@ -22,6 +22,8 @@ def _commands() -> dict[str, type]:
     from study_server.pendulum.landscape import PendulumConfig
     from study_server.server.bot import BotConfig
     from study_server.server.commands import ExportConfig, ParticipantCommand
+    from study_server.server.dry_run import DryRunConfig
+    from study_server.server.lock import LockConfig
     from study_server.server.verify import VerifyConfig
     from study_server.web.app import ServeConfig
 
@@ -39,6 +41,8 @@ def _commands() -> dict[str, type]:
         "gridworld": GridworldConfig,
         "pendulum": PendulumConfig,
         "serve": ServeConfig,
+        "lock": LockConfig,
+        "dry-run": DryRunConfig,
     }
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import os
 import subprocess
 import tempfile
@@ -84,3 +85,29 @@ def code_version() -> str:
         return version("study-server")
     except PackageNotFoundError:
         return "unknown"
+
+
+def uncommitted_sha256() -> str | None:
+    """sha256 of the checkout's uncommitted changes: the diff of tracked files against HEAD and
+    the paths and contents of untracked files git does not ignore. Two checkouts of one commit
+    with the same changes give the same hash. None where git cannot tell."""
+    try:
+        diff = subprocess.run(
+            ["git", "diff", "HEAD", "--binary"], cwd=REPO, capture_output=True, timeout=30
+        )
+        others = subprocess.run(
+            ["git", "ls-files", "-z", "--others", "--exclude-standard"],
+            cwd=REPO,
+            capture_output=True,
+            timeout=30,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if diff.returncode != 0 or others.returncode != 0:
+        return None
+    h = hashlib.sha256(diff.stdout)
+    for name in sorted(n for n in others.stdout.split(b"\0") if n):
+        h.update(b"\0" + name + b"\0")
+        with contextlib.suppress(OSError):  # deleted since git listed it
+            h.update((REPO / os.fsdecode(name)).read_bytes())
+    return h.hexdigest()

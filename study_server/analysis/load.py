@@ -76,6 +76,12 @@ class Participant:
         versions = [e["code_version"] for e in self.events if e.get("type") == "session_open"]
         return tuple(dict.fromkeys(versions)) or (self.record.code_version,)
 
+    @property
+    def session_locks(self) -> tuple[str | None, ...]:
+        """The sha256 of the pre-registration lock each of this participant's sessions ran
+        under, in order (from ``session_open`` events; None: a session under no lock)."""
+        return tuple(e.get("lock_sha256") for e in self.events if e.get("type") == "session_open")
+
     def rrd_for(self, key: str) -> Path:
         """The recording holding episode ``key``'s steps (session.rrd unless it lacked them)."""
         return self.step_files.get(key, self.rrd)

@@ -16,6 +16,7 @@ from study_server import paper
 from study_server.analysis import figures, simulation, tables
 from study_server.analysis.load import PRACTICE, Dataset, Participant, load_dataset
 from study_server.analysis.steps import episode_steps, episode_terrain
+from study_server.server.lock import Lock, LockError, read_lock
 from study_server.server.storage import atomic_write_bytes, code_version
 
 
@@ -39,12 +40,25 @@ class AnalyzeConfig:
     """Moving-average window (episodes) of the learning curves."""
     skip_rrd_check: bool = False
     """Do not read every session.rrd back (faster; corrupt recordings then go unnoticed)."""
+    lock: Path | None = None
+    """The study's pre-registration lock (`study-server lock`): report.md says whether every
+    included participant ran under it and lists those who did not (default protocol: the
+    locked one)."""
+    dry_run: bool = False
+    """Mark report.md as a dry run of scripted participants (`study-server dry-run`)."""
 
     def run(self) -> Path:
-        path, ds = analyze_dataset(self)
+        try:
+            path, ds = analyze_dataset(self)
+        except LockError as e:
+            raise SystemExit(f"error: {e}") from None
         print(f"{len(ds.included)} included: {', '.join(p.pid for p in ds.included) or 'none'}")
         for e in ds.excluded:
             print(f"excluded {e.pid} ({e.kind}): {e.reason}")
+        if self.lock is not None:
+            outside = not_under_lock(ds.included, read_lock(self.lock).sha256)
+            for pid, locks in outside.items():
+                print(f"not under the lock {self.lock}: {pid} (sessions' locks: {locks})")
         print(f"{path}")
         return path
 
@@ -55,7 +69,9 @@ def analyze(cfg: AnalyzeConfig) -> Path:
 
 
 def analyze_dataset(cfg: AnalyzeConfig) -> tuple[Path, Dataset]:
-    ds = load_dataset(cfg.data, cfg.protocol_sha256, read_steps=not cfg.skip_rrd_check)
+    lock = read_lock(cfg.lock) if cfg.lock is not None else None
+    sha = cfg.protocol_sha256 or (lock.protocol_sha256 if lock else None)
+    ds = load_dataset(cfg.data, sha, read_steps=not cfg.skip_rrd_check)
     out = Path(cfg.out)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     written: list[tables.Table] = [tables.participants_table(ds)]
@@ -81,7 +97,8 @@ def analyze_dataset(cfg: AnalyzeConfig) -> tuple[Path, Dataset]:
     sections += _simulation_md(sim, cfg.simulation)
     for t in written:
         atomic_write_bytes(out / f"{t.name}.csv", t.csv_bytes())
-    md = _header_md(ds, cfg) + sections + _files_md(written)
+    md = _dry_run_md(cfg) + _header_md(ds, cfg) + _lock_md(ds, lock) + sections
+    md += _files_md(written)
     report = out / "report.md"
     atomic_write_bytes(report, ("\n\n".join(md).rstrip() + "\n").encode("utf-8"))
     return report, ds
@@ -178,6 +195,64 @@ def episode_path(p: Participant, ep) -> figures.Path2D:
 
 
 # ------------------------------------------------------------------ markdown
+
+DRY_RUN_BANNER = "DRY RUN: scripted participants, not data."
+
+
+def _dry_run_md(cfg: AnalyzeConfig) -> list[str]:
+    if not cfg.dry_run:
+        return []
+    return [
+        f"{DRY_RUN_BANNER} Every participant below is a bot run by `study-server dry-run` to "
+        "check the pipeline before the first real participant; no number here is a result."
+    ]
+
+
+def not_under_lock(included: list[Participant], lock_sha256: str) -> dict[str, str]:
+    """Participants with a session that did not run under the lock: pid -> their sessions'
+    locks, in order (``none``: a session under no lock)."""
+    out = {}
+    for p in included:
+        locks = p.session_locks
+        if not locks or any(h != lock_sha256 for h in locks):
+            out[p.pid] = ", ".join(f"`{h}`" if h else "none" for h in locks) or "no session"
+    return out
+
+
+def _lock_md(ds: Dataset, lock: Lock | None) -> list[str]:
+    if lock is None:
+        return []
+    lines = [
+        f"- Lock `{lock.path}` sha256 `{lock.sha256}` (created {lock.data.get('created')}).",
+        f"- Pre-registered analysis: `{lock.analysis}`.",
+    ]
+    if ds.protocol is not None:
+        same = ds.protocol.sha256 == lock.protocol_sha256
+        lines.append(
+            f"- Locked protocol sha256 `{lock.protocol_sha256}`: "
+            + ("the analysed protocol." if same else f"NOT the analysed `{ds.protocol.sha256}`.")
+        )
+    now = code_version()
+    lines.append(
+        f"- Analysis code version `{now}`"
+        + (
+            " is the locked one."
+            if now == lock.code_version
+            else f", the lock's `{lock.code_version}`."
+        )
+    )
+    outside = not_under_lock(ds.included, lock.sha256)
+    n = len(ds.included)
+    if not outside:
+        verdict = f"All {n} included participants ran every session under the lock."
+    else:
+        verdict = (
+            f"{len(outside)} of {n} included participants did not run every session under the "
+            "lock (each session records the lock it was served under in its `session_open` "
+            "event):\n\n| participant | sessions' locks |\n|---|---|"
+            + "".join(f"\n| {pid} | {locks} |" for pid, locks in outside.items())
+        )
+    return ["## Pre-registration lock\n\n" + "\n".join(lines) + "\n\n" + verdict]
 
 
 def _header_md(ds: Dataset, cfg: AnalyzeConfig) -> list[str]:

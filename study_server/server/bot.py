@@ -145,13 +145,18 @@ class BotConfig:
         return result
 
 
-def run_bot(cfg: BotConfig) -> BotResult:
+def run_bot(cfg: BotConfig, *, lock_sha256: str | None = None) -> BotResult:
+    """Create one participant and drive their session to DONE; ``lock_sha256``: the lock the
+    protocol was checked against (``lock.check_lock``), recorded as ``serve --lock`` does."""
     t0 = time.perf_counter()
     protocol = load_protocol(cfg.protocol)
     store = ParticipantStore(cfg.data)
     record, token = store.create(protocol)
     registry = SessionRegistry(
-        store, protocol, clock_factory=RealClock if cfg.realtime else AcceleratedClock
+        store,
+        protocol,
+        clock_factory=RealClock if cfg.realtime else AcceleratedClock,
+        lock_sha256=lock_sha256,
     )
     pilot = make_pilot(cfg.pilot, cfg.full_pilot, cfg.seed)
     try:

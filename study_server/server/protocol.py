@@ -224,6 +224,9 @@ class Protocol:
     allow_outside: bool = False
     """Loaded with ``allow_outside=True``: texts and checkpoints may lie anywhere (a copy of
     this protocol beside participant data must be loaded the same way)."""
+    text_paths: dict[str, Path] = field(default_factory=dict)
+    """The file each of ``texts`` was read from, by key (a missing one with ``check_files``
+    off is left out)."""
 
     @property
     def condition_names(self) -> tuple[str, ...]:
@@ -406,10 +409,12 @@ def load_protocol(
 
     texts_t = top.sub("texts")
     texts: dict[str, str] = {}
+    text_paths: dict[str, Path] = {}
     for key in TEXT_KEYS:
         p = _place(texts_t, key, base, places)
         if p.is_file():
             texts[key] = _read_text(texts_t, key, p)
+            text_paths[key] = p
         elif check_files:
             raise texts_t.fail(key, f"file not found: {p}")
         else:
@@ -486,6 +491,7 @@ def load_protocol(
         seed=seed,
         root=base,
         allow_outside=allow_outside,
+        text_paths=text_paths,
     )
 
 

@@ -39,10 +39,14 @@ class SessionRegistry:
         protocol: Protocol,
         *,
         clock_factory: Callable[[], Clock] = RealClock,
+        lock_sha256: str | None = None,
     ):
         self.store = store
         self.protocol = protocol
         self.clock_factory = clock_factory
+        # The pre-registration lock ``protocol`` was checked against (lock.py), if any: recorded
+        # by every session that runs ``protocol`` itself.
+        self.lock_sha256 = lock_sha256
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
         # Acting is one 129-input forward and fine-tuning batch-32 updates: intra-op threads only
@@ -84,12 +88,15 @@ class SessionRegistry:
             session = self._sessions.get(record.id)
             if session is None:
                 check_event_log(self.store.dir(record.id))  # raises EventLogMissing
+                protocol = self._protocol_of(record)
                 session = Session(
                     self.store.dir(record.id),
                     record,
-                    self._protocol_of(record),
+                    protocol,
                     clock=self.clock_factory(),
                     keys=keys,
+                    # A participant going on with an older protocol's copy is not under the lock.
+                    lock_sha256=self.lock_sha256 if protocol is self.protocol else None,
                 )
                 self._sessions[record.id] = session
             return session

@@ -191,6 +191,7 @@ class Session:
         *,
         clock: Clock | None = None,
         keys: KeySource | None = None,
+        lock_sha256: str | None = None,  # the pre-registration lock served under (lock.py)
     ):
         self.participant_id = record.id
         self.pdir = Path(pdir)
@@ -243,7 +244,7 @@ class Session:
             raise
         # The server that runs this session, which may be newer than the one that created the
         # participant (participant.json's code_version).
-        self.recorder.event("session_open", code_version=code_version())
+        self.recorder.event("session_open", code_version=code_version(), lock_sha256=lock_sha256)
         pending = self._restore(events)
         self._worker = threading.Thread(target=self._work, name=f"session-{record.id}", daemon=True)
         self._worker.start()

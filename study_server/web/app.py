@@ -32,6 +32,7 @@ from typing import Annotated, Any
 import tyro
 import viser
 
+from study_server.server.lock import check_lock
 from study_server.server.protocol import Protocol, ProtocolError, checks_help, load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session
@@ -313,10 +314,11 @@ class StudyApp:
         host: str = "127.0.0.1",
         port: int = 8080,
         verbose: bool = False,
+        lock_sha256: str | None = None,
     ):
         self.protocol = protocol
         self.store = store
-        self.registry = SessionRegistry(store, protocol)
+        self.registry = SessionRegistry(store, protocol, lock_sha256=lock_sha256)
         self.server = viser.ViserServer(host=host, port=port, label="Lunar Lander", verbose=verbose)
         self.server.gui.configure_theme(
             show_logo=False, show_share_button=False, control_width="medium"
@@ -410,6 +412,10 @@ class ServeConfig:
     """Port to listen on (the next free one is taken if it is busy)."""
     allow_outside_paths: bool = False
     """Let the protocol's texts and checkpoints lie anywhere (default: in its project or folder)."""
+    lock: Path | None = None
+    """A pre-registration lock (`study-server lock`): refuse to start, one line per difference,
+    unless the protocol, its texts and copilots and the code are as locked; every session then
+    records the lock's sha256."""
 
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -417,15 +423,19 @@ class ServeConfig:
             protocol = load_protocol(self.protocol, allow_outside=self.allow_outside_paths)
         except ProtocolError as e:  # the same one line as `participant new`
             raise SystemExit(f"error: {e}") from None
+        lock = check_lock(self.lock, protocol) if self.lock is not None else None
         store = ParticipantStore(self.data)
         for problem in store.problems():  # they are left out; everyone else is served
             print(f"warning: {problem}", flush=True)
-        app = StudyApp(protocol, store, self.host, self.port)
+        app = StudyApp(
+            protocol, store, self.host, self.port, lock_sha256=lock.sha256 if lock else None
+        )
         # A service manager stops us with SIGTERM: close the sessions as Ctrl-C does.
         signal.signal(signal.SIGTERM, _interrupt)
         print(
             f"study-server: protocol {protocol.name} ({protocol.path}), data in {self.data}\n"
-            f"Open {app.url()}?p=<token> (the link `study-server participant new` prints). "
+            + (f"Under the lock {lock.path} (sha256 {lock.sha256}).\n" if lock else "")
+            + f"Open {app.url()}?p=<token> (the link `study-server participant new` prints). "
             "Ctrl-C stops.",
             flush=True,
         )
