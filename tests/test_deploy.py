@@ -1,0 +1,228 @@
+"""docs/deployment.md, for real: Debian's nginx with TLS in front of `study-server serve`.
+
+The test fills in ``deploy/nginx-study.conf`` (the template the recipe installs) for a
+throw-away nginx of its own on free loopback ports, with a self-signed certificate made by the
+``openssl`` command; starts the real server with the recipe's command line on loopback behind it;
+and takes headless Chromium through ``https://`` (and the game's websocket through ``wss://``)
+from consent to a finished smoke session. It installs nothing: ``make test`` installs nginx
+first (scripts/ensure-nginx.sh); where nginx is not there, the test says so and skips.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import http.client
+import os
+import pwd
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from test_browser import answer_group
+
+from study_server.bench.browser import click, smoke_protocol, wait_for
+from study_server.server.recorder import read_events
+from study_server.server.storage import ParticipantStore
+from study_server.web.app import ServeConfig
+
+REPO = Path(__file__).resolve().parents[1]
+TEMPLATE = REPO / "deploy" / "nginx-study.conf"
+SMOKE = REPO / "protocols" / "smoke.toml"
+NGINX = Path("/usr/sbin/nginx")
+
+
+def nginx_missing() -> str | None:
+    """Why the proxy cannot run here, or None."""
+    if not NGINX.exists():
+        return (
+            f"{NGINX} not found: `make test` installs it (scripts/ensure-nginx.sh, as root), "
+            "or apt-get install nginx"
+        )
+    if shutil.which("openssl") is None:
+        return "the openssl command is not installed (apt-get install openssl)"
+    return None
+
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(nginx_missing() is not None, reason=str(nginx_missing())),
+]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def listening(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def fill(template: str, values: dict[str, str]) -> str:
+    """The template with every ``@NAME@`` replaced; none may be left over."""
+    for name, value in values.items():
+        template = template.replace(f"@{name}@", value)
+    left = sorted(set(re.findall(r"@[A-Z_]+@", template)))
+    assert not left, f"{TEMPLATE.name}: not filled in: {left}"
+    return template
+
+
+def self_signed_certificate(folder: Path) -> tuple[Path, Path]:
+    cert, key = folder / "cert.pem", folder / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2",
+         "-keyout", str(key), "-out", str(cert), "-subj", "/CN=127.0.0.1",
+         "-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"],
+        check=True, capture_output=True, timeout=60,
+    )  # fmt: skip
+    return cert, key
+
+
+@contextlib.contextmanager
+def running_nginx(prefix: Path, site: str, ports: tuple[int, ...]) -> Iterator[None]:
+    """nginx in the foreground with ``site`` (the filled-in template) in its http block and
+    everything it writes under ``prefix``; stopped on exit."""
+    (prefix / "study.conf").write_text(site)
+    # A root master hands requests to workers of the ``user`` directive (default "nobody"),
+    # which could not enter the test's private temporary folder.
+    user = f"user {pwd.getpwuid(os.geteuid()).pw_name};" if os.geteuid() == 0 else ""
+    temp = "\n".join(
+        f"    {kind}_temp_path {prefix / kind};"
+        for kind in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi")
+    )
+    conf = prefix / "nginx.conf"
+    conf.write_text(
+        f"{user}\ndaemon off;\nworker_processes 1;\npid {prefix / 'nginx.pid'};\n"
+        f"error_log {prefix / 'error.log'} info;\nevents {{ worker_connections 256; }}\n"
+        f"http {{\n{temp}\n    include {prefix / 'study.conf'};\n}}\n"
+    )
+    cmd = [str(NGINX), "-p", str(prefix), "-c", str(conf), "-e", str(prefix / "error.log")]
+    check = subprocess.run([*cmd, "-t"], capture_output=True, text=True, timeout=30)
+    assert check.returncode == 0, check.stderr
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(
+            lambda: proc.poll() is not None or all(map(listening, ports)), 30, "nginx to listen"
+        )
+        assert proc.poll() is None, (prefix / "error.log").read_text()
+        yield
+    finally:
+        proc.send_signal(signal.SIGQUIT)  # graceful: open connections are closed and logged
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@contextlib.contextmanager
+def serving(folder: Path, data: Path, port: int, public_url: str) -> Iterator[None]:
+    """`study-server serve` as the recipe runs it: bound to loopback behind the proxy."""
+    args = ["serve", "--host", "127.0.0.1", "--port", str(port)]
+    args += ["--protocol", str(SMOKE), "--data", str(data)]
+    if "base_url" in {f.name for f in dataclasses.fields(ServeConfig)}:
+        args += ["--base-url", public_url]
+    with open(folder / "serve.log", "wb") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "study_server.cli", *args],
+            stdout=log, stderr=subprocess.STDOUT, cwd=folder,
+        )  # fmt: skip
+        try:
+            wait_for(
+                lambda: proc.poll() is not None or listening(port), 120, "the server to listen"
+            )
+            assert proc.poll() is None, (folder / "serve.log").read_text()
+            yield
+        finally:
+            proc.send_signal(signal.SIGTERM)  # as a service manager stops it: sessions closed
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def get(port: int, path: str) -> http.client.HTTPResponse:
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    conn.request("GET", path)
+    return conn.getresponse()
+
+
+def test_a_session_through_nginx_with_tls(browser, tmp_path):
+    protocol = smoke_protocol()
+    data = tmp_path / "participants"
+    record, token = ParticipantStore(data).create(protocol)
+    upstream, https, plain = free_port(), free_port(), free_port()
+    public = f"https://127.0.0.1:{https}"
+    cert, key = self_signed_certificate(tmp_path)
+    site = fill(
+        TEMPLATE.read_text(),
+        {
+            "SERVER_NAME": "127.0.0.1",
+            "PUBLIC_URL": public,
+            "HTTP_LISTEN": f"127.0.0.1:{plain}",
+            "HTTPS_LISTEN": f"127.0.0.1:{https}",
+            "CERT": str(cert),
+            "KEY": str(key),
+            "ACCESS_LOG": str(tmp_path / "access.log"),
+            "UPSTREAM": f"127.0.0.1:{upstream}",
+        },
+    )
+    with running_nginx(tmp_path, site, (https, plain)), serving(tmp_path, data, upstream, public):
+        # Plain http is sent to https.
+        moved = get(plain, f"/?p={token}")
+        assert moved.status == 301 and moved.getheader("Location") == f"{public}/?p={token}"
+
+        context = browser.new_context(
+            ignore_https_errors=True, viewport={"width": 1280, "height": 720}
+        )
+        try:
+            page = context.new_page()
+            page.goto(f"{public}/?p={token}")
+            page.get_by_role("button", name="I agree").wait_for(timeout=120_000)
+            click(page, "I agree")
+            click(page, "Start practice")
+            # Every episode starts on Space (ignored while one plays or the pause runs).
+            questionnaire = page.get_by_text("Questionnaire").first
+
+            def survey_shown() -> bool:
+                if questionnaire.is_visible():
+                    return True
+                page.keyboard.press("Space")
+                time.sleep(0.2)
+                return False
+
+            wait_for(survey_shown, 300, "the survey after every episode")
+            items = protocol.survey_items(record.labels)
+            for n in range(len(items)):
+                answer_group(page, n, 1 + n % 7)
+            time.sleep(0.3)
+            click(page, "Submit answers")
+            click(page, "Finish")
+            page.get_by_text("Thank you").first.wait_for(timeout=30_000)
+        finally:
+            context.close()
+
+    # The server's record of it, read back after both stopped.
+    store = ParticipantStore(data)
+    assert store.status(record.id) == "done"
+    events = read_events(store.dir(record.id))
+    ends = [e for e in events if e["type"] == "episode_end"]
+    assert len(ends) == protocol.practice.episodes + 2 * protocol.condition_block.episodes
+    assert any(e["type"] == "browser_connected" for e in events)
+    # Every request went through nginx: the page, its files, the websocket upgrade (101); the
+    # access log keeps no participant code.
+    log = (tmp_path / "access.log").read_text()
+    assert '"GET /" 200' in log and '"GET /" 101' in log, log
+    assert token not in log
