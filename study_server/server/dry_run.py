@@ -15,14 +15,11 @@ from collections import Counter
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Annotated
-
-import tyro
 
 from study_server.analysis.report import AnalyzeConfig, analyze_dataset
 from study_server.server.bot import BotConfig, BotResult, run_bot
 from study_server.server.lock import check_lock
-from study_server.server.protocol import ProtocolError, checks_help, load_protocol
+from study_server.server.protocol import ProtocolError, load_protocol
 
 RUNS = Path("runs") / "dry-run"
 PILOTS = ("laggy", "noisy")  # alternating: the paper's two simulated pilot kinds (section 4.1)
@@ -47,7 +44,8 @@ class DryRunConfig:
     """Run N scripted participants (Laggy and Noisy pilots, both orders) through the real session
     in accelerated time, then `analyze` them into a report marked DRY RUN."""
 
-    protocol: Annotated[Path, tyro.conf.arg(help="Protocol file to run. " + checks_help())]
+    protocol: Path
+    """Protocol file to run (checked on load as `serve --help` describes)."""
     bots: int = 4
     """Scripted participants, one after another (2 or more give both orders)."""
     data: Path | None = None

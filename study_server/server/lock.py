@@ -18,9 +18,7 @@ import sys
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Annotated, Any
-
-import tyro
+from typing import Any
 
 from study_server.copilot.checkpoint import sha256_bytes, sha256_file
 from study_server.provenance import (
@@ -29,7 +27,7 @@ from study_server.provenance import (
     git_version,
     uncommitted_sha256,
 )
-from study_server.server.protocol import Protocol, ProtocolError, checks_help, load_protocol
+from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 
 LOCK_FORMAT = "study-server.lock/1"
 
@@ -204,7 +202,8 @@ class LockConfig:
     analysis command in a lock file, for a pre-registration; `serve --lock` then refuses to
     start on any difference and every session records the lock's sha256."""
 
-    protocol: Annotated[Path, tyro.conf.arg(help="Protocol file to lock. " + checks_help())]
+    protocol: Path
+    """Protocol file to lock (checked on load as `serve --help` describes)."""
     out: Path = Path("study.lock")
     """The lock file to write (JSON). An existing one is kept unless --overwrite."""
     analysis: str | None = None
