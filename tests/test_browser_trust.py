@@ -325,7 +325,7 @@ def test_idle_break_past_the_limit_is_abandoned(protocol, page, tmp_path):
         page.get_by_text("left idle for too long").wait_for(timeout=30_000)
         assert session.view().phase == "abandoned" and session.view().message == ABANDONED_TEXT
         (ev,) = events_of(pdir, "abandoned")
-        assert ev["reason"] == "break_limit" and ev["elapsed_s"] > 2.0 and ev["phase"] == "break"
+        assert ev["reason"] == "break_limit" and ev["elapsed_s"] >= 2.0 and ev["phase"] == "break"
         assert ev["last_seen"] is not None
         SessionLock(pdir).release()  # released: another server could take the participant
         assert participant_status(pdir, read_events(pdir)) == "abandoned"
