@@ -17,6 +17,7 @@ def _commands() -> dict[str, type]:
     from study_server.analysis.report import AnalyzeConfig
     from study_server.bench import BenchConfig
     from study_server.copilot.simulate import SimulateConfig
+    from study_server.copilot.sweep import SweepConfig
     from study_server.copilot.train import PretrainConfig, TrainPilotConfig
     from study_server.gridworld.experiment import GridworldConfig
     from study_server.pendulum.landscape import PendulumConfig
@@ -32,6 +33,7 @@ def _commands() -> dict[str, type]:
         "train-pilot": TrainPilotConfig,
         "pretrain": PretrainConfig,
         "simulate": SimulateConfig,
+        "sweep": SweepConfig,
         "participant": ParticipantCommand,
         "export": ExportConfig,
         "verify": VerifyConfig,

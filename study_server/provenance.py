@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import os
 import subprocess
 import tempfile
@@ -84,3 +85,17 @@ def code_version() -> str:
         return version("study-server")
     except PackageNotFoundError:
         return "unknown"
+
+
+def source_sha256() -> str:
+    """sha256 of the ``study_server`` package's Python source as it is on disk (paths and bytes).
+
+    Names the code a process runs even where ``git_version`` cannot (uncommitted edits, an
+    installed copy without git): two processes with the same digest import the same code.
+    """
+    package = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted(package.rglob("*.py")):
+        digest.update(path.relative_to(package).as_posix().encode() + b"\0")
+        digest.update(hashlib.sha256(path.read_bytes()).digest())
+    return digest.hexdigest()

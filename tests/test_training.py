@@ -135,7 +135,7 @@ def test_copilot_pretraining_loop_learns_and_terminal_is_not_bootstrapped():
     np.testing.assert_array_equal(buf.next_obs[: ends[0]].numpy(), buf.obs[1 : ends[0] + 1].numpy())
 
 
-def test_simulate_tiny(tmp_path):
+def test_simulate_tiny(tmp_path, capsys):
     from study_server.analysis.simulation import SimulationRun, page_of
     from study_server.copilot.simulate import SimulateConfig
 
@@ -143,27 +143,41 @@ def test_simulate_tiny(tmp_path):
     if not full.exists():
         pytest.skip("no shipped full pilot")
     out = tmp_path / "sim.md"
+    ck = tmp_path / "ck"
     cfg = SimulateConfig(
         pilots=("sensor",), seeds=(0,), train_episodes=2, eval_episodes=2, max_steps=60,
-        train_eval_every=1, train_eval_episodes=1,
-        full_pilot=str(full), checkpoint_dir=str(tmp_path / "ck"), out=str(out), quiet=True,
+        train_eval_every=1, train_eval_episodes=1, workers=2,
+        full_pilot=str(full), checkpoint_dir=str(ck), out=str(out), quiet=True,
     )  # fmt: skip
     cfg.run()
+    assert (
+        "2 trainings: 0 finished before, 2 to train on 2 worker process(es)"
+        in capsys.readouterr().out
+    )
     text = out.read_text()
     assert "| sensor |" in text and "| full |" in text and "58.2" in text
     assert "| sensor | emp |" in text  # the outcome table
     assert "best of frozen evaluations every 1 episodes" in text
-    rows = out.with_suffix(".csv").read_text().splitlines()
-    assert len(rows) == 1 + 4  # full alone + sensor x {none, noemp, emp}
+    csv = out.with_suffix(".csv").read_bytes()
+    assert len(csv.splitlines()) == 1 + 4  # full alone + sensor x {none, noemp, emp}
     # The page is the renderer's of the two files written beside it, and of nothing else.
     assert text == page_of(out.with_suffix(".csv"))
     run = SimulationRun.read(out.with_suffix(".run.json"))
     assert run.seeds == (0,) and run.eval_episodes == 2 and run.max_steps == 60
     assert run.full_pilot == str(full) and len(run.full_pilot_sha256) == 64
-    assert (tmp_path / "ck" / "sensor_emp_s0.pt").exists()
-    # Reusing copilots trained with another c_emp would mislabel the table: refused.
-    with pytest.raises(SystemExit, match=r"sensor_emp_s0.pt: trained differently .*c_emp"):
-        replace(cfg, c_emp=0.01).run()
+    emp = sorted(ck.glob("sensor_emp_s0-*.pt"))
+    assert len(emp) == 1
+    # Again in one process: the copilots come from the cache, the evaluations run one after
+    # another here, and the table is the same to the byte.
+    replace(cfg, workers=1).run()
+    assert "2 trainings: 2 finished before, 0 to train" in capsys.readouterr().out
+    assert out.with_suffix(".csv").read_bytes() == csv
+    # Another c_emp is another emp copilot, trained beside the first (never mislabelled as it);
+    # the no-emp copilot is the same training and is reused.
+    replace(cfg, c_emp=0.01).run()
+    assert "2 trainings: 1 finished before, 1 to train" in capsys.readouterr().out
+    assert len(list(ck.glob("sensor_emp_s0-*.pt"))) == 2 and emp[0].exists()
+    assert len(list(ck.glob("sensor_noemp_s0-*.pt"))) == 1
 
 
 def test_pretrain_keeps_the_best_evaluated_weights(tmp_path):

@@ -3,9 +3,13 @@
 For each simulated pilot and seed: the pilot alone, the pilot with a copilot trained without the
 empowerment bonus (c_emp = 0) and with it, each evaluated frozen (no learning, no bonus, no
 exploration) for ``--eval-episodes`` episodes on evaluation seeds disjoint from training. Copilots
-are trained with ``PretrainConfig`` (the ``pretrain`` command's code path) or, with ``--reuse``
-(default on), loaded from ``--checkpoint-dir`` when a checkpoint of that name already exists, so
-``pretrain`` runs launched in parallel can feed one table. Writes the data (a CSV row per pilot,
+are trained with ``PretrainConfig`` (the ``pretrain`` command's code path) through the sweep
+runner (``copilot.sweep``): in parallel worker processes, each cached in ``--checkpoint-dir`` under
+its configuration's key, so a copilot already trained with the same settings and code (by this
+command, another simulate sharing its no-emp twins, or ``study-server sweep``) is reused, and an
+interrupted run goes on where it stopped. The evaluations run in parallel too, one cell (pilot,
+condition, seed) per task; the results are the same as one after another (one torch thread per
+process). Writes the data (a CSV row per pilot,
 condition and seed; a run record beside it) and the page ``study_server.analysis.simulation``
 renders from those two files: the table beside the paper's numbers, how episodes ended, and the
 full pilot's own success (its skill sets every number in the table).
@@ -13,7 +17,6 @@ full pilot's own success (its skill sets every number in the table).
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,10 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from study_server.analysis import simulation
-from study_server.analysis.simulation import SimulationRow, SimulationRun
+from study_server.analysis.simulation import CONDITIONS, SimulationRow, SimulationRun
 from study_server.copilot.agent import Copilot
-from study_server.copilot.checkpoint import command_line
+from study_server.copilot.checkpoint import command_line, sha256_file
 from study_server.copilot.full_pilot import make_pilot
+from study_server.copilot.sweep import parallel_map, plan, run_trainings
 from study_server.copilot.train import (
     DEFAULT_ALPHA,
     PretrainConfig,
@@ -33,9 +37,38 @@ from study_server.copilot.train import (
 )
 from study_server.provenance import atomic_write_bytes, startup_git_version
 
+# The table's conditions with a copilot: trained without the bonus, with it.
+COPILOT_CONDITIONS = tuple(c for c in CONDITIONS if c != "none")
 
-def copilot_path(checkpoint_dir: str, pilot: str, condition: str, seed: int) -> Path:
-    return Path(checkpoint_dir) / f"{pilot}_{condition}_s{seed}.pt"
+
+def copilot_stem(pilot: str, condition: str, seed: int) -> str:
+    """The name of a simulate copilot's checkpoint, before its cache key."""
+    return f"{pilot}_{condition}_s{seed}"
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One cell of the table to evaluate: a pilot, a copilot condition, a seed."""
+
+    pilot: str
+    condition: str
+    seed: int
+    checkpoint: str | None
+    """The copilot's checkpoint (None: the pilot alone)."""
+    full_pilot: str
+    eval_episodes: int
+    max_steps: int
+
+
+def evaluate_cell(cell: Cell) -> list[dict]:
+    """The frozen evaluation episodes of ``cell`` (in a worker process or this one)."""
+    set_threads()
+    pilot = make_pilot(cell.pilot, cell.full_pilot, cell.seed)
+    alpha = 1.0 if cell.pilot == "full" else DEFAULT_ALPHA[cell.pilot]
+    copilot = None if cell.checkpoint is None else Copilot.load(cell.checkpoint, seed=cell.seed)
+    return evaluate_with_copilot(
+        pilot, copilot, alpha, cell.eval_episodes, cell.seed, cell.max_steps
+    )
 
 
 @dataclass
@@ -69,9 +102,12 @@ class SimulateConfig:
     max_steps: int = 1000
     """Episode step limit."""
     checkpoint_dir: str = "runs/simulate"
-    """Where trained copilots go (and are reused from): <pilot>_<noemp|emp>_s<seed>.pt."""
+    """The trained copilots' cache: <pilot>_<noemp|emp>_s<seed>-<key>.pt (see copilot.sweep)."""
     reuse: bool = True
-    """Load a copilot from --checkpoint-dir instead of training it when the file exists."""
+    """Reuse a copilot already trained with the same configuration and code (--no-reuse trains
+    every copilot again)."""
+    workers: int | None = None
+    """Processes for the trainings and the evaluations (default: one per core; 1 = this one)."""
     out: str = "docs/results/simulation.md"
     """Markdown page; the CSV and the run record go beside it (same name, .csv and .run.json)."""
     quiet: bool = False
@@ -80,79 +116,65 @@ class SimulateConfig:
     def run(self) -> None:
         set_threads()
         t0 = time.time()
-        rows: list[SimulationRow] = []
-        full_sha = None
-        for s0 in self.seeds:
-            s = s0 + self.seed
-            full = make_pilot("full", self.full_pilot, s)
-            full_sha = full.sha256
-            rec = evaluate_with_copilot(full, None, 1.0, self.eval_episodes, s, self.max_steps)
-            rows.append(self._row("full", "none", s, rec, None))
-            self._log(rows[-1])
-            for pilot_name in self.pilots:
-                alpha = DEFAULT_ALPHA[pilot_name]
-                pilot = make_pilot(pilot_name, self.full_pilot, s)
-                rec = evaluate_with_copilot(
-                    pilot, None, alpha, self.eval_episodes, s, self.max_steps
+        seeds = [s0 + self.seed for s0 in self.seeds]
+        wanted = [(p, c, s) for s in seeds for p in self.pilots for c in COPILOT_CONDITIONS]
+        copilots = self._train(wanted)
+        cells = []
+        for s in seeds:
+            cells.append(self._cell("full", "none", s, None))
+            for pilot in self.pilots:
+                cells.append(self._cell(pilot, "none", s, None))
+                cells.extend(
+                    self._cell(pilot, c, s, copilots[pilot, c, s][0]) for c in COPILOT_CONDITIONS
                 )
-                rows.append(self._row(pilot_name, "none", s, rec, None))
-                self._log(rows[-1])
-                for condition in ("noemp", "emp"):
-                    copilot, train_info = self._copilot(pilot_name, condition, s)
-                    rec = evaluate_with_copilot(
-                        pilot, copilot, alpha, self.eval_episodes, s, self.max_steps
-                    )
-                    rows.append(self._row(pilot_name, condition, s, rec, train_info))
-                    self._log(rows[-1])
+        rows: list[SimulationRow] = []
+        for cell, rec in zip(cells, parallel_map(evaluate_cell, cells, self.workers), strict=True):
+            train = None
+            if cell.condition != "none":
+                train = self._train_info(*copilots[cell.pilot, cell.condition, cell.seed])
+            rows.append(self._row(cell.pilot, cell.condition, cell.seed, rec, train))
+            self._log(rows[-1])
+        full_sha = sha256_file(self.full_pilot) if seeds else None
         self._write(rows, full_sha, time.time() - t0)
 
-    def _copilot(self, pilot: str, condition: str, seed: int) -> tuple[Copilot, dict]:
-        path = copilot_path(self.checkpoint_dir, pilot, condition, seed)
-        c_emp = self.c_emp if condition == "emp" else 0.0
-        if self.reuse and path.exists():
-            copilot = Copilot.load(path, seed=seed)
-            manifest = json.loads(path.with_suffix(".json").read_text())
-            self._check_reused(path, manifest, pilot, c_emp, seed)
-        else:
-            cfg = PretrainConfig(
-                pilot=pilot, c_emp=c_emp,
-                episodes=self.train_episodes, steps=self.train_steps, seed=seed, out=str(path),
+    def _cell(self, pilot: str, condition: str, seed: int, path: Path | None) -> Cell:
+        return Cell(
+            pilot, condition, seed, None if path is None else str(path), self.full_pilot,
+            self.eval_episodes, self.max_steps,
+        )  # fmt: skip
+
+    def _train(self, wanted: list[tuple[str, str, int]]) -> dict[tuple, tuple[Path, dict]]:
+        """Every copilot of the table, trained in parallel unless already cached: by (pilot,
+        condition, seed), its checkpoint path and manifest."""
+        configs = [
+            PretrainConfig(
+                pilot=pilot, c_emp=self.c_emp if condition == "emp" else 0.0,
+                episodes=self.train_episodes, steps=self.train_steps, seed=seed,
                 estimator=self.estimator, full_pilot=self.full_pilot, max_steps=self.max_steps,
                 eval_every=self.train_eval_every, eval_episodes=self.train_eval_episodes,
                 quiet=self.quiet,
-            )  # fmt: skip
-            copilot, manifest = cfg.train(write=True)
-        info = {
+            )
+            for pilot, condition, seed in wanted
+        ]  # fmt: skip
+        stems = [copilot_stem(*w) for w in wanted]
+        trainings = plan(configs, self.checkpoint_dir, stems)
+        manifests = run_trainings(trainings, self.workers, retrain=not self.reuse)
+        return {w: (t.path, manifests[t.key]) for w, t in zip(wanted, trainings, strict=True)}
+
+    @staticmethod
+    def _train_info(path: Path, manifest: dict) -> dict:
+        selection = manifest.get("selection", {})
+        return {
             "train_episodes": manifest["episodes_done"],
             "train_steps": manifest["env_steps"],
             "train_success_last_100": manifest["success_rate_last_100"],
             "c_emp": manifest["config"]["c_emp"],
             "estimator": manifest["config"]["estimator"],
-            "selection": manifest.get("selection", {}).get("method", "last weights"),
-            "selected_episodes_trained": manifest.get("selection", {}).get(
-                "selected_episodes_trained"
-            ),
+            "selection": selection.get("method", "last weights"),
+            "selected_episodes_trained": selection.get("selected_episodes_trained"),
             "checkpoint": str(path),
-            "checkpoint_sha256": copilot.sha256,
+            "checkpoint_sha256": manifest["checkpoint_sha256"],
         }
-        return copilot, info
-
-    def _check_reused(self, path: Path, manifest: dict, pilot: str, c_emp: float, seed: int):
-        """A reused copilot must have been trained as this command would train it."""
-        config = manifest["config"]
-        want = {
-            "pilot": pilot, "c_emp": c_emp, "seed": seed, "max_steps": self.max_steps,
-            "full_pilot": self.full_pilot,
-        }  # fmt: skip
-        if c_emp > 0:
-            want["estimator"] = self.estimator
-        wrong = {k: (config.get(k), v) for k, v in want.items() if config.get(k) != v}
-        if wrong:
-            detail = ", ".join(f"{k} is {have!r}, not {v!r}" for k, (have, v) in wrong.items())
-            raise SystemExit(
-                f"{path}: trained differently from what this command asks ({detail}); "
-                "pass another --checkpoint-dir or --no-reuse"
-            )
 
     def _row(
         self, pilot: str, condition: str, seed: int, episodes: list[dict], train

@@ -1,0 +1,431 @@
+"""``study-server sweep``: many pretrainings in parallel, each trained once and found by its key.
+
+A pretraining (``PretrainConfig.train``) is a pure function of ``training_inputs``: every
+``PretrainConfig`` field that changes its result (alpha resolved; the full pilot by its sha256,
+not its path; not ``out``, ``quiet``, ``save_every``, nor the bonus's settings without a bonus or
+``eval_episodes`` without selection evaluations), the DQN config, and the code
+(``code_inputs``: the commit, the sha256 of the ``study_server`` source, torch / numpy /
+gymnasium / Box2D versions). The sha256 of those inputs is the training's cache key. Its
+checkpoint goes to ``<dir>/<stem>-<key[:12]>.pt``, with ``pretrain``'s manifest beside it plus
+``cache_key`` and ``cache_inputs``, so:
+
+- a finished training is never trained again: the manifest beside its path says ``complete``,
+  holds its key, and records the sha256 the checkpoint has (``finished``);
+- an interrupted sweep goes on where it stopped: the finished trainings are found, anything else
+  at a path (killed before its manifest was written, a manifest of other inputs, a checkpoint
+  that is not the one its manifest names) is trained again and overwritten.
+
+A dirty tree: the key holds the source's sha256 beside the commit, so trainings made with
+uncommitted edits to ``study_server/`` are cached under exactly that code, any further edit trains
+afresh, and the manifest's ``code_version`` says ``dirty`` as ``pretrain``'s does. Edits outside
+the package (tests, docs) change no training and do not enter the key.
+
+Where trainings run: in this process (``workers=1``), in worker processes (``spawn``: torch and
+``fork`` do not mix; one torch thread each, one worker per core by default), or as Ray tasks
+(``--ray-address``; the optional ``study-server[cluster]`` extra, imported only then). Workers only
+compute; this process writes every file (the checkpoint, then the manifest, each atomically: the
+manifest marks it finished), so a Ray node needs no shared disk and every training is written the
+same way. Each worker checks that it runs the code the key names (source sha256, libraries), and
+one training in a worker is bit-identical to the same training in this process (the same torch
+build on one thread; ``tests/test_sweep.py`` checks it).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, replace
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+from study_server.copilot.checkpoint import (
+    atomic_write_json,
+    command_line,
+    manifest_path,
+    qnet_bytes,
+    sha256_bytes,
+    sha256_file,
+)
+from study_server.copilot.full_pilot import NEEDS_FULL_PILOT
+from study_server.copilot.sweep_grid import GridError, load_grid
+from study_server.copilot.train import PretrainConfig, set_threads
+from study_server.provenance import atomic_write_bytes, source_sha256, startup_git_version
+
+# PretrainConfig fields that do not change what is trained (full_pilot enters by its sha256).
+NOT_IN_KEY = ("out", "quiet", "save_every", "full_pilot")
+# The bonus's settings (PretrainConfig.control): without a bonus (c_emp = 0) they change nothing,
+# so the no-emp copilot of runs that differ only in them is one training.
+BONUS_FIELDS = ("estimator", "n_rollouts", "horizon", "settled_velocity_iterations")
+# Libraries whose version can change a training's floating-point result.
+LIBRARIES = ("torch", "numpy", "gymnasium", "Box2D")
+MISSING_RAY = "--ray-address needs Ray: pip install 'study-server[cluster]'"
+
+
+def default_workers() -> int:
+    """The cores this process may run on (one training process per core)."""
+    count = getattr(os, "process_cpu_count", None)  # Python 3.13+
+    if count is not None:
+        return count() or 1
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def code_inputs() -> dict:
+    """What of the code decides a training's result (see the module docstring)."""
+    libraries = {}
+    for name in LIBRARIES:
+        try:
+            libraries[name] = version(name)
+        except PackageNotFoundError:
+            libraries[name] = None
+    return {
+        "commit": startup_git_version()["commit"],
+        "source_sha256": source_sha256(),
+        "libraries": libraries,
+    }
+
+
+def training_inputs(cfg: PretrainConfig, code: dict, full_pilot_sha256: str | None) -> dict:
+    """Everything ``cfg.train()`` depends on; its canonical JSON's sha256 is the cache key."""
+    config = {k: v for k, v in asdict(cfg).items() if k not in NOT_IN_KEY}
+    config["alpha"] = float(cfg.resolved_alpha())
+    # 0 and 0.0 are one training (TOML and the command line may give either).
+    config["c_emp"], config["lr"] = float(cfg.c_emp), float(cfg.lr)
+    if not cfg.control().uses_bonus:
+        config.update(dict.fromkeys(BONUS_FIELDS))
+    if cfg.eval_every <= 0:  # no selection evaluations: their size changes nothing
+        config["eval_episodes"] = None
+    return {
+        "config": config,
+        "dqn": cfg.dqn().to_dict(),
+        "full_pilot_sha256": full_pilot_sha256,
+        "code": code,
+    }
+
+
+def cache_key(inputs: dict) -> str:
+    return sha256_bytes(json.dumps(inputs, sort_keys=True, separators=(",", ":")).encode())
+
+
+@dataclass
+class Training:
+    """One training of a sweep: its config (``out`` = where it goes), inputs and key."""
+
+    config: PretrainConfig
+    inputs: dict
+    key: str
+
+    @property
+    def path(self) -> Path:
+        return Path(self.config.out)
+
+    @property
+    def name(self) -> str:
+        c = self.config
+        return f"{c.pilot} c_emp={c.c_emp:g} seed {c.seed} ({self.path.name})"
+
+
+@dataclass
+class TrainingResult:
+    """What a worker sends back: the checkpoint's bytes and its manifest (nothing written yet)."""
+
+    key: str
+    checkpoint: bytes
+    manifest: dict
+
+
+def default_stem(cfg: PretrainConfig) -> str:
+    return f"{cfg.pilot}_cemp{cfg.c_emp:g}_s{cfg.seed}"
+
+
+def plan(
+    configs: Sequence[PretrainConfig],
+    out_dir: str | os.PathLike,
+    stems: Sequence[str] | None = None,
+) -> list[Training]:
+    """The trainings of ``configs`` (same order), each at ``<out_dir>/<stem>-<key[:12]>.pt``.
+
+    Configs with one key share one ``Training`` (it is trained once). A full pilot that is not
+    there is a one-line SystemExit (its sha256 is part of the key).
+    """
+    code = code_inputs()
+    full_sha: dict[str, str] = {}
+    by_key: dict[str, Training] = {}
+    out: list[Training] = []
+    for i, cfg in enumerate(configs):
+        sha = None
+        if cfg.pilot in NEEDS_FULL_PILOT:
+            if cfg.full_pilot not in full_sha:
+                try:
+                    full_sha[cfg.full_pilot] = sha256_file(cfg.full_pilot)
+                except OSError as e:
+                    raise SystemExit(
+                        f"{cfg.full_pilot}: cannot read the full pilot's checkpoint (the "
+                        f"{cfg.pilot} pilot needs it): {e.strerror or e}"
+                    ) from None
+            sha = full_sha[cfg.full_pilot]
+        inputs = training_inputs(cfg, code, sha)
+        key = cache_key(inputs)
+        if key not in by_key:
+            stem = stems[i] if stems is not None else default_stem(cfg)
+            path = Path(out_dir) / f"{stem}-{key[:12]}.pt"
+            by_key[key] = Training(replace(cfg, out=str(path)), inputs, key)
+        out.append(by_key[key])
+    return out
+
+
+def finished(t: Training) -> dict | None:
+    """The manifest of ``t`` when its training is finished at ``t.path``, else None."""
+    try:
+        manifest = json.loads(manifest_path(t.path).read_text())
+        digest = sha256_file(t.path)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(manifest, dict):
+        return None
+    ok = manifest.get("complete") is True and manifest.get("cache_key") == t.key
+    return manifest if ok and manifest.get("checkpoint_sha256") == digest else None
+
+
+def train_one(t: Training, quiet: bool = False) -> TrainingResult:
+    """Train ``t`` here (in a worker or this process) and return its files' content."""
+    set_threads()
+    want = t.inputs["code"]
+    have = {"source_sha256": source_sha256(), "libraries": code_inputs()["libraries"]}
+    for what, value in have.items():
+        if value != want[what]:
+            raise RuntimeError(
+                f"this worker's code is not the code the sweep was keyed for ({what}: "
+                f"{value} here, {want[what]} in the key); run the same commit everywhere"
+            )
+    cfg = replace(t.config, quiet=True) if quiet else t.config
+    copilot, manifest = cfg.train(write=False)
+    data = qnet_bytes(copilot.learner.q)
+    if sha256_bytes(data) != manifest["checkpoint_sha256"]:
+        raise RuntimeError(f"{t.name}: checkpoint bytes differ from the trained weights' hash")
+    return TrainingResult(t.key, data, manifest)
+
+
+def write(t: Training, result: TrainingResult) -> dict:
+    """Write ``result`` at ``t.path``: the checkpoint, then the manifest (which marks it done).
+
+    The manifest is ``pretrain``'s, with this process's command line and code version (the
+    worker's code is checked to be the same) and the cache key and inputs.
+    """
+    manifest = {
+        **result.manifest,
+        "command": command_line(),
+        "code_version": startup_git_version(),
+        "cache_key": t.key,
+        "cache_inputs": t.inputs,
+    }
+    atomic_write_bytes(t.path, result.checkpoint)
+    atomic_write_json(manifest_path(t.path), manifest)
+    return manifest
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    """Worker processes forked from a fresh server process that has imported the training code
+    and run no torch op (``forkserver``), so a second pool in the same run starts at once; where
+    there is no forkserver (Windows), fresh interpreters (``spawn``)."""
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload([__name__])
+    else:
+        context = multiprocessing.get_context("spawn")
+    return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=set_threads)
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started and end the workers now (not after their current task)."""
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in list(getattr(pool, "_processes", {}).values()):
+        process.terminate()
+
+
+def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: int | None) -> list:
+    """``[fn(x) for x in items]`` in worker processes (in order); here when one worker does."""
+    workers = min(workers or default_workers(), len(items))
+    if workers <= 1:
+        return [fn(x) for x in items]
+    pool = _pool(workers)
+    try:
+        return list(pool.map(fn, items))
+    except BaseException:
+        _stop(pool)
+        raise
+    finally:
+        pool.shutdown()
+
+
+def _results_local(todo: list[Training], workers: int):
+    """(training, result or exception) as each training ends, in processes or here."""
+    if workers <= 1:
+        for t in todo:
+            try:
+                yield t, train_one(t)
+            except Exception as e:  # noqa: BLE001 - reported per training, the others go on
+                yield t, e
+        return
+    pool = _pool(workers)
+    try:
+        futures = {pool.submit(train_one, t, True): t for t in todo}
+        for future in as_completed(futures):
+            try:
+                yield futures[future], future.result()
+            except Exception as e:  # noqa: BLE001 - a worker that died fails its trainings
+                yield futures[future], e
+    except BaseException:
+        _stop(pool)
+        raise
+    finally:
+        pool.shutdown()
+
+
+def _results_ray(todo: list[Training], address: str, workers: int | None):
+    """(training, result or exception) as each Ray task ends."""
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit(MISSING_RAY) from None
+    started = not ray.is_initialized()
+    if started:
+        local = {"num_cpus": workers or default_workers(), "include_dashboard": False}
+        ray.init(address=address, log_to_driver=False, **(local if address == "local" else {}))
+    task = ray.remote(num_cpus=1, max_retries=0)(train_one)
+    pending = {task.remote(t, True): t for t in todo}
+    try:
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            t = pending.pop(ref)
+            try:
+                yield t, ray.get(ref)
+            except Exception as e:  # noqa: BLE001 - reported per training, the others go on
+                yield t, e
+    except BaseException:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_trainings(
+    trainings: Sequence[Training],
+    workers: int | None = None,
+    ray_address: str | None = None,
+    retrain: bool = False,
+    log: Callable[[str], None] = print,
+) -> dict[str, dict]:
+    """Train what is not finished (all with ``retrain``); returns every manifest by key.
+
+    Failed trainings are reported one line each (the traceback on stderr), the others go on;
+    then SystemExit names how many failed (the finished ones are cached: run again to retry).
+    """
+    unique = list({t.key: t for t in trainings}.values())
+    manifests: dict[str, dict] = {}
+    todo = []
+    for t in unique:
+        found = None if retrain else finished(t)
+        if found is None:
+            todo.append(t)
+        else:
+            manifests[t.key] = found
+    n = min(workers or default_workers(), max(len(todo), 1))
+    where = f"Ray at {ray_address}" if ray_address else f"{n} worker process(es)"
+    if len(todo) == 1 and not ray_address:
+        n, where = 1, "this process"
+    log(
+        f"{len(unique)} trainings: {len(manifests)} finished before, {len(todo)} to train"
+        + (f" on {where}" if todo else "")
+    )
+    t0 = time.time()
+    results = _results_ray(todo, ray_address, workers) if ray_address else _results_local(todo, n)
+    failed: list[str] = []
+    try:
+        for done, (t, result) in enumerate(results, 1):
+            if isinstance(result, BaseException):
+                failed.append(f"{t.name}: {_one_line(result)}")
+                log(f"[{done}/{len(todo)}] FAILED {failed[-1]}")
+                traceback.print_exception(result, file=sys.stderr)
+                continue
+            manifests[t.key] = m = write(t, result)
+            log(
+                f"[{done}/{len(todo)}] {t.name}: {m['episodes_done']} episodes, "
+                f"{m['env_steps']} steps in {m['wall_seconds']:.0f} s, success "
+                f"{m['success_rate']:.2f}, sha256 {m['checkpoint_sha256'][:12]}"
+            )
+    except KeyboardInterrupt:
+        raise SystemExit(
+            f"interrupted after {len(manifests)} of {len(unique)} trainings; "
+            "the same command goes on with the others"
+        ) from None
+    finally:
+        results.close()  # ends the workers if we leave early
+    if todo:
+        log(f"trained {len(todo) - len(failed)} in {time.time() - t0:.0f} s")
+    if failed:
+        raise SystemExit(
+            f"{len(failed)} of {len(unique)} trainings failed (the others are written; the same "
+            "command retries the failed ones): " + "; ".join(failed)
+        )
+    return manifests
+
+
+def _one_line(e: BaseException) -> str:
+    """``Type: message`` of a training's exception (a Ray task's: of its cause), one line."""
+    cause = getattr(e, "cause", None) or e
+    lines = str(cause).strip().splitlines()
+    return f"{type(cause).__name__}: {lines[-1] if lines else ''}"
+
+
+@dataclass
+class SweepConfig:
+    """Train a grid of copilots (one TOML file) in parallel; a finished training is never redone."""
+
+    grid: str
+    """The grid file: [base] settings and [grid] lists of pretrain flags (see analysis/sweeps/)."""
+    out: str = "runs/sweep"
+    """Folder of the checkpoints and manifests: <pilot>_cemp<c>_s<seed>-<key>.pt/.json."""
+    workers: int | None = None
+    """Training processes (default: one per core; 1 = in this process)."""
+    dry_run: bool = False
+    """List the trainings and which are finished, train nothing."""
+    ray_address: str | None = None
+    """Run each training as a task on this Ray cluster ("auto", "host:port", "ray://...", or
+    "local" to start one here with --workers CPUs); needs the study-server[cluster] extra and
+    this code (same commit) on every node."""
+    retrain: bool = False
+    """Train again even the trainings that are finished (they come out bit-identical)."""
+
+    def trainings(self) -> list[Training]:
+        try:
+            configs = load_grid(self.grid)
+        except GridError as e:
+            raise SystemExit(str(e)) from None
+        return plan(configs, self.out)
+
+    def run(self) -> None:
+        trainings = self.trainings()
+        if self.dry_run:
+            unique = list({t.key: t for t in trainings}.values())
+            configs = [asdict(t.config) for t in unique]
+            varying = [k for k in configs[0] if k != "out" and len({c[k] for c in configs}) > 1]
+            done = 0
+            for t, config in zip(unique, configs, strict=True):
+                state = "finished" if finished(t) is not None else "to train"
+                done += state == "finished"
+                values = " ".join(f"{k}={config[k]:g}" if isinstance(config[k], float) else
+                                  f"{k}={config[k]}" for k in varying)  # fmt: skip
+                print(f"{state:>9}  {t.path}  {values}")
+            print(f"{len(unique)} trainings in {self.grid}: {done} finished, {len(unique) - done} "
+                  "to train")  # fmt: skip
+            return
+        run_trainings(trainings, self.workers, self.ray_address, self.retrain)
