@@ -1,7 +1,8 @@
 """`study-server bench`: every speed figure the project promises, measured side by side in one run.
 
-Each section module (``sim``, ``dqn``, ``server``) has ``measure(cfg) -> list[Row]``; this module
-times nothing itself, it only runs the sections and prints one table.
+Each section module (``sim``, ``dqn``, ``server``, ``browser``, ``sweep``) has
+``measure(cfg) -> list[Row]``; this module times nothing itself, it only runs the sections and
+prints one table.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SECTIONS = ("sim", "dqn", "server", "browser")
+SECTIONS = ("sim", "dqn", "server", "browser", "sweep")
 
 
 @dataclass
@@ -58,7 +59,7 @@ class BenchConfig:
     """Measure speed: env step, empowerment bonus, copilot, DQN update, game loop, latency."""
 
     sections: tuple[str, ...] = SECTIONS
-    """Which sections to run (sim, dqn, server, browser)."""
+    """Which sections to run (sim, dqn, server, browser, sweep)."""
     quick: bool = False
     """Fewer repetitions (for smoke tests); the figures are noisier."""
     seed: int = 0

@@ -230,13 +230,18 @@ def write(t: Training, result: TrainingResult) -> dict:
     return manifest
 
 
+# Imported once by the forkserver: the training code, and what torch imports lazily at the first
+# optimizer step (torch._dynamo: about 800 modules, a second of CPU that every worker would pay).
+PRELOAD = (__name__, "torch._dynamo")
+
+
 def _pool(workers: int) -> ProcessPoolExecutor:
     """Worker processes forked from a fresh server process that has imported the training code
-    and run no torch op (``forkserver``), so a second pool in the same run starts at once; where
-    there is no forkserver (Windows), fresh interpreters (``spawn``)."""
+    and run no torch op (``forkserver``), so workers and a second pool in the same run start at
+    once; where there is no forkserver (Windows), fresh interpreters (``spawn``)."""
     if "forkserver" in multiprocessing.get_all_start_methods():
         context = multiprocessing.get_context("forkserver")
-        context.set_forkserver_preload([__name__])
+        context.set_forkserver_preload(list(PRELOAD))
     else:
         context = multiprocessing.get_context("spawn")
     return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=set_threads)
