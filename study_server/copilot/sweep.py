@@ -35,7 +35,9 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import signal
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -249,13 +251,16 @@ def _pool(workers: int) -> ProcessPoolExecutor:
 
 def _stop(pool: ProcessPoolExecutor) -> None:
     """Cancel what has not started and end the workers now (not after their current task)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
     pool.shutdown(wait=False, cancel_futures=True)
-    for process in list(getattr(pool, "_processes", {}).values()):
+    for process in processes:
         process.terminate()
 
 
 def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: int | None) -> list:
     """``[fn(x) for x in items]`` in worker processes (in order); here when one worker does."""
+    if workers is not None and workers < 1:
+        raise SystemExit(f"--workers must be at least 1, got {workers}")
     workers = min(workers or default_workers(), len(items))
     if workers <= 1:
         return [fn(x) for x in items]
@@ -334,6 +339,8 @@ def run_trainings(
     Failed trainings are reported one line each (the traceback on stderr), the others go on;
     then SystemExit names how many failed (the finished ones are cached: run again to retry).
     """
+    if workers is not None and workers < 1:
+        raise SystemExit(f"--workers must be at least 1, got {workers}")
     unique = list({t.key: t for t in trainings}.values())
     manifests: dict[str, dict] = {}
     todo = []
@@ -355,6 +362,7 @@ def run_trainings(
     results = _results_ray(todo, ray_address, workers) if ray_address else _results_local(todo, n)
     failed: list[str] = []
     try:
+        _interrupt_on_sigterm()  # `kill PID` ends the workers too, as Ctrl-C does
         for done, (t, result) in enumerate(results, 1):
             if isinstance(result, BaseException):
                 failed.append(f"{t.name}: {_one_line(result)}")
@@ -374,6 +382,7 @@ def run_trainings(
         ) from None
     finally:
         results.close()  # ends the workers if we leave early
+        _interrupt_on_sigterm(restore=True)
     if todo:
         log(f"trained {len(todo) - len(failed)} in {time.time() - t0:.0f} s")
     if failed:
@@ -382,6 +391,25 @@ def run_trainings(
             "command retries the failed ones): " + "; ".join(failed)
         )
     return manifests
+
+
+_SIGTERM_BEFORE: list = []
+
+
+def _interrupt_on_sigterm(restore: bool = False) -> None:
+    """While trainings run, SIGTERM raises KeyboardInterrupt (so the workers are ended, not left
+    to finish their trainings for nobody); ``restore`` puts the previous handler back."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    if restore:
+        if _SIGTERM_BEFORE:
+            signal.signal(signal.SIGTERM, _SIGTERM_BEFORE.pop())
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    _SIGTERM_BEFORE.append(signal.signal(signal.SIGTERM, interrupt))
 
 
 def _one_line(e: BaseException) -> str:
