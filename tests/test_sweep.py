@@ -27,6 +27,7 @@ from study_server.copilot.sweep import (
     finished,
     plan,
     run_trainings,
+    train_one,
     training_inputs,
 )
 from study_server.copilot.sweep_grid import GridError, load_grid, parse_grid
@@ -173,6 +174,10 @@ def test_a_training_that_fails_does_not_stop_the_others(tmp_path, full_pilot):
     # Again: the good one is found, only the broken one is tried (and fails) again.
     with pytest.raises(SystemExit, match=r"^1 of 2 trainings failed"):
         run_trainings(trainings, workers=1)
+    # A worker that runs other code than the key names refuses to train.
+    other_code = {**trainings[0].inputs["code"], "source_sha256": "0" * 64}
+    with pytest.raises(RuntimeError, match=r"worker's code is not the code the sweep was keyed"):
+        train_one(replace(trainings[0], inputs={**trainings[0].inputs, "code": other_code}))
     with pytest.raises(SystemExit, match=r"nothing.pt: cannot read the full pilot's checkpoint"):
         plan([replace(good, full_pilot=str(tmp_path / "nothing.pt"))], tmp_path / "out")
 

@@ -25,7 +25,7 @@ SECTION = "sweep"
 
 
 def _configs(full_pilot: Path, quick: bool) -> list[PretrainConfig]:
-    budget = {"episodes": 3, "max_steps": 200} if quick else {"episodes": 8, "max_steps": 400}
+    budget = {"episodes": 3, "max_steps": 200} if quick else {"episodes": 15, "max_steps": 400}
     return [
         PretrainConfig(
             pilot="laggy", c_emp=c_emp, seed=seed, full_pilot=str(full_pilot),

@@ -78,18 +78,22 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def code_inputs() -> dict:
-    """What of the code decides a training's result (see the module docstring)."""
-    libraries = {}
+def _libraries() -> dict[str, str | None]:
+    out: dict[str, str | None] = {}
     for name in LIBRARIES:
         try:
-            libraries[name] = version(name)
+            out[name] = version(name)
         except PackageNotFoundError:
-            libraries[name] = None
+            out[name] = None
+    return out
+
+
+def code_inputs() -> dict:
+    """What of the code decides a training's result (see the module docstring)."""
     return {
         "commit": startup_git_version()["commit"],
         "source_sha256": source_sha256(),
-        "libraries": libraries,
+        "libraries": _libraries(),
     }
 
 
@@ -199,7 +203,7 @@ def train_one(t: Training, quiet: bool = False) -> TrainingResult:
     """Train ``t`` here (in a worker or this process) and return its files' content."""
     set_threads()
     want = t.inputs["code"]
-    have = {"source_sha256": source_sha256(), "libraries": code_inputs()["libraries"]}
+    have = {"source_sha256": source_sha256(), "libraries": _libraries()}
     for what, value in have.items():
         if value != want[what]:
             raise RuntimeError(
