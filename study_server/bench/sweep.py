@@ -6,7 +6,8 @@ folder: one after another in this process (what four ``pretrain`` commands in a 
 one sweep on worker processes (one per core, at least 2), the workers' start-up included. Then the
 same sweep once more, where every training is found in the cache. The notes give the speed-up,
 whether the two ways made bit-identical checkpoints, and how busy the machine was (other
-processes share the cores).
+processes share the cores: the serial row's CPU seconds against its wall time say how much of a
+core it had).
 """
 
 from __future__ import annotations
@@ -36,13 +37,14 @@ def _configs(full_pilot: Path, quick: bool) -> list[PretrainConfig]:
     ]  # fmt: skip
 
 
-def _timed(configs: list[PretrainConfig], out: Path, workers: int) -> tuple[float, dict]:
-    """Wall seconds of the whole sweep (keys, cache look-up, workers, trainings, writes)."""
-    t0 = time.perf_counter()
+def _timed(configs: list[PretrainConfig], out: Path, workers: int) -> tuple[float, float, dict]:
+    """Wall and this process's CPU seconds of the whole sweep (keys, cache look-up, workers,
+    trainings, writes), and the checkpoints' sha256 by key."""
+    t0, cpu0 = time.perf_counter(), time.process_time()
     trainings = plan(configs, out)
     manifests = run_trainings(trainings, workers=workers, log=lambda _: None)
-    seconds = time.perf_counter() - t0
-    return seconds, {t.key: manifests[t.key]["checkpoint_sha256"] for t in trainings}
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    return seconds, cpu, {t.key: manifests[t.key]["checkpoint_sha256"] for t in trainings}
 
 
 def measure(cfg) -> list[Row]:
@@ -50,15 +52,15 @@ def measure(cfg) -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
         root = Path(tmp)
         configs = _configs(full_pilot_checkpoint(root), cfg.quick)
-        serial, serial_sha = _timed(configs, root / "serial", workers=1)
-        parallel, parallel_sha = _timed(configs, root / "parallel", workers=workers)
-        cached, _ = _timed(configs, root / "parallel", workers=workers)
+        serial, serial_cpu, serial_sha = _timed(configs, root / "serial", workers=1)
+        parallel, _, parallel_sha = _timed(configs, root / "parallel", workers=workers)
+        cached, _, _ = _timed(configs, root / "parallel", workers=workers)
     n = len(configs)
     same = "yes" if serial_sha == parallel_sha else "NO"
     load = f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
     return [
         Row(SECTION, f"{n} pretrainings one after another", "s", serial, None,
-            f"in this process; {load}"),
+            f"in this process, {serial_cpu:.1f} s of CPU (the rest: other processes); {load}"),
         Row(SECTION, f"the same {n} as one sweep, {workers} workers", "s", parallel, None,
             f"speed-up x{serial / parallel:.2f} over one after another, worker start-up included; "
             f"bit-identical checkpoints: {same}"),

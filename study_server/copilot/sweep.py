@@ -462,7 +462,9 @@ class SweepConfig:
                 values = " ".join(f"{k}={config[k]:g}" if isinstance(config[k], float) else
                                   f"{k}={config[k]}" for k in varying)  # fmt: skip
                 print(f"{state:>9}  {t.path}  {values}")
-            print(f"{len(unique)} trainings in {self.grid}: {done} finished, {len(unique) - done} "
-                  "to train")  # fmt: skip
+            # Grid points that differ only in settings the training does not read are one.
+            same = f" ({len(trainings)} grid points)" if len(trainings) > len(unique) else ""
+            print(f"{len(unique)} trainings in {self.grid}{same}: {done} finished, "
+                  f"{len(unique) - done} to train")  # fmt: skip
             return
         run_trainings(trainings, self.workers, self.ray_address, self.retrain)
