@@ -9,10 +9,10 @@ its configuration's key, so a copilot already trained with the same settings and
 command, another simulate sharing its no-emp twins, or ``study-server sweep``) is reused, and an
 interrupted run goes on where it stopped. The evaluations run in parallel too, one cell (pilot,
 condition, seed) per task; the results are the same as one after another (one torch thread per
-process). Writes the data (a CSV row per pilot,
-condition and seed; a run record beside it) and the page ``study_server.analysis.simulation``
-renders from those two files: the table beside the paper's numbers, how episodes ended, and the
-full pilot's own success (its skill sets every number in the table).
+process). Writes the data (a CSV row per pilot, condition and seed; a run record beside it) and
+the page ``study_server.analysis.simulation`` renders from those two files: the table beside the
+paper's numbers, how episodes ended, and the full pilot's own success (its skill sets every
+number in the table).
 """
 
 from __future__ import annotations
