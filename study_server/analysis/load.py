@@ -320,7 +320,7 @@ def _check_blocks(episodes: list[Episode], protocol: Protocol, record: Participa
 
 
 def survey_ids(protocol: Protocol, record: ParticipantRecord) -> list[str]:
-    return [it.id for it in protocol.survey_items(record.labels)]
+    return [it.id for it in protocol.survey_items(record.labels, record.comparison_reversed)]
 
 
 def _survey(pdir: Path, protocol: Protocol, record: ParticipantRecord) -> dict[str, int]:
@@ -334,8 +334,15 @@ def _survey(pdir: Path, protocol: Protocol, record: ParticipantRecord) -> dict[s
     answers = data.get("answers", data) if isinstance(data, dict) else None
     if not isinstance(answers, dict):
         raise _Excluded("corrupt", "survey.json has no answers object")
+    shown = data.get("comparison_reversed", record.comparison_reversed)
+    if shown != record.comparison_reversed:  # the answers would be mapped the wrong way round
+        raise _Excluded(
+            "corrupt",
+            f"survey.json says comparison_reversed={shown!r}, participant.json "
+            f"{record.comparison_reversed!r}",
+        )
     out: dict[str, int] = {}
-    items = protocol.survey_items(record.labels)
+    items = protocol.survey_items(record.labels, record.comparison_reversed)
     for it in items:
         v = answers.get(it.id)
         if v is None:

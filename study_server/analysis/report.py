@@ -124,7 +124,7 @@ def _figures(ds: Dataset, roles: tables.Roles, cfg: AnalyzeConfig, fdir: Path) -
             list(roles.conditions),
             names,
             comp,
-            tables.comparison_answers(ds),
+            tables.comparison_answers(ds, roles),
             fdir / "survey.png",
             scale=proto.survey_per_copilot[0].scale if items else 7,
         )
@@ -365,10 +365,12 @@ def _survey_md(ds, roles, t4, t4c) -> list[str]:
     ]
     cnote = [r["note"] for r in t4c.rows if r["note"]]
     comp = (
-        "### Comparison items\n\nAsked once; each item's wording puts the condition named first "
-        "in its *favours* column, so a high answer favours it whichever label the participant "
-        "saw. Row *all*: Cronbach's α of the pair and mean ± sd / mode over all answers to both "
-        "(the paper's one row).\n\n"
+        "### Comparison items\n\nAsked once. Half the participants read each item with its two "
+        "copilots swapped (counterbalanced order of mention); every answer is mapped so that a "
+        "high value favours the *favours* condition, whichever label it had and whichever copilot "
+        "the participant read first (an answer a on the k-point scale to an item naming the other "
+        "condition first counts as k + 1 - a). Row *all*: Cronbach's α of the pair and mean ± sd "
+        "/ mode over all answers to both (the paper's one row).\n\n"
         + t4c.markdown(ccols, cheads)
         + ("\n\n" + "; ".join(cnote) + "." if cnote else "")
     )

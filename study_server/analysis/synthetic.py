@@ -136,7 +136,8 @@ def write_participant(
     """A participant with the given episode ``outcomes`` per condition (``"practice"`` too).
 
     ``survey[condition][item id]`` are the per-copilot answers (mapped to the participant's
-    labels here, as the page does), ``comparison[item id]`` the comparison answers. The session
+    labels here, as the page does), ``comparison[item id]`` the comparison answers to the items
+    as written (a participant who reads them reversed answers k + 1 - v, as they would). The session
     stops after ``stop_after`` episodes (then no survey), or with a ``withdrawn`` event.
     Episode lengths: ``steps_of[outcome]`` (default 40 for a success, 30 otherwise).
     """
@@ -189,7 +190,9 @@ def write_participant(
             for cond, label in record.labels.items():
                 for item, v in survey[cond].items():
                     answers[f"{label}.{item}"] = int(v)
-            answers.update({k: int(v) for k, v in (comparison or {}).items()})
+            scale = {it.id: it.scale for it in protocol.survey_comparison}
+            for k, v in (comparison or {}).items():
+                answers[k] = scale[k] + 1 - int(v) if record.comparison_reversed else int(v)
             _write_survey(pdir, protocol, record, answers)
             rec.event("survey", answers=answers)
             phase.go("debrief", "submit_survey")
@@ -245,4 +248,5 @@ def _falling_steps(n: int, seed: int, pad_obs: float = 0.0):
 
 def _write_survey(pdir: Path, protocol: Protocol, record: ParticipantRecord, answers) -> None:
     # The same document a live Session writes.
-    write_survey(pdir, protocol, record, answers, protocol.survey_items(record.labels))
+    items = protocol.survey_items(record.labels, record.comparison_reversed)
+    write_survey(pdir, protocol, record, answers, items)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import io
-import string
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -25,7 +24,7 @@ from study_server.analysis.stats import (
     summarize,
 )
 from study_server.lander.env import OUTCOMES
-from study_server.server.protocol import Protocol
+from study_server.server.protocol import Protocol, slots
 
 Row = Mapping[str, str]
 
@@ -281,20 +280,30 @@ def survey_by_condition(ds: Dataset) -> dict[str, dict[str, dict[str, int]]]:
     return out
 
 
-def comparison_answers(ds: Dataset) -> dict[str, dict[str, int]]:
+def comparison_answers(ds: Dataset, roles: Roles) -> dict[str, dict[str, int]]:
+    """answers[item id][pid] of the comparison items, each mapped so that a high answer favours
+    ``roles.treatment``: an item the participant read naming the other condition first (as
+    written, or reversed for them: ``ParticipantRecord.comparison_reversed``) counts as
+    k + 1 - a on its k-point scale. Items that name no condition are kept as answered."""
     out: dict[str, dict[str, int]] = {}
     for p in ds.included:
         for it in p.protocol.survey_comparison:
-            if it.id in p.survey:
-                out.setdefault(it.id, {})[p.pid] = p.survey[it.id]
+            if it.id not in p.survey:
+                continue
+            a = p.survey[it.id]
+            first = shown_first(it.text, p.record.comparison_reversed)
+            favours = first is None or first == roles.treatment
+            out.setdefault(it.id, {})[p.pid] = a if favours else it.scale + 1 - a
     return out
 
 
-def comparison_direction(protocol: Protocol, item_id: str) -> str:
-    """Which condition a high answer favours: the first ``{condition}`` slot of the wording."""
-    it = next(i for i in protocol.survey_comparison if i.id == item_id)
-    slots = [f for _, f, _, _ in string.Formatter().parse(it.text) if f]
-    return slots[0] if slots else ""
+def shown_first(template: str, reversed_: bool) -> str | None:
+    """The condition a participant read first in a comparison item (a high answer favours it):
+    the template's first slot, or its second when the item was reversed for them."""
+    named = slots(template)
+    if not named:
+        return None
+    return named[1] if reversed_ and len(named) > 1 else named[0]
 
 
 def table4(ds: Dataset, roles: Roles) -> tuple[Table, Table]:
@@ -351,7 +360,7 @@ def table4(ds: Dataset, roles: Roles) -> tuple[Table, Table]:
         )
     per_item = Table("table4_survey", cols, rows)
 
-    comp = comparison_answers(ds)
+    comp = comparison_answers(ds, roles)
     citems = proto.survey_comparison if proto else ()
     ccols = (
         "item",
@@ -377,7 +386,7 @@ def table4(ds: Dataset, roles: Roles) -> tuple[Table, Table]:
             | {
                 "item": it.id,
                 "text": it.text,
-                "favours": comparison_direction(proto, it.id),
+                "favours": roles.treatment if slots(it.text) else "",
                 "n": str(s.n),
                 "mean": fmt(s.mean, 2),
                 "sd": fmt(s.sd, 2),

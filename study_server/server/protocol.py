@@ -7,6 +7,7 @@ every error names the file, the dotted key and the problem, e.g.
 File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
 
     name = "ave_lunar_lander"          # free text, stored with every participant
+    title = "Lunar Lander study"       # optional: the browser tab's title (default: name)
     seed = 2020                        # root of every per-participant seed
     labels = ["A", "B"]                # neutral copilot names, by block position
     counterbalance = "abba"            # AB / BA orders, balanced on completed participants
@@ -41,6 +42,7 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
     [survey]
     scale = 7
     anchors = ["strongly disagree", "strongly agree"]
+    counterbalance_comparison = true   # optional (default true): see Protocol.survey_items
     [[survey.per_copilot]]             # asked once for each copilot
     id = "control"
     text = "I had sufficient control over the lander's movement."
@@ -98,13 +100,34 @@ class BlockSpec:
 
 @dataclass(frozen=True)
 class SurveyItem:
-    """One Likert item. ``about`` is the copilot label the item is asked about (None: general)."""
+    """One Likert item. ``about`` is the copilot label the item is asked about (None: general);
+    ``reversed``: a comparison item shown with its two copilots swapped (``reverse_slots``)."""
 
     id: str
     text: str
     scale: int = 7
     about: str | None = None
     anchors: tuple[str, str] = ("strongly disagree", "strongly agree")
+    reversed: bool = False
+
+
+def slots(text: str) -> list[str]:
+    """The ``{condition}`` slots of a template, in reading order."""
+    return [f for _, f, _, _ in string.Formatter().parse(text) if f]
+
+
+def reverse_slots(text: str) -> str:
+    """The template with its two condition slots swapped: "{emp} to {noemp}" -> "{noemp} to
+    {emp}" (the protocol checks that every comparison template names two conditions once)."""
+    first, second = slots(text)[:2]
+    swap = {first: second, second: first}
+    out = []
+    for literal, name, spec, conv in string.Formatter().parse(text):
+        out.append(literal.replace("{", "{{").replace("}", "}}"))
+        if name is not None:
+            out.append("{" + swap.get(name, name) + (f"!{conv}" if conv else ""))
+            out.append((f":{spec}" if spec else "") + "}")
+    return "".join(out)
 
 
 @dataclass(frozen=True)
@@ -127,6 +150,14 @@ class Protocol:
     empowerment: EmpowermentConfig  # the rollouts; each condition names its estimator
     seed: int
     root: Path = field(default=Path("."))
+    title: str = ""  # the browser tab's title ("" = the name)
+    # Half the participants read every comparison item with its copilots swapped
+    # (ParticipantRecord.comparison_reversed); False: everyone reads them as written.
+    counterbalance_comparison: bool = True
+
+    @property
+    def page_title(self) -> str:
+        return self.title or self.name
 
     @property
     def condition_names(self) -> tuple[str, ...]:
@@ -148,13 +179,18 @@ class Protocol:
         names = self.condition_names
         return (names, tuple(reversed(names)))
 
-    def survey_items(self, labels: dict[str, str]) -> tuple[SurveyItem, ...]:
-        """The survey a participant sees, given their ``labels`` (condition -> neutral name).
+    def survey_items(
+        self, labels: dict[str, str], comparison_reversed: bool = False
+    ) -> tuple[SurveyItem, ...]:
+        """The survey a participant sees, given their ``labels`` (condition -> neutral name) and
+        the direction of their comparison items (``ParticipantRecord.comparison_reversed``).
 
         Per-copilot items are repeated for each copilot in label order with ids
         ``"<label>.<item id>"`` and ``about=<label>``; comparison items get their ``{condition}``
         slots filled with labels, so the answer always means the same thing about the conditions
-        (e.g. higher = prefers ``emp``) whichever label a participant saw.
+        whichever label a participant saw. Reversed, a comparison item's two slots are swapped
+        ("copilot {noemp} to copilot {emp}"; same id, ``reversed=True``): its answer a on a
+        scale of k then means what k + 1 - a means as written (``analysis.tables`` maps it).
         """
         items: list[SurveyItem] = []
         by_label = sorted(labels.items(), key=lambda kv: self.labels.index(kv[1]))
@@ -162,7 +198,11 @@ class Protocol:
             for it in self.survey_per_copilot:
                 items.append(SurveyItem(f"{label}.{it.id}", it.text, it.scale, label, it.anchors))
         for it in self.survey_comparison:
-            items.append(SurveyItem(it.id, it.text.format(**labels), it.scale, None, it.anchors))
+            template = reverse_slots(it.text) if comparison_reversed else it.text
+            text = template.format(**labels)
+            items.append(
+                SurveyItem(it.id, text, it.scale, None, it.anchors, reversed=comparison_reversed)
+            )
         return tuple(items)
 
 
@@ -268,6 +308,7 @@ def load_protocol(
     name = top.get("name", str)
     if not name.strip():
         raise top.fail("name", "must not be empty")
+    title = top.get("title", str, default="").strip()
     seed = top.integer("seed", lo=0)
     pause_s = top.number("pause_s", lo=0.0)
     counterbalance = top.get("counterbalance", str)
@@ -325,8 +366,19 @@ def load_protocol(
     if len(anchors_raw) != 2 or not all(isinstance(a, str) for a in anchors_raw):
         raise survey_t.fail("anchors", f"must be two strings (low, high), got {anchors_raw!r}")
     anchors = (anchors_raw[0], anchors_raw[1])
+    counterbalance_comparison = survey_t.get("counterbalance_comparison", bool, default=True)
     per_copilot = _items(survey_t, "per_copilot", scale, anchors, conditions)
     comparison = _items(survey_t, "comparison", scale, anchors, conditions)
+    if counterbalance_comparison:
+        for i, it in enumerate(comparison):
+            named = slots(it.text)
+            if len(named) != 2 or len(set(named)) != 2:
+                a, b = conditions
+                raise ProtocolError(
+                    f"{file}: survey.comparison[{i}].text: counterbalance_comparison swaps its "
+                    f"two copilots, so it must name two conditions once each (e.g. "
+                    f"'copilot {{{a}}} to copilot {{{b}}}'), got {named}"
+                )
     ids = [it.id for it in per_copilot + comparison]
     dup = sorted({i for i in ids if ids.count(i) > 1})
     if dup:
@@ -351,6 +403,8 @@ def load_protocol(
         empowerment=empowerment,
         seed=seed,
         root=base,
+        title=title,
+        counterbalance_comparison=counterbalance_comparison,
     )
 
 
@@ -399,10 +453,10 @@ def _items(
         if not item_id or not all(c.isalnum() or c in "_-" for c in item_id):
             raise t.fail("id", f"must be a non-empty word (letters, digits, _ -), got {item_id!r}")
         text = t.get("text", str)
-        slots = {f for _, f, _, _ in string.Formatter().parse(text) if f is not None}
-        if key == "per_copilot" and slots:
-            raise t.fail("text", f"per-copilot items take no {{slots}}, got {sorted(slots)}")
-        unknown = slots - set(conditions)
+        used = {f for _, f, _, _ in string.Formatter().parse(text) if f is not None}
+        if key == "per_copilot" and used:
+            raise t.fail("text", f"per-copilot items take no {{slots}}, got {sorted(used)}")
+        unknown = used - set(conditions)
         if unknown:
             raise t.fail("text", f"unknown condition slot(s) {sorted(unknown)}")
         t.done()

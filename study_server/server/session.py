@@ -43,9 +43,10 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
@@ -67,6 +68,7 @@ from study_server.server.game_loop import (
     run_episode,
 )
 from study_server.server.plan import Slot, derive_seed, episode_plan
+from study_server.server.progress import time_left_s
 from study_server.server.protocol import Protocol, SurveyItem
 from study_server.server.recorder import Recorder, read_events
 from study_server.server.storage import (
@@ -76,7 +78,7 @@ from study_server.server.storage import (
     inside,
     read_withdrawal,
 )
-from study_server.server.survey import check_answers, write_survey
+from study_server.server.survey import check_answer, check_answers, draft_answers, write_survey
 
 log = logging.getLogger(__name__)
 
@@ -159,6 +161,11 @@ class SessionView:
     message: str  # the page's text; in BREAK and PLAYING only a notice (the page draws the rest)
     survey: tuple[SurveyItem, ...] = ()
     failed: bool = False  # the server failed this session: the page shows ``message`` alone
+    survey_answers: dict[str, int] = field(default_factory=dict)  # SURVEY: given so far
+    last_outcome_block: str | None = None  # the block title of the episode ``last_outcome`` ended
+    plan_episode: int = 0  # 1-based over the whole session: the next (BREAK) or current episode
+    plan_episodes: int = 0  # episodes in the whole session
+    time_left_s: float | None = None  # BREAK: roughly how long the rest of the session takes
 
 
 @dataclass(frozen=True)
@@ -199,7 +206,7 @@ class Session:
         self.clock: Clock = clock or RealClock()
         self.keys: KeySource = keys or LatestKeys()
         self.plan = episode_plan(protocol, record)
-        self.survey_items = protocol.survey_items(record.labels)
+        self.survey_items = protocol.survey_items(record.labels, record.comparison_reversed)
         self.error: BaseException | None = None  # set when the worker failed (see _work)
 
         self._lock = threading.RLock()
@@ -216,6 +223,8 @@ class Session:
         self._prepared: _Prepared | None = None
         self._terrain: Terrain | None = None
         self._outcomes: list[tuple[int, str | None, str]] = []  # (block, label, outcome)
+        self._end_times: list[float] = []  # wall time of each episode's end (the pace, progress)
+        self._draft: dict[str, int] = {}  # SURVEY: the answers given so far (survey_answer events)
         self._fault: str | None = None  # what the page says after a failed job (see _work)
         self._finetune_failed = False  # the last fine-tune failed; the BREAK page says so
         self._copilots = {
@@ -297,6 +306,18 @@ class Session:
             self._ready = False
             self._fire(Event.PRESS_START)
             self._submit(self._play)
+            return True
+
+    def answer_survey(self, item_id: str, value: int) -> bool:
+        """One survey answer as it is given: recorded (``survey_answer``), shown again after a
+        reload. False outside the survey; SurveyError for an unknown item or a value off-scale."""
+        with self._lock:
+            if self._phase != Phase.SURVEY:
+                log.debug("%s: survey answer ignored in %s", self.participant_id, self._phase)
+                return False
+            item, value = check_answer(self.survey_items, item_id, value)
+            self.recorder.event("survey_answer", item=item, value=value)
+            self._draft[item] = value
             return True
 
     def submit_survey(self, answers: dict[str, int]) -> bool:
@@ -398,11 +419,19 @@ class Session:
         can_start = (
             phase == Phase.BREAK and self._ready and not self._training and self._fault is None
         )
+        survey = phase == Phase.SURVEY
+        last_block = self._outcomes[-1][0] if self._outcomes else None
+        left = None
+        if phase == Phase.BREAK:
+            left = time_left_s(
+                self._end_times, self.plan[self._pos :], self.protocol.pause_s,
+                len(self.survey_items),
+            )  # fmt: skip
         return SessionView(
             participant_id=self.participant_id,
             phase=phase,
             block_index=slot.block if slot else None,
-            block_title=self._block_title(slot) if slot else None,
+            block_title=self._block_title(slot.block) if slot else None,
             copilot_label=slot.label if slot else None,
             episode=slot.episode if slot else 0,
             episodes_in_block=slot.episodes if slot else 0,
@@ -410,14 +439,19 @@ class Session:
             training=training,
             can_start=can_start,
             message=self._message(phase),
-            survey=self.survey_items if phase == Phase.SURVEY else (),
+            survey=self.survey_items if survey else (),
             failed=self._fault is not None,
+            survey_answers=dict(self._draft) if survey else {},
+            last_outcome_block=self._block_title(last_block) if last_block is not None else None,
+            plan_episode=slot.index + 1 if slot else 0,
+            plan_episodes=len(self.plan),
+            time_left_s=left,
         )
 
-    def _block_title(self, slot: Slot) -> str:
-        if slot.condition is None:
+    def _block_title(self, block: int) -> str:
+        if block == 0:
             return "Practice"
-        return f"Block {slot.block} of {len(self.record.order)}"
+        return f"Block {block} of {len(self.record.order)}"
 
     def _message(self, phase: Phase) -> str:
         texts = self.protocol.texts
@@ -594,6 +628,7 @@ class Session:
             pending = PendingFinetune(cc.name, key, result.steps)
         with self._lock:
             self._outcomes.append((slot.block, slot.label, result.outcome))
+            self._end_times.append(time.time())
             self._last_outcome = result.outcome
             self._pos += 1
             self._attempt = 1
@@ -649,6 +684,7 @@ class Session:
         pending = None
         for cc in self._copilots.values():
             pending = cc.restore(events) or pending
+        self._draft = draft_answers(events, self.survey_items)
         self._resume_phase(phase)
         return pending
 
@@ -683,6 +719,7 @@ class Session:
             ]
             self._attempt = max(tried, default=0) + 1
         self._outcomes = [(e["block"], e.get("label"), e["outcome"]) for e in ends]
+        self._end_times = [float(e["t"]) for e in ends if isinstance(e.get("t"), int | float)]
         self._last_outcome = ends[-1]["outcome"] if ends else None
 
     def _resume_phase(self, recorded: Phase) -> None:

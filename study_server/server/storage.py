@@ -257,6 +257,9 @@ class ParticipantRecord:
     protocol_name: str
     code_version: str
     created: str
+    # The comparison items are shown with their two copilots swapped (Protocol.survey_items);
+    # records written before this field existed read as False (the wording as written).
+    comparison_reversed: bool = False
 
     @property
     def number(self) -> int:
@@ -288,6 +291,9 @@ class ParticipantRecord:
         if not set(order) <= set(labels):
             raise ValueError(f"field 'labels' lacks {sorted(set(order) - set(labels))}")
         seeds = get("seeds", dict, lambda v: all(isinstance(x, int) for x in v.values()))
+        reversed_ = d.get("comparison_reversed", False)
+        if not isinstance(reversed_, bool):
+            raise ValueError(f"field 'comparison_reversed' is malformed: {_short(reversed_)}")
         return cls(
             id=get("id", str, PID_RE.match),
             token_sha256=get("token_sha256", str, SHA256_RE.match),
@@ -298,6 +304,7 @@ class ParticipantRecord:
             protocol_name=get("protocol_name", str),
             code_version=get("code_version", str),
             created=get("created", str),
+            comparison_reversed=reversed_,
         )
 
 
@@ -413,6 +420,31 @@ def choose_order(
     return tied[(protocol.seed + number) % len(tied)]
 
 
+def choose_comparison_reversed(
+    protocol: Protocol,
+    number: int,
+    order: tuple[str, ...],
+    others: list[tuple[tuple[str, ...], bool, str]],
+) -> bool:
+    """Whether participant ``number`` (given ``order``) reads the comparison items reversed;
+    ``others`` are (order, reversed, status) of the protocol's other participants.
+
+    Balanced within each order (so direction and order are crossed), as ``choose_order`` is:
+    fewer completed participants, then fewer in progress; a remaining tie alternates with
+    (protocol seed + number // 2), so two consecutive participants (who get different orders)
+    also get different directions. Always False when the protocol does not counterbalance.
+    """
+    if not protocol.counterbalance_comparison:
+        return False
+    same = [(r, s) for o, r, s in others if o == order]
+    done = Counter(r for r, s in same if s == "done")
+    running = Counter(r for r, s in same if s not in ("done", "withdrawn"))
+    key = {r: (done[r], running[r]) for r in (False, True)}
+    best = min(key.values())
+    tied = [r for r in (False, True) if key[r] == best]
+    return tied[(protocol.seed + number // 2) % len(tied)]
+
+
 class ParticipantStore:
     """All participants under ``root`` (e.g. ``participants/``)."""
 
@@ -451,12 +483,15 @@ class ParticipantStore:
             numbers = self._numbers()
             number = (numbers[-1] + 1) if numbers else 1
             pid = f"P{number:03d}"
-            others = [
-                (r.order, self.status(r.id))
-                for r in self.list()
-                if r.protocol_name == protocol.name
-            ]
-            order = choose_order(protocol, number, others)
+            mine = [r for r in self.list() if r.protocol_name == protocol.name]
+            statuses = {r.id: self.status(r.id) for r in mine}
+            order = choose_order(protocol, number, [(r.order, statuses[r.id]) for r in mine])
+            reversed_ = choose_comparison_reversed(
+                protocol,
+                number,
+                order,
+                [(r.order, r.comparison_reversed, statuses[r.id]) for r in mine],
+            )
             token = secrets.token_urlsafe(16)
             record = ParticipantRecord(
                 id=pid,
@@ -469,6 +504,7 @@ class ParticipantStore:
                 protocol_name=protocol.name,
                 code_version=code_version(),
                 created=datetime.now(UTC).isoformat(timespec="seconds"),
+                comparison_reversed=reversed_,
             )
             pdir = self.root / pid
             pdir.mkdir()
@@ -483,6 +519,7 @@ class ParticipantStore:
                 participant=pid,
                 order=list(order),
                 labels=record.labels,
+                comparison_reversed=reversed_,
                 protocol_sha256=protocol.sha256,
                 protocol_name=protocol.name,
                 code_version=record.code_version,
@@ -493,7 +530,12 @@ class ParticipantStore:
     def _write_assignments(self) -> None:
         records, problems = self.scan()
         data = {
-            r.id: {"order": list(r.order), "protocol_name": r.protocol_name, "created": r.created}
+            r.id: {
+                "order": list(r.order),
+                "comparison_reversed": r.comparison_reversed,
+                "protocol_name": r.protocol_name,
+                "created": r.created,
+            }
             for r in records
         }
         # A participant whose record cannot be read keeps its previous entry: this copy is then

@@ -1,4 +1,6 @@
-"""The survey's answers: checked against the items a participant saw, and written to survey.json."""
+"""The survey's answers: checked against the items a participant saw, each one recorded as it is
+given (a ``survey_answer`` event, so a reload or a server restart puts it back), and the whole
+submission written to survey.json."""
 
 from __future__ import annotations
 
@@ -29,8 +31,8 @@ def write_survey(
     answers: dict[str, int],
     items: tuple[SurveyItem, ...],
 ) -> None:
-    """Write ``survey.json`` atomically: the answers with every item's text, label and condition
-    (so the file is readable without the protocol; docs/data-format.md)."""
+    """Write ``survey.json`` atomically: the answers with every item's text, label, condition
+    and direction (so the file is readable without the protocol; docs/data-format.md)."""
     by_label = {label: cond for cond, label in record.labels.items()}
     atomic_write_json(
         pdir / "survey.json",
@@ -39,6 +41,7 @@ def write_survey(
             "protocol_sha256": protocol.sha256,
             "submitted": datetime.now(UTC).isoformat(timespec="seconds"),
             "labels": record.labels,
+            "comparison_reversed": record.comparison_reversed,
             "answers": answers,
             "items": [
                 {
@@ -47,11 +50,40 @@ def write_survey(
                     "scale": it.scale,
                     "about": it.about,
                     "condition": by_label.get(it.about) if it.about else None,
+                    "reversed": it.reversed,
                 }
                 for it in items
             ],
         },
     )
+
+
+def check_answer(items: tuple[SurveyItem, ...], item_id: object, value: object) -> tuple[str, int]:
+    """One answer as the page sent it, checked: (item id, value); SurveyError naming it if the
+    item is not in this survey or the value is not on its scale (the page is not trusted)."""
+    item = next((it for it in items if it.id == item_id), None)
+    if item is None:
+        raise SurveyError([], [f"{str(item_id)[:40]!r} (no such item)"])
+    ok = isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= item.scale
+    if not ok:
+        raise SurveyError([], [f"{item.id}={str(value)[:20]!r} (must be 1..{item.scale})"])
+    return item.id, int(value)
+
+
+def draft_answers(events: list[dict], items: tuple[SurveyItem, ...]) -> dict[str, int]:
+    """The answers given so far on the survey page (``survey_answer`` events since it was last
+    entered; the latest per item), as a reload or a resumed session shows them again."""
+    draft: dict[str, int] = {}
+    for e in events:
+        if e.get("type") == "phase" and e.get("phase") == "survey":
+            draft = {}
+        elif e.get("type") == "survey_answer":
+            try:
+                item, value = check_answer(items, e.get("item"), e.get("value"))
+            except SurveyError:
+                continue  # cannot come from our writer (it checks first); never shown
+            draft[item] = value
+    return draft
 
 
 def check_answers(items: tuple[SurveyItem, ...], answers: dict[str, int]) -> dict[str, int]:
