@@ -3,7 +3,7 @@ VENV  := .venv
 PY    := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: serve test lint bench clean-venv
+.PHONY: serve test lint bench screenshots clean-venv
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -23,6 +23,11 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/study-server bench
+
+# docs/screenshots/*.png: what a participant sees at each step (a real browser, the real server).
+screenshots: $(STAMP)
+	bash scripts/ensure-chromium.sh
+	STUDY_SCREENSHOTS=1 $(VENV)/bin/pytest tests/test_participant_pages.py -k screenshots
 
 clean-venv:
 	rm -rf $(VENV)

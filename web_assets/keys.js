@@ -27,12 +27,20 @@
     "KeyW", "KeyA", "KeyS", "KeyD", "KeyQ", "KeyE", "Space", "PageUp", "PageDown",
   ]);
   const START = new Set(["Space", "Enter", "NumpadEnter"]);
+  // On a text page (consent, instructions, survey, ...: the server says which, see `mode`) these
+  // also scroll the page's open window; we scroll it ourselves, so Space never presses the
+  // focused button and viser's camera never sees an arrow key. The payloads are the same on
+  // every page (a page told late that it shows a break still starts the episode).
+  const SCROLL = new Set(["ArrowUp", "ArrowDown", "PageUp", "PageDown", "Space", "Home", "End"]);
+  const LINE_PX = 40;
   const POINTER_EVENTS = [
     "pointerdown", "pointermove", "pointerup", "mousedown", "mousemove", "mouseup",
     "wheel", "dblclick", "contextmenu", "touchstart", "touchmove", "touchend",
   ];
 
-  const state = { uuid: null, bits: {}, mask: 0, seq: 0, held: new Set(), lastRttMs: null };
+  const state = {
+    uuid: null, bits: {}, mask: 0, seq: 0, held: new Set(), lastRttMs: null, mode: "text",
+  };
 
   function now() {
     return performance.timeOrigin + performance.now();
@@ -75,11 +83,35 @@
     return mask;
   }
 
+  function scroller() {
+    // The open modal's scrolling box (viser shows every text page in one).
+    const boxes = document.querySelectorAll(".mantine-Modal-content");
+    for (let i = boxes.length - 1; i >= 0; i--) {
+      if (boxes[i].offsetParent !== null) return boxes[i];
+    }
+    return null;
+  }
+
+  function scrollPage(ev) {
+    const box = scroller();
+    if (!box) return;
+    const page = box.clientHeight * 0.85;
+    const by = {
+      ArrowUp: -LINE_PX, ArrowDown: LINE_PX, PageUp: -page, PageDown: page,
+      Space: ev.shiftKey ? -page : page, Home: -box.scrollHeight, End: box.scrollHeight,
+    }[ev.code];
+    box.scrollBy({ top: by, behavior: "instant" });
+  }
+
   function onKeyDown(ev) {
     // Typing a participant code in a text box must work normally.
     if (isFormTarget(ev.target)) return;
     const t = now();
-    if (BLOCKED.has(ev.code) || START.has(ev.code)) {
+    if (state.mode === "text" && SCROLL.has(ev.code)) {
+      ev.preventDefault();
+      ev.stopPropagation();
+      scrollPage(ev); // and the payloads below as on any page: the server decides what counts
+    } else if (BLOCKED.has(ev.code) || START.has(ev.code)) {
       ev.preventDefault();
       ev.stopPropagation();
     }
@@ -150,6 +182,10 @@
     // The server pings with its clock; we answer at once so it can time the round trip.
     ping: function (serverMs) {
       send({ k: "pong", sent: serverMs });
+    },
+    // "game" (a break or an episode: the keys fly) or "text" (the keys scroll the page).
+    mode: function (mode) {
+      state.mode = mode === "game" ? "game" : "text";
     },
     // After a typed participant code is accepted, keep it in the URL so a reload resumes.
     remember: function (token) {

@@ -18,6 +18,7 @@ Threads, and what each may do:
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import signal
@@ -35,13 +36,14 @@ from study_server.server.protocol import Protocol, load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session
 from study_server.server.storage import (
+    PID_RE,
     EventLogMissing,
     ParticipantBusy,
     ParticipantStore,
     ParticipantWithdrawn,
 )
 from study_server.server.survey import SurveyError
-from study_server.web.keys import KeyBridge, KeyMessage
+from study_server.web.keys import KeyBridge, KeyMessage, run_js
 from study_server.web.pages import Pages
 from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
 
@@ -49,6 +51,10 @@ log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_PROTOCOL = REPO / "protocols" / "ave_lunar_lander.toml"
+PAGE_JS = REPO / "web_assets" / "page.js"
+# The control panel (the HUD) is docked beside the play area, never over it: the canvas is the
+# rest of the window and the camera fits the world into it (scene.fit_fov).
+HUD_WIDTH_PX = 220
 
 
 class ClientApp:
@@ -74,8 +80,13 @@ class ClientApp:
         self._hello_info: dict[str, Any] = {}
 
         configure_client(client)
-        client.camera.on_update(self._on_camera)
+        run_js(
+            client,
+            PAGE_JS.read_text(encoding="utf-8")
+            + f"\nwindow.__avePage.configure({json.dumps({'title': app.protocol.page_title})});",
+        )
         self.renderer = SceneRenderer(client)
+        client.camera.on_update(self._on_camera)
         self.pages = Pages(client, self, self.post)
         self.pages.show_connecting()
         self.bridge = KeyBridge(client, self._on_key)
@@ -140,6 +151,7 @@ class ClientApp:
 
     def _on_camera(self, camera: viser.CameraHandle) -> None:
         # The window was resized: keep the whole world in view.
+        self.renderer.set_aspect(camera.aspect)
         fov = fit_fov(camera.aspect)
         if abs(fov - camera.fov) > 1e-3:
             camera.fov = fov
@@ -271,6 +283,16 @@ class ClientApp:
         if self.session is not None:
             self.session.finish_instructions()
 
+    def answer_survey(self, item_id: str, value: int) -> str | None:
+        if self.session is None:
+            return "The session is not connected; please reload the page."
+        try:
+            self.session.answer_survey(item_id, value)
+        except SurveyError as e:
+            log.warning("client %s: survey answer refused: %s", self.client.client_id, e)
+            return "That answer could not be saved; please choose it again."
+        return None
+
     def submit_survey(self, answers: dict[str, int]) -> str | None:
         if self.session is None:
             return "The session is not connected; please reload the page."
@@ -290,10 +312,16 @@ class ClientApp:
 
     def submit_code(self, code: str) -> str | None:
         if not code:
-            return "Please type your participant code."
+            return "Please type the access code from your link."
+        known = self.app.store.by_token(code) is not None
+        if not known and PID_RE.match(code.upper()):
+            return (
+                f"{code.upper()} is your participant ID (the one you quote), not the access "
+                "code. The access code is the long code at the end of your link, after ?p=."
+            )
         # The URL learns the code before the next page is drawn, so a reload as soon as that page
         # shows resumes it; an unknown code never reaches the URL.
-        if self.app.store.by_token(code) is not None:
+        if known:
             self.bridge.remember_token(code)
         return self._attach(code)
 
@@ -320,6 +348,8 @@ class StudyApp:
         self.server.gui.configure_theme(
             show_logo=False, show_share_button=False, control_width="medium"
         )
+        self.server.gui.main_panel.dock_right()
+        self.server.gui.main_panel.set_width(HUD_WIDTH_PX)
         # The first frame already shows the world, before the per-client camera arrives.
         cam = self.server.initial_camera
         cam.up = (0.0, 1.0, 0.0)

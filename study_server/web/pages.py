@@ -1,14 +1,22 @@
 """The participant's GUI, one page per phase, built on ``client.gui`` from a ``SessionView``.
 
 Every page but the game is a viser modal (centred, and the page cannot close it: only the server
-removes it); the HUD (block, copilot label, episode k of n) lives in the control panel. Pages
-never decide anything: they show what the session's view says and forward the participant's
-clicks to a ``Controller``. All methods run on the client's worker thread (see ``app.py``);
-viser's button callbacks only ``post`` work there, so GUI changes never race.
+removes it); the HUD (block, copilot label, episode k of n, the participant ID) lives in the
+control panel, docked beside the play area (``app.py``). Pages never decide anything: they show
+what the session's view says and forward the participant's clicks to a ``Controller``. All
+methods run on the client's worker thread (see ``app.py``); viser's callbacks only ``post`` work
+there, so GUI changes never race.
+
+The survey's scales are rows of buttons drawn as HTML (viser has no row of buttons that shows a
+choice): a click sends the answer through a hidden text input, as the key bridge does, and the
+row is redrawn with the answer highlighted once the session has recorded it, so what is
+highlighted is what is saved.
 """
 
 from __future__ import annotations
 
+import html
+import json
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
@@ -16,6 +24,7 @@ import viser
 
 from study_server.server.protocol import SurveyItem
 from study_server.server.session import WITHDRAWN_TEXT
+from study_server.web.keys import run_js
 
 OUTCOME_TEXT = {
     "success": "Landed",
@@ -30,8 +39,29 @@ KEY_HELP = (
 )
 
 
+GAME_PAGES = ("break", "playing")  # the pages where the arrow keys and Space fly (keys.js)
+BLUE = "#228be6"  # viser's (Mantine's) blue, as its own buttons have it
+
+
 def outcome_text(outcome: str | None) -> str:
     return OUTCOME_TEXT.get(outcome or "", outcome or "")
+
+
+def id_line(participant_id: str) -> str:
+    return (
+        f"Your participant ID is **{participant_id}**. Please quote it if you contact the "
+        "experimenter; it is also shown in the panel on the right."
+    )
+
+
+def time_left_text(seconds: float) -> str:
+    """ "about 25 minutes left": rough on purpose (rounded to 5 minutes above 10)."""
+    minutes = seconds / 60
+    if minutes < 1.5:
+        return "about a minute left"
+    if minutes < 10:
+        return f"about {round(minutes)} minutes left"
+    return f"about {5 * round(minutes / 5)} minutes left"
 
 
 class Controller(Protocol):
@@ -39,19 +69,24 @@ class Controller(Protocol):
 
     def accept_consent(self) -> None: ...
     def finish_instructions(self) -> None: ...
+    def answer_survey(self, item_id: str, value: int) -> str | None: ...  # error text or None
     def submit_survey(self, answers: dict[str, int]) -> str | None: ...  # error text or None
     def finish_debrief(self) -> None: ...
     def submit_code(self, code: str) -> str | None: ...  # error text or None
 
 
 def hud_text(view: Any) -> str:
-    """Block title, copilot label (never the condition) and episode k of n."""
+    """Block title, copilot label (never the condition), episode k of n (in the block and in
+    all) and the participant ID."""
+    who = f"Participant ID: {view.participant_id}"
     if view.block_title is None:
-        return "**Lunar Lander**"
+        return f"**Lunar Lander**  \n{who}"
     copilot = f"copilot **{view.copilot_label}**" if view.copilot_label else "flying alone"
+    overall = f" &middot; {view.plan_episode} of {view.plan_episodes} in all"
     return (
         f"**{view.block_title}** &middot; {copilot}  \n"
         f"Episode {view.episode} of {view.episodes_in_block}"
+        f"{overall if view.plan_episodes else ''}  \n{who}"
     )
 
 
@@ -61,6 +96,31 @@ def break_status(view: Any) -> str:
     if view.can_start:
         return "### Press Space to start\n\n(an arrow key starts it, too)"
     return "_Get ready..._"
+
+
+def likert_html(item: SurveyItem, chosen: int | None) -> str:
+    """One item's scale: a row of buttons 1..scale, ``chosen`` filled (``aria-pressed``), the
+    protocol's anchors under its two ends. A click calls ``window.__aveSurvey`` (``Pages``)."""
+    buttons = []
+    for v in range(1, item.scale + 1):
+        on = v == chosen
+        style = (
+            f"flex:1 1 0;min-width:0;height:34px;border-radius:4px;font-size:15px;cursor:pointer;"
+            f"border:2px solid {BLUE};font-weight:{700 if on else 500};"
+            f"background:{BLUE if on else '#fff'};color:{'#fff' if on else BLUE}"
+        )
+        click = html.escape(f"window.__aveSurvey({json.dumps(item.id)}, {v})", quote=True)
+        buttons.append(
+            f'<button type="button" aria-pressed="{str(on).lower()}" style="{style}" '
+            f'onclick="{click}">{v}</button>'
+        )
+    lo, hi = (html.escape(a) for a in item.anchors)
+    return (
+        '<div style="padding:0 12px 10px 12px">'
+        f'<div style="display:flex;gap:5px">{"".join(buttons)}</div>'
+        '<div style="display:flex;justify-content:space-between;font-size:12px;color:#495057;'
+        f'margin-top:3px"><span>1 = {lo}</span><span>{item.scale} = {hi}</span></div></div>'
+    )
 
 
 def missing_items(items: Sequence[SurveyItem], answers: dict[str, int]) -> str:
@@ -99,13 +159,16 @@ class Pages:
         self._error: Any = None
         self._answers: dict[str, int] = {}
         self._survey: tuple[SurveyItem, ...] = ()
+        self._rows: dict[str, Any] = {}  # survey item id -> its scale's HTML handle
         self._key: tuple = ()
+        self._told_page: str | None = None  # what keys.js was last told is on screen
 
     # ---- plumbing ----
     def _clear(self) -> None:
         for h in reversed(self._handles):
             h.remove()
         self._handles.clear()
+        self._rows.clear()
         if self._modal is not None:
             self._modal.close()
             self._modal = None
@@ -113,8 +176,16 @@ class Pages:
 
     def _open(self, page: str, title: str) -> None:
         self._clear()
-        self.page = page
+        self._set_page(page)
         self._modal = self.gui.add_modal(title)
+
+    def _set_page(self, page: str) -> None:
+        """What is on screen; keys.js learns whether the keys fly or scroll the page."""
+        self.page = page
+        mode = "game" if page in GAME_PAGES else "text"
+        if mode != self._told_page:
+            self._told_page = mode
+            run_js(self.client, f"window.__aveKeys && window.__aveKeys.mode({json.dumps(mode)});")
 
     def _md(self, text: str) -> Any:
         with self._modal:
@@ -136,21 +207,26 @@ class Pages:
         self._md("Connecting...")
 
     def show_code_entry(self, token: str, error: str | None = None) -> None:
-        """No participant for this browser: say why, and offer a box to type the code."""
-        self._open("code", "Participant code needed")
+        """No participant for this browser: say why, and offer a box to type the access code
+        (the secret at the end of their link, not the participant ID they quote)."""
+        self._open("code", "Access code needed")
+        where = (
+            "The access code is the long code at the end of your link, after `?p=`, for "
+            "example `ZJ3k...`."
+        )
         if token:
             self._md(
                 "**This link is not recognised.** Please check that you opened the whole link "
-                "you were given, or type your participant code below. If it still does not "
-                "work, contact the experimenter."
+                f"you were given, or type the access code from your link below. {where} If it "
+                "still does not work, contact the experimenter."
             )
         else:
             self._md(
                 "**Welcome.** This page needs the personal link you were given. You can also "
-                "type your participant code below."
+                f"type the access code from your link below. {where}"
             )
         with self._modal:
-            box = self.gui.add_text("Code", "")
+            box = self.gui.add_text("Access code", "")
         self._handles.append(box)
         self._error = self._md(f"**{error}**" if error else "")
 
@@ -210,7 +286,7 @@ class Pages:
         if phase == "playing":
             if self.page != "playing":
                 self._clear()
-                self.page = "playing"
+                self._set_page("playing")
         elif phase != self.page or (phase == "break" and key != self._key):
             build = getattr(self, f"_build_{phase}", None)
             if build is None:
@@ -226,6 +302,7 @@ class Pages:
     def _build_consent(self, view: Any) -> None:
         self._open("consent", "Consent")
         self._md(view.message)
+        self._md(id_line(view.participant_id))
         self._button("I agree", self.controller.accept_consent)
 
     def _build_instructions(self, view: Any) -> None:
@@ -238,11 +315,19 @@ class Pages:
     def _build_break(self, view: Any) -> None:
         self._open("break", view.block_title or "Break")
         if view.last_outcome:
-            self._md(f"## {outcome_text(view.last_outcome)}")
+            result = outcome_text(view.last_outcome)
+            if view.last_outcome_block and view.last_outcome_block != view.block_title:
+                # The first break of a block: the result is the previous block's last episode.
+                self._md(f"**{view.last_outcome_block} finished.** Last episode: **{result}**.")
+            else:
+                self._md(f"## {result}")
         who = f"with copilot **{view.copilot_label}**" if view.copilot_label else "on your own"
         self._md(f"Next: episode {view.episode} of {view.episodes_in_block}, {who}.")
         if view.episode == 1 and view.copilot_label:
             self._md(f"A new block starts: you now fly with copilot **{view.copilot_label}**.")
+        if view.plan_episodes:
+            left = f" &middot; {time_left_text(view.time_left_s)}" if view.time_left_s else ""
+            self._md(f"_Episode {view.plan_episode} of {view.plan_episodes} in all{left}._")
         if view.message:  # a notice from the session (e.g. a fine-tune that failed)
             self._md(f"_{view.message}_")
         # Built from the view's fields, not its message: the key to press is this page's business.
@@ -251,7 +336,18 @@ class Pages:
     def _build_survey(self, view: Any) -> None:
         self._open("survey", "Questionnaire")
         self._survey = tuple(view.survey)
-        self._answers = {}
+        # The answers given before a reload come back from the session, which recorded them.
+        self._answers = dict(view.survey_answers)
+        # Hidden: never drawn, but its uuid is a valid target for the scales' clicks.
+        box = self.gui.add_text("survey", "", visible=False)
+        box.on_update(self._on_answer)
+        self._handles.append(box)
+        send = (
+            "window.__aveSurvey = function (item, value) { window.__viserMutable.sendMessage("
+            f'{{type: "GuiUpdateMessage", uuid: {json.dumps(box._impl.uuid)}, updates: {{value: '
+            "JSON.stringify({item: item, value: value, n: performance.now()})}}); };"
+        )  # the nonce: viser drops a value equal to the last one (the same answer twice)
+        run_js(self.client, send)
         self._md(view.message)  # the session words it from the protocol's scale and anchors
         about = None
         for n, item in enumerate(self._survey, 1):
@@ -262,28 +358,31 @@ class Pages:
             about = item.about
             self._md(f"**{n}.** {item.text}")
             with self._modal:
-                group = self.gui.add_button_group(
-                    "answer: -", [str(v) for v in range(1, item.scale + 1)]
-                )
-            self._handles.append(group)
-            group.on_click(self._answer_callback(item.id, group))
+                row = self.gui.add_html(likert_html(item, self._answers.get(item.id)))
+            self._handles.append(row)
+            self._rows[item.id] = row
         self._error = self._md("")
         self._button("Submit answers", self._submit_survey)
 
-    def _answer_callback(self, item_id: str, group: Any) -> Callable[[Any], Any]:
-        # async: viser runs it on its event loop in click order, so the value read is this
-        # click's; the GUI change itself goes to the worker.
-        async def on_click(event: Any) -> None:
-            value = int(event.target.value)
-            self.post(lambda: self._set_answer(item_id, group, value))
+    async def _on_answer(self, event: Any) -> None:
+        # async: viser runs it on its event loop in click order; the rest goes to the worker.
+        try:
+            data = json.loads(event.target.value)
+            item_id, value = str(data["item"]), data["value"]
+        except (ValueError, TypeError, KeyError):
+            return  # not from our page's scales
+        self.post(lambda: self._set_answer(item_id, value))
 
-        return on_click
-
-    def _set_answer(self, item_id: str, group: Any, value: int) -> None:
-        if self.page != "survey":
+    def _set_answer(self, item_id: str, value: Any) -> None:
+        if self.page != "survey" or item_id not in self._rows:
             return
-        self._answers[item_id] = value
-        group.label = f"answer: {value}"
+        err = self.controller.answer_survey(item_id, value)
+        if err is not None:
+            self._error.content = f"**{err}**"
+        else:
+            self._answers[item_id] = value
+            item = next(it for it in self._survey if it.id == item_id)
+            self._rows[item_id].content = likert_html(item, value)
         self.client.flush()
 
     def _submit_survey(self) -> None:
@@ -300,6 +399,7 @@ class Pages:
     def _build_debrief(self, view: Any) -> None:
         self._open("debrief", "Thank you")
         self._md(view.message)
+        self._md(id_line(view.participant_id))
         self._button("Finish", self.controller.finish_debrief)
 
     def _build_done(self, view: Any) -> None:

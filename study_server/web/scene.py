@@ -6,6 +6,10 @@ The world is the env's: x in [0, W = 20 m], y in [0, H = 13.33 m], drawn in vise
 moves the lander and its two legs (separate bodies, as in Box2D) by position / wxyz inside
 ``client.atomic()`` and then flushes, and flips a flame's visibility only when it changes. That
 costs the server about 0.5 ms per frame; sending rendered images would cost ten times more.
+
+Nothing stops the lander from climbing above the view (holding Up takes it 30 m high, the view
+shows about 15 m): while its body is out of the top of the view, a marker in its colour sits at
+the top edge above it with its height over the pad, so the participant knows where it is.
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ FLAME = (255, 140, 30)
 AMBIENT = 2.6  # with tone mapping, about this shows a mesh at its own colour
 
 # Draw order along z (towards the camera), so nothing z-fights.
-Z_EDGE, Z_GROUND, Z_FLAG, Z_LEG, Z_LANDER = -0.1, 0.0, 0.05, 0.1, 0.2
+Z_EDGE, Z_GROUND, Z_FLAG, Z_LEG, Z_LANDER, Z_MARKER = -0.1, 0.0, 0.05, 0.1, 0.2, 0.3
 FLAG_POLE_H = 50 / SCALE  # as gymnasium draws them
 FLAG_W, FLAG_H = 25 / SCALE, 10 / SCALE
 POLE_W = 0.06  # m
@@ -54,6 +58,18 @@ def fit_fov(aspect: float) -> float:
     """Vertical field of view (rad) showing the whole world (with MARGIN) at this aspect."""
     half_h = max(H * MARGIN / 2, W * MARGIN / (2 * max(aspect, 1e-3)))
     return max(MIN_FOV, 2 * math.atan(half_h / CAMERA_Z))
+
+
+def view_top(aspect: float) -> float:
+    """The height (m) of the top edge of the view at this aspect (the camera is fit_fov's)."""
+    return CENTER[1] + CAMERA_Z * math.tan(fit_fov(aspect) / 2)
+
+
+# The edge marker of a lander above the view: a triangle pointing up, its tip MARKER_INSET below
+# the top edge, shown once the body's lowest point (BODY_BOTTOM below its centre) is out of view.
+_MARKER = [(-0.3, -0.5), (0.3, -0.5), (0.0, 0.0)]
+MARKER_INSET = 0.15  # m
+BODY_BOTTOM = -min(y for _, y in LANDER_POLY) / SCALE  # 0.33 m
 
 
 def quat_z(angle: float) -> tuple[float, float, float, float]:
@@ -138,11 +154,26 @@ class SceneRenderer:
             -1: _mesh(scene, "/lander/flame_push_left", v, f, FLAME, visible=False),
             +1: _mesh(scene, "/lander/flame_push_right", mirrored, f, FLAME, visible=False),
         }
+        v, f = _fan(_MARKER)
+        self.marker = _mesh(scene, "/above_view", v, f, LANDER, visible=False)
+        # A child: moves and hides with the marker; only its text changes (whole metres).
+        self.marker_label = scene.add_label(
+            "/above_view/height", "", position=(0.0, -0.6, 0.0), anchor="top-center",
+            font_screen_scale=1.3,
+        )  # fmt: skip
         self._main_on = False
         self._side = 0
         self._bodies_visible = False
+        self._marker_on = False
+        self._height_text = ""
+        self._pad_y = 0.0
+        self._view_top = view_top(16 / 9)  # until the page reports its size (set_aspect)
         self.terrain_key: object = None
         self.frames_drawn = 0
+
+    def set_aspect(self, aspect: float) -> None:
+        """The page's canvas aspect (the camera is refit to it): where the top edge is."""
+        self._view_top = view_top(aspect)
 
     def set_terrain(
         self,
@@ -155,6 +186,7 @@ class SceneRenderer:
         if key is not None and key == self.terrain_key:
             return
         self.terrain_key = key
+        self._pad_y = pad_y
         scene = self.client.scene
         v, f = ground_mesh([(float(x), float(y)) for x, y in polyline])
         v[:, 2] = Z_GROUND
@@ -192,8 +224,26 @@ class SceneRenderer:
                 if side in self.side_flames:
                     self.side_flames[side].visible = True
                 self._side = side
+            self._mark_above_view(x, y)
         self.client.flush()
         self.frames_drawn += 1
+
+    def _mark_above_view(self, x: float, y: float) -> None:
+        top = self._view_top
+        above = y - BODY_BOTTOM > top
+        if above:
+            mx = min(max(x, 0.5), W - 0.5)
+            self.marker.position = (mx, top - MARKER_INSET, Z_MARKER)
+            text = f"{y - self._pad_y:.0f} m up"
+            if text != self._height_text:
+                self._height_text = text
+                self.marker_label.text = text
+        self._show_marker(above)
+
+    def _show_marker(self, on: bool) -> None:
+        if on != self._marker_on:
+            self._marker_on = on
+            self.marker.visible = on
 
     def set_bodies_visible(self, visible: bool) -> None:
         """Show or hide the lander (hidden before the first frame, and outside the game)."""
@@ -203,6 +253,8 @@ class SceneRenderer:
         self.lander.visible = visible
         for leg in self.legs:
             leg.visible = visible
+        if not visible:
+            self._show_marker(False)
 
     def flames_off(self) -> None:
         """Between episodes no engine burns, whatever the last frame showed."""
