@@ -22,6 +22,10 @@ Between two episodes the phase is BREAK: the last outcome is shown, the copilot 
 is fine-tuned on this participant's transitions (``training=True``), a minimum pause passes, and
 only then ``can_start``; the next episode starts on ``press_start`` only, never on a timer.
 
+In SURVEY every answer is recorded as it is given (``answer_survey``: a ``survey_answer`` event)
+and the view carries the answers so far, so a reloaded page (or a session rebuilt after a server
+restart, from those events) shows them again; ``submit_survey`` writes survey.json.
+
 Threads: the web layer calls the public methods from viser's thread pool; one worker thread per
 session runs everything slow (episodes through ``game_loop.run_episode``, fine-tuning, loading
 copilots, preparing the next episode), so every public call returns at once. State is guarded by
