@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
@@ -24,7 +23,7 @@ from typing import Any
 import torch
 
 from study_server.copilot.network import DuelingQNet
-from study_server.provenance import atomic_write_bytes
+from study_server.provenance import atomic_write_bytes, sha256_bytes
 
 FORMAT = "study_server.qnet/1"
 LEARNER_FORMAT = "study_server.learner/1"
@@ -32,14 +31,6 @@ LEARNER_FORMAT = "study_server.learner/1"
 
 def manifest_path(path: str | os.PathLike) -> Path:
     return Path(path).with_suffix(".json")
-
-
-def sha256_bytes(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    return sha256_bytes(Path(path).read_bytes())
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:

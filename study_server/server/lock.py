@@ -20,11 +20,12 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from study_server.copilot.checkpoint import sha256_bytes, sha256_file
 from study_server.provenance import (
     atomic_write_bytes,
     code_version,
     git_version,
+    sha256_bytes,
+    sha256_file,
     uncommitted_sha256,
 )
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
