@@ -1,11 +1,17 @@
-"""Bench section ``dqn``: copilot acting, one DQN update (ours vs plain), pretraining throughput.
+"""Bench section ``dqn``: copilot acting, one DQN update (ours vs plain), fine-tune, pretraining.
 
-- ``copilot act``: ``Copilot.act`` end to end (history push, 129-dim obs, forward, sharing), the
-  call a 50 Hz game loop makes every step.
-- ``DQN update``: one double-DQN gradient step on batch 32, ours (``DQNLearner.update``) and a
-  plain cleanrl-style update doing the same math (numpy replay, tensors made per step, three
-  forward passes, default Adam, default threads), measured in alternating blocks so that load
-  from other processes hits both alike; the note gives the speed-up.
+- ``copilot act``: ``Copilot.act`` end to end (history push, 129-dim obs, Q-values, sharing), the
+  call a 50 Hz game loop makes every step, and its Q-values alone; ours (``QEvaluator``: a
+  ``DuelingForward`` of one row) against the module forward under ``inference_mode`` (what
+  ``QEvaluator`` did before, same Q-values bit for bit), alternating call blocks.
+- ``DQN update``: one double-DQN gradient step on batch 32, ours (``DQNLearner.update``, the
+  hand-written backward pass) and a plain cleanrl-style update doing the same math (numpy replay,
+  tensors made per step, three forward passes, autograd, default Adam, default threads),
+  measured in alternating blocks so that load from other processes hits both alike; the note
+  gives the speed-up (the issue asks for >= 4x).
+- ``fine-tune, 500-step episode``: the server section's figure (``bench.server.finetune_seconds``:
+  500 updates on a 500-transition buffer plus the checkpoint and learner-state saves), here
+  beside the update it is made of.
 - ``pretrain``: env steps per second of the real training loop (``run_copilot_episode`` with
   learning on), with and without the empowerment bonus.
 """
@@ -22,6 +28,7 @@ import torch.nn.functional as F
 from study_server.bench import Row, summarize, time_calls
 from study_server.copilot.agent import Copilot
 from study_server.copilot.dqn import DQNConfig, DQNLearner
+from study_server.copilot.network import DuelingQNet
 from study_server.copilot.observation import COPILOT_OBS_DIM
 from study_server.lander.env import N_ACTIONS, OBS_DIM, AveLunarLander
 
@@ -85,6 +92,21 @@ class PlainUpdate:
         return loss.item()
 
 
+class ModuleQEvaluator:
+    """What ``QEvaluator`` was before ``DuelingForward``: the module forward of one preallocated
+    row under ``inference_mode`` (the same Q-values, bit for bit)."""
+
+    def __init__(self, net: DuelingQNet):
+        self.net = net
+        self._row = torch.zeros(1, net.obs_dim)
+        self._np_row = self._row.numpy()[0]
+
+    def q_values(self, obs) -> torch.Tensor:
+        self._np_row[:] = obs
+        with torch.inference_mode():
+            return self.net(self._row)[0]
+
+
 def _ours(obs_dim: int, seed: int, cfg: DQNConfig) -> DQNLearner:
     learner = DQNLearner(obs_dim, N_ACTIONS, cfg, seed=seed)
     rng = np.random.default_rng(seed)
@@ -132,16 +154,46 @@ def _updates(seed: int, rounds: int, per_round: int) -> list[Row]:
     return rows
 
 
-def _act(seed: int, n: int) -> Row:
+def _act(seed: int, n: int, rounds: int) -> list[Row]:
     torch.set_num_threads(1)
-    copilot = Copilot(seed=seed)
+    ours, before = Copilot(seed=seed), Copilot(seed=seed)
+    before.policy = ModuleQEvaluator(before.learner.q)
     env = AveLunarLander()
     obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    actions = rng.integers(0, N_ACTIONS, n + 10)
-    it = iter(actions)
-    s = time_calls(lambda: copilot.act(obs, int(next(it)), 0.7), n)
-    return summarize("dqn", "copilot act (history + obs + Q + sharing)", s, "inference_mode")
+    obs129 = ours.observation_for(obs)
+    pilot_actions = np.random.default_rng(seed).integers(0, N_ACTIONS, n)
+    samples: dict[str, list[np.ndarray]] = {k: [] for k in ("act", "act0", "q", "q0")}
+    per = max(n // rounds, 1)
+    for _ in range(rounds):  # alternating blocks: load from other processes hits both alike
+        for key, copilot in (("act", ours), ("act0", before)):
+            it = iter(pilot_actions)
+            samples[key].append(
+                time_calls(lambda c=copilot, it=it: c.act(obs, int(next(it)), 0.7), per, 3)
+            )
+        for key, policy in (("q", ours.policy), ("q0", before.policy)):
+            samples[key].append(time_calls(lambda p=policy: p.q_values(obs129), per))
+    s = {k: np.concatenate(v) for k, v in samples.items()}
+
+    def ratio(a: str, b: str) -> str:
+        return f"{np.median(s[b]) / np.median(s[a]):.2f}x faster than before, median"
+
+    act = "copilot act (history + obs + Q + sharing)"
+    return [
+        summarize("dqn", act, s["act"], ratio("act", "act0")),
+        summarize("dqn", "copilot act, before (module forward, inference_mode)", s["act0"],
+                  "same Q-values bit for bit"),
+        summarize("dqn", "copilot Q-values of one obs (QEvaluator)", s["q"], ratio("q", "q0")),
+        summarize("dqn", "copilot Q-values of one obs, before", s["q0"], "module forward"),
+    ]  # fmt: skip
+
+
+def _finetune(seed: int, repeats: int) -> Row:
+    from study_server.bench.server import finetune_seconds
+
+    torch.set_num_threads(1)
+    ft = finetune_seconds(repeats, seed)
+    return Row("dqn", "fine-tune, 500-step episode", "s", float(np.median(ft)), float(ft.max()),
+               f"500 updates + checkpoint and learner-state save, median of {repeats}")  # fmt: skip
 
 
 def _throughput(seed: int, steps: int, c_emp: float) -> Row:
@@ -181,8 +233,9 @@ def measure(cfg) -> list[Row]:
     quick = cfg.quick
     # Few calls per block: on a loaded machine a multi-threaded plain update can take 100x its
     # idle time (threads spin against other processes), and the bench must still finish.
-    rows = _updates(cfg.seed, rounds=3 if quick else 25, per_round=20 if quick else 40)
-    rows.insert(0, _act(cfg.seed, 200 if quick else 3000))
+    rows = _act(cfg.seed, 200 if quick else 3000, rounds=2 if quick else 10)
+    rows += _updates(cfg.seed, rounds=3 if quick else 25, per_round=20 if quick else 40)
+    rows.append(_finetune(cfg.seed, 1 if quick else 3))
     steps = 500 if quick else 3000
     rows.append(_throughput(cfg.seed, steps, 0.0))
     try:

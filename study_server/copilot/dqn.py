@@ -24,10 +24,16 @@ import json
 from dataclasses import asdict, dataclass
 
 import torch
-import torch.nn.functional as F
 
-from study_server.copilot.network import DuelingQNet
+from study_server.copilot.network import DuelingForward, DuelingQNet
 from study_server.copilot.replay import ReplayBuffer
+
+# The backward kernels autograd runs for tanh, relu and the Huber loss (no Python names but these).
+_TANH_BACKWARD = torch.ops.aten.tanh_backward.grad_input
+_RELU_BACKWARD = torch.ops.aten.threshold_backward.grad_input
+_HUBER = torch._C._nn.smooth_l1_loss
+_HUBER_BACKWARD = torch.ops.aten.smooth_l1_loss_backward.grad_input
+_MEAN = 1  # the reduction enum of "mean" (torch.nn._reduction.get_enum("mean"))
 
 
 @dataclass
@@ -88,12 +94,16 @@ class DQNLearner:
         self.target.requires_grad_(False)
         self._flat, self._flat_grad = flatten_parameters(self.q)
         self._flat_target, _ = flatten_parameters(self.target)
-        # One fused Adam kernel over the flat parameter: the same math as Adam over the layers.
+        # The optimizer object holds Adam's state and hyperparameters (its state_dict is the
+        # saved format); ``update`` runs its fused kernel directly.
         self.optimizer = torch.optim.Adam([self._flat], lr=cfg.lr, fused=True)
+        group = self.optimizer.param_groups[0]
+        assert not (group["amsgrad"] or group["maximize"] or group["weight_decay"])
         self.buffer = ReplayBuffer(
             cfg.buffer_size, obs_dim, cfg.batch_size, seed=seed + 1, gamma=cfg.gamma
         )
         self.n_updates = 0
+        self._pass = _UpdatePass(self)
 
     def training_state(self) -> dict:
         """What training needs, beyond the online weights and the buffer's contents, to go on
@@ -120,24 +130,145 @@ class DQNLearner:
 
     def update(self) -> float:
         """One double-DQN gradient step on a uniform batch; returns the TD (Huber) loss."""
-        b = self.cfg.batch_size
-        obs_pair, actions, rewards, discounts = self.buffer.sample()  # discount = gamma (1 - done)
-        q_pair = self.q(obs_pair)  # online(s) and online(s') in one forward of 2B rows
-        q_sa = q_pair[:b].gather(1, actions)  # (B, 1)
-        with torch.no_grad():
-            next_actions = q_pair[b:].argmax(dim=1, keepdim=True)  # double DQN: online picks a'
-            next_q = self.target(obs_pair[b:]).gather(1, next_actions)  # the target rates it
-            td_target = torch.addcmul(rewards.unsqueeze(1), discounts.unsqueeze(1), next_q)
-        loss = F.smooth_l1_loss(q_sa, td_target)  # Huber, delta 1
-        self._flat_grad.zero_()  # never set_to_none: the layers' .grad are views of it
-        loss.backward()
-        # clip_grad_norm_(max_norm) over the one flat gradient: the same scaling, done only when
-        # it changes something (the norm is a CPU tensor, so float() costs no device sync).
-        norm = float(torch.linalg.vector_norm(self._flat_grad))
-        if norm > self.cfg.max_grad_norm:
-            self._flat_grad.mul_(self.cfg.max_grad_norm / (norm + 1e-6))
-        self.optimizer.step()
+        loss = self._pass.gradient()
+        self._clip_and_step()
         self.n_updates += 1
         if self.n_updates % self.cfg.target_update_every == 0:
             self.sync_target()
+        return loss
+
+    def _clip_and_step(self) -> None:
+        grad = self._flat_grad
+        # clip_grad_norm_(max_norm) over the one flat gradient, done only when it changes
+        # something; the coefficient is computed in double, as this learner always has (a float32
+        # coefficient would round differently in ~40 % of clipped steps: other training runs).
+        norm = float(torch.linalg.vector_norm(grad))
+        if norm > self.cfg.max_grad_norm:
+            grad.mul_(self.cfg.max_grad_norm / (norm + 1e-6))
+        # Adam.step(fused=True) without its per-call Python machinery: the same state tensors,
+        # created as Adam creates them, and the same kernel call (torch.optim.adam._fused_adam).
+        group = self.optimizer.param_groups[0]
+        state = self.optimizer.state[self._flat]
+        if not state:
+            state["step"] = torch.zeros((), dtype=torch.float32)
+            state["exp_avg"] = torch.zeros_like(self._flat, memory_format=torch.preserve_format)
+            state["exp_avg_sq"] = torch.zeros_like(self._flat, memory_format=torch.preserve_format)
+        step = state["step"]
+        step.add_(1)
+        beta1, beta2 = group["betas"]
+        torch._fused_adam_(
+            [self._pass.flat], [grad], [state["exp_avg"]], [state["exp_avg_sq"]], [], [step],
+            lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=0.0, eps=group["eps"],
+            amsgrad=False, maximize=False,
+        )  # fmt: skip
+
+
+def _parameter_views(flat: torch.Tensor, net: DuelingQNet) -> list[torch.Tensor]:
+    """``net``'s parameters as views of ``flat`` (laid out as ``flatten_parameters`` does)."""
+    views, offset = [], 0
+    for p in net.parameters():
+        views.append(flat[offset : offset + p.numel()].view(p.shape))
+        offset += p.numel()
+    return views
+
+
+class _UpdatePass:
+    """Loss and gradient of one double-DQN batch, written out by hand over preallocated buffers.
+
+    The forward passes are ``DuelingForward`` (bit for bit the module's); the backward pass is the
+    one autograd derives for ``DQNLearner``'s loss, op for op with the same kernels on the same
+    shapes (``mm`` for each linear layer's input and weight gradients, ``sum`` for its bias,
+    tanh's and relu's backward kernels), except that it skips what autograd computes and throws
+    away: the gradient through online(s'), which only picks the argmax (its rows are all zero).
+    Weight gradients are written straight into the learner's flat gradient, every element of it,
+    so it needs no zeroing.
+    """
+
+    def __init__(self, learner: DQNLearner):
+        b = learner.cfg.batch_size
+        self.b = b
+        buf = learner.buffer
+        self.flat = learner._flat.detach()
+        self.params = _parameter_views(self.flat, learner.q)
+        self.grads = _parameter_views(learner._flat_grad, learner.q)
+        target = _parameter_views(learner._flat_target.detach(), learner.target)
+        self.sample = buf.sample
+        # online(s) and online(s') in one forward of 2B rows (obs_pair), target(s') of B rows;
+        # one DuelingForward for both networks, so each elementwise op covers both.
+        self.forward = DuelingForward([self.params, target], [2 * b, b])
+        self.obs_pair, self.obs = buf.obs_pair, buf.obs_pair[:b]
+        self.inputs = [buf.obs_pair, buf.obs_pair[b:]]
+        self.actions = buf.b_actions
+        self.rewards, self.discounts = buf.b_rewards.unsqueeze(1), buf.b_discounts.unsqueeze(1)
+        n_actions = learner.q.n_actions
+        z = torch.zeros
+        self.next_actions = torch.zeros(b, 1, dtype=torch.long)
+        self.next_q, self.td_target, self.q_sa = z(b, 1), z(b, 1), z(b, 1)
+        self.one = torch.ones(())  # d loss / d loss
+        self.neg_n_actions = torch.tensor(-float(n_actions))
+        f = self.forward
+        online, tgt = f.rows_of(0), f.rows_of(1)
+        # The B rows of s of each activation (the first rows: contiguous row blocks).
+        self.h1, self.h2 = f.h1[:b], f.h2[:b]
+        self.ha, self.hv, self.hidden = f.ha[:b], f.hv[:b], f.hidden[:b]
+        q_online = f.q[online]
+        self.q_s, self.q_next, self.q_target = q_online[:b], q_online[b:], f.q[tgt]
+        # Gradients w.r.t. the activations of the B rows of s.
+        self.d_q = z(b, 1)  # d loss / d Q(s, a) = d loss / d V(s) (Q = V + A - mean A)
+        self.d_mean = z(b, 1)
+        self.d_adv = z(b, n_actions)
+        self.d_mean_wide = self.d_mean.expand(b, n_actions)
+        self.d_hidden = z(b, f.hidden.shape[1])
+        head = f.ha.shape[1]
+        self.d_ha, self.d_hv = self.d_hidden[:, :head], self.d_hidden[:, head:]
+        self.d_h2, self.d_h2_v = z(b, f.h2.shape[1]), z(b, f.h2.shape[1])
+        self.d_z2, self.d_h1, self.d_z1 = (
+            z(b, f.h2.shape[1]),
+            z(b, f.h1.shape[1]),
+            z(b, f.h1.shape[1]),
+        )
+
+    def gradient(self) -> float:
+        """Sample a batch, write the loss's gradient into the flat gradient; returns the loss."""
+        self.sample()  # fills obs_pair, actions, rewards, discounts (= gamma (1 - done))
+        self.forward.run(self.inputs)
+        # TD target: the online network picks a' (double DQN), the target network rates it.
+        torch.argmax(self.q_next, 1, keepdim=True, out=self.next_actions)
+        torch.gather(self.q_target, 1, self.next_actions, out=self.next_q)
+        torch.addcmul(self.rewards, self.discounts, self.next_q, out=self.td_target)
+        torch.gather(self.q_s, 1, self.actions, out=self.q_sa)
+        loss = _HUBER(self.q_sa, self.td_target, _MEAN, 1.0)  # Huber, delta 1, mean over B
+        self._backward()
         return loss.item()
+
+    def _backward(self) -> None:
+        w1, _, w2, _, wa1, _, wa2, _, wv1, _, wv2, _ = self.params
+        gw1, gb1, gw2, gb2, gwa1, gba1, gwa2, gba2, gwv1, gbv1, gwv2, gbv2 = self.grads
+        h1, h2, ha, hv = self.h1, self.h2, self.ha, self.hv
+        d_q, d_adv, d_ha, d_hv = self.d_q, self.d_adv, self.d_ha, self.d_hv
+        d_h2, d_z2, d_h1, d_z1 = self.d_h2, self.d_z2, self.d_h1, self.d_z1
+        _HUBER_BACKWARD(self.one, self.q_sa, self.td_target, _MEAN, 1.0, grad_input=d_q)
+        # Q(s, .) = V + A - sum(A) / n: dV = dQ(s, a); dA = onehot(a) dQ(s, a) + (-dQ(s, a)) / n.
+        torch.div(d_q, self.neg_n_actions, out=self.d_mean)
+        d_adv.copy_(self.d_mean_wide).scatter_add_(1, self.actions, d_q)
+        # Output layers: weight gradient = dZ^T X, bias = sum over rows, input = dZ W.
+        torch.mm(d_adv.t(), ha, out=gwa2)
+        torch.sum(d_adv, 0, out=gba2)
+        torch.mm(d_q.t(), hv, out=gwv2)
+        torch.sum(d_q, 0, out=gbv2)
+        torch.mm(d_adv, wa2, out=d_ha)
+        torch.mm(d_q, wv2, out=d_hv)
+        _RELU_BACKWARD(self.d_hidden, self.hidden, 0, grad_input=self.d_hidden)
+        # Head hidden layers; the trunk's output feeds both, so its gradient is the sum.
+        torch.mm(d_ha.t(), h2, out=gwa1)
+        torch.sum(d_ha, 0, out=gba1)
+        torch.mm(d_hv.t(), h2, out=gwv1)
+        torch.sum(d_hv, 0, out=gbv1)
+        torch.mm(d_ha, wa1, out=d_h2).add_(torch.mm(d_hv, wv1, out=self.d_h2_v))
+        # Trunk (tanh layers); the input needs no gradient.
+        _TANH_BACKWARD(d_h2, h2, grad_input=d_z2)
+        torch.mm(d_z2.t(), h1, out=gw2)
+        torch.sum(d_z2, 0, out=gb2)
+        _TANH_BACKWARD(torch.mm(d_z2, w2, out=d_h1), h1, grad_input=d_z1)
+        torch.mm(d_z1.t(), self.obs, out=gw1)
+        torch.sum(d_z1, 0, out=gb1)

@@ -59,21 +59,111 @@ class DuelingQNet(nn.Module):
         return value + adv - adv.mean(dim=-1, keepdim=True)
 
 
+class DuelingForward:
+    """``DuelingQNet``'s forward pass for fixed row counts, through preallocated buffers.
+
+    ``nets`` holds one or more networks' 12 parameter tensors each, in ``parameters()`` order
+    (detached views: the weights are read where they live, so in-place updates are seen), and
+    ``rows`` how many input rows each gets. Each layer is one ``torch.addmm(bias, x, W.t(),
+    out=...)`` per network, then one in-place activation over the rows of all of them: the
+    networks' activations are stacked in one buffer per layer, and the advantage and value
+    hidden layers sit side by side in one (``hidden``), so one elementwise op serves them all.
+    These are the kernels ``F.linear`` / ``torch.tanh`` / ``F.relu`` / ``mean`` run in
+    ``DuelingQNet.forward``, so the Q-values are bit for bit the module's, without its per-call
+    allocations and module dispatch. After ``run`` the buffers hold the activations (the
+    learner's hand-written backward pass reads them): ``h1``, ``h2`` (trunk), ``ha``, ``hv``
+    (advantage and value hidden layers, views of ``hidden``), ``adv``, ``val``, ``q``; network
+    i's rows of each are ``rows_of(i)``.
+    """
+
+    def __init__(self, nets: list[list[torch.Tensor]], rows: list[int]):
+        if len(nets) != len(rows) or any(len(p) != 12 for p in nets):
+            raise ValueError("one row count per network, 12 parameter tensors per network")
+        w1, _, w2, _, wa1, _, wa2, _, wv1, _, _, _ = nets[0]
+        n_actions, head = wa2.shape[0], wa1.shape[0]
+        starts = [sum(rows[:i]) for i in range(len(rows) + 1)]
+        self._slices = [slice(a, b) for a, b in zip(starts[:-1], starts[1:], strict=True)]
+        total = starts[-1]
+        z = torch.zeros
+        self.h1, self.h2 = z(total, w1.shape[0]), z(total, w2.shape[0])
+        self.hidden = z(total, head + wv1.shape[0])
+        self.ha, self.hv = self.hidden[:, :head], self.hidden[:, head:]
+        self.adv, self.val = z(total, n_actions), z(total, 1)
+        self._mean = z(total, 1)
+        self.q = z(total, n_actions)
+        # Per network: (bias, W.t(), input rows, output rows) of each layer, views made once.
+        self._layers = []
+        for p, sl in zip(nets, self._slices, strict=True):
+            w1t, b1, w2t, b2, wa1t, ba1, wa2t, ba2, wv1t, bv1, wv2t, bv2 = (
+                t.t() if t.dim() == 2 else t for t in p
+            )  # fmt: skip
+            h1, h2, ha, hv = self.h1[sl], self.h2[sl], self.ha[sl], self.hv[sl]
+            adv, val = self.adv[sl], self.val[sl]
+            self._layers.append(
+                (
+                    (b1, w1t, h1), (b2, w2t, h1, h2), (ba1, wa1t, h2, ha), (bv1, wv1t, h2, hv),
+                    (ba2, wa2t, ha, adv), (bv2, wv2t, hv, val),
+                )
+            )  # fmt: skip
+        # A 0-dim divisor: dividing by a tensor skips wrapping a Python number on every call
+        # (the same IEEE division as ``mean``'s sum / n).
+        self._n_actions = torch.tensor(float(n_actions))
+
+    def rows_of(self, i: int) -> slice:
+        return self._slices[i]
+
+    def run(self, xs: list[torch.Tensor]) -> torch.Tensor:
+        """Q-values of each network's input rows ``xs[i]`` (into ``self.q``, which it returns)."""
+        addmm, layers = torch.addmm, self._layers
+        for x, ((b, wt, out), *_) in zip(xs, layers, strict=True):
+            addmm(b, x, wt, out=out)
+        torch.tanh(self.h1, out=self.h1)
+        for _, (b, wt, x, out), *_ in layers:
+            addmm(b, x, wt, out=out)
+        torch.tanh(self.h2, out=self.h2)
+        for _, _, (ba, wat, x, ha), (bv, wvt, _, hv), _, _ in layers:
+            addmm(ba, x, wat, out=ha)
+            addmm(bv, x, wvt, out=hv)
+        torch.relu_(self.hidden)
+        for *_, (ba, wat, ha, adv), (bv, wvt, hv, val) in layers:
+            addmm(ba, ha, wat, out=adv)
+            addmm(bv, hv, wvt, out=val)
+        # Q = V + A - mean(A), in the module's order: (V + A) - sum(A) / n.
+        mean, q = self._mean, self.q
+        torch.div(torch.sum(self.adv, -1, keepdim=True, out=mean), self._n_actions, out=mean)
+        return torch.sub(torch.add(self.val, self.adv, out=q), mean, out=q)
+
+
 class QEvaluator:
     """Fast single-observation Q-values for acting (a 50 Hz game loop calls this every step).
 
-    No autograd (``torch.inference_mode``), one preallocated input row reused for every call.
+    One preallocated input row and a ``DuelingForward`` of one row over the network's own
+    parameter tensors: the same Q-values, bit for bit, as ``net(obs[None])[0]``. ``load_state_dict``
+    copies into those tensors and is seen at once; if the parameters are replaced
+    (``flatten_parameters`` moves them into one flat tensor, ``load_state_dict(assign=True)``
+    swaps them), the next call notices it on the first layer's weight and binds the new ones.
     """
 
     def __init__(self, net: DuelingQNet):
         self.net = net
         self._row = torch.zeros(1, net.obs_dim)
         self._np_row = self._row.numpy()[0]
+        self._bind()
+
+    def _bind(self) -> None:
+        self._first_layer = self.net.trunk[0]._parameters
+        self._forward = DuelingForward([[p.detach() for p in self.net.parameters()]], [1])
+        self._bound = self._first_layer["weight"].data_ptr()
+
+    def _q_row(self, obs) -> torch.Tensor:
+        if self._first_layer["weight"].data_ptr() != self._bound:
+            self._bind()
+        self._np_row[:] = obs
+        return self._forward.run([self._row])[0]
 
     def q_values(self, obs) -> torch.Tensor:
-        self._np_row[:] = obs
-        with torch.inference_mode():
-            return self.net(self._row)[0]
+        """The Q-values of ``obs``: a fresh tensor (callers may keep it)."""
+        return self._q_row(obs).clone()
 
     def greedy(self, obs) -> int:
-        return int(self.q_values(obs).argmax())
+        return int(self._q_row(obs).argmax())
