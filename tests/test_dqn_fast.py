@@ -1,0 +1,258 @@
+"""The hand-written DQN update and forward pass compute what plain torch computes.
+
+``DQNLearner.update`` runs its own backward pass (``dqn._UpdatePass``) and ``QEvaluator`` its own
+forward (``network.DuelingForward``); these tests hold both to plain torch: ``nn.Module``
+forward, ``loss.backward()``, gradient clipping and ``torch.optim.Adam``. DQN training is chaotic
+in the last bit (a one-ulp difference in one weight grows to ~1e-2 relative within a few hundred
+updates, measured: an argmax or a Huber branch flips), so a long trajectory can only agree with a
+reference that rounds exactly as the learner does. The trajectory test therefore uses the same
+float recipe as the learner: Adam's fused kernel over the parameters as one flat tensor (the
+kernel rounds a tensor's tail elements differently from its vectorised body, so per-layer Adam
+moves a few weights by an ulp) and the clip coefficient in double (``clip_grad_norm_`` computes
+it in float32: a different last bit in ~40 % of clipped steps). The per-step test then checks
+each update against the stock pieces themselves (per-layer parameters, ``clip_grad_norm_``,
+``torch.optim.Adam`` with its defaults) from the learner's own state, where no chaos builds up.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from study_server.copilot.agent import Copilot
+from study_server.copilot.checkpoint import load_qnet
+from study_server.copilot.dqn import DQNConfig, DQNLearner, flatten_parameters
+from study_server.copilot.network import DuelingForward, DuelingQNet, QEvaluator
+from study_server.copilot.observation import COPILOT_OBS_DIM, CopilotObservation
+from study_server.lander.env import OBS_DIM, AveLunarLander
+
+torch.set_num_threads(1)
+
+CHECKPOINTS = sorted((Path(__file__).resolve().parents[1] / "checkpoints").glob("*.pt"))
+
+
+def plain_q(net: DuelingQNet, x: torch.Tensor) -> torch.Tensor:
+    """The dueling forward written the usual way: each Sequential called as a module."""
+    h = net.trunk(x)
+    adv = net.advantage(h)
+    return net.value(h) + adv - adv.mean(dim=1, keepdim=True)
+
+
+def filled_learner(obs_dim: int, cfg: DQNConfig, seed: int = 0, n: int = 3000) -> DQNLearner:
+    learner = DQNLearner(obs_dim, 6, cfg, seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        s, s2 = rng.standard_normal(obs_dim), rng.standard_normal(obs_dim)
+        a, r = int(rng.integers(6)), float(rng.standard_normal() * 3)
+        learner.buffer.add(s, a, r, s2, bool(rng.random() < 0.05))
+    return learner
+
+
+def next_batch(learner: DQNLearner) -> tuple[torch.Tensor, ...]:
+    """The batch the learner's next ``update()`` will draw (the sampler's state is put back)."""
+    state = learner.buffer.rng.bit_generator.state
+    batch = tuple(x.clone() for x in learner.buffer.sample())
+    learner.buffer.rng.bit_generator.state = state
+    return batch
+
+
+def td_loss(q: DuelingQNet, target: DuelingQNet, batch, b: int) -> torch.Tensor:
+    """Double-DQN Huber loss of ``batch`` by autograd: online(s) with grad, online(s') picks a',
+    target(s') rates it; the TD target ``r + discount * Q'`` as the learner forms it (addcmul)."""
+    obs_pair, actions, rewards, discounts = batch
+    q_sa = plain_q(q, obs_pair[:b]).gather(1, actions)
+    with torch.no_grad():
+        next_actions = plain_q(q, obs_pair[b:]).argmax(dim=1, keepdim=True)
+        next_q = plain_q(target, obs_pair[b:]).gather(1, next_actions)
+        y = torch.addcmul(rewards.unsqueeze(1), discounts.unsqueeze(1), next_q)
+    return F.smooth_l1_loss(q_sa, y)
+
+
+class FlatAutogradDQN:
+    """The learner's math by plain autograd, with the learner's rounding recipe (module doc)."""
+
+    def __init__(self, learner: DQNLearner):
+        self.cfg = learner.cfg
+        d, n = learner.q.obs_dim, learner.q.n_actions
+        self.q, self.target = DuelingQNet(d, n), DuelingQNet(d, n)
+        self.q.load_state_dict(learner.q.state_dict())
+        self.target.load_state_dict(learner.target.state_dict())
+        self.params = list(self.q.parameters())
+        self.flat = torch.nn.Parameter(torch.cat([p.detach().reshape(-1) for p in self.params]))
+        offset = 0
+        for p in self.params:  # the module's parameters become views of the flat one
+            p.data = self.flat.data[offset : offset + p.numel()].view_as(p)
+            offset += p.numel()
+        self.optimizer = torch.optim.Adam([self.flat], lr=self.cfg.lr, fused=True)
+        self.n_updates, self.clipped = 0, 0
+
+    def update(self, batch) -> float:
+        for p in self.params:
+            p.grad = None
+        loss = td_loss(self.q, self.target, batch, self.cfg.batch_size)
+        loss.backward()
+        self.flat.grad = torch.cat([p.grad.reshape(-1) for p in self.params])
+        norm = float(torch.linalg.vector_norm(self.flat.grad))
+        if norm > self.cfg.max_grad_norm:  # grad *= min(max / (norm + 1e-6), 1), in double
+            self.flat.grad.mul_(self.cfg.max_grad_norm / (norm + 1e-6))
+            self.clipped += 1
+        self.optimizer.step()
+        self.n_updates += 1
+        if self.n_updates % self.cfg.target_update_every == 0:
+            self.target.load_state_dict(self.q.state_dict())
+        return loss.item()
+
+
+@pytest.mark.parametrize("obs_dim", [COPILOT_OBS_DIM, OBS_DIM])
+def test_1000_updates_bit_for_bit_those_of_plain_autograd(obs_dim):
+    # A small clip threshold so that clipping binds in some updates and not in others, and a
+    # target copy every 100 updates (10 copies).
+    cfg = DQNConfig(target_update_every=100, max_grad_norm=2.0)
+    learner = filled_learner(obs_dim, cfg)
+    ref = FlatAutogradDQN(learner)
+    for _ in range(1000):
+        ref_loss = ref.update(next_batch(learner))
+        assert learner.update() == ref_loss
+    assert 100 < ref.clipped < 900
+    assert learner.n_updates == ref.n_updates == 1000
+    ours = learner._flat.detach()
+    assert float((ours - ref.flat.detach()).norm() / ours.norm()) < 1e-5  # the issue's bar
+    assert torch.equal(ours, ref.flat.detach())  # and in fact every bit
+    for mine, theirs in ((learner.q, ref.q), (learner.target, ref.target)):
+        for p, rp in zip(mine.parameters(), theirs.parameters(), strict=True):
+            assert torch.equal(p, rp)
+    mine, theirs = learner.optimizer.state[learner._flat], ref.optimizer.state[ref.flat]
+    assert list(mine) == list(theirs) == ["step", "exp_avg", "exp_avg_sq"]
+    assert all(torch.equal(mine[k], theirs[k]) for k in mine)
+
+
+def test_each_update_is_the_stock_torch_step_from_the_same_state():
+    """Per layer parameters, clip_grad_norm_, torch.optim.Adam with its defaults (not fused):
+    each of 300 updates agrees with the stock step taken from the learner's state before it."""
+    cfg = DQNConfig(target_update_every=50, max_grad_norm=2.0)
+    learner = filled_learner(COPILOT_OBS_DIM, cfg, seed=1)
+    sizes = [p.numel() for p in learner.q.parameters()]
+    clipped = 0
+    for _ in range(300):
+        q, target = DuelingQNet(COPILOT_OBS_DIM), DuelingQNet(COPILOT_OBS_DIM)
+        q.load_state_dict(learner.q.state_dict())
+        target.load_state_dict(learner.target.state_dict())
+        opt = torch.optim.Adam(q.parameters(), lr=cfg.lr)
+        if learner.n_updates:
+            state = learner.optimizer.state[learner._flat]
+            m, v, step = state["exp_avg"], state["exp_avg_sq"], state["step"]
+            per_layer = zip(m.split(sizes), v.split(sizes), q.parameters(), strict=True)
+            for mi, vi, p in per_layer:
+                opt.state[p] = {
+                    "step": step.clone(),
+                    "exp_avg": mi.view_as(p).clone(),
+                    "exp_avg_sq": vi.view_as(p).clone(),
+                }
+        loss = td_loss(q, target, next_batch(learner), cfg.batch_size)
+        loss.backward()
+        norm = torch.nn.utils.clip_grad_norm_(q.parameters(), cfg.max_grad_norm)
+        clipped += float(norm) > cfg.max_grad_norm
+        opt.step()
+        assert learner.update() == pytest.approx(loss.item(), rel=1e-6)
+        for p, rp in zip(learner.q.parameters(), q.parameters(), strict=True):
+            torch.testing.assert_close(p.detach(), rp.detach(), rtol=1e-5, atol=1e-8)
+    assert 30 < clipped < 270
+
+
+def test_learner_states_in_the_stock_adam_format_restore_and_train_on_identically():
+    """A learner state written by the autograd learner (torch Adam's own step and state_dict,
+    as sessions saved them before) restores into the fast learner, which then trains on bit for
+    bit as the autograd one; and the fast learner's states carry the same bytes."""
+    cfg = DQNConfig(target_update_every=30)
+    learner = filled_learner(COPILOT_OBS_DIM, cfg)
+    ref = FlatAutogradDQN(learner)
+    for _ in range(40):
+        batch = next_batch(learner)
+        learner.buffer.sample()  # the sampler moves on as the learner's would
+        ref.update(batch)
+    old_state = {
+        "target": torch.cat([p.detach().reshape(-1) for p in ref.target.parameters()]),
+        "optimizer": ref.optimizer.state_dict(),
+        "n_updates": ref.n_updates,
+        "sampler": json.dumps(learner.buffer.rng.bit_generator.state),
+    }
+    buf = io.BytesIO()
+    torch.save(old_state, buf)
+    buf.seek(0)
+    resumed = filled_learner(COPILOT_OBS_DIM, cfg)
+    resumed.q.load_state_dict(ref.q.state_dict())
+    resumed.load_training_state(torch.load(buf, weights_only=True))
+    for _ in range(40):
+        batch = next_batch(resumed)
+        assert resumed.update() == ref.update(batch)
+    assert torch.equal(resumed._flat.detach(), ref.flat.detach())
+    mine, theirs = io.BytesIO(), io.BytesIO()
+    torch.save(resumed.training_state()["optimizer"], mine)
+    torch.save(ref.optimizer.state_dict(), theirs)
+    assert mine.getvalue() == theirs.getvalue()
+
+
+def fixed_observations(obs_dim: int, n: int = 64) -> np.ndarray:
+    """Real env observations of random play; for the copilot, with random pilot histories."""
+    env, rng = AveLunarLander(), np.random.default_rng(0)
+    history, rows = CopilotObservation(), []
+    obs, _ = env.reset(seed=0)
+    while len(rows) < n:
+        action = int(rng.integers(6))
+        history.push(action)
+        rows.append(history.build(obs) if obs_dim == COPILOT_OBS_DIM else obs.copy())
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            obs, _ = env.reset(seed=len(rows))
+            history.reset()
+    return np.stack(rows).astype(np.float32)
+
+
+@pytest.mark.parametrize("path", CHECKPOINTS, ids=lambda p: p.name)
+def test_shipped_checkpoints_q_values_unchanged(path):
+    """Each shipped network, loaded the way the study loads it, gives on fixed observations the
+    Q-values of the plain module forward of the same state dict, bit for bit: one observation at
+    a time (acting) and in the learner's batches (online 2B rows and target B rows at once).
+    (A 1-row and a 64-row matmul may round differently, so each is held to its own kind.)"""
+    payload = torch.load(path, weights_only=True)
+    plain = DuelingQNet(payload["obs_dim"], payload["n_actions"])
+    plain.load_state_dict(payload["state_dict"])
+    obs = torch.from_numpy(fixed_observations(plain.obs_dim))
+    with torch.no_grad():
+        one_by_one = torch.cat([plain_q(plain, o[None]) for o in obs])  # as acting calls it
+        batch, half = plain_q(plain, obs), plain_q(plain, obs[32:])  # as the learner does
+    net, _ = load_qnet(path)
+    if plain.obs_dim == COPILOT_OBS_DIM:
+        policy = Copilot.load(path, seed=0).policy  # the copilot's own evaluator
+    else:
+        policy = QEvaluator(net)  # the full pilot's (lander.pilots.FullPilot)
+    assert torch.equal(torch.stack([policy.q_values(o) for o in obs.numpy()]), one_by_one)
+    params = [p.detach() for p in net.parameters()]
+    q = DuelingForward([params, params], [64, 32]).run([obs, obs[32:]])
+    assert torch.equal(q[:64], batch) and torch.equal(q[64:], half)
+
+
+def test_qevaluator_follows_replaced_parameters_and_returns_fresh_tensors():
+    net = DuelingQNet(9, seed=0)
+    ev = QEvaluator(net)
+    x = fixed_observations(9, n=2)
+    first = ev.q_values(x[0])
+    kept = first.clone()
+    ev.q_values(x[1])
+    assert torch.equal(first, kept)  # a later call does not overwrite what a caller kept
+    flat, _ = flatten_parameters(net)  # moves the parameters into new storage
+    with torch.no_grad():
+        flat.mul_(0.5)
+    with torch.no_grad():
+        assert torch.equal(ev.q_values(x[0]), plain_q(net, torch.from_numpy(x[:1]))[0])
+    other = DuelingQNet(9, seed=1)
+    net.load_state_dict(other.state_dict(), assign=True)  # new parameter tensors
+    with torch.no_grad():
+        assert torch.equal(ev.q_values(x[0]), plain_q(other, torch.from_numpy(x[:1]))[0])
+    assert ev.greedy(x[0]) == int(ev.q_values(x[0]).argmax())
