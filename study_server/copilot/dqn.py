@@ -4,18 +4,40 @@ Hyperparameters are those of the original (baselines ``deepq`` as configured by 
 AvE): Adam lr 1e-3, gamma 0.99, replay 50k, batch 32, one update per env step after 1000 steps,
 hard target update every 500 updates, double DQN, Huber loss (delta 1), gradient-norm clip 10.
 
-Where the time of one update goes, and what this module does about it (``study-server bench
---sections dqn`` measures it against a plain cleanrl-style update, side by side):
-- threads: with batch 32 the matmuls are tiny and intra-op threads cost more in synchronisation
-  than they win (on a loaded machine a 2-thread update can take 100x longer, spinning against
-  other processes); callers set ``torch.set_num_threads(1)``.
-- tensors made per step: the replay fills preallocated batch tensors by ``index_select``.
-- three forward passes (online(s), online(s'), target(s')): online(s) and online(s') run as one
-  forward of 2B rows; target(s') runs under ``no_grad``; the network's forward calls
-  ``F.linear`` on its layers' parameters directly (no per-layer ``Module.__call__`` overhead).
-- per-parameter-tensor ops: the parameters and gradients live in one flat tensor each
-  (``flatten_parameters``), so zeroing the gradients, clipping their norm, the Adam step
-  (``fused=True``, one kernel) and the target copy are one op each, not one per tensor.
+How one update is made fast, and why this way (``study-server bench --sections dqn`` measures
+it against a plain cleanrl-style update, side by side). The arithmetic of one update (batch 32,
+~48k parameters) is ~15 MFLOP of small matmuls, ~0.12 ms on one core; the rest is per-op overhead
+(each torch call costs 1.5-4 us in dispatch and kernel set-up whatever its size) and memory
+traffic (Adam reads and writes 4 x 190 kB). So:
+- one thread: batch-32 matmuls lose more to intra-op synchronisation than they gain (on a loaded
+  machine a 2-thread update can take 100x longer); callers set ``torch.set_num_threads(1)``.
+- no autograd: ``_UpdatePass`` writes the backward pass out by hand, the very kernels autograd
+  runs (``mm``, ``sum``, ``tanh_backward``, ``threshold_backward``, ``smooth_l1_loss_backward``)
+  on the same shapes, into preallocated buffers, skipping what autograd computes and discards
+  (the zero gradient through online(s'), which only picks a'). The forward passes are
+  ``network.DuelingForward`` (online on 2B rows and target on B rows, each elementwise op over
+  both), and weight gradients land straight in the flat gradient (no zeroing).
+- flat parameters: parameters and gradients live in one tensor each (``flatten_parameters``), so
+  the norm clip, Adam and the target copy are one op each; Adam is torch's fused kernel called
+  directly on the optimizer's own state (``Optimizer.step``'s Python machinery cost ~30 us).
+- the replay fills preallocated batch tensors (``ReplayBuffer.sample``, the same RNG draws).
+The result is bit for bit the autograd learner's: the same loss, weights, Adam moments and saved
+states over 1000 updates (``tests/test_dqn_fast.py``), so trainings and shipped checkpoints
+reproduce exactly. Measured on the 2-core machine under load from other jobs, against the plain
+update at 1 thread in alternating blocks (what else was tried):
+- autograd with flat parameters and fused Adam (this learner before): ~1.1 ms, 1.5x.
+- this hand-written pass: ~0.44 ms, 3.8x (4.2x with the plain update at its default 2 threads
+  on a quiet machine; 8x when the machine is loaded, where the plain update's threads spin).
+- ``torch.compile`` (inductor, this torch 2.13 CPU build with gcc 12) of the same hand-derived
+  update as one graph (forward, backward, clip, Adam): works, but 60 s to compile in every new
+  process, 0.66 ms per update (3.4x), and its fused kernels round differently: 6e-2 relative
+  off the autograd weights after 1000 updates (DQN amplifies one ulp; see the test module).
+- TorchScript (``torch.jit.script``) of the hand-written forward: no faster than Python (88 vs
+  86 us for the 2B-row forward): the per-op cost is ATen's, not the interpreter's.
+- a hand-written 6-op Adam over the flat tensor: 59 us against 34 us for the fused kernel.
+- numpy: its OpenBLAS rounds differently from MKL (and took 49 us for the 64x64x256 matmul that
+  takes 14 us in torch); batching online and target through ``baddbmm``: bit for bit except the
+  256 -> 1 value layer, and the target would run 2B rows: no gain.
 """
 
 from __future__ import annotations
@@ -64,8 +86,8 @@ def flatten_parameters(module: torch.nn.Module) -> tuple[torch.nn.Parameter, tor
 
     Returns ``(flat, flat_grad)``: ``flat`` is a Parameter sharing storage with every parameter,
     ``flat_grad`` is ``flat.grad`` and shares storage with every parameter's ``.grad`` (autograd
-    accumulates into an existing ``.grad`` in place). Zeroing, norm clipping, Adam and the target
-    copy then each run as one op over ~50k numbers instead of one op per parameter tensor.
+    accumulates into an existing ``.grad`` in place). Norm clipping, Adam and the target copy
+    then each run as one op over ~50k numbers instead of one op per parameter tensor.
     ``state_dict`` / ``load_state_dict`` work as before (they read and copy into the views).
     """
     params = list(module.parameters())
@@ -215,18 +237,16 @@ class _UpdatePass:
         self.q_s, self.q_next, self.q_target = q_online[:b], q_online[b:], f.q[tgt]
         # Gradients w.r.t. the activations of the B rows of s.
         self.d_q = z(b, 1)  # d loss / d Q(s, a) = d loss / d V(s) (Q = V + A - mean A)
-        self.d_mean = z(b, 1)
         self.d_adv = z(b, n_actions)
-        self.d_mean_wide = self.d_mean.expand(b, n_actions)
+        self.d_q_wide = self.d_q.expand(b, n_actions)
         self.d_hidden = z(b, f.hidden.shape[1])
         head = f.ha.shape[1]
         self.d_ha, self.d_hv = self.d_hidden[:, :head], self.d_hidden[:, head:]
-        self.d_h2, self.d_h2_v = z(b, f.h2.shape[1]), z(b, f.h2.shape[1])
-        self.d_z2, self.d_h1, self.d_z1 = (
-            z(b, f.h2.shape[1]),
-            z(b, f.h1.shape[1]),
-            z(b, f.h1.shape[1]),
-        )
+        self.d_h2 = z(b, f.h2.shape[1])
+        self.d_z2, self.d_h1 = z(b, f.h2.shape[1]), z(b, f.h1.shape[1])
+        self.d_z1 = z(b, f.h1.shape[1])
+        # The transposed views the weight gradients dZ^T X take, made once.
+        self.t = {k: getattr(self, k).t() for k in ("d_adv", "d_q", "d_ha", "d_hv", "d_z2", "d_z1")}
 
     def gradient(self) -> float:
         """Sample a batch, write the loss's gradient into the flat gradient; returns the loss."""
@@ -247,28 +267,29 @@ class _UpdatePass:
         h1, h2, ha, hv = self.h1, self.h2, self.ha, self.hv
         d_q, d_adv, d_ha, d_hv = self.d_q, self.d_adv, self.d_ha, self.d_hv
         d_h2, d_z2, d_h1, d_z1 = self.d_h2, self.d_z2, self.d_h1, self.d_z1
+        t = self.t
         _HUBER_BACKWARD(self.one, self.q_sa, self.td_target, _MEAN, 1.0, grad_input=d_q)
         # Q(s, .) = V + A - sum(A) / n: dV = dQ(s, a); dA = onehot(a) dQ(s, a) + (-dQ(s, a)) / n.
-        torch.div(d_q, self.neg_n_actions, out=self.d_mean)
-        d_adv.copy_(self.d_mean_wide).scatter_add_(1, self.actions, d_q)
+        torch.div(self.d_q_wide, self.neg_n_actions, out=d_adv).scatter_add_(1, self.actions, d_q)
         # Output layers: weight gradient = dZ^T X, bias = sum over rows, input = dZ W.
-        torch.mm(d_adv.t(), ha, out=gwa2)
+        torch.mm(t["d_adv"], ha, out=gwa2)
         torch.sum(d_adv, 0, out=gba2)
-        torch.mm(d_q.t(), hv, out=gwv2)
+        torch.mm(t["d_q"], hv, out=gwv2)
         torch.sum(d_q, 0, out=gbv2)
         torch.mm(d_adv, wa2, out=d_ha)
         torch.mm(d_q, wv2, out=d_hv)
         _RELU_BACKWARD(self.d_hidden, self.hidden, 0, grad_input=self.d_hidden)
-        # Head hidden layers; the trunk's output feeds both, so its gradient is the sum.
-        torch.mm(d_ha.t(), h2, out=gwa1)
+        # Head hidden layers; the trunk's output feeds both, so its gradient is the sum (addmm_
+        # adds the finished product to it: the same rounding as autograd's mm + add).
+        torch.mm(t["d_ha"], h2, out=gwa1)
         torch.sum(d_ha, 0, out=gba1)
-        torch.mm(d_hv.t(), h2, out=gwv1)
+        torch.mm(t["d_hv"], h2, out=gwv1)
         torch.sum(d_hv, 0, out=gbv1)
-        torch.mm(d_ha, wa1, out=d_h2).add_(torch.mm(d_hv, wv1, out=self.d_h2_v))
+        torch.mm(d_ha, wa1, out=d_h2).addmm_(d_hv, wv1)
         # Trunk (tanh layers); the input needs no gradient.
         _TANH_BACKWARD(d_h2, h2, grad_input=d_z2)
-        torch.mm(d_z2.t(), h1, out=gw2)
+        torch.mm(t["d_z2"], h1, out=gw2)
         torch.sum(d_z2, 0, out=gb2)
         _TANH_BACKWARD(torch.mm(d_z2, w2, out=d_h1), h1, grad_input=d_z1)
-        torch.mm(d_z1.t(), self.obs, out=gw1)
+        torch.mm(t["d_z1"], self.obs, out=gw1)
         torch.sum(d_z1, 0, out=gb1)
