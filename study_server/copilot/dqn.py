@@ -22,22 +22,29 @@ traffic (Adam reads and writes 4 x 190 kB). So:
   directly on the optimizer's own state (``Optimizer.step``'s Python machinery cost ~30 us).
 - the replay fills preallocated batch tensors (``ReplayBuffer.sample``, the same RNG draws).
 The result is bit for bit the autograd learner's: the same loss, weights, Adam moments and saved
-states over 1000 updates (``tests/test_dqn_fast.py``), so trainings and shipped checkpoints
-reproduce exactly. Measured on the 2-core machine under load from other jobs, against the plain
-update at 1 thread in alternating blocks (what else was tried):
-- autograd with flat parameters and fused Adam (this learner before): ~1.1 ms, 1.5x.
-- this hand-written pass: ~0.44 ms, 3.8x (4.2x with the plain update at its default 2 threads
-  on a quiet machine; 8x when the machine is loaded, where the plain update's threads spin).
+states over 1000 updates (``tests/test_dqn_fast.py``; pretraining runs of 25 episodes without
+and 10 with the bonus gave the same checkpoint sha256 before and after), so trainings and
+shipped checkpoints reproduce exactly.
+What was tried, measured on the 2-core machine while other jobs loaded it (load average 2-13;
+per-update times of the 129-input copilot net, alternating blocks):
+- the autograd learner (flat parameters, fused Adam through ``optimizer.step``; this module
+  before): 1.02-1.18 ms, 1.5x faster than the plain update at 1 thread.
+- this hand-written pass: 0.39-0.57 ms, 3.9-4.5x the plain update at 1 thread, 2.5-2.7x the
+  autograd learner; against the plain update at torch's default 2 threads, 4.0-5.2x in best-case
+  (minimum) timings and 40-80x in medians on a loaded machine (those threads spin). Per part, hot:
+  forward 126 us (the matmuls 103 us, near MKL's peak for these shapes), backward 85 us, Adam
+  and clip 37 us, sampling 12 us.
 - ``torch.compile`` (inductor, this torch 2.13 CPU build with gcc 12) of the same hand-derived
-  update as one graph (forward, backward, clip, Adam): works, but 60 s to compile in every new
-  process, 0.66 ms per update (3.4x), and its fused kernels round differently: 6e-2 relative
-  off the autograd weights after 1000 updates (DQN amplifies one ulp; see the test module).
+  update as one graph (forward, backward, clip, Adam): works, but takes 60 s to compile in every
+  new process, runs 0.66 ms per update (3.4x), and its fused kernels round differently: 6e-2
+  relative off the autograd weights after 1000 updates (DQN amplifies one ulp; see the tests).
 - TorchScript (``torch.jit.script``) of the hand-written forward: no faster than Python (88 vs
-  86 us for the 2B-row forward): the per-op cost is ATen's, not the interpreter's.
-- a hand-written 6-op Adam over the flat tensor: 59 us against 34 us for the fused kernel.
+  86 us): the per-op cost is ATen's dispatch and kernel set-up, not the interpreter's.
+- ``torch.inference_mode`` around the update: no gain (397 vs 404 us, best of 6000).
+- a hand-written 6-op Adam over the flat tensor: 59 us, against 34 us for the fused kernel.
 - numpy: its OpenBLAS rounds differently from MKL (and took 49 us for the 64x64x256 matmul that
-  takes 14 us in torch); batching online and target through ``baddbmm``: bit for bit except the
-  256 -> 1 value layer, and the target would run 2B rows: no gain.
+  takes 14 us in torch). Batching online and target through ``baddbmm``: bit for bit except the
+  256 -> 1 value layer, but the target would then run 2B rows: no gain.
 """
 
 from __future__ import annotations
@@ -106,7 +113,12 @@ def flatten_parameters(module: torch.nn.Module) -> tuple[torch.nn.Parameter, tor
 
 
 class DQNLearner:
-    """Online + target dueling networks, an Adam optimizer and a replay buffer."""
+    """Online + target dueling networks, an Adam optimizer and a replay buffer.
+
+    The update pass binds the networks' flat parameter storage and the buffer's batch tensors
+    when the learner is made: load weights with ``load_state_dict`` (it copies in place), never
+    by replacing ``q``, ``target``, ``buffer`` or their parameter tensors.
+    """
 
     def __init__(self, obs_dim: int, n_actions: int, cfg: DQNConfig, seed: int):
         self.cfg = cfg
@@ -185,15 +197,6 @@ class DQNLearner:
         )  # fmt: skip
 
 
-def _parameter_views(flat: torch.Tensor, net: DuelingQNet) -> list[torch.Tensor]:
-    """``net``'s parameters as views of ``flat`` (laid out as ``flatten_parameters`` does)."""
-    views, offset = [], 0
-    for p in net.parameters():
-        views.append(flat[offset : offset + p.numel()].view(p.shape))
-        offset += p.numel()
-    return views
-
-
 class _UpdatePass:
     """Loss and gradient of one double-DQN batch, written out by hand over preallocated buffers.
 
@@ -208,17 +211,17 @@ class _UpdatePass:
 
     def __init__(self, learner: DQNLearner):
         b = learner.cfg.batch_size
-        self.b = b
         buf = learner.buffer
         self.flat = learner._flat.detach()
-        self.params = _parameter_views(self.flat, learner.q)
-        self.grads = _parameter_views(learner._flat_grad, learner.q)
-        target = _parameter_views(learner._flat_target.detach(), learner.target)
+        # Views of the flat tensors, as flatten_parameters made them (detached: no autograd).
+        self.params = [p.detach() for p in learner.q.parameters()]
+        self.grads = [p.grad for p in learner.q.parameters()]
+        target = [p.detach() for p in learner.target.parameters()]
         self.sample = buf.sample
         # online(s) and online(s') in one forward of 2B rows (obs_pair), target(s') of B rows;
         # one DuelingForward for both networks, so each elementwise op covers both.
         self.forward = DuelingForward([self.params, target], [2 * b, b])
-        self.obs_pair, self.obs = buf.obs_pair, buf.obs_pair[:b]
+        self.obs = buf.obs_pair[:b]
         self.inputs = [buf.obs_pair, buf.obs_pair[b:]]
         self.actions = buf.b_actions
         self.rewards, self.discounts = buf.b_rewards.unsqueeze(1), buf.b_discounts.unsqueeze(1)

@@ -4,6 +4,11 @@ Trunk: two 64-unit tanh layers (orthogonal init, gain sqrt 2, zero bias), as the
 baselines ``mlp([64, 64])``. Dueling head: 256 ReLU -> one advantage per action and 256 ReLU -> one
 value; ``Q = V + A - mean(A)``. The head's hidden layers use the same orthogonal init (gain sqrt 2,
 right for ReLU) and the two output layers gain 1, so initial Q-values are O(1).
+
+``DuelingQNet`` is the module and its state dict the checkpoint format; ``DuelingForward`` runs
+the same forward pass, bit for bit, over preallocated buffers (no autograd, no module dispatch),
+for acting (``QEvaluator``: 0.03 ms a call against 0.07 ms for the module forward, measured in
+``bench``) and for the learner's hand-written update (``dqn._UpdatePass``).
 """
 
 from __future__ import annotations
@@ -91,7 +96,7 @@ class DuelingForward:
         self.adv, self.val = z(total, n_actions), z(total, 1)
         self._mean = z(total, 1)
         self.q = z(total, n_actions)
-        # Per network: (bias, W.t(), input rows, output rows) of each layer, views made once.
+        # Per network and layer: (bias, W.t(), [input rows,] output rows), views made once.
         self._layers = []
         for p, sl in zip(nets, self._slices, strict=True):
             w1t, b1, w2t, b2, wa1t, ba1, wa2t, ba2, wv1t, bv1, wv2t, bv2 = (
