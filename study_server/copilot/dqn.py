@@ -4,18 +4,47 @@ Hyperparameters are those of the original (baselines ``deepq`` as configured by 
 AvE): Adam lr 1e-3, gamma 0.99, replay 50k, batch 32, one update per env step after 1000 steps,
 hard target update every 500 updates, double DQN, Huber loss (delta 1), gradient-norm clip 10.
 
-Where the time of one update goes, and what this module does about it (``study-server bench
---sections dqn`` measures it against a plain cleanrl-style update, side by side):
-- threads: with batch 32 the matmuls are tiny and intra-op threads cost more in synchronisation
-  than they win (on a loaded machine a 2-thread update can take 100x longer, spinning against
-  other processes); callers set ``torch.set_num_threads(1)``.
-- tensors made per step: the replay fills preallocated batch tensors by ``index_select``.
-- three forward passes (online(s), online(s'), target(s')): online(s) and online(s') run as one
-  forward of 2B rows; target(s') runs under ``no_grad``; the network's forward calls
-  ``F.linear`` on its layers' parameters directly (no per-layer ``Module.__call__`` overhead).
-- per-parameter-tensor ops: the parameters and gradients live in one flat tensor each
-  (``flatten_parameters``), so zeroing the gradients, clipping their norm, the Adam step
-  (``fused=True``, one kernel) and the target copy are one op each, not one per tensor.
+How one update is made fast, and why this way (``study-server bench --sections dqn`` measures
+it against a plain cleanrl-style update, side by side). The arithmetic of one update (batch 32,
+~48k parameters) is ~15 MFLOP of small matmuls, ~0.12 ms on one core; the rest is per-op overhead
+(each torch call costs 1.5-4 us in dispatch and kernel set-up whatever its size) and memory
+traffic (Adam reads and writes 4 x 190 kB). So:
+- one thread: batch-32 matmuls lose more to intra-op synchronisation than they gain (on a loaded
+  machine a 2-thread update can take 100x longer); callers set ``torch.set_num_threads(1)``.
+- no autograd: ``_UpdatePass`` writes the backward pass out by hand, the very kernels autograd
+  runs (``mm``, ``sum``, ``tanh_backward``, ``threshold_backward``, ``smooth_l1_loss_backward``)
+  on the same shapes, into preallocated buffers, skipping what autograd computes and discards
+  (the zero gradient through online(s'), which only picks a'). The forward passes are
+  ``network.DuelingForward`` (online on 2B rows and target on B rows, each elementwise op over
+  both), and weight gradients land straight in the flat gradient (no zeroing).
+- flat parameters: parameters and gradients live in one tensor each (``flatten_parameters``), so
+  the norm clip, Adam and the target copy are one op each; Adam is torch's fused kernel called
+  directly on the optimizer's own state (``Optimizer.step``'s Python machinery cost ~30 us).
+- the replay fills preallocated batch tensors (``ReplayBuffer.sample``, the same RNG draws).
+The result is bit for bit the autograd learner's: the same loss, weights, Adam moments and saved
+states over 1000 updates (``tests/test_dqn_fast.py``; pretraining runs of 25 episodes without
+and 10 with the bonus gave the same checkpoint sha256 before and after), so trainings and
+shipped checkpoints reproduce exactly.
+What was tried, measured on the 2-core machine while other jobs loaded it (load average 2-13;
+per-update times of the 129-input copilot net, alternating blocks):
+- the autograd learner (flat parameters, fused Adam through ``optimizer.step``; this module
+  before): 1.02-1.18 ms, 1.5x faster than the plain update at 1 thread.
+- this hand-written pass: 0.39-0.57 ms, 3.9-4.5x the plain update at 1 thread, 2.5-2.7x the
+  autograd learner; against the plain update at torch's default 2 threads, 4.0-5.2x in best-case
+  (minimum) timings and 40-80x in medians on a loaded machine (those threads spin). Per part, hot:
+  forward 126 us (the matmuls 103 us, near MKL's peak for these shapes), backward 85 us, Adam
+  and clip 37 us, sampling 12 us.
+- ``torch.compile`` (inductor, this torch 2.13 CPU build with gcc 12) of the same hand-derived
+  update as one graph (forward, backward, clip, Adam): works, but takes 60 s to compile in every
+  new process, runs 0.66 ms per update (3.4x), and its fused kernels round differently: 6e-2
+  relative off the autograd weights after 1000 updates (DQN amplifies one ulp; see the tests).
+- TorchScript (``torch.jit.script``) of the hand-written forward: no faster than Python (88 vs
+  86 us): the per-op cost is ATen's dispatch and kernel set-up, not the interpreter's.
+- ``torch.inference_mode`` around the update: no gain (397 vs 404 us, best of 6000).
+- a hand-written 6-op Adam over the flat tensor: 59 us, against 34 us for the fused kernel.
+- numpy: its OpenBLAS rounds differently from MKL (and took 49 us for the 64x64x256 matmul that
+  takes 14 us in torch). Batching online and target through ``baddbmm``: bit for bit except the
+  256 -> 1 value layer, but the target would then run 2B rows: no gain.
 """
 
 from __future__ import annotations
@@ -24,10 +53,16 @@ import json
 from dataclasses import asdict, dataclass
 
 import torch
-import torch.nn.functional as F
 
-from study_server.copilot.network import DuelingQNet
+from study_server.copilot.network import DuelingForward, DuelingQNet
 from study_server.copilot.replay import ReplayBuffer
+
+# The backward kernels autograd runs for tanh, relu and the Huber loss (no Python names but these).
+_TANH_BACKWARD = torch.ops.aten.tanh_backward.grad_input
+_RELU_BACKWARD = torch.ops.aten.threshold_backward.grad_input
+_HUBER = torch._C._nn.smooth_l1_loss
+_HUBER_BACKWARD = torch.ops.aten.smooth_l1_loss_backward.grad_input
+_MEAN = 1  # the reduction enum of "mean" (torch.nn._reduction.get_enum("mean"))
 
 
 @dataclass
@@ -58,8 +93,8 @@ def flatten_parameters(module: torch.nn.Module) -> tuple[torch.nn.Parameter, tor
 
     Returns ``(flat, flat_grad)``: ``flat`` is a Parameter sharing storage with every parameter,
     ``flat_grad`` is ``flat.grad`` and shares storage with every parameter's ``.grad`` (autograd
-    accumulates into an existing ``.grad`` in place). Zeroing, norm clipping, Adam and the target
-    copy then each run as one op over ~50k numbers instead of one op per parameter tensor.
+    accumulates into an existing ``.grad`` in place). Norm clipping, Adam and the target copy
+    then each run as one op over ~50k numbers instead of one op per parameter tensor.
     ``state_dict`` / ``load_state_dict`` work as before (they read and copy into the views).
     """
     params = list(module.parameters())
@@ -78,7 +113,12 @@ def flatten_parameters(module: torch.nn.Module) -> tuple[torch.nn.Parameter, tor
 
 
 class DQNLearner:
-    """Online + target dueling networks, an Adam optimizer and a replay buffer."""
+    """Online + target dueling networks, an Adam optimizer and a replay buffer.
+
+    The update pass binds the networks' flat parameter storage and the buffer's batch tensors
+    when the learner is made: load weights with ``load_state_dict`` (it copies in place), never
+    by replacing ``q``, ``target``, ``buffer`` or their parameter tensors.
+    """
 
     def __init__(self, obs_dim: int, n_actions: int, cfg: DQNConfig, seed: int):
         self.cfg = cfg
@@ -88,12 +128,16 @@ class DQNLearner:
         self.target.requires_grad_(False)
         self._flat, self._flat_grad = flatten_parameters(self.q)
         self._flat_target, _ = flatten_parameters(self.target)
-        # One fused Adam kernel over the flat parameter: the same math as Adam over the layers.
+        # The optimizer object holds Adam's state and hyperparameters (its state_dict is the
+        # saved format); ``update`` runs its fused kernel directly.
         self.optimizer = torch.optim.Adam([self._flat], lr=cfg.lr, fused=True)
+        group = self.optimizer.param_groups[0]
+        assert not (group["amsgrad"] or group["maximize"] or group["weight_decay"])
         self.buffer = ReplayBuffer(
             cfg.buffer_size, obs_dim, cfg.batch_size, seed=seed + 1, gamma=cfg.gamma
         )
         self.n_updates = 0
+        self._pass = _UpdatePass(self)
 
     def training_state(self) -> dict:
         """What training needs, beyond the online weights and the buffer's contents, to go on
@@ -120,24 +164,135 @@ class DQNLearner:
 
     def update(self) -> float:
         """One double-DQN gradient step on a uniform batch; returns the TD (Huber) loss."""
-        b = self.cfg.batch_size
-        obs_pair, actions, rewards, discounts = self.buffer.sample()  # discount = gamma (1 - done)
-        q_pair = self.q(obs_pair)  # online(s) and online(s') in one forward of 2B rows
-        q_sa = q_pair[:b].gather(1, actions)  # (B, 1)
-        with torch.no_grad():
-            next_actions = q_pair[b:].argmax(dim=1, keepdim=True)  # double DQN: online picks a'
-            next_q = self.target(obs_pair[b:]).gather(1, next_actions)  # the target rates it
-            td_target = torch.addcmul(rewards.unsqueeze(1), discounts.unsqueeze(1), next_q)
-        loss = F.smooth_l1_loss(q_sa, td_target)  # Huber, delta 1
-        self._flat_grad.zero_()  # never set_to_none: the layers' .grad are views of it
-        loss.backward()
-        # clip_grad_norm_(max_norm) over the one flat gradient: the same scaling, done only when
-        # it changes something (the norm is a CPU tensor, so float() costs no device sync).
-        norm = float(torch.linalg.vector_norm(self._flat_grad))
-        if norm > self.cfg.max_grad_norm:
-            self._flat_grad.mul_(self.cfg.max_grad_norm / (norm + 1e-6))
-        self.optimizer.step()
+        loss = self._pass.gradient()
+        self._clip_and_step()
         self.n_updates += 1
         if self.n_updates % self.cfg.target_update_every == 0:
             self.sync_target()
+        return loss
+
+    def _clip_and_step(self) -> None:
+        grad = self._flat_grad
+        # clip_grad_norm_(max_norm) over the one flat gradient, done only when it changes
+        # something; the coefficient is computed in double, as this learner always has (a float32
+        # coefficient would round differently in ~40 % of clipped steps: other training runs).
+        norm = float(torch.linalg.vector_norm(grad))
+        if norm > self.cfg.max_grad_norm:
+            grad.mul_(self.cfg.max_grad_norm / (norm + 1e-6))
+        # Adam.step(fused=True) without its per-call Python machinery: the same state tensors,
+        # created as Adam creates them, and the same kernel call (torch.optim.adam._fused_adam).
+        group = self.optimizer.param_groups[0]
+        state = self.optimizer.state[self._flat]
+        if not state:
+            state["step"] = torch.zeros((), dtype=torch.float32)
+            state["exp_avg"] = torch.zeros_like(self._flat, memory_format=torch.preserve_format)
+            state["exp_avg_sq"] = torch.zeros_like(self._flat, memory_format=torch.preserve_format)
+        step = state["step"]
+        step.add_(1)
+        beta1, beta2 = group["betas"]
+        torch._fused_adam_(
+            [self._pass.flat], [grad], [state["exp_avg"]], [state["exp_avg_sq"]], [], [step],
+            lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=0.0, eps=group["eps"],
+            amsgrad=False, maximize=False,
+        )  # fmt: skip
+
+
+class _UpdatePass:
+    """Loss and gradient of one double-DQN batch, written out by hand over preallocated buffers.
+
+    The forward passes are ``DuelingForward`` (bit for bit the module's); the backward pass is the
+    one autograd derives for ``DQNLearner``'s loss, op for op with the same kernels on the same
+    shapes (``mm`` for each linear layer's input and weight gradients, ``sum`` for its bias,
+    tanh's and relu's backward kernels), except that it skips what autograd computes and throws
+    away: the gradient through online(s'), which only picks the argmax (its rows are all zero).
+    Weight gradients are written straight into the learner's flat gradient, every element of it,
+    so it needs no zeroing.
+    """
+
+    def __init__(self, learner: DQNLearner):
+        b = learner.cfg.batch_size
+        buf = learner.buffer
+        self.flat = learner._flat.detach()
+        # Views of the flat tensors, as flatten_parameters made them (detached: no autograd).
+        self.params = [p.detach() for p in learner.q.parameters()]
+        self.grads = [p.grad for p in learner.q.parameters()]
+        target = [p.detach() for p in learner.target.parameters()]
+        self.sample = buf.sample
+        # online(s) and online(s') in one forward of 2B rows (obs_pair), target(s') of B rows;
+        # one DuelingForward for both networks, so each elementwise op covers both.
+        self.forward = DuelingForward([self.params, target], [2 * b, b])
+        self.obs = buf.obs_pair[:b]
+        self.inputs = [buf.obs_pair, buf.obs_pair[b:]]
+        self.actions = buf.b_actions
+        self.rewards, self.discounts = buf.b_rewards.unsqueeze(1), buf.b_discounts.unsqueeze(1)
+        n_actions = learner.q.n_actions
+        z = torch.zeros
+        self.next_actions = torch.zeros(b, 1, dtype=torch.long)
+        self.next_q, self.td_target, self.q_sa = z(b, 1), z(b, 1), z(b, 1)
+        self.one = torch.ones(())  # d loss / d loss
+        self.neg_n_actions = torch.tensor(-float(n_actions))
+        f = self.forward
+        online, tgt = f.rows_of(0), f.rows_of(1)
+        # The B rows of s of each activation (the first rows: contiguous row blocks).
+        self.h1, self.h2 = f.h1[:b], f.h2[:b]
+        self.ha, self.hv, self.hidden = f.ha[:b], f.hv[:b], f.hidden[:b]
+        q_online = f.q[online]
+        self.q_s, self.q_next, self.q_target = q_online[:b], q_online[b:], f.q[tgt]
+        # Gradients w.r.t. the activations of the B rows of s.
+        self.d_q = z(b, 1)  # d loss / d Q(s, a) = d loss / d V(s) (Q = V + A - mean A)
+        self.d_adv = z(b, n_actions)
+        self.d_q_wide = self.d_q.expand(b, n_actions)
+        self.d_hidden = z(b, f.hidden.shape[1])
+        head = f.ha.shape[1]
+        self.d_ha, self.d_hv = self.d_hidden[:, :head], self.d_hidden[:, head:]
+        self.d_h2 = z(b, f.h2.shape[1])
+        self.d_z2, self.d_h1 = z(b, f.h2.shape[1]), z(b, f.h1.shape[1])
+        self.d_z1 = z(b, f.h1.shape[1])
+        # The transposed views the weight gradients dZ^T X take, made once.
+        self.t = {k: getattr(self, k).t() for k in ("d_adv", "d_q", "d_ha", "d_hv", "d_z2", "d_z1")}
+
+    def gradient(self) -> float:
+        """Sample a batch, write the loss's gradient into the flat gradient; returns the loss."""
+        self.sample()  # fills obs_pair, actions, rewards, discounts (= gamma (1 - done))
+        self.forward.run(self.inputs)
+        # TD target: the online network picks a' (double DQN), the target network rates it.
+        torch.argmax(self.q_next, 1, keepdim=True, out=self.next_actions)
+        torch.gather(self.q_target, 1, self.next_actions, out=self.next_q)
+        torch.addcmul(self.rewards, self.discounts, self.next_q, out=self.td_target)
+        torch.gather(self.q_s, 1, self.actions, out=self.q_sa)
+        loss = _HUBER(self.q_sa, self.td_target, _MEAN, 1.0)  # Huber, delta 1, mean over B
+        self._backward()
         return loss.item()
+
+    def _backward(self) -> None:
+        w1, _, w2, _, wa1, _, wa2, _, wv1, _, wv2, _ = self.params
+        gw1, gb1, gw2, gb2, gwa1, gba1, gwa2, gba2, gwv1, gbv1, gwv2, gbv2 = self.grads
+        h1, h2, ha, hv = self.h1, self.h2, self.ha, self.hv
+        d_q, d_adv, d_ha, d_hv = self.d_q, self.d_adv, self.d_ha, self.d_hv
+        d_h2, d_z2, d_h1, d_z1 = self.d_h2, self.d_z2, self.d_h1, self.d_z1
+        t = self.t
+        _HUBER_BACKWARD(self.one, self.q_sa, self.td_target, _MEAN, 1.0, grad_input=d_q)
+        # Q(s, .) = V + A - sum(A) / n: dV = dQ(s, a); dA = onehot(a) dQ(s, a) + (-dQ(s, a)) / n.
+        torch.div(self.d_q_wide, self.neg_n_actions, out=d_adv).scatter_add_(1, self.actions, d_q)
+        # Output layers: weight gradient = dZ^T X, bias = sum over rows, input = dZ W.
+        torch.mm(t["d_adv"], ha, out=gwa2)
+        torch.sum(d_adv, 0, out=gba2)
+        torch.mm(t["d_q"], hv, out=gwv2)
+        torch.sum(d_q, 0, out=gbv2)
+        torch.mm(d_adv, wa2, out=d_ha)
+        torch.mm(d_q, wv2, out=d_hv)
+        _RELU_BACKWARD(self.d_hidden, self.hidden, 0, grad_input=self.d_hidden)
+        # Head hidden layers; the trunk's output feeds both, so its gradient is the sum (addmm_
+        # adds the finished product to it: the same rounding as autograd's mm + add).
+        torch.mm(t["d_ha"], h2, out=gwa1)
+        torch.sum(d_ha, 0, out=gba1)
+        torch.mm(t["d_hv"], h2, out=gwv1)
+        torch.sum(d_hv, 0, out=gbv1)
+        torch.mm(d_ha, wa1, out=d_h2).addmm_(d_hv, wv1)
+        # Trunk (tanh layers); the input needs no gradient.
+        _TANH_BACKWARD(d_h2, h2, grad_input=d_z2)
+        torch.mm(t["d_z2"], h1, out=gw2)
+        torch.sum(d_z2, 0, out=gb2)
+        _TANH_BACKWARD(torch.mm(d_z2, w2, out=d_h1), h1, grad_input=d_z1)
+        torch.mm(t["d_z1"], self.obs, out=gw1)
+        torch.sum(d_z1, 0, out=gb1)
