@@ -10,13 +10,14 @@ import pytest
 import torch
 
 from study_server.copilot.agent import Copilot
-from study_server.copilot.checkpoint import load_qnet, manifest_path, save_qnet, sha256_file
+from study_server.copilot.checkpoint import load_qnet, manifest_path, save_qnet
 from study_server.copilot.dqn import DQNConfig, DQNLearner
 from study_server.copilot.network import DuelingQNet, QEvaluator
 from study_server.copilot.observation import COPILOT_OBS_DIM, HISTORY, CopilotObservation
 from study_server.copilot.replay import ReplayBuffer
 from study_server.copilot.sharing import share_control
 from study_server.lander.env import AveLunarLander
+from study_server.provenance import sha256_file
 
 torch.set_num_threads(1)  # tiny nets: threads only add overhead, and the cores are shared
 

@@ -18,7 +18,6 @@ from pathlib import Path
 import pytest
 
 from study_server.analysis.synthetic import full_pilot_checkpoint
-from study_server.copilot.checkpoint import sha256_file
 from study_server.copilot.sweep import (
     NOT_IN_KEY,
     SweepConfig,
@@ -32,6 +31,7 @@ from study_server.copilot.sweep import (
 )
 from study_server.copilot.sweep_grid import GridError, load_grid, parse_grid
 from study_server.copilot.train import PretrainConfig
+from study_server.provenance import sha256_file
 
 REPO = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "study_server.cli"]

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from study_server.copilot.agent import Copilot
-from study_server.copilot.checkpoint import load_qnet, sha256_file
+from study_server.copilot.checkpoint import load_qnet
 from study_server.copilot.dqn import DQNConfig, DQNLearner
 from study_server.copilot.train import (
     PretrainConfig,
@@ -23,6 +23,7 @@ from study_server.copilot.train import (
 )
 from study_server.lander.env import AveLunarLander
 from study_server.lander.pilots import SensorPilot
+from study_server.provenance import sha256_file
 
 torch.set_num_threads(1)  # tiny nets: threads only add overhead, and the cores are shared
 CLI = [sys.executable, "-m", "study_server.cli"]

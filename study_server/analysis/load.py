@@ -12,7 +12,6 @@ episode a quality rule leaves out stays, with ``excluded`` saying why.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections import Counter
 from dataclasses import dataclass, field
@@ -24,6 +23,7 @@ from study_server.analysis.quality import (
     connection,
     participant_exclusion,
 )
+from study_server.provenance import sha256_file
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 from study_server.server.storage import (
     PID_RE,
@@ -134,14 +134,6 @@ class _Excluded(Exception):
     def __init__(self, kind: str, reason: str):
         super().__init__(reason)
         self.kind, self.reason = kind, reason
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def participant_dirs(root: Path) -> list[Path]:

@@ -26,7 +26,7 @@ import numpy as np
 from study_server.analysis import simulation
 from study_server.analysis.simulation import CONDITIONS, SimulationRow, SimulationRun
 from study_server.copilot.agent import Copilot
-from study_server.copilot.checkpoint import command_line, sha256_file
+from study_server.copilot.checkpoint import command_line
 from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.sweep import parallel_map, plan, run_trainings
 from study_server.copilot.train import (
@@ -36,7 +36,7 @@ from study_server.copilot.train import (
     set_threads,
 )
 from study_server.paths import FULL_PILOT, RESULTS
-from study_server.provenance import atomic_write_bytes, startup_git_version
+from study_server.provenance import atomic_write_bytes, sha256_file, startup_git_version
 
 # The table's conditions with a copilot: trained without the bonus, with it.
 COPILOT_CONDITIONS = tuple(c for c in CONDITIONS if c != "none")

@@ -52,13 +52,17 @@ from study_server.copilot.checkpoint import (
     command_line,
     manifest_path,
     qnet_bytes,
-    sha256_bytes,
-    sha256_file,
 )
 from study_server.copilot.full_pilot import NEEDS_FULL_PILOT
 from study_server.copilot.sweep_grid import GridError, load_grid
 from study_server.copilot.train import PretrainConfig, set_threads
-from study_server.provenance import atomic_write_bytes, source_sha256, startup_git_version
+from study_server.provenance import (
+    atomic_write_bytes,
+    sha256_bytes,
+    sha256_file,
+    source_sha256,
+    startup_git_version,
+)
 
 # PretrainConfig fields that do not change what is trained (full_pilot enters by its sha256).
 NOT_IN_KEY = ("out", "quiet", "save_every", "full_pilot")

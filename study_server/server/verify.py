@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from study_server.analysis.load import sha256_file
 from study_server.copilot.episode import PER_EPISODE
 from study_server.paths import DATA
+from study_server.provenance import sha256_file
 from study_server.server.storage import (
     EVENTS,
     PID_RE,
