@@ -234,7 +234,7 @@ def test_shipped_checkpoints_q_values_unchanged(path):
         policy = QEvaluator(net)  # the full pilot's (lander.pilots.FullPilot)
     assert torch.equal(torch.stack([policy.q_values(o) for o in obs.numpy()]), one_by_one)
     params = [p.detach() for p in net.parameters()]
-    q = DuelingForward([params, params], [64, 32]).run([obs, obs[32:]])
+    q = DuelingForward([params, params], [obs, obs[32:]]).run()
     assert torch.equal(q[:64], batch) and torch.equal(q[64:], half)
 
 

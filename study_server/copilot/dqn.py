@@ -206,93 +206,90 @@ class _UpdatePass:
     tanh's and relu's backward kernels), except that it skips what autograd computes and throws
     away: the gradient through online(s'), which only picks the argmax (its rows are all zero).
     Weight gradients are written straight into the learner's flat gradient, every element of it,
-    so it needs no zeroing.
+    so it needs no zeroing. ``gradient()`` is one closure over all these tensors (as
+    ``DuelingForward.run``): at ~60 small ops per update, attribute look-ups cost ~7 %.
     """
 
     def __init__(self, learner: DQNLearner):
-        b = learner.cfg.batch_size
-        buf = learner.buffer
         self.flat = learner._flat.detach()
+        self.gradient = self._compile(learner)
+
+    @staticmethod
+    def _compile(learner: DQNLearner):
+        b, buf = learner.cfg.batch_size, learner.buffer
         # Views of the flat tensors, as flatten_parameters made them (detached: no autograd).
-        self.params = [p.detach() for p in learner.q.parameters()]
-        self.grads = [p.grad for p in learner.q.parameters()]
+        params = [p.detach() for p in learner.q.parameters()]
+        w1, _, w2, _, wa1, _, wa2, _, wv1, _, wv2, _ = params
+        gw1, gb1, gw2, gb2, gwa1, gba1, gwa2, gba2, gwv1, gbv1, gwv2, gbv2 = (
+            p.grad for p in learner.q.parameters()
+        )  # fmt: skip
         target = [p.detach() for p in learner.target.parameters()]
-        self.sample = buf.sample
         # online(s) and online(s') in one forward of 2B rows (obs_pair), target(s') of B rows;
         # one DuelingForward for both networks, so each elementwise op covers both.
-        self.forward = DuelingForward([self.params, target], [2 * b, b])
-        self.obs = buf.obs_pair[:b]
-        self.inputs = [buf.obs_pair, buf.obs_pair[b:]]
-        self.actions = buf.b_actions
-        self.rewards, self.discounts = buf.b_rewards.unsqueeze(1), buf.b_discounts.unsqueeze(1)
-        n_actions = learner.q.n_actions
-        z = torch.zeros
-        self.next_actions = torch.zeros(b, 1, dtype=torch.long)
-        self.next_q, self.td_target, self.q_sa = z(b, 1), z(b, 1), z(b, 1)
-        self.one = torch.ones(())  # d loss / d loss
-        self.neg_n_actions = torch.tensor(-float(n_actions))
-        f = self.forward
-        online, tgt = f.rows_of(0), f.rows_of(1)
+        f = DuelingForward([params, target], [buf.obs_pair, buf.obs_pair[b:]])
+        forward, sample, obs = f.run, buf.sample, buf.obs_pair[:b]
+        actions = buf.b_actions
+        rewards, discounts = buf.b_rewards.unsqueeze(1), buf.b_discounts.unsqueeze(1)
+        q_online = f.q[f.rows_of(0)]
+        q_s, q_next, q_target = q_online[:b], q_online[b:], f.q[f.rows_of(1)]
         # The B rows of s of each activation (the first rows: contiguous row blocks).
-        self.h1, self.h2 = f.h1[:b], f.h2[:b]
-        self.ha, self.hv, self.hidden = f.ha[:b], f.hv[:b], f.hidden[:b]
-        q_online = f.q[online]
-        self.q_s, self.q_next, self.q_target = q_online[:b], q_online[b:], f.q[tgt]
+        h1, h2, ha, hv, hidden = f.h1[:b], f.h2[:b], f.ha[:b], f.hv[:b], f.hidden[:b]
+        z = torch.zeros
+        next_actions = torch.zeros(b, 1, dtype=torch.long)
+        next_q, td_target, q_sa = z(b, 1), z(b, 1), z(b, 1)
+        one = torch.ones(())  # d loss / d loss
+        neg_n_actions = torch.tensor(-float(learner.q.n_actions))
         # Gradients w.r.t. the activations of the B rows of s.
-        self.d_q = z(b, 1)  # d loss / d Q(s, a) = d loss / d V(s) (Q = V + A - mean A)
-        self.d_adv = z(b, n_actions)
-        self.d_q_wide = self.d_q.expand(b, n_actions)
-        self.d_hidden = z(b, f.hidden.shape[1])
-        head = f.ha.shape[1]
-        self.d_ha, self.d_hv = self.d_hidden[:, :head], self.d_hidden[:, head:]
-        self.d_h2 = z(b, f.h2.shape[1])
-        self.d_z2, self.d_h1 = z(b, f.h2.shape[1]), z(b, f.h1.shape[1])
-        self.d_z1 = z(b, f.h1.shape[1])
+        d_q = z(b, 1)  # d loss / d Q(s, a) = d loss / d V(s) (Q = V + A - mean A)
+        d_adv, d_q_wide = z(b, q_s.shape[1]), d_q.expand(b, q_s.shape[1])
+        d_hidden = z(b, hidden.shape[1])
+        d_ha, d_hv = d_hidden[:, : ha.shape[1]], d_hidden[:, ha.shape[1] :]
+        d_h2, d_z2 = z(b, h2.shape[1]), z(b, h2.shape[1])
+        d_h1, d_z1 = z(b, h1.shape[1]), z(b, h1.shape[1])
         # The transposed views the weight gradients dZ^T X take, made once.
-        self.t = {k: getattr(self, k).t() for k in ("d_adv", "d_q", "d_ha", "d_hv", "d_z2", "d_z1")}
+        d_adv_t, d_q_t, d_ha_t, d_hv_t, d_z2_t, d_z1_t = (
+            t.t() for t in (d_adv, d_q, d_ha, d_hv, d_z2, d_z1)
+        )  # fmt: skip
+        mm, rsum, div, argmax, gather, addcmul = (
+            torch.mm, torch.sum, torch.div, torch.argmax, torch.gather, torch.addcmul
+        )  # fmt: skip
+        huber, huber_bw, relu_bw, tanh_bw = _HUBER, _HUBER_BACKWARD, _RELU_BACKWARD, _TANH_BACKWARD
 
-    def gradient(self) -> float:
-        """Sample a batch, write the loss's gradient into the flat gradient; returns the loss."""
-        self.sample()  # fills obs_pair, actions, rewards, discounts (= gamma (1 - done))
-        self.forward.run(self.inputs)
-        # TD target: the online network picks a' (double DQN), the target network rates it.
-        torch.argmax(self.q_next, 1, keepdim=True, out=self.next_actions)
-        torch.gather(self.q_target, 1, self.next_actions, out=self.next_q)
-        torch.addcmul(self.rewards, self.discounts, self.next_q, out=self.td_target)
-        torch.gather(self.q_s, 1, self.actions, out=self.q_sa)
-        loss = _HUBER(self.q_sa, self.td_target, _MEAN, 1.0)  # Huber, delta 1, mean over B
-        self._backward()
-        return loss.item()
+        def gradient() -> float:
+            """Sample a batch, write the loss's gradient into the flat gradient; return the loss."""
+            sample()  # fills obs_pair, actions, rewards, discounts (= gamma (1 - done))
+            forward()
+            # TD target: the online network picks a' (double DQN), the target network rates it.
+            argmax(q_next, 1, keepdim=True, out=next_actions)
+            gather(q_target, 1, next_actions, out=next_q)
+            addcmul(rewards, discounts, next_q, out=td_target)
+            gather(q_s, 1, actions, out=q_sa)
+            loss = huber(q_sa, td_target, _MEAN, 1.0)  # Huber, delta 1, mean over B
+            huber_bw(one, q_sa, td_target, _MEAN, 1.0, grad_input=d_q)
+            # Q(s, .) = V + A - sum(A) / n: dV = dQ(s, a), dA = onehot(a) dQ(s, a) - dQ(s, a) / n.
+            div(d_q_wide, neg_n_actions, out=d_adv).scatter_add_(1, actions, d_q)
+            # Output layers: weight gradient = dZ^T X, bias = sum over rows, input = dZ W.
+            mm(d_adv_t, ha, out=gwa2)
+            rsum(d_adv, 0, out=gba2)
+            mm(d_q_t, hv, out=gwv2)
+            rsum(d_q, 0, out=gbv2)
+            mm(d_adv, wa2, out=d_ha)
+            mm(d_q, wv2, out=d_hv)
+            relu_bw(d_hidden, hidden, 0, grad_input=d_hidden)
+            # Head hidden layers; the trunk's output feeds both, so its gradient is the sum
+            # (addmm_ adds the finished product to it: the same rounding as autograd's mm + add).
+            mm(d_ha_t, h2, out=gwa1)
+            rsum(d_ha, 0, out=gba1)
+            mm(d_hv_t, h2, out=gwv1)
+            rsum(d_hv, 0, out=gbv1)
+            mm(d_ha, wa1, out=d_h2).addmm_(d_hv, wv1)
+            # Trunk (tanh layers); the input needs no gradient.
+            tanh_bw(d_h2, h2, grad_input=d_z2)
+            mm(d_z2_t, h1, out=gw2)
+            rsum(d_z2, 0, out=gb2)
+            tanh_bw(mm(d_z2, w2, out=d_h1), h1, grad_input=d_z1)
+            mm(d_z1_t, obs, out=gw1)
+            rsum(d_z1, 0, out=gb1)
+            return loss.item()
 
-    def _backward(self) -> None:
-        w1, _, w2, _, wa1, _, wa2, _, wv1, _, wv2, _ = self.params
-        gw1, gb1, gw2, gb2, gwa1, gba1, gwa2, gba2, gwv1, gbv1, gwv2, gbv2 = self.grads
-        h1, h2, ha, hv = self.h1, self.h2, self.ha, self.hv
-        d_q, d_adv, d_ha, d_hv = self.d_q, self.d_adv, self.d_ha, self.d_hv
-        d_h2, d_z2, d_h1, d_z1 = self.d_h2, self.d_z2, self.d_h1, self.d_z1
-        t = self.t
-        _HUBER_BACKWARD(self.one, self.q_sa, self.td_target, _MEAN, 1.0, grad_input=d_q)
-        # Q(s, .) = V + A - sum(A) / n: dV = dQ(s, a); dA = onehot(a) dQ(s, a) + (-dQ(s, a)) / n.
-        torch.div(self.d_q_wide, self.neg_n_actions, out=d_adv).scatter_add_(1, self.actions, d_q)
-        # Output layers: weight gradient = dZ^T X, bias = sum over rows, input = dZ W.
-        torch.mm(t["d_adv"], ha, out=gwa2)
-        torch.sum(d_adv, 0, out=gba2)
-        torch.mm(t["d_q"], hv, out=gwv2)
-        torch.sum(d_q, 0, out=gbv2)
-        torch.mm(d_adv, wa2, out=d_ha)
-        torch.mm(d_q, wv2, out=d_hv)
-        _RELU_BACKWARD(self.d_hidden, self.hidden, 0, grad_input=self.d_hidden)
-        # Head hidden layers; the trunk's output feeds both, so its gradient is the sum (addmm_
-        # adds the finished product to it: the same rounding as autograd's mm + add).
-        torch.mm(t["d_ha"], h2, out=gwa1)
-        torch.sum(d_ha, 0, out=gba1)
-        torch.mm(t["d_hv"], h2, out=gwv1)
-        torch.sum(d_hv, 0, out=gbv1)
-        torch.mm(d_ha, wa1, out=d_h2).addmm_(d_hv, wv1)
-        # Trunk (tanh layers); the input needs no gradient.
-        _TANH_BACKWARD(d_h2, h2, grad_input=d_z2)
-        torch.mm(t["d_z2"], h1, out=gw2)
-        torch.sum(d_z2, 0, out=gb2)
-        _TANH_BACKWARD(torch.mm(d_z2, w2, out=d_h1), h1, grad_input=d_z1)
-        torch.mm(t["d_z1"], self.obs, out=gw1)
-        torch.sum(d_z1, 0, out=gb1)
+        return gradient

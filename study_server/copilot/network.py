@@ -65,27 +65,28 @@ class DuelingQNet(nn.Module):
 
 
 class DuelingForward:
-    """``DuelingQNet``'s forward pass for fixed row counts, through preallocated buffers.
+    """``DuelingQNet``'s forward pass on fixed input tensors, through preallocated buffers.
 
     ``nets`` holds one or more networks' 12 parameter tensors each, in ``parameters()`` order
     (detached views: the weights are read where they live, so in-place updates are seen), and
-    ``rows`` how many input rows each gets. Each layer is one ``torch.addmm(bias, x, W.t(),
-    out=...)`` per network, then one in-place activation over the rows of all of them: the
-    networks' activations are stacked in one buffer per layer, and the advantage and value
-    hidden layers sit side by side in one (``hidden``), so one elementwise op serves them all.
-    These are the kernels ``F.linear`` / ``torch.tanh`` / ``F.relu`` / ``mean`` run in
-    ``DuelingQNet.forward``, so the Q-values are bit for bit the module's, without its per-call
-    allocations and module dispatch. After ``run`` the buffers hold the activations (the
-    learner's hand-written backward pass reads them): ``h1``, ``h2`` (trunk), ``ha``, ``hv``
-    (advantage and value hidden layers, views of ``hidden``), ``adv``, ``val``, ``q``; network
-    i's rows of each are ``rows_of(i)``.
+    ``inputs`` the (preallocated) input rows of each; ``run()`` reads whatever they hold now.
+    Each layer is one ``torch.addmm(bias, x, W.t(), out=...)`` per network, then one in-place
+    activation over the rows of all of them: the networks' activations are stacked in one buffer
+    per layer, and the advantage and value hidden layers sit side by side in one (``hidden``), so
+    one elementwise op serves them all. These are the kernels ``F.linear`` / ``torch.tanh`` /
+    ``F.relu`` / ``mean`` run in ``DuelingQNet.forward``, so the Q-values are bit for bit the
+    module's, without its per-call allocations and module dispatch. After ``run`` the buffers hold
+    the activations (the learner's hand-written backward pass reads them): ``h1``, ``h2``
+    (trunk), ``ha``, ``hv`` (advantage and value hidden layers, views of ``hidden``), ``adv``,
+    ``val``, ``q``; network i's rows of each are ``rows_of(i)``.
     """
 
-    def __init__(self, nets: list[list[torch.Tensor]], rows: list[int]):
-        if len(nets) != len(rows) or any(len(p) != 12 for p in nets):
-            raise ValueError("one row count per network, 12 parameter tensors per network")
+    def __init__(self, nets: list[list[torch.Tensor]], inputs: list[torch.Tensor]):
+        if len(nets) != len(inputs) or any(len(p) != 12 for p in nets):
+            raise ValueError("one input per network, 12 parameter tensors per network")
         w1, _, w2, _, wa1, _, wa2, _, wv1, _, _, _ = nets[0]
         n_actions, head = wa2.shape[0], wa1.shape[0]
+        rows = [x.shape[0] for x in inputs]
         starts = [sum(rows[:i]) for i in range(len(rows) + 1)]
         self._slices = [slice(a, b) for a, b in zip(starts[:-1], starts[1:], strict=True)]
         total = starts[-1]
@@ -94,49 +95,59 @@ class DuelingForward:
         self.hidden = z(total, head + wv1.shape[0])
         self.ha, self.hv = self.hidden[:, :head], self.hidden[:, head:]
         self.adv, self.val = z(total, n_actions), z(total, 1)
-        self._mean = z(total, 1)
         self.q = z(total, n_actions)
-        # Per network and layer: (bias, W.t(), [input rows,] output rows), views made once.
-        self._layers = []
-        for p, sl in zip(nets, self._slices, strict=True):
-            w1t, b1, w2t, b2, wa1t, ba1, wa2t, ba2, wv1t, bv1, wv2t, bv2 = (
-                t.t() if t.dim() == 2 else t for t in p
-            )  # fmt: skip
-            h1, h2, ha, hv = self.h1[sl], self.h2[sl], self.ha[sl], self.hv[sl]
-            adv, val = self.adv[sl], self.val[sl]
-            self._layers.append(
-                (
-                    (b1, w1t, h1), (b2, w2t, h1, h2), (ba1, wa1t, h2, ha), (bv1, wv1t, h2, hv),
-                    (ba2, wa2t, ha, adv), (bv2, wv2t, hv, val),
-                )
-            )  # fmt: skip
-        # A 0-dim divisor: dividing by a tensor skips wrapping a Python number on every call
-        # (the same IEEE division as ``mean``'s sum / n).
-        self._n_actions = torch.tensor(float(n_actions))
+        self.run = self._compile(nets, inputs)
 
     def rows_of(self, i: int) -> slice:
         return self._slices[i]
 
-    def run(self, xs: list[torch.Tensor]) -> torch.Tensor:
-        """Q-values of each network's input rows ``xs[i]`` (into ``self.q``, which it returns)."""
-        addmm, layers = torch.addmm, self._layers
-        for x, ((b, wt, out), *_) in zip(xs, layers, strict=True):
-            addmm(b, x, wt, out=out)
-        torch.tanh(self.h1, out=self.h1)
-        for _, (b, wt, x, out), *_ in layers:
-            addmm(b, x, wt, out=out)
-        torch.tanh(self.h2, out=self.h2)
-        for _, _, (ba, wat, x, ha), (bv, wvt, _, hv), _, _ in layers:
-            addmm(ba, x, wat, out=ha)
-            addmm(bv, x, wvt, out=hv)
-        torch.relu_(self.hidden)
-        for *_, (ba, wat, ha, adv), (bv, wvt, hv, val) in layers:
-            addmm(ba, ha, wat, out=adv)
-            addmm(bv, hv, wvt, out=val)
-        # Q = V + A - mean(A), in the module's order: (V + A) - sum(A) / n.
-        mean, q = self._mean, self.q
-        torch.div(torch.sum(self.adv, -1, keepdim=True, out=mean), self._n_actions, out=mean)
-        return torch.sub(torch.add(self.val, self.adv, out=q), mean, out=q)
+    def _compile(self, nets, inputs):
+        """``run()``: the pass as one closure over its tensors (no attribute look-ups per call:
+        at ~20 ops for two networks, Python's share of the time is worth cutting)."""
+        # Per layer, in the order they run, (parameter layer, its input rows: None = the
+        # network's input); parameter layers in parameters() order: t0, t2, a0, a2, v0, v2.
+        order = ((0, None), (1, self.h1), (2, self.h2), (4, self.h2), (3, self.ha), (5, self.hv))
+        outs = (self.h1, self.h2, self.ha, self.adv, self.hv, self.val)  # by parameter layer
+        per_layer = [
+            tuple(
+                (p[2 * layer + 1], p[2 * layer].t(), x if src is None else src[sl],
+                 outs[layer][sl])
+                for p, x, sl in zip(nets, inputs, self._slices, strict=True)
+            )
+            for layer, src in order
+        ]  # fmt: skip
+        l1, l2, la, lv, la2, lv2 = per_layer
+        h1, h2, hidden, adv, val, q = self.h1, self.h2, self.hidden, self.adv, self.val, self.q
+        mean = torch.zeros(q.shape[0], 1)
+        # A 0-dim divisor: dividing by a tensor skips wrapping a Python number on every call
+        # (the same IEEE division as ``mean``'s sum / n).
+        n_actions = torch.tensor(float(q.shape[1]))
+        addmm, tanh, relu_, div, add, sub, rsum = (
+            torch.addmm, torch.tanh, torch.relu_, torch.div, torch.add, torch.sub, torch.sum
+        )  # fmt: skip
+
+        def run() -> torch.Tensor:
+            """Q-values of each network's inputs (into ``q``, which it returns)."""
+            for b, wt, x, out in l1:
+                addmm(b, x, wt, out=out)
+            tanh(h1, out=h1)
+            for b, wt, x, out in l2:
+                addmm(b, x, wt, out=out)
+            tanh(h2, out=h2)
+            for b, wt, x, out in la:
+                addmm(b, x, wt, out=out)
+            for b, wt, x, out in lv:
+                addmm(b, x, wt, out=out)
+            relu_(hidden)
+            for b, wt, x, out in la2:
+                addmm(b, x, wt, out=out)
+            for b, wt, x, out in lv2:
+                addmm(b, x, wt, out=out)
+            # Q = V + A - mean(A), in the module's order: (V + A) - sum(A) / n.
+            div(rsum(adv, -1, keepdim=True, out=mean), n_actions, out=mean)
+            return sub(add(val, adv, out=q), mean, out=q)
+
+        return run
 
 
 class QEvaluator:
@@ -157,14 +168,15 @@ class QEvaluator:
 
     def _bind(self) -> None:
         self._first_layer = self.net.trunk[0]._parameters
-        self._forward = DuelingForward([[p.detach() for p in self.net.parameters()]], [1])
+        params = [p.detach() for p in self.net.parameters()]
+        self._forward = DuelingForward([params], [self._row]).run
         self._bound = self._first_layer["weight"].data_ptr()
 
     def _q_row(self, obs) -> torch.Tensor:
         if self._first_layer["weight"].data_ptr() != self._bound:
             self._bind()
         self._np_row[:] = obs
-        return self._forward.run([self._row])[0]
+        return self._forward()[0]
 
     def q_values(self, obs) -> torch.Tensor:
         """The Q-values of ``obs``: a fresh tensor (callers may keep it)."""
