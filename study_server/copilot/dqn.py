@@ -24,16 +24,21 @@ traffic (Adam reads and writes 4 x 190 kB). So:
 The result is bit for bit the autograd learner's: the same loss, weights, Adam moments and saved
 states over 1000 updates (``tests/test_dqn_fast.py``; pretraining runs of 25 episodes without
 and 10 with the bonus gave the same checkpoint sha256 before and after), so trainings and
-shipped checkpoints reproduce exactly.
-What was tried, measured on the 2-core machine while other jobs loaded it (load average 2-13;
-per-update times of the 129-input copilot net, alternating blocks):
+shipped checkpoints reproduce exactly. That is a constraint, not a nicety: DQN training
+amplifies a one-ulp difference to ~1e-2 relative within a few hundred updates (measured), so any
+change of rounding (fused kernels, a float32 clip coefficient, per-layer Adam) fails a 1000-update
+comparison with autograd and changes every trained copilot. What was tried, measured on the
+2-core machine while other jobs loaded it (load average 1-13; per-update times of the 129-input
+copilot net, alternating blocks):
 - the autograd learner (flat parameters, fused Adam through ``optimizer.step``; this module
   before): 1.02-1.18 ms, 1.5x faster than the plain update at 1 thread.
-- this hand-written pass: 0.39-0.57 ms, 3.9-4.5x the plain update at 1 thread, 2.5-2.7x the
-  autograd learner; against the plain update at torch's default 2 threads, 4.0-5.2x in best-case
-  (minimum) timings and 40-80x in medians on a loaded machine (those threads spin). Per part, hot:
-  forward 126 us (the matmuls 103 us, near MKL's peak for these shapes), backward 85 us, Adam
-  and clip 37 us, sampling 12 us.
+- this hand-written pass: 0.39-0.57 ms, 2.5-2.7x the autograd learner. In ``bench --sections
+  dqn`` (4 runs): 3.5-4.5x the plain update at torch's default 2 threads on a quiet machine (40-80x
+  on a loaded one, where those threads spin) and 3.6-4.5x the plain update at 1 thread, for the
+  129-input copilot net; 3.9-4.5x and 4.0-4.3x for the 9-input pilot net. Per part, hot: forward
+  126 us (the matmuls 103 us, near MKL's peak for these shapes), backward 85 us, Adam and clip
+  37 us, sampling 12 us; run in sequence the small ops cost 2-4x their hot time (cold code and
+  data), which is most of what is left. Closures instead of attribute look-ups: -7 %.
 - ``torch.compile`` (inductor, this torch 2.13 CPU build with gcc 12) of the same hand-derived
   update as one graph (forward, backward, clip, Adam): works, but takes 60 s to compile in every
   new process, runs 0.66 ms per update (3.4x), and its fused kernels round differently: 6e-2
