@@ -7,6 +7,18 @@ import pytest
 from study_server.bench.browser import chromium_missing, launch
 
 
+def pytest_collection_modifyitems(config, items):
+    """Every test marked ``browser`` is skipped, with the reason, where Debian's chromium is
+    missing: the mark alone says it, whether or not the test uses the ``browser`` fixture."""
+    missing = chromium_missing()
+    if missing is None:
+        return
+    skip = pytest.mark.skip(reason=str(missing))
+    for item in items:
+        if item.get_closest_marker("browser") is not None:
+            item.add_marker(skip)
+
+
 @pytest.fixture(scope="module")
 def browser():
     """Headless Debian chromium driven by playwright; skips where it is not installed."""

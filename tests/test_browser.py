@@ -15,7 +15,6 @@ from pathlib import Path
 import pytest
 
 from study_server.bench.browser import (
-    chromium_missing,
     click,
     open_session,
     running_app,
@@ -25,10 +24,7 @@ from study_server.bench.browser import (
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore, SessionLock
 
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(chromium_missing() is not None, reason=str(chromium_missing())),
-]
+pytestmark = pytest.mark.browser
 
 REPO = Path(__file__).resolve().parents[1]
 ARTIFACTS = REPO / "tests" / "artifacts"

@@ -19,7 +19,6 @@ import pytest
 
 from study_server.analysis.load import episodes_from_events
 from study_server.bench.browser import (
-    chromium_missing,
     click,
     open_session,
     running_app,
@@ -31,10 +30,7 @@ from study_server.server.recorder import read_events
 from study_server.server.session import ABANDONED_TEXT
 from study_server.server.storage import ParticipantStore, SessionLock, participant_status
 
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(chromium_missing() is not None, reason=str(chromium_missing())),
-]
+pytestmark = pytest.mark.browser
 
 HIDE = """() => {
   Object.defineProperty(document, "hidden", { value: true, configurable: true });

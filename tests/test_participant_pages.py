@@ -22,7 +22,6 @@ import numpy as np
 import pytest
 
 from study_server.bench.browser import (
-    chromium_missing,
     click,
     open_session,
     running_app,
@@ -34,10 +33,7 @@ from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 from study_server.web.scene import CAMERA_Z, CENTER
 
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(chromium_missing() is not None, reason=str(chromium_missing())),
-]
+pytestmark = pytest.mark.browser
 
 REPO = Path(__file__).resolve().parents[1]
 SCREENSHOTS = REPO / "docs" / "screenshots"

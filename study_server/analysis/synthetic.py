@@ -22,11 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
+from study_server.paths import PROJECT
 from study_server.server.protocol import Protocol, load_protocol
 from study_server.server.storage import ParticipantRecord, ParticipantStore
 from study_server.server.survey import write_survey
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = PROJECT
 
 
 def protocol_root(

@@ -20,10 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from study_server.bench import Row
+from study_server.paths import PROJECT
 from study_server.server.protocol import Protocol, load_protocol
 from study_server.server.storage import ParticipantStore
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = PROJECT
 SMOKE = REPO / "protocols" / "smoke.toml"
 CHROMIUM = Path("/usr/bin/chromium")
 # Headless, no GPU, loopback only: nothing may download or phone home.

@@ -19,7 +19,6 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -31,10 +30,10 @@ from study_server.copilot.dqn import DQNConfig, DQNLearner
 from study_server.copilot.network import DuelingQNet
 from study_server.copilot.observation import COPILOT_OBS_DIM
 from study_server.lander.env import N_ACTIONS, OBS_DIM, AveLunarLander
+from study_server.paths import FULL_PILOT
 
 # torch's default intra-op thread count, read before anything in this process changes it.
 DEFAULT_THREADS = torch.get_num_threads()
-FULL_PILOT = Path(__file__).resolve().parents[2] / "checkpoints" / "full_pilot.pt"
 
 
 class PlainDuelingQNet(torch.nn.Module):

@@ -31,13 +31,14 @@ from study_server.bench import Row, summarize
 from study_server.copilot.agent import Copilot
 from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.observation import COPILOT_OBS_DIM
+from study_server.paths import PROJECT
 from study_server.server.bot import drive
 from study_server.server.game_loop import MAX_LAG_S, PilotKeys, RealClock
 from study_server.server.protocol import load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.storage import ParticipantStore
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = PROJECT
 FULL_PILOT = REPO / "checkpoints" / "full_pilot.pt"
 SESSIONS = (1, 4)
 

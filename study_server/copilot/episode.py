@@ -153,6 +153,16 @@ class Columns:
         return {k: np.asarray(v, dtype=DTYPES.get(k)) for k, v in self.cols.items()}
 
 
+@dataclass(frozen=True)
+class Totals:
+    """Sums over an episode's steps, in step order (what both callers report)."""
+
+    env_return: float  # sum of the env's rewards
+    copilot_return: float  # sum of the copilot's rewards (bonus included); 0 without a copilot
+    bonus_sum: float  # sum of the raw bonuses computed
+    overrides: int  # steps whose executed action was not the pilot's
+
+
 class Episode:
     """Steps one episode of ``env`` from ``obs`` (what its reset returned); see the module
     docstring. ``copilot=None`` executes the pilot's actions (``spec`` is then not needed)."""
@@ -225,6 +235,22 @@ class Episode:
         if self._final is not None:
             out["copilot_final_obs"] = np.asarray(self._final, dtype=np.float32)
         return out
+
+    def totals(self) -> Totals:
+        """The episode's sums so far, from its columns (added in step order, as a running sum
+        would: the figures do not depend on how a Python version implements ``sum``)."""
+        cols = self.columns.cols
+        env_return = copilot_return = bonus_sum = 0.0
+        for r in cols.get("reward", ()):
+            env_return += r
+        for r in cols.get("copilot_reward", ()):
+            copilot_return += r
+        for b in cols.get("emp_bonus", ()):
+            if not np.isnan(b):
+                bonus_sum += b
+        executed, pilot = cols.get("executed_action", ()), cols.get("human_action", ())
+        overrides = sum(a != p for a, p in zip(executed, pilot, strict=True))
+        return Totals(env_return, copilot_return, bonus_sum, overrides)
 
     def new_transitions(self) -> list[Transition]:
         """The copilot's transitions completed since the last call (training adds them to its

@@ -215,12 +215,9 @@ def run_copilot_episode(
     obs, _ = env.reset(seed=env_seed)
     pilot.reset(seed=pilot_seed)
     episode = Episode(env, obs, copilot, spec if copilot is not None else None, bonus)
-    ret, bonus_sum, overrides, losses = 0.0, 0.0, 0, []
+    losses: list[float] = []
     while True:
         step = episode.step(pilot.act(episode.obs))  # the only query of the pilot this step
-        overrides += int(step.executed_action != step.pilot_action)
-        bonus_sum += step.emp_bonus or 0.0
-        ret += step.reward if step.copilot_reward is None else step.copilot_reward
         if copilot is not None and learn:
             for transition in episode.new_transitions():
                 copilot.add_transition(*transition)
@@ -228,12 +225,14 @@ def run_copilot_episode(
                 losses.append(copilot.train_step())
         if step.ended:
             steps = step.t + 1
+            sums = episode.totals()
+            ret = sums.env_return if copilot is None else sums.copilot_return
             return {
                 "outcome": step.outcome,
                 "steps": steps,
                 "return": round(ret, 3),
-                "mean_bonus": round(bonus_sum / max(steps - 1, 1), 6),
-                "override_rate": round(overrides / steps, 4),
+                "mean_bonus": round(sums.bonus_sum / max(steps - 1, 1), 6),
+                "override_rate": round(sums.overrides / steps, 4),
                 "loss": float(np.mean(losses)) if losses else None,
             }
 

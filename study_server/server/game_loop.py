@@ -258,7 +258,6 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
     period = 1.0 / setup.hz
     live = Columns()  # what only live play has: keys, their timing, poses
     outcome: str | None = None
-    env_return = copilot_return = 0.0
     step_times: list[float] = []
     costs: list[float] = []
     late = reanchors = 0
@@ -303,9 +302,6 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
                 ),
             )
         live.add(keys=ks.mask, key_seq=ks.seq, client_ms=ks.client_ms, server_t=server_t, pose=pose)
-        env_return += step.reward
-        if step.copilot_reward is not None:
-            copilot_return += step.copilot_reward
         if setup.on_frame is not None:
             setup.on_frame(frame_from_pose(pose, setup.key, k + 1, step.executed_action, ks.mask))
         costs.append(clock.now() - now)
@@ -315,11 +311,12 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
             break
 
     transitions = {**episode.arrays(), **live.arrays()} if k else {}
+    sums = episode.totals()
     return EpisodeResult(
         outcome=outcome,
         steps=k,
-        env_return=float(env_return),
-        copilot_return=float(copilot_return),
+        env_return=float(sums.env_return),
+        copilot_return=float(sums.copilot_return),
         transitions=transitions,
         step_times=np.asarray(step_times),
         late_steps=late,
