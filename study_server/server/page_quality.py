@@ -38,6 +38,10 @@ class PageQuality:
         self._lock = threading.Lock()
         self._open = False
         self._key = ""
+        # The page's latest report, in or out of an episode (the experimenter's monitor reads
+        # them through ``latest``; episodes only ever count their own window).
+        self._last_rtt_ms: float | None = None
+        self._last_fps: float | None = None
         self._reset()
 
     def _reset(self) -> None:
@@ -61,6 +65,8 @@ class PageQuality:
         in the page's span ``segment`` (counted only when it is the episode's key: a report of
         the time before the episode, or a late one, is not the episode's)."""
         with self._lock:
+            if ms > 0:  # the episode's fps is the same ratio (finish)
+                self._last_fps = 1e3 * frames / ms
             if self._open and segment == self._key:
                 self._frames += frames
                 self._frame_ms += ms
@@ -69,6 +75,7 @@ class PageQuality:
 
     def rtt(self, ms: float) -> None:
         with self._lock:
+            self._last_rtt_ms = ms
             if self._open:
                 self._rtt.append(ms)
                 self._reports += 1
@@ -84,6 +91,11 @@ class PageQuality:
             if self._open:
                 self._disconnects += 1
                 self._reports += 1
+
+    def latest(self) -> tuple[float | None, float | None]:
+        """(round trip ms, frames per second) of the page's latest reports; None: none yet."""
+        with self._lock:
+            return self._last_rtt_ms, self._last_fps
 
     def finish(self) -> dict[str, float | int | None]:
         """Close the window; the episode's fields (all None when no page reported anything)."""

@@ -430,6 +430,11 @@ class Session:
         """The page sent something (any message): trivial, thread-safe, nothing written."""
         self._last_seen = time.time()
 
+    def last_seen(self) -> float | None:
+        """Unix time of the page's last message (None: none yet); read-only, for the
+        experimenter's monitor (web/monitor.py), which gets the rest from ``view()``."""
+        return self._last_seen
+
     def answer_survey(self, item_id: str, value: int) -> bool:
         """One survey answer as it is given: recorded (``survey_answer``), shown again after a
         reload. False outside the survey; SurveyError for an unknown item or a value off-scale."""

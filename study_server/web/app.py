@@ -544,6 +544,13 @@ class ServeConfig:
     """A pre-registration lock (`study-server lock`): refuse to start, one line per difference,
     unless the protocol, its texts and copilots and the code are as locked; every session then
     records the lock's sha256."""
+    monitor_port: int | None = None
+    """Also serve the experimenter's live monitor on this port (README, "Watching a study"): every
+    participant's phase, connection and errors, and their game live. Its link, with a secret
+    drawn at each start (?k=...), is printed."""
+    monitor_host: str = "127.0.0.1"
+    """Address of the monitor; another than loopback lets other machines in (the link's secret is
+    still required)."""
 
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -567,4 +574,14 @@ class ServeConfig:
             "Ctrl-C stops.",
             flush=True,
         )
-        app.serve_forever()
+        monitor = None
+        if self.monitor_port is not None:
+            from study_server.web.monitor import MonitorApp
+
+            monitor = MonitorApp(app.registry, self.monitor_host, self.monitor_port)
+            print(f"Monitor, for the experimenter only: {monitor.url()}", flush=True)
+        try:
+            app.serve_forever()
+        finally:
+            if monitor is not None:
+                monitor.stop()

@@ -1,0 +1,391 @@
+"""`serve --monitor-port PORT`: the experimenter's live monitor, a second viser server in the
+process that serves the study.
+
+Why inside `serve` rather than a `study-server monitor` process of its own: the sessions are live
+objects of the serving process (``SessionRegistry``), and most of what the experimenter needs to
+see lives only there: the frames of a game in play, when the page last spoke (``last_seen`` is
+logged at most once a minute), its latest round trip and frame rate, whether a fine-tune is
+running. Another process would see only the disk, could not watch a game, and could not tell a
+session in play from one whose server died. So the monitor reads the registry it is given, and
+the participants' event logs for the counts (``server/live_status.py``), and writes nothing.
+
+Access: the monitor listens on loopback unless told otherwise (``--monitor-host``), and each start
+draws a random secret that its printed link carries (``?k=...``). viser serves its static page to
+anyone who asks (it holds no data); the study's data goes only to a connection whose page sent the
+link's key (``web_assets/monitor.js``), compared in constant time (``hmac.compare_digest``), one
+attempt per connection. Nothing is broadcast: every element is client-scoped and made only after
+the key matched; a connection without it sees a refusal and nothing else.
+
+Refresh: one ticker thread rebuilds the board about once a second (``StatusBoard.refresh``) and
+posts the table to each page's worker.
+
+Watching: the page picks a participant (or opens the link with ``&w=<id>``); its worker subscribes
+a listener to that session that only stores the latest frame, terrain or phase and wakes the
+worker, as the participant's own ``ClientApp`` does, so the game loop never waits for the monitor;
+the worker draws with the participant page's ``SceneRenderer``, at most one frame per wake: a slow
+monitor drops frames, it never queues them. The bench section ``monitor`` measures the loop's step
+interval with and without a watcher.
+"""
+
+from __future__ import annotations
+
+import hmac
+import html
+import json
+import logging
+import queue
+import secrets
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import viser
+
+from study_server.paths import WEB_ASSETS
+from study_server.server.live_status import ParticipantStatus, StatusBoard
+from study_server.server.registry import SessionRegistry
+from study_server.server.session import Phase
+from study_server.web.keys import run_js
+from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
+
+log = logging.getLogger(__name__)
+
+MONITOR_JS = WEB_ASSETS / "monitor.js"
+REFRESH_S = 1.0
+NOBODY = "nobody"
+PANEL_WIDTH_PX = 820  # the table beside the watched game
+CHECKING_TEXT = "Checking this link's key..."
+REFUSED_TEXT = (
+    "**Refused.** This monitor needs the link `serve` printed at start, with its key "
+    "(`?k=...`)."
+)
+# Columns of both tables: (heading, the cell of a row).
+COLUMNS: tuple[tuple[str, Callable[[ParticipantStatus], str]], ...] = (
+    ("participant", lambda s: s.participant_id),
+    ("phase", lambda s: s.phase + (" (failed)" if s.failed else "")),
+    ("block", lambda s: s.block),
+    ("episode", lambda s: s.episode + (f" [{s.progress}]" if s.progress else "")),
+    ("last seen", lambda s: "" if s.last_seen_s is None else f"{s.last_seen_s:.0f} s ago"),
+    ("page", lambda s: "open" if s.page else "-"),
+    ("round trip", lambda s: "" if s.rtt_ms is None else f"{s.rtt_ms:.0f} ms"),
+    ("fps", lambda s: "" if s.fps is None else f"{s.fps:.0f}"),
+    ("disconnects", lambda s: str(s.disconnects)),
+    ("aborted", lambda s: str(s.aborted)),
+    ("fine-tune", lambda s: s.finetune),
+    ("errors", lambda s: str(s.errors) + (f": {s.last_error}" if s.last_error else "")),
+)
+
+
+def table_html(rows: Sequence[ParticipantStatus], title: str, name: str) -> str:
+    """One table (``name``: its id, "active" or "today"); every cell escaped."""
+    head = "".join(f"<th>{html.escape(h)}</th>" for h, _ in COLUMNS)
+    body = []
+    for s in rows:
+        cells = "".join(f"<td>{html.escape(cell(s))}</td>" for _, cell in COLUMNS)
+        pid, phase = html.escape(s.participant_id), html.escape(s.phase)
+        body.append(f'<tr data-pid="{pid}" data-phase="{phase}">{cells}</tr>')
+    empty = f'<tr><td colspan="{len(COLUMNS)}">none</td></tr>'
+    return (
+        f'<h4 style="margin:0.6em 0 0.2em">{html.escape(title)} ({len(rows)})</h4>'
+        f'<table id="{name}" style="border-collapse:collapse;font-size:12px;width:100%">'
+        f"<thead><tr>{head}</tr></thead><tbody>{''.join(body) or empty}</tbody></table>"
+    )
+
+
+def board_html(active: Sequence[ParticipantStatus], today: Sequence[ParticipantStatus]) -> str:
+    style = "<style>#active td,#today td,#active th,#today th{border:1px solid #8884;padding:2px 4px;text-align:left}</style>"  # noqa: E501
+    return (
+        style
+        + table_html(active, "In session", "active")
+        + table_html(today, "Today: finished, abandoned or gone", "today")
+    )
+
+
+def new_secret() -> str:
+    return secrets.token_urlsafe(24)
+
+
+class MonitorClient:
+    """One connected monitor page: its key check, table, watch choice and worker thread."""
+
+    def __init__(self, app: MonitorApp, client: viser.ClientHandle):
+        self.app = app
+        self.client = client
+        self.authorized = False
+        self.refused = False
+        self._answered = False
+        self._tasks: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        self._wake = threading.Event()
+        self._closed = threading.Event()
+        self._latest_lock = threading.Lock()
+        self._frame: Any = None  # latest undrawn frame of the watched session
+        self._terrain: Any = None  # a terrain announced and not drawn yet
+        self._phase: Phase | None = None  # the watched session's phase
+        self.watched: str | None = None
+        self._unsubscribe: Callable[[], None] | None = None
+        self.renderer: SceneRenderer | None = None
+        self._table: Any = None
+        self._dropdown: Any = None
+        self._watching: Any = None
+        self._shown = ("", ())
+        self._gate = client.gui.add_text("key", "", visible=False)
+        self._gate.on_update(self._on_gate)
+        self._notice = client.gui.add_markdown(CHECKING_TEXT)
+        uuid = self._gate._impl.uuid  # internal, pinned viser (as keys.py)
+        run_js(client, MONITOR_JS.read_text(encoding="utf-8") + f"({json.dumps(uuid)});")
+        self._thread = threading.Thread(
+            target=self._run, name=f"monitor-client-{client.client_id}", daemon=True
+        )
+        self._thread.start()
+
+    def post(self, fn: Callable[[], None]) -> None:
+        self._tasks.put(fn)
+        self._wake.set()
+
+    async def _on_gate(self, event: viser.GuiEvent) -> None:
+        """viser's event loop: the page's one message; checked on the worker."""
+        if self._answered:
+            return  # one attempt per connection
+        self._answered = True
+        value = self._gate.value
+        self.post(lambda: self._check(value))
+
+    def _check(self, value: str) -> None:
+        try:
+            data = json.loads(value)
+        except ValueError:
+            data = {}
+        key = data.get("k") if isinstance(data, dict) else None
+        ok = isinstance(key, str) and hmac.compare_digest(
+            key.encode("utf-8"), self.app.secret.encode("utf-8")
+        )
+        if not ok:
+            self.refused = True
+            self._notice.content = REFUSED_TEXT
+            log.warning("monitor: connection %s refused (no or wrong key)", self.client.client_id)
+            return
+        self.authorized = True
+        self._notice.remove()
+        gui = self.client.gui
+        self._dropdown = gui.add_dropdown("Watch", options=(NOBODY,), initial_value=NOBODY)
+        self._dropdown.on_update(lambda _: self.post(lambda: self.watch(self._dropdown.value)))
+        self._watching = gui.add_markdown("Watching nobody.")
+        self._table = gui.add_html("")
+        configure_client(self.client)
+        self.renderer = SceneRenderer(self.client)
+        self.client.camera.on_update(self._on_camera)
+        log.info("monitor: connection %s opened", self.client.client_id)
+        self.show_board()
+        first = data.get("w")
+        if isinstance(first, str) and first:
+            self.watch(first)
+
+    def _on_camera(self, camera: viser.CameraHandle) -> None:
+        if self.renderer is not None:
+            self.renderer.set_aspect(camera.aspect)
+        fov = fit_fov(camera.aspect)
+        if abs(fov - camera.fov) > 1e-3:
+            camera.fov = fov
+
+    # ---- the worker ----
+    def show_board(self) -> None:
+        """The latest board: tables, the watch choices and the watched participant's line."""
+        if not self.authorized:
+            return
+        board = self.app.board
+        active, today = board.active(), board.today()
+        text = board_html(active, today)
+        pids = tuple(s.participant_id for s in active)
+        if self.watched is not None and self.watched not in pids:
+            self.watch(NOBODY)  # they finished or left: nothing more to draw
+        if (text, pids) == self._shown:
+            return
+        self._shown = (text, pids)
+        self._table.content = text
+        options = (NOBODY, *pids)
+        if tuple(self._dropdown.options) != options:
+            self._dropdown.options = options
+            self._dropdown.value = self.watched or NOBODY
+        row = next((s for s in active if s.participant_id == self.watched), None)
+        if row is not None:
+            where = ", ".join(x for x in (row.phase, row.block, row.episode) if x)
+            self._watching.content = f"Watching **{row.participant_id}**: {where}."
+
+    def watch(self, pid: str) -> None:
+        """Draw ``pid``'s game from now on (NOBODY: stop)."""
+        if self.renderer is None or pid == self.watched:
+            return
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+            self._unsubscribe = None
+        self.watched = None
+        with self._latest_lock:
+            self._frame = self._terrain = None
+        self.renderer.set_bodies_visible(False)
+        session = self.app.board.session(pid) if pid != NOBODY else None
+        if session is None:
+            self._watching.content = "Watching nobody."
+            if self._dropdown.value != NOBODY:
+                self._dropdown.value = NOBODY
+            self.client.flush()
+            return
+        self.watched = pid
+        self._phase = session.view().phase
+        self._unsubscribe = session.add_listener(lambda kind, p: self._listener(pid, kind, p))
+        terrain = session.terrain()
+        if terrain is not None:
+            self._draw_terrain(terrain)
+        if self._dropdown.value != pid:
+            self._dropdown.value = pid
+        self._watching.content = f"Watching **{pid}**."
+        self._shown = ("", ())  # the next board writes the watched line
+        log.info("monitor: connection %s watches %s", self.client.client_id, pid)
+
+    def _listener(self, pid: str, kind: str, payload: object) -> None:
+        """The watched session's threads (the game loop for frames): store and return."""
+        if pid != self.watched:
+            return  # a call already under way when the page switched
+        with self._latest_lock:
+            if kind == "frame":
+                self._frame = payload
+            elif kind == "terrain":
+                self._terrain = payload
+            elif kind == "view":
+                self._phase = payload.phase  # type: ignore[attr-defined]
+        self._wake.set()
+
+    def _run(self) -> None:
+        while not self._closed.is_set():
+            self._wake.wait(0.5)
+            self._wake.clear()
+            try:
+                while True:
+                    try:
+                        task = self._tasks.get_nowait()
+                    except queue.Empty:
+                        break
+                    task()
+                    if self._closed.is_set():
+                        return
+                self._draw_latest()
+            except Exception:  # one bad update must not kill this page
+                log.exception("monitor: connection %s: worker task failed", self.client.client_id)
+
+    def _draw_latest(self) -> None:
+        if self.renderer is None or self.watched is None:
+            return
+        with self._latest_lock:
+            frame, terrain, phase = self._frame, self._terrain, self._phase
+            self._frame = self._terrain = None
+        if terrain is not None:
+            self._draw_terrain(terrain)
+        if phase not in (Phase.BREAK, Phase.PLAYING):
+            self.renderer.set_bodies_visible(False)
+            return
+        if phase == Phase.BREAK:
+            self.renderer.flames_off()
+        if frame is None:
+            return
+        if frame.episode_key != self.renderer.terrain_key:
+            session = self.app.board.session(self.watched)
+            current = session.terrain() if session is not None else None
+            if current is not None and current.episode_key == frame.episode_key:
+                self._draw_terrain(current)
+        self.renderer.draw(frame.lander, frame.legs, frame.main_on, frame.side)
+
+    def _draw_terrain(self, terrain: Any) -> None:
+        assert self.renderer is not None
+        self.renderer.set_terrain(
+            terrain.polyline, terrain.flag_x, terrain.pad_y, key=terrain.episode_key
+        )
+
+    def close(self) -> None:
+        def stop() -> None:
+            if self._unsubscribe is not None:
+                self._unsubscribe()
+                self._unsubscribe = None
+            self.watched = None
+            self._closed.set()
+
+        self.post(stop)
+
+
+class MonitorApp:
+    """The monitor's viser server, a board refreshed about once a second, one page per client."""
+
+    def __init__(
+        self,
+        registry: SessionRegistry,
+        host: str = "127.0.0.1",
+        port: int = 8090,
+        *,
+        secret: str | None = None,
+        refresh_s: float = REFRESH_S,
+    ):
+        self.secret = secret or new_secret()
+        self.board = StatusBoard(registry)
+        self.refresh_s = refresh_s
+        self.board.refresh()
+        self.server = viser.ViserServer(host=host, port=port, label="Study monitor", verbose=False)
+        self.server.gui.configure_theme(
+            show_logo=False, show_share_button=False, control_width="large"
+        )
+        self.server.gui.main_panel.dock_right()
+        self.server.gui.main_panel.set_width(PANEL_WIDTH_PX)
+        cam = self.server.initial_camera
+        cam.up = (0.0, 1.0, 0.0)
+        cam.position = (CENTER[0], CENTER[1], CAMERA_Z)
+        cam.look_at = (CENTER[0], CENTER[1], 0.0)
+        cam.fov = fit_fov(16 / 9)
+        self.clients: dict[int, MonitorClient] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+        self._ticker = threading.Thread(target=self._tick, name="monitor-board", daemon=True)
+        self._ticker.start()
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    def url(self, watch: str | None = None) -> str:
+        """The monitor's link, with its key (and a participant to watch first)."""
+        w = f"&w={watch}" if watch else ""
+        return f"http://{self.server.get_host()}:{self.port}/?k={self.secret}{w}"
+
+    async def _connect(self, client: viser.ClientHandle) -> None:
+        c = MonitorClient(self, client)
+        with self._lock:
+            self.clients[client.client_id] = c
+
+    async def _disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            c = self.clients.pop(client.client_id, None)
+        if c is not None:
+            c.close()
+
+    def _tick(self) -> None:
+        while not self._stop.wait(self.refresh_s):
+            try:
+                self.board.refresh()
+            except Exception:  # the board must outlive a bad folder
+                log.exception("monitor: board refresh failed")
+                continue
+            with self._lock:
+                clients = list(self.clients.values())
+            for c in clients:
+                if c.authorized:
+                    c.post(c.show_board)
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._lock:
+            clients = list(self.clients.values())
+        for c in clients:
+            c.close()
+        for c in clients:
+            c._thread.join(timeout=5.0)
+        self._ticker.join(timeout=5.0)
+        self.server.stop()
+

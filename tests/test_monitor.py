@@ -1,0 +1,225 @@
+"""The experimenter's live monitor (``serve --monitor-port``): the board's rows from real sessions
+and their event logs, and in a real browser the table, the watched game and the key check.
+
+Real parts throughout: the real ``StudyApp`` and ``MonitorApp`` (two viser servers in this
+process), real ``Session``s driven by the scripted participant (``bot.drive`` with ``PilotKeys``)
+against the same registry, headless Debian Chromium on the monitor page.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from study_server.bench.browser import running_app, smoke_protocol, wait_for
+from study_server.copilot.full_pilot import make_pilot
+from study_server.paths import FULL_PILOT
+from study_server.server.bot import drive
+from study_server.server.game_loop import AcceleratedClock, PilotKeys
+from study_server.server.live_status import EventTail, LogTally, StatusBoard
+from study_server.server.page_quality import PageQuality
+from study_server.server.registry import SessionRegistry
+from study_server.server.storage import ParticipantStore
+from study_server.web.monitor import REFUSED_TEXT, MonitorApp, table_html
+
+
+@pytest.fixture(scope="module")
+def protocol():
+    return smoke_protocol()
+
+
+# ---------------------------------------------------------------- the board
+
+
+def test_event_tail_reads_only_what_was_appended(tmp_path):
+    log = tmp_path / "events.jsonl"
+    log.write_text('{"type": "a"}\n{"type": "b"}\n{"type": "c"')  # the last line torn
+    tail = EventTail(log)
+    assert tail.read() == ([{"type": "a"}, {"type": "b"}], False)
+    assert tail.read() == ([], False)
+    with open(log, "a") as f:
+        f.write(', "x": 1}\nnot json\n{"type": "d"}\n')
+    assert tail.read() == ([{"type": "c", "x": 1}, {"type": "d"}], False)
+    log.write_text('{"type": "e"}\n')  # another, shorter file: read from its start
+    assert tail.read() == ([{"type": "e"}], True)
+    log.unlink()
+    assert tail.read() == ([], False)
+
+
+def test_tally_counts_what_the_experimenter_asks_about():
+    t = LogTally()
+    for e in [
+        {"type": "phase", "phase": "break", "t": 1.0},
+        {"type": "browser_connected", "client": 1},
+        {"type": "browser_detached", "reason": "disconnected"},
+        {"type": "browser_connected", "client": 2},
+        {"type": "browser_detached", "reason": "other_window"},
+        {"type": "browser_connected", "client": 3},
+        {"type": "browser_rtt", "rtt_ms": 12.5},
+        {"type": "episode_aborted", "reason": "hidden"},
+        {"type": "episode_end", "outcome": "crash", "fps": 47.0, "rtt_median_ms": None},
+        {"type": "finetune", "updates": 60, "seconds": 0.21, "t": 5.0},
+        {"type": "error", "where": "finetune", "message": "RuntimeError: boom"},
+    ]:
+        t.add(e)
+    assert (t.disconnects, t.aborted, t.errors, t.page) == (1, 1, 1, True)
+    assert (t.rtt_ms, t.fps, t.last_outcome, t.phase, t.last_t) == (12.5, 47.0, "crash", "break", 5.0)
+    assert t.finetune_failed and t.last_finetune == "60 updates in 0.2 s"
+    assert t.last_error == "RuntimeError: boom"
+
+
+def test_page_quality_keeps_the_latest_report_outside_episodes():
+    q = PageQuality()
+    assert q.latest() == (None, None)
+    q.rtt(20.0)
+    q.frames(30, 1000.0, 0.0, "")
+    assert q.latest() == (20.0, 30.0)
+    assert q.finish()["rtt_samples"] is None  # no episode counted them
+
+
+def test_board_follows_a_session_to_today(protocol, tmp_path):
+    """Rows from a real session and its log: phase and block as it goes, the page's latest
+    measurements, and once done the participant moves to today's list; a new board (a restarted
+    server) finds them there from the log alone."""
+    store = ParticipantStore(tmp_path)
+    record, token = store.create(protocol)
+    registry = SessionRegistry(store, protocol, clock_factory=AcceleratedClock)
+    try:
+        board = StatusBoard(registry)
+        assert board.refresh() == ([], [])
+        session = registry.get(token, keys=PilotKeys(make_pilot("noop", FULL_PILOT, 0)))
+        (row,), today = board.refresh()
+        assert (row.participant_id, row.phase, row.block, today) == (record.id, "consent", "", [])
+        session.seen()
+        session.quality.rtt(33.0)
+        session.accept_consent()
+        session.finish_instructions()
+        session.recorder.event("browser_detached", client=1, reason="disconnected", left=False)
+        (row,), _ = board.refresh()
+        assert (row.phase, row.block, row.episode, row.rtt_ms) == ("break", "Practice", "1 of 2", 33.0)
+        assert row.disconnects == 1 and row.last_seen_s is not None and row.last_seen_s < 60
+        assert board.session(record.id) is session
+        drive(session, np.random.default_rng(0), 120)
+        session.wait_idle(60)
+        active, (done,) = board.refresh()
+        assert active == [] and done.participant_id == record.id and done.phase == "done"
+        assert done.finetune.endswith(" s") and board.session(record.id) is None
+    finally:
+        registry.close_all()
+    again = StatusBoard(SessionRegistry(store, protocol))
+    active, (done,) = again.refresh()
+    assert active == [] and (done.participant_id, done.phase, done.disconnects) == (record.id, "done", 1)
+
+
+def test_the_table_escapes_every_cell(protocol, tmp_path):
+    from study_server.server.live_status import ParticipantStatus
+
+    row = ParticipantStatus("P001", "break", live=True, last_error="<script>alert(1)</script>")
+    text = table_html([row], "In session", "active")
+    assert "<script>" not in text and "&lt;script&gt;" in text
+    assert 'data-pid="P001"' in text and 'data-phase="break"' in text
+
+
+# ---------------------------------------------------------------- in a real browser
+
+ROW_PHASE = """(pid) => { const r = document.querySelector(`#active tr[data-pid="${pid}"]`);
+  return r ? r.dataset.phase : null; }"""
+TODAY_PHASE = ROW_PHASE.replace("#active", "#today")
+LANDER = """() => { const m = window.__viserMutable; const n = m && m.nodeRefFromName['/lander'];
+  return n ? [n.visible, ...n.position.toArray()] : null; }"""
+
+
+def _phase_shown(page, pid, phase, table=ROW_PHASE, timeout=20.0):
+    wait_for(lambda: page.evaluate(table, pid) == phase, timeout, f"{pid} shown as {phase}")
+
+
+@pytest.mark.browser
+def test_monitor_shows_the_table_and_the_game_live(protocol, page, tmp_path):
+    longer = dataclasses.replace(
+        protocol, practice=dataclasses.replace(protocol.practice, max_steps=250)
+    )
+    data = tmp_path / "participants"
+    store = ParticipantStore(data)
+    record, token = store.create(longer)
+    pid = record.id
+    with running_app(longer, data) as app:
+        monitor = MonitorApp(app.registry, port=0, refresh_s=0.3)
+        stop = threading.Event()
+        bot = None
+        try:
+            session = app.registry.get(token, keys=PilotKeys(make_pilot("full", FULL_PILOT, 0)))
+            page.goto(monitor.url())
+            page.locator("#active").wait_for(timeout=30_000)
+            _phase_shown(page, pid, "consent")
+            session.accept_consent()
+            _phase_shown(page, pid, "instructions")
+            session.finish_instructions()
+            _phase_shown(page, pid, "break")
+            row = page.locator(f'#active tr[data-pid="{pid}"]').inner_text()
+            assert "Practice" in row and "1 of 2" in row
+
+            # Watch: the dropdown lists the participant; the lander moves as they fly.
+            client = wait_for(lambda: next(iter(monitor.clients.values()), None), 10, "client")
+            pick = page.locator("input[aria-haspopup='listbox'], [role='combobox']").first
+            pick.click(timeout=10_000)
+            page.get_by_role("option", name=pid).click(timeout=10_000)
+            wait_for(lambda: client.watched == pid, 10, "the watch choice")
+            bot = threading.Thread(
+                target=drive, args=(session, np.random.default_rng(0), 120, stop), daemon=True
+            )
+            bot.start()
+            _phase_shown(page, pid, "playing")
+            page.wait_for_function(f"() => ({LANDER})() && ({LANDER})()[0]", timeout=20_000)
+            a = page.evaluate(LANDER)
+            time.sleep(0.5)
+            b = page.evaluate(LANDER)
+            assert a[0] and b[0] and a[1:] != b[1:], "the watched lander did not move"
+            assert client.renderer.frames_drawn > 10
+            # The participant finishes: they move to today's list, and the watch stops.
+            bot.join(120)
+            assert session.view().phase == "done"
+            _phase_shown(page, pid, "done", TODAY_PHASE)
+            assert page.evaluate(ROW_PHASE, pid) is None
+            wait_for(lambda: client.watched is None, 10, "the watch to stop")
+        finally:
+            stop.set()
+            if bot is not None:
+                bot.join(30)
+            monitor.stop()
+
+
+@pytest.mark.browser
+def test_monitor_refuses_a_link_without_its_key(protocol, browser, tmp_path):
+    data = tmp_path / "participants"
+    record, token = ParticipantStore(data).create(protocol)
+    with running_app(protocol, data) as app:
+        app.registry.get(token)  # someone in session: their id must not reach a refused page
+        monitor = MonitorApp(app.registry, port=0, refresh_s=0.3)
+        try:
+            base = monitor.url().split("?")[0]
+            for url in (base, base + "?k=", base + "?k=" + "x" * len(monitor.secret)):
+                page = browser.new_page()
+                try:
+                    page.goto(url)
+                    page.get_by_text("Refused.").wait_for(timeout=30_000)
+                    time.sleep(1.0)  # a few board refreshes
+                    body = page.evaluate("() => document.body.innerText")
+                    assert record.id not in body and page.locator("#active").count() == 0
+                finally:
+                    page.close()
+            refused = [c for c in monitor.clients.values() if c.refused]
+            assert refused and not any(c.authorized for c in monitor.clients.values())
+            assert REFUSED_TEXT.startswith("**Refused.**")
+            page = browser.new_page()  # the printed link works
+            try:
+                page.goto(monitor.url())
+                page.locator(f'#active tr[data-pid="{record.id}"]').wait_for(timeout=30_000)
+            finally:
+                page.close()
+        finally:
+            monitor.stop()
+
