@@ -67,7 +67,8 @@ def test_tally_counts_what_the_experimenter_asks_about():
     ]:
         t.add(e)
     assert (t.disconnects, t.aborted, t.errors, t.page) == (1, 1, 1, True)
-    assert (t.rtt_ms, t.fps, t.last_outcome, t.phase, t.last_t) == (12.5, 47.0, "crash", "break", 5.0)
+    assert (t.rtt_ms, t.fps, t.last_outcome) == (12.5, 47.0, "crash")
+    assert (t.phase, t.last_t) == ("break", 5.0)
     assert t.finetune_failed and t.last_finetune == "60 updates in 0.2 s"
     assert t.last_error == "RuntimeError: boom"
 
@@ -100,7 +101,8 @@ def test_board_follows_a_session_to_today(protocol, tmp_path):
         session.finish_instructions()
         session.recorder.event("browser_detached", client=1, reason="disconnected", left=False)
         (row,), _ = board.refresh()
-        assert (row.phase, row.block, row.episode, row.rtt_ms) == ("break", "Practice", "1 of 2", 33.0)
+        assert (row.phase, row.block, row.episode) == ("break", "Practice", "1 of 2")
+        assert row.rtt_ms == 33.0
         assert row.disconnects == 1 and row.last_seen_s is not None and row.last_seen_s < 60
         assert board.session(record.id) is session
         drive(session, np.random.default_rng(0), 120)
@@ -112,7 +114,8 @@ def test_board_follows_a_session_to_today(protocol, tmp_path):
         registry.close_all()
     again = StatusBoard(SessionRegistry(store, protocol))
     active, (done,) = again.refresh()
-    assert active == [] and (done.participant_id, done.phase, done.disconnects) == (record.id, "done", 1)
+    assert active == []
+    assert (done.participant_id, done.phase, done.disconnects) == (record.id, "done", 1)
 
 
 def test_the_table_escapes_every_cell(protocol, tmp_path):
@@ -164,7 +167,7 @@ def test_monitor_shows_the_table_and_the_game_live(protocol, page, tmp_path):
 
             # Watch: the dropdown lists the participant; the lander moves as they fly.
             client = wait_for(lambda: next(iter(monitor.clients.values()), None), 10, "client")
-            pick = page.locator("input[aria-haspopup='listbox'], [role='combobox']").first
+            pick = page.locator("input[role='combobox']:visible").first  # the Watch dropdown
             pick.click(timeout=10_000)
             page.get_by_role("option", name=pid).click(timeout=10_000)
             wait_for(lambda: client.watched == pid, 10, "the watch choice")
@@ -222,4 +225,3 @@ def test_monitor_refuses_a_link_without_its_key(protocol, browser, tmp_path):
                 page.close()
         finally:
             monitor.stop()
-

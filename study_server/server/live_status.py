@@ -112,7 +112,8 @@ class LogTally:
         elif kind == "finetune":
             self.finetunes += 1
             self.finetune_failed = False
-            self.last_finetune = f"{e.get('updates')} updates in {_number(e.get('seconds'), 0):.1f} s"
+            seconds = _number(e.get("seconds"), 0.0)
+            self.last_finetune = f"{e.get('updates')} updates in {seconds:.1f} s"
         elif kind == "error":
             self.errors += 1
             self.last_error = str(e.get("message", ""))[:200]
@@ -263,7 +264,8 @@ class StatusBoard:
                 today.append(status)
         with self._lock:
             self._active, self._today = active, today
-            self._sessions = {pid: s for pid, s in live.items() if pid in {a.participant_id for a in active}}
+            shown = {a.participant_id for a in active}
+            self._sessions = {pid: s for pid, s in live.items() if pid in shown}
         return active, today
 
     def active(self) -> list[ParticipantStatus]:

@@ -56,8 +56,7 @@ NOBODY = "nobody"
 PANEL_WIDTH_PX = 820  # the table beside the watched game
 CHECKING_TEXT = "Checking this link's key..."
 REFUSED_TEXT = (
-    "**Refused.** This monitor needs the link `serve` printed at start, with its key "
-    "(`?k=...`)."
+    "**Refused.** This monitor needs the link `serve` printed at start, with its key (`?k=...`)."
 )
 # Columns of both tables: (heading, the cell of a row).
 COLUMNS: tuple[tuple[str, Callable[[ParticipantStatus], str]], ...] = (
@@ -388,4 +387,3 @@ class MonitorApp:
             c._thread.join(timeout=5.0)
         self._ticker.join(timeout=5.0)
         self.server.stop()
-
