@@ -70,10 +70,15 @@ def bench_protocol(tmp: Path) -> Path:
 
 
 def run_sessions(
-    tmp: Path, n: int, seconds: float, seed: int, on_start: Callable[[], None] | None = None
+    tmp: Path,
+    n: int,
+    seconds: float,
+    seed: int,
+    on_start: Callable[[SessionRegistry], None] | None = None,
 ) -> tuple[list, float]:
     """``n`` bots playing at once in real time for ``seconds`` once all of them fly with a
-    copilot; returns every episode's result and the clock time the measurement started."""
+    copilot (``on_start(registry)`` then); returns every episode's result and the clock time the
+    measurement started."""
     protocol = load_protocol(bench_protocol(tmp))
     store = ParticipantStore(tmp / f"participants_{n}")
     registry = SessionRegistry(store, protocol, clock_factory=RealClock)
@@ -97,9 +102,9 @@ def run_sessions(
         if all(v.block_index is not None and v.block_index >= 1 for v in views):
             break
         time.sleep(0.05)
+    if on_start is not None:  # before the measurement: what it starts runs through all of it
+        on_start(registry)
     t_start = RealClock().now()
-    if on_start is not None:
-        on_start()
     time.sleep(seconds)
     stop.set()
     registry.close_all()  # stops the loops mid-episode (recorded as aborted)
@@ -173,7 +178,7 @@ def _sessions_rows(seconds: float, seed: int, reference: list) -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="bench-server-") as d:
         for n in SESSIONS:
             # The empty reference loop runs during the 4-session measurement.
-            on_start = (lambda: reference.append(start_empty_loop(seconds))) if n == 4 else None
+            on_start = (lambda _: reference.append(start_empty_loop(seconds))) if n == 4 else None
             results, t_start = run_sessions(Path(d), n, seconds, seed, on_start)
             intervals, costs = [], []
             for r in results:

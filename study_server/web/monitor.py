@@ -20,11 +20,12 @@ Refresh: one ticker thread rebuilds the board about once a second (``StatusBoard
 posts the table to each page's worker.
 
 Watching: the page picks a participant (or opens the link with ``&w=<id>``); its worker subscribes
-a listener to that session that only stores the latest frame, terrain or phase and wakes the
-worker, as the participant's own ``ClientApp`` does, so the game loop never waits for the monitor;
-the worker draws with the participant page's ``SceneRenderer``, at most one frame per wake: a slow
-monitor drops frames, it never queues them. The bench section ``monitor`` measures the loop's step
-interval with and without a watcher.
+a listener to that session that only stores the latest frame, terrain or phase (one attribute
+store: no lock, and not even a wake-up, which would hand the worker the GIL on the game loop's
+time), so the game loop never waits for the monitor. The worker looks every ``DRAW_EVERY_S`` and
+draws the latest frame, if new, with the participant page's ``SceneRenderer``: a slow monitor
+drops frames, it never queues them. The bench section ``monitor`` measures the loop's step
+interval with and without a watcher, and the listener's time per frame.
 """
 
 from __future__ import annotations
@@ -52,6 +53,9 @@ log = logging.getLogger(__name__)
 
 MONITOR_JS = WEB_ASSETS / "monitor.js"
 REFRESH_S = 1.0
+DRAW_EVERY_S = (
+    0.02  # while watching, the worker draws the latest frame this often (the game: 50 Hz)
+)
 NOBODY = "nobody"
 PANEL_WIDTH_PX = 820  # the table beside the watched game
 CHECKING_TEXT = "Checking this link's key..."
@@ -116,9 +120,12 @@ class MonitorClient:
         self._tasks: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         self._wake = threading.Event()
         self._closed = threading.Event()
-        self._latest_lock = threading.Lock()
-        self._frame: Any = None  # latest undrawn frame of the watched session
-        self._terrain: Any = None  # a terrain announced and not drawn yet
+        # The watched session's latest frame and terrain, only ever replaced by the listener
+        # (one attribute store each: no lock on the game loop's side); the worker draws one when
+        # it is not the one it drew last.
+        self._frame: Any = None
+        self._terrain: Any = None
+        self._drawn: tuple[Any, Any] = (None, None)
         self._phase: Phase | None = None  # the watched session's phase
         self.watched: str | None = None
         self._unsubscribe: Callable[[], None] | None = None
@@ -218,8 +225,8 @@ class MonitorClient:
             self._unsubscribe()
             self._unsubscribe = None
         self.watched = None
-        with self._latest_lock:
-            self._frame = self._terrain = None
+        self._frame = self._terrain = None
+        self._drawn = (None, None)
         self.renderer.set_bodies_visible(False)
         session = self.app.board.session(pid) if pid != NOBODY else None
         if session is None:
@@ -244,18 +251,18 @@ class MonitorClient:
         """The watched session's threads (the game loop for frames): store and return."""
         if pid != self.watched:
             return  # a call already under way when the page switched
-        with self._latest_lock:
-            if kind == "frame":
-                self._frame = payload
-            elif kind == "terrain":
-                self._terrain = payload
-            elif kind == "view":
-                self._phase = payload.phase  # type: ignore[attr-defined]
-        self._wake.set()
+        if kind == "frame":
+            self._frame = payload
+        elif kind == "terrain":
+            self._terrain = payload
+        elif kind == "view":
+            self._phase = payload.phase  # type: ignore[attr-defined]
+        # No wake-up: waking the worker would hand it the GIL on the game loop's time (tens of
+        # microseconds a frame); it looks for a new frame DRAW_EVERY_S by itself.
 
     def _run(self) -> None:
         while not self._closed.is_set():
-            self._wake.wait(0.5)
+            self._wake.wait(DRAW_EVERY_S if self.watched is not None else 0.5)
             self._wake.clear()
             try:
                 while True:
@@ -273,24 +280,25 @@ class MonitorClient:
     def _draw_latest(self) -> None:
         if self.renderer is None or self.watched is None:
             return
-        with self._latest_lock:
-            frame, terrain, phase = self._frame, self._terrain, self._phase
-            self._frame = self._terrain = None
-        if terrain is not None:
+        frame, terrain, phase = self._frame, self._terrain, self._phase
+        last_frame, last_terrain = self._drawn
+        self._drawn = (frame, terrain)
+        if frame is last_frame:
+            frame = None
+        if terrain is not None and terrain is not last_terrain:
             self._draw_terrain(terrain)
         if phase not in (Phase.BREAK, Phase.PLAYING):
             self.renderer.set_bodies_visible(False)
             return
+        if frame is not None:
+            if frame.episode_key != self.renderer.terrain_key:
+                session = self.app.board.session(self.watched)
+                current = session.terrain() if session is not None else None
+                if current is not None and current.episode_key == frame.episode_key:
+                    self._draw_terrain(current)
+            self.renderer.draw(frame.lander, frame.legs, frame.main_on, frame.side)
         if phase == Phase.BREAK:
-            self.renderer.flames_off()
-        if frame is None:
-            return
-        if frame.episode_key != self.renderer.terrain_key:
-            session = self.app.board.session(self.watched)
-            current = session.terrain() if session is not None else None
-            if current is not None and current.episode_key == frame.episode_key:
-                self._draw_terrain(current)
-        self.renderer.draw(frame.lander, frame.legs, frame.main_on, frame.side)
+            self.renderer.flames_off()  # after the episode's last frame, whatever it showed
 
     def _draw_terrain(self, terrain: Any) -> None:
         assert self.renderer is not None
