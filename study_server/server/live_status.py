@@ -10,8 +10,8 @@ Each row comes from three places, each the one that holds the fact:
   fine-tunes, errors, whether a page is attached. The log is the record, so the counts include
   what happened before a server restart, and reading it never touches the session.
 
-Rows carry the copilot's neutral label, never a condition name: the experimenter may be blind to
-the conditions too.
+Rows carry the copilot's neutral label, not its condition: the experimenter may be blind to the
+conditions too (an error's message is shown as recorded, whatever it names).
 
 A participant leaves the active list for ``today`` once their session ended (done, withdrawn,
 abandoned) or the registry dropped it; participants whose log changed since local midnight are
