@@ -20,7 +20,7 @@ import urllib.request
 import numpy as np
 import pytest
 
-from study_server.bench.browser import running_app, smoke_protocol, wait_for
+from study_server.bench.browser import running_app, smoke_protocol, start_practice, wait_for
 from study_server.copilot.full_pilot import make_pilot
 from study_server.paths import FULL_PILOT, SMOKE_PROTOCOL
 from study_server.server.bot import drive
@@ -228,6 +228,47 @@ def test_monitor_shows_the_table_and_the_game_live(protocol, page, tmp_path):
             stop.set()
             if bot is not None:
                 bot.join(30)
+            monitor.stop()
+
+
+CELLS = """(pid) => { const r = document.querySelector(`#active tr[data-pid="${pid}"]`);
+  if (!r) return null; const head = [...document.querySelectorAll("#active th")];
+  return Object.fromEntries(head.map((h, i) => [h.textContent, r.cells[i].textContent])); }"""
+
+
+@pytest.mark.browser
+def test_monitor_shows_what_the_participants_page_measures(protocol, browser, tmp_path):
+    """A participant in a real page: their row says the page is open, when it last spoke, its
+    round trip and frame rate; closing it counts a disconnect."""
+    longer = dataclasses.replace(
+        protocol, practice=dataclasses.replace(protocol.practice, max_steps=500)
+    )
+    data = tmp_path / "participants"
+    record, token = ParticipantStore(data).create(longer)
+    with running_app(longer, data) as app:
+        monitor = MonitorApp(app.registry, port=0, refresh_s=0.3)
+        participant, watcher = browser.new_page(), browser.new_page()
+        try:
+            start_practice(participant, app, token)
+            watcher.goto(monitor.url())
+
+            def measured():
+                c = watcher.evaluate(CELLS, record.id)
+                ok = c and c["page"] == "open" and c["round trip"] and c["fps"]
+                return c if ok and c["last seen"].endswith("s ago") else None
+
+            cells = wait_for(measured, 40, "the page's measurements in the row")
+            assert re.fullmatch(r"\d+ ms", cells["round trip"]) and int(cells["fps"]) > 0
+            assert cells["phase"] in ("playing", "break") and cells["disconnects"] == "0"
+            participant.close()
+            wait_for(
+                lambda: (c := watcher.evaluate(CELLS, record.id)) and c["page"] == "-"
+                and c["disconnects"] == "1", 30, "the disconnect",
+            )  # fmt: skip
+        finally:
+            watcher.close()
+            if not participant.is_closed():
+                participant.close()
             monitor.stop()
 
 

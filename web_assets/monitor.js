@@ -16,5 +16,4 @@
     });
   }
   send();
-  document.title = "Study monitor";
 })

@@ -46,12 +46,14 @@ from study_server.paths import WEB_ASSETS
 from study_server.server.live_status import ParticipantStatus, StatusBoard
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase
+from study_server.web.app import PAGE_JS
 from study_server.web.keys import run_js
 from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
 
 log = logging.getLogger(__name__)
 
 MONITOR_JS = WEB_ASSETS / "monitor.js"
+TITLE = "Study monitor"
 REFRESH_S = 1.0
 DRAW_EVERY_S = (
     0.02  # while watching, the worker draws the latest frame this often (the game: 50 Hz)
@@ -138,6 +140,9 @@ class MonitorClient:
         self._gate.on_update(self._on_gate)
         self._notice = client.gui.add_markdown(CHECKING_TEXT)
         uuid = self._gate._impl.uuid  # internal, pinned viser (as keys.py)
+        # The participant page's chrome too: the tab's title, viser's software-WebGL notice closed.
+        chrome = f"\nwindow.__avePage.configure({json.dumps({'title': TITLE})});"
+        run_js(client, PAGE_JS.read_text(encoding="utf-8") + chrome)
         run_js(client, MONITOR_JS.read_text(encoding="utf-8") + f"({json.dumps(uuid)});")
         self._thread = threading.Thread(
             target=self._run, name=f"monitor-client-{client.client_id}", daemon=True
@@ -333,7 +338,7 @@ class MonitorApp:
         self.board = StatusBoard(registry)
         self.refresh_s = refresh_s
         self.board.refresh()
-        self.server = viser.ViserServer(host=host, port=port, label="Study monitor", verbose=False)
+        self.server = viser.ViserServer(host=host, port=port, label=TITLE, verbose=False)
         self.server.gui.configure_theme(
             show_logo=False, show_share_button=False, control_width="large"
         )
