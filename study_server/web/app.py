@@ -549,8 +549,8 @@ class ServeConfig:
     participant's phase, connection and errors, and their game live. Its link, with a secret
     drawn at each start (?k=...), is printed."""
     monitor_host: str = "127.0.0.1"
-    """Address of the monitor; another than loopback lets other machines in (the link's secret is
-    still required)."""
+    """Address of the monitor; any other than loopback lets other machines in (they still need
+    the link's secret)."""
 
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
