@@ -106,8 +106,11 @@ class Copilot:
         self.learner.load_training_state(load_learner_state(path, expected_sha256))
 
     # ---- acting ----
-    def reset_episode(self) -> None:
-        self.history.reset()
+    def reset_episode(self, clear_history: bool = True) -> None:
+        """A new episode; ``clear_history=False`` keeps the pilot-action history (the original's
+        training, ``OriginalModes.history_reset``)."""
+        if clear_history:
+            self.history.reset()
         self._obs129 = None
 
     def act(self, obs: np.ndarray, pilot_action: int, alpha: float) -> int:

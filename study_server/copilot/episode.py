@@ -37,6 +37,8 @@ import numpy as np
 
 from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
 from study_server.lander.env import AveLunarLander
+from study_server.lander.in_place import InPlaceBonus
+from study_server.original_modes import OriginalModes
 
 if TYPE_CHECKING:  # the copilot pulls in torch; the protocol and the analysis must not
     from study_server.copilot.agent import Copilot
@@ -56,6 +58,8 @@ class ControlSpec:
     """Weight of the empowerment bonus in the copilot's reward (0: no bonus is computed)."""
     empowerment: EmpowermentConfig = field(default_factory=EmpowermentConfig)
     """How the bonus is computed (rollouts, horizon, estimator)."""
+    original: OriginalModes = field(default_factory=OriginalModes)
+    """The original code's behaviours to reproduce (issue 14's ablation; default: none)."""
 
     def __post_init__(self) -> None:
         for name in ("alpha", "alpha_idle"):
@@ -75,9 +79,15 @@ class ControlSpec:
             return self.alpha
         return self.alpha_idle
 
-    def bonus(self, seed: int) -> EmpowermentBonus | None:
-        """The bonus this spec's copilot is rewarded with (None without one), seeded ``seed``."""
-        return EmpowermentBonus(self.empowerment, seed) if self.uses_bonus else None
+    def bonus(self, seed: int) -> EmpowermentBonus | InPlaceBonus | None:
+        """The bonus this spec's copilot is rewarded with (None without one), seeded ``seed``:
+        shadow rollouts, or the original's in-place ones (``original.rollouts``)."""
+        if not self.uses_bonus:
+            return None
+        if self.original.in_place:
+            restore = self.original.rollouts == "in_place_contacts_restored"
+            return InPlaceBonus(self.empowerment, seed, restore_contacts=restore)
+        return EmpowermentBonus(self.empowerment, seed)
 
 
 class Transition(NamedTuple):
@@ -165,7 +175,9 @@ class Totals:
 
 class Episode:
     """Steps one episode of ``env`` from ``obs`` (what its reset returned); see the module
-    docstring. ``copilot=None`` executes the pilot's actions (``spec`` is then not needed)."""
+    docstring. ``copilot=None`` executes the pilot's actions (``spec`` is then not needed).
+    ``keep_history``: the copilot's pilot-action history goes on from the previous episode (the
+    original's training, ``OriginalModes.history_reset``; default: cleared)."""
 
     def __init__(
         self,
@@ -173,7 +185,8 @@ class Episode:
         obs: np.ndarray,
         copilot: Copilot | None = None,
         spec: ControlSpec | None = None,
-        bonus: EmpowermentBonus | None = None,
+        bonus: EmpowermentBonus | InPlaceBonus | None = None,
+        keep_history: bool = False,
     ):
         if copilot is not None and spec is None:
             raise ValueError("a copilot needs its ControlSpec")
@@ -187,8 +200,13 @@ class Episode:
         self.columns = Columns()
         self._final: np.ndarray | None = None
         self._handed = 0  # transitions already returned by new_transitions
+        self.info: dict = {}  # the env's info of the last step
+        # ORIGINAL MODE (OriginalModes.timeouts = "terminal"): a timeout is stored as done.
+        self._done_on_timeout = spec is not None and spec.original.terminal_timeouts
         if copilot is not None:
-            copilot.reset_episode()
+            copilot.reset_episode(clear_history=not keep_history)
+        if bonus is not None:
+            bonus.start_episode(env)
 
     def step(self, pilot_action: int, pilot_active: bool = True) -> Step:
         """One env step with ``pilot_action`` for the current observation."""
@@ -217,7 +235,8 @@ class Episode:
         )  # fmt: skip
         self.columns.add(
             obs=obs, next_obs=next_obs, human_action=pilot_action, executed_action=executed,
-            reward=reward, done=bool(terminated), emp_bonus=np.nan if bonus is None else bonus,
+            reward=reward, done=bool(terminated or (truncated and self._done_on_timeout)),
+            emp_bonus=np.nan if bonus is None else bonus,
         )  # fmt: skip
         if copilot is not None:
             self.columns.add(
@@ -226,7 +245,7 @@ class Episode:
             )  # fmt: skip
             if ended:
                 self._final = copilot.observation_for(next_obs)
-        self.obs, self.t, self.ended = next_obs, self.t + 1, ended
+        self.obs, self.t, self.ended, self.info = next_obs, self.t + 1, ended, info
         return step
 
     def arrays(self) -> dict[str, np.ndarray]:

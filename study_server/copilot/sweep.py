@@ -109,6 +109,8 @@ def training_inputs(cfg: PretrainConfig, code: dict, full_pilot_sha256: str | No
     config["c_emp"], config["lr"] = float(cfg.c_emp), float(cfg.lr)
     if not cfg.control().uses_bonus:
         config.update(dict.fromkeys(BONUS_FIELDS))
+        # Where rollouts run matters only where they run: one no-emp training for every mode.
+        config["original"] = {**config["original"], "rollouts": None}
     if cfg.eval_every <= 0:  # no selection evaluations: their size changes nothing
         config["eval_episodes"] = None
     return {
@@ -151,7 +153,8 @@ class TrainingResult:
 
 
 def default_stem(cfg: PretrainConfig) -> str:
-    return f"{cfg.pilot}_cemp{cfg.c_emp:g}_s{cfg.seed}"
+    tag = cfg.original.tag(with_rollouts=cfg.control().uses_bonus)
+    return f"{cfg.pilot}_cemp{cfg.c_emp:g}_s{cfg.seed}" + (f"_{tag}" if tag else "")
 
 
 def plan(
@@ -420,6 +423,17 @@ def _interrupt_on_sigterm(restore: bool = False) -> None:
     _SIGTERM_BEFORE.append(signal.signal(signal.SIGTERM, interrupt))
 
 
+def _flat(config: dict) -> dict:
+    """A config with its nested tables (``original``) as dotted keys, as a grid file names them."""
+    out = {}
+    for k, v in config.items():
+        if isinstance(v, dict):
+            out.update({f"{k}.{sub}": x for sub, x in v.items()})
+        else:
+            out[k] = v
+    return out
+
+
 def _one_line(e: BaseException) -> str:
     """``Type: message`` of a training's exception (a Ray task's: of its cause), one line."""
     cause = getattr(e, "cause", None) or e
@@ -457,7 +471,7 @@ class SweepConfig:
         trainings = self.trainings()
         if self.dry_run:
             unique = list({t.key: t for t in trainings}.values())
-            configs = [asdict(t.config) for t in unique]
+            configs = [_flat(asdict(t.config)) for t in unique]
             varying = [k for k in configs[0] if k != "out" and len({c[k] for c in configs}) > 1]
             done = 0
             for t, config in zip(unique, configs, strict=True):

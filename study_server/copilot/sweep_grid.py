@@ -8,6 +8,10 @@
     seed = [0, 1, 2, 3]
     c_emp = [0.0, 0.001]
 
+``[[grid]]`` (an array of such tables) sweeps their union, each with the same ``[base]``. The
+original code's switches (``PretrainConfig.original``, ``study_server.original_modes``) are
+dotted keys, ``original.rollouts = ["shadow", "in_place_original"]``, in either table.
+
 Keys are ``PretrainConfig`` field names (``pretrain``'s flags with ``_`` for ``-``), checked
 against the field's type (a Literal's choices, integer, number, string, boolean) and, for the
 numbers with a natural range, that range. A key stands in ``[base]`` or in ``[grid]``, not both.
@@ -21,6 +25,7 @@ Every problem is one line naming the file and the key, e.g.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import tomllib
 import types
@@ -60,9 +65,23 @@ class GridError(ValueError):
     """A grid file that cannot be swept; the message is one line naming the file and key."""
 
 
-def _field_types() -> dict[str, Any]:
+def _field_types() -> tuple[dict[str, Any], dict[str, Any]]:
+    """The settable keys and their types (a nested dataclass's fields as ``outer.inner``), and
+    the nested dataclass fields by name."""
     hints = typing.get_type_hints(PretrainConfig)
-    return {f.name: hints[f.name] for f in fields(PretrainConfig) if f.name not in NOT_IN_GRID}
+    out: dict[str, Any] = {}
+    nested: dict[str, Any] = {}
+    for f in fields(PretrainConfig):
+        if f.name in NOT_IN_GRID:
+            continue
+        hint = hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            nested[f.name] = hint
+            sub = typing.get_type_hints(hint)
+            out.update({f"{f.name}.{g.name}": sub[g.name] for g in fields(hint)})
+        else:
+            out[f.name] = hint
+    return out, nested
 
 
 def _kind(hint: Any) -> Any:
@@ -118,47 +137,90 @@ def _unknown(file: str, where: str, key: str, allowed) -> GridError:
     return GridError(f"{file}: {where}{key}: unknown key (allowed: {', '.join(allowed)})")
 
 
-def parse_grid(data: dict[str, Any], file: str) -> list[PretrainConfig]:
-    """The trainings of a grid file's parsed TOML ``data`` (``file`` names it in errors)."""
-    for name in data:
-        if name not in TABLES:
-            raise GridError(f"{file}: {name}: unknown table (allowed: {', '.join(TABLES)})")
-    types_ = _field_types()
-    tables: dict[str, dict[str, Any]] = {}
-    for table in TABLES:
-        raw = data.get(table, {})
-        if not isinstance(raw, dict):
-            raise GridError(f"{file}: {table}: must be a table, got {_type_name(raw)} {raw!r}")
-        tables[table] = raw
-        for key in raw:
-            if key not in types_:
-                raise _unknown(file, f"{table}.", key, list(types_))
-    base: dict[str, Any] = {}
-    for key, value in tables["base"].items():
-        try:
-            base[key] = check_value(key, value, types_[key])
-        except ValueError as e:
-            raise GridError(f"{file}: base.{key}: {e}") from None
+def _flatten(raw: dict[str, Any], nested: dict[str, Any]) -> dict[str, Any]:
+    """A table's keys, a nested dataclass's table (``original = {...}``, or TOML's dotted
+    ``original.rollouts``) as dotted keys."""
+    out: dict[str, Any] = {}
+    for key, value in raw.items():
+        if key in nested and isinstance(value, dict):
+            out.update({f"{key}.{sub}": v for sub, v in value.items()})
+        else:
+            out[key] = value
+    return out
+
+
+def _config(values: dict[str, Any]) -> PretrainConfig:
+    """A PretrainConfig from checked values, dotted keys set on their nested dataclass."""
+    flat = {k: v for k, v in values.items() if "." not in k}
+    subs: dict[str, dict[str, Any]] = {}
+    for key, value in values.items():
+        if "." in key:
+            outer, inner = key.split(".", 1)
+            subs.setdefault(outer, {})[inner] = value
+    cfg = replace(PretrainConfig(quiet=True), **flat)
+    return replace(cfg, **{k: replace(getattr(cfg, k), **v) for k, v in subs.items()})
+
+
+def _axes(raw: dict[str, Any], where: str, base: dict, types_: dict) -> dict[str, list[Any]]:
     axes: dict[str, list[Any]] = {}
-    for key, values in tables["grid"].items():
-        where = f"{file}: grid.{key}"
+    for key, values in raw.items():
+        at = f"{where}.{key}"
         if key in base:
-            raise GridError(f"{where}: also set in [base] (a key is fixed or swept, not both)")
+            raise GridError(f"{at}: also set in [base] (a key is fixed or swept, not both)")
         if not isinstance(values, list) or not values:
-            raise GridError(f"{where}: must be a non-empty array, got {values!r}")
+            raise GridError(f"{at}: must be a non-empty array, got {values!r}")
         checked = []
         for i, value in enumerate(values, 1):
             try:
                 checked.append(check_value(key, value, types_[key]))
             except ValueError as e:
-                raise GridError(f"{where}: item {i} {e}") from None
+                raise GridError(f"{at}: item {i} {e}") from None
         if len(set(checked)) != len(checked):
-            raise GridError(f"{where}: has a value twice: {values!r}")
+            raise GridError(f"{at}: has a value twice: {values!r}")
         axes[key] = checked
-    return [
-        replace(PretrainConfig(quiet=True), **base, **dict(zip(axes, combo, strict=True)))
-        for combo in itertools.product(*axes.values())
-    ]
+    return axes
+
+
+def parse_grid(data: dict[str, Any], file: str) -> list[PretrainConfig]:
+    """The trainings of a grid file's parsed TOML ``data`` (``file`` names it in errors).
+
+    ``[grid]`` is one table of lists, or ``[[grid]]`` several: the trainings of each in turn
+    (their union; a training two of them name is trained once, as the sweep keys it).
+    """
+    for name in data:
+        if name not in TABLES:
+            raise GridError(f"{file}: {name}: unknown table (allowed: {', '.join(TABLES)})")
+    types_, nested = _field_types()
+    raw_base = data.get("base", {})
+    if not isinstance(raw_base, dict):
+        raise GridError(f"{file}: base: must be a table, got {_type_name(raw_base)} {raw_base!r}")
+    raw_grid = data.get("grid", {})
+    grids = raw_grid if isinstance(raw_grid, list) and raw_grid else [raw_grid]
+    tables = [("base", raw_base)]
+    for i, g in enumerate(grids):
+        where = "grid" if len(grids) == 1 else f"grid[{i}]"
+        if not isinstance(g, dict):
+            raise GridError(f"{file}: {where}: must be a table, got {_type_name(g)} {g!r}")
+        tables.append((where, g))
+    flat = {where: _flatten(raw, nested) for where, raw in tables}
+    for where, raw in flat.items():
+        for key in raw:
+            if key not in types_:
+                raise _unknown(file, f"{where}.", key, list(types_))
+    base: dict[str, Any] = {}
+    for key, value in flat["base"].items():
+        try:
+            base[key] = check_value(key, value, types_[key])
+        except ValueError as e:
+            raise GridError(f"{file}: base.{key}: {e}") from None
+    out: list[PretrainConfig] = []
+    for where, _ in tables[1:]:
+        axes = _axes(flat[where], f"{file}: {where}", base, types_)
+        out.extend(
+            _config({**base, **dict(zip(axes, combo, strict=True))})
+            for combo in itertools.product(*axes.values())
+        )
+    return out
 
 
 def load_grid(path: str | Path) -> list[PretrainConfig]:

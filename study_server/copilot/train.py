@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -22,6 +22,7 @@ from study_server.copilot.network import DuelingQNet, QEvaluator
 from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
 from study_server.lander.env import N_ACTIONS, OBS_DIM, AveLunarLander
 from study_server.lander.pilots import Pilot
+from study_server.original_modes import OriginalModes
 from study_server.paths import CHECKPOINTS, FULL_PILOT
 from study_server.provenance import startup_git_version
 
@@ -187,10 +188,16 @@ class TrainPilotConfig:
 
 
 def control_spec(
-    alpha: float, c_emp: float = 0.0, empowerment: EmpowermentConfig | None = None
+    alpha: float,
+    c_emp: float = 0.0,
+    empowerment: EmpowermentConfig | None = None,
+    original: OriginalModes | None = None,
 ) -> ControlSpec:
     """A simulated pilot's ControlSpec: it always acts, so ``alpha`` holds at every step."""
-    return ControlSpec(alpha=alpha, c_emp=c_emp, empowerment=empowerment or EmpowermentConfig())
+    return ControlSpec(
+        alpha=alpha, c_emp=c_emp, empowerment=empowerment or EmpowermentConfig(),
+        original=original or OriginalModes(),
+    )  # fmt: skip
 
 
 def run_copilot_episode(
@@ -210,14 +217,27 @@ def run_copilot_episode(
     ``learn``, each transition goes to the replay buffer as soon as it is complete, and one
     gradient step follows every env step once the buffer holds ``learning_starts`` transitions
     (counted over the copilot's whole life). ``bonus`` is ``spec.bonus(seed)``, made once per
-    run so its rollouts' random stream goes on across episodes.
+    run so its rollouts' random stream goes on across episodes. ``spec.original`` may switch on
+    the original code's pilot double query (with a copilot), and its never-cleared histories (the
+    copilot's in training, ``learn``; the pilot's always).
     """
+    modes = spec.original
     obs, _ = env.reset(seed=env_seed)
-    pilot.reset(seed=pilot_seed)
-    episode = Episode(env, obs, copilot, spec if copilot is not None else None, bonus)
+    pilot.reset(seed=pilot_seed, keep_memory=not modes.history_reset)
+    keep_history = learn and not modes.history_reset
+    episode = Episode(
+        env, obs, copilot, spec if copilot is not None else None, bonus, keep_history=keep_history
+    )
+    # The original asked the pilot once more per step where a copilot shared control, first, and
+    # discarded that answer (OriginalModes.pilot_queries_per_step).
+    extra_queries = modes.pilot_queries_per_step - 1 if copilot is not None else 0
     losses: list[float] = []
+    landed = False
     while True:
-        step = episode.step(pilot.act(episode.obs))  # the only query of the pilot this step
+        for _ in range(extra_queries):
+            pilot.act(episode.obs)
+        step = episode.step(pilot.act(episode.obs))  # the pilot's query for control sharing
+        landed = bool(episode.info["landed"])
         if copilot is not None and learn:
             for transition in episode.new_transitions():
                 copilot.add_transition(*transition)
@@ -229,6 +249,7 @@ def run_copilot_episode(
             ret = sums.env_return if copilot is None else sums.copilot_return
             return {
                 "outcome": step.outcome,
+                "landed": landed,
                 "steps": steps,
                 "return": round(ret, 3),
                 "mean_bonus": round(sums.bonus_sum / max(steps - 1, 1), 6),
@@ -245,10 +266,17 @@ def evaluate_with_copilot(
     seed: int,
     max_steps: int = 1000,
     stream: int = EVAL_STREAM,
+    original: OriginalModes | None = None,
 ) -> list[dict]:
-    """Frozen evaluation: ``episodes`` episodes on evaluation seeds, no learning, no bonus."""
-    env = AveLunarLander(solo=False, max_steps=max_steps)
-    spec = control_spec(alpha)
+    """Frozen evaluation: ``episodes`` episodes on evaluation seeds, no learning, no bonus.
+
+    ``original``: the original code's behaviours that act in an evaluation (the double query,
+    the Laggy pilot's memory, the step limit of terminal timeouts); its rollouts need a bonus,
+    which evaluations never compute.
+    """
+    modes = original or OriginalModes()
+    env = AveLunarLander(solo=False, max_steps=modes.step_limit(max_steps))
+    spec = control_spec(alpha, original=modes)
     return [
         run_copilot_episode(
             env, pilot, copilot, spec,
@@ -303,6 +331,9 @@ class PretrainConfig:
     oscillates on this task, so the last weights are often not the best ones."""
     eval_episodes: int = 50
     """Episodes per selection evaluation (seeds disjoint from training and from simulate's)."""
+    original: OriginalModes = field(default_factory=OriginalModes)
+    """The original code's behaviours to reproduce (issue 14's ablation; the defaults: none).
+    Recorded in the manifest's config, so in the sweep's cache key."""
     quiet: bool = False
     """No progress bar."""
 
@@ -321,6 +352,7 @@ class PretrainConfig:
                 n_rollouts=self.n_rollouts, horizon=self.horizon, estimator=self.estimator,
                 settled_velocity_iterations=self.settled_velocity_iterations,
             ),
+            self.original,
         )  # fmt: skip
 
     def train(self, write: bool = True) -> tuple[Copilot, dict]:
@@ -333,7 +365,7 @@ class PretrainConfig:
         copilot = Copilot(seed=self.seed, dqn=self.dqn())
         spec = self.control()
         bonus = spec.bonus(self.seed)
-        env = AveLunarLander(solo=False, max_steps=self.max_steps)
+        env = AveLunarLander(solo=False, max_steps=self.original.step_limit(self.max_steps))
         episodes: list[dict] = []
         total_steps = 0
         bar = tqdm(
@@ -363,7 +395,7 @@ class PretrainConfig:
             if self.eval_every > 0 and ((ep + 1) % self.eval_every == 0 or last):
                 evals = evaluate_with_copilot(
                     pilot, copilot, alpha, self.eval_episodes, self.seed, self.max_steps,
-                    stream=SELECT_STREAM,
+                    stream=SELECT_STREAM, original=self.original,
                 )  # fmt: skip
                 success = sum(e["outcome"] == "success" for e in evals) / len(evals)
                 selection.append({"episodes_trained": ep + 1, "success": success})

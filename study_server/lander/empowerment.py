@@ -215,6 +215,10 @@ class EmpowermentBonus:
         self._shadow: AveLunarLander | None = None
         self._shadow_key: tuple | None = None
 
+    def start_episode(self, env: AveLunarLander) -> None:
+        """Nothing to set up: shadow rollouts read the env only when called (the in-place
+        bonus of ``lander.in_place`` hooks into the env's step here)."""
+
     def __call__(self, env: AveLunarLander) -> float:
         """The bonus at ``env``'s current state (``env`` is only read)."""
         return self.from_snapshot(env, env.snapshot())

@@ -87,7 +87,7 @@ shadow continues a snapshot closely (see ``tests/test_empowerment.py``), not bit
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -212,7 +212,12 @@ class AveLunarLander(gym.Env):
         self.terrain: list[tuple[float, float]] = []
         self.steps = 0
         self._landed_steps = 0
+        self._physics_landed_steps = 0
         self._prev_shaping: float | None = None
+        # ORIGINAL MODE only (study_server.lander.in_place): called in ``step`` after the
+        # physics, the observation and the shaping, before the outcome test, as the original
+        # computed its bonus inside its step. None (always, in the clean modes): nothing runs.
+        self.before_outcome: Callable[[AveLunarLander], None] | None = None
 
     # ---- geometry the renderer and rollouts read ----
     @property
@@ -272,6 +277,7 @@ class AveLunarLander(gym.Env):
         self._build_world(self.np_random)
         self.steps = 0
         self._landed_steps = 0
+        self._physics_landed_steps = 0
         self._prev_shaping = None
         # As the stock env does, one engine-off physics step makes the first observation; it is
         # not counted as a step of the episode.
@@ -290,6 +296,9 @@ class AveLunarLander(gym.Env):
         shaping = self._shaping(obs)
         reward = shaping - self._prev_shaping - 0.3 * m_power - 0.03 * s_power
         self._prev_shaping = shaping
+        landed = self._count_physics_landing(obs)
+        if self.before_outcome is not None:
+            self.before_outcome(self)
         outcome = self._outcome(obs)
         if outcome == "success":
             reward = TERMINAL_REWARD
@@ -303,6 +312,7 @@ class AveLunarLander(gym.Env):
             "steps": self.steps,
             "main_power": m_power,
             "side_power": s_power,
+            "landed": landed,
         }
         return obs, float(reward), terminated, truncated, info
 
@@ -417,6 +427,19 @@ class AveLunarLander(gym.Env):
         if self.solo:
             phi -= 100 * math.hypot(o[0] - o[8], o[1])
         return phi
+
+    def _count_physics_landing(self, obs: np.ndarray) -> bool:
+        """The success rule on the contacts this step's own physics made (``info["landed"]``).
+
+        Read before ``before_outcome`` runs, so an original-mode bonus that leaves the legs'
+        contact flags as its rollouts set them cannot change it; without one it is ``outcome ==
+        "success"`` at every step.
+        """
+        in_flags = self.helipad_x1 <= self.lander.position.x <= self.helipad_x2
+        both_legs = self.legs[0].ground_contact and self.legs[1].ground_contact
+        self._physics_landed_steps = self._physics_landed_steps + 1 if in_flags and both_legs else 0
+        over = self.game_over or abs(obs[0]) >= 1.0
+        return not over and self._physics_landed_steps > SUCCESS_STEPS
 
     def _outcome(self, obs: np.ndarray) -> str | None:
         if self.game_over:

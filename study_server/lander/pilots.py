@@ -1,7 +1,8 @@
 """Simulated pilots of the AvE / Reddy et al. simulation study, and the human's keyboard pilot.
 
 Every pilot has ``reset(seed)`` (called at each episode start: clears its memory and, given a seed,
-reseeds its own numpy Generator) and ``act(obs) -> int`` (queried **exactly once per step** with the
+reseeds its own numpy Generator; ``keep_memory=True`` keeps the memory, as the original's Laggy
+pilot never forgot its last action, ``OriginalModes.history_reset``) and ``act(obs) -> int`` (queried **exactly once per step** with the
 env's 9-dim observation, pad included: the simulated humans know the goal, the copilot does not).
 No pilot touches global random state.
 
@@ -48,7 +49,7 @@ class Pilot:
     def __init__(self, seed: int = 0):
         self.rng = np.random.default_rng(seed)
 
-    def reset(self, seed: int | None = None) -> None:
+    def reset(self, seed: int | None = None, keep_memory: bool = False) -> None:
         if seed is not None:
             self.rng = np.random.default_rng(seed)
 
@@ -81,9 +82,10 @@ class LaggyPilot(Pilot):
         self.prev: int | None = None
         self.n_asked = 0  # how often it asked the full pilot (for tests and logs)
 
-    def reset(self, seed: int | None = None) -> None:
+    def reset(self, seed: int | None = None, keep_memory: bool = False) -> None:
         super().reset(seed)
-        self.prev = None  # the first step of an episode has nothing to repeat
+        if not keep_memory:
+            self.prev = None  # the first step of an episode has nothing to repeat
 
     def act(self, obs: np.ndarray) -> int:
         if self.prev is None or self.rng.random() >= self.p:
@@ -139,7 +141,7 @@ class KeyboardPilot(Pilot):
         super().__init__(seed)
         self.mask = 0
 
-    def reset(self, seed: int | None = None) -> None:
+    def reset(self, seed: int | None = None, keep_memory: bool = False) -> None:
         super().reset(seed)
         self.mask = 0
 
