@@ -69,9 +69,32 @@ class SimulationRow:
     selected_episodes_trained: int | None = None
     checkpoint: str | None = None
     checkpoint_sha256: str | None = None
+    # Columns added for issue 14 (OPTIONAL_COLUMNS: written only where a row has them, so the
+    # CSVs written before them read back to the same bytes).
+    landing_pct: float | None = None
+    """% of episodes that were landings: the env's success rule on the contacts its own physics
+    made (``info["landed"]``), whatever an in-place bonus left in the contact flags."""
+    success_not_landing_pct: float | None = None
+    """% of episodes counted a success (the original's rule on the flags) that were no landing."""
+    train_landing_last_100: float | None = None
+    """The copilot's last 100 training episodes: share that were landings (beside
+    ``train_success_last_100``, the successes as counted)."""
+    train_pilot: str | None = None
+    """The pilot the copilot was trained with, when not ``pilot`` (``simulate --metric paper``'s
+    cross evaluation)."""
+    original: str | None = None
+    """The original code's switches the copilot trained and was evaluated with
+    (``OriginalModes.label()``; empty: clean)."""
 
 
 COLUMNS = tuple(f.name for f in fields(SimulationRow))
+OPTIONAL_COLUMNS = (
+    "landing_pct",
+    "success_not_landing_pct",
+    "train_landing_last_100",
+    "train_pilot",
+    "original",
+)
 REQUIRED = ("pilot", "condition", "seed", "episodes", "success_pct")
 # Each column's type, read off the annotation ("int | None" -> int).
 _TYPES = {
@@ -86,10 +109,13 @@ def _parse(column: str, text: str) -> int | float | str | None:
 
 def csv_bytes(rows: Iterable[SimulationRow]) -> bytes:
     """The CSV ``read_rows`` reads back into equal rows (empty cells for None)."""
+    rows = list(rows)
+    absent = {c for c in OPTIONAL_COLUMNS if all(getattr(r, c) is None for r in rows)}
+    columns = [c for c in COLUMNS if c not in absent]
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=COLUMNS)
+    writer = csv.DictWriter(buf, fieldnames=columns)
     writer.writeheader()
-    writer.writerows(asdict(r) for r in rows)
+    writer.writerows({c: getattr(r, c) for c in columns} for r in rows)
     return buf.getvalue().encode()
 
 
@@ -142,14 +168,27 @@ class SimulationRun:
     """The emp copilots' c_emp."""
     estimator: str
     """The emp copilots' empowerment estimator."""
+    metric: str = "per-pilot"
+    """per-pilot: each pilot with its own copilots; paper: also every pilot with every pilot's
+    copilots and the emp copilots over ``c_emps``, the best per evaluation pilot beside."""
+    c_emps: tuple[float, ...] = ()
+    """--metric paper: the emp copilots' c_emp sweep."""
+    original: dict | None = None
+    """The original code's switches of the run (``OriginalModes``; None: clean)."""
 
     def json_bytes(self) -> bytes:
-        return (json.dumps(asdict(self), indent=2) + "\n").encode()
+        data = asdict(self)
+        # Added for issue 14: left out at their defaults, so older records keep their bytes.
+        for k, default in (("metric", "per-pilot"), ("c_emps", ()), ("original", None)):
+            if data[k] == default or (k == "c_emps" and not data[k]):
+                del data[k]
+        return (json.dumps(data, indent=2) + "\n").encode()
 
     @classmethod
     def read(cls, path: Path) -> SimulationRun:
         try:
             data = json.loads(Path(path).read_text(encoding="utf-8"))
+            data["c_emps"] = tuple(data.get("c_emps", ()))
             return cls(**{**data, "seeds": tuple(data["seeds"])})
         except (OSError, ValueError, TypeError, KeyError) as e:
             raise SystemExit(f"{path}: not a `study-server simulate` run record ({e})") from None
@@ -188,8 +227,19 @@ def paper_pct(pilot: str, condition: str) -> float | None:
     return {"none": cell.alone, "noemp": cell.noemp, "emp": cell.emp}[condition]
 
 
+def own_rows(rows: Sequence[SimulationRow], c_emp: float | None = None) -> list[SimulationRow]:
+    """The per-pilot table's rows: each pilot with copilots trained with it, the emp copilots at
+    ``c_emp`` (None: any); the rows of ``--metric paper``'s cross evaluation left out."""
+    return [
+        r for r in rows
+        if (r.train_pilot is None or r.train_pilot == r.pilot)
+        and (r.condition != "emp" or c_emp is None or r.c_emp == c_emp)
+    ]  # fmt: skip
+
+
 def summary_table(rows: Sequence[SimulationRow]) -> Table:
     """Success % per (pilot, condition): seeds, mean ± sd over them, the paper's number."""
+    rows = own_rows(rows)
     cells: dict[tuple[str, str], list[float]] = {}
     for r in rows:
         cells.setdefault((r.pilot, r.condition), []).append(r.success_pct)
@@ -235,7 +285,110 @@ def success_markdown(summary: Table) -> str:
     return "\n".join(lines)
 
 
+# ------------------------------------------------------------------ the paper's metric
+
+
+@dataclass(frozen=True)
+class BestCopilot:
+    """``--metric paper``: the copilot picked for one evaluation pilot and condition."""
+
+    pilot: str
+    condition: str
+    train_pilot: str
+    c_emp: float | None
+    seeds: int
+    success_pct_mean: float
+    candidates: int
+    """Copilot groups (training pilot, c_emp) it was the best of."""
+
+
+def best_copilots(rows: Sequence[SimulationRow]) -> list[BestCopilot]:
+    """Table 2's selection: per evaluation pilot and copilot condition, the copilots trained with
+    one pilot (and, emp only, one c_emp) whose success averaged over seeds is highest (ties: the
+    evaluation pilot's own copilot, then the smaller c_emp, then by name). The paper does not say
+    whether it picked per seed or on the mean; this is on the mean over seeds, one choice for all
+    seeds."""
+    groups: dict[tuple[str, str, str, float | None], list[float]] = {}
+    for r in rows:
+        if r.condition == "none":
+            continue
+        c_emp = r.c_emp if r.condition == "emp" else None
+        key = (r.pilot, r.condition, r.train_pilot or r.pilot, c_emp)
+        groups.setdefault(key, []).append(r.success_pct)
+    out = []
+    for pilot in pilot_order(k[0] for k in groups):
+        for cond in ("noemp", "emp"):
+            cands = [(k, v) for k, v in groups.items() if k[:2] == (pilot, cond)]
+            if not cands:
+                continue
+
+            def rank(item, own=pilot):
+                (_, _, train, c), v = item
+                return (-float(np.mean(v)), train != own, c or 0.0, train)
+
+            (_, _, train, c), v = min(cands, key=rank)
+            out.append(BestCopilot(pilot, cond, train, c, len(v), float(np.mean(v)), len(cands)))
+    return out
+
+
+def paper_metric_markdown(rows: Sequence[SimulationRow]) -> str:
+    """The best-copilot table beside the per-pilot one, the selection spelled out per cell."""
+    best = {(b.pilot, b.condition): b for b in best_copilots(rows)}
+    alone = summary_table([r for r in rows if r.condition == "none"]).rows
+    alone_cell = {
+        r["pilot"]: mean_sd_text(r["success_pct_mean"], r["success_pct_sd"]) for r in alone
+    }
+    lines = [
+        "| pilot | no copilot | best copilot, no emp | best copilot, emp | picked |",
+        "|---|---|---|---|---|",
+    ]
+    for pilot in pilot_order({p for p, _ in best} | set(alone_cell)):
+        cells, picked = [], []
+        for cond in ("noemp", "emp"):
+            b = best.get((pilot, cond))
+            theirs = paper_pct(pilot, cond)
+            if b is None:
+                cells.append("")
+                continue
+            paper_text = "" if theirs is None else f" (paper {theirs})"
+            cells.append(f"{b.success_pct_mean:.1f}{paper_text}")
+            c = "" if b.c_emp is None else f", c_emp {b.c_emp:g}"
+            picked.append(
+                f"{cond}: trained with {b.train_pilot}{c} (best of {b.candidates}, {b.seeds} seeds)"
+            )
+        theirs = paper_pct(pilot, "none")
+        own = alone_cell.get(pilot, "")
+        own = own if theirs is None or not own else f"{own} (paper {theirs})"
+        lines.append(f"| {pilot} | {own} | {' | '.join(cells)} | {'; '.join(picked)} |")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------ simulate's page
+
+
+def landings_markdown(rows: Sequence[SimulationRow]) -> str:
+    """Successes as counted beside landings, evaluation and training (rows that have them)."""
+    lines = [
+        "| pilot | copilot | success | landing | success, no landing | training success (last"
+        " 100) | training landing (last 100) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for pilot in pilot_order(r.pilot for r in rows):
+        for cond in CONDITIONS:
+            sel = [r for r in rows if r.pilot == pilot and r.condition == cond]
+            if not sel or any(r.landing_pct is None for r in sel):
+                continue
+
+            def mean(k: str, scale: float = 1.0, sel=sel) -> str:
+                v = [getattr(r, k) for r in sel if getattr(r, k) is not None]
+                return f"{scale * np.mean(v):.1f}" if v else ""
+
+            cells = (
+                mean("success_pct"), mean("landing_pct"), mean("success_not_landing_pct"),
+                mean("train_success_last_100", 100), mean("train_landing_last_100", 100),
+            )  # fmt: skip
+            lines.append(f"| {pilot} | {cond} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def outcomes_markdown(rows: Sequence[SimulationRow]) -> str:
@@ -304,6 +457,7 @@ def setup_markdown(rows: Sequence[SimulationRow], run: SimulationRun, csv_name: 
 def page(rows: Sequence[SimulationRow], run: SimulationRun, csv_name: str) -> str:
     """The Markdown page of one ``simulate`` run, from its CSV rows and run record alone."""
     setup = paper.SIMULATION_SETUP
+    everything, rows = rows, own_rows(rows, run.c_emp if run.metric == "paper" else None)
     blocks = [
         "# Simulation: simulated pilots with and without a copilot (Lunar Lander, paper Table 2)",
         "Success rate (% of episodes landing on the pad), frozen evaluation of"
@@ -314,8 +468,31 @@ def page(rows: Sequence[SimulationRow], run: SimulationRun, csv_name: str) -> st
         "How the episodes ended (% of episodes, mean over seeds) and how often the executed"
         " action was not the pilot's:",
         outcomes_markdown(rows),
-        setup_markdown(rows, run, csv_name),
     ]
+    if any(r.landing_pct is not None for r in rows):
+        blocks += [
+            "Successes as the original counted them (its at-site test on the legs' contact"
+            " flags) beside landings (the same rule on the contacts of the game's own physics,"
+            " which an in-place bonus cannot change), % of episodes, mean over seeds; the"
+            " copilots' training episodes beside (% of their last 100):",
+            landings_markdown(rows),
+        ]
+    if run.original:
+        changed = ", ".join(f"`{k} = {v}`" for k, v in run.original.items())
+        blocks.append(f"Original-code switches of this run (`OriginalModes`): {changed}.")
+    if run.metric == "paper":
+        c_emps = ", ".join(f"{c:g}" for c in run.c_emps)
+        blocks += [
+            "## The paper's metric: the best copilot per evaluation pilot",
+            'Table 2 reports each pilot "paired with the best copilot": here, per evaluation'
+            " pilot, the copilots trained with each pilot of this run and, emp only, each c_emp"
+            f" of {{{c_emps}}} are evaluated with it; the group (training pilot, c_emp) with the"
+            " highest success averaged over the seeds is shown, named in the last column (one"
+            " pick for all seeds; the paper does not say how it chose). The table above is the"
+            f" per-pilot one: each pilot with its own copilots, emp at c_emp = {run.c_emp:g}.",
+            paper_metric_markdown(everything),
+        ]
+    blocks.append(setup_markdown(rows, run, csv_name))
     return "\n\n".join(blocks) + "\n"
 
 

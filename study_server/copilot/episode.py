@@ -177,7 +177,7 @@ class Episode:
     """Steps one episode of ``env`` from ``obs`` (what its reset returned); see the module
     docstring. ``copilot=None`` executes the pilot's actions (``spec`` is then not needed).
     ``keep_history``: the copilot's pilot-action history goes on from the previous episode (the
-    original's training, ``OriginalModes.history_reset``; default: cleared)."""
+    original's training); None: as ``spec.original.history_reset`` says (cleared by default)."""
 
     def __init__(
         self,
@@ -186,7 +186,7 @@ class Episode:
         copilot: Copilot | None = None,
         spec: ControlSpec | None = None,
         bonus: EmpowermentBonus | InPlaceBonus | None = None,
-        keep_history: bool = False,
+        keep_history: bool | None = None,
     ):
         if copilot is not None and spec is None:
             raise ValueError("a copilot needs its ControlSpec")
@@ -203,6 +203,8 @@ class Episode:
         self.info: dict = {}  # the env's info of the last step
         # ORIGINAL MODE (OriginalModes.timeouts = "terminal"): a timeout is stored as done.
         self._done_on_timeout = spec is not None and spec.original.terminal_timeouts
+        if keep_history is None:
+            keep_history = spec is not None and not spec.original.history_reset
         if copilot is not None:
             copilot.reset_episode(clear_history=not keep_history)
         if bonus is not None:

@@ -18,8 +18,9 @@ number in the table).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -35,6 +36,7 @@ from study_server.copilot.train import (
     evaluate_with_copilot,
     set_threads,
 )
+from study_server.original_modes import OriginalModes
 from study_server.paths import FULL_PILOT, RESULTS
 from study_server.provenance import atomic_write_bytes, sha256_file, startup_git_version
 
@@ -42,9 +44,10 @@ from study_server.provenance import atomic_write_bytes, sha256_file, startup_git
 COPILOT_CONDITIONS = tuple(c for c in CONDITIONS if c != "none")
 
 
-def copilot_stem(pilot: str, condition: str, seed: int) -> str:
-    """The name of a simulate copilot's checkpoint, before its cache key."""
-    return f"{pilot}_{condition}_s{seed}"
+def copilot_stem(pilot: str, condition: str, seed: int, tag: str = "") -> str:
+    """The name of a simulate copilot's checkpoint, before its cache key (``tag``: its
+    ``OriginalModes.tag``, "" when clean)."""
+    return f"{pilot}_{condition}_s{seed}" + (f"_{tag}" if tag else "")
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,11 @@ class Cell:
     full_pilot: str
     eval_episodes: int
     max_steps: int
+    original: OriginalModes = field(default_factory=OriginalModes)
+    train_pilot: str | None = None
+    """The copilot's training pilot when not ``pilot`` (``--metric paper``)."""
+    c_emp: float | None = None
+    """The emp copilot's c_emp (``--metric paper``'s sweep)."""
 
 
 def evaluate_cell(cell: Cell) -> list[dict]:
@@ -68,8 +76,9 @@ def evaluate_cell(cell: Cell) -> list[dict]:
     alpha = 1.0 if cell.pilot == "full" else DEFAULT_ALPHA[cell.pilot]
     copilot = None if cell.checkpoint is None else Copilot.load(cell.checkpoint, seed=cell.seed)
     return evaluate_with_copilot(
-        pilot, copilot, alpha, cell.eval_episodes, cell.seed, cell.max_steps
-    )
+        pilot, copilot, alpha, cell.eval_episodes, cell.seed, cell.max_steps,
+        original=cell.original,
+    )  # fmt: skip
 
 
 @dataclass
@@ -113,51 +122,86 @@ class SimulateConfig:
     """Markdown page; the CSV and the run record go beside it (same name, .csv and .run.json)."""
     quiet: bool = False
     """No progress bars."""
+    original: OriginalModes = field(default_factory=OriginalModes)
+    """The original code's behaviours, in the copilots' training and in every evaluation
+    (issue 14's ablation; default: none). The no-emp copilots do not depend on the rollouts."""
+    metric: Literal["per-pilot", "paper"] = "per-pilot"
+    """per-pilot: each pilot with the copilots trained with it. paper: also Table 2's selection
+    beside it, every pilot evaluated with every pilot's copilots and, emp only, over --c-emps,
+    the best per evaluation pilot (the selection named in the output)."""
+    c_emps: tuple[float, ...] = ()
+    """--metric paper: the emp copilots' c_emp sweep (default: --c-emp alone; --c-emp is always
+    in it and is the per-pilot table's)."""
+
+    def sweep_c_emps(self) -> tuple[float, ...]:
+        if self.metric != "paper":
+            return (self.c_emp,)
+        return tuple(dict.fromkeys((self.c_emp, *self.c_emps)))
 
     def run(self) -> None:
         set_threads()
         t0 = time.time()
         seeds = [s0 + self.seed for s0 in self.seeds]
-        wanted = [(p, c, s) for s in seeds for p in self.pilots for c in COPILOT_CONDITIONS]
+        c_emps = self.sweep_c_emps()
+        kinds = [("noemp", 0.0)] + [("emp", c) for c in c_emps]
+        wanted = [(p, k, c, s) for s in seeds for p in self.pilots for k, c in kinds]
         copilots = self._train(wanted)
+        cross = self.metric == "paper"
         cells = []
         for s in seeds:
             cells.append(self._cell("full", "none", s, None))
             for pilot in self.pilots:
                 cells.append(self._cell(pilot, "none", s, None))
-                cells.extend(
-                    self._cell(pilot, c, s, copilots[pilot, c, s][0]) for c in COPILOT_CONDITIONS
-                )
+                for train_pilot in self.pilots if cross else [pilot]:
+                    for k, c in kinds:
+                        path = copilots[train_pilot, k, c, s][0]
+                        cells.append(self._cell(pilot, k, s, path, train_pilot, c))
         rows: list[SimulationRow] = []
         for cell, rec in zip(cells, parallel_map(evaluate_cell, cells, self.workers), strict=True):
             train = None
             if cell.condition != "none":
-                train = self._train_info(*copilots[cell.pilot, cell.condition, cell.seed])
+                key = (cell.train_pilot or cell.pilot, cell.condition, cell.c_emp, cell.seed)
+                train = self._train_info(*copilots[key])
+                if cell.train_pilot not in (None, cell.pilot):
+                    train["train_pilot"] = cell.train_pilot
             rows.append(self._row(cell.pilot, cell.condition, cell.seed, rec, train))
             self._log(rows[-1])
         full_sha = sha256_file(self.full_pilot) if seeds else None
         self._write(rows, full_sha, time.time() - t0)
 
-    def _cell(self, pilot: str, condition: str, seed: int, path: Path | None) -> Cell:
+    def _cell(
+        self, pilot: str, condition: str, seed: int, path: Path | None,
+        train_pilot: str | None = None, c_emp: float | None = None,
+    ) -> Cell:  # fmt: skip
         return Cell(
             pilot, condition, seed, None if path is None else str(path), self.full_pilot,
-            self.eval_episodes, self.max_steps,
+            self.eval_episodes, self.max_steps, self.original,
+            None if train_pilot == pilot else train_pilot, c_emp,
         )  # fmt: skip
 
-    def _train(self, wanted: list[tuple[str, str, int]]) -> dict[tuple, tuple[Path, dict]]:
+    def _train(self, wanted: list[tuple[str, str, float, int]]) -> dict[tuple, tuple[Path, dict]]:
         """Every copilot of the table, trained in parallel unless already cached: by (pilot,
-        condition, seed), its checkpoint path and manifest."""
+        condition, c_emp, seed), its checkpoint path and manifest."""
         configs = [
             PretrainConfig(
-                pilot=pilot, c_emp=self.c_emp if condition == "emp" else 0.0,
-                episodes=self.train_episodes, steps=self.train_steps, seed=seed,
-                estimator=self.estimator, full_pilot=self.full_pilot, max_steps=self.max_steps,
-                eval_every=self.train_eval_every, eval_episodes=self.train_eval_episodes,
-                quiet=self.quiet,
+                pilot=pilot, c_emp=c_emp, episodes=self.train_episodes, steps=self.train_steps,
+                seed=seed, estimator=self.estimator, full_pilot=self.full_pilot,
+                max_steps=self.max_steps, eval_every=self.train_eval_every,
+                eval_episodes=self.train_eval_episodes, quiet=self.quiet, original=self.original,
             )
-            for pilot, condition, seed in wanted
+            for pilot, condition, c_emp, seed in wanted
         ]  # fmt: skip
-        stems = [copilot_stem(*w) for w in wanted]
+        # The emp copilots of a c_emp sweep are told apart by their c_emp; --c-emp's keep the
+        # plain name (and so the cache of per-pilot runs).
+        stems = [
+            copilot_stem(
+                p if k == "noemp" or c == self.c_emp else f"{p}_cemp{c:g}",
+                k,
+                s,
+                self.original.tag(with_rollouts=k == "emp"),
+            )
+            for p, k, c, s in wanted
+        ]
         trainings = plan(configs, self.checkpoint_dir, stems)
         manifests = run_trainings(trainings, self.workers, retrain=not self.reuse)
         return {w: (t.path, manifests[t.key]) for w, t in zip(wanted, trainings, strict=True)}
@@ -165,7 +209,12 @@ class SimulateConfig:
     @staticmethod
     def _train_info(path: Path, manifest: dict) -> dict:
         selection = manifest.get("selection", {})
+        recent = manifest.get("episodes", [])[-100:]
+        landed = [e["landed"] for e in recent if "landed" in e]
+        original = OriginalModes(**manifest["config"].get("original", {}))
         return {
+            "train_landing_last_100": sum(landed) / len(landed) if landed else None,
+            "original": original.label(),
             "train_episodes": manifest["episodes_done"],
             "train_steps": manifest["env_steps"],
             "train_success_last_100": manifest["success_rate_last_100"],
@@ -181,9 +230,14 @@ class SimulateConfig:
         self, pilot: str, condition: str, seed: int, episodes: list[dict], train
     ) -> SimulationRow:
         outcomes = [e["outcome"] for e in episodes]
+        landed = [e["landed"] for e in episodes]
+        no_landing = [o == "success" and not a for o, a in zip(outcomes, landed, strict=True)]
 
         def pct(outcome: str) -> float:
             return 100.0 * outcomes.count(outcome) / len(outcomes)
+
+        if train is None:
+            train = {"original": self.original.label()}
 
         return SimulationRow(
             pilot=pilot,
@@ -198,13 +252,18 @@ class SimulateConfig:
             asleep_off_pad_pct=pct("asleep_off_pad"),
             mean_steps=float(np.mean([e["steps"] for e in episodes])),
             override_rate=float(np.mean([e["override_rate"] for e in episodes])),
-            **(train or {}),
+            landing_pct=100.0 * sum(landed) / len(landed),
+            success_not_landing_pct=100.0 * sum(no_landing) / len(no_landing),
+            **train,
         )
 
     def _log(self, row: SimulationRow) -> None:
         print(
-            f"{row.pilot:>6} {row.condition:>5} seed {row.seed}: "
-            f"success {row.success_pct:.1f}% (crash {row.crash_pct:.0f}%, "
+            f"{row.pilot:>6} {row.condition:>5} seed {row.seed}"
+            + (f" (copilot of {row.train_pilot})" if row.train_pilot else "")
+            + (f" c_emp {row.c_emp:g}" if row.condition == "emp" else "")
+            + f": success {row.success_pct:.1f}% (landing {row.landing_pct:.1f}%, "
+            f"crash {row.crash_pct:.0f}%, "
             f"timeout {row.timeout_pct:.0f}%, overrides {row.override_rate:.2f})",
             flush=True,
         )
@@ -227,6 +286,9 @@ class SimulateConfig:
             max_steps=self.max_steps,
             c_emp=self.c_emp,
             estimator=self.estimator,
+            metric=self.metric,
+            c_emps=self.sweep_c_emps() if self.metric == "paper" else (),
+            original=None if self.original.is_clean else asdict(self.original),
         )
         atomic_write_bytes(csv_path, simulation.csv_bytes(rows))
         atomic_write_bytes(simulation.run_path(csv_path), run.json_bytes())

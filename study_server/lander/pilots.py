@@ -2,8 +2,10 @@
 
 Every pilot has ``reset(seed)`` (called at each episode start: clears its memory and, given a seed,
 reseeds its own numpy Generator; ``keep_memory=True`` keeps the memory, as the original's Laggy
-pilot never forgot its last action, ``OriginalModes.history_reset``) and ``act(obs) -> int`` (queried **exactly once per step** with the
-env's 9-dim observation, pad included: the simulated humans know the goal, the copilot does not).
+pilot never forgot its last action, ``OriginalModes.history_reset``) and ``act(obs) -> int``
+(queried **exactly once per step** with the env's 9-dim observation, pad included: the simulated
+humans know the goal, the copilot does not; ``OriginalModes.pilot_queries_per_step = 2`` asks
+twice).
 No pilot touches global random state.
 
 - ``FullPilot``: greedy argmax of the full-pilot DQN (trained on the solo env; see ``train-pilot``;

@@ -36,6 +36,10 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
     n_rollouts = 10
     horizon = 5
 
+    [original]                         # optional: the original code's behaviours (issue 14)
+    allow = true                       # required for any of them (OriginalModes)
+    rollouts = "in_place_original"     # a human study of the original's perturbed game
+
     [conditions.emp]                   # table order = the order "AB" refers to
     c_emp = 0.001
     estimator = "pooled"               # "pooled" (paper-literal) or "trace"
@@ -87,6 +91,7 @@ from study_server.copilot.episode import ControlSpec
 from study_server.copilot.observation import COPILOT_OBS_DIM
 from study_server.lander.empowerment import ESTIMATORS, EmpowermentConfig
 from study_server.lander.env import N_ACTIONS, VELOCITY_ITERATIONS
+from study_server.original_modes import OriginalModes
 from study_server.paths import PROJECT
 
 COUNTERBALANCE = ("abba",)
@@ -284,6 +289,8 @@ class Protocol:
     # Half the participants read every comparison item with its copilots swapped
     # (ParticipantRecord.comparison_reversed); False: everyone reads them as written.
     counterbalance_comparison: bool = True
+    original: OriginalModes = field(default_factory=OriginalModes)
+    """The original code's behaviours the copilots run with ([original]; default: none)."""
 
     @property
     def page_title(self) -> str:
@@ -302,6 +309,7 @@ class Protocol:
             alpha_idle=cond.alpha_idle,
             c_emp=cond.c_emp,
             empowerment=replace(self.empowerment, estimator=cond.estimator),
+            original=self.original,
         )
 
     def orders(self) -> tuple[tuple[str, ...], ...]:
@@ -517,6 +525,7 @@ def load_protocol(
             f"({MAX_ROLLOUT_STEPS.protects}), got {steps}"
         )  # fmt: skip
     emp_t.done()
+    original = _original(_Table(file, top.get("original", dict, default={}), "original."))
 
     cond_t = top.sub("conditions")
     conditions: dict[str, ConditionSpec] = {}
@@ -584,7 +593,27 @@ def load_protocol(
         quality=quality,
         title=title,
         counterbalance_comparison=counterbalance_comparison,
+        original=original,
     )
+
+
+def _original(t: _Table) -> OriginalModes:
+    """[original]: the original code's switches, refused unless ``allow = true`` says so."""
+    clean = OriginalModes()
+    allow = t.get("allow", bool, default=False)
+    rollouts = t.get("rollouts", str, default=clean.rollouts)
+    history_reset = t.get("history_reset", bool, default=clean.history_reset)
+    timeouts = t.get("timeouts", str, default=clean.timeouts)
+    if t.get("pilot_queries_per_step", int, default=1) != 1:
+        raise t.fail("pilot_queries_per_step", "a human's keys are read once per step (only 1)")
+    try:
+        modes = OriginalModes(rollouts=rollouts, timeouts=timeouts, history_reset=history_reset)
+    except ValueError as e:
+        raise t.fail("", str(e)) from None
+    t.done()
+    if not modes.is_clean and not allow:
+        raise t.fail("", f"{modes.label()} is an original mode: set allow = true to study it")
+    return modes
 
 
 def _quality(t: _Table) -> QualityRules:

@@ -1,0 +1,188 @@
+"""Pilots alone under the original code's switches that act on a pilot alone (issue 14).
+
+    .venv/bin/python analysis/original_alone.py [--episodes 200] [--seed 0] [--workers 1] \
+        [--out docs/results/original-alone.md]
+
+No training: the Laggy, Noisy and full pilots fly alone (``evaluate_with_copilot`` without a
+copilot, simulate's evaluation seeds) under each ``OriginalModes`` switch that can change a
+pilot alone, every cell on the same episode seeds (paired). Success % with a Wilson 95 %
+interval, beside the paper's Table 2 (Laggy 11.9 %, Noisy 11.6 %, full 58.2 %). The page is a
+pure function of the arguments, the full pilot and the code: the same command writes the same
+bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from study_server import paper
+from study_server.copilot.full_pilot import make_pilot
+from study_server.copilot.sweep import parallel_map
+from study_server.copilot.train import DEFAULT_ALPHA, evaluate_with_copilot, set_threads
+from study_server.original_modes import OriginalModes
+from study_server.paths import FULL_PILOT, RESULTS
+from study_server.provenance import atomic_write_bytes, sha256_file
+
+REPO = Path(__file__).resolve().parent.parent
+PILOTS = ("laggy", "noisy", "full")
+# The switches that act on a pilot alone, and which pilots they can change: Noisy and the full
+# pilot keep no memory between steps, so history_reset cannot change them (not run).
+MODES = {
+    "clean": (OriginalModes(), PILOTS),
+    "timeouts = terminal": (OriginalModes(timeouts="terminal"), PILOTS),
+    "history_reset = false": (OriginalModes(history_reset=False), ("laggy",)),
+    "both": (OriginalModes(timeouts="terminal", history_reset=False), ("laggy",)),
+}
+Z95 = 1.959963984540054
+
+
+@dataclass(frozen=True)
+class Cell:
+    pilot: str
+    mode: str
+    episodes: int
+    seed: int
+    full_pilot: str
+
+
+def run_cell(cell: Cell) -> dict[str, int]:
+    set_threads()
+    modes = MODES[cell.mode][0]
+    pilot = make_pilot(cell.pilot, cell.full_pilot, cell.seed)
+    alpha = 1.0 if cell.pilot == "full" else DEFAULT_ALPHA[cell.pilot]
+    episodes = evaluate_with_copilot(pilot, None, alpha, cell.episodes, cell.seed, original=modes)
+    counts: dict[str, int] = {}
+    for e in episodes:
+        counts[e["outcome"]] = counts.get(e["outcome"], 0) + 1
+    return counts
+
+
+def wilson(k: int, n: int) -> tuple[float, float]:
+    """Wilson score 95 % interval of a proportion k / n, in %."""
+    p = k / n
+    centre = (p + Z95**2 / (2 * n)) / (1 + Z95**2 / n)
+    half = Z95 * math.sqrt(p * (1 - p) / n + Z95**2 / (4 * n * n)) / (1 + Z95**2 / n)
+    return 100 * (centre - half), 100 * (centre + half)
+
+
+def page(results: dict[tuple[str, str], dict[str, int]], args, full_sha: str) -> str:
+    command = (
+        f"python analysis/original_alone.py --episodes {args.episodes} --seed {args.seed}"
+        f" --out {args.out_rel}"
+    )
+    lines = [
+        "# Pilots alone under the original code's switches (issue 14)",
+        "",
+        f"Success % of {args.episodes} episodes per cell (Wilson 95 % interval), each pilot flying"
+        " alone on simulate's evaluation seeds (seed "
+        f"{args.seed}; every cell the same episodes), under each switch of `OriginalModes` that"
+        " can act on a pilot alone. The paper's Table 2 in the last column.",
+        "",
+        "| pilot | " + " | ".join(MODES) + " | paper |",
+        "|---|" + "---|" * (len(MODES) + 1),
+    ]
+    for pilot in PILOTS:
+        cells = []
+        for mode in MODES:
+            counts = results.get((pilot, mode))
+            if counts is None:
+                cells.append("(= clean)")
+                continue
+            k = counts.get("success", 0)
+            lo, hi = wilson(k, args.episodes)
+            cells.append(f"{100 * k / args.episodes:.1f} ({lo:.1f}-{hi:.1f})")
+        lines.append(f"| {pilot} | " + " | ".join(cells) + f" | {paper.SIMULATION[pilot].alone} |")
+    lines += [
+        "",
+        "How the episodes ended (counts):",
+        "",
+        "| pilot | switch | success | crash | off screen | timeout | asleep off pad |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (pilot, mode), counts in results.items():
+        ends = [str(counts.get(o, 0)) for o in
+                ("success", "crash", "off_screen", "timeout", "asleep_off_pad")]  # fmt: skip
+        lines.append(f"| {pilot} | {mode} | " + " | ".join(ends) + " |")
+    n = args.episodes
+    clean = {p: 100 * results[p, "clean"].get("success", 0) / n for p in PILOTS}
+    moved, beyond = [], []
+    for (pilot, mode), counts in results.items():
+        if mode == "clean":
+            continue
+        k = counts.get("success", 0)
+        rate, (lo, hi) = 100 * k / n, wilson(k, n)
+        theirs = paper.SIMULATION[pilot].alone
+        toward = abs(rate - theirs) < abs(clean[pilot] - theirs)
+        outside = not lo <= clean[pilot] <= hi
+        where = "toward" if toward else "away from" if rate != clean[pilot] else "no change,"
+        moved.append(
+            f"{pilot}, {mode}: {clean[pilot]:.1f} -> {rate:.1f} % ({where} the paper's {theirs};"
+            f" clean {'outside' if outside else 'inside'} this cell's interval)"
+        )
+        if toward and outside:
+            beyond.append(f"{pilot} {mode}")
+    verdict = (
+        "No switch moves a pilot alone toward the paper's rates by more than the interval"
+        if not beyond
+        else "Moved toward the paper by more than the interval: " + ", ".join(beyond)
+    )
+    lines += [
+        "",
+        "## Reading",
+        "",
+        "- Against clean, on the same episodes: " + "; ".join(moved) + ".",
+        f"- {verdict} (paper: Laggy 11.9 %, Noisy 11.6 %).",
+        "- `timeouts = terminal` acts on a pilot alone only through the step limit (999 agent"
+        " steps instead of 1000, the original's counter counting reset's step); whether a timeout"
+        " is terminal matters to learning only. `history_reset = false` acts on the Laggy pilot"
+        " alone through its last action carried into the next episode: its first step then draws"
+        " the lag too, so the rest of the episode's random stream differs as well. Noisy and the"
+        " full pilot remember nothing, so it cannot change them (not run: `(= clean)`).",
+        "- `pilot_queries_per_step = 2` does not apply here: the original queried a pilot twice"
+        " only where a copilot shared control (its pilots alone ran on an env without"
+        " `pilot_policy`, ave:run_scripts/train_copilot.py:113,127-130). `rollouts` needs a"
+        " bonus, which no evaluation computes.",
+        "- What else differs for a pilot alone is not a switch: the full pilot (ours is greedy"
+        " and one for all runs; the original's acted epsilon-greedy, one per run, docs/paper.md"
+        " item 8).",
+        "",
+        "## Setup",
+        "",
+        f"- Full pilot: `checkpoints/full_pilot.pt` (sha256 `{full_sha}`).",
+        "- alpha is irrelevant without a copilot; episodes up to 1000 steps; seeds"
+        f" `episode_seed({args.seed}, i, EVAL_STREAM, role)` for i < {args.episodes}, as"
+        " `study-server simulate --seeds "
+        f"{args.seed}` evaluates.",
+        f"- Command: `{command}`",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=RESULTS / "original-alone.md")
+    args = parser.parse_args()
+    out = args.out.resolve()
+    args.out_rel = out.relative_to(REPO) if out.is_relative_to(REPO) else out.name
+    cells = [
+        Cell(pilot, mode, args.episodes, args.seed, str(FULL_PILOT))
+        for mode, (_, pilots) in MODES.items()
+        for pilot in pilots
+    ]
+    counts = parallel_map(run_cell, cells, args.workers)
+    results = {(c.pilot, c.mode): r for c, r in zip(cells, counts, strict=True)}
+    ordered = {(p, m): results[p, m] for p in PILOTS for m in MODES if (p, m) in results}
+    text = page(ordered, args, sha256_file(FULL_PILOT))
+    atomic_write_bytes(out, text.encode())
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
