@@ -21,6 +21,7 @@ import numpy as np
 from study_server import paper
 from study_server.analysis.stats import fmt
 from study_server.analysis.tables import Row, Table
+from study_server.original_modes import OriginalModes
 
 # The copilot conditions of a row: the pilot alone, a copilot trained without the bonus, with it.
 CONDITIONS = ("none", "noemp", "emp")
@@ -336,7 +337,9 @@ def paper_metric_markdown(rows: Sequence[SimulationRow]) -> str:
     best = {(b.pilot, b.condition): b for b in best_copilots(rows)}
     alone = summary_table([r for r in rows if r.condition == "none"]).rows
     alone_cell = {
-        r["pilot"]: mean_sd_text(r["success_pct_mean"], r["success_pct_sd"]) for r in alone
+        r["pilot"]: mean_sd_text(r["success_pct_mean"], r["success_pct_sd"])
+        for r in alone
+        if r["condition"] == "none"
     }
     lines = [
         "| pilot | no copilot | best copilot, no emp | best copilot, emp | picked |",
@@ -478,7 +481,8 @@ def page(rows: Sequence[SimulationRow], run: SimulationRun, csv_name: str) -> st
             landings_markdown(rows),
         ]
     if run.original:
-        changed = ", ".join(f"`{k} = {v}`" for k, v in run.original.items())
+        modes = OriginalModes(**run.original).changed()
+        changed = ", ".join(f"`{k} = {v}`" for k, v in modes.items())
         blocks.append(f"Original-code switches of this run (`OriginalModes`): {changed}.")
     if run.metric == "paper":
         c_emps = ", ".join(f"{c:g}" for c in run.c_emps)

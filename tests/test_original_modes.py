@@ -1,0 +1,383 @@
+"""The original code's behaviours as switches (study_server/original_modes.py, issue 14).
+
+The in-place rollouts are pinned against a literal transcription of the original's
+``compute_empowerment`` (github.com/yuqingd/ave, ``empowerment_lander/envs/lunar_lander_emp.py``
+:479-551, read line by line in docs/paper.md) run on a twin env: same fields saved and restored,
+in the same order, with the same setters, the same draws of the env's RNG.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from study_server.analysis.simulation import SimulationRow, best_copilots, csv_bytes, read_rows
+from study_server.copilot.agent import Copilot
+from study_server.copilot.dqn import DQNConfig
+from study_server.copilot.episode import ControlSpec, Episode
+from study_server.copilot.sweep import code_inputs, training_inputs
+from study_server.copilot.sweep_grid import GridError, load_grid, parse_grid
+from study_server.copilot.train import PretrainConfig, control_spec, run_copilot_episode
+from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig, _dropped
+from study_server.lander.env import N_ACTIONS, AveLunarLander
+from study_server.lander.in_place import InPlaceBonus
+from study_server.lander.pilots import LaggyPilot, NoopPilot
+from study_server.original_modes import OriginalModes
+from study_server.server.protocol import ProtocolError, load_protocol
+
+torch.set_num_threads(1)
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = EmpowermentConfig()
+
+
+def _state(env: AveLunarLander) -> tuple:
+    """Everything of the env a rollout can change, exactly (Box2D is float32, read as floats)."""
+    bodies = []
+    for b in (env.lander, *env.legs):
+        p, v = b.position, b.linearVelocity
+        bodies.append((p.x, p.y, b.angle, v.x, v.y, b.angularVelocity, b.awake))
+    flags = tuple(leg.ground_contact for leg in env.legs)
+    counters = (env.steps, env._prev_shaping, env.game_over, env._landed_steps)
+    return tuple(bodies), flags, counters, env.np_random.bit_generator.state["state"]
+
+
+def _transcription(env: AveLunarLander, rng: np.random.Generator) -> tuple[float, list, int]:
+    """The original's compute_empowerment, statement by statement, on our env (its ``step`` with
+    no bonus hook is the original's fake step). Returns the bonus, the state at the end of the
+    last rollout (before its restore) and the number of fake steps taken."""
+    n_traj, horizon = CONFIG.n_rollouts, CONFIG.horizon
+    x = np.zeros((n_traj, 9))  # :490
+    lander = env.lander
+    lander_pos = (lander.position.x, lander.position.y)  # :493-496
+    lander_ang_vel = lander.angularVelocity
+    lander_lin_vel = (lander.linearVelocity.x, lander.linearVelocity.y)
+    lander_angle = lander.angle
+    leg_pos, leg_joint = [], []  # :498-502
+    for leg in env.legs:
+        leg_pos.append((leg.position.x, leg.position.y))
+        leg_joint.append(leg.joint)
+    orig = (env.steps, env._prev_shaping, env.game_over, env._landed_steps)  # :508-511
+    fake_steps, last = 0, None
+    for n in range(n_traj):  # :513
+        for _ in range(horizon):  # :515
+            a = int(rng.integers(N_ACTIONS))  # :517, the action space's own generator
+            obs, _, terminated, truncated, _ = env.step(a)  # :518
+            fake_steps += 1
+            if terminated or truncated:  # :519
+                break
+        x[n, :] = obs  # :522
+        last = _state(env)
+        for pos, joint, leg in zip(leg_pos, leg_joint, env.legs, strict=True):  # :524-526
+            leg.position = pos
+            leg.joint = joint
+        lander.position = lander_pos  # :531-534
+        lander.angularVelocity = lander_ang_vel
+        lander.linearVelocity = lander_lin_vel
+        lander.angle = lander_angle
+        env.steps, env._prev_shaping, env.game_over, env._landed_steps = orig  # :535-538
+    return float(np.var(x[:, :2])), last, fake_steps  # :542-543
+
+
+def _twins(seed: int, actions: list[int]) -> tuple[AveLunarLander, AveLunarLander]:
+    envs = []
+    for _ in range(2):
+        env = AveLunarLander()
+        env.reset(seed=seed)
+        for a in actions:
+            env.step(a)
+        envs.append(env)
+    return envs[0], envs[1]
+
+
+def _on_pad(seed: int) -> tuple[AveLunarLander, AveLunarLander]:
+    """Twin envs with the lander dropped 30 cm above the pad's centre, legs settled."""
+    a, b = _twins(seed, [1] * 20)
+    for env in (a, b):
+        env.restore(_dropped(env.snapshot(), 2.0 * env.pad_chunk))
+    return a, b
+
+
+@pytest.mark.parametrize("where", ["flight", "touchdown"])
+def test_in_place_bonus_is_the_originals_partial_restore(where):
+    if where == "flight":
+        env, twin = _twins(3, [4, 1, 3, 5, 1])
+    else:  # step the dropped lander until a leg touches: the rollouts then move the contacts
+        env, twin = _on_pad(4)
+        for e in (env, twin):
+            while not any(leg.ground_contact for leg in e.legs):
+                e.step(1)
+    before = _state(env)
+    assert before == _state(twin)
+    bonus = InPlaceBonus(CONFIG, seed=7)
+    value = bonus.compute(env)
+    expected, last, fake_steps = _transcription(twin, np.random.default_rng(7))
+    assert value == expected
+    after = _state(env)
+    assert after == _state(twin)  # bit for bit the original's restore
+    (lander, leg0, leg1), flags, counters, rng_state = after
+    # Restored: the lander's pose and velocity, the legs' positions, the counters, game_over.
+    assert lander[:6] == before[0][0][:6]
+    assert (leg0[:2], leg1[:2]) == (before[0][1][:2], before[0][2][:2])
+    assert counters == before[2]
+    # Not restored: leg angles and velocities (the last rollout's), the flags, the env's RNG.
+    for i in (1, 2):
+        assert after[0][i][2:6] == last[0][i][2:6]
+        assert after[0][i][2:6] != before[0][i][2:6]
+    assert flags == last[1]
+    g = copy.deepcopy(twin.np_random)
+    g.bit_generator.state = {**g.bit_generator.state, "state": before[3]}
+    for _ in range(fake_steps):
+        g.uniform(-1.0, 1.0, size=2)  # the two dispersion numbers of each fake step
+    assert rng_state == g.bit_generator.state["state"] != before[3]
+    if where == "flight":
+        assert fake_steps == CONFIG.n_rollouts * CONFIG.horizon
+    else:
+        assert flags != before[1]  # a rollout lifted or set down a leg, and it stays so
+
+
+def test_contacts_restored_mode_puts_back_only_the_leg_flags():
+    env, twin = _on_pad(4)
+    for e in (env, twin):
+        while not any(leg.ground_contact for leg in e.legs):
+            e.step(1)
+    before = _state(env)
+    InPlaceBonus(CONFIG, seed=7, restore_contacts=True).compute(env)
+    InPlaceBonus(CONFIG, seed=7).compute(twin)
+    restored, original = _state(env), _state(twin)
+    assert restored[1] == before[1] != original[1]
+    assert restored[0] == original[0] and restored[3] == original[3]
+
+
+def test_the_in_place_bonus_runs_before_the_outcome_test_and_landings_stay_true():
+    """In the step, after the physics and before the at-site test (ave:...:378-393): the outcome
+    reads the flags the rollouts left, ``info["landed"]`` those of the game's own physics."""
+    spec = control_spec(0.7, 0.001, original=OriginalModes(rollouts="in_place_original"))
+    differed = 0
+    for seed in range(4, 8):
+        env, _ = _on_pad(seed)
+        bonus = spec.bonus(seed)
+        assert isinstance(bonus, InPlaceBonus)
+        obs = env.snapshot()
+        episode = Episode(env, np.zeros(9, np.float32), None, None, None)
+        bonus.start_episode(env)
+        assert bonus.calls == 1  # the original's reset is a step with a bonus (:269)
+        landed_before = 0
+        while not episode.ended:
+            step = episode.step(1)
+            flags = [leg.ground_contact for leg in env.legs]
+            in_flags = env.helipad_x1 <= env.lander.position.x <= env.helipad_x2
+            if not env.game_over and abs(step.next_obs[0]) < 1:
+                counted = landed_before + 1 if in_flags and all(flags) else 0
+                assert env._landed_steps == counted  # the post-rollout flags decided
+            landed_before = env._landed_steps
+            physics = [bool(step.next_obs[6]), bool(step.next_obs[7])]
+            differed += physics != flags
+            assert episode.info["landed"] == (env._physics_landed_steps > 3 and not env.game_over)
+        del obs
+    assert differed > 0
+
+
+def test_clean_default_is_the_shadow_bonus_and_changes_nothing():
+    spec = ControlSpec(alpha=0.7, c_emp=0.001)
+    assert spec.original == OriginalModes() and spec.original.is_clean
+    assert isinstance(spec.bonus(0), EmpowermentBonus)
+    env = AveLunarLander()
+    env.reset(seed=1)
+    before = _state(env)
+    spec.bonus(0).start_episode(env)
+    assert env.before_outcome is None and _state(env) == before
+
+
+class CountingNoop(NoopPilot):
+    """A Noop pilot that counts its queries (the pilot interface, not a stand-in for a copilot)."""
+
+    def __init__(self) -> None:
+        super().__init__(0)
+        self.queries = 0
+
+    def act(self, obs: np.ndarray) -> int:
+        self.queries += 1
+        return super().act(obs)
+
+
+@pytest.mark.parametrize("queries", [1, 2])
+def test_the_pilot_is_queried_twice_per_step_only_with_a_copilot(queries):
+    spec = control_spec(0.0, original=OriginalModes(pilot_queries_per_step=queries))
+    pilot = CountingNoop()
+    rec = run_copilot_episode(AveLunarLander(max_steps=30), pilot, None, spec, 1, 2)
+    assert pilot.queries == rec["steps"]  # alone: once, whatever the switch
+    pilot = CountingNoop()
+    copilot = Copilot(seed=0, dqn=DQNConfig(learning_starts=10**9))
+    rec = run_copilot_episode(AveLunarLander(max_steps=30), pilot, copilot, spec, 1, 2)
+    assert pilot.queries == queries * rec["steps"]
+
+
+def test_double_query_makes_laggy_draw_its_lag_twice():
+    """Between two executed actions a Laggy pilot asks the full pilot with about 1 - 0.85^2."""
+
+    class Full:
+        sha256 = None
+
+        def act(self, obs):
+            return 4
+
+    asked = {}
+    for queries in (1, 2):
+        laggy = LaggyPilot(Full(), seed=5)  # type: ignore[arg-type]
+        spec = control_spec(1.0, original=OriginalModes(pilot_queries_per_step=queries))
+        copilot = Copilot(seed=0, dqn=DQNConfig(learning_starts=10**9))
+        steps = 0
+        for ep in range(6):
+            steps += run_copilot_episode(
+                AveLunarLander(max_steps=400), laggy, copilot, spec, ep, ep
+            )["steps"]
+        asked[queries] = laggy.n_asked / steps
+    assert asked[1] == pytest.approx(0.15, abs=0.04)
+    assert asked[2] == pytest.approx(2 * 0.15, abs=0.06)
+
+
+def test_history_kept_across_training_episodes_only_and_laggy_memory_everywhere():
+    modes = OriginalModes(history_reset=False)
+    spec = control_spec(0.0, original=modes)
+    for learn, kept in ((True, True), (False, False)):
+        copilot = Copilot(seed=0, dqn=DQNConfig(learning_starts=10**9))
+        env = AveLunarLander(max_steps=5)
+        run_copilot_episode(
+            env, CountingNoop(), copilot, spec, 1, 2, learn=learn, learning_starts=10**9
+        )
+        obs, _ = env.reset(seed=3)
+        episode = Episode(env, obs, copilot, spec, keep_history=learn and not modes.history_reset)
+        episode.step(1)
+        history = copilot.history.actions()
+        assert history[0] == 1
+        assert (history[1] is not None) == kept
+    laggy = LaggyPilot(NoopPilot(0), seed=0)  # type: ignore[arg-type]
+    laggy.prev = 3
+    laggy.reset(seed=1, keep_memory=True)
+    assert laggy.prev == 3
+    laggy.reset(seed=1)
+    assert laggy.prev is None
+
+
+def test_terminal_timeouts_store_done_and_end_a_step_earlier():
+    for modes, steps, done in ((OriginalModes(), 20, False), (OriginalModes(timeouts="terminal"), 19, True)):  # fmt: skip
+        spec = control_spec(0.0, original=modes)
+        copilot = Copilot(seed=0, dqn=DQNConfig(learning_starts=10**9))
+        env = AveLunarLander(max_steps=modes.step_limit(20))
+        obs, _ = env.reset(seed=1)
+        episode = Episode(env, obs, copilot, spec)
+        while not episode.ended:
+            step = episode.step(1)
+        assert step.truncated and step.t + 1 == steps
+        assert bool(episode.arrays()["done"][-1]) is done
+        assert episode.new_transitions()[-1].done is done
+
+
+def test_switches_are_in_the_manifest_and_the_cache_key():
+    code = code_inputs()
+    keys = {}
+    for rollouts in ("shadow", "in_place_original"):
+        for c_emp in (0.0, 0.001):
+            cfg = PretrainConfig(c_emp=c_emp, original=OriginalModes(rollouts=rollouts))
+            keys[rollouts, c_emp] = training_inputs(cfg, code, "x")
+    # Without a bonus no rollout runs: one no-emp training for every rollouts mode.
+    assert keys["shadow", 0.0] == keys["in_place_original", 0.0]
+    assert keys["shadow", 0.001] != keys["in_place_original", 0.001]
+    cfg = PretrainConfig(original=OriginalModes(history_reset=False))
+    assert training_inputs(cfg, code, "x") != training_inputs(PretrainConfig(), code, "x")
+    cfg = PretrainConfig(
+        pilot="noop", c_emp=0.001, episodes=1, max_steps=20, quiet=True,
+        original=OriginalModes(rollouts="in_place_contacts_restored"),
+    )  # fmt: skip
+    _, manifest = cfg.train(write=False)
+    assert manifest["config"]["original"]["rollouts"] == "in_place_contacts_restored"
+    assert "landed" in manifest["episodes"][0]
+
+
+def test_grid_files_take_original_keys_and_several_grids():
+    configs = parse_grid(
+        {
+            "base": {"episodes": 3, "original": {"timeouts": "terminal"}},
+            "grid": [
+                {"pilot": ["noisy"], "original": {"rollouts": ["shadow", "in_place_original"]}},
+                {"pilot": ["laggy"], "original.pilot_queries_per_step": [2]},
+            ],
+        },
+        "g",
+    )
+    assert [(c.pilot, c.original.rollouts, c.original.pilot_queries_per_step) for c in configs] == [
+        ("noisy", "shadow", 1), ("noisy", "in_place_original", 1), ("laggy", "shadow", 2),
+    ]  # fmt: skip
+    assert all(c.original.timeouts == "terminal" and c.episodes == 3 for c in configs)
+    with pytest.raises(GridError, match=r"^g: grid\[1\]\.original\.rollouts: item 1 must be one"):
+        parse_grid({"grid": [{"seed": [0]}, {"original.rollouts": ["inplace"]}]}, "g")
+    with pytest.raises(GridError, match=r"^g: base\.original\.queries: unknown key"):
+        parse_grid({"base": {"original": {"queries": 2}}}, "g")
+    ablation = load_grid(REPO / "analysis" / "sweeps" / "original.toml")
+    assert {(c.pilot, c.original.rollouts, c.original.pilot_queries_per_step) for c in ablation} == {
+        (p, r, 1) for p in ("noisy", "laggy")
+        for r in ("shadow", "in_place_original", "in_place_contacts_restored")
+    } | {("laggy", "shadow", 2)}  # fmt: skip
+
+
+PROTOCOL = (REPO / "protocols" / "smoke.toml").read_text()
+
+
+def _protocol(tmp_path: Path, extra: str):
+    path = tmp_path / "protocols" / "p.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(PROTOCOL + extra)
+    return load_protocol(path, check_files=False, root=REPO)
+
+
+def test_protocols_refuse_original_modes_unless_allowed(tmp_path):
+    assert _protocol(tmp_path, "").original.is_clean
+    with pytest.raises(ProtocolError) as e:
+        _protocol(tmp_path, '\n[original]\nrollouts = "in_place_original"\n')
+    msg = str(e.value)
+    assert "\n" not in msg and msg.endswith(
+        "original: rollouts=in_place_original is an original mode: set allow = true to study it"
+    )
+    p = _protocol(tmp_path, '\n[original]\nallow = true\nrollouts = "in_place_original"\n')
+    spec = p.control(p.condition_names[0])
+    assert spec.original.rollouts == "in_place_original"
+    assert isinstance(replace(spec, c_emp=0.001).bonus(0), InPlaceBonus)
+    for bad, says in (
+        ('rollouts = "inplace"', "rollouts must be one of"),
+        ("pilot_queries_per_step = 2", "read once per step"),
+        ("history_reset = 1", "must be a boolean"),
+        ("speed = 2", "unknown key"),
+    ):
+        with pytest.raises(ProtocolError, match=says):
+            _protocol(tmp_path, f"\n[original]\nallow = true\n{bad}\n")
+
+
+def _row(pilot, condition, seed, success, train_pilot=None, c_emp=None):
+    return SimulationRow(
+        pilot=pilot, condition=condition, seed=seed, episodes=100, success_pct=success,
+        train_pilot=train_pilot, c_emp=c_emp, landing_pct=success, success_not_landing_pct=0.0,
+    )  # fmt: skip
+
+
+def test_paper_metric_picks_the_best_copilot_per_evaluation_pilot(tmp_path):
+    rows = [
+        _row("noisy", "noemp", 0, 10.0), _row("noisy", "noemp", 1, 20.0),
+        _row("noisy", "noemp", 0, 30.0, "laggy"), _row("noisy", "noemp", 1, 20.0, "laggy"),
+        _row("noisy", "emp", 0, 30.0, c_emp=0.001), _row("noisy", "emp", 1, 30.0, c_emp=0.001),
+        _row("noisy", "emp", 0, 40.0, c_emp=0.01), _row("noisy", "emp", 1, 20.0, c_emp=0.01),
+        _row("noisy", "emp", 0, 50.0, "laggy", 0.01), _row("noisy", "emp", 1, 0.0, "laggy", 0.01),
+    ]  # fmt: skip
+    best = {b.condition: b for b in best_copilots(rows)}
+    assert (best["noemp"].train_pilot, best["noemp"].success_pct_mean) == ("laggy", 25.0)
+    # emp: three groups tie at 30 on the mean; the pilot's own copilot, smaller c_emp, wins.
+    assert (best["emp"].train_pilot, best["emp"].c_emp, best["emp"].candidates) == (
+        "noisy", 0.001, 3,
+    )  # fmt: skip
+    path = tmp_path / "s.csv"
+    path.write_bytes(csv_bytes(rows))
+    assert read_rows(path) == rows
