@@ -265,7 +265,8 @@ def test_history_kept_across_training_episodes_only_and_laggy_memory_everywhere(
 
 
 def test_terminal_timeouts_store_done_and_end_a_step_earlier():
-    for modes, steps, done in ((OriginalModes(), 20, False), (OriginalModes(timeouts="terminal"), 19, True)):  # fmt: skip
+    cases = ((OriginalModes(), 20, False), (OriginalModes(timeouts="terminal"), 19, True))
+    for modes, steps, done in cases:
         spec = control_spec(0.0, original=modes)
         copilot = Copilot(seed=0, dqn=DQNConfig(learning_starts=10**9))
         env = AveLunarLander(max_steps=modes.step_limit(20))
@@ -319,7 +320,8 @@ def test_grid_files_take_original_keys_and_several_grids():
     with pytest.raises(GridError, match=r"^g: base\.original\.queries: unknown key"):
         parse_grid({"base": {"original": {"queries": 2}}}, "g")
     ablation = load_grid(REPO / "analysis" / "sweeps" / "original.toml")
-    assert {(c.pilot, c.original.rollouts, c.original.pilot_queries_per_step) for c in ablation} == {
+    swept = {(c.pilot, c.original.rollouts, c.original.pilot_queries_per_step) for c in ablation}
+    assert swept == {
         (p, r, 1) for p in ("noisy", "laggy")
         for r in ("shadow", "in_place_original", "in_place_contacts_restored")
     } | {("laggy", "shadow", 2)}  # fmt: skip
