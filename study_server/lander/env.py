@@ -61,7 +61,14 @@ Checked after each physics step, in this order:
 - ``timeout``: ``max_steps`` steps taken (1000 in simulation, 500 in the human study); this is a
   truncation in gymnasium's terms, every other outcome a termination.
 ``info["outcome"]`` is ``None`` while the episode runs. ``info`` also has ``pad_chunk``,
-``steps`` and ``main_power`` / ``side_power`` of the step.
+``steps``, ``main_power`` / ``side_power`` of the step, and ``landed``: the success rule on the
+leg contacts that this step's physics made, read before ``before_outcome`` runs (so equal to
+``outcome == "success"`` unless an original-mode bonus changed the flags the outcome reads).
+
+``before_outcome`` (default None): a function of the env called inside ``step`` after the
+physics, observation and shaping and before the outcome test. Only the original code's in-place
+empowerment rollouts use it (``study_server.lander.in_place``, issue 14), as the original
+computed its bonus at that point of its step.
 
 ## Arguments
 ``AveLunarLander(solo=False, max_steps=1000)``: ``solo`` adds the pad-distance term to the
