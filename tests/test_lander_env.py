@@ -303,7 +303,7 @@ def test_reset_info_and_step_info():
     assert info == {"pad_chunk": env.pad_chunk, "outcome": None, "steps": 0}
     assert env.observation_space.contains(obs)
     *_, info = env.step(4)
-    assert set(info) == {"outcome", "pad_chunk", "steps", "main_power", "side_power"}
+    assert set(info) == {"outcome", "pad_chunk", "steps", "main_power", "side_power", "landed"}
     with pytest.raises(ValueError):
         env.step(6)
     with pytest.raises(RuntimeError):

@@ -162,7 +162,6 @@ def test_the_in_place_bonus_runs_before_the_outcome_test_and_landings_stay_true(
         env, _ = _on_pad(seed)
         bonus = spec.bonus(seed)
         assert isinstance(bonus, InPlaceBonus)
-        obs = env.snapshot()
         episode = Episode(env, np.zeros(9, np.float32), None, None, None)
         bonus.start_episode(env)
         assert bonus.calls == 1  # the original's reset is a step with a bonus (:269)
@@ -178,8 +177,21 @@ def test_the_in_place_bonus_runs_before_the_outcome_test_and_landings_stay_true(
             physics = [bool(step.next_obs[6]), bool(step.next_obs[7])]
             differed += physics != flags
             assert episode.info["landed"] == (env._physics_landed_steps > 3 and not env.game_over)
-        del obs
     assert differed > 0
+
+
+def test_without_an_in_place_bonus_a_landing_is_a_success():
+    successes = 0
+    for seed in range(4, 8):
+        env, _ = _on_pad(seed)
+        rng = np.random.default_rng(seed)
+        while True:
+            _, _, terminated, truncated, info = env.step(1 if rng.random() < 0.9 else 4)
+            assert info["landed"] == (info["outcome"] == "success")
+            if terminated or truncated:
+                break
+        successes += info["outcome"] == "success"
+    assert successes > 0
 
 
 def test_clean_default_is_the_shadow_bonus_and_changes_nothing():
