@@ -117,7 +117,7 @@ def page(results: dict[tuple[str, str], dict[str, int]], args, full_sha: str) ->
         theirs = paper.SIMULATION[pilot].alone
         toward = abs(rate - theirs) < abs(clean[pilot] - theirs)
         outside = not lo <= clean[pilot] <= hi
-        where = "toward" if toward else "away from" if rate != clean[pilot] else "no change,"
+        where = "toward" if toward else "away from" if rate != clean[pilot] else "unchanged;"
         moved.append(
             f"{pilot}, {mode}: {clean[pilot]:.1f} -> {rate:.1f} % ({where} the paper's {theirs};"
             f" clean {'outside' if outside else 'inside'} this cell's interval)"

@@ -31,6 +31,7 @@ from study_server.copilot.sweep import (
 )
 from study_server.copilot.sweep_grid import GridError, load_grid, parse_grid
 from study_server.copilot.train import PretrainConfig
+from study_server.original_modes import OriginalModes
 from study_server.provenance import sha256_file
 
 REPO = Path(__file__).resolve().parents[1]
@@ -92,6 +93,7 @@ def test_the_key_holds_every_setting_that_changes_a_training_and_nothing_else(fu
     other = {
         bool: lambda v: not v, int: lambda v: v + 1, float: lambda v: v * 2 + 0.25,
         str: lambda v: v + "x", type(None): lambda v: 0.5,
+        OriginalModes: lambda v: replace(v, history_reset=not v.history_reset),
     }  # fmt: skip
     changed = {"pilot": "noisy", "estimator": "trace"}
     for f in fields(PretrainConfig):
@@ -187,7 +189,8 @@ def test_the_committed_example_grid_and_one_line_errors_for_careless_ones(tmp_pa
     assert examples
     for path in examples:
         configs = load_grid(path)
-        assert configs and len({(c.pilot, c.seed, c.c_emp) for c in configs}) == len(configs)
+        points = {(c.pilot, c.seed, c.c_emp, c.original) for c in configs}
+        assert configs and len(points) == len(configs)
     table = load_grid(REPO / "analysis" / "sweeps" / "simulation.toml")
     assert len(table) == 2 * 4 * 2 and {c.c_emp for c in table} == {0.0, 0.001}
     assert all(c.episodes == 500 and c.quiet for c in table)
