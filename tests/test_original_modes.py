@@ -395,3 +395,54 @@ def test_paper_metric_picks_the_best_copilot_per_evaluation_pilot(tmp_path):
     path = tmp_path / "s.csv"
     path.write_bytes(csv_bytes(rows))
     assert read_rows(path) == rows
+
+
+def test_live_play_runs_the_original_modes_as_training_does():
+    """A protocol's original modes reach live play through the ControlSpec alone: the same
+    seeded in-place, terminal-timeout episode through ``game_loop.run_episode`` and through
+    training gives the same transitions, and the game differs from the clean one."""
+    import threading
+
+    from study_server.copilot.episode import transitions
+    from study_server.copilot.full_pilot import make_pilot
+    from study_server.server.game_loop import (
+        AcceleratedClock,
+        EpisodeSetup,
+        PilotKeys,
+        run_episode,
+    )
+
+    full = REPO / "checkpoints" / "full_pilot.pt"
+    modes = OriginalModes(rollouts="in_place_original", timeouts="terminal")
+    spec = ControlSpec(alpha=0.7, c_emp=0.001, original=modes)
+
+    def copilot():
+        return Copilot.load(REPO / "checkpoints" / "copilot_laggy_emp.pt", seed=0,
+                            dqn=DQNConfig(learning_starts=10**9))  # fmt: skip
+
+    def live(spec):
+        env = AveLunarLander(max_steps=120)
+        obs, _ = env.reset(seed=11)
+        keys = PilotKeys(make_pilot("laggy", full, 0))
+        keys.reset(12)
+        setup = EpisodeSetup(
+            key="b1e01a1", env=env, obs=obs, keys=keys, recorder=None, copilot=copilot(),
+            spec=spec, bonus=spec.bonus(13),
+        )  # fmt: skip
+        return run_episode(setup, AcceleratedClock(), threading.Event()).transitions
+
+    arrays = live(spec)
+    cop = copilot()
+    run_copilot_episode(
+        AveLunarLander(max_steps=120), make_pilot("laggy", full, 0), cop, spec, 11, 12,
+        bonus=spec.bonus(13), learn=True, learning_starts=10**9,
+    )  # fmt: skip
+    n = len(cop.learner.buffer)
+    live_t = transitions(arrays)
+    assert n == len(live_t)
+    assert np.array_equal(cop.learner.buffer.obs[:n].numpy(), np.stack([t.obs for t in live_t]))
+    assert np.array_equal(cop.learner.buffer.rewards[:n].numpy().ravel(),
+                          np.array([t.reward for t in live_t], dtype=np.float32))  # fmt: skip
+    clean = live(replace(spec, original=OriginalModes()))
+    m = min(len(clean["obs"]), len(arrays["obs"]))
+    assert not np.array_equal(clean["obs"][:m], arrays["obs"][:m])  # the game is perturbed
