@@ -446,3 +446,21 @@ def test_live_play_runs_the_original_modes_as_training_does():
     clean = live(replace(spec, original=OriginalModes()))
     m = min(len(clean["obs"]), len(arrays["obs"]))
     assert not np.array_equal(clean["obs"][:m], arrays["obs"][:m])  # the game is perturbed
+
+
+def test_a_training_finished_under_another_stem_is_found_by_its_key(tmp_path):
+    """The ablation's sweep trains under sweep's names; simulate, pointed at the same folder,
+    evaluates those trainings instead of training them again under its own names."""
+    from study_server.copilot.sweep import plan, run_trainings
+
+    cfg = PretrainConfig(
+        pilot="noop", c_emp=0.001, episodes=1, max_steps=20, quiet=True,
+        original=OriginalModes(rollouts="in_place_original"),
+    )  # fmt: skip
+    (first,) = plan([cfg], tmp_path)
+    run_trainings([first], workers=1, log=lambda _: None)
+    (again,) = plan([cfg], tmp_path, stems=["noop_emp_s0_in_place_original"])
+    assert again.path == first.path and again.key == first.key
+    assert first.path.name.startswith("noop_cemp0.001_s0_in_place_original-")
+    (other,) = plan([replace(cfg, seed=1)], tmp_path, stems=["noop_emp_s1"])
+    assert other.path.name.startswith("noop_emp_s1-")

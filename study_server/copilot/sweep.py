@@ -10,7 +10,9 @@ checkpoint goes to ``<dir>/<stem>-<key[:12]>.pt``, with ``pretrain``'s manifest 
 ``cache_key`` and ``cache_inputs``, so:
 
 - a finished training is never trained again: the manifest beside its path says ``complete``,
-  holds its key, and records the sha256 the checkpoint has (``finished``);
+  holds its key, and records the sha256 the checkpoint has (``finished``); one finished under
+  another stem in the same folder (``simulate`` and ``sweep`` name theirs differently) is found
+  by its key and used where it is;
 - an interrupted sweep goes on where it stopped: the finished trainings are found, anything else
   at a path (killed before its manifest was written, a manifest of other inputs, a checkpoint
   that is not the one its manifest names) is trained again and overwritten.
@@ -188,9 +190,20 @@ def plan(
         if key not in by_key:
             stem = stems[i] if stems is not None else default_stem(cfg)
             path = Path(out_dir) / f"{stem}-{key[:12]}.pt"
+            if not path.exists():
+                path = _finished_elsewhere(cfg, inputs, key, out_dir) or path
             by_key[key] = Training(replace(cfg, out=str(path)), inputs, key)
         out.append(by_key[key])
     return out
+
+
+def _finished_elsewhere(cfg, inputs: dict, key: str, out_dir) -> Path | None:
+    """A finished training of ``key`` in ``out_dir`` under another stem (``sweep`` and
+    ``simulate`` name their checkpoints differently; the key alone says what was trained)."""
+    for path in sorted(Path(out_dir).glob(f"*-{key[:12]}.pt")):
+        if finished(Training(replace(cfg, out=str(path)), inputs, key)) is not None:
+            return path
+    return None
 
 
 def finished(t: Training) -> dict | None:
