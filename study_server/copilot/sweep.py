@@ -10,7 +10,9 @@ checkpoint goes to ``<dir>/<stem>-<key[:12]>.pt``, with ``pretrain``'s manifest 
 ``cache_key`` and ``cache_inputs``, so:
 
 - a finished training is never trained again: the manifest beside its path says ``complete``,
-  holds its key, and records the sha256 the checkpoint has (``finished``);
+  holds its key, and records the sha256 the checkpoint has (``finished``); one finished under
+  another stem in the same folder (``simulate`` and ``sweep`` name theirs differently) is found
+  by its key and used where it is;
 - an interrupted sweep goes on where it stopped: the finished trainings are found, anything else
   at a path (killed before its manifest was written, a manifest of other inputs, a checkpoint
   that is not the one its manifest names) is trained again and overwritten.
@@ -109,6 +111,8 @@ def training_inputs(cfg: PretrainConfig, code: dict, full_pilot_sha256: str | No
     config["c_emp"], config["lr"] = float(cfg.c_emp), float(cfg.lr)
     if not cfg.control().uses_bonus:
         config.update(dict.fromkeys(BONUS_FIELDS))
+        # Where rollouts run matters only where they run: one no-emp training for every mode.
+        config["original"] = {**config["original"], "rollouts": None}
     if cfg.eval_every <= 0:  # no selection evaluations: their size changes nothing
         config["eval_episodes"] = None
     return {
@@ -151,7 +155,8 @@ class TrainingResult:
 
 
 def default_stem(cfg: PretrainConfig) -> str:
-    return f"{cfg.pilot}_cemp{cfg.c_emp:g}_s{cfg.seed}"
+    tag = cfg.original.tag(with_rollouts=cfg.control().uses_bonus)
+    return f"{cfg.pilot}_cemp{cfg.c_emp:g}_s{cfg.seed}" + (f"_{tag}" if tag else "")
 
 
 def plan(
@@ -185,9 +190,20 @@ def plan(
         if key not in by_key:
             stem = stems[i] if stems is not None else default_stem(cfg)
             path = Path(out_dir) / f"{stem}-{key[:12]}.pt"
+            if not path.exists():
+                path = _finished_elsewhere(cfg, inputs, key, out_dir) or path
             by_key[key] = Training(replace(cfg, out=str(path)), inputs, key)
         out.append(by_key[key])
     return out
+
+
+def _finished_elsewhere(cfg, inputs: dict, key: str, out_dir) -> Path | None:
+    """A finished training of ``key`` in ``out_dir`` under another stem (``sweep`` and
+    ``simulate`` name their checkpoints differently; the key alone says what was trained)."""
+    for path in sorted(Path(out_dir).glob(f"*-{key[:12]}.pt")):
+        if finished(Training(replace(cfg, out=str(path)), inputs, key)) is not None:
+            return path
+    return None
 
 
 def finished(t: Training) -> dict | None:
@@ -420,6 +436,17 @@ def _interrupt_on_sigterm(restore: bool = False) -> None:
     _SIGTERM_BEFORE.append(signal.signal(signal.SIGTERM, interrupt))
 
 
+def _flat(config: dict) -> dict:
+    """A config with its nested tables (``original``) as dotted keys, as a grid file names them."""
+    out = {}
+    for k, v in config.items():
+        if isinstance(v, dict):
+            out.update({f"{k}.{sub}": x for sub, x in v.items()})
+        else:
+            out[k] = v
+    return out
+
+
 def _one_line(e: BaseException) -> str:
     """``Type: message`` of a training's exception (a Ray task's: of its cause), one line."""
     cause = getattr(e, "cause", None) or e
@@ -457,7 +484,7 @@ class SweepConfig:
         trainings = self.trainings()
         if self.dry_run:
             unique = list({t.key: t for t in trainings}.values())
-            configs = [asdict(t.config) for t in unique]
+            configs = [_flat(asdict(t.config)) for t in unique]
             varying = [k for k in configs[0] if k != "out" and len({c[k] for c in configs}) > 1]
             done = 0
             for t, config in zip(unique, configs, strict=True):
