@@ -11,9 +11,23 @@ import re
 import pytest
 from test_protocol import REAL, edited, make_repo
 
+from study_server.lander.keys import ALL_KEYS
 from study_server.server.page_quality import FIELDS, PageQuality
 from study_server.server.protocol import ProtocolError, QualityRules, load_protocol
-from study_server.web.keys import KEYS_JS, parse_payload
+from study_server.web.keys import (
+    KEYS_JS,
+    MAX_BREAK_ID,
+    MAX_CLIENT_MS,
+    MAX_PAYLOAD_CHARS,
+    MAX_SEQ,
+    MAX_SPAN_MS,
+    MAX_TOKEN_CHARS,
+    MAX_UA_CHARS,
+    MAX_WINDOW_PX,
+    BadPayload,
+    parse,
+    parse_payload,
+)
 
 
 def _payload(**kw) -> str:
@@ -30,7 +44,7 @@ def test_parse_shown_page_stats_and_navigation():
     assert parse_payload(_payload(k="stats", frames=5, ms=10, hidden_ms=99), 0).hidden_ms == 10
     h = parse_payload(_payload(k="hello", token="x", nav="reload"), 0)
     assert h.extra == {"nav": "reload"}
-    assert "nav" not in parse_payload(_payload(k="hello", nav="<script>"), 0).extra
+    assert parse_payload(_payload(k="hello", nav=""), 0).extra == {}  # no navigation entry
 
 
 @pytest.mark.parametrize(
@@ -53,6 +67,61 @@ def test_parse_shown_page_stats_and_navigation():
 )
 def test_parse_refuses_malformed_page_reports(value):
     assert parse_payload(value, 0.0) is None
+
+
+@pytest.mark.parametrize(
+    "value",
+    [
+        _payload(k="keys", mask=1, seq=10**20),  # JSON.stringify(1e20): an int to json.loads
+        _payload(k="keys", mask=1, seq=MAX_SEQ + 1),
+        _payload(k="keys", mask=1, seq=-1),
+        _payload(k="keys", mask=1, t=1e300),
+        _payload(k="keys", mask=1, t=10**400),  # float() of it would itself overflow
+        _payload(k="keys", mask=1, t=-5),
+        _payload(k="keys", mask=1, te=MAX_CLIENT_MS * 2),
+        _payload(k="keys", mask=1, te="now"),
+        _payload(k="keys", mask=8),
+        _payload(k="keys", mask=-1),
+        _payload(k="keys"),
+        _payload(k="pong", sent=1e20),
+        _payload(k="pong"),
+        _payload(k="hello", width=10**9),
+        _payload(k="hello", height=-1),
+        _payload(k="hello", width=800.5),
+        _payload(k="hello", ua="x" * (MAX_UA_CHARS + 1)),
+        _payload(k="hello", ua={"nested": [1, 2]}),
+        _payload(k="hello", nav="<script>"),
+        _payload(k="hello", token=["a"]),
+        _payload(k="hello", token="x" * (MAX_TOKEN_CHARS + 1)),
+        _payload(k="shown", id=MAX_BREAK_ID + 1),
+        _payload(k="stats", frames=10**6, ms=1000, hidden_ms=0),  # 1000 fps at most
+        _payload(k="stats", frames=1, ms=MAX_SPAN_MS * 2, hidden_ms=0),
+        _payload(k="stats", frames=1, ms=10, hidden_ms=10**30),
+        _payload(k="stats", frames=1, ms=10, hidden_ms=0, ep=5),
+        _payload(k="page", state="hidden", pad="x" * MAX_PAYLOAD_CHARS),
+        "[" * 100_000 + "]" * 100_000,  # too long, and nested past the parser's recursion
+        "[" * 2000 + "]" * 2000,
+        None,
+    ],
+)
+def test_parse_drops_what_does_not_fit(value):
+    assert parse_payload(value, 0.0) is None
+    with pytest.raises(BadPayload):
+        parse(value, 0.0)
+
+
+def test_parse_keeps_the_edges_of_every_range():
+    m = parse_payload(_payload(k="keys", mask=ALL_KEYS, seq=MAX_SEQ, t=MAX_CLIENT_MS, te=0), 0)
+    assert (m.mask, m.seq, m.client_ms, m.event_ms) == (ALL_KEYS, MAX_SEQ, MAX_CLIENT_MS, 0.0)
+    h = parse_payload(
+        _payload(k="hello", width=MAX_WINDOW_PX, height=0, ua="u" * MAX_UA_CHARS, nav=""), 0
+    )
+    assert h.extra == {"width": MAX_WINDOW_PX, "height": 0, "ua": "u" * MAX_UA_CHARS}
+    s = parse_payload(_payload(k="stats", frames=1000, ms=1000, hidden_ms=0, ep=""), 0)
+    assert (s.frames, s.span_ms) == (1000, 1000.0)
+    assert parse_payload(_payload(k="shown", id=MAX_BREAK_ID), 0).break_id == MAX_BREAK_ID
+    with pytest.raises(BadPayload, match=r"^seq: not an integer in \[0, 2147483646\]$"):
+        parse(_payload(k="keys", mask=1, seq=10**20), 0)
 
 
 def test_keys_js_reports_visibility_focus_unload_frames_and_breaks():

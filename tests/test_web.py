@@ -61,10 +61,12 @@ def test_parse_keys_and_hello():
     m = parse_payload(_payload(k="keys", mask=5, te=1.7e12 - 3), server_ms=1.7e12 + 2)
     assert (m.kind, m.mask, m.seq, m.client_ms, m.server_ms) == ("keys", 5, 1, 1.7e12, 1.7e12 + 2)
     assert m.event_ms == 1.7e12 - 3
-    assert parse_payload(_payload(k="keys", mask=0xFF), 0).mask == ALL_KEYS  # only 3 bits
+    assert parse_payload(_payload(k="keys", mask=ALL_KEYS), 0).mask == ALL_KEYS
+    assert parse_payload(_payload(k="keys", mask=0xFF), 0) is None  # only 3 bits: not ours
     h = parse_payload(_payload(k="hello", token="  abc-_  ", width=800), 0)
     assert (h.kind, h.token, h.extra) == ("hello", "abc-_", {"width": 800})
-    assert len(parse_payload(_payload(k="hello", token="x" * 10_000), 0).token) == 200
+    assert len(parse_payload(_payload(k="hello", token="x" * 200), 0).token) == 200
+    assert parse_payload(_payload(k="hello", token="x" * 201), 0) is None  # not a code
     p = parse_payload(_payload(k="pong", sent=123.5), 130.0)
     assert p.sent_ms == 123.5
 

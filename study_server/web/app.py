@@ -143,7 +143,7 @@ class ClientApp:
                 self._start(session, msg)
         elif msg.kind == "hello":
             self.post(lambda: self._hello(msg))
-        elif msg.kind == "pong" and msg.sent_ms is not None:
+        elif msg.kind == "pong" and self.bridge.answers(msg.sent_ms):
             rtt = msg.server_ms - msg.sent_ms
             self.rtt_ms.append(rtt)
             if session is not None:

@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import functools
 import json
-import math
+import logging
+import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -24,13 +26,49 @@ from viser import _messages  # internal: RunJavascriptMessage (viser is pinned e
 from study_server.lander.keys import ALL_KEYS, KEY_CODES
 from study_server.paths import WEB_ASSETS
 
+log = logging.getLogger(__name__)
+
 KEYS_JS = WEB_ASSETS / "keys.js"
 KINDS = ("hello", "keys", "start", "pong", "shown", "page", "stats")
 # "page" states: visibility ("hidden", "visible"), window focus ("blurred", "focused"), and
 # "leaving" (pagehide: the page is being closed, reloaded or navigated away).
 PAGE_STATES = ("hidden", "visible", "blurred", "focused", "leaving")
-NAVIGATION_TYPES = ("navigate", "reload", "back_forward", "prerender")
+# performance.getEntriesByType("navigation")[0].type, or "" where the browser has none.
+NAVIGATION_TYPES = ("navigate", "reload", "back_forward", "prerender", "")
+
+# What a page message may hold: anything outside these is not from keys.js and the whole message
+# is dropped (parse_payload), so no value the page sends can overflow a column, an array or a
+# log line further on.
+# The hidden input's whole value: the largest real payload, a hello, is well under 1 kB.
+MAX_PAYLOAD_CHARS = 4096
+# seq: keys.js adds 1 per payload (4 hours at 100 per second is 1.4e6); it goes into the
+# episode's int64 key_seq column (10**20 raised OverflowError at the episode's end) and
+# ClientApp.detach's own release uses 2**31 - 1, which must stay above every page's.
+MAX_SEQ = 2**31 - 2
+# t, te, sent: page clock in ms since the epoch; ECMAScript dates end at 8.64e15 ms, so no
+# browser clock, however wrong, reads more (and none reads less than 0 since 1970).
+MAX_CLIENT_MS = 8.64e15
+# hello: the window's inner size in CSS pixels (the largest display walls are ~20k wide).
+MAX_WINDOW_PX = 100_000
+# hello: navigator.userAgent is 100-300 characters; it is recorded in browser_connected.
+MAX_UA_CHARS = 1024
+# hello: the link's code (?p=...); store.create makes 22 characters, a typed code goes through
+# submit_code instead; a longer value is not a code but something else pasted.
 MAX_TOKEN_CHARS = 200
+# shown: the break id the server gave (Session counts breaks from 1; a study has tens).
+MAX_BREAK_ID = 2**31 - 2
+# stats: one report spans the time since the last one, a second normally; a hidden page's timers
+# are throttled, but no report can span more than a day (the protocol caps a session at less).
+MAX_SPAN_MS = 86_400_000.0
+# stats: frames drawn per second of span; the fastest displays refresh at 500 Hz, so a report
+# claiming more frames than MAX_FPS * span (+1) counted something else.
+MAX_FPS = 1000
+MAX_SEGMENT_CHARS = 32  # stats: an episode key such as b1e02a1, or ""
+PINGS_OUTSTANDING = 16  # pings awaiting their pong: 8 s of play, or a bench's burst
+
+
+class BadPayload(ValueError):
+    """A page message that does not fit (the reason names the field, never its value)."""
 
 
 @dataclass(frozen=True)
@@ -57,71 +95,95 @@ class KeyMessage:
 def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
     """The KeyMessage in a hidden-input value, or None when it is not one of ours."""
     try:
+        return parse(value, server_ms)
+    except BadPayload:
+        return None
+
+
+def parse(value: object, server_ms: float) -> KeyMessage:
+    """The KeyMessage in a hidden-input value; ``BadPayload`` naming the first field that does
+    not fit (type, range or length: the module's MAX_* constants)."""
+    if not isinstance(value, str) or len(value) > MAX_PAYLOAD_CHARS:
+        raise BadPayload(f"not a string of at most {MAX_PAYLOAD_CHARS} characters")
+    try:
         data = json.loads(value)
-    except (ValueError, TypeError):
-        return None
+    except (ValueError, RecursionError):  # RecursionError: deeply nested arrays
+        raise BadPayload("not JSON") from None
     if not isinstance(data, dict) or data.get("k") not in KINDS:
-        return None
-    seq, t = data.get("seq"), data.get("t")
-    if not isinstance(seq, int) or isinstance(seq, bool) or not _finite(t):
-        return None
+        raise BadPayload("not one of the page's kinds")
     kind = data["k"]
-    mask = data.get("mask", 0)
-    if kind == "keys" and (not isinstance(mask, int) or isinstance(mask, bool)):
-        return None
-    token = data.get("token", "")
-    token = token[:MAX_TOKEN_CHARS] if isinstance(token, str) else ""
-    sent, te = data.get("sent"), data.get("te")
-    extra = {k: data[k] for k in ("width", "height", "ua") if k in data}
-    if data.get("nav") in NAVIGATION_TYPES:
-        extra["nav"] = data["nav"]
-    break_id, state = data.get("id", 0), data.get("state", "")
-    frames, span, hidden = data.get("frames", 0), data.get("ms", 0.0), data.get("hidden_ms", 0.0)
-    if kind == "shown" and not (_count(break_id) and break_id > 0):
-        return None
-    if kind == "page" and state not in PAGE_STATES:
-        return None
-    segment = data.get("ep", "")
-    if kind == "stats" and not (
-        _count(frames) and _span(span) and _span(hidden) and _segment(segment)
-    ):
-        return None
-    return KeyMessage(
-        kind=kind,
-        seq=seq,
-        client_ms=float(t),
-        server_ms=server_ms,
-        mask=int(mask) & ALL_KEYS if kind == "keys" else 0,
-        token=token.strip() if kind == "hello" else "",
-        event_ms=float(te) if _finite(te) else None,
-        sent_ms=float(sent) if kind == "pong" and _finite(sent) else None,
-        extra=extra,
-        break_id=break_id if kind == "shown" else 0,
-        state=state if kind == "page" else "",
-        frames=frames if kind == "stats" else 0,
-        span_ms=float(span) if kind == "stats" else 0.0,
-        hidden_ms=min(float(hidden), float(span)) if kind == "stats" else 0.0,
-        segment=segment if kind == "stats" else "",
-    )
+    seq = _int(data, "seq", 0, MAX_SEQ)
+    t = _ms(data, "t")
+    te = _ms(data, "te") if "te" in data else None
+    fields: dict[str, Any] = {}
+    if kind == "keys":
+        fields["mask"] = _int(data, "mask", 0, ALL_KEYS)
+    elif kind == "hello":
+        token = data.get("token", "")
+        if not isinstance(token, str) or len(token) > MAX_TOKEN_CHARS:
+            raise BadPayload(f"token: not a string of at most {MAX_TOKEN_CHARS} characters")
+        fields["token"] = token.strip()
+        extra: dict[str, Any] = {}
+        for k in ("width", "height"):
+            if k in data:
+                extra[k] = _int(data, k, 0, MAX_WINDOW_PX)
+        if "ua" in data:
+            if not isinstance(data["ua"], str) or len(data["ua"]) > MAX_UA_CHARS:
+                raise BadPayload(f"ua: not a string of at most {MAX_UA_CHARS} characters")
+            extra["ua"] = data["ua"]
+        if data.get("nav", "") not in NAVIGATION_TYPES:
+            raise BadPayload("nav: not a navigation type")
+        if data.get("nav"):
+            extra["nav"] = data["nav"]
+        fields["extra"] = extra
+    elif kind == "pong":
+        fields["sent_ms"] = _ms(data, "sent")
+    elif kind == "shown":
+        fields["break_id"] = _int(data, "id", 1, MAX_BREAK_ID)
+    elif kind == "page":
+        if data.get("state") not in PAGE_STATES:
+            raise BadPayload("state: not a page state")
+        fields["state"] = data["state"]
+    elif kind == "stats":
+        span = _number(data, "ms", 0.0, MAX_SPAN_MS)
+        hidden = _number(data, "hidden_ms", 0.0, MAX_SPAN_MS)
+        fields["frames"] = _int(data, "frames", 0, int(MAX_FPS * span / 1e3) + 1)
+        segment = data.get("ep", "")
+        if not _segment(segment):
+            raise BadPayload("ep: not an episode key")
+        # A report's hidden time can only be part of its span (the page counts both).
+        fields.update(span_ms=span, hidden_ms=min(hidden, span), segment=segment)
+    return KeyMessage(kind=kind, seq=seq, client_ms=t, server_ms=server_ms, event_ms=te, **fields)
 
 
-def _finite(x: object) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+def _int(data: dict, key: str, lo: int, hi: int) -> int:
+    x = data.get(key)
+    if not isinstance(x, int) or isinstance(x, bool) or not lo <= x <= hi:
+        raise BadPayload(f"{key}: not an integer in [{lo}, {hi}]")
+    return x
 
 
-def _count(x: object) -> bool:
-    """A non-negative integer (not a bool)."""
-    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+def _number(data: dict, key: str, lo: float, hi: float) -> float:
+    x = data.get(key)
+    # Compared as they are (an int of any size compares exactly with a float; NaN with nothing):
+    # float(10**400) would itself raise OverflowError.
+    if not isinstance(x, int | float) or isinstance(x, bool) or not lo <= x <= hi:
+        raise BadPayload(f"{key}: not a number in [{lo:g}, {hi:g}]")
+    return float(x)
+
+
+def _ms(data: dict, key: str) -> float:
+    return _number(data, key, 0.0, MAX_CLIENT_MS)
 
 
 def _segment(x: object) -> bool:
     """A span name the server gave: "" or an episode key (letters and digits, short)."""
-    return isinstance(x, str) and len(x) <= 32 and x.isascii() and (x == "" or x.isalnum())
-
-
-def _span(x: object) -> bool:
-    """A finite, non-negative number of milliseconds."""
-    return _finite(x) and x >= 0
+    return (
+        isinstance(x, str)
+        and len(x) <= MAX_SEGMENT_CHARS
+        and x.isascii()
+        and (x == "" or x.isalnum())
+    )
 
 
 @functools.cache
@@ -145,6 +207,11 @@ class KeyBridge:
     def __init__(self, client: viser.ClientHandle, handler: Callable[[KeyMessage], None]):
         self.client = client
         self._handler = handler
+        self.dropped = 0  # page messages that did not fit (parse), on viser's event loop
+        # Our pings the page has not answered yet (ping runs on the client's worker, the pong
+        # on viser's event loop); older ones than these are lost (2 pings a second in play).
+        self._pings: deque[float] = deque(maxlen=PINGS_OUTSTANDING)
+        self._pings_lock = threading.Lock()
         # Hidden: never drawn, but its uuid is a valid target for the page's GuiUpdateMessages.
         self._input = client.gui.add_text("keys", "", visible=False)
         self._input.on_update(self._on_update)
@@ -155,9 +222,17 @@ class KeyBridge:
         run_js(client, _keys_js() + "\n" + attach)
 
     async def _on_update(self, event: viser.GuiEvent) -> None:
-        msg = parse_payload(self._input.value, time.time() * 1e3)
-        if msg is not None:
-            self._handler(msg)
+        try:
+            msg = parse(self._input.value, time.time() * 1e3)
+        except BadPayload as e:
+            self.dropped += 1
+            if self.dropped == 1:  # once per client: a flood of them must not flood the log
+                log.warning(
+                    "client %s: page message dropped (%s); later ones are only counted",
+                    self.client.client_id, e,
+                )  # fmt: skip
+            return
+        self._handler(msg)
 
     def confirm_shown(self, break_id: int, needles: list[str]) -> None:
         """Ask the page to report break ``break_id`` once a dialog showing every one of
@@ -171,7 +246,20 @@ class KeyBridge:
 
     def ping(self) -> None:
         """Ask the page for a pong carrying our clock; the pong's arrival gives the round trip."""
-        run_js(self.client, f"window.__aveKeys && window.__aveKeys.ping({time.time() * 1e3:.3f});")
+        sent = round(time.time() * 1e3, 3)  # what the page reads back from the decimals below
+        with self._pings_lock:
+            self._pings.append(sent)
+        run_js(self.client, f"window.__aveKeys && window.__aveKeys.ping({sent:.3f});")
+
+    def answers(self, sent_ms: float | None) -> bool:
+        """A pong answers one of our pings (each once): only then is it a round trip. Any other
+        pong, forged or repeated, measures nothing and is ignored, so no page can make the
+        server record (fsync) or keep anything per message it sends."""
+        with self._pings_lock:
+            if sent_ms in self._pings:
+                self._pings.remove(sent_ms)
+                return True
+            return False
 
     def remember_token(self, token: str) -> None:
         """Put a typed participant code into the page's URL (?p=...) so a reload resumes."""

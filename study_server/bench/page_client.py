@@ -1,0 +1,203 @@
+"""A participant's page without a browser: viser's websocket protocol spoken by the `websockets`
+client with viser's own message classes (``viser._messages``), sending what ``keys.js`` sends.
+
+The server's frames are decoded as viser's client does (two little-endian sizes, the
+zstd-compressed msgpack of ``{"messages": [...]}``, then raw buffers, which we never need); ours
+are a message's ``as_serializable_dict`` in msgpack, as the client's ``sendMessage`` packs them.
+From the server's ``RunJavascriptMessage``s the client learns the hidden key input's uuid
+(``attach``), answers pings, confirms break pages and follows the measurement span (``segment``:
+an episode key while one plays, "" in a break). ``tests/test_gate.py`` and the bench's ``abuse``
+section use it for scripted participants and for clients that send what no page would.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import time
+from typing import Any
+
+import msgspec
+import viser
+import websockets
+import zstandard
+from viser import _messages  # the wire's message classes (viser is pinned exactly)
+from websockets.asyncio.client import ClientConnection
+from websockets.asyncio.client import connect as ws_connect
+from websockets.typing import Origin, Subprotocol
+
+SUBPROTOCOL = Subprotocol(f"viser-v{viser.__version__}")  # viser refuses any other version
+_ATTACH = re.compile(r"__aveKeys\.attach\((\{.*?\})\);")
+_PING = re.compile(r"__aveKeys\.ping\(([0-9.]+)\)")
+_CONFIRM = re.compile(r"__aveKeys\.confirmShown\((\d+),")
+_SEGMENT = re.compile(r"__aveKeys\.segment\((\"[^\"]*\")\)")
+
+CAMERA = _messages.ViewerCameraMessage(
+    wxyz=(1.0, 0.0, 0.0, 0.0),
+    position=(10.0, 6.7, 80.0),
+    fov=0.19,
+    near=0.01,
+    far=1000.0,
+    image_height=720,
+    image_width=1280,
+    look_at=(10.0, 6.7, 0.0),
+    up_direction=(0.0, 1.0, 0.0),
+)
+
+
+def ws_url(http_url: str) -> str:
+    """The websocket address viser's client derives from the page's (query string dropped)."""
+    base = http_url.split("?")[0].rstrip("/")
+    return base.replace("https://", "wss://").replace("http://", "ws://")
+
+
+def decode(raw: bytes) -> list[dict[str, Any]]:
+    """The messages of one server frame."""
+    size = int.from_bytes(raw[:8], "little")
+    csize = int.from_bytes(raw[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(raw[16 : 16 + csize], max_output_size=size)
+    return msgspec.msgpack.decode(inner)["messages"]
+
+
+def encode(message: _messages.Message) -> bytes:
+    return msgspec.msgpack.encode(message.as_serializable_dict())
+
+
+class PageClient:
+    """One page's websocket. ``connect`` opens it; the page says hello with ``token`` once the
+    server attaches the key bridge, answers pings and confirms breaks (each switchable)."""
+
+    def __init__(
+        self,
+        url: str,
+        token: str | None = "",
+        *,
+        origin: str | None = None,
+        answer_pings: bool = True,
+        confirm_breaks: bool = True,
+    ):
+        self.url = url
+        self.token = token  # None: never say hello (an idle page)
+        self.origin = origin
+        self.answer_pings = answer_pings
+        self.confirm_breaks = confirm_breaks
+        self.ws: ClientConnection | None = None
+        self.uuid: str | None = None
+        self.seq = 0
+        self.buttons: dict[str, str] = {}  # label -> uuid of the buttons on screen
+        self.segment: str | None = None  # None until the server names a span
+        self.break_id = 0  # the last break the server asked us to confirm
+        self.shown_ms = 0.0
+        self.frames = 0  # server frames received
+        self.attached = asyncio.Event()
+        self.closed = asyncio.Event()
+        self._reader: asyncio.Task | None = None
+        self._tasks: set[asyncio.Task] = set()
+
+    async def connect(self, open_timeout: float = 10.0) -> PageClient:
+        self.ws = await ws_connect(
+            ws_url(self.url),
+            subprotocols=[SUBPROTOCOL],
+            origin=Origin(self.origin) if self.origin else None,
+            max_size=None,
+            compression=None,
+            open_timeout=open_timeout,
+        )
+        self._reader = asyncio.create_task(self._read())
+        # viser makes a client of a connection (and runs the app's connect callback) on its
+        # first camera message, as the page sends it once its canvas exists.
+        await self.ws.send(encode(CAMERA))
+        return self
+
+    async def _read(self) -> None:
+        assert self.ws is not None
+        try:
+            async for raw in self.ws:
+                self.frames += 1
+                if isinstance(raw, bytes):
+                    for m in decode(raw):
+                        self._on(m)
+        except websockets.ConnectionClosed:
+            pass
+        finally:
+            self.closed.set()
+
+    def _later(self, coro: Any) -> None:
+        task = asyncio.create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    def _on(self, m: dict[str, Any]) -> None:
+        kind = m.get("type")
+        if kind == "GuiButtonMessage":
+            self.buttons[m["props"]["label"]] = m["uuid"]
+        elif kind == "GuiRemoveMessage":
+            self.buttons = {k: v for k, v in self.buttons.items() if v != m.get("uuid")}
+        elif kind == "RunJavascriptMessage":
+            source = m["source"]
+            if (a := _ATTACH.search(source)) is not None:
+                self.uuid = json.loads(a.group(1))["uuid"]
+                self.attached.set()
+                if self.token is not None:
+                    self._later(self.send("hello", token=self.token, nav="navigate",
+                                          width=1280, height=720, ua="page_client"))  # fmt: skip
+            for p in _PING.finditer(source):
+                if self.answer_pings:
+                    self._later(self.send("pong", sent=float(p.group(1))))
+            for c in _CONFIRM.finditer(source):
+                self.break_id = int(c.group(1))
+                if self.confirm_breaks:
+                    self.shown_ms = time.time() * 1e3
+                    self._later(self.send("shown", id=self.break_id, t=self.shown_ms))
+            for s in _SEGMENT.finditer(source):
+                self.segment = json.loads(s.group(1))
+
+    async def send(self, kind: str, **fields: Any) -> None:
+        """One payload as keys.js sends it: a fresh seq, the page clock (overridable)."""
+        self.seq += 1
+        payload = {"k": kind, "seq": self.seq, "t": time.time() * 1e3, **fields}
+        await self.send_value(json.dumps(payload))
+
+    async def send_value(self, value: str) -> None:
+        """Write ``value`` into the hidden key input, whatever it holds."""
+        await self.attached.wait()
+        assert self.ws is not None and self.uuid is not None
+        msg = _messages.GuiUpdateMessage(uuid=self.uuid, updates={"value": value})
+        await self.ws.send(encode(msg))
+
+    async def click(self, label: str, timeout: float = 30.0) -> None:
+        """Press the button ``label`` once it is on screen."""
+        deadline = time.monotonic() + timeout
+        while label not in self.buttons:
+            if time.monotonic() > deadline or self.closed.is_set():
+                raise TimeoutError(f"no button {label!r} on the page")
+            await asyncio.sleep(0.02)
+        assert self.ws is not None
+        msg = _messages.GuiUpdateMessage(uuid=self.buttons[label], updates={"value": True})
+        await self.ws.send(encode(msg))
+
+    async def play(self, stop: asyncio.Event, keys_every_s: float = 0.2) -> None:
+        """Start every episode as soon as the server takes it (Space after the break is
+        confirmed) and tap Left now and then while it plays, until ``stop``."""
+        mask = 0
+        while not stop.is_set() and not self.closed.is_set():
+            now = time.time() * 1e3
+            if self.segment == "" and mask:  # a break: let go first (a deliberate start)
+                mask = 0
+                await self.send("keys", mask=0, t=now, te=now)
+            elif self.segment == "" and self.break_id and now > self.shown_ms:
+                await self.send("start", t=now, te=now)
+            elif self.segment:
+                mask = 2 if mask == 0 else 0
+                await self.send("keys", mask=mask, t=now, te=now)
+            try:
+                await asyncio.wait_for(stop.wait(), keys_every_s)
+            except TimeoutError:
+                pass
+
+    async def close(self) -> None:
+        if self.ws is not None:
+            await self.ws.close()
+        if self._reader is not None:
+            await self._reader
