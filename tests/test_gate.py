@@ -7,14 +7,22 @@ wrong codes close the connection after a few tries; a page from another origin i
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import logging
+import threading
 import time
 
 import pytest
+import websockets
+from websockets.exceptions import InvalidStatus
+from websockets.frames import CloseCode
 
 from study_server.bench.browser import running_app, smoke_protocol
 from study_server.bench.page_client import PageClient
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
+from study_server.web.app import StudyApp
+from study_server.web.gate import GateLimits, OriginPolicy, check_serve_address, exposure
 
 
 @pytest.fixture(scope="module")
@@ -95,3 +103,132 @@ def test_a_pong_flood_writes_a_bounded_number_of_event_lines(protocol, tmp_path)
     after = (data / record.id / "events.jsonl").read_text().count("\n")
     # The session's own close adds a couple of lines; 2000 pongs add none.
     assert after - before <= 5, after - before
+
+
+@contextlib.contextmanager
+def gate_app(protocol, data, base_url=None, **limits):
+    app = StudyApp(protocol, ParticipantStore(data), host="127.0.0.1", port=0,
+                   limits=GateLimits(**limits), base_url=base_url)  # fmt: skip
+    try:
+        yield app
+    finally:
+        app.stop()
+
+
+def _page_threads() -> int:
+    return sum(t.name.startswith("web-client-") for t in threading.enumerate())
+
+
+def test_an_oversize_message_closes_only_its_own_connection(protocol, tmp_path):
+    data = tmp_path / "participants"
+    record, token = ParticipantStore(data).create(protocol)
+    with running_app(protocol, data) as app:
+
+        async def main():
+            a = await PageClient(app.url(), token).connect()
+            await to_first_episode(a)
+            session = app.registry.get(token)
+            abuser = await PageClient(app.url(), None).connect()
+            try:
+                await abuser.ws.send(b"\0" * (40 << 20))  # 40 MiB: under viser's own 50 MiB
+            except websockets.ConnectionClosed:
+                pass
+            await asyncio.wait_for(abuser.closed.wait(), 10)
+            assert abuser.ws.protocol.close_rcvd.code == CloseCode.MESSAGE_TOO_BIG
+            await until(lambda: app.gate.refused["oversize"] == 1, 10, "the refusal counted")
+            # The participant plays on: frames still arrive and the episode ends normally.
+            frames = a.frames
+            await until(lambda: session.view().phase == "break", 30, "the episode's end")
+            assert a.frames > frames and not a.closed.is_set()
+            await a.close()
+
+        asyncio.run(main())
+    assert [e["type"] for e in read_events(data / record.id)].count("episode_end") == 1
+
+
+def test_connections_without_a_valid_code_are_capped_and_get_no_thread(protocol, tmp_path):
+    data = tmp_path / "participants"
+    record, token = ParticipantStore(data).create(protocol)
+    with gate_app(protocol, data, max_unauthenticated=3) as app:
+
+        async def main():
+            idle = [await PageClient(app.url(), None).connect() for _ in range(3)]
+            await until(lambda: len(app.clients) == 3, 20, "three clients")
+            assert _page_threads() == 0  # idle pages: no worker thread
+            for who in (None, token):  # the fourth is refused at the handshake, whoever it is
+                with pytest.raises(InvalidStatus) as refused:
+                    await PageClient(app.url(), who).connect()
+                assert refused.value.response.status_code == 503
+            assert app.gate.refused["capacity"] == 2 and len(app.clients) == 3
+            await idle.pop().close()
+            p = await PageClient(app.url(), token).connect()  # room again
+            await until(lambda: app.client_for(record.id), 20, "the participant to attach")
+            # Admitted: the participant no longer counts, so another page fits.
+            idle.append(await PageClient(app.url(), None).connect())
+            with pytest.raises(InvalidStatus):
+                await PageClient(app.url(), None).connect()
+            for c in [*idle, p]:
+                await c.close()
+
+        asyncio.run(main())
+
+
+def test_wrong_codes_close_the_connection_after_the_limit(protocol, tmp_path, caplog):
+    data = tmp_path / "participants"
+    ParticipantStore(data).create(protocol)
+    with gate_app(protocol, data, max_token_tries=3) as app:
+
+        async def main():
+            c = await PageClient(app.url(), "wrong-code-0").connect()
+            await asyncio.wait_for(c.attached.wait(), 20)
+            for i in range(1, 10):
+                if c.closed.is_set():
+                    break
+                await c.send("hello", token=f"wrong-code-{i}")
+                await asyncio.sleep(0.1)
+            await asyncio.wait_for(c.closed.wait(), 10)
+            assert c.ws.protocol.close_rcvd.code == CloseCode.POLICY_VIOLATION
+            assert app.gate.refused["token_tries"] == 1
+
+        with caplog.at_level(logging.WARNING, logger="study_server.web.gate"):
+            asyncio.run(main())
+    lines = [r.getMessage() for r in caplog.records if "wrong participant codes" in r.message]
+    assert len(lines) == 1 and "wrong-code" not in lines[0]
+
+
+def test_a_page_from_another_origin_is_refused(protocol, tmp_path):
+    data = tmp_path / "participants"
+    with gate_app(protocol, data, base_url="https://study.example.org/") as app:
+
+        async def main():
+            port = app.port
+            local = f"http://127.0.0.1:{port}/"  # app.url() is the base URL
+            bad = ["https://evil.example", f"http://evil.example:{port}", "http://127.0.0.1:1"]
+            bad += ["https://study.example.org:8443", "null"]
+            for origin in bad:
+                with pytest.raises(InvalidStatus) as refused:
+                    await PageClient(local, None, origin=origin).connect()
+                assert refused.value.response.status_code == 403, origin
+            good = ["https://study.example.org", "https://STUDY.example.org:443", None]
+            good += [f"http://127.0.0.1:{port}", f"http://localhost:{port}"]
+            for origin in good:
+                c = await PageClient(local, None, origin=origin).connect()
+                await c.close()
+            assert app.gate.refused["origin"] == 5
+
+        asyncio.run(main())
+
+
+def test_the_address_served_is_checked_and_warned_about():
+    assert OriginPolicy("127.0.0.1", None).allows("http://localhost:8080", 8080)
+    assert not OriginPolicy("127.0.0.1", None).allows("http://192.168.1.20:8080", 8080)
+    assert OriginPolicy("192.168.1.20", None).allows("http://192.168.1.20:8080", 8080)
+    with pytest.raises(ValueError, match="--host 0.0.0.0 needs --base-url"):
+        check_serve_address("0.0.0.0", None)
+    with pytest.raises(ValueError, match="not an http:// or https:// address"):
+        check_serve_address("127.0.0.1", "study.example.org")
+    check_serve_address("0.0.0.0", "http://192.168.1.20:8080")
+    assert exposure("127.0.0.1", None) is None and exposure("::1", None) is None
+    assert exposure("127.0.0.1", "https://study.example.org") is None
+    assert "plain http" in exposure("0.0.0.0", "http://192.168.1.20:8080")
+    assert exposure("0.0.0.0", "https://study.example.org") is None  # TLS in front

@@ -55,6 +55,7 @@ from study_server.server.storage import (
     ParticipantWithdrawn,
 )
 from study_server.server.survey import SurveyError
+from study_server.web.gate import Gate, GateLimits, OriginPolicy, check_serve_address, exposure
 from study_server.web.keys import KeyBridge, KeyMessage, run_js
 from study_server.web.pages import Pages
 from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
@@ -111,14 +112,19 @@ class ClientApp:
         self.pages = Pages(client, self, self.post)
         self.pages.show_connecting()
         self.bridge = KeyBridge(client, self._on_key)
+        # Started by the first task: a page that never says anything costs no thread.
         self._thread = threading.Thread(
             target=self._run, name=f"web-client-{client.client_id}", daemon=True
         )
-        self._thread.start()
+        self._start_lock = threading.Lock()
 
     # ---- called from other threads: trivial ----
     def post(self, fn: Callable[[], None]) -> None:
         self._tasks.put(fn)
+        if self._thread.ident is None:
+            with self._start_lock:
+                if self._thread.ident is None:
+                    self._thread.start()
         self._wake.set()
 
     def _on_key(self, msg: KeyMessage) -> None:
@@ -273,9 +279,12 @@ class ClientApp:
                 "client %s: %s", self.client.client_id,
                 f"link code not recognised ({len(token)} characters)" if token else "no link code",
             )  # fmt: skip
+            if token and self.app.gate.wrong_code(self.client.client_id):
+                return "Too many wrong codes. Please open your link again."  # closed
             if self.pages.page != "code":
                 self.pages.show_code_entry(token)
             return "This code is not recognised. Please check it and try again."
+        self.app.gate.admitted(self.client.client_id)
         self.token = token
         self.app.claim(session.participant_id, self)
         self.session = session
@@ -412,6 +421,7 @@ class ClientApp:
             return "Please type the access code from your link."
         known = self.app.store.by_token(code) is not None
         if not known and PID_RE.match(code.upper()):
+            self.app.gate.wrong_code(self.client.client_id)
             return (
                 f"{code.upper()} is your participant ID (the one you quote), not the access "
                 "code. The access code is the long code at the end of your link, after ?p=."
@@ -423,6 +433,9 @@ class ClientApp:
         return self._attach(code)
 
     def close(self) -> None:
+        if self.bridge.dropped:
+            log.warning("client %s: %d page messages dropped", self.client.client_id,
+                        self.bridge.dropped)  # fmt: skip
         self.post(lambda: self.detach(show_elsewhere=False))
         self.post(self._closed.set)
 
@@ -438,11 +451,20 @@ class StudyApp:
         port: int = 8080,
         verbose: bool = False,
         lock_sha256: str | None = None,
+        limits: GateLimits | None = None,
+        base_url: str | None = None,
     ):
         self.protocol = protocol
         self.store = store
+        self.base_url = base_url
         self.registry = SessionRegistry(store, protocol, lock_sha256=lock_sha256)
-        self.server = viser.ViserServer(host=host, port=port, label="Lunar Lander", verbose=verbose)
+        # Who may connect and how much they may send: web/gate.py.
+        self.gate = Gate(limits or GateLimits(), OriginPolicy(host, base_url))
+        with self.gate.installed():
+            self.server = viser.ViserServer(
+                host=host, port=port, label="Lunar Lander", verbose=verbose
+            )
+        self.gate.bind(self.server)
         self.server.gui.configure_theme(
             show_logo=False, show_share_button=False, control_width="medium"
         )
@@ -467,6 +489,8 @@ class StudyApp:
 
     def url(self, token: str | None = None) -> str:
         base = f"http://{self.server.get_host()}:{self.port}/"
+        if self.base_url:
+            base = self.base_url.rstrip("/") + "/"
         return base + (f"?p={token}" if token else "")
 
     # async: viser awaits these in order on its event loop, so a quick reconnect can never see
@@ -535,11 +559,17 @@ class ServeConfig:
     data: Path = DATA
     """Participant data folder (one sub-folder per participant)."""
     host: str = "127.0.0.1"
-    """Address to listen on; 0.0.0.0 to accept other machines on the lab network."""
+    """Address to listen on; 0.0.0.0 to accept other machines on the lab network (then give
+    --base-url). Beyond loopback without https in front, serve warns at start."""
     port: int = 8080
     """Port to listen on (the next free one is taken if it is busy)."""
     allow_outside_paths: bool = False
     """Let the protocol's texts and checkpoints lie anywhere (default: in its project or folder)."""
+    base_url: str | None = None
+    """The address participants open, as `participant new --base-url` writes it in their links
+    (https://... when TLS is in front); a page from any other origin is refused. Without it only
+    this machine's own pages (localhost, 127.0.0.1) and the --host address are accepted."""
+    limits: Annotated[GateLimits, tyro.conf.OmitArgPrefixes] = GateLimits()
     lock: Path | None = None
     """A pre-registration lock (`study-server lock`): refuse to start, one line per difference,
     unless the protocol, its texts and copilots and the code are as locked; every session then
@@ -551,13 +581,21 @@ class ServeConfig:
             protocol = load_protocol(self.protocol, allow_outside=self.allow_outside_paths)
         except ProtocolError as e:  # the same one line as `participant new`
             raise SystemExit(f"error: {e}") from None
+        try:
+            check_serve_address(self.host, self.base_url)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
         lock = check_lock(self.lock, protocol) if self.lock is not None else None
         store = ParticipantStore(self.data)
         for problem in store.problems():  # they are left out; everyone else is served
             print(f"warning: {problem}", flush=True)
         app = StudyApp(
-            protocol, store, self.host, self.port, lock_sha256=lock.sha256 if lock else None
-        )
+            protocol, store, self.host, self.port, lock_sha256=lock.sha256 if lock else None,
+            limits=self.limits, base_url=self.base_url,
+        )  # fmt: skip
+        warning = exposure(self.host, self.base_url)
+        if warning is not None:
+            print(warning, flush=True)
         # A service manager stops us with SIGTERM: close the sessions as Ctrl-C does.
         signal.signal(signal.SIGTERM, _interrupt)
         print(

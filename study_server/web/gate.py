@@ -1,0 +1,307 @@
+"""Who may connect to the study server, and how much they may send.
+
+viser serves the page and its websocket with the `websockets` library. The gate sits in that
+server's opening handshake (websockets' ``process_request``) and in its message limit
+(``max_size``):
+
+- a websocket whose ``Origin`` is not the study's address is refused (403): a page of another
+  site must not drive a participant's session from their browser. The study's address is
+  ``serve --base-url`` and this machine's own names (localhost, 127.0.0.1, [::1]) at the port
+  served; a specific ``--host`` address counts too. A handshake without an ``Origin`` comes from
+  no browser (a script can forge any value), so it is let through;
+- at most ``max_unauthenticated`` websockets may be open at once without having presented a
+  valid participant code; a new one beyond that is refused (503) at the handshake, before viser
+  builds a client (or the app a worker thread) for it. A page counts until its code is accepted
+  (``admitted``), so a participant typing their code counts too;
+- a message larger than ``max_message_kb`` closes its connection (1009) as soon as its header
+  arrives: nothing of it is read, so it cannot stall the event loop every page shares;
+- a connection presenting ``max_token_tries`` wrong codes is closed (``wrong_code``).
+
+Every refusal is one log line (the peer, never a code) and counted in ``Gate.refused``; a flood
+of one kind is logged at most once a second, with the number left out.
+
+viser 1.1.1 (pinned exactly) builds that server inside ``WebsockServer._background_worker``
+(``viser/infra/_infra.py``) with ``max_size=50 MiB`` and its own ``process_request``, and takes
+neither from its caller. ``Gate.installed`` swaps ``websockets.asyncio.server.serve`` for the few
+milliseconds ``ViserServer()`` takes to start it (its constructor returns once the server
+listens; a lock keeps two apps from swapping at once) and fails loudly if viser did not call it.
+Closing a connection from the app reads viser's ``_live_connections`` (the raw connection of a
+client id), as ``keys.py`` reads other pinned internals.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import http
+import ipaddress
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+from urllib.parse import urlsplit
+
+import viser
+import websockets.asyncio.server as ws_server
+from websockets.asyncio.server import ServerConnection
+from websockets.frames import CloseCode
+from websockets.http11 import Request, Response
+
+log = logging.getLogger(__name__)
+
+LOCAL_NAMES = ("localhost", "127.0.0.1", "::1")
+WILDCARD_HOSTS = ("0.0.0.0", "::", "")
+DEFAULT_PORTS = {"http": 80, "https": 443, "ws": 80, "wss": 443}
+LOG_EVERY_S = 1.0  # at most one refusal line per kind and second (the rest are counted)
+_SERVE_LOCK = threading.Lock()
+
+
+@dataclass(frozen=True)
+class GateLimits:
+    """What a browser connection may do before it is refused or closed (`serve` settings)."""
+
+    max_message_kb: int = 64
+    """Largest websocket message a page may send, in KiB; a larger one closes its connection at
+    once, unread (the page's largest, its hello, is under 1 KiB; viser's own limit is 50 MiB)."""
+    max_unauthenticated: int = 32
+    """Websockets open at once without a valid participant code (a page counts until its code is
+    accepted); beyond it a new one is refused at the handshake, before anything is built for it."""
+    max_token_tries: int = 10
+    """Wrong participant codes (in the link or typed) one connection may present; then it is
+    closed (a reload opens a new one, which counts against max_unauthenticated meanwhile)."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_message_kb", "max_unauthenticated", "max_token_tries"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def exposure(host: str, base_url: str | None) -> str | None:
+    """The one warning ``serve`` prints at start, or None: serving beyond this machine without
+    TLS in front (a base URL starting with https:// says a TLS proxy is in front)."""
+    if is_loopback(host) or (base_url or "").lower().startswith("https://"):
+        return None
+    return (
+        f"warning: serving on {host or 'every interface'} beyond this machine over plain http "
+        "and ws://: anyone on the network can read the traffic, participant codes included; "
+        "on anything but a closed lab network put TLS in front (docs/deployment.md) and give "
+        "--base-url https://..."
+    )
+
+
+def check_serve_address(host: str, base_url: str | None) -> None:
+    """ValueError for a start the gate cannot serve: every interface without --base-url would
+    refuse every other machine's page (their origin is an address we cannot know)."""
+    if host in WILDCARD_HOSTS and not base_url:
+        raise ValueError(
+            f"--host {host or '(every interface)'} needs --base-url, the address participants "
+            "open (as in `participant new --base-url`): a page's origin is checked against it"
+        )
+    if base_url is not None:
+        parts = urlsplit(base_url)
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise ValueError(f"--base-url {base_url!r}: not an http:// or https:// address")
+
+
+def _origin(url: str) -> tuple[str, str, int] | None:
+    try:
+        parts = urlsplit(url.strip())
+        scheme, name, port = parts.scheme.lower(), (parts.hostname or "").lower(), parts.port
+    except ValueError:  # a port that is not a number
+        return None
+    if scheme not in DEFAULT_PORTS or not name:
+        return None
+    return scheme, name, port if port is not None else DEFAULT_PORTS[scheme]
+
+
+class OriginPolicy:
+    """The origins whose pages may open a websocket (see the module docstring)."""
+
+    def __init__(self, host: str, base_url: str | None):
+        self.base = _origin(base_url) if base_url else None
+        self.host = host.strip("[]").lower()
+
+    def allows(self, origin: str | None, port: int) -> bool:
+        if origin is None:  # no browser sends none; a script can send any (see module doc)
+            return True
+        got = _origin(origin)
+        if got is None:
+            return False
+        scheme, name, got_port = got
+        if self.base is not None and got == self.base:
+            return True
+        names = LOCAL_NAMES if self.host in WILDCARD_HOSTS else (*LOCAL_NAMES, self.host)
+        return scheme in ("http", "https") and name in names and got_port == port
+
+
+class Gate:
+    """The server's door: the handshake hook, the unauthenticated-connection cap, the message
+    limit and the wrong-code limit; ``refused`` counts every refusal by kind."""
+
+    def __init__(self, limits: GateLimits, policy: OriginPolicy):
+        self.limits = limits
+        self.policy = policy
+        self.refused: Counter[str] = Counter()
+        self.port = 0  # the port served (set once viser listens)
+        self._server: viser.ViserServer | None = None
+        self._pending: set[ServerConnection] = set()  # open, no valid code yet
+        self._by_client: dict[int, ServerConnection] = {}
+        self._tries: Counter[int] = Counter()
+        self._lock = threading.Lock()
+        self._hooked = 0
+        self._logged: dict[str, tuple[float, int]] = {}  # kind -> (last line, left out since)
+
+    @property
+    def max_bytes(self) -> int:
+        return self.limits.max_message_kb * 1024
+
+    # ---- installing the hook (see the module docstring) ----
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[None]:
+        """Wrap the body (``viser.ViserServer(...)``): its websockets server gets the gate."""
+        original = ws_server.serve
+
+        def serve(handler: Any, *args: Any, **kwargs: Any) -> Any:
+            self._hooked += 1
+            kwargs["max_size"] = self.max_bytes
+            kwargs["process_request"] = self._process_request(kwargs.get("process_request"))
+            return original(handler, *args, **kwargs)
+
+        with _SERVE_LOCK:
+            ws_server.serve = serve  # type: ignore[misc,assignment]
+            try:
+                yield
+            finally:
+                ws_server.serve = original  # type: ignore[misc]
+        if not self._hooked:
+            raise RuntimeError(
+                "viser did not build its server through websockets.asyncio.server.serve: the "
+                "gate is not installed (viser is pinned; see study_server/web/gate.py)"
+            )
+
+    def bind(self, server: viser.ViserServer) -> None:
+        self._server = server
+        self.port = server.get_port()
+
+    # ---- the handshake (viser's event loop) ----
+    def _process_request(self, inner: Callable | None) -> Callable:
+        def process_request(connection: ServerConnection, request: Request) -> Response | None:
+            if request.headers.get("Upgrade", "").lower() == "websocket":
+                refusal = self._admit(connection, request)
+                if refusal is not None:
+                    return refusal
+            return inner(connection, request) if inner is not None else None
+
+        return process_request
+
+    def _admit(self, connection: ServerConnection, request: Request) -> Response | None:
+        peer = _peer(connection, request)
+        origin = request.headers.get("Origin")
+        if not self.policy.allows(origin, self.port):
+            self._refuse("origin", f"websocket from {peer} refused: origin {origin!r} is not "
+                         "the study's address (serve --base-url)")  # fmt: skip
+            return connection.respond(http.HTTPStatus.FORBIDDEN, "Origin not allowed.\n")
+        with self._lock:
+            full = len(self._pending) >= self.limits.max_unauthenticated
+            if not full:
+                self._pending.add(connection)
+        if full:
+            self._refuse("capacity", f"websocket from {peer} refused: already "
+                         f"{self.limits.max_unauthenticated} open without a valid participant "
+                         "code (serve --max-unauthenticated)")  # fmt: skip
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "Server busy.\n")
+        connection.loop.create_task(self._watch(connection, peer))
+        return None
+
+    async def _watch(self, connection: ServerConnection, peer: str) -> None:
+        """Forget the connection when it closes; say so when it sent too big a message."""
+        await connection.wait_closed()
+        with self._lock:
+            self._pending.discard(connection)
+            for cid, conn in list(self._by_client.items()):
+                if conn is connection:
+                    del self._by_client[cid]
+                    self._tries.pop(cid, None)
+        sent = connection.protocol.close_sent
+        if sent is not None and sent.code == CloseCode.MESSAGE_TOO_BIG:
+            self._refuse("oversize", f"websocket from {peer} closed: a message over "
+                         f"{self.limits.max_message_kb} KiB (serve --max-message-kb)")  # fmt: skip
+
+    # ---- what the app tells us (any thread) ----
+    def _connection(self, client_id: int) -> ServerConnection | None:
+        with self._lock:
+            conn = self._by_client.get(client_id)
+        if conn is None and self._server is not None:
+            # The raw connection of a client id (viser internals, pinned).
+            conn = self._server._websock_server._live_connections.get(client_id)
+            if conn is not None:
+                with self._lock:
+                    self._by_client[client_id] = conn
+        return conn
+
+    def admitted(self, client_id: int) -> None:
+        """The client presented a valid participant code: it no longer counts against the cap."""
+        conn = self._connection(client_id)
+        with self._lock:
+            self._pending.discard(conn)  # type: ignore[arg-type]
+
+    def wrong_code(self, client_id: int) -> bool:
+        """The client presented a wrong code; True when that was its last try (it is closed)."""
+        with self._lock:
+            self._tries[client_id] += 1
+            tries = self._tries[client_id]
+        if tries < self.limits.max_token_tries:
+            return False
+        conn = self._connection(client_id)
+        if tries == self.limits.max_token_tries:
+            self._refuse("token_tries", f"client {client_id} closed: {tries} wrong participant "
+                         "codes (serve --max-token-tries)")  # fmt: skip
+        if conn is not None:
+            reason = "Too many wrong participant codes."
+            asyncio.run_coroutine_threadsafe(
+                conn.close(CloseCode.POLICY_VIOLATION, reason), conn.loop
+            )
+        return True
+
+    def _refuse(self, kind: str, line: str) -> None:
+        with self._lock:
+            self.refused[kind] += 1
+            last, left_out = self._logged.get(kind, (0.0, 0))
+            now = time.monotonic()
+            if now - last < LOG_EVERY_S:
+                self._logged[kind] = (last, left_out + 1)
+                return
+            self._logged[kind] = (now, 0)
+        more = f" ({left_out} more like it not logged)" if left_out else ""
+        log.warning("%s%s", line, more)
+
+
+class _NoRejectionLines(logging.Filter):
+    """websockets logs each refused handshake itself; the gate's own line says why."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("connection rejected")
+
+
+logging.getLogger("websockets.server").addFilter(_NoRejectionLines())
+
+
+def _peer(connection: ServerConnection, request: Request) -> str:
+    """Who knocked: the proxy's X-Forwarded-For when one is in front, else the socket's peer."""
+    forwarded = request.headers.get("X-Forwarded-For")
+    if forwarded:
+        return forwarded.split(",")[0].strip()[:64]
+    address = connection.remote_address
+    return str(address[0]) if address else "?"
