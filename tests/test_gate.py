@@ -82,7 +82,8 @@ def test_a_seq_too_big_is_dropped_and_the_episode_ends_normally(protocol, tmp_pa
 def test_a_pong_flood_writes_a_bounded_number_of_event_lines(protocol, tmp_path):
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(protocol)
-    with running_app(protocol, data) as app:
+    # The rate limit off: a flood the gate lets through must still record nothing.
+    with gate_app(protocol, data, max_messages_per_s=10**6) as app:
 
         async def main():
             c = await PageClient(app.url(), token).connect()
@@ -122,12 +123,14 @@ def _page_threads() -> int:
 def test_an_oversize_message_closes_only_its_own_connection(protocol, tmp_path):
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(protocol)
+    ends = lambda: [e["type"] for e in read_events(data / record.id)].count("episode_end")  # noqa: E731
     with running_app(protocol, data) as app:
 
         async def main():
             a = await PageClient(app.url(), token).connect()
             await to_first_episode(a)
-            session = app.registry.get(token)
+            stop = asyncio.Event()
+            player = asyncio.create_task(a.play(stop))  # the participant plays on meanwhile
             abuser = await PageClient(app.url(), None).connect()
             try:
                 await abuser.ws.send(b"\0" * (40 << 20))  # 40 MiB: under viser's own 50 MiB
@@ -136,14 +139,41 @@ def test_an_oversize_message_closes_only_its_own_connection(protocol, tmp_path):
             await asyncio.wait_for(abuser.closed.wait(), 10)
             assert abuser.ws.protocol.close_rcvd.code == CloseCode.MESSAGE_TOO_BIG
             await until(lambda: app.gate.refused["oversize"] == 1, 10, "the refusal counted")
-            # The participant plays on: frames still arrive and the episode ends normally.
+            # The participant plays on: their next episode is drawn and ends normally.
             frames = a.frames
-            await until(lambda: session.view().phase == "break", 30, "the episode's end")
+            await until(lambda: ends() >= 2, 60, "the second episode's end")
             assert a.frames > frames and not a.closed.is_set()
+            stop.set()
+            await player
             await a.close()
 
         asyncio.run(main())
-    assert [e["type"] for e in read_events(data / record.id)].count("episode_end") == 1
+
+
+def test_a_message_flood_closes_its_connection(protocol, tmp_path):
+    data = tmp_path / "participants"
+    record, token = ParticipantStore(data).create(protocol)
+    with gate_app(protocol, data, max_messages_per_s=20) as app:
+
+        async def main():
+            calm = await PageClient(app.url(), None).connect()
+            c = await PageClient(app.url(), token).connect()
+            await until(lambda: app.client_for(record.id), 20, "the page to attach")
+            for _ in range(200):
+                if c.closed.is_set():
+                    break
+                try:
+                    await c.send("pong", sent=1.0)
+                except websockets.ConnectionClosed:
+                    break
+            await asyncio.wait_for(c.closed.wait(), 10)
+            assert c.ws.protocol.close_rcvd.code == CloseCode.POLICY_VIOLATION
+            assert app.gate.refused["flood"] == 1
+            await asyncio.sleep(0.5)
+            assert not calm.closed.is_set()  # the other page stays
+            await calm.close()
+
+        asyncio.run(main())
 
 
 def test_connections_without_a_valid_code_are_capped_and_get_no_thread(protocol, tmp_path):

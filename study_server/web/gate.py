@@ -15,6 +15,8 @@ server's opening handshake (websockets' ``process_request``) and in its message 
   (``admitted``), so a participant typing their code counts too;
 - a message larger than ``max_message_kb`` closes its connection (1009) as soon as its header
   arrives: nothing of it is read, so it cannot stall the event loop every page shares;
+- a connection sending more than ``max_messages_per_s`` messages a second (over any 2 s) is
+  closed (1008): each message costs viser's event loop, which every page's game shares;
 - a connection presenting ``max_token_tries`` wrong codes is closed (``wrong_code``).
 
 Every refusal is one log line (the peer, never a code) and counted in ``Gate.refused``; a flood
@@ -25,7 +27,9 @@ viser 1.1.1 (pinned exactly) builds that server inside ``WebsockServer._backgrou
 neither from its caller. ``Gate.installed`` swaps ``websockets.asyncio.server.serve`` for the few
 milliseconds ``ViserServer()`` takes to start it (its constructor returns once the server
 listens; a lock keeps two apps from swapping at once) and fails loudly if viser did not call it.
-Closing a connection from the app reads viser's ``_live_connections`` (the raw connection of a
+The message rate is metered by the connection's ``recv`` (viser's consumer awaits it for each
+message), replaced on the connection at the handshake. Closing a connection from the app reads
+viser's ``_live_connections`` (the raw connection of a
 client id), as ``keys.py`` reads other pinned internals.
 """
 
@@ -72,9 +76,14 @@ class GateLimits:
     max_token_tries: int = 10
     """Wrong participant codes (in the link or typed) one connection may present; then it is
     closed (a reload opens a new one, which counts against max_unauthenticated meanwhile)."""
+    max_messages_per_s: int = 100
+    """Websocket messages a page may send per second, over any 2 s; beyond it the connection is
+    closed. A page sends a few (a key change, a report a second, two pongs a second in play);
+    each costs the event loop every page shares, so a flood would slow the others' games."""
 
     def __post_init__(self) -> None:
-        for name in ("max_message_kb", "max_unauthenticated", "max_token_tries"):
+        for name in ("max_message_kb", "max_unauthenticated", "max_token_tries",
+                     "max_messages_per_s"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
 
@@ -223,7 +232,29 @@ class Gate:
                          "code (serve --max-unauthenticated)")  # fmt: skip
             return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "Server busy.\n")
         connection.loop.create_task(self._watch(connection, peer))
+        connection.recv = self._metered(connection, peer)  # type: ignore[method-assign]
         return None
+
+    def _metered(self, connection: ServerConnection, peer: str) -> Callable:
+        """``connection.recv`` with a token bucket: ``max_messages_per_s``, 2 s of burst."""
+        recv = connection.recv
+        rate = float(self.limits.max_messages_per_s)
+        state = [2 * rate, time.monotonic()]  # tokens left, when counted
+
+        async def metered(*args: Any, **kwargs: Any) -> Any:
+            message = await recv(*args, **kwargs)
+            now = time.monotonic()
+            state[0] = min(2 * rate, state[0] + (now - state[1]) * rate) - 1.0
+            state[1] = now
+            if state[0] >= 0:
+                return message
+            self._refuse("flood", f"websocket from {peer} closed: more than "
+                         f"{rate:g} messages a second (serve --max-messages-per-s)")  # fmt: skip
+            await connection.close(CloseCode.POLICY_VIOLATION, "Too many messages.")
+            while True:  # what arrived before the close goes unread until recv raises
+                await recv(*args, **kwargs)  # ConnectionClosed, which viser lets go
+
+        return metered
 
     async def _watch(self, connection: ServerConnection, peer: str) -> None:
         """Forget the connection when it closes; say so when it sent too big a message."""

@@ -1,0 +1,206 @@
+"""Bench section ``abuse``: do two participants keep their 50 Hz while a third client misbehaves?
+
+The real server (``StudyApp``, in this process, real clock) serves two scripted participants
+over real websockets (``page_client.PageClient`` in a child process: hello, consent,
+instructions, every episode started as the page would, Left tapped while it plays) through the
+bench's long copilot blocks (``server.bench_protocol``: full-length episodes, the empowerment
+bonus and fine-tunes on). Once both fly with a copilot, windows of equal length follow: none
+without abuse, then one per kind of abuse from another child process, then all at once:
+
+- ``big``: 40 MiB messages, one per connection, as fast as the server closes them;
+- ``pongs``: a participant's own page sending forged pongs as fast as the server reads them;
+- ``tokens``: connections trying wrong participant codes until closed, then again;
+- ``idle``: 300 websockets opened and held without a code (most refused at the handshake).
+
+Per window: the two participants' game loop rate and step interval (as ``server`` measures
+them), and what the abuser got done. The children share the host's cores with the server, as
+a remote abuser would not: the figures are an upper bound on the harm.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import random
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from study_server.bench import Row, summarize
+from study_server.bench.page_client import PageClient
+from study_server.bench.server import bench_protocol
+from study_server.server.game_loop import RealClock
+from study_server.server.protocol import load_protocol
+from study_server.server.storage import ParticipantStore
+
+KINDS = ("big", "pongs", "tokens", "idle")
+BIG_BYTES = 40 << 20
+IDLE_CONNECTIONS = 300
+
+
+def measure(cfg) -> list[Row]:
+    torch.set_num_threads(1)  # as the server runs
+    seconds = 4.0 if cfg.quick else 10.0
+    with tempfile.TemporaryDirectory(prefix="bench-abuse-") as d:
+        return run(Path(d), seconds)
+
+
+def run(tmp: Path, seconds: float) -> list[Row]:
+    from study_server.web.app import StudyApp
+
+    protocol = load_protocol(bench_protocol(tmp))
+    store = ParticipantStore(tmp / "participants")
+    tokens = [store.create(protocol)[1] for _ in range(3)]
+    quiet = logging.getLogger("study_server.web")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)  # thousands of refusals: counted below, not printed
+    app = StudyApp(protocol, store, host="127.0.0.1", port=0)
+    players = _child("players", app.url(), tokens[0], tokens[1])
+    windows: list[tuple[str, float, float, dict]] = []
+    try:
+        sessions = [_wait(lambda t=t: app.registry.get(t), 120) for t in tokens[:2]]
+        _wait(lambda: all((s.view().block_index or 0) >= 1 for s in sessions), 180)
+        for kind in ("none", *KINDS, "all"):
+            abuser = None
+            if kind != "none":
+                abuser = _child("abuser", app.url(), tokens[2], kind, str(seconds + 1.0))
+                time.sleep(0.5)  # under way
+            refused = dict(app.gate.refused)
+            t0 = RealClock().now()
+            time.sleep(seconds)
+            t1 = RealClock().now()
+            got: dict = {}
+            if abuser is not None:
+                out, _ = abuser.communicate(timeout=120)
+                got = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+            got["refused"] = {k: v - refused.get(k, 0) for k, v in app.gate.refused.items()}
+            windows.append((kind, t0, t1, got))
+    finally:
+        players.kill()
+        players.wait()
+        app.stop()  # closes the sessions: their last episodes join loop_stats
+        quiet.setLevel(level)
+    load = os.getloadavg()[0]
+    rows = []
+    for kind, t0, t1, got in windows:
+        intervals = []
+        for s in sessions:
+            for r in s.loop_stats:
+                st = r.step_times[(r.step_times >= t0) & (r.step_times < t1)]
+                intervals.append(np.diff(st))
+        iv = np.concatenate(intervals) if intervals else np.zeros(0)
+        who = "no abuse" if kind == "none" else f"abuse: {kind}"
+        hz = len(iv) / float(iv.sum()) if len(iv) else float("nan")
+        note = f"{len(iv)} intervals, {int((iv > 0.04).sum())} > 40 ms; " + _what(got)
+        if kind == "none":
+            note += f"; load average {load:.1f} on {os.cpu_count()} cores"
+        rows.append(Row("abuse", f"2 participants' loop rate, {who}", "Hz", hz, None, note))
+        rows.append(summarize("abuse", f"2 participants' step interval, {who}", iv))
+    return rows
+
+
+def _what(got: dict) -> str:
+    parts = [f"{k} {v}" for k, v in got.items() if k != "refused" and v]
+    parts += [f"refused {k} {v}" for k, v in got.get("refused", {}).items() if v]
+    return ", ".join(parts) or "no abuser"
+
+
+def _wait(pred, timeout: float):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise TimeoutError(f"abuse bench: timed out after {timeout:.0f} s")
+
+
+def _child(*args: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "study_server.bench.abuse", *args]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+
+
+# ---------------------------------------------------------------- the child processes
+
+
+async def _players(url: str, *tokens: str) -> None:
+    async def one(token: str) -> None:
+        c = await PageClient(url, token).connect()
+        await asyncio.wait_for(c.attached.wait(), 60)
+        await c.click("I agree", timeout=120)
+        await c.click("Start practice", timeout=120)
+        await c.play(asyncio.Event())
+
+    await asyncio.gather(*(one(t) for t in tokens))
+
+
+async def _abuser(url: str, token: str, kind: str, seconds: float) -> dict[str, int]:
+    end = time.monotonic() + seconds
+    got = dict.fromkeys(("big", "pongs", "tokens", "idle", "idle_refused"), 0)
+
+    async def big() -> None:
+        blob = b"\0" * BIG_BYTES
+        while time.monotonic() < end:
+            try:
+                c = await PageClient(url, None).connect()
+                await c.ws.send(blob)
+                await asyncio.wait_for(c.closed.wait(), 10)
+            except Exception:
+                await asyncio.sleep(0.05)  # refused at the handshake, or closed mid-send
+            got["big"] += 1
+
+    async def pongs() -> None:
+        c = await PageClient(url, token, answer_pings=False).connect()
+        await asyncio.wait_for(c.attached.wait(), 30)
+        while time.monotonic() < end and not c.closed.is_set():
+            await c.send("pong", sent=time.time() * 1e3 - 1.0)
+            got["pongs"] += 1
+
+    async def tokens() -> None:
+        while time.monotonic() < end:
+            try:
+                c = await PageClient(url, f"wrong-{random.random()}").connect()
+                await asyncio.wait_for(c.attached.wait(), 10)
+                while not c.closed.is_set() and time.monotonic() < end:
+                    await c.send("hello", token=f"wrong-{random.random()}")
+                    got["tokens"] += 1
+                    await asyncio.sleep(0.0025)  # 400 tries a second
+            except Exception:
+                await asyncio.sleep(0.05)
+
+    async def idle() -> None:
+        held = []
+        for _ in range(IDLE_CONNECTIONS):
+            if time.monotonic() > end:
+                break
+            try:
+                held.append(await PageClient(url, None).connect())
+                got["idle"] += 1
+            except Exception:
+                got["idle_refused"] += 1
+        await asyncio.sleep(max(0.0, end - time.monotonic()))
+
+    jobs = {"big": big, "pongs": pongs, "tokens": tokens, "idle": idle}
+    chosen = KINDS if kind == "all" else (kind,)
+    await asyncio.gather(*(jobs[k]() for k in chosen), return_exceptions=True)
+    return got
+
+
+def main(argv: list[str]) -> None:
+    role, url, *rest = argv
+    if role == "players":
+        asyncio.run(_players(url, *rest))
+    else:
+        token, kind, seconds = rest
+        print(json.dumps(asyncio.run(_abuser(url, token, kind, float(seconds)))), flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
