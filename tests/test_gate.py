@@ -203,6 +203,22 @@ def test_connections_without_a_valid_code_are_capped_and_get_no_thread(protocol,
         asyncio.run(main())
 
 
+def test_one_address_may_open_only_so_many_websockets_a_minute(protocol, tmp_path):
+    with gate_app(protocol, tmp_path / "participants", max_connects_per_min=3) as app:
+
+        async def main():
+            pages = [await PageClient(app.url(), None).connect() for _ in range(3)]
+            await pages.pop().close()  # closing one gives no new try: the minute does
+            with pytest.raises(InvalidStatus) as refused:
+                await PageClient(app.url(), None).connect()
+            assert refused.value.response.status_code == 429
+            assert dict(app.gate.refused) == {"rate": 1}
+            for c in pages:
+                await c.close()
+
+        asyncio.run(main())
+
+
 def test_wrong_codes_close_the_connection_after_the_limit(protocol, tmp_path, caplog):
     data = tmp_path / "participants"
     ParticipantStore(data).create(protocol)

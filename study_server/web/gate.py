@@ -9,6 +9,7 @@ server's opening handshake (websockets' ``process_request``) and in its message 
   ``serve --base-url`` and this machine's own names (localhost, 127.0.0.1, [::1]) at the port
   served; a specific ``--host`` address counts too. A handshake without an ``Origin`` comes from
   no browser (a script can forge any value), so it is let through;
+- one address may open at most ``max_connects_per_min`` websockets a minute (429 beyond);
 - at most ``max_unauthenticated`` websockets may be open at once without having presented a
   valid participant code; a new one beyond that is refused (503) at the handshake, before viser
   builds a client (or the app a worker thread) for it. A page counts until its code is accepted
@@ -81,9 +82,14 @@ class GateLimits:
     closed. A page sends a few (a key change, a report a second, two pongs a second in play);
     each costs the event loop every page shares, so a flood would slow the others' games."""
 
+    max_connects_per_min: int = 20
+    """New websockets one address may open per minute, as many at once; beyond it a new one is
+    refused at the handshake. A page opens one per load or reconnect (behind the TLS proxy the
+    address is its X-Forwarded-For); each costs the event loop a new client's setup."""
+
     def __post_init__(self) -> None:
         for name in ("max_message_kb", "max_unauthenticated", "max_token_tries",
-                     "max_messages_per_s"):  # fmt: skip
+                     "max_messages_per_s", "max_connects_per_min"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
 
@@ -155,6 +161,27 @@ class OriginPolicy:
         return scheme in ("http", "https") and name in names and got_port == port
 
 
+class Bucket:
+    """A token bucket: ``rate`` takes a second on average, ``burst`` at once."""
+
+    def __init__(self, rate: float, burst: float):
+        self.rate, self.burst = rate, burst
+        self.tokens, self.at = burst, time.monotonic()
+
+    def take(self) -> bool:
+        now = time.monotonic()
+        self.tokens = min(self.burst, self.tokens + (now - self.at) * self.rate)
+        self.at = now
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
+
+    def idle(self) -> bool:
+        """Full again: it can be forgotten (a new one is the same)."""
+        return self.tokens + (time.monotonic() - self.at) * self.rate >= self.burst
+
+
 class Gate:
     """The server's door: the handshake hook, the unauthenticated-connection cap, the message
     limit and the wrong-code limit; ``refused`` counts every refusal by kind."""
@@ -168,6 +195,7 @@ class Gate:
         self._pending: set[ServerConnection] = set()  # open, no valid code yet
         self._by_client: dict[int, ServerConnection] = {}
         self._tries: Counter[int] = Counter()
+        self._peers: dict[str, Bucket] = {}  # address -> its new-connection budget
         self._lock = threading.Lock()
         self._hooked = 0
         self._logged: dict[str, tuple[float, int]] = {}  # kind -> (last line, left out since)
@@ -222,6 +250,11 @@ class Gate:
             self._refuse("origin", f"websocket from {peer} refused: origin {origin!r} is not "
                          "the study's address (serve --base-url)")  # fmt: skip
             return connection.respond(http.HTTPStatus.FORBIDDEN, "Origin not allowed.\n")
+        if not self._may_connect(peer):
+            self._refuse("rate", f"websocket from {peer} refused: more than "
+                         f"{self.limits.max_connects_per_min} a minute from this address "
+                         "(serve --max-connects-per-min)")  # fmt: skip
+            return connection.respond(http.HTTPStatus.TOO_MANY_REQUESTS, "Too many connections.\n")
         with self._lock:
             full = len(self._pending) >= self.limits.max_unauthenticated
             if not full:
@@ -235,18 +268,23 @@ class Gate:
         connection.recv = self._metered(connection, peer)  # type: ignore[method-assign]
         return None
 
+    def _may_connect(self, peer: str) -> bool:
+        per_min = self.limits.max_connects_per_min
+        with self._lock:
+            if len(self._peers) > 10_000:  # many addresses: forget those that are quiet again
+                self._peers = {k: b for k, b in self._peers.items() if not b.idle()}
+            bucket = self._peers.setdefault(peer, Bucket(per_min / 60.0, per_min))
+            return bucket.take()
+
     def _metered(self, connection: ServerConnection, peer: str) -> Callable:
         """``connection.recv`` with a token bucket: ``max_messages_per_s``, 2 s of burst."""
         recv = connection.recv
         rate = float(self.limits.max_messages_per_s)
-        state = [2 * rate, time.monotonic()]  # tokens left, when counted
+        bucket = Bucket(rate, 2 * rate)
 
         async def metered(*args: Any, **kwargs: Any) -> Any:
             message = await recv(*args, **kwargs)
-            now = time.monotonic()
-            state[0] = min(2 * rate, state[0] + (now - state[1]) * rate) - 1.0
-            state[1] = now
-            if state[0] >= 0:
+            if bucket.take():
                 return message
             self._refuse("flood", f"websocket from {peer} closed: more than "
                          f"{rate:g} messages a second (serve --max-messages-per-s)")  # fmt: skip
@@ -330,9 +368,12 @@ logging.getLogger("websockets.server").addFilter(_NoRejectionLines())
 
 
 def _peer(connection: ServerConnection, request: Request) -> str:
-    """Who knocked: the proxy's X-Forwarded-For when one is in front, else the socket's peer."""
-    forwarded = request.headers.get("X-Forwarded-For")
-    if forwarded:
-        return forwarded.split(",")[0].strip()[:64]
+    """Who knocked: the socket's peer, or the X-Forwarded-For of a proxy on this machine (the TLS
+    proxy in front: docs/deployment.md; from anywhere else the header is anyone's word)."""
     address = connection.remote_address
-    return str(address[0]) if address else "?"
+    peer = str(address[0]) if address else "?"
+    forwarded = request.headers.get("X-Forwarded-For")
+    if forwarded and is_loopback(peer):
+        # nginx appends the address it saw last ($proxy_add_x_forwarded_for).
+        return forwarded.split(",")[-1].strip()[:64]
+    return peer
