@@ -207,12 +207,19 @@ def test_one_address_may_open_only_so_many_websockets_a_minute(protocol, tmp_pat
     with gate_app(protocol, tmp_path / "participants", max_connects_per_min=3) as app:
 
         async def main():
-            pages = [await PageClient(app.url(), None).connect() for _ in range(3)]
+            # As through the TLS proxy (on this machine, so its X-Forwarded-For is believed).
+            far = "203.0.113.7"
+            pages = [await PageClient(app.url(), None, forwarded_for=far).connect()]
+            pages += [await PageClient(app.url(), None, forwarded_for=far).connect()]
+            pages += [await PageClient(app.url(), None, forwarded_for=far).connect()]
             await pages.pop().close()  # closing one gives no new try: the minute does
             with pytest.raises(InvalidStatus) as refused:
-                await PageClient(app.url(), None).connect()
+                await PageClient(app.url(), None, forwarded_for=far).connect()
             assert refused.value.response.status_code == 429
             assert dict(app.gate.refused) == {"rate": 1}
+            # Another address, and this machine's own pages, are not held back by it.
+            pages.append(await PageClient(app.url(), None, forwarded_for="198.51.100.2").connect())
+            pages += [await PageClient(app.url(), None).connect() for _ in range(4)]
             for c in pages:
                 await c.close()
 

@@ -12,6 +12,9 @@ without abuse, then one per kind of abuse from another child process, then all a
 - ``tokens``: connections trying wrong participant codes until closed, then again;
 - ``idle``: 300 websockets opened and held without a code (most refused at the handshake).
 
+The abuser comes from a remote address through the TLS proxy (an X-Forwarded-For header from
+this machine), a new one per window; the players from this machine.
+
 Per window: the two participants' game loop rate and step interval (as ``server`` measures
 them), and what the abuser got done. The children share the host's cores with the server, as
 a remote abuser would not: the figures are an upper bound on the harm.
@@ -43,6 +46,9 @@ from study_server.server.storage import ParticipantStore
 KINDS = ("big", "pongs", "tokens", "idle")
 BIG_BYTES = 40 << 20
 IDLE_CONNECTIONS = 300
+# The abuser is a remote address behind the TLS proxy, a new one per window (documentation
+# addresses, RFC 5737); the players connect from this machine.
+FAR = "203.0.113.{}"
 
 
 def measure(cfg) -> list[Row]:
@@ -67,10 +73,11 @@ def run(tmp: Path, seconds: float) -> list[Row]:
     try:
         sessions = [_wait(lambda t=t: app.registry.get(t), 120) for t in tokens[:2]]
         _wait(lambda: all((s.view().block_index or 0) >= 1 for s in sessions), 180)
-        for kind in ("none", *KINDS, "all"):
+        for i, kind in enumerate(("none", *KINDS, "all")):
             abuser = None
             if kind != "none":
-                abuser = _child("abuser", app.url(), tokens[2], kind, str(seconds + 1.0))
+                far = FAR.format(i)
+                abuser = _child("abuser", app.url(), tokens[2], kind, str(seconds + 1.0), far)
                 time.sleep(0.5)  # under way
             refused = dict(app.gate.refused)
             t0 = RealClock().now()
@@ -141,7 +148,7 @@ async def _players(url: str, *tokens: str) -> None:
     await asyncio.gather(*(one(t) for t in tokens))
 
 
-async def _abuser(url: str, token: str, kind: str, seconds: float) -> dict[str, int]:
+async def _abuser(url: str, token: str, kind: str, seconds: float, far: str) -> dict[str, int]:
     end = time.monotonic() + seconds
     got = dict.fromkeys(("big", "pongs", "tokens", "idle", "idle_refused"), 0)
 
@@ -149,7 +156,7 @@ async def _abuser(url: str, token: str, kind: str, seconds: float) -> dict[str, 
         blob = b"\0" * BIG_BYTES
         while time.monotonic() < end:
             try:
-                c = await PageClient(url, None).connect()
+                c = await PageClient(url, None, forwarded_for=far).connect()
                 await c.ws.send(blob)
                 await asyncio.wait_for(c.closed.wait(), 10)
             except Exception:
@@ -157,7 +164,7 @@ async def _abuser(url: str, token: str, kind: str, seconds: float) -> dict[str, 
             got["big"] += 1
 
     async def pongs() -> None:
-        c = await PageClient(url, token, answer_pings=False).connect()
+        c = await PageClient(url, token, answer_pings=False, forwarded_for=far).connect()
         await asyncio.wait_for(c.attached.wait(), 30)
         while time.monotonic() < end and not c.closed.is_set():
             await c.send("pong", sent=time.time() * 1e3 - 1.0)
@@ -166,7 +173,7 @@ async def _abuser(url: str, token: str, kind: str, seconds: float) -> dict[str, 
     async def tokens() -> None:
         while time.monotonic() < end:
             try:
-                c = await PageClient(url, f"wrong-{random.random()}").connect()
+                c = await PageClient(url, f"wrong-{random.random()}", forwarded_for=far).connect()
                 await asyncio.wait_for(c.attached.wait(), 10)
                 while not c.closed.is_set() and time.monotonic() < end:
                     await c.send("hello", token=f"wrong-{random.random()}")
@@ -181,7 +188,7 @@ async def _abuser(url: str, token: str, kind: str, seconds: float) -> dict[str, 
             if time.monotonic() > end:
                 break
             try:
-                held.append(await PageClient(url, None).connect())
+                held.append(await PageClient(url, None, forwarded_for=far).connect())
                 got["idle"] += 1
             except Exception:
                 got["idle_refused"] += 1
@@ -198,8 +205,8 @@ def main(argv: list[str]) -> None:
     if role == "players":
         asyncio.run(_players(url, *rest))
     else:
-        token, kind, seconds = rest
-        print(json.dumps(asyncio.run(_abuser(url, token, kind, float(seconds)))), flush=True)
+        token, kind, seconds, far = rest
+        print(json.dumps(asyncio.run(_abuser(url, token, kind, float(seconds), far))), flush=True)
 
 
 if __name__ == "__main__":

@@ -76,12 +76,15 @@ class PageClient:
         origin: str | None = None,
         answer_pings: bool = True,
         confirm_breaks: bool = True,
+        forwarded_for: str | None = None,
     ):
         self.url = url
         self.token = token  # None: never say hello (an idle page)
         self.origin = origin
         self.answer_pings = answer_pings
         self.confirm_breaks = confirm_breaks
+        # As if through the TLS proxy on the server's machine, for a page at this address.
+        self.headers = {"X-Forwarded-For": forwarded_for} if forwarded_for else None
         self.ws: ClientConnection | None = None
         self.uuid: str | None = None
         self.seq = 0
@@ -103,6 +106,7 @@ class PageClient:
             max_size=None,
             compression=None,
             open_timeout=open_timeout,
+            additional_headers=self.headers,
         )
         self._reader = asyncio.create_task(self._read())
         # viser makes a client of a connection (and runs the app's connect callback) on its

@@ -85,7 +85,8 @@ class GateLimits:
     max_connects_per_min: int = 20
     """New websockets one address may open per minute, as many at once; beyond it a new one is
     refused at the handshake. A page opens one per load or reconnect (behind the TLS proxy the
-    address is its X-Forwarded-For); each costs the event loop a new client's setup."""
+    address is its X-Forwarded-For; this machine's own pages are not limited); each costs the
+    event loop a new client's setup."""
 
     def __post_init__(self) -> None:
         for name in ("max_message_kb", "max_unauthenticated", "max_token_tries",
@@ -269,6 +270,8 @@ class Gate:
         return None
 
     def _may_connect(self, peer: str) -> bool:
+        if is_loopback(peer):  # this machine's own browser (a proxy's clients come with XFF)
+            return True
         per_min = self.limits.max_connects_per_min
         with self._lock:
             if len(self._peers) > 10_000:  # many addresses: forget those that are quiet again
