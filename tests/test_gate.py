@@ -9,6 +9,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import subprocess
+import sys
 import threading
 import time
 
@@ -285,3 +287,16 @@ def test_the_address_served_is_checked_and_warned_about():
     assert exposure("127.0.0.1", "https://study.example.org") is None
     assert "plain http" in exposure("0.0.0.0", "http://192.168.1.20:8080")
     assert exposure("0.0.0.0", "https://study.example.org") is None  # TLS in front
+
+
+def test_serve_on_every_interface_needs_a_base_url(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "study_server.cli", "serve", "--host", "0.0.0.0", "--port", "0",
+         "--data", str(tmp_path / "participants")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode != 0
+    assert out.stderr.strip().splitlines() == [
+        "error: --host 0.0.0.0 needs --base-url, the address participants open (as in "
+        "`participant new --base-url`): a page's origin is checked against it"
+    ]

@@ -578,12 +578,12 @@ class ServeConfig:
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
         try:
-            protocol = load_protocol(self.protocol, allow_outside=self.allow_outside_paths)
-        except ProtocolError as e:  # the same one line as `participant new`
-            raise SystemExit(f"error: {e}") from None
-        try:
             check_serve_address(self.host, self.base_url)
         except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
+        try:
+            protocol = load_protocol(self.protocol, allow_outside=self.allow_outside_paths)
+        except ProtocolError as e:  # the same one line as `participant new`
             raise SystemExit(f"error: {e}") from None
         lock = check_lock(self.lock, protocol) if self.lock is not None else None
         store = ParticipantStore(self.data)
