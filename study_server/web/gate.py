@@ -184,8 +184,9 @@ class Bucket:
 
 
 class Gate:
-    """The server's door: the handshake hook, the unauthenticated-connection cap, the message
-    limit and the wrong-code limit; ``refused`` counts every refusal by kind."""
+    """The server's door: the handshake hook (origin, connections per address, the cap on those
+    without a valid code), the message size and rate limits and the wrong-code limit;
+    ``refused`` counts every refusal by kind."""
 
     def __init__(self, limits: GateLimits, policy: OriginPolicy):
         self.limits = limits
@@ -248,7 +249,8 @@ class Gate:
         peer = _peer(connection, request)
         origin = request.headers.get("Origin")
         if not self.policy.allows(origin, self.port):
-            self._refuse("origin", f"websocket from {peer} refused: origin {origin!r} is not "
+            shown = origin if origin is None or len(origin) <= 100 else origin[:100] + "..."
+            self._refuse("origin", f"websocket from {peer} refused: origin {shown!r} is not "
                          "the study's address (serve --base-url)")  # fmt: skip
             return connection.respond(http.HTTPStatus.FORBIDDEN, "Origin not allowed.\n")
         if not self._may_connect(peer):
