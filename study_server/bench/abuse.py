@@ -16,8 +16,8 @@ The abuser comes from a remote address through the TLS proxy (an X-Forwarded-For
 this machine), a new one per window; the players from this machine.
 
 Per window: the two participants' game loop rate and step interval (as ``server`` measures
-them), and what the abuser got done. The children share the host's cores with the server, as
-a remote abuser would not: the figures are an upper bound on the harm.
+them), and what the abuser got done. The children share the host's cores with the server (at
+the lowest priority), as a remote abuser would not: the figures are an upper bound on the harm.
 """
 
 from __future__ import annotations
@@ -130,8 +130,10 @@ def _wait(pred, timeout: float):
 
 
 def _child(*args: str) -> subprocess.Popen:
+    """A client process at the lowest CPU priority: the clients stand for other machines, so
+    their own work should take as little as it can from the server's cores."""
     cmd = [sys.executable, "-m", "study_server.bench.abuse", *args]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(19))
 
 
 # ---------------------------------------------------------------- the child processes
