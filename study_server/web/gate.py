@@ -198,6 +198,7 @@ class Gate:
         self._by_client: dict[int, ServerConnection] = {}
         self._tries: Counter[int] = Counter()
         self._peers: dict[str, Bucket] = {}  # address -> its new-connection budget
+        self._watching: set[asyncio.Task] = set()
         self._lock = threading.Lock()
         self._hooked = 0
         self._logged: dict[str, tuple[float, int]] = {}  # kind -> (last line, left out since)
@@ -267,7 +268,9 @@ class Gate:
                          f"{self.limits.max_unauthenticated} open without a valid participant "
                          "code (serve --max-unauthenticated)")  # fmt: skip
             return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "Server busy.\n")
-        connection.loop.create_task(self._watch(connection, peer))
+        task = connection.loop.create_task(self._watch(connection, peer))
+        self._watching.add(task)  # the loop keeps only a weak reference to a task
+        task.add_done_callback(self._watching.discard)
         connection.recv = self._metered(connection, peer)  # type: ignore[method-assign]
         return None
 
