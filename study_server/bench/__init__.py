@@ -1,8 +1,7 @@
 """`study-server bench`: every speed figure the project promises, measured side by side in one run.
 
-Each section module (``sim``, ``dqn``, ``server``, ``browser``, ``sweep``, ``monitor``, ``abuse``) has
-``measure(cfg) -> list[Row]``; this module times nothing itself, it only runs the sections and
-prints one table.
+Each section module (one per name in ``SECTIONS``) has ``measure(cfg) -> list[Row]``; this module
+times nothing itself, it only runs the sections and prints one table.
 """
 
 from __future__ import annotations
