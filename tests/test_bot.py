@@ -5,10 +5,16 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
-from test_session import full_pilot, smoke_protocol
+from test_resume import wait_event
+from test_session import REPO, full_pilot, smoke_protocol
 
 from study_server.server.bot import BotConfig
 from study_server.server.commands import export_rows
@@ -113,3 +119,51 @@ def test_the_analysis_names_the_code_that_ran_the_sessions(bots):
     assert {p.pid for p in ds.included} >= {r.participant_id for r in results}
     for p in ds.included:
         assert p.session_code_versions == (code_version(),)
+
+
+def test_a_killed_bot_is_picked_up_by_the_next_run(tmp_path):
+    """SIGKILL mid-episode leaves the bot's participant playing; the same command run again goes
+    on with that participant (the cut-off episode replayed) to the end instead of creating a new
+    one. A bot with another seed is another scripted person: it does not take it; --no-resume
+    always starts afresh."""
+    protocol = smoke_protocol(tmp_path)
+    fp = full_pilot(tmp_path)
+    data = tmp_path / "participants"
+    cmd = [
+        sys.executable, "-m", "study_server.server.bot", "--pilot", "laggy", "--protocol",
+        str(protocol), "--data", str(data), "--full-pilot", str(fp),
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        [*cmd, "--realtime"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    pdir = data / "P001"
+    try:
+        wait_event(pdir, lambda e: e.get("episode_key") == "b1e01a1", proc)
+        time.sleep(0.4)  # mid-episode: 60 steps take 1.2 s at 50 Hz
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    store = ParticipantStore(data)
+    assert store.status("P001") == "playing"
+
+    other = BotConfig(pilot="laggy", protocol=str(protocol), data=str(data), full_pilot=str(fp),
+                      seed=1).run()  # fmt: skip
+    assert (other.participant_id, other.resumed) == ("P002", False)
+
+    again = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "participant P001 (resumed)" in again.stdout
+    assert store.status("P001") == "done"
+    events = read_events(pdir)
+    assert [(e["episode_key"], e["reason"]) for e in events if e["type"] == "episode_aborted"] == [
+        ("b1e01a1", "server_restart")
+    ]
+    ends = [e["episode_key"] for e in events if e["type"] == "episode_end"]
+    assert ends == ["b0e01a1", "b0e02a1", "b1e01a2", "b1e02a1", "b2e01a1", "b2e02a1"]
+    assert sorted(p.name for p in data.glob("P*")) == ["P001", "P002"]
+
+    fresh = BotConfig(pilot="laggy", protocol=str(protocol), data=str(data), full_pilot=str(fp),
+                      resume=False).run()  # fmt: skip
+    assert (fresh.participant_id, fresh.resumed) == ("P003", False)
+    created = read_events(data / "P003")[0]
+    assert created["created_by"] == {"command": "bot", "pilot": "laggy", "seed": 0}

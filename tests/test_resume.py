@@ -5,6 +5,7 @@ Also: a crash between an episode's end and its fine-tune, and the registry's tok
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import subprocess
@@ -232,3 +233,69 @@ def test_registry_one_session_per_token_and_rebuild_from_disk(tmp_path):
         assert s2 is not s and s2.view().phase == Phase.INSTRUCTIONS
     finally:
         fresh.close_all()
+
+
+def test_a_released_session_reopened_by_its_link_resumes_where_it_was(tmp_path):
+    """No page for ``release_after_s`` in a copilot block's break: the registry lets the session
+    go (copilots, threads); the participant's link rebuilds it from disk in the same break (the
+    same episode and attempt, nothing aborted) with the copilot exactly as it was: every later
+    episode and fine-tune is bit-identical to a run never released."""
+    protocol_path = smoke_protocol(tmp_path)
+    fp = full_pilot(tmp_path)
+
+    def run(data: Path, release: bool) -> tuple[Path, list]:
+        protocol = load_protocol(protocol_path)
+        store = ParticipantStore(data)
+        _, token = store.create(protocol)  # P001 in both folders: the same seeds and order
+        registry = SessionRegistry(
+            store, protocol, clock_factory=AcceleratedClock, release_after_s=0.2
+        )
+        s = registry.get(token, keys=PilotKeys(make_pilot("noop", fp, seed=0)))
+        unsubscribe = s.add_listener(lambda kind, payload: None)  # the page
+        views = []
+        try:
+            s.accept_consent()
+            s.finish_instructions()
+            for _ in range(3):  # practice x 2 and the first copilot's first episode
+                wait_for(s, lambda v: v.can_start)
+                n = len(s.outcomes())
+                s.press_start()
+                wait_for(s, lambda v, n=n: len(s.outcomes()) > n and v.can_start)
+            views.append(s.view())
+            if release:
+                unsubscribe()  # the page is gone and does not come back in time
+                wait_for(s, lambda v: registry.live() == [], page=False)
+                s = registry.get(token, keys=PilotKeys(make_pilot("noop", fp, seed=0)))
+                s.add_listener(lambda kind, payload: None)  # the link opened again
+                views.append(wait_for(s, lambda v: v.can_start))
+            drive(s, np.random.default_rng(0), timeout_s=120)
+        finally:
+            registry.close_all()
+        return data / "P001", views
+
+    pdir, views = run(tmp_path / "released", release=True)
+    ref, _ = run(tmp_path / "reference", release=False)
+    before, after = views
+    same = ("phase", "block_index", "episode", "plan_episode", "last_outcome", "copilot_label")
+    assert [getattr(after, k) for k in same] == [getattr(before, k) for k in same]
+    assert (after.block_index, after.episode) == (1, 2)
+    events = read_events(pdir)
+    released = [e for e in events if e["type"] == "released"]
+    assert [(e["reason"], e["phase"]) for e in released] == [
+        ("unattended", "break"),
+        ("ended", "done"),
+    ]
+    assert not any(e["type"] == "episode_aborted" for e in events)
+
+    def played(p: Path) -> list:
+        evs = read_events(p)
+        ends = [
+            (e["episode_key"], e["steps"], e["return"]) for e in evs if e["type"] == "episode_end"
+        ]
+        tunes = [(e["episode_key"], e["checkpoint_sha256"], e["learner_state_sha256"], e["loss"])
+                 for e in evs if e["type"] == "finetune"]  # fmt: skip
+        return ends, tunes, json.loads((p / "survey.json").read_text())["answers"]
+
+    assert played(pdir) == played(ref)
+    for e in (e for e in read_events(ref) if e["type"] == "episode_end"):
+        assert sha256(pdir / e["transitions"]) == sha256(ref / e["transitions"])

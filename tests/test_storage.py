@@ -8,10 +8,12 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
 
+from study_server.server.idle import idle_past_limits
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import (
     EventLog,
@@ -121,11 +123,58 @@ def test_assignment_through_the_store_follows_completions(tmp_path, protocol):
     assert q.id == "P005" and q.protocol_name == "ave_lunar_lander"
 
 
+def append_old(store: ParticipantStore, pid: str, *events: tuple[float, str]) -> None:
+    """Phase events as a session long gone wrote them: (seconds ago, phase)."""
+    now = time.time()
+    with open(store.dir(pid) / "events.jsonl", "a") as f:
+        for i, (ago, phase) in enumerate(events):
+            f.write(json.dumps({"t": now - ago, "seq": 100 + i, "type": "phase", "phase": phase}))
+            f.write("\n")
+
+
+def test_assignment_ignores_a_participant_idle_past_the_limits(tmp_path, protocol):
+    """A participant left in a break longer than max_break_s (their bot or server was killed)
+    will never complete: they no longer count as in progress for the next assignment."""
+    store = ParticipantStore(tmp_path)
+    p1, _ = store.create(protocol)  # link not opened yet: in progress (the limit runs from consent)
+    p2, _ = store.create(protocol)
+    assert p2.order != p1.order
+    away = protocol.max_break_s + 60
+    append_old(store, p2.id, (away + 30, "consent"), (away + 20, "instructions"), (away, "break"))
+    assert store.status(p2.id) == "break" and store.assignment_status(p2.id, protocol) == "idle"
+    # Counted in progress, p2 would tie the orders and the alternation would give p1's order.
+    assert choose_order(protocol, 3, [(p1.order, "new"), (p2.order, "break")]) == p1.order
+    p3, _ = store.create(protocol)
+    assert p3.order == p2.order
+
+
+def test_idle_past_limits_follows_the_session_limits(protocol):
+    now = 1e9
+
+    def phases(*rows):
+        return [{"t": now - ago, "type": "phase", "phase": ph} for ago, ph in rows]
+
+    brk, ses = protocol.max_break_s, protocol.max_session_s
+    assert not idle_past_limits([{"t": now - 2 * ses, "type": "created"}], protocol, now)
+    assert not idle_past_limits(phases((60, "consent"), (30, "break")), protocol, now)
+    assert idle_past_limits(phases((brk + 40, "consent"), (brk + 10, "break")), protocol, now)
+    assert idle_past_limits(phases((brk + 40, "consent"), (brk + 10, "playing")), protocol, now)
+    # A recent heartbeat is the page still there, in the break's own length too.
+    heartbeat = [{"t": now - 30, "type": "heartbeat"}]
+    assert not idle_past_limits(phases((brk + 40, "consent"), (brk + 10, "break")) + heartbeat,
+                                protocol, now)  # fmt: skip
+    # Outside breaks only the whole session's length counts, from consent.
+    assert not idle_past_limits(phases((brk + 40, "consent"), (brk + 10, "survey")), protocol, now)
+    assert idle_past_limits(phases((ses + 10, "consent"), (5, "survey")), protocol, now)
+    assert not idle_past_limits(phases((ses + 10, "consent"), (5, "done")), protocol, now)
+
+
 def test_concurrent_creation_never_collides(tmp_path):
     code = textwrap.dedent(
         f"""
         import sys
-        from study_server.server.protocol import load_protocol
+        from study_server.server.idle import idle_past_limits
+from study_server.server.protocol import load_protocol
         from study_server.server.storage import ParticipantStore
         p = load_protocol({str(SMOKE)!r}, check_files=False)
         store = ParticipantStore(sys.argv[1])

@@ -11,10 +11,18 @@ session, game loop, copilot, fine-tuning and recorder, and leaves the same files
 
 By default the clock is accelerated (no sleeping: a smoke protocol takes seconds); ``--realtime``
 plays at 50 Hz like a person.
+
+A bot killed mid-run leaves its participant unfinished; run again, it goes on with that
+participant (``--resume``, the default), as a person reopening their link would: the same
+session resumed from disk, the episode cut off replayed. Its own participants are those whose
+``created`` event says ``created_by`` this bot command with the same pilot and seed (and the same
+protocol); one being driven by another bot (its lock is held) or away past the protocol's limits
+(``idle.py``) is not taken. ``--no-resume`` always creates a new participant.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import Counter
@@ -27,10 +35,18 @@ import numpy as np
 from study_server.copilot.full_pilot import make_pilot
 from study_server.paths import DATA, FULL_PILOT, SMOKE_PROTOCOL
 from study_server.server.game_loop import AcceleratedClock, PilotKeys, RealClock
-from study_server.server.protocol import ProtocolError, load_protocol
+from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session
-from study_server.server.storage import ParticipantStore
+from study_server.server.storage import (
+    NOT_IN_PROGRESS,
+    ParticipantAbandoned,
+    ParticipantBusy,
+    ParticipantStore,
+    ParticipantWithdrawn,
+)
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -43,10 +59,12 @@ class BotResult:
     outcomes: list[tuple[int, str | None, str]]
     seconds: float
     pdir: Path
+    resumed: bool = False  # went on with this bot's unfinished participant (``--resume``)
 
     def summary(self) -> str:
+        resumed = " (resumed)" if self.resumed else ""
         lines = [
-            f"participant {self.participant_id}: order {' -> '.join(self.order)} "
+            f"participant {self.participant_id}{resumed}: order {' -> '.join(self.order)} "
             f"({', '.join(f'{c} = {lab}' for c, lab in self.labels.items())}), "
             f"{len(self.outcomes)} episodes in {self.seconds:.1f} s, data in {self.pdir}"
         ]
@@ -139,6 +157,9 @@ class BotConfig:
     """The full pilot's checkpoint (laggy, noisy and full degrade or are it)."""
     timeout_s: float = 600.0
     """Give up when the session makes no progress to DONE within this many seconds."""
+    resume: bool = True
+    """Go on with this bot's unfinished participant (same protocol, pilot and seed) if a killed
+    run left one; --no-resume always creates a new participant."""
 
     def run(self) -> BotResult:
         try:
@@ -155,17 +176,22 @@ def run_bot(cfg: BotConfig, *, lock_sha256: str | None = None) -> BotResult:
     t0 = time.perf_counter()
     protocol = load_protocol(cfg.protocol)
     store = ParticipantStore(cfg.data)
-    record, token = store.create(protocol)
     registry = SessionRegistry(
         store,
         protocol,
         clock_factory=RealClock if cfg.realtime else AcceleratedClock,
         lock_sha256=lock_sha256,
     )
-    pilot = make_pilot(cfg.pilot, cfg.full_pilot, cfg.seed)
+    keys = PilotKeys(make_pilot(cfg.pilot, cfg.full_pilot, cfg.seed))
+    mark = {"command": "bot", "pilot": cfg.pilot, "seed": cfg.seed}
     try:
-        session = registry.get(token, keys=PilotKeys(pilot))
-        assert session is not None  # the token was just created
+        session = _resume(store, registry, protocol, mark, keys) if cfg.resume else None
+        resumed = session is not None
+        if session is None:
+            _, token = store.create(protocol, created_by=mark)
+            session = registry.get(token, keys=keys)
+        assert session is not None  # resumed, or the token was just created
+        record = session.record
         drive(session, np.random.default_rng(cfg.seed), cfg.timeout_s)
         outcomes = session.outcomes()
     finally:
@@ -177,7 +203,33 @@ def run_bot(cfg: BotConfig, *, lock_sha256: str | None = None) -> BotResult:
         outcomes=outcomes,
         seconds=time.perf_counter() - t0,
         pdir=store.dir(record.id),
+        resumed=resumed,
     )
+
+
+def _resume(
+    store: ParticipantStore,
+    registry: SessionRegistry,
+    protocol: Protocol,
+    mark: dict,
+    keys: PilotKeys,
+) -> Session | None:
+    """The session of the oldest unfinished participant this bot (``mark``) created under
+    ``protocol`` that no one else drives and that is not away past its limits; None if none."""
+    for record in store.list():
+        if record.protocol_sha256 != protocol.sha256:
+            continue
+        events = store.events(record.id)
+        created = next((e for e in events if e.get("type") == "created"), {})
+        if created.get("created_by") != mark:
+            continue
+        if store.assignment_status(record.id, protocol) in NOT_IN_PROGRESS:
+            continue
+        try:
+            return registry.session_for(record, keys=keys)
+        except (ParticipantBusy, ParticipantWithdrawn, ParticipantAbandoned) as e:
+            log.info("not resuming %s: %s", record.id, e)
+    return None
 
 
 if __name__ == "__main__":  # `python -m study_server.server.bot` = `study-server bot`

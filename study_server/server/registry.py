@@ -4,6 +4,12 @@ A reload of the page (or a second tab) gets the same ``Session`` object back, so
 ever one game loop and one recorder per participant. A fresh server process has no live sessions:
 the first ``get`` rebuilds the participant's ``Session`` from disk (``Session`` reads
 ``events.jsonl`` and resumes where the participant was; see ``session.py``).
+
+A study of hundreds runs in flat memory: a session (its copilots, replay buffers, worker and
+recorder threads: about 110 MB and two threads) is released once it has ended (done, withdrawn,
+abandoned) or no page has followed it for ``release_after_s``, and never while ``busy`` (an
+episode in play, a fine-tune, any job of its worker), so nothing is lost; the next ``get``
+rebuilds it from disk as after a restart. One thread (``session-release``) looks once a second.
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+import time
 from collections.abc import Callable
 
 import torch
@@ -29,6 +36,9 @@ from study_server.server.storage import (
 log = logging.getLogger(__name__)
 
 SWITCH_INTERVAL_S = 0.001
+# A page gone this long (closed, or its connection lost and not back) lets its session go.
+RELEASE_AFTER_S = 120.0
+_RELEASE_POLL_S = 1.0
 
 
 class SessionRegistry:
@@ -41,6 +51,8 @@ class SessionRegistry:
         *,
         clock_factory: Callable[[], Clock] = RealClock,
         lock_sha256: str | None = None,
+        release_after_s: float | None = RELEASE_AFTER_S,
+        on_release: Callable[[str, Session], None] | None = None,
     ):
         self.store = store
         self.protocol = protocol
@@ -50,6 +62,14 @@ class SessionRegistry:
         self.lock_sha256 = lock_sha256
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
+        # None: only ended sessions are released. ``on_release(participant_id, session)`` is
+        # called just before a session is released (the web app lets go of a page showing it).
+        self.release_after_s = release_after_s
+        self.on_release = on_release
+        self._touched: dict[str, float] = {}  # participant id -> last get (monotonic)
+        self._releasing: dict[str, threading.Event] = {}  # set once that session is closed
+        self._closing = threading.Event()
+        self._releaser: threading.Thread | None = None  # started with the first session
         # Acting is one 129-input forward and fine-tuning batch-32 updates: intra-op threads only
         # add synchronisation, and the cores are shared by every session's loop.
         torch.set_num_threads(1)
@@ -90,6 +110,11 @@ class SessionRegistry:
             self.drop(record.id)  # it has let go of the participant; nothing more is recorded
             raise ParticipantAbandoned(f"{record.id}'s session was abandoned")
         with self._lock:
+            releasing = self._releasing.get(record.id)
+        if releasing is not None:  # it holds the participant's lock until it is closed
+            releasing.wait(60.0)
+        with self._lock:
+            self._touched[record.id] = time.monotonic()
             session = self._sessions.get(record.id)
             if session is None:
                 check_event_log(self.store.dir(record.id))  # raises EventLogMissing
@@ -104,6 +129,12 @@ class SessionRegistry:
                     lock_sha256=self.lock_sha256 if protocol is self.protocol else None,
                 )
                 self._sessions[record.id] = session
+                if self._releaser is None or not self._releaser.is_alive():
+                    self._closing.clear()
+                    self._releaser = threading.Thread(
+                        target=self._release_loop, name="session-release", daemon=True
+                    )
+                    self._releaser.start()
             return session
 
     def _protocol_of(self, record: ParticipantRecord) -> Protocol:
@@ -131,10 +162,59 @@ class SessionRegistry:
         """Close and forget one session (the next ``get`` rebuilds it from disk)."""
         with self._lock:
             session = self._sessions.pop(participant_id, None)
+            self._touched.pop(participant_id, None)
         if session is not None:
             session.close()
 
+    def release_due(self) -> list[str]:
+        """Release every session that has ended or has had no page for ``release_after_s``
+        (none that is ``busy``); returns their participant ids."""
+        now = time.monotonic()
+        with self._lock:
+            due = [
+                (pid, s, why)
+                for pid, s in self._sessions.items()
+                if (why := self._release_reason(s, now - self._touched.get(pid, now)))
+            ]
+            for pid, _, _ in due:
+                del self._sessions[pid]
+                self._touched.pop(pid, None)
+                self._releasing[pid] = threading.Event()
+        for pid, session, why in due:
+            try:
+                if self.on_release is not None:
+                    self.on_release(pid, session)
+                session.release(why)
+                log.info("%s: session released (%s)", pid, why)
+            except Exception:  # the next get rebuilds it from disk all the same
+                log.exception("%s: release failed", pid)
+            finally:
+                with self._lock:
+                    self._releasing.pop(pid).set()
+        return [pid for pid, _, _ in due]
+
+    def _release_reason(self, session: Session, since_get_s: float) -> str | None:
+        if session.busy:
+            return None
+        if session.view().phase in (Phase.DONE, *ENDED):
+            return "ended"
+        after = self.release_after_s
+        if after is not None and min(session.unattended_s(), since_get_s) >= after:
+            return "unattended"
+        return None
+
+    def _release_loop(self) -> None:
+        while not self._closing.wait(_RELEASE_POLL_S):
+            try:
+                self.release_due()
+            except Exception:  # never stop releasing because of one bad pass
+                log.exception("session release pass failed")
+
     def close_all(self) -> None:
+        self._closing.set()
+        releaser = self._releaser
+        if releaser is not None and releaser is not threading.current_thread():
+            releaser.join()
         with self._lock:
             sessions, self._sessions = list(self._sessions.values()), {}
         for s in sessions:

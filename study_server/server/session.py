@@ -313,6 +313,9 @@ class Session:
         self._seen_logged: float | None = None  # the last last_seen written to the log
         self._heartbeat_at = time.monotonic()
         self._started_wall = time.time()  # consent (from the log when resumed)
+        self._pending = 0  # worker jobs queued or running (``busy``)
+        self._unattended_since: float | None = time.monotonic()  # no listener since (``release``)
+        self._break_carried_s = 0.0  # the break's length before a ``release`` (``_restore``)
 
         marker = read_withdrawal(self.pdir)
         if marker is not None and marker.get("data_deleted"):
@@ -460,13 +463,47 @@ class Session:
         """Subscribe to ("view", SessionView), ("frame", Frame), ("terrain", Terrain)."""
         with self._lock:
             self._listeners.append(fn)
+            self._unattended_since = None
 
         def unsubscribe() -> None:
             with self._lock:
                 if fn in self._listeners:
                     self._listeners.remove(fn)
+                if not self._listeners and self._unattended_since is None:
+                    self._unattended_since = time.monotonic()
 
         return unsubscribe
+
+    @property
+    def busy(self) -> bool:
+        """An episode in play, a fine-tune, or any worker job queued or running."""
+        with self._lock:
+            return self._pending > 0 or self._phase == Phase.PLAYING
+
+    def unattended_s(self) -> float:
+        """Seconds since the last listener (a page, a bot) unsubscribed; 0 while one listens."""
+        since = self._unattended_since
+        return 0.0 if since is None else time.monotonic() - since
+
+    def release(self, reason: str) -> None:
+        """Let the session go from memory (``SessionRegistry``: it ended, or no page followed it
+        for a while); recorded as ``released`` and closed. Only when not ``busy``: the next
+        session built from the log resumes exactly here (a break goes on counting its length)."""
+        with self._lock:
+            if not self._closed and self._phase not in ENDED:
+                extra = {}
+                if self._phase == Phase.BREAK:
+                    extra["break_s"] = round(self.clock.now() - self._break_since, 3)
+                self.recorder.event(
+                    "released", reason=reason, phase=self._phase.value, **extra,
+                    last_seen=self._seen_for_log(),
+                )  # fmt: skip
+        self.close()
+        # A page may hold this object a while longer (and its threads' cycles wait for the
+        # garbage collector): the big parts go now, the copilots' replay buffers first.
+        for cc in self._copilots.values():
+            cc.discard()
+        self._prepared = None
 
     def close(self, timeout: float = 30.0) -> None:
         """Stop the worker (an episode in progress is recorded as aborted), flush the recorder."""
@@ -486,6 +523,9 @@ class Session:
 
     def wait_idle(self, timeout: float | None = None) -> bool:
         """Block until the worker has no job queued or running (tests and bots)."""
+        if self._closed:  # a closed worker runs nothing more: wait for it to end
+            self._worker.join(timeout)
+            return not self._worker.is_alive()
         done = threading.Event()
         self._jobs.put(("signal", done.set))
         return done.wait(timeout)
@@ -675,6 +715,8 @@ class Session:
     # ------------------------------------------------------------ worker jobs
 
     def _submit(self, job: Callable[[], None]) -> None:
+        with self._lock:
+            self._pending += 1
         self._jobs.put(("job", job))
 
     def _work(self) -> None:
@@ -686,9 +728,9 @@ class Session:
                 continue
             if kind is None:
                 return
-            if kind == "job" and self._stop.is_set():
-                continue  # closing: start no more work (wait_idle signals still fire)
             try:
+                if kind == "job" and self._stop.is_set():
+                    continue  # closing: start no more work (wait_idle signals still fire)
                 job()
             except Exception as e:  # record it; the participant's data so far is safe on disk
                 log.exception("%s: worker job failed", self.participant_id)
@@ -697,6 +739,10 @@ class Session:
                 with self._lock:
                     self._fault = _last_line(e)
                     self._emit_view()
+            finally:
+                if kind == "job":
+                    with self._lock:
+                        self._pending -= 1
 
     def _begin_break(self, pending: PendingFinetune | None) -> None:
         """Entering BREAK: fine-tune (if due), prepare the next episode; the pause runs from
@@ -705,7 +751,8 @@ class Session:
             self._ready = False
             self._training = pending is not None
             self._break_id += 1
-            self._break_since = self.clock.now()
+            self._break_since = self.clock.now() - self._break_carried_s
+            self._break_carried_s = 0.0
             self._shown_at = None
             self._emit_view()
         self._submit(lambda: self._break_job(pending))
@@ -928,6 +975,12 @@ class Session:
         for cc in self._copilots.values():
             pending = cc.restore(events) or pending
         self._draft = draft_answers(events, self.survey_items)
+        last = events[-1]
+        if last.get("type") == "released" and last.get("phase") == Phase.BREAK:
+            # Let go mid-break (``release``): the break limit counts the time away too.
+            away = time.time() - last["t"] if _is_time(last.get("t")) else 0.0
+            before = last.get("break_s")
+            self._break_carried_s = max(0.0, away) + (before if _is_time(before) else 0.0)
         self._resume_phase(phase)
         return pending
 

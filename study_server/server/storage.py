@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from study_server.provenance import atomic_write_bytes, code_version, fsync_dir
+from study_server.server.idle import idle_past_limits
 from study_server.server.protocol import Protocol
 
 log = logging.getLogger(__name__)
@@ -59,6 +60,9 @@ SESSION_LOCK = ".session.lock"
 # and withdrawn.json (when, why, what was deleted) stay: neither says anything about the person.
 PARTICIPANT_DATA = (EVENTS, "session.rrd", "survey.json", "rrd", "transitions", "checkpoints")
 SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
+# Statuses that will never complete, or have: not counted as in progress by assignment. "idle":
+# unfinished and away past the protocol's limits (idle.py; assignment only, never recorded).
+NOT_IN_PROGRESS = ("done", "withdrawn", "abandoned", "idle")
 
 
 # ---------------------------------------------------------------- atomic writes
@@ -413,12 +417,13 @@ def choose_order(
     """The condition order for participant ``number`` given ``others`` as (order, status).
 
     Balanced on completed participants (status "done"): the order with fewer completions wins;
-    a tie goes to the order fewer in-progress participants have (withdrawn and abandoned ones are
-    ignored: they will never complete); a remaining tie alternates with (protocol seed + number).
+    a tie goes to the order fewer in-progress participants have (withdrawn, abandoned and idle
+    ones are ignored: they will never complete); a remaining tie alternates with (protocol seed +
+    number).
     """
     orders = protocol.orders()
     done = Counter(o for o, s in others if s == "done")
-    running = Counter(o for o, s in others if s not in ("done", "withdrawn", "abandoned"))
+    running = Counter(o for o, s in others if s not in NOT_IN_PROGRESS)
     key = {o: (done[o], running[o]) for o in orders}
     best = min(key.values())
     tied = [o for o in orders if key[o] == best]
@@ -443,7 +448,7 @@ def choose_comparison_reversed(
         return False
     same = [(r, s) for o, r, s in others if o == order]
     done = Counter(r for r, s in same if s == "done")
-    running = Counter(r for r, s in same if s not in ("done", "withdrawn"))
+    running = Counter(r for r, s in same if s not in NOT_IN_PROGRESS)
     key = {r: (done[r], running[r]) for r in (False, True)}
     best = min(key.values())
     tied = [r for r in (False, True) if key[r] == best]
@@ -479,17 +484,22 @@ class ParticipantStore:
             return []
         return sorted(int(m.group(1)) for p in self.root.iterdir() if (m := PID_RE.match(p.name)))
 
-    def create(self, protocol: Protocol) -> tuple[ParticipantRecord, str]:
+    def create(
+        self, protocol: Protocol, created_by: dict | None = None
+    ) -> tuple[ParticipantRecord, str]:
         """A new participant with its order assigned; returns (record, secret token).
 
-        The token is shown once (in the link) and only its sha256 is stored.
+        The token is shown once (in the link) and only its sha256 is stored. ``created_by``: who
+        made it, when not ``participant new`` (``bot`` writes its pilot and seed, to find its
+        own participants again); recorded in the ``created`` event.
         """
         with self._locked():
             numbers = self._numbers()
             number = (numbers[-1] + 1) if numbers else 1
             pid = f"P{number:03d}"
             mine = [r for r in self.list() if r.protocol_name == protocol.name]
-            statuses = {r.id: self.status(r.id) for r in mine}
+            now = time.time()
+            statuses = {r.id: self.assignment_status(r.id, protocol, now) for r in mine}
             order = choose_order(protocol, number, [(r.order, statuses[r.id]) for r in mine])
             reversed_ = choose_comparison_reversed(
                 protocol,
@@ -528,6 +538,7 @@ class ParticipantStore:
                 protocol_sha256=protocol.sha256,
                 protocol_name=protocol.name,
                 code_version=record.code_version,
+                **({"created_by": created_by} if created_by is not None else {}),
             )
             events.close()
             return record, token
@@ -639,6 +650,15 @@ class ParticipantStore:
     def status(self, pid: str) -> str:
         """ "withdrawn", or derived from events.jsonl: "new", "consent", ..., "done"."""
         return participant_status(self.dir(pid), self.events(pid))
+
+    def assignment_status(self, pid: str, protocol: Protocol, now: float | None = None) -> str:
+        """``status``, or "idle" for an unfinished participant away past ``protocol``'s limits
+        (``idle.idle_past_limits``): what balanced assignment counts them as."""
+        events = self.events(pid)
+        status = participant_status(self.dir(pid), events)
+        if status not in NOT_IN_PROGRESS and idle_past_limits(events, protocol, now):
+            return "idle"
+        return status
 
     def withdrawal(self, pid: str) -> dict | None:
         """The content of ``withdrawn.json`` (None: not withdrawn)."""

@@ -44,7 +44,7 @@ import viser
 from study_server.paths import DATA, STUDY_PROTOCOL, WEB_ASSETS
 from study_server.server.lock import check_lock
 from study_server.server.protocol import Protocol, ProtocolError, checks_help, load_protocol
-from study_server.server.registry import SessionRegistry
+from study_server.server.registry import RELEASE_AFTER_S, SessionRegistry
 from study_server.server.session import ENDED, Phase, Session
 from study_server.server.storage import (
     PID_RE,
@@ -422,6 +422,15 @@ class ClientApp:
             self.bridge.remember_token(code)
         return self._attach(code)
 
+    def let_go(self, session: Session) -> None:
+        """The registry released ``session`` (it ended): stop following it, leave the page as it
+        is (a reload rebuilds the session from disk)."""
+        if self.session is session:
+            if self._unsubscribe is not None:
+                self._unsubscribe()
+                self._unsubscribe = None
+            self.session = None
+
     def close(self) -> None:
         self.post(lambda: self.detach(show_elsewhere=False))
         self.post(self._closed.set)
@@ -438,10 +447,14 @@ class StudyApp:
         port: int = 8080,
         verbose: bool = False,
         lock_sha256: str | None = None,
+        release_after_s: float | None = RELEASE_AFTER_S,
     ):
         self.protocol = protocol
         self.store = store
-        self.registry = SessionRegistry(store, protocol, lock_sha256=lock_sha256)
+        self.registry = SessionRegistry(
+            store, protocol, lock_sha256=lock_sha256, release_after_s=release_after_s,
+            on_release=self._released,
+        )  # fmt: skip
         self.server = viser.ViserServer(host=host, port=port, label="Lunar Lander", verbose=verbose)
         self.server.gui.configure_theme(
             show_logo=False, show_share_button=False, control_width="medium"
@@ -495,6 +508,12 @@ class StudyApp:
             why = "reloaded" if client.reloaded else "taken_over"
             old.post(lambda: old.detach(show_elsewhere=True, abort=why))
 
+    def _released(self, participant_id: str, session: Session) -> None:
+        with self._lock:
+            owner = self._owner.pop(participant_id, None)
+        if owner is not None:
+            owner.post(lambda: owner.let_go(session))
+
     def client_for(self, participant_id: str) -> ClientApp | None:
         with self._lock:
             return self._owner.get(participant_id)
@@ -544,9 +563,14 @@ class ServeConfig:
     """A pre-registration lock (`study-server lock`): refuse to start, one line per difference,
     unless the protocol, its texts and copilots and the code are as locked; every session then
     records the lock's sha256."""
+    release_after_s: float = RELEASE_AFTER_S
+    """Let a participant's session go from memory once no page has shown it for this long (it is
+    rebuilt from disk, where it was, when their link is opened again); ended sessions go at once."""
 
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+        if not self.release_after_s > 0:  # also refuses NaN
+            raise SystemExit(f"error: --release-after-s must be > 0, got {self.release_after_s}")
         try:
             protocol = load_protocol(self.protocol, allow_outside=self.allow_outside_paths)
         except ProtocolError as e:  # the same one line as `participant new`
@@ -556,8 +580,9 @@ class ServeConfig:
         for problem in store.problems():  # they are left out; everyone else is served
             print(f"warning: {problem}", flush=True)
         app = StudyApp(
-            protocol, store, self.host, self.port, lock_sha256=lock.sha256 if lock else None
-        )
+            protocol, store, self.host, self.port, lock_sha256=lock.sha256 if lock else None,
+            release_after_s=self.release_after_s,
+        )  # fmt: skip
         # A service manager stops us with SIGTERM: close the sessions as Ctrl-C does.
         signal.signal(signal.SIGTERM, _interrupt)
         print(

@@ -1,0 +1,113 @@
+"""Long studies in flat memory: the registry lets a session go (its copilots, worker and recorder
+threads) once it has ended or no page has followed it for ``release_after_s``, never while it is
+busy, and the next ``get`` rebuilds it from disk where it was. (Resuming a released session:
+tests/test_resume.py.)"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from test_session import full_pilot, smoke_protocol, wait_for
+from test_threads import os_threads
+
+from study_server.copilot.full_pilot import make_pilot
+from study_server.server.bot import drive
+from study_server.server.game_loop import AcceleratedClock, PilotKeys
+from study_server.server.protocol import load_protocol
+from study_server.server.recorder import read_events
+from study_server.server.registry import SessionRegistry
+from study_server.server.session import Phase
+from study_server.server.storage import ParticipantStore
+
+
+def until(pred, timeout: float = 30.0, what: str = "the condition"):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise TimeoutError(what)
+
+
+def test_sessions_are_released_when_done_threads_and_sessions_back_to_baseline(tmp_path):
+    """Bots one after another through one registry (as a study's server sees them): after each
+    one is done, no session is live and the process has the threads it had before."""
+    protocol = load_protocol(smoke_protocol(tmp_path))
+    fp = full_pilot(tmp_path)
+    store = ParticipantStore(tmp_path / "participants")
+    registry = SessionRegistry(store, protocol, clock_factory=AcceleratedClock)
+    python_threads, os_counts, done = [], [], []
+    try:
+        for i in range(3):
+            _, token = store.create(protocol)
+            session = registry.get(token, keys=PilotKeys(make_pilot("laggy", fp, seed=i)))
+            drive(session, np.random.default_rng(i), timeout_s=120)
+            until(lambda: registry.live() == [], what="the done session to be released")
+            until(lambda s=session: not s._worker.is_alive(), what="its worker to end")
+            python_threads.append(threading.active_count())
+            os_counts.append(sum(os_threads().values()))
+            done.append(session)
+    finally:
+        registry.close_all()
+    # The same threads after every participant (the registry's release thread among them).
+    assert python_threads == [python_threads[0]] * 3, [t.name for t in threading.enumerate()]
+    assert os_counts[2] <= os_counts[0] + 1, os_counts  # one may be ending as we count
+    for s in done:
+        events = read_events(store.dir(s.participant_id))
+        assert events[-1]["type"] == "released" and events[-1]["reason"] == "ended"
+        assert [e["phase"] for e in events if e["type"] == "phase"][-1] == "done"
+        assert not any(cc.loaded for cc in s._copilots.values())  # the replay buffers freed
+    # A done participant's link still works: the session comes back from disk, done.
+    again = registry.get(token)
+    try:
+        assert again is not done[-1] and again.view().phase == Phase.DONE
+    finally:
+        registry.close_all()
+
+
+def test_a_followed_session_is_kept_and_a_left_one_released_between_episodes(tmp_path):
+    """A page (a listener) keeps its session; once it is gone for ``release_after_s`` the
+    session goes, but never mid-episode nor mid-fine-tune: the episode and its fine-tune are
+    recorded first."""
+    protocol = load_protocol(smoke_protocol(tmp_path))
+    store = ParticipantStore(tmp_path / "participants")
+    record, token = store.create(protocol)
+    registry = SessionRegistry(store, protocol, clock_factory=AcceleratedClock, release_after_s=0.3)
+    keys = PilotKeys(make_pilot("noop", full_pilot(tmp_path), seed=0))
+    try:
+        s = registry.get(token, keys=keys)
+        unsubscribe = s.add_listener(lambda kind, payload: None)  # the page
+        s.accept_consent()
+        s.finish_instructions()
+        for _ in range(3):  # practice x 2, then the first copilot's first episode
+            wait_for(s, lambda v: v.can_start)  # reporting each break on screen, as a page
+            time.sleep(0.5)  # longer than release_after_s: a followed session stays
+            assert registry.live() == [s]
+            n = len(s.outcomes())
+            assert s.press_start()
+            if n == 2:
+                unsubscribe()  # the page goes while the copilot flies
+            until(lambda n=n: len(s.outcomes()) > n)
+        until(lambda: registry.live() == [], what="the release")
+    finally:
+        registry.close_all()
+    events = read_events(store.dir(record.id))
+    types = [e["type"] for e in events]
+    released = types.index("released")
+    assert events[released]["reason"] == "unattended" and events[released]["phase"] == "break"
+    assert "episode_end" in types[:released] and types[released - 1] != "episode_end"
+    assert "finetune" in types[:released] and "episode_aborted" not in types
+    assert types[released + 1 :] == []
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan"])
+def test_serve_refuses_a_release_time_that_is_not_positive(value, tmp_path):
+    from study_server.web.app import ServeConfig
+
+    cfg = ServeConfig(data=tmp_path / "participants", port=0, release_after_s=float(value))
+    with pytest.raises(SystemExit, match="release-after-s"):
+        cfg.run()
