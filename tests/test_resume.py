@@ -240,7 +240,10 @@ def test_a_released_session_reopened_by_its_link_resumes_where_it_was(tmp_path):
     go (copilots, threads); the participant's link rebuilds it from disk in the same break (the
     same episode and attempt, nothing aborted) with the copilot exactly as it was: every later
     episode and fine-tune is bit-identical to a run never released."""
-    protocol_path = smoke_protocol(tmp_path)
+    # No time budget cuts a fine-tune short: both runs do every update, comparably.
+    protocol_path = smoke_protocol(
+        tmp_path, **{"finetune_budget_s = 0.2": "finetune_budget_s = 60"}
+    )
     fp = full_pilot(tmp_path)
 
     def run(data: Path, release: bool) -> tuple[Path, list]:
@@ -281,10 +284,8 @@ def test_a_released_session_reopened_by_its_link_resumes_where_it_was(tmp_path):
     assert (after.block_index, after.episode) == (1, 2)
     events = read_events(pdir)
     released = [e for e in events if e["type"] == "released"]
-    assert [(e["reason"], e["phase"]) for e in released] == [
-        ("unattended", "break"),
-        ("ended", "done"),
-    ]
+    # (The second session was closed by close_all, as soon as it was done: no release.)
+    assert [(e["reason"], e["phase"]) for e in released] == [("unattended", "break")]
     assert not any(e["type"] == "episode_aborted" for e in events)
 
     def played(p: Path) -> list:
@@ -294,8 +295,15 @@ def test_a_released_session_reopened_by_its_link_resumes_where_it_was(tmp_path):
         ]
         tunes = [(e["episode_key"], e["checkpoint_sha256"], e["learner_state_sha256"], e["loss"])
                  for e in evs if e["type"] == "finetune"]  # fmt: skip
+        assert all(e["updates"] == e["requested_updates"] for e in evs if e["type"] == "finetune")
         return ends, tunes, json.loads((p / "survey.json").read_text())["answers"]
 
     assert played(pdir) == played(ref)
+    # Wall times, and the key source's message counter (a new source counts from 1 again, as a
+    # reloaded page does); everything else is the same flight.
+    clock = ("client_ms", "server_t", "key_seq")
     for e in (e for e in read_events(ref) if e["type"] == "episode_end"):
-        assert sha256(pdir / e["transitions"]) == sha256(ref / e["transitions"])
+        with np.load(pdir / e["transitions"]) as a, np.load(ref / e["transitions"]) as b:
+            assert a.files == b.files
+            same = [np.array_equal(a[k], b[k], equal_nan=True) for k in a.files if k not in clock]
+            assert all(same), e["episode_key"]

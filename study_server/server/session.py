@@ -66,7 +66,8 @@ The copilot of each condition comes back from its latest fine-tuned checkpoint (
 against the ``finetune`` event), its replay buffer from the saved ``transitions/*.npz`` and the
 rest of its training (target, Adam, update count, sampler RNG) from the learner state saved with
 that checkpoint, so its training goes on exactly as without the crash; a fine-tune that the crash
-cut off is run again before the next start.
+cut off is run again before the next start. A session the registry let go (``release``: ended,
+or no page for a while; never while ``busy``) comes back the same way, its break's length kept.
 """
 
 from __future__ import annotations
