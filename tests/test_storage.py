@@ -173,8 +173,7 @@ def test_concurrent_creation_never_collides(tmp_path):
     code = textwrap.dedent(
         f"""
         import sys
-        from study_server.server.idle import idle_past_limits
-from study_server.server.protocol import load_protocol
+        from study_server.server.protocol import load_protocol
         from study_server.server.storage import ParticipantStore
         p = load_protocol({str(SMOKE)!r}, check_files=False)
         store = ParticipantStore(sys.argv[1])
