@@ -111,3 +111,33 @@ def test_serve_refuses_a_release_time_that_is_not_positive(value, tmp_path):
     cfg = ServeConfig(data=tmp_path / "participants", port=0, release_after_s=float(value))
     with pytest.raises(SystemExit, match="release-after-s"):
         cfg.run()
+
+
+@pytest.mark.browser
+def test_a_page_showing_the_end_lets_its_session_go_and_a_reload_shows_it_again(page, tmp_path):
+    """A real page follows its participant to the end: the server releases the done session
+    at once (the page is let go, still showing the thank-you text), and a reload rebuilds it
+    from disk, done."""
+    from study_server.bench.browser import open_session, running_app, smoke_protocol
+    from study_server.bench.browser import wait_for as wait
+
+    protocol = smoke_protocol()
+    data = tmp_path / "participants"
+    record, token = ParticipantStore(data).create(protocol)
+    with running_app(protocol, data) as app:
+        client = open_session(page, app, token)
+        session = client.session
+        drive(session, np.random.default_rng(0), timeout_s=300)  # no key held: noop flights
+        wait(lambda: app.registry.live() == [], 30, "the done session to be released")
+        wait(lambda: client.session is None, 10, "the page to let it go")
+        assert not session._worker.is_alive()
+        page.get_by_text("Thank you!").wait_for(timeout=10_000)
+        page.reload()
+        # The rebuilt session is done too, so it is let go again as soon as it is shown.
+        wait(lambda: sum(e["type"] == "released" for e in read_events(data / record.id)) == 2,
+             60, "the rebuilt session to be released")  # fmt: skip
+        page.get_by_text("Thank you!").wait_for(timeout=30_000)
+    events = read_events(data / record.id)
+    assert [e["reason"] for e in events if e["type"] == "released"] == ["ended", "ended"]
+    resumed = [e for e in events if e["type"] == "resumed"]
+    assert [(e["phase"], e["recorded_phase"]) for e in resumed] == [("done", "done")]
