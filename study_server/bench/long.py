@@ -4,14 +4,17 @@ N scripted participants (100; 20 with ``--quick``; ``--extra long=N``) one after
 one ``SessionRegistry``, as a study's server sees them: real Sessions (recorder, copilots,
 fine-tunes) on the smoke protocol with the accelerated clock, each driven to DONE by a bot and
 then released by the registry. Reported: the process's resident memory (after a garbage
-collection, so that it is what is held, not what waits to be collected) and its OS threads at
-the start, after 10 and after N participants, and the growth from the start and from the 10th
+collection and glibc's ``malloc_trim``, so that it is what is held, not garbage waiting to be
+collected nor freed heap the allocator keeps: without them a sample lands anywhere in a band
+about 100 MB wide; the untrimmed figures are in the notes) and its OS threads at the start,
+after 1, 10 and N participants, and the growth from the start and from the 10th
 (the first participants warm caches: torch, rerun, the allocator). Floor: growth from the 10th
 under 50 MB.
 """
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import os
 import tempfile
@@ -63,14 +66,14 @@ def long_protocol(tmp: Path) -> Path:
     return path
 
 
-def run_participants(tmp: Path, n: int, seed: int) -> list[tuple[int, float, int, int]]:
-    """(participants done, RSS MB, OS threads, live sessions) at the start and after each."""
+def run_participants(tmp: Path, n: int, seed: int) -> dict[int, tuple[float, float, int, int]]:
+    """Participants done -> (RSS MB trimmed, untrimmed, OS threads, live sessions), from 0."""
     protocol = load_protocol(long_protocol(tmp))
     store = ParticipantStore(tmp / "participants")
     registry = SessionRegistry(store, protocol, clock_factory=AcceleratedClock)
     pilot = "laggy" if FULL_PILOT.exists() else "sensor"
     time.sleep(1.0)  # the registry's torch warm-up thread ends
-    samples = [(0, _settled_rss(), os_threads(), 0)]
+    samples = {0: (*_settled_rss(), os_threads(), 0)}
     try:
         for i in range(n):
             _, token = store.create(protocol)
@@ -81,15 +84,21 @@ def run_participants(tmp: Path, n: int, seed: int) -> list[tuple[int, float, int
             deadline = time.monotonic() + 60.0
             while registry.live() and time.monotonic() < deadline:  # released once idle
                 time.sleep(0.05)
-            samples.append((i + 1, _settled_rss(), os_threads(), len(registry.live())))
+            samples[i + 1] = (*_settled_rss(), os_threads(), len(registry.live()))
     finally:
         registry.close_all()
     return samples
 
 
-def _settled_rss() -> float:
+def _settled_rss() -> tuple[float, float]:
+    """(RSS after gc and malloc_trim, RSS after gc only), MB."""
     gc.collect()
-    return rss_mb()
+    untrimmed = rss_mb()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)  # glibc: give freed heap pages back
+    except (OSError, AttributeError):  # another libc: the untrimmed figure stands
+        pass
+    return rss_mb(), untrimmed
 
 
 def measure(cfg) -> list[Row]:
@@ -101,29 +110,29 @@ def measure(cfg) -> list[Row]:
         samples = run_participants(Path(d), n, cfg.seed)
         seconds = time.perf_counter() - t0
     load = os.getloadavg()
-    by = {k: (rss, threads, live) for k, rss, threads, live in samples}
-    start, warm, end = by[0], by[WARM], by[n]
-    peak = max(rss for _, rss, _, _ in samples)
+    start, first, warm, end = (samples[k] for k in (0, 1, WARM, n))
+    peak = max(raw for _, raw, _, _ in samples.values())
     where = (
         f"{n} participants in {seconds:.0f} s; load average {load[0]:.1f} {load[1]:.1f} on "
         f"{os.cpu_count()} cores"
     )
-    rows = [
-        Row("long", "RSS at start", "MB", start[0], None, "before the first participant"),
-        Row("long", f"RSS after {WARM}", "MB", warm[0], None, ""),
-        Row("long", f"RSS after {n}", "MB", end[0], None, f"peak {peak:.0f} MB; {where}"),
-        Row("long", "RSS growth from start", "MB", end[0] - start[0], None, "caches warm up"),
-        Row(
-            "long",
-            f"RSS growth from {WARM}",
-            "MB",
-            end[0] - warm[0],
-            None,
-            f"floor < {GROWTH_FLOOR_MB:.0f} MB",
-        ),  # fmt: skip
-        Row("long", "OS threads at start", "", start[1], None, ""),
-        Row("long", f"OS threads after {WARM}", "", warm[1], None, ""),
-        Row("long", f"OS threads after {n}", "", end[1], None, ""),
-        Row("long", f"live sessions after {n}", "", end[2], None, "each released once done"),
+
+    def mb(name: str, value: float, note: str) -> Row:
+        return Row("long", name, "MB", value, None, note)
+
+    def count(name: str, value: int, note: str = "") -> Row:
+        return Row("long", name, "", value, None, note)
+
+    growth = f"floor < {GROWTH_FLOOR_MB:.0f} MB; untrimmed {end[1] - warm[1]:.0f}"
+    return [
+        mb("RSS at start", start[0], f"before the first participant; untrimmed {start[1]:.0f}"),
+        mb("RSS after 1", first[0], f"torch and rerun warmed up; untrimmed {first[1]:.0f}"),
+        mb(f"RSS after {WARM}", warm[0], f"untrimmed {warm[1]:.0f}"),
+        mb(f"RSS after {n}", end[0], f"untrimmed {end[1]:.0f}, peak {peak:.0f}; {where}"),
+        mb("RSS growth from start", end[0] - start[0], "caches warm up"),
+        mb(f"RSS growth from {WARM}", end[0] - warm[0], growth),
+        count("OS threads at start", start[2]),
+        count(f"OS threads after {WARM}", warm[2]),
+        count(f"OS threads after {n}", end[2]),
+        count(f"live sessions after {n}", end[3], "each released once done"),
     ]
-    return rows
