@@ -104,6 +104,35 @@ def test_a_followed_session_is_kept_and_a_left_one_released_between_episodes(tmp
     assert types[released + 1 :] == []
 
 
+def test_a_break_let_go_keeps_counting_against_the_break_limit(tmp_path):
+    """Released mid-break, the break goes on while the participant is away: reopened past
+    ``max_break_s``, the session is abandoned with the whole break's length, as a session kept
+    live would have been (a fresh break would give the participant the limit again)."""
+    protocol = load_protocol(
+        smoke_protocol(tmp_path, **{"pause_s = 0.1": "pause_s = 0.1\nmax_break_s = 3"})
+    )
+    store = ParticipantStore(tmp_path / "participants")
+    record, token = store.create(protocol)
+    registry = SessionRegistry(store, protocol, release_after_s=0.2)  # the real clock
+    try:
+        s = registry.get(token)
+        unsubscribe = s.add_listener(lambda kind, payload: None)
+        s.accept_consent()
+        s.finish_instructions()
+        wait_for(s, lambda v: v.can_start)
+        unsubscribe()
+        until(lambda: registry.live() == [], what="the release")
+        time.sleep(8.0)  # away longer than the limit
+        s = registry.get(token)
+        s.add_listener(lambda kind, payload: None)  # the page, back
+        wait_for(s, lambda v: v.phase == Phase.ABANDONED, timeout=30, page=False)
+    finally:
+        registry.close_all()
+    events = read_events(store.dir(record.id))
+    (abandoned,) = [e for e in events if e["type"] == "abandoned"]
+    assert abandoned["reason"] == "break_limit" and abandoned["elapsed_s"] >= 8.0
+
+
 @pytest.mark.parametrize("value", ["0", "-1", "nan"])
 def test_serve_refuses_a_release_time_that_is_not_positive(value, tmp_path):
     from study_server.web.app import ServeConfig
