@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SECTIONS = ("sim", "dqn", "server", "browser", "sweep", "monitor", "abuse")
+SECTIONS = ("sim", "dqn", "server", "browser", "sweep", "monitor", "abuse", "long")
 
 
 @dataclass
@@ -58,7 +58,7 @@ class BenchConfig:
     """Measure speed: env step, empowerment bonus, copilot, DQN update, game loop, latency."""
 
     sections: tuple[str, ...] = SECTIONS
-    """Which sections to run (sim, dqn, server, browser, sweep, monitor, abuse)."""
+    """Which sections to run (sim, dqn, server, browser, sweep, monitor, abuse, long)."""
     quick: bool = False
     """Fewer repetitions (for smoke tests); the figures are noisier."""
     seed: int = 0
@@ -66,7 +66,8 @@ class BenchConfig:
     out: str | None = None
     """Also write the table (Markdown) to this path."""
     extra: dict[str, str] = field(default_factory=dict)
-    """Section-specific options, e.g. --extra browser=0 to skip the real-browser latency."""
+    """Section-specific options, e.g. --extra browser=0 to skip the real-browser latency,
+    --extra long=200 for 200 participants in the long-study section."""
 
     def run(self) -> None:
         rows: list[Row] = []

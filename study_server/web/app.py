@@ -44,7 +44,7 @@ import viser
 from study_server.paths import DATA, STUDY_PROTOCOL, WEB_ASSETS
 from study_server.server.lock import check_lock
 from study_server.server.protocol import Protocol, ProtocolError, checks_help, load_protocol
-from study_server.server.registry import SessionRegistry
+from study_server.server.registry import RELEASE_AFTER_S, SessionRegistry
 from study_server.server.session import ENDED, Phase, Session
 from study_server.server.storage import (
     PID_RE,
@@ -432,6 +432,15 @@ class ClientApp:
             self.bridge.remember_token(code)
         return self._attach(code)
 
+    def let_go(self, session: Session) -> None:
+        """The registry released ``session`` (it ended): stop following it, leave the page as it
+        is (a reload rebuilds the session from disk)."""
+        if self.session is session:
+            if self._unsubscribe is not None:
+                self._unsubscribe()
+                self._unsubscribe = None
+            self.session = None
+
     def close(self) -> None:
         if self.bridge.dropped:
             log.warning("client %s: %d page messages dropped", self.client.client_id,
@@ -453,11 +462,15 @@ class StudyApp:
         lock_sha256: str | None = None,
         limits: GateLimits | None = None,
         base_url: str | None = None,
+        release_after_s: float | None = RELEASE_AFTER_S,
     ):
         self.protocol = protocol
         self.store = store
         self.base_url = base_url
-        self.registry = SessionRegistry(store, protocol, lock_sha256=lock_sha256)
+        self.registry = SessionRegistry(
+            store, protocol, lock_sha256=lock_sha256, release_after_s=release_after_s,
+            on_release=self._released,
+        )  # fmt: skip
         # Who may connect and how much they may send: web/gate.py.
         self.gate = Gate(limits or GateLimits(), OriginPolicy(host, base_url))
         with self.gate.installed():
@@ -518,6 +531,12 @@ class StudyApp:
         if old is not None and old is not client:
             why = "reloaded" if client.reloaded else "taken_over"
             old.post(lambda: old.detach(show_elsewhere=True, abort=why))
+
+    def _released(self, participant_id: str, session: Session) -> None:
+        with self._lock:
+            owner = self._owner.pop(participant_id, None)
+        if owner is not None:
+            owner.post(lambda: owner.let_go(session))
 
     def client_for(self, participant_id: str) -> ClientApp | None:
         with self._lock:
@@ -581,9 +600,14 @@ class ServeConfig:
     monitor_host: str = "127.0.0.1"
     """Address of the monitor; any other than loopback lets other machines in (they still need
     the link's secret)."""
+    release_after_s: float = RELEASE_AFTER_S
+    """Let a participant's session go from memory once no page has shown it for this long (it is
+    rebuilt from disk, where it was, when their link is opened again); ended sessions go at once."""
 
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+        if not self.release_after_s > 0:  # also refuses NaN
+            raise SystemExit(f"error: --release-after-s must be > 0, got {self.release_after_s}")
         try:
             check_serve_address(self.host, self.base_url)
         except ValueError as e:
@@ -598,7 +622,7 @@ class ServeConfig:
             print(f"warning: {problem}", flush=True)
         app = StudyApp(
             protocol, store, self.host, self.port, lock_sha256=lock.sha256 if lock else None,
-            limits=self.limits, base_url=self.base_url,
+            limits=self.limits, base_url=self.base_url, release_after_s=self.release_after_s,
         )  # fmt: skip
         warning = exposure(self.host, self.base_url)
         if warning is not None:
