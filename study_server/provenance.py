@@ -1,10 +1,8 @@
-"""Durable files and where results came from: atomic writes and the code version.
+"""Where results came from: the code version and sha256s.
 
 Used by every writer of data (participant records, checkpoints, reports) so that all of them
-are crash-safe the same way and name the same code version.
-
-Crash safety: a whole-file write goes to a temp file in the same directory, is fsynced, renamed
-over the target, and the directory is fsynced; a reader sees the old file or the whole new one.
+name the same code version. The checked atomic writes they use live in ``study_server.writes``
+(``atomic_write_bytes`` and ``fsync_dir`` are importable from here too).
 """
 
 from __future__ import annotations
@@ -14,40 +12,13 @@ import functools
 import hashlib
 import os
 import subprocess
-import tempfile
 from pathlib import Path
 
 from study_server.paths import PROJECT as REPO
 
-
-def fsync_dir(path: str | os.PathLike) -> None:
-    """Make a rename or file creation in ``path`` durable."""
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that the file is either the old one or the complete new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    fsync_dir(path.parent)
+# Re-exported for their importers; the one definition is in writes.
+from study_server.writes import atomic_write_bytes as atomic_write_bytes
+from study_server.writes import fsync_dir as fsync_dir
 
 
 def git_version() -> dict:

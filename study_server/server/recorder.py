@@ -5,7 +5,8 @@ Crash safety (nothing completed is lost when the server is killed):
 - ``events.jsonl`` is append-only, one fsynced line per event (``storage.EventLog``).
 - A streaming ``.rrd`` killed mid-write is unreadable (``RrdReader`` rejects a file cut short),
   so each episode is written as its own complete recording ``rrd/<episode_key>.rrd`` (temp file,
-  fsync, rename) when it ends, **before** its ``episode_end`` event. ``session.rrd`` is rebuilt
+  fsync, read back with rerun's reader, rename) when it ends, **before** its ``episode_end``
+  event. ``session.rrd`` is rebuilt
   atomically from those files (in ``episode_end`` order) on a worker thread between episodes
   (it gives up when the next episode's first step arrives and retries at the next break), so it
   is always either the previous or the new complete recording.
@@ -27,10 +28,19 @@ under ``/world`` (``terrain``, ``pad``, ``flags`` at each episode's first step; 
 episodes), ``episode`` (0-based ordinal of the episode among the participant's completed
 episodes), ``episode_step`` (the step within the episode) and ``server_time``.
 
+Full disks: rerun never writes to disk itself. Each recording is encoded in memory (a binary
+sink; rerun's file sink on a full disk left a torn file and then blocked in ``flush`` and
+``disconnect`` for good) and written by ``writes.atomic_write_bytes``, which checks every step and
+reads the file back before it replaces the old one. A refused write raises ``WriteFailed``
+(one line): ``end_episode`` raises it and writes no ``episode_end`` (the attempt is replayed
+at the next start); a refused ``session.rrd`` rebuild or step journal is kept in ``failure``,
+which ``check()`` raises (the session calls it before each episode). Every wait is bounded:
+rerun's flushes, the process-wide gate, ``end_episode``, ``flush`` and ``close``.
+
 Threads: rerun never drops a Python-made ``RecordingStream`` on its own (rerun issue #2116: it
 is only disconnected and parked, with its batcher and sink threads), and a stream saved with a
 ``default_blueprint`` keeps its blueprint stream alive through a reference cycle. Both cost two
-OS threads per stream, i.e. about 50 per bot participant; ``_save_with_blueprint`` and
+OS threads per stream, i.e. about 50 per bot participant; ``_sink_with_blueprint`` and
 ``_release_streams`` give them back after every file (rerun-sdk is pinned for this). The
 release flushes every stream of the process and, run while another thread was creating one,
 deadlocked (seen with 4 sessions in one process), so every rerun job of every recorder runs
@@ -47,9 +57,9 @@ import json
 import logging
 import os
 import queue
-import tempfile
 import threading
 import time
+import warnings
 from concurrent.futures import Future
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -64,12 +74,11 @@ from study_server.server.storage import (
     EVENTS,
     EventLog,
     ParticipantRecord,
-    atomic_write_bytes,
     dumps,
-    fsync_dir,
     inside,
     read_jsonl,
 )
+from study_server.writes import WriteFailed, atomic_write_bytes, failed, fsync_dir
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +111,10 @@ WORLD_STYLE = {
 }
 _FLUSH_EVERY_S = 1.0  # how often the partial-episode journal reaches the OS
 _END_TIMEOUT_S = 60.0  # longest end_episode waits for the episode's .rrd
+# Longest a rerun flush (encoding into memory: ~25 ms for 500 steps, ~1 s for a whole session
+# on a loaded machine) or a wait for the process-wide rerun gate may take before it fails.
+_RERUN_TIMEOUT_S = 30.0
+_CLOSE_TIMEOUT_S = 60.0  # longest flush() and close() wait for the recorder's thread
 
 
 @dataclass(slots=True)
@@ -157,14 +170,26 @@ def blueprint():
     )
 
 
-def _save_with_blueprint(stream, path: Path, application_id: str = APPLICATION_ID) -> None:
-    """``stream.save(path, default_blueprint=blueprint())`` without leaking the blueprint stream.
+def _sink_with_blueprint(stream, application_id: str = APPLICATION_ID):
+    """Send ``stream`` to an in-memory rrd with ``blueprint()`` as its default blueprint; returns
+    the sink (``_encoded`` reads it). Nothing touches the disk.
 
-    rerun's own ``save`` builds the blueprint in a memory-sink stream that references itself
-    through its sink and so is never freed (two OS threads per file); this is the same sequence
-    (rerun 0.41's ``sinks.save`` + ``create_in_memory_blueprint``) plus the disconnect that
-    breaks the cycle once the file sink has taken the blueprint.
+    Built as rerun 0.41's ``save`` builds its blueprint (``create_in_memory_blueprint``), plus the
+    disconnect that frees the blueprint stream once the sink has taken it (else it references
+    itself through its sink and keeps two OS threads for good).
     """
+    from rerun import bindings
+
+    bp = _blueprint_stream(application_id)
+    storage = bindings.memory_recording(recording=bp.to_native())
+    sink = bindings.binary_stream(recording=stream.to_native())
+    native = stream.to_native()
+    bindings.send_blueprint(storage, make_active=False, make_default=True, recording=native)
+    bp.disconnect()
+    return sink
+
+
+def _blueprint_stream(application_id: str):
     import rerun as rr
     from rerun import bindings
 
@@ -178,9 +203,31 @@ def _save_with_blueprint(stream, path: Path, application_id: str = APPLICATION_I
     )
     bp.set_time("blueprint", sequence=0)
     blueprint()._log_to_stream(bp)
-    storage = bindings.memory_recording(recording=bp.to_native())
-    bindings.save(path=str(path), default_blueprint=storage, recording=stream.to_native())
-    bp.disconnect()
+    return bp
+
+
+def _encoded(stream, sink) -> bytes:
+    """The complete rrd (footer included) of ``stream``, which is then closed; bounded waits."""
+    stream.flush(timeout_sec=_RERUN_TIMEOUT_S)
+    stream.disconnect()
+    return sink.read(flush=True, flush_timeout_sec=_RERUN_TIMEOUT_S) or b""
+
+
+def check_rrd(path: Path) -> None:
+    """Raise unless ``path`` reads back with rerun's reader as a whole recording (its footer, which
+    rerun writes last, is there; a file cut short has none)."""
+    import rerun as rr
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "RRD file has no footer" is only a warning
+        if not rr.chunk.RrdReader(path).recordings():
+            raise ValueError("no recording in it")
+
+
+def _check_npz(path: Path) -> None:
+    with np.load(path, allow_pickle=False) as z:
+        for name in z.files:
+            z[name]
 
 
 def _release_streams() -> None:
@@ -208,11 +255,13 @@ class _Gate:
             with self._count:
                 self._urgent += 1
         try:
-            self._lock.acquire()
+            got = self._lock.acquire(timeout=_RERUN_TIMEOUT_S)
         finally:
             if urgent:
                 with self._count:
                     self._urgent -= 1
+        if not got:
+            raise TimeoutError(f"another recording held rerun for {_RERUN_TIMEOUT_S:.0f} s")
         try:
             yield
         finally:
@@ -249,6 +298,9 @@ class Recorder:
         self._built = -1
         self.aborted: list[str] = self._rename_partials()
         self._q: queue.SimpleQueue = queue.SimpleQueue()
+        # The first write the worker thread could not do (a session.rrd rebuild, a step journal):
+        # ``check()`` raises it. end_episode raises its own failures at once.
+        self.failure: WriteFailed | None = None
         self._closed = False
         self._rebuild_pending = False
         self._worker = threading.Thread(target=self._run, name=f"recorder-{record.id}", daemon=True)
@@ -286,8 +338,11 @@ class Recorder:
         self._q.put(("end", episode_key, summary, world, done))
         extra: dict[str, Any] = {"episode_key": episode_key}
         try:
-            # Bounded: a stuck rerun write must not freeze the session; the event still lands.
-            extra.update(done.result(timeout=_END_TIMEOUT_S))
+            extra.update(done.result(timeout=_END_TIMEOUT_S))  # bounded: rerun can get stuck
+        except WriteFailed:
+            raise  # the disk refused it: no episode_end; the attempt is replayed next start
+        except TimeoutError as e:
+            raise failed(f"rrd/{episode_key}.rrd", TimeoutError("no answer from rerun")) from e
         except Exception as e:  # keep the event and the transitions even if the rrd failed
             log.exception("rrd of episode %s failed", episode_key)
             extra["rrd_error"] = repr(e)
@@ -295,10 +350,11 @@ class Recorder:
             buf = io.BytesIO()
             np.savez(buf, **{k: np.asarray(v) for k, v in transitions.items()})
             rel = f"transitions/{episode_key}.npz"
-            atomic_write_bytes(inside(self.pdir, rel), buf.getvalue())
+            atomic_write_bytes(inside(self.pdir, rel), buf.getvalue(), check=_check_npz)
             extra["transitions"] = rel
         event = self.event("episode_end", **summary, **extra)
-        if "rrd" in extra:
+        if "rrd" in extra:  # in session.rrd from now on (an episode not ended never is)
+            self._q.put(("commit", extra["rrd"], extra["global_step0"] + extra["steps_logged"]))
             self._q.put(("rebuild",))
         return event
 
@@ -307,11 +363,17 @@ class Recorder:
         ``rrd/<episode_key>.aborted.jsonl`` (kept for audit, never part of ``session.rrd``)."""
         self._q.put(("abort", episode_key))
 
+    def check(self) -> None:
+        """Raise the ``WriteFailed`` of a write the worker thread could not do, if any."""
+        if self.failure is not None:
+            raise self.failure
+
     def flush(self) -> None:
-        """Wait until everything queued so far (including a session.rrd rebuild) is on disk."""
+        """Wait until everything queued so far (including a session.rrd rebuild) is on disk
+        (``TimeoutError`` after ``_CLOSE_TIMEOUT_S``)."""
         done: Future = Future()
         self._q.put(("barrier", done))
-        done.result()
+        done.result(timeout=_CLOSE_TIMEOUT_S)
 
     def close(self) -> None:
         """Finish pending writes, rebuild session.rrd if needed, close the log."""
@@ -320,8 +382,15 @@ class Recorder:
         self._closed = True
         self._q.put(("rebuild",))
         self._q.put(("stop",))
-        self._worker.join()
+        self._worker.join(_CLOSE_TIMEOUT_S)
+        if self._worker.is_alive():  # a stuck rerun: the daemon thread is left, the log closed
+            log.error("recorder %s: still writing after %.0f s", self.record.id, _CLOSE_TIMEOUT_S)
         self._events.close()
+
+    def _fail(self, e: WriteFailed) -> None:
+        log.error("recorder %s: %s", self.record.id, e)
+        if self.failure is None:
+            self.failure = e
 
     # ------------------------------------------------------------ worker side
 
@@ -360,8 +429,7 @@ class Recorder:
                 return
             now = time.monotonic()
             if now - last_flush >= _FLUSH_EVERY_S:
-                for f in journals.values():
-                    f.flush()
+                self._flush_journals(journals)
                 last_flush = now
             # Rebuild only between episodes: it is the slowest job (up to ~1 s for a whole
             # session on a loaded machine) and, run during play, it delays game-loop steps.
@@ -379,9 +447,17 @@ class Recorder:
                 for old in list(buffers):
                     self._set_aside(old, buffers, journals)
                 buffers[key] = []
-                journals[key] = open(inside(self.rrd_dir, f"{key}.partial.jsonl"), "a")
+                path = inside(self.rrd_dir, f"{key}.partial.jsonl")
+                try:
+                    journals[key] = open(path, "a")  # noqa: SIM115 (open for the episode)
+                except OSError as e:
+                    self._fail(failed(path, e))
             buffers[key].append(step)
-            journals[key].write(dumps(_step_json(step)) + "\n")
+            if key in journals:
+                try:
+                    journals[key].write(dumps(_step_json(step)) + "\n")
+                except OSError as e:
+                    self._drop_journal(key, journals, e)
         elif kind == "end":
             _, key, summary, world, done = item
             steps = buffers.pop(key, [])
@@ -391,18 +467,21 @@ class Recorder:
                 done.set_exception(e)
             f = journals.pop(key, None)
             if f is not None:
-                f.close()
+                with contextlib.suppress(OSError):  # its last lines may not fit any more
+                    f.close()
                 # The .rrd (or the error) is recorded; transitions are written next by the
                 # caller. Keep the journal if the rrd failed: it is then the only step copy.
                 if done.exception() is None:
                     (self.rrd_dir / f"{key}.partial.jsonl").unlink(missing_ok=True)
+        elif kind == "commit":
+            self._episodes.append(item[1])
+            self._next_step = item[2]
         elif kind == "abort":
             self._set_aside(item[1], buffers, journals)
         elif kind == "rebuild":
             self._rebuild_pending = True
         elif kind in ("barrier", "stop"):
-            for f in journals.values():
-                f.flush()
+            self._flush_journals(journals)
             if self._rebuild_pending:
                 self._rebuild_session()
                 self._rebuild_pending = False
@@ -410,23 +489,41 @@ class Recorder:
                 item[1].set_result(None)
             else:
                 for f in journals.values():
-                    f.close()
+                    with contextlib.suppress(OSError):
+                        f.close()
                 return True
         return False
+
+    def _flush_journals(self, journals: dict) -> None:
+        for key, f in list(journals.items()):
+            try:
+                f.flush()
+            except OSError as e:
+                self._drop_journal(key, journals, e)
+
+    def _drop_journal(self, key: str, journals: dict, e: OSError) -> None:
+        """The disk refused the journal: the steps stay in memory (for the .rrd); the failure
+        stops the session at its next check."""
+        f = journals.pop(key)
+        self._fail(failed(inside(self.rrd_dir, f"{key}.partial.jsonl"), e))
+        with contextlib.suppress(OSError):
+            f.close()
 
     def _set_aside(self, key: str, buffers: dict, journals: dict) -> None:
         buffers.pop(key, None)
         f = journals.pop(key, None)
         if f is not None:
-            f.close()
+            with contextlib.suppress(OSError):
+                f.close()
             os.replace(self.rrd_dir / f"{key}.partial.jsonl", self.rrd_dir / f"{key}.aborted.jsonl")
             self.aborted.append(key)
 
-    def _stream(self, path: Path):
+    def _stream(self):
+        """(stream, its in-memory sink) of a new recording of this participant, /meta logged."""
         import rerun as rr
 
         s = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=self.record.id)
-        _save_with_blueprint(s, path)
+        sink = _sink_with_blueprint(s)
         r, p = self.record, self.protocol
         s.log(
             "/meta",
@@ -451,16 +548,19 @@ class Recorder:
         )
         for entity, (colour, radius) in WORLD_STYLE.items():
             s.log(entity, rr.LineStrips2D.from_fields(colors=[colour], radii=[radius]), static=True)
-        return s
+        return s, sink
 
     def _write_episode(
         self, key: str, steps: list[StepRecord], summary: dict, world: dict | None = None
     ) -> dict:
-        with _GATE.held(urgent=True):
-            try:
-                return self._write_episode_file(key, steps, summary, world)
-            finally:
-                _release_streams()  # the file's stream went out of scope with the call
+        try:
+            with _GATE.held(urgent=True):
+                try:
+                    return self._write_episode_file(key, steps, summary, world)
+                finally:
+                    _release_streams()  # the file's stream went out of scope with the call
+        except TimeoutError as e:  # rerun stuck: as good as a refused write
+            raise failed(f"rrd/{key}.rrd", e) from e
 
     def _write_episode_file(
         self, key: str, steps: list[StepRecord], summary: dict, world: dict | None
@@ -469,11 +569,10 @@ class Recorder:
 
         rel = f"rrd/{key}.rrd"
         final = inside(self.pdir, rel)
-        tmp = inside(self.rrd_dir, f".{key}.rrd.tmp")
         n = len(steps)
         ordinal = len(self._episodes)
         step0 = self._next_step
-        s = self._stream(tmp)
+        s, sink = self._stream()
         gsteps = np.arange(step0, step0 + n, dtype=np.int64)
         first = [rr.TimeColumn("step", sequence=gsteps[:1] if n else [step0])]
         first.append(rr.TimeColumn("episode", sequence=[ordinal]))
@@ -542,15 +641,8 @@ class Recorder:
                         indexes=at(known),
                         columns=rr.LineStrips2D.columns(strips=strips).partition(lengths),
                     )
-        s.flush()
-        s.disconnect()  # writes the footer and closes the file
-        with open(tmp, "rb") as f:
-            data = f.read()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
-        fsync_dir(self.rrd_dir)
-        self._episodes.append(rel)
-        self._next_step = step0 + n
+        data = _encoded(s, sink)
+        atomic_write_bytes(final, data, check=check_rrd)
         return {
             "rrd": rel,
             "rrd_sha256": hashlib.sha256(data).hexdigest(),
@@ -586,38 +678,37 @@ class Recorder:
         """
         if not self._episodes or self._built == len(self._episodes):
             return True
-        with _GATE.held(urgent=False):
-            try:
-                return self._rebuild_file(abortable)
-            finally:
-                _release_streams()
+        try:
+            with _GATE.held(urgent=False):
+                try:
+                    return self._rebuild_file(abortable)
+                finally:
+                    _release_streams()
+        except TimeoutError as e:
+            self._fail(failed(self.pdir / "session.rrd", e))
+            return True
 
     def _rebuild_file(self, abortable: bool) -> bool:
         import rerun as rr
 
         t0 = time.perf_counter()
         final = self.pdir / "session.rrd"
-        tmp = self.pdir / ".session.rrd.tmp"
+        episodes = list(self._episodes)
         try:
             s = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=self.record.id)
-            _save_with_blueprint(s, tmp)
-            for rel in self._episodes:
+            sink = _sink_with_blueprint(s)
+            for rel in episodes:
                 if abortable and (not self._q.empty() or _GATE.urgent_waiting()):
                     s.disconnect()
-                    tmp.unlink(missing_ok=True)
                     return False
                 s.send_chunks(rr.chunk.RrdReader(inside(self.pdir, rel)).stream())
-            s.flush()
-            s.disconnect()
-            with open(tmp, "rb") as f:
-                os.fsync(f.fileno())
-            os.replace(tmp, final)
-            fsync_dir(self.pdir)
-            self._built = len(self._episodes)
+            atomic_write_bytes(final, _encoded(s, sink), check=check_rrd)
+            self._built = len(episodes)
+        except WriteFailed as e:  # the previous session.rrd is intact
+            self._fail(e)
+            return True
         except Exception:
             log.exception("rebuilding %s failed (the per-episode files are intact)", final)
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
             return True  # do not retry in a loop; close() tries once more
         log.debug(
             "rebuilt %s from %d episodes in %.3f s",
@@ -629,7 +720,8 @@ class Recorder:
 
 
 def _warm_up_rerun() -> None:
-    # The first RecordingStream.save in a process costs ~0.4 s; pay it here, not in end_episode.
+    # The first recording with a blueprint in a process costs ~0.4 s; pay it here, not in
+    # end_episode.
     try:
         with _GATE.held(urgent=True):
             try:
@@ -643,12 +735,9 @@ def _warm_up_rerun() -> None:
 def _warm_up_once() -> None:
     import rerun as rr
 
-    with tempfile.TemporaryDirectory(prefix="rr-warmup-") as d:
-        app = APPLICATION_ID + "-warmup"
-        s = rr.RecordingStream(application_id=app)
-        _save_with_blueprint(s, Path(d) / "warmup.rrd", app)  # the slow part
-        s.flush()
-        s.disconnect()
+    app = APPLICATION_ID + "-warmup"
+    s = rr.RecordingStream(application_id=app)
+    _encoded(s, _sink_with_blueprint(s, app))  # the blueprint is the slow part
 
 
 def _is_plain(v: Any) -> bool:

@@ -19,7 +19,8 @@ folder whose event log is missing or empty while it holds recordings is refused 
 Crash safety: every whole-file write goes to a temp file in the same directory, is fsynced,
 renamed over the target and the directory is fsynced, so a reader sees the old or the new file,
 never half of one. The event log is only ever appended to, one fsynced line at a time; a torn
-last line (power loss mid-write) is ignored by the reader and reported.
+last line (power loss mid-write) is ignored by the reader and reported. A write the disk refuses
+raises ``writes.WriteFailed`` (one line) and leaves the previous file, or the log as it ended.
 """
 
 from __future__ import annotations
@@ -44,8 +45,9 @@ from typing import Any
 
 import numpy as np
 
-from study_server.provenance import atomic_write_bytes, code_version, fsync_dir
+from study_server.provenance import code_version
 from study_server.server.protocol import Protocol
+from study_server.writes import append_synced, atomic_write_bytes, fsync_dir
 
 log = logging.getLogger(__name__)
 
@@ -151,32 +153,37 @@ class EventLog:
         records, self.warnings = read_jsonl(self.path)
         self._seq = max((int(r.get("seq", -1)) for r in records), default=-1) + 1
         new = not self.path.exists()
-        self._f = open(self.path, "ab")  # held open for the session
-        if self._f.tell() > 0:
-            with open(self.path, "rb") as f:
-                f.seek(-1, os.SEEK_END)
-                if f.read(1) != b"\n":
-                    self._f.write(b"\n")
-                    self._f.flush()
-                    os.fsync(self._f.fileno())
-        if new:
-            fsync_dir(self.path.parent)
+        # Held open for the session; unbuffered, so a refused write is never retried later.
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+        try:
+            if os.fstat(self._fd).st_size > 0:
+                with open(self.path, "rb") as f:
+                    f.seek(-1, os.SEEK_END)
+                    if f.read(1) != b"\n":
+                        append_synced(self._fd, b"\n", self.path)
+            if new:
+                fsync_dir(self.path.parent)
+        except BaseException:
+            self.close()
+            raise
 
     def append(self, type: str, **fields: Any) -> dict:
-        """Write ``{"t", "seq", "type", **fields}`` as one fsynced line and return it."""
+        """Write ``{"t", "seq", "type", **fields}`` as one fsynced line and return it.
+
+        ``WriteFailed`` when the disk refuses it: the log then ends where it did before."""
         with self._lock:
+            if self._fd is None:
+                raise ValueError(f"{self.path}: the log is closed")  # as a closed file says
             rec = {"t": time.time(), "seq": self._seq, "type": type, **fields}
-            line = (dumps(rec) + "\n").encode("utf-8")
-            self._f.write(line)
-            self._f.flush()
-            os.fsync(self._f.fileno())
+            append_synced(self._fd, (dumps(rec) + "\n").encode("utf-8"), self.path)
             self._seq += 1
             return rec
 
     def close(self) -> None:
         with self._lock:
-            if not self._f.closed:
-                self._f.close()
+            if self._fd is not None:
+                os.close(self._fd)
+                self._fd = None
 
 
 # ---------------------------------------------------------------- one participant's lock
