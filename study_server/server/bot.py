@@ -31,6 +31,7 @@ from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session
 from study_server.server.storage import ParticipantStore
+from study_server.writes import WriteFailed
 
 
 @dataclass
@@ -145,6 +146,10 @@ class BotConfig:
             result = run_bot(self)
         except ProtocolError as e:  # the same one line as `participant new`
             raise SystemExit(f"error: {e}") from None
+        except RuntimeError as e:
+            if isinstance(e.__cause__, WriteFailed):  # the disk refused: one line, no trace
+                raise SystemExit(f"error: {e}: the study cannot record: {e.__cause__}") from None
+            raise
         print(result.summary(), flush=True)
         return result
 

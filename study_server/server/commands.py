@@ -31,6 +31,7 @@ from study_server.server.storage import (
     event_log_problem,
     read_jsonl,
 )
+from study_server.writes import WriteFailed, free_space_problem
 
 EXPORT_COLUMNS = (
     "participant",
@@ -92,7 +93,13 @@ class ParticipantNew:
         store = ParticipantStore(self.data)
         # The order is balanced over the participants whose records can be read.
         warn_problems(store.problems())
-        record, token = store.create(protocol)
+        low = free_space_problem(self.data, protocol.min_free_mb)
+        if low is not None:  # `serve` would refuse to start
+            print(f"warning: {low}", file=sys.stderr)
+        try:
+            record, token = store.create(protocol)
+        except WriteFailed as e:
+            raise SystemExit(f"error: {e}") from None
         print(f"{record.id} {participant_link(self.base_url, token)}")
         print(
             "The link is shown only once (only a hash of its token is stored); "

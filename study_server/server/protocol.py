@@ -18,6 +18,7 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
     pause_s = 1.5                      # minimum break between episodes (from the page showing it)
     max_break_s = 1200                 # optional: a longer break ends the session as abandoned
     max_session_s = 14400              # optional: so does a longer whole session
+    min_free_mb = 250                  # optional: serve refuses to start with less free space
 
     [texts]                            # Markdown files, relative to the repository root
     consent = "web_assets/consent.md"
@@ -154,10 +155,13 @@ MAX_CHECKPOINT_BYTES = Limit(
     "each is read whole at every load; a copilot is 0.2 MB",
     "bytes",
 )
+MAX_MIN_FREE_MB = Limit(
+    "min_free_mb", 1_000_000, "serve refuses to start below it: a floor no lab disk holds", "MB"
+)
 LIMITS = (
     MAX_EPISODES, MAX_STEPS, MAX_PAUSE_S, MAX_FINETUNE_BUDGET_S, MAX_C_EMP, MAX_N_ROLLOUTS,
     MAX_HORIZON, MAX_ROLLOUT_STEPS, MAX_VELOCITY_ITERATIONS, MAX_SCALE, MAX_TEXT_BYTES,
-    MAX_CHECKPOINT_BYTES,
+    MAX_CHECKPOINT_BYTES, MAX_MIN_FREE_MB,
 )  # fmt: skip
 
 
@@ -279,6 +283,13 @@ class Protocol:
     off is left out)."""
     max_break_s: float = 1200.0  # a break longer than this ends the session as abandoned
     max_session_s: float = 14400.0  # so does a session longer than this (from consent, wall time)
+    min_free_mb: float = 250.0
+    """Free space (MB) the data folder must have: ``serve`` refuses to start and ``participant
+    new`` warns below it. The default is about one whole ave_lunar_lander session, every episode
+    run to its 500 steps: a bot run of protocols/smoke.toml with max_steps = 500 wrote per
+    episode 0.33 MB of rrd, 0.34 MB of transitions (0.09 MB solo) and, per copilot episode,
+    0.77 MB of checkpoint and learner state; 25 practice + 100 copilot episodes make 155 MB,
+    plus session.rrd (about 33 MB) and its rebuild's temp copy, about 220 MB."""
     quality: QualityRules = field(default_factory=QualityRules)
     title: str = ""  # the browser tab's title ("" = the name)
     # Half the participants read every comparison item with its copilots swapped
@@ -470,6 +481,7 @@ def load_protocol(
     if max_break_s <= pause_s:
         raise top.fail("max_break_s", f"must be longer than pause_s ({_fmt(pause_s)})")
     max_session_s = top.number("max_session_s", lo=1.0, default=Protocol.max_session_s)
+    min_free_mb = top.number("min_free_mb", 0.0, MAX_MIN_FREE_MB, default=Protocol.min_free_mb)
     counterbalance = top.get("counterbalance", str)
     if counterbalance not in COUNTERBALANCE:
         raise top.fail("counterbalance", f"must be one of {COUNTERBALANCE}, got {counterbalance!r}")
@@ -581,6 +593,7 @@ def load_protocol(
         text_paths=text_paths,
         max_break_s=max_break_s,
         max_session_s=max_session_s,
+        min_free_mb=min_free_mb,
         quality=quality,
         title=title,
         counterbalance_comparison=counterbalance_comparison,

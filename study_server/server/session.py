@@ -57,6 +57,9 @@ emitted from the worker without the lock (listeners must only copy and return). 
 raises is recorded (an ``error`` event with the traceback's last line) and the page says the
 session cannot go on (``SessionView.failed``); a fine-tune that raises only costs that fine-tune:
 the copilot goes on from its last good checkpoint with every transition, and the break says so.
+A write the disk refuses (``writes.WriteFailed``: full, read-only) stops the session instead:
+``recording_failed`` is recorded if the log still takes it, the page says the study cannot
+record (``RECORDING_FAILED_TEXT``) and no episode starts again (``_recording_failed``).
 
 Resume (``_restore``, a list of steps): a Session built on a participant folder with events
 reads ``events.jsonl`` to find where the participant was; an episode that started and never
@@ -113,6 +116,7 @@ from study_server.server.storage import (
     read_withdrawal,
 )
 from study_server.server.survey import check_answer, check_answers, draft_answers, write_survey
+from study_server.writes import WriteFailed, free_bytes
 
 log = logging.getLogger(__name__)
 
@@ -121,6 +125,7 @@ _WITHDRAWAL_POLL_S = 1.0  # an idle session looks for withdrawn.json this often
 __all__ = [
     "ABANDONED_TEXT",
     "ENDED",
+    "RECORDING_FAILED_TEXT",
     "TRANSITIONS",
     "WITHDRAWN_TEXT",
     "Event",
@@ -187,6 +192,11 @@ WITHDRAWN_TEXT = "**This session has ended.** Thank you for your time; you may c
 # What a participant reads when the server failed them: never a condition name, never a trace.
 FAULT_TEXT = (
     "**Something went wrong on our side.** What you did so far is saved. Please tell the "
+    "experimenter; you can close this page."
+)
+# The disk refused a write (full?): nothing more can be recorded, so nothing more is played.
+RECORDING_FAILED_TEXT = (
+    "**The study cannot record right now.** What you did so far is saved. Please tell the "
     "experimenter; you can close this page."
 )
 FINETUNE_FAILED_TEXT = "The copilot could not learn from your last episode; it flies on as before."
@@ -288,6 +298,7 @@ class Session:
         self._end_times: list[float] = []  # wall time of each episode's end (the pace, progress)
         self._draft: dict[str, int] = {}  # SURVEY: the answers given so far (survey_answer events)
         self._fault: str | None = None  # what the page says after a failed job (see _work)
+        self._fault_text = FAULT_TEXT  # ... RECORDING_FAILED_TEXT when the disk refused a write
         self._finetune_failed = False  # the last fine-tune failed; the BREAK page says so
         self._copilots = {
             name: ConditionCopilot(
@@ -327,10 +338,17 @@ class Session:
         except BaseException:
             self._session_lock.release()
             raise
-        # The server that runs this session, which may be newer than the one that created the
-        # participant (participant.json's code_version).
-        self.recorder.event("session_open", code_version=code_version(), lock_sha256=lock_sha256)
-        pending = self._restore(events)
+        try:
+            # The server that runs this session, which may be newer than the one that created
+            # the participant (participant.json's code_version).
+            self.recorder.event(
+                "session_open", code_version=code_version(), lock_sha256=lock_sha256
+            )
+            pending = self._restore(events)
+        except WriteFailed:  # the disk refuses the log: no session (the page says why)
+            self.recorder.close()
+            self._session_lock.release()
+            raise
         self._worker = threading.Thread(target=self._work, name=f"session-{record.id}", daemon=True)
         self._worker.start()
         if self._withdraw_if_marked():
@@ -389,6 +407,11 @@ class Session:
             ):
                 log.debug("%s: press_start ignored in %s", self.participant_id, self._phase)
                 return False
+            try:
+                self.recorder.check()  # a write between episodes failed: play nothing more
+            except WriteFailed as e:
+                self._recording_failed(e, "press_start")
+                return False
             self._ready = False
             self._fire(Event.PRESS_START)
             self._submit(self._play)
@@ -438,7 +461,11 @@ class Session:
                 log.debug("%s: survey answer ignored in %s", self.participant_id, self._phase)
                 return False
             item, value = check_answer(self.survey_items, item_id, value)
-            self.recorder.event("survey_answer", item=item, value=value)
+            try:
+                self.recorder.event("survey_answer", item=item, value=value)
+            except WriteFailed as e:
+                self._recording_failed(e, "answer_survey")
+                return False
             self._draft[item] = value
             return True
 
@@ -449,8 +476,12 @@ class Session:
                 log.debug("%s: survey ignored in %s", self.participant_id, self._phase)
                 return False
             clean = check_answers(self.survey_items, answers)
-            write_survey(self.pdir, self.protocol, self.record, clean, self.survey_items)
-            self.recorder.event("survey", answers=clean)
+            try:
+                write_survey(self.pdir, self.protocol, self.record, clean, self.survey_items)
+                self.recorder.event("survey", answers=clean)
+            except WriteFailed as e:
+                self._recording_failed(e, "submit_survey")
+                return False
             return self._fire(Event.SUBMIT_SURVEY)
 
     def finish_debrief(self) -> bool:
@@ -493,6 +524,13 @@ class Session:
     # ------------------------------------------------------------ state machine
 
     def _fire(self, event: Event, by: str | None = None) -> bool:
+        try:
+            return self._fire_unchecked(event, by)
+        except WriteFailed as e:  # the phase stays as the log has it
+            self._recording_failed(e, event.value)
+            return False
+
+    def _fire_unchecked(self, event: Event, by: str | None) -> bool:
         with self._lock:
             if event != Event.WITHDRAW and self._withdraw_if_marked():
                 return False
@@ -504,11 +542,13 @@ class Session:
             return True
 
     def _enter(self, phase: Phase, by: str) -> None:
-        # Called with the lock held. The phase event is fsynced before anyone sees the new view.
-        prev, self._phase = self._phase, phase
+        # Called with the lock held. The phase event is fsynced before anyone sees the new view,
+        # and the phase changes only once it is (a refused write leaves it as the log has it).
+        prev = self._phase
         self.recorder.event(
             "phase", phase=phase.value, prev=prev.value, by=by, last_seen=self._seen_for_log()
         )
+        self._phase = phase
         if phase not in (Phase.BREAK, Phase.PLAYING):
             self._terrain = None
         self._emit_view()
@@ -633,7 +673,7 @@ class Session:
     def _message(self, phase: Phase) -> str:
         texts = self.protocol.texts
         if self._fault is not None:
-            return FAULT_TEXT
+            return self._fault_text
         if phase == Phase.CONSENT:
             return texts.get("consent", "")
         if phase == Phase.INSTRUCTIONS:
@@ -682,7 +722,10 @@ class Session:
             try:
                 kind, job = self._jobs.get(timeout=_WITHDRAWAL_POLL_S)
             except queue.Empty:
-                self._idle_checks()  # one stat per second while idle
+                try:
+                    self._idle_checks()  # one stat per second while idle
+                except WriteFailed as e:
+                    self._recording_failed(e, "idle")
                 continue
             if kind is None:
                 return
@@ -690,6 +733,8 @@ class Session:
                 continue  # closing: start no more work (wait_idle signals still fire)
             try:
                 job()
+            except WriteFailed as e:  # the disk refused a write: stop here (see _recording_failed)
+                self._recording_failed(e, _job_name(job))
             except Exception as e:  # record it; the participant's data so far is safe on disk
                 log.exception("%s: worker job failed", self.participant_id)
                 self.error = e
@@ -697,6 +742,25 @@ class Session:
                 with self._lock:
                     self._fault = _last_line(e)
                     self._emit_view()
+
+    def _recording_failed(self, e: WriteFailed, where: str) -> None:
+        """The disk refused a write: record it if the log still can, and stop the session (no
+        episode starts again; the page says the study cannot record). Once per session."""
+        with self._lock:
+            if self._fault_text == RECORDING_FAILED_TEXT:
+                return
+            log.error("%s: recording failed in %s: %s", self.participant_id, where, e)
+            self.error = e
+            self._fault, self._fault_text = str(e), RECORDING_FAILED_TEXT
+            self._ready = False
+            try:
+                free_mb = round(free_bytes(self.pdir) / 1e6, 3)
+                self.recorder.event(
+                    "recording_failed", where=where, message=str(e), free_mb=free_mb
+                )
+            except (OSError, ValueError) as again:  # the log is refused too: the page still says
+                log.error("%s: recording_failed not recorded: %s", self.participant_id, again)
+            self._emit_view()
 
     def _begin_break(self, pending: PendingFinetune | None) -> None:
         """Entering BREAK: fine-tune (if due), prepare the next episode; the pause runs from
@@ -894,6 +958,9 @@ class Session:
         cc = self._copilots[p.condition]
         try:
             fields = cc.finetune(p)
+        except WriteFailed:  # not the fine-tune's fault: the session stops (_recording_failed)
+            cc.discard()
+            raise
         except Exception as e:
             log.exception("%s: fine-tune of %s failed", self.participant_id, p.episode_key)
             cc.discard()

@@ -58,6 +58,7 @@ from study_server.server.survey import SurveyError
 from study_server.web.keys import KeyBridge, KeyMessage, run_js
 from study_server.web.pages import Pages
 from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
+from study_server.writes import WriteFailed, free_space_problem
 
 log = logging.getLogger(__name__)
 
@@ -262,6 +263,10 @@ class ClientApp:
         except EventLogMissing as e:  # their recordings would be overwritten: the experimenter
             log.error("client %s: %s", self.client.client_id, e)
             self.pages.show_refused()
+            return None
+        except WriteFailed as e:  # the disk refuses their log (full?): nothing can be recorded
+            log.error("client %s: %s", self.client.client_id, e)
+            self.pages.show_cannot_record()
             return None
         except Exception:  # a folder the session cannot be built from: only this page fails
             log.exception("client %s: no session could be built", self.client.client_id)
@@ -533,7 +538,9 @@ class ServeConfig:
         tyro.conf.arg(help="Protocol file (blocks, copilots, survey, texts). " + checks_help()),
     ] = DEFAULT_PROTOCOL
     data: Path = DATA
-    """Participant data folder (one sub-folder per participant)."""
+    """Participant data folder (one sub-folder per participant). Refused with less free space
+    than the protocol's min_free_mb (about one whole session's recordings); a
+    session whose writes the disk refuses stops with a recording_failed event."""
     host: str = "127.0.0.1"
     """Address to listen on; 0.0.0.0 to accept other machines on the lab network."""
     port: int = 8080
@@ -552,6 +559,9 @@ class ServeConfig:
         except ProtocolError as e:  # the same one line as `participant new`
             raise SystemExit(f"error: {e}") from None
         lock = check_lock(self.lock, protocol) if self.lock is not None else None
+        low = free_space_problem(self.data, protocol.min_free_mb)
+        if low is not None:  # every session would stop mid-way with recording_failed
+            raise SystemExit(f"error: {low}")
         store = ParticipantStore(self.data)
         for problem in store.problems():  # they are left out; everyone else is served
             print(f"warning: {problem}", flush=True)

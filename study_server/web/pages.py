@@ -23,7 +23,7 @@ from typing import Any, Protocol
 import viser
 
 from study_server.server.protocol import SurveyItem
-from study_server.server.session import ABANDONED_TEXT, WITHDRAWN_TEXT
+from study_server.server.session import ABANDONED_TEXT, RECORDING_FAILED_TEXT, WITHDRAWN_TEXT
 from study_server.web.keys import run_js
 
 OUTCOME_TEXT = {
@@ -251,6 +251,10 @@ class Pages:
             "**Your session cannot be opened right now.** Please contact the experimenter; "
             "nothing you have done so far is lost.",
         )
+
+    def show_cannot_record(self) -> None:
+        """The session could not even be opened: the disk refuses its log (full?)."""
+        self._notice("cannot_record", "Sorry", RECORDING_FAILED_TEXT)
 
     def show_refused(self) -> None:
         self._notice(

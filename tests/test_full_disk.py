@@ -1,0 +1,233 @@
+"""Full disks: a refused write stops the session cleanly, never hangs, never replaces a good file.
+
+Each test mounts a small tmpfs of its own as the data folder (we run as root; skipped with the
+reason where mounting is not permitted) and unmounts it in a ``finally``. The sessions are real
+bot sessions of protocols/smoke.toml (``study-server bot``), in a subprocess with a timeout so
+that a hang fails the test instead of freezing it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from study_server.paths import PROJECT, SMOKE_PROTOCOL
+from study_server.server.game_loop import AcceleratedClock, PilotKeys
+from study_server.server.protocol import MAX_MIN_FREE_MB, Protocol, ProtocolError, load_protocol
+from study_server.server.recorder import check_rrd, read_events_checked, read_rrd_steps
+from study_server.server.registry import SessionRegistry
+from study_server.server.session import RECORDING_FAILED_TEXT
+from study_server.server.storage import EVENTS, EventLog, ParticipantStore
+from study_server.writes import WriteFailed, atomic_write_bytes, free_bytes
+
+BOT_TIMEOUT_S = 300  # the unfixed recorder hung for good (over 10 minutes) on a 420 KB tmpfs
+
+
+@contextlib.contextmanager
+def tmpfs(where: Path, size: str):
+    where.mkdir(parents=True, exist_ok=True)
+    res = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
+        capture_output=True,
+        text=True,
+    )
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {res.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+def fill(folder: Path, leave_bytes: int) -> None:
+    """Fill ``folder``'s file system until about ``leave_bytes`` are free."""
+    with open(folder / "filler", "wb") as f:
+        while free_bytes(folder) > leave_bytes:
+            f.write(b"\0" * min(1 << 20, max(4096, free_bytes(folder) - leave_bytes)))
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cli(*args: str, timeout: float = BOT_TIMEOUT_S) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "study_server.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=PROJECT,
+        timeout=timeout,  # a hang fails here
+    )
+
+
+def assert_good_files_intact(pdir: Path) -> list[dict]:
+    """Every file the log says is complete reads back; nothing torn lies around. The events."""
+    events, warnings = read_events_checked(pdir)
+    assert not warnings, warnings  # every line of events.jsonl parses
+    ends = [e for e in events if e["type"] == "episode_end"]
+    for e in ends:
+        steps = read_rrd_steps(pdir / e["rrd"])  # rerun's reader
+        assert len(steps) == e["steps_logged"] == e["steps"], e["episode_key"]
+        with np.load(pdir / e["transitions"], allow_pickle=False) as z:
+            assert all(len(z[k]) > 0 for k in z.files)
+    if (pdir / "session.rrd").exists():  # the previous good one, never a torn one
+        check_rrd(pdir / "session.rrd")
+        keys = set(read_rrd_steps(pdir / "session.rrd")["episode_key"])
+        assert keys <= {e["episode_key"] for e in ends}
+    if (pdir / "survey.json").exists():
+        json.loads((pdir / "survey.json").read_text())
+    temps = [p.name for p in pdir.rglob("*.tmp")]
+    assert not temps, temps
+    return events
+
+
+# Sizes where the unfixed server failed: 3 MB (the rerun sink failed silently and a torn
+# session.rrd replaced the good one) and 420 KB (the recorder hung in RecordingStream.flush).
+@pytest.mark.parametrize("size", ["3m", "420k"])
+def test_bot_on_a_full_disk_stops_cleanly_and_keeps_what_it_recorded(tmp_path, size):
+    with tmpfs(tmp_path / "disk", size) as data:
+        res = cli("bot", "--pilot", "laggy", "--data", str(data), "--timeout-s", "120")
+        assert res.returncode == 1, (res.returncode, res.stdout, res.stderr)
+        last = res.stderr.strip().splitlines()[-1]
+        assert last.startswith("error: P001: ") and "the study cannot record" in last, last
+        assert "No space left on device" in last and "Traceback" not in res.stderr, res.stderr
+        pdir = data / "P001"
+        events = assert_good_files_intact(pdir)
+        failed = [e for e in events if e["type"] == "recording_failed"]
+        assert len(failed) == 1 and "No space left on device" in failed[0]["message"], failed
+        assert failed[0]["free_mb"] < 1.0
+        # verify agrees: nothing but what the next start rebuilds or runs again
+        check = cli("verify", "--data", str(data), timeout=120)
+        assert check.stdout.strip().splitlines()[-1].startswith("verify: 1 participant folder")
+        for line in check.stdout.strip().splitlines()[:-1]:
+            assert "next start" in line, check.stdout  # rebuilt or run again then
+
+
+def test_a_failed_write_leaves_the_old_file_and_the_log_as_it_ended(tmp_path):
+    with tmpfs(tmp_path / "disk", "1m") as disk:
+        good = disk / "session.rrd"
+        atomic_write_bytes(good, b"old and good")
+        log = EventLog(disk / EVENTS)
+        log.append("created", participant="P001")
+        fill(disk, 8192)
+        with pytest.raises(WriteFailed) as err:
+            atomic_write_bytes(good, os.urandom(64 * 1024))
+        assert str(err.value).count("\n") == 0 and "No space left on device" in str(err.value)
+        assert str(good) in str(err.value)
+        assert good.read_bytes() == b"old and good"
+        assert [p.name for p in disk.iterdir() if p.name.endswith(".tmp")] == []
+        with pytest.raises(WriteFailed):
+            log.append("big", blob="x" * 64 * 1024)
+        (disk / "filler").unlink()
+        log.append("after", n=1)  # the log goes on where it ended, numbering included
+        log.close()
+        events, warnings = read_events_checked(disk)
+        assert not warnings and [(e["seq"], e["type"]) for e in events] == [
+            (0, "created"),
+            (1, "after"),
+        ]
+
+
+def test_the_page_says_the_study_cannot_record_and_nothing_more_starts(tmp_path):
+    """In process: the participant's view after a refused write, as the page shows it."""
+    with tmpfs(tmp_path / "disk", "2m") as data:
+        protocol = load_protocol(SMOKE_PROTOCOL)
+        store = ParticipantStore(data)
+        _, token = store.create(protocol)
+        from study_server.copilot.full_pilot import make_pilot
+        from study_server.paths import FULL_PILOT
+        from study_server.server.bot import drive
+
+        registry = SessionRegistry(store, protocol, clock_factory=AcceleratedClock)
+        session = registry.get(token, keys=PilotKeys(make_pilot("laggy", FULL_PILOT, 0)))
+        outcome: list[BaseException] = []
+
+        def play() -> None:
+            try:
+                drive(session, np.random.default_rng(0), timeout_s=120)
+            except BaseException as e:
+                outcome.append(e)
+
+        t = threading.Thread(target=play, daemon=True)
+        t.start()
+        t.join(BOT_TIMEOUT_S)
+        try:
+            assert not t.is_alive(), "the session hung on a full disk"
+            assert outcome and isinstance(outcome[0].__cause__, WriteFailed), outcome
+            view = session.view()
+            assert view.failed and view.message == RECORDING_FAILED_TEXT
+            assert not view.can_start and not session.press_start()
+        finally:
+            closer = threading.Thread(target=registry.close_all, daemon=True)
+            closer.start()
+            closer.join(120)
+        assert not closer.is_alive(), "closing the session hung"
+        assert_good_files_intact(data / "P001")
+
+
+def test_serve_refuses_and_participant_new_warns_below_min_free_mb(tmp_path):
+    floor_mb = Protocol.min_free_mb
+    with tmpfs(tmp_path / "disk", f"{int(floor_mb) + 20}m") as disk:
+        data = disk / "data"
+        fill(disk, int((floor_mb - 10) * 1e6))  # about 10 MB under the floor
+        res = cli("serve", "--protocol", str(SMOKE_PROTOCOL), "--data", str(data), timeout=120)
+        assert res.returncode == 1, (res.returncode, res.stdout, res.stderr)
+        assert res.stderr.startswith("error: ") and res.stderr.count("\n") == 1, res.stderr
+        assert f"min_free_mb is {floor_mb:g}" in res.stderr and "MB free" in res.stderr
+        new = cli("participant", "new", "--protocol", str(SMOKE_PROTOCOL), "--data", str(data))
+        assert new.returncode == 0 and new.stdout.startswith("P001 "), (new.stdout, new.stderr)
+        warning = [ln for ln in new.stderr.splitlines() if ln.startswith("warning: ")]
+        assert len(warning) == 1 and f"min_free_mb is {floor_mb:g}" in warning[0], new.stderr
+        # Above the floor, serve starts (and stops on SIGTERM).
+        (disk / "filler").unlink()
+        again = cli("participant", "new", "--protocol", str(SMOKE_PROTOCOL), "--data", str(data))
+        assert again.returncode == 0 and "min_free_mb" not in again.stderr, again.stderr
+        serve = subprocess.Popen(
+            [sys.executable, "-m", "study_server.cli", "serve", "--protocol",
+             str(SMOKE_PROTOCOL), "--data", str(data), "--port", str(free_port())],
+            cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        lines: list[str] = []
+
+        def read() -> None:
+            for line in serve.stdout:  # "study-server: protocol ..." once it listens
+                lines.append(line)
+                if line.startswith("study-server: protocol"):
+                    return
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        try:
+            reader.join(120)
+            assert lines and lines[-1].startswith("study-server: protocol"), lines
+        finally:
+            serve.terminate()
+            serve.wait(60)
+
+
+def test_min_free_mb_is_a_checked_protocol_number(tmp_path):
+    text = SMOKE_PROTOCOL.read_text()
+    path = tmp_path / "p.toml"
+    path.write_text(text.replace("pause_s = 0.1", "pause_s = 0.1\nmin_free_mb = 12.5"))
+    assert load_protocol(path, check_files=False, root=PROJECT).min_free_mb == 12.5
+    assert load_protocol(SMOKE_PROTOCOL, check_files=False).min_free_mb == Protocol.min_free_mb
+    refused = [("-1", "must be in [0, "), ("nan", "finite"), ("1e9", "must be <= 1000000 MB")]
+    for bad, why in refused:
+        path.write_text(text.replace("pause_s = 0.1", f"pause_s = 0.1\nmin_free_mb = {bad}"))
+        with pytest.raises(ProtocolError, match="min_free_mb") as err:
+            load_protocol(path, check_files=False, root=PROJECT)
+        assert why in str(err.value), err.value
+    assert MAX_MIN_FREE_MB.protects in str(err.value)
