@@ -1074,4 +1074,8 @@ def _last_line(e: BaseException) -> str:
 
 
 def _job_name(job: Callable[[], None]) -> str:
-    return getattr(job, "__name__", "?")
+    name = getattr(job, "__name__", "?")
+    code = getattr(job, "__code__", None)
+    if name == "<lambda>" and code is not None and code.co_names:  # lambda: self._break_job(p)
+        return code.co_names[-1]
+    return name
