@@ -36,11 +36,11 @@ class WriteFailed(OSError):
 
 
 def _why(e: BaseException) -> str:
-    if isinstance(e, WriteFailed):
-        return str(e)
-    if isinstance(e, OSError) and e.strerror:
+    """What went wrong, on one line."""
+    if isinstance(e, OSError) and e.strerror and not isinstance(e, WriteFailed):
         return e.strerror
-    return str(e) or type(e).__name__
+    lines = str(e).strip().splitlines()
+    return lines[0] if lines else type(e).__name__
 
 
 def failed(path: str | os.PathLike, e: BaseException) -> WriteFailed:

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from study_server.paths import PROJECT, SMOKE_PROTOCOL
+from study_server.server import recorder
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.protocol import MAX_MIN_FREE_MB, Protocol, ProtocolError, load_protocol
 from study_server.server.recorder import check_rrd, read_events_checked, read_rrd_steps
@@ -139,6 +140,20 @@ def test_a_failed_write_leaves_the_old_file_and_the_log_as_it_ended(tmp_path):
             (0, "created"),
             (1, "after"),
         ]
+
+
+def test_a_recording_that_does_not_read_back_never_replaces_the_good_one(tmp_path):
+    import rerun as rr
+
+    good = tmp_path / "session.rrd"
+    s = rr.RecordingStream(application_id=recorder.APPLICATION_ID, recording_id="P001")
+    data = recorder._encoded(s, recorder._sink_with_blueprint(s))  # as the recorder makes one
+    atomic_write_bytes(good, data, check=check_rrd)
+    for torn in (data[: len(data) // 2], data[:-10]):
+        with pytest.raises(WriteFailed, match="did not read back") as err:
+            atomic_write_bytes(good, torn, check=check_rrd)
+        assert "\n" not in str(err.value)
+        assert good.read_bytes() == data and not list(tmp_path.glob(".*.tmp"))
 
 
 def test_the_page_says_the_study_cannot_record_and_nothing_more_starts(tmp_path):

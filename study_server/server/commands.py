@@ -176,7 +176,7 @@ class ParticipantWithdraw:
         store = ParticipantStore(self.data)
         try:
             marker = store.withdraw(self.id, self.reason, self.delete_data, self.wait_s)
-        except ValueError as e:
+        except (ValueError, WriteFailed) as e:
             raise SystemExit(f"error: {e}") from None
         except ParticipantBusy as e:
             raise SystemExit(
@@ -248,6 +248,8 @@ class ExportConfig:
     def run(self) -> None:
         warn_problems(ParticipantStore(self.data).problems())
         text = export_csv(self.data)
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(self.out, text.encode("utf-8"))
+        try:
+            atomic_write_bytes(self.out, text.encode("utf-8"))
+        except WriteFailed as e:
+            raise SystemExit(f"error: {e}") from None
         print(f"{self.out}: {text.count(chr(10)) - 1} episodes")

@@ -59,7 +59,6 @@ import os
 import queue
 import threading
 import time
-import warnings
 from concurrent.futures import Future
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -218,10 +217,10 @@ def check_rrd(path: Path) -> None:
     rerun writes last, is there; a file cut short has none)."""
     import rerun as rr
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # "RRD file has no footer" is only a warning
-        if not rr.chunk.RrdReader(path).recordings():
-            raise ValueError("no recording in it")
+    reader = rr.chunk.RrdReader(path)  # a torn frame raises here
+    reader.store()  # raises without the footer (no warnings filter: that would be process-wide)
+    if not reader.recordings():
+        raise ValueError("no recording in it")
 
 
 def _check_npz(path: Path) -> None:
