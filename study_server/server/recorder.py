@@ -6,10 +6,9 @@ Crash safety (nothing completed is lost when the server is killed):
 - A streaming ``.rrd`` killed mid-write is unreadable (``RrdReader`` rejects a file cut short),
   so each episode is written as its own complete recording ``rrd/<episode_key>.rrd`` (temp file,
   fsync, read back with rerun's reader, rename) when it ends, **before** its ``episode_end``
-  event. ``session.rrd`` is rebuilt
-  atomically from those files (in ``episode_end`` order) on a worker thread between episodes
-  (it gives up when the next episode's first step arrives and retries at the next break), so it
-  is always either the previous or the new complete recording.
+  event. ``session.rrd`` is rebuilt atomically from those files (in ``episode_end`` order) on a
+  worker thread between episodes (it gives up when the next episode's first step arrives and
+  retries at the next break), so it is always either the previous or the new complete recording.
 - While an episode runs, its steps also go to ``rrd/<episode_key>.partial.jsonl`` (JSON lines,
   flushed about once a second) so that an episode cut off by a crash still has its steps; at
   the next start (or when the session aborts the episode, or another one starts without this one
@@ -181,8 +180,8 @@ def _sink_with_blueprint(stream, application_id: str = APPLICATION_ID):
 
     bp = _blueprint_stream(application_id)
     storage = bindings.memory_recording(recording=bp.to_native())
-    sink = bindings.binary_stream(recording=stream.to_native())
     native = stream.to_native()
+    sink = bindings.binary_stream(recording=native)
     bindings.send_blueprint(storage, make_active=False, make_default=True, recording=native)
     bp.disconnect()
     return sink
@@ -468,10 +467,10 @@ class Recorder:
             if f is not None:
                 with contextlib.suppress(OSError):  # its last lines may not fit any more
                     f.close()
-                # The .rrd (or the error) is recorded; transitions are written next by the
-                # caller. Keep the journal if the rrd failed: it is then the only step copy.
-                if done.exception() is None:
-                    (self.rrd_dir / f"{key}.partial.jsonl").unlink(missing_ok=True)
+            # The .rrd (or the error) is recorded; transitions are written next by the caller.
+            # Keep the journal if the rrd failed: it is then the only step copy.
+            if done.exception() is None:
+                (self.rrd_dir / f"{key}.partial.jsonl").unlink(missing_ok=True)
         elif kind == "commit":
             self._episodes.append(item[1])
             self._next_step = item[2]
