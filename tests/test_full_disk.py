@@ -58,6 +58,29 @@ def fill(folder: Path, leave_bytes: int) -> None:
             os.fsync(f.fileno())
 
 
+# The participant's session built again from their folder (as the server does after a restart)
+# and driven to the end by the bot's scripted browser.
+RESUME = """
+import sys, numpy as np
+from study_server.copilot.full_pilot import make_pilot
+from study_server.paths import FULL_PILOT, SMOKE_PROTOCOL
+from study_server.server.bot import drive
+from study_server.server.game_loop import AcceleratedClock, PilotKeys
+from study_server.server.protocol import load_protocol
+from study_server.server.session import Session
+from study_server.server.storage import ParticipantStore
+store = ParticipantStore(sys.argv[1])
+pilot = PilotKeys(make_pilot("laggy", FULL_PILOT, 0))
+s = Session(store.dir("P001"), store.load("P001"), load_protocol(SMOKE_PROTOCOL),
+            clock=AcceleratedClock(), keys=pilot)
+try:
+    drive(s, np.random.default_rng(0), timeout_s=120)
+    print(len(s.outcomes()), "episodes")
+finally:
+    s.close()
+"""
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -101,12 +124,12 @@ def assert_good_files_intact(pdir: Path) -> list[dict]:
 def test_bot_on_a_full_disk_stops_cleanly_and_keeps_what_it_recorded(tmp_path, size):
     with tmpfs(tmp_path / "disk", size) as data:
         res = cli("bot", "--pilot", "laggy", "--data", str(data), "--timeout-s", "120")
+        pdir = data / "P001"
+        events = assert_good_files_intact(pdir)
         assert res.returncode == 1, (res.returncode, res.stdout, res.stderr)
         last = res.stderr.strip().splitlines()[-1]
         assert last.startswith("error: P001: ") and "the study cannot record" in last, last
         assert "No space left on device" in last and "Traceback" not in res.stderr, res.stderr
-        pdir = data / "P001"
-        events = assert_good_files_intact(pdir)
         failed = [e for e in events if e["type"] == "recording_failed"]
         assert len(failed) == 1 and "No space left on device" in failed[0]["message"], failed
         assert failed[0]["free_mb"] < 1.0
@@ -115,6 +138,17 @@ def test_bot_on_a_full_disk_stops_cleanly_and_keeps_what_it_recorded(tmp_path, s
         assert check.stdout.strip().splitlines()[-1].startswith("verify: 1 participant folder")
         for line in check.stdout.strip().splitlines()[:-1]:
             assert "next start" in line, check.stdout  # rebuilt or run again then
+        # Space again: the participant's next session replays the cut-off episode, rebuilds
+        # session.rrd and finishes; then nothing is amiss.
+        subprocess.run(["mount", "-o", "remount,size=50m", str(data)], check=True)
+        res = subprocess.run(
+            [sys.executable, "-c", RESUME, str(data)], capture_output=True, text=True,
+            cwd=PROJECT, timeout=BOT_TIMEOUT_S,
+        )  # fmt: skip
+        assert res.returncode == 0 and "6 episodes" in res.stdout, (res.stdout, res.stderr)
+        assert_good_files_intact(pdir)
+        check = cli("verify", "--data", str(data), timeout=120)
+        assert check.returncode == 0 and "0 problems" in check.stdout, check.stdout
 
 
 def test_a_failed_write_leaves_the_old_file_and_the_log_as_it_ended(tmp_path):
