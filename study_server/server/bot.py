@@ -45,6 +45,7 @@ from study_server.server.storage import (
     ParticipantStore,
     ParticipantWithdrawn,
 )
+from study_server.writes import WriteFailed
 
 log = logging.getLogger(__name__)
 
@@ -166,6 +167,10 @@ class BotConfig:
             result = run_bot(self)
         except ProtocolError as e:  # the same one line as `participant new`
             raise SystemExit(f"error: {e}") from None
+        except RuntimeError as e:
+            if isinstance(e.__cause__, WriteFailed):  # the disk refused: one line, no trace
+                raise SystemExit(f"error: {e}: the study cannot record: {e.__cause__}") from None
+            raise
         print(result.summary(), flush=True)
         return result
 

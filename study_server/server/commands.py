@@ -31,6 +31,7 @@ from study_server.server.storage import (
     event_log_problem,
     read_jsonl,
 )
+from study_server.writes import WriteFailed, free_space_problem
 
 EXPORT_COLUMNS = (
     "participant",
@@ -92,7 +93,13 @@ class ParticipantNew:
         store = ParticipantStore(self.data)
         # The order is balanced over the participants whose records can be read.
         warn_problems(store.problems())
-        record, token = store.create(protocol)
+        low = free_space_problem(self.data, protocol.min_free_mb)
+        if low is not None:  # `serve` would refuse to start
+            print(f"warning: {low}", file=sys.stderr)
+        try:
+            record, token = store.create(protocol)
+        except WriteFailed as e:
+            raise SystemExit(f"error: {e}") from None
         print(f"{record.id} {participant_link(self.base_url, token)}")
         print(
             "The link is shown only once (only a hash of its token is stored); "
@@ -169,7 +176,7 @@ class ParticipantWithdraw:
         store = ParticipantStore(self.data)
         try:
             marker = store.withdraw(self.id, self.reason, self.delete_data, self.wait_s)
-        except ValueError as e:
+        except (ValueError, WriteFailed) as e:
             raise SystemExit(f"error: {e}") from None
         except ParticipantBusy as e:
             raise SystemExit(
@@ -241,6 +248,8 @@ class ExportConfig:
     def run(self) -> None:
         warn_problems(ParticipantStore(self.data).problems())
         text = export_csv(self.data)
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(self.out, text.encode("utf-8"))
+        try:
+            atomic_write_bytes(self.out, text.encode("utf-8"))
+        except WriteFailed as e:
+            raise SystemExit(f"error: {e}") from None
         print(f"{self.out}: {text.count(chr(10)) - 1} episodes")
