@@ -1,6 +1,6 @@
 """`study-server bench`: every speed figure the project promises, measured side by side in one run.
 
-Each section module (``sim``, ``dqn``, ``server``, ``browser``, ``sweep``) has
+Each section module (``sim``, ``dqn``, ``server``, ``browser``, ``sweep``, ``load``) has
 ``measure(cfg) -> list[Row]``; this module times nothing itself, it only runs the sections and
 prints one table.
 """
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SECTIONS = ("sim", "dqn", "server", "browser", "sweep")
+SECTIONS = ("sim", "dqn", "server", "browser", "sweep", "load")
 
 
 @dataclass
@@ -59,7 +59,7 @@ class BenchConfig:
     """Measure speed: env step, empowerment bonus, copilot, DQN update, game loop, latency."""
 
     sections: tuple[str, ...] = SECTIONS
-    """Which sections to run (sim, dqn, server, browser, sweep)."""
+    """Which sections to run (sim, dqn, server, browser, sweep, load)."""
     quick: bool = False
     """Fewer repetitions (for smoke tests); the figures are noisier."""
     seed: int = 0
