@@ -24,6 +24,9 @@ from study_server.copilot.train import run_copilot_episode
 from study_server.lander.empowerment import EmpowermentConfig
 from study_server.lander.env import AveLunarLander
 from study_server.server.game_loop import AcceleratedClock, EpisodeSetup, PilotKeys, run_episode
+from study_server.server.protocol import load_protocol
+from study_server.server.recorder import Recorder, read_rrd_steps
+from study_server.server.storage import ParticipantStore
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
@@ -39,14 +42,15 @@ def _copilot() -> Copilot:
     return Copilot.load(COPILOT, seed=0, dqn=DQNConfig(learning_starts=10**9))
 
 
-def _live(pilot_name: str) -> dict[str, np.ndarray]:
+def _live(pilot_name: str, defer_bonus: bool = True, recorder=None, on_frame=None, bonus=None):
     env = AveLunarLander(solo=False, max_steps=MAX_STEPS)
     obs, _ = env.reset(seed=ENV_SEED)
     keys = PilotKeys(make_pilot(pilot_name, FULL_PILOT, 0))
     keys.reset(PILOT_SEED)
     setup = EpisodeSetup(
-        key="b1e01a1", env=env, obs=obs, keys=keys, recorder=None, copilot=_copilot(),
-        spec=SPEC, bonus=SPEC.bonus(BONUS_SEED),
+        key="b1e01a1", env=env, obs=obs, keys=keys, recorder=recorder, copilot=_copilot(),
+        spec=SPEC, bonus=bonus or SPEC.bonus(BONUS_SEED), defer_bonus=defer_bonus,
+        on_frame=on_frame,
     )  # fmt: skip
     result = run_episode(setup, AcceleratedClock(), threading.Event())
     assert result.outcome is not None
@@ -127,3 +131,62 @@ def test_idle_tolerance_applies_only_while_no_key_is_held():
     spec = ControlSpec(alpha=0.8, alpha_idle=0.0)
     assert spec.tolerance(True) == 0.8 and spec.tolerance(False) == 0.0
     assert ControlSpec(alpha=0.8).tolerance(False) == 0.8
+
+
+def test_live_play_computes_no_bonus_during_the_episode():
+    """The game loop defers the bonus: no bonus RNG draw happens while the episode is played
+    (each would be a bonus computed in a step), all of them once it has ended."""
+    bonus = SPEC.bonus(BONUS_SEED)
+    start = bonus.rng.bit_generator.state["state"]["state"]
+    seen = []
+    arrays = _live(
+        "laggy", bonus=bonus, on_frame=lambda f: seen.append(bonus.rng.bit_generator.state)
+    )
+    assert len(seen) == len(arrays["reward"]) > 10
+    assert {s["state"]["state"] for s in seen} == {start}  # untouched while playing
+    assert bonus.rng.bit_generator.state["state"]["state"] != start  # drawn afterwards
+    assert np.isfinite(arrays["emp_bonus"][:-1]).all()
+
+
+@pytest.mark.parametrize("pilot_name", ["laggy", "noisy"])
+def test_deferred_bonus_is_bit_identical_to_the_per_step_bonus(pilot_name):
+    """Every column of an episode whose bonuses were settled after it equals the one that
+    computed each bonus in its step (NaN where none is computed)."""
+    deferred, per_step = _live(pilot_name, True), _live(pilot_name, False)
+    assert deferred.keys() == per_step.keys()
+    for name in deferred:
+        if name in ("server_t", "client_ms"):  # wall-clock stamps
+            continue
+        assert np.array_equal(deferred[name], per_step[name], equal_nan=True), name
+    assert (deferred["emp_bonus"][:-1] > 0).any()
+
+
+def test_deferred_bonus_reaches_the_recording(tmp_path):
+    """The steps the recorder got during play carry the bonuses settled after it: the episode's
+    .rrd holds the same emp_bonus and copilot_reward as its transitions."""
+    protocol = load_protocol(REPO / "protocols" / "smoke.toml", check_files=False)
+    store = ParticipantStore(tmp_path)
+    rec, _ = store.create(protocol)
+    recorder = Recorder(tmp_path / rec.id, rec, protocol)
+    try:
+        arrays = _live("laggy", recorder=recorder)
+        recorder.end_episode("b1e01a1", {"outcome": "x"}, arrays)
+    finally:
+        recorder.close()
+    df = read_rrd_steps(tmp_path / rec.id / "rrd" / "b1e01a1.rrd")
+    np.testing.assert_array_equal(df["emp_bonus"].to_numpy(np.float32), arrays["emp_bonus"])
+    got = df["copilot_reward"].to_numpy(np.float32)
+    np.testing.assert_array_equal(got, arrays["copilot_reward"])
+
+
+def test_unsettled_bonuses_are_not_handed_to_training():
+    env = AveLunarLander(solo=False, max_steps=20)
+    obs, _ = env.reset(seed=0)
+    ep = Episode(env, obs, Copilot(seed=0), SPEC, SPEC.bonus(0), defer_bonus=True)
+    step = ep.step(1)
+    assert step.emp_bonus is None and step.copilot_reward is None and ep.unsettled == 1
+    with pytest.raises(RuntimeError, match="settle_bonus"):
+        ep.new_transitions()
+    assert np.isnan(ep.arrays()["copilot_reward"]).all()
+    assert ep.settle_bonus() == 1 and ep.unsettled == 0
+    assert np.isfinite(ep.arrays()["copilot_reward"]).all()

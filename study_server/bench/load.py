@@ -261,6 +261,8 @@ def measure(cfg) -> list[Row]:
             results.append(r)
             rows += rows_for(r)
     best = most_within_goal(results)
-    rows.append(Row("load", "most participants with p99 <= 25 ms", "participants", float(best),
-                    None, f"of N = {', '.join(map(str, ns))}; serve --workers {workers}"))  # fmt: skip
+    note = f"of N = {', '.join(map(str, ns))}; serve --workers {workers}"
+    rows.append(
+        Row("load", "most participants with p99 <= 25 ms", "participants", best, None, note)
+    )
     return rows

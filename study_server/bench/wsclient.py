@@ -192,10 +192,11 @@ class WsParticipant:
                 await self._payload(k="start", t=t, te=t)
             if now >= next_stats:
                 next_stats = now + STATS_EVERY_S
+                frames = int(STATS_EVERY_S * 60)  # a page drawing at 60 Hz, never hidden
+                span = 1e3 * STATS_EVERY_S
                 await self._payload(
-                    k="stats", ep=self.segment, frames=int(STATS_EVERY_S * 60), ms=1e3 * STATS_EVERY_S,
-                    hidden_ms=0.0,
-                )  # fmt: skip
+                    k="stats", ep=self.segment, frames=frames, ms=span, hidden_ms=0.0
+                )
 
     # ---- receiving ----
     async def _read(self) -> None:
@@ -213,7 +214,9 @@ class WsParticipant:
             label = (m.get("props") or {}).get("label")
             self.buttons[m["uuid"]] = label
             if label in BUTTONS:
-                await self._send(_messages.GuiUpdateMessage(uuid=m["uuid"], updates={"value": True}))
+                await self._send(
+                    _messages.GuiUpdateMessage(uuid=m["uuid"], updates={"value": True})
+                )
         elif kind == "GuiRemoveMessage":
             self.buttons.pop(m.get("uuid"), None)
         elif kind == "SetOrientationMessage" and m.get("name") == "/lander":
@@ -270,7 +273,9 @@ async def run_participants(url: str, tokens: list[str], seconds: float, timeout:
         stop.set()
         await asyncio.gather(*tasks, return_exceptions=True)
         waiting = sum(not p.playing.is_set() for p in parts)
-        raise SystemExit(f"error: {waiting} of {len(parts)} participants never started playing")
+        raise SystemExit(
+            f"error: {waiting} of {len(parts)} participants never started playing"
+        ) from None
     print(json.dumps({"all_playing": time.time()}), flush=True)
     await asyncio.sleep(seconds)
     stop.set()

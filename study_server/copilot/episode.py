@@ -9,7 +9,11 @@ Per step, in this order (the AvE paper's Algorithm 1 with Reddy et al.'s control
    acts, ``alpha_idle`` while it does not: a human holding no key); without one (practice, or a
    pilot alone) the pilot's action is executed;
 3. ``env.step``; the empowerment bonus of the state reached when the spec asks for one, except on
-   the episode's last step: the terminal reward replaces the step reward, and the bonus with it;
+   the episode's last step: the terminal reward replaces the step reward, and the bonus with it.
+   With ``defer_bonus`` the step only keeps the state (``env.snapshot()``, about 10 us) and
+   ``settle_bonus()`` computes the bonuses after the episode, the same calls in the same order:
+   the copilot acts on its Q-values, never on a reward, so nothing in the episode depends on them
+   (live play defers: a bonus is about three quarters of a step's compute);
 4. the copilot's reward ``r + c_emp * bonus``;
 5. the step's record (``Step``) and its columns (``Episode.arrays``), and the copilot's
    transitions as each becomes complete.
@@ -36,7 +40,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
-from study_server.lander.env import AveLunarLander
+from study_server.lander.env import AveLunarLander, Snapshot
 
 if TYPE_CHECKING:  # the copilot pulls in torch; the protocol and the analysis must not
     from study_server.copilot.agent import Copilot
@@ -174,6 +178,7 @@ class Episode:
         copilot: Copilot | None = None,
         spec: ControlSpec | None = None,
         bonus: EmpowermentBonus | None = None,
+        defer_bonus: bool = False,
     ):
         if copilot is not None and spec is None:
             raise ValueError("a copilot needs its ControlSpec")
@@ -187,6 +192,8 @@ class Episode:
         self.columns = Columns()
         self._final: np.ndarray | None = None
         self._handed = 0  # transitions already returned by new_transitions
+        self.defer_bonus = defer_bonus
+        self._deferred: list[tuple[int, Snapshot]] = []  # (step, state) of bonuses not yet computed
         if copilot is not None:
             copilot.reset_episode()
 
@@ -204,9 +211,12 @@ class Episode:
             executed, greedy = pilot_action, None
         next_obs, reward, terminated, truncated, info = self.env.step(executed)
         ended = bool(terminated or truncated)
-        bonus = float(self.bonus(self.env)) if self.bonus is not None and not ended else None
-        copilot_reward = None
-        if copilot is not None:
+        bonus = copilot_reward = None
+        if self.bonus is not None and not ended and self.defer_bonus:
+            self._deferred.append((self.t, self.env.snapshot()))  # settle_bonus computes it
+        elif self.bonus is not None and not ended:
+            bonus = float(self.bonus(self.env))
+        if copilot is not None and not self._deferred_at(self.t):
             assert spec is not None
             copilot_reward = reward + spec.c_emp * (bonus or 0.0)
         step = Step(
@@ -222,15 +232,41 @@ class Episode:
         if copilot is not None:
             self.columns.add(
                 copilot_obs=copilot.observation(), copilot_action=greedy,
-                copilot_reward=copilot_reward,
+                copilot_reward=np.nan if copilot_reward is None else copilot_reward,
             )  # fmt: skip
             if ended:
                 self._final = copilot.observation_for(next_obs)
         self.obs, self.t, self.ended = next_obs, self.t + 1, ended
         return step
 
+    def _deferred_at(self, t: int) -> bool:
+        return bool(self._deferred) and self._deferred[-1][0] == t
+
+    def settle_bonus(self) -> int:
+        """Compute the deferred bonuses (``defer_bonus``) into the columns; returns how many.
+
+        The same calls on the same states in the same order as ``step`` would have made them
+        (``EmpowermentBonus.from_snapshot`` on this env's terrain, one RNG draw each), and the
+        same sum for the copilot's reward, so the columns are bit for bit those of an episode
+        that computed each bonus in its step."""
+        cols, spec, bonus = self.columns.cols, self.spec, self.bonus
+        for t, snap in self._deferred:
+            assert bonus is not None and spec is not None
+            b = float(bonus.from_snapshot(self.env, snap))
+            cols["emp_bonus"][t] = b
+            if "copilot_reward" in cols:
+                cols["copilot_reward"][t] = cols["reward"][t] + spec.c_emp * (b or 0.0)
+        n, self._deferred = len(self._deferred), []
+        return n
+
+    @property
+    def unsettled(self) -> int:
+        """Bonuses deferred and not computed yet (their columns hold NaN)."""
+        return len(self._deferred)
+
     def arrays(self) -> dict[str, np.ndarray]:
-        """The episode's columns so far (with ``copilot_final_obs`` once it has ended)."""
+        """The episode's columns so far (with ``copilot_final_obs`` once it has ended); bonuses
+        deferred and not settled are NaN in ``emp_bonus`` and ``copilot_reward``."""
         out = self.columns.arrays() if self.t else {}
         if self._final is not None:
             out["copilot_final_obs"] = np.asarray(self._final, dtype=np.float32)
@@ -256,6 +292,8 @@ class Episode:
         """The copilot's transitions completed since the last call (training adds them to its
         replay buffer step by step)."""
         cols = self.columns.cols
+        if self._deferred:
+            raise RuntimeError("the episode's bonuses are deferred: settle_bonus() first")
         if self.copilot is None or "copilot_obs" not in cols:
             return []
         complete = self.t if self.ended else self.t - 1

@@ -9,7 +9,11 @@ module adds only what live play needs, per step:
 2. the ``KeySource`` is read exactly once -> the held key mask; ``KeyboardPilot`` turns it into
    the human's action, and the pilot "acts" (``ControlSpec.alpha``) while a key is held, else
    ``alpha_idle`` applies;
-3. ``Episode.step``;
+3. ``Episode.step``, with the empowerment bonus deferred (``EpisodeSetup.defer_bonus``): the
+   copilot acts on Q-values, the bonus is only its training reward, so the bonuses are computed
+   after the episode's last step (``Episode.settle_bonus``, before the arrays are handed over)
+   instead of in each step, where they were about 1.4 of a step's 1.8 ms (``bench --sections
+   server``); an aborted episode feeds no copilot and its bonuses are never computed;
 4. the pose after the step (lander and legs, ``read_pose``), read once for both of:
 5. ``Recorder.log_step`` (it only queues) and one ``Frame`` to the listeners.
 
@@ -232,6 +236,7 @@ class EpisodeSetup:
     copilot: Copilot | None = None  # None = solo (practice)
     spec: ControlSpec | None = None  # the condition's; needed with a copilot
     bonus: EmpowermentBonus | None = None  # spec.bonus(seed) of this episode
+    defer_bonus: bool = True  # computed after the episode (Episode.settle_bonus), not per step
     on_frame: Callable[[Frame], None] | None = None
     hz: float = HZ
 
@@ -249,11 +254,15 @@ class EpisodeResult:
     late_steps: int  # steps that started more than one period after their deadline
     reanchors: int  # stalls longer than MAX_LAG_S
     step_cost_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # compute per step
+    bonus_s: float = 0.0  # computing the deferred bonuses after the last step
 
 
 def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> EpisodeResult:
     """Play one episode at ``setup.hz`` until it ends or ``stop`` is set."""
-    episode = Episode(setup.env, setup.obs, setup.copilot, setup.spec, setup.bonus)
+    episode = Episode(
+        setup.env, setup.obs, setup.copilot, setup.spec, setup.bonus, defer_bonus=setup.defer_bonus
+    )
+    records: list[StepRecord] = []  # the recorder's, to complete once the bonuses are settled
     keyboard = KeyboardPilot()
     period = 1.0 / setup.hz
     live = Columns()  # what only live play has: keys, their timing, poses
@@ -283,24 +292,24 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
         # The pose after the step: the recording's path then ends where the lander did.
         pose = read_pose(setup.env)
         if setup.recorder is not None:
-            setup.recorder.log_step(
-                setup.key,
-                StepRecord(
-                    step=k,
-                    frame_seq=ks.seq,
-                    client_ms=ks.client_ms,
-                    obs=step.obs,
-                    keys=ks.mask,
-                    human_action=step.pilot_action,
-                    copilot_action=step.copilot_action,
-                    executed_action=step.executed_action,
-                    reward=step.reward,
-                    emp_bonus=step.emp_bonus,
-                    copilot_reward=step.copilot_reward,
-                    server_t=server_t,
-                    pose=pose,
-                ),
+            record = StepRecord(
+                step=k,
+                frame_seq=ks.seq,
+                client_ms=ks.client_ms,
+                obs=step.obs,
+                keys=ks.mask,
+                human_action=step.pilot_action,
+                copilot_action=step.copilot_action,
+                executed_action=step.executed_action,
+                reward=step.reward,
+                emp_bonus=step.emp_bonus,
+                copilot_reward=step.copilot_reward,
+                server_t=server_t,
+                pose=pose,
             )
+            if episode.unsettled:
+                records.append(record)
+            setup.recorder.log_step(setup.key, record)
         live.add(keys=ks.mask, key_seq=ks.seq, client_ms=ks.client_ms, server_t=server_t, pose=pose)
         if setup.on_frame is not None:
             setup.on_frame(frame_from_pose(pose, setup.key, k + 1, step.executed_action, ks.mask))
@@ -310,6 +319,11 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
             outcome = step.outcome
             break
 
+    t_settle = time.perf_counter()
+    if outcome is not None:  # an aborted episode feeds no copilot: its bonuses stay uncomputed
+        episode.settle_bonus()
+        _complete(records, episode)
+    settle_s = time.perf_counter() - t_settle
     transitions = {**episode.arrays(), **live.arrays()} if k else {}
     sums = episode.totals()
     return EpisodeResult(
@@ -322,7 +336,19 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
         late_steps=late,
         reanchors=reanchors,
         step_cost_s=np.asarray(costs),
+        bonus_s=settle_s,
     )
+
+
+def _complete(records: list[StepRecord], episode: Episode) -> None:
+    """The settled bonuses into the steps the recorder holds. It writes the episode's .rrd from
+    these records at ``end_episode``, after this; only its crash journal (deleted once that .rrd
+    is written) may have some steps without them."""
+    cols = episode.columns.cols
+    for rec in records:
+        rec.emp_bonus = float(cols["emp_bonus"][rec.step])
+        if "copilot_reward" in cols:
+            rec.copilot_reward = float(cols["copilot_reward"][rec.step])
 
 
 __all__ = [
