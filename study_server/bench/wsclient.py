@@ -22,11 +22,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import http.client
 import json
 import math
 import re
 import sys
 import time
+import urllib.parse
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -65,6 +67,23 @@ def decode_batch(raw: bytes) -> list[dict[str, Any]]:
 def encode(message: _messages.Message) -> bytes:
     """One client -> server message, as viser's page packs it."""
     return msgpack.packb(message.as_serializable_dict(), use_bin_type=True)
+
+
+def follow_link(url: str, token: str, hops: int = 3) -> str:
+    """Where the participant's link ``url?p=token`` ends up (the page's address, no query)."""
+    for _ in range(hops):
+        parts = urllib.parse.urlsplit(url)
+        conn = http.client.HTTPConnection(parts.hostname, parts.port or 80, timeout=30)
+        try:
+            conn.request("GET", f"/?p={urllib.parse.quote(token)}")
+            resp = conn.getresponse()
+            resp.read()
+        finally:
+            conn.close()
+        if resp.status not in (301, 302, 303, 307, 308):
+            return f"{parts.scheme}://{parts.netloc}/"
+        url = urllib.parse.urljoin(url, resp.getheader("Location") or "/")
+    raise RuntimeError(f"too many redirects from {url}")
 
 
 def camera_message(width: int = 1600, height: int = 900) -> _messages.ViewerCameraMessage:
@@ -115,7 +134,7 @@ class WsParticipant:
     """One participant's page (see the module docstring). ``run`` returns when ``stop`` is set."""
 
     def __init__(self, url: str, token: str, pilot: HoverPilot | None = None):
-        self.ws_url = url.replace("http://", "ws://").replace("https://", "wss://")
+        self.url = url
         self.token = token
         self.pilot = pilot or HoverPilot()
         self.counts = Counts(token_chars=len(token))
@@ -134,8 +153,10 @@ class WsParticipant:
         self._ws: Any = None
 
     async def run(self, stop: asyncio.Event) -> Counts:
+        # As a browser opening the link: the entry of ``serve --workers`` redirects it.
+        url = await asyncio.to_thread(follow_link, self.url, self.token)
         async with websockets.connect(
-            self.ws_url,
+            url.replace("http://", "ws://").replace("https://", "wss://"),
             subprotocols=[f"viser-v{viser.__version__}"],
             max_size=None,
             compression=None,

@@ -544,6 +544,9 @@ class ServeConfig:
     """A pre-registration lock (`study-server lock`): refuse to start, one line per difference,
     unless the protocol, its texts and copilots and the code are as locked; every session then
     records the lock's sha256."""
+    workers: int = 1
+    """Serve from this many processes sharing the data folder (web/workers.py): this port then
+    only sends each participant on to the worker that serves them (the next free ports)."""
 
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -552,6 +555,13 @@ class ServeConfig:
         except ProtocolError as e:  # the same one line as `participant new`
             raise SystemExit(f"error: {e}") from None
         lock = check_lock(self.lock, protocol) if self.lock is not None else None
+        if self.workers != 1:
+            from study_server.web.workers import serve_workers
+
+            if self.workers < 1:
+                raise SystemExit(f"error: --workers must be >= 1, got {self.workers}")
+            serve_workers(self)
+            return
         store = ParticipantStore(self.data)
         for problem in store.problems():  # they are left out; everyone else is served
             print(f"warning: {problem}", flush=True)

@@ -1,0 +1,218 @@
+"""`serve --workers N`: the study served by N server processes that share one data folder.
+
+One Python process runs every session's game loop, key bridge and scene pushes under one GIL,
+and the between-episode jobs (settling the empowerment bonuses, fine-tuning) of the others compete
+with them for it: ``study-server bench --sections load`` measures where that stops holding 50 Hz.
+With ``--workers N`` this process serves no participant itself. It starts N ordinary ``serve``
+processes (the same options, each on a port of its own, the next free one after ``--port``) and
+answers at ``--port`` with a redirect: a link ``/?p=<token>`` goes to the worker that participant
+was given the first time they came (the one with the fewest participants then), so a reload or a
+second tab lands on the same worker, where the participant's session lives. A link without a
+known token goes to the worker with the fewest participants, whose page asks for the access code;
+a participant who types it there while their session lives on another worker is told it cannot
+be opened now (``storage.SessionLock``: one live session per participant, across processes).
+
+Stopping: SIGTERM or SIGINT (Ctrl-C) is passed to every worker, which closes its sessions as a
+single ``serve`` does; a worker still running ``STOP_S`` later is killed. Every worker also gets
+SIGTERM from the kernel if this process dies without stopping them (``PR_SET_PDEATHSIG``), and a
+worker that exits on its own stops the others and this process with an error (a service manager
+then restarts the whole; every session resumes from its folder).
+
+Each worker needs its port reachable by the participants' browsers (the redirect names it); behind
+a reverse proxy, give each worker port a route of its own.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import http.server
+import logging
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.parse
+from pathlib import Path
+from typing import Any
+
+from study_server.server.storage import ParticipantStore
+
+log = logging.getLogger(__name__)
+
+STOP_S = 20.0  # a worker still running this long after SIGTERM is killed
+START_S = 180.0  # longest a worker may take to listen (imports torch and viser)
+_OPEN = re.compile(r"Open (https?://\S+?):(\d+)/")
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec (Linux)
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass  # not Linux: the parent's own SIGTERM handling still stops the workers
+
+
+def child_args(cfg: Any, port: int) -> list[str]:
+    """``serve`` options of one worker: ``cfg``'s own, one worker, its port."""
+    out = ["serve"]
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        flag = "--" + f.name.replace("_", "-")
+        if f.name == "workers":
+            continue
+        if f.name == "port":
+            value = port
+        if value is None:
+            continue
+        if isinstance(value, bool):
+            out.append(flag if value else "--no-" + f.name.replace("_", "-"))
+        elif isinstance(value, str | int | float | Path):
+            out += [flag, str(value)]
+        else:
+            raise TypeError(f"serve --workers cannot pass --{f.name} ({type(value).__name__})")
+    return out
+
+
+class Worker:
+    """One ``serve`` child: its process, the port it listens on, its participants."""
+
+    def __init__(self, index: int, argv: list[str]):
+        self.index = index
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "study_server.cli", *argv],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+            # Its own process group: a Ctrl-C in the terminal reaches only this process, which
+            # passes one SIGTERM on (a second signal would cut the worker's own stop short).
+            start_new_session=True, preexec_fn=_die_with_parent,
+        )  # fmt: skip
+        self.port: int | None = None
+        self.listening = threading.Event()
+        self.participants: set[str] = set()
+        self._thread = threading.Thread(target=self._relay, name=f"worker-{index}", daemon=True)
+        self._thread.start()
+
+    def _relay(self) -> None:
+        """The worker's output, line by line, prefixed; the port from its "Open ..." line."""
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            match = _OPEN.search(line)
+            if match and self.port is None:
+                self.port = int(match.group(2))
+                self.listening.set()
+            sys.stdout.write(f"[worker {self.index}] {line}")
+            sys.stdout.flush()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+
+
+def stop_all(workers: list[Worker], timeout: float = STOP_S) -> None:
+    """SIGTERM to every worker, then SIGKILL to any still running ``timeout`` later."""
+    for w in workers:
+        w.stop()
+    deadline = time.monotonic() + timeout
+    for w in workers:
+        try:
+            w.proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.error("worker %d did not stop within %.0f s: killed", w.index, timeout)
+            w.proc.kill()
+            w.proc.wait(10)
+
+
+class Router:
+    """Which worker serves which participant (sticky, the least loaded for a newcomer)."""
+
+    def __init__(self, store: ParticipantStore, workers: list[Worker]):
+        self.store, self.workers = store, workers
+        self._owner: dict[str, Worker] = {}
+        self._lock = threading.Lock()
+
+    def worker_for(self, token: str) -> Worker:
+        record = self.store.by_token(token) if token else None
+        with self._lock:
+            if record is not None and record.id in self._owner:
+                return self._owner[record.id]
+            worker = min(self.workers, key=lambda w: (len(w.participants), w.index))
+            if record is not None:
+                self._owner[record.id] = worker
+                worker.participants.add(record.id)
+            return worker
+
+
+def _handler(router: Router, default_host: str) -> type[http.server.BaseHTTPRequestHandler]:
+    class Redirect(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+            url = urllib.parse.urlsplit(self.path)
+            if url.path != "/":
+                self.send_error(404)
+                return
+            token = urllib.parse.parse_qs(url.query).get("p", [""])[0][:200]
+            worker = router.worker_for(token.strip())
+            host = (self.headers.get("Host") or default_host).rsplit(":", 1)[0]
+            query = f"?{url.query}" if url.query else ""
+            self.send_response(302)
+            self.send_header("Location", f"http://{host}:{worker.port}/{query}")
+            self.send_header("Cache-Control", "no-store")
+            self.end_headers()
+
+        def log_message(self, format: str, *args: Any) -> None:
+            pass  # the token is in the URL: never logged
+
+    return Redirect
+
+
+def serve_workers(cfg: Any) -> None:
+    """Run ``cfg`` (a ``ServeConfig``) as ``cfg.workers`` processes behind a redirecting entry."""
+    workers: list[Worker] = []
+    stopping = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stopping.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    # The entry's port first: a busy one fails before any worker starts.
+    httpd = http.server.ThreadingHTTPServer(
+        (cfg.host, cfg.port), http.server.BaseHTTPRequestHandler
+    )
+    serving = False
+    try:
+        # Started together (each imports torch and viser for seconds); a worker whose port is
+        # busy takes the next free one and says which.
+        workers += [Worker(i, child_args(cfg, cfg.port + 1 + i)) for i in range(cfg.workers)]
+        deadline = time.monotonic() + START_S
+        for w in workers:
+            while not w.listening.wait(0.2):
+                if stopping.is_set():
+                    return
+                if w.proc.poll() is not None or time.monotonic() > deadline:
+                    raise SystemExit(
+                        f"error: serve worker {w.index} did not start (see its output)"
+                    )
+        httpd.RequestHandlerClass = _handler(Router(ParticipantStore(cfg.data), workers), cfg.host)
+        threading.Thread(target=httpd.serve_forever, name="entry", daemon=True).start()
+        serving = True
+        ports = ", ".join(str(w.port) for w in workers)
+        pids = ", ".join(str(w.proc.pid) for w in workers)
+        print(
+            f"study-server: {cfg.workers} workers on ports {ports} (pids {pids}).\n"
+            f"Open http://{cfg.host}:{cfg.port}/?p=<token>: each participant is sent to one "
+            "worker. Ctrl-C stops.",
+            flush=True,
+        )
+        while not stopping.wait(0.5):
+            gone = [w for w in workers if w.proc.poll() is not None]
+            if gone:
+                raise SystemExit(
+                    f"error: serve worker {gone[0].index} exited with {gone[0].proc.returncode}"
+                )
+    finally:
+        if serving:
+            httpd.shutdown()
+        httpd.server_close()
+        stop_all(workers)
