@@ -67,7 +67,8 @@ class BenchConfig:
     out: str | None = None
     """Also write the table (Markdown) to this path."""
     extra: dict[str, str] = field(default_factory=dict)
-    """Section-specific options, e.g. --extra browser=0 to skip the real-browser latency."""
+    """Section-specific options as key value pairs, e.g. --extra browser 0 (skip the real-browser
+    latency) or --extra load_n 1,4,8 load_seconds 30 load_workers 2 (bench/load.py)."""
 
     def run(self) -> None:
         rows: list[Row] = []

@@ -16,8 +16,10 @@ Figures per N, all from the server's side:
   deadline) summed over the episodes that ended in the window;
 - ``server CPU`` (per cent of one core, over the window, every server process) and peak RSS.
 
-The last row is the most participants whose p99 interval stayed <= 25 ms. Options (``--extra``):
-``load_n=1,4,8`` (the Ns), ``load_seconds=30``, ``load_workers=1`` (``serve --workers``).
+The last row is the most participants whose p99 interval stayed <= 25 ms (and at every smaller
+N). Options, as ``--extra`` key value pairs: ``load_n 1,4,8`` (the Ns), ``load_seconds 30``,
+``load_workers 2`` (``serve --workers``). The machine's other load counts: the load average is
+in the CPU row's note.
 """
 
 from __future__ import annotations

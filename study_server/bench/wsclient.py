@@ -11,7 +11,9 @@ second. Buttons are clicked as viser's page clicks them (``{"value": true}`` to 
 updates of the lander are read, and a scripted pilot (``HoverPilot``: it hovers, so episodes run
 to their step limit, the costliest case) decides the keys from them at 50 Hz.
 
-It plays episode after episode until told to stop; the survey is not filled in. ``python -m
+The link is opened first as a browser would (``follow_link``: the entry port of ``serve
+--workers`` redirects it to the participant's worker). It plays episode after episode until
+told to stop; the survey is not filled in. ``python -m
 study_server.bench.wsclient --url URL --token T [--token T2 ...] --seconds S`` runs several in one
 process (the ``load`` bench runs it beside the server, so the server's figures are its own) and
 prints one JSON line when all are playing (``{"all_playing": unix time}``) and one at the end

@@ -10,7 +10,7 @@ Per step, in this order (the AvE paper's Algorithm 1 with Reddy et al.'s control
    pilot alone) the pilot's action is executed;
 3. ``env.step``; the empowerment bonus of the state reached when the spec asks for one, except on
    the episode's last step: the terminal reward replaces the step reward, and the bonus with it.
-   With ``defer_bonus`` the step only keeps the state (``env.snapshot()``, about 10 us) and
+   With ``defer_bonus`` the step only keeps the state (``env.snapshot()``, 10-25 us) and
    ``settle_bonus()`` computes the bonuses after the episode, the same calls in the same order:
    the copilot acts on its Q-values, never on a reward, so nothing in the episode depends on them
    (live play defers: a bonus is about three quarters of a step's compute);

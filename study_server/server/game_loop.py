@@ -21,6 +21,22 @@ The episode's arrays (``Episode.arrays`` plus the keys, their sequence numbers a
 the poses) are handed over at its end; the session feeds them to the copilot through
 ``copilot.episode.transitions``, the same function that restores them from disk on resume.
 
+Where a step's time goes, and why the bonus is deferred (one session, each part timed over 646
+steps of six episodes, load average 1.9 on 2 cores): ``Copilot.act`` 0.26 ms, ``env.step`` 0.11
+ms, the empowerment bonus 1.39 ms (p99 3.2 ms), the pose 0.02 ms; ``Recorder.log_step`` only
+queues (about 1.5 us; the journal line, 9 us, is written on the recorder's thread); the frame
+goes to each page's own worker thread, whose scene push costs about 0.5 ms (``web/scene.py``).
+The bonus is three quarters of the step and only the copilot's training reward, so it is
+computed after the episode from the per-step snapshots (``env.snapshot()``, 10-25 us each) with
+the same RNG draws in the same order: the columns are bit-identical (``tests/test_episode.py``).
+That takes a 500-step episode's bonuses (about 0.7 s) off the loop and puts them before the
+episode is recorded, on the session's worker, ahead of the fine-tune. It does not lower the
+process's total CPU: with many sessions in one process the others' fine-tunes and settling still
+hold the GIL against each loop, which ``serve --workers`` (``web/workers.py``) relieves by
+spreading participants over processes. Fine-tunes in a process of their own would do that for
+fine-tunes only and need each copilot's replay buffer and learner state moved there;
+``bench --sections load`` measures one process against several, through the real server.
+
 Timing: steps are scheduled by absolute deadlines ``t0 + k / 50`` (not ``sleep(0.02)``), so the
 step cost and the sleep's overshoot never accumulate into drift. After a stall longer than
 ``MAX_LAG_S`` (the machine froze, a debugger) the schedule is re-anchored instead of running the
