@@ -43,11 +43,12 @@ from study_server.bench.server import bench_protocol
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
+from study_server.web.workers import STOP_S as WORKER_STOP_S
 
 NS = (1, 4, 8, 12)
 P99_GOAL_MS = 25.0
 SERVER_START_S = 180.0  # a loaded machine imports torch and viser slowly
-STOP_S = 30.0  # SIGTERM, then this long before SIGKILL
+STOP_S = WORKER_STOP_S + 30.0  # SIGTERM, then this long before SIGKILL (workers stop first)
 
 
 @dataclass
