@@ -3,10 +3,11 @@
 - ``game loop rate`` / ``step interval``: N scripted participants (bots driving real Sessions
   with the real clock, recorder, copilot and empowerment bonus) play at the same time in this
   process; the rate is steps per second of play (breaks excluded) and the interval is the time
-  between consecutive step starts. Both conditions run with the bonus on (the costlier step)
+  between consecutive step starts. Both conditions run with the bonus on (settled between episodes)
   and fine-tune between episodes, so the others' fine-tunes compete with each loop as they
   would in a study. Floors: mean >= 49.5 Hz, p99 interval <= 25 ms with 4 sessions.
-- ``step compute``: the work of one step (keys, copilot, env, bonus, record, frame), without sleep.
+- ``step compute``: the work of one step (keys, copilot, env, the state for the bonus, record,
+  frame), without sleep; the bonuses are computed after the episode (``game_loop``).
 - ``fine-tune, 500-step episode``: what a participant waits for after a full-length episode:
   500 updates on a 500-transition buffer plus the atomic checkpoint save. Floor: <= 2 s.
 """
@@ -198,5 +199,5 @@ def _sessions_rows(seconds: float, seed: int, reference: list) -> list[Row]:
             rows.append(summarize("server", f"step interval, {who}", intervals,
                                   f"{late} intervals > 40 ms{floor}"))  # fmt: skip
             rows.append(summarize("server", f"step compute, {who}", costs,
-                                  "keys+copilot+env+emp bonus+record+frame"))  # fmt: skip
+                                  "keys+copilot+env+snapshot+record+frame"))  # fmt: skip
     return rows
