@@ -24,6 +24,7 @@ in the CPU row's note.
 
 from __future__ import annotations
 
+import http.client
 import json
 import os
 import signal
@@ -70,16 +71,22 @@ def free_port() -> int:
 
 
 def wait_for_port(port: int, proc: subprocess.Popen, timeout: float) -> None:
+    """Until the server answers a page request on ``port`` (``serve --workers`` listens on its
+    entry port before its workers are up, and answers only once they are)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RuntimeError(f"the server exited with {proc.returncode} before listening")
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5.0)
         try:
-            with socket.create_connection(("127.0.0.1", port), timeout=1.0):
-                return
+            conn.request("GET", "/")
+            conn.getresponse().read()
+            return
         except OSError:
             time.sleep(0.25)
-    raise TimeoutError(f"the server did not listen on port {port} within {timeout:.0f} s")
+        finally:
+            conn.close()
+    raise TimeoutError(f"the server did not answer on port {port} within {timeout:.0f} s")
 
 
 def stop_process(proc: subprocess.Popen, timeout: float = STOP_S) -> int:

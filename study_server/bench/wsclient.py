@@ -288,7 +288,12 @@ async def run_participants(url: str, tokens: list[str], seconds: float, timeout:
     tasks = [asyncio.create_task(p.run(stop)) for p in parts]
 
     async def all_playing() -> None:
-        await asyncio.gather(*(p.playing.wait() for p in parts))
+        while not all(p.playing.is_set() for p in parts):
+            for t in tasks:
+                if t.done():
+                    t.result()  # a page that failed: its error, now
+                    raise RuntimeError("a participant's page closed before playing")
+            await asyncio.sleep(0.1)
 
     try:
         await asyncio.wait_for(all_playing(), timeout)
