@@ -129,3 +129,28 @@ def test_workers_must_be_positive(tmp_path):
            "--data", str(tmp_path), "--workers", "0"]  # fmt: skip
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert out.returncode != 0 and "--workers must be >= 1" in out.stderr + out.stdout
+
+
+def test_a_worker_dies_with_its_parent(tmp_path):
+    """A worker is started with PR_SET_PDEATHSIG: the parent killed outright (no chance to stop
+    them) still takes its workers along."""
+    script = (
+        "import subprocess, sys, time\n"
+        "from study_server.web.workers import _die_with_parent\n"
+        "p = subprocess.Popen(['sleep', '120'], preexec_fn=_die_with_parent)\n"
+        "print(p.pid, flush=True)\n"
+        "time.sleep(120)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        assert _alive(child)
+        parent.kill()
+        parent.wait(10)
+        deadline = time.monotonic() + 10
+        while _alive(child) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(child)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
