@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SECTIONS = ("sim", "dqn", "server", "browser", "sweep", "monitor", "abuse", "long")
+SECTIONS = ("sim", "dqn", "server", "browser", "sweep", "monitor", "abuse", "long", "load")
 
 
 @dataclass
@@ -58,7 +58,7 @@ class BenchConfig:
     """Measure speed: env step, empowerment bonus, copilot, DQN update, game loop, latency."""
 
     sections: tuple[str, ...] = SECTIONS
-    """Which sections to run (sim, dqn, server, browser, sweep, monitor, abuse, long)."""
+    """Which sections to run (sim, dqn, server, browser, sweep, monitor, abuse, long, load)."""
     quick: bool = False
     """Fewer repetitions (for smoke tests); the figures are noisier."""
     seed: int = 0
@@ -66,8 +66,9 @@ class BenchConfig:
     out: str | None = None
     """Also write the table (Markdown) to this path."""
     extra: dict[str, str] = field(default_factory=dict)
-    """Section-specific options, e.g. --extra browser=0 to skip the real-browser latency,
-    --extra long=200 for 200 participants in the long-study section."""
+    """Section-specific options as key value pairs, e.g. --extra browser 0 (skip the real-browser
+    latency), --extra long 200 (200 participants in the long-study section) or --extra load_n
+    1,4,8 load_seconds 30 load_workers 2 (bench/load.py)."""
 
     def run(self) -> None:
         rows: list[Row] = []

@@ -610,6 +610,9 @@ class ServeConfig:
     release_after_s: float = RELEASE_AFTER_S
     """Let a participant's session go from memory once no page has shown it for this long (it is
     rebuilt from disk, where it was, when their link is opened again); ended sessions go at once."""
+    workers: int = 1
+    """Serve from this many processes sharing the data folder (web/workers.py): this port then
+    only sends each participant on to the worker that serves them (the next free ports)."""
 
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -627,6 +630,15 @@ class ServeConfig:
         low = free_space_problem(self.data, protocol.min_free_mb)
         if low is not None:  # every session would stop mid-way with recording_failed
             raise SystemExit(f"error: {low}")
+        if self.workers != 1:
+            from study_server.web.workers import serve_workers
+
+            if self.workers < 1:
+                raise SystemExit(f"error: --workers must be >= 1, got {self.workers}")
+            if self.monitor_port is not None:  # it shows one process's sessions
+                raise SystemExit("error: --monitor-port does not work with --workers yet")
+            serve_workers(self)
+            return
         store = ParticipantStore(self.data)
         for problem in store.problems():  # they are left out; everyone else is served
             print(f"warning: {problem}", flush=True)
