@@ -60,24 +60,36 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
 
 
 def child_args(cfg: Any, port: int) -> list[str]:
-    """``serve`` options of one worker: ``cfg``'s own, one worker, its port."""
+    """``serve`` options of one worker: ``cfg``'s own, one worker, its port (and a base URL
+    naming that port: the worker's pages are served from it, so their Origin is its own)."""
     out = ["serve"]
+    values: dict[str, Any] = {}
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
-        flag = "--" + f.name.replace("_", "-")
-        if f.name == "workers":
-            continue
-        if f.name == "port":
-            value = port
+        if dataclasses.is_dataclass(value):  # its flags carry no prefix (OmitArgPrefixes)
+            values.update({g.name: getattr(value, g.name) for g in dataclasses.fields(value)})
+        else:
+            values[f.name] = value
+    values.pop("workers")
+    values["port"] = port
+    if values.get("base_url"):
+        values["base_url"] = _with_port(values["base_url"], port)
+    for name, value in values.items():
+        flag = "--" + name.replace("_", "-")
         if value is None:
             continue
         if isinstance(value, bool):
-            out.append(flag if value else "--no-" + f.name.replace("_", "-"))
+            out.append(flag if value else "--no-" + name.replace("_", "-"))
         elif isinstance(value, str | int | float | Path):
             out += [flag, str(value)]
         else:
-            raise TypeError(f"serve --workers cannot pass --{f.name} ({type(value).__name__})")
+            raise TypeError(f"serve --workers cannot pass --{name} ({type(value).__name__})")
     return out
+
+
+def _with_port(url: str, port: int) -> str:
+    parts = urllib.parse.urlsplit(url)
+    return parts._replace(netloc=f"{parts.hostname}:{port}").geturl()
 
 
 class Worker:
