@@ -6,14 +6,16 @@
 // input whose uuid the server gives us. Every payload is a JSON string with a fresh `seq`, so the
 // server (which drops unchanged values) sees each one.
 //
-// Payloads: {k: "hello", token, nav, seq, t, ...}  on attach (who is this browser: ?p=<token>;
-//                                                nav: how the page was loaded, e.g. "reload")
+// Payloads: {k: "hello", token, nav, q, seq, t, ...}  on attach (who is this browser: ?p=<token>;
+//                                                nav: how the page was loaded, e.g. "reload";
+//                                                q: the URL's other parameters, for the open link)
 //           {k: "keys", mask, seq, t, te}       on every change of the held mask
 //           {k: "start", seq, t, te}            Space / Enter pressed (break screen)
 //           {k: "pong", seq, t, sent}           answer to a server ping (round-trip time)
 //           {k: "shown", id, seq, t}            the break page `id` is on screen (see confirmShown)
 //           {k: "page", state, seq, t}          "hidden" / "visible" (page visibility), "blurred" /
 //                                                "focused" (window focus), "leaving" (pagehide)
+//           {k: "device", ...}                  the device check's measurements (device.js)
 //           {k: "stats", ep, frames, ms, hidden_ms, seq, t}  about once a second: animation
 //                                                frames drawn in the last `ms` of page time and how
 //                                                much of it the page was hidden, in the span the
@@ -236,16 +238,25 @@
 
   window.__aveKeys = {
     state: state,
+    send: send, // for the page's other scripts (device.js)
     attach: function (cfg) {
       state.uuid = cfg.uuid;
       state.bits = cfg.bits;
       state.held.clear();
       state.mask = 0;
-      const token = new URLSearchParams(window.location.search).get("p") || "";
+      const search = new URLSearchParams(window.location.search);
+      const token = search.get("p") || "";
+      // The open link's parameters (?study=...&PROLIFIC_PID=...); the server checks and caps them.
+      const q = {};
+      let n = 0;
+      for (const [name, value] of search) {
+        if (name !== "p" && n++ < 16) q[name] = value.slice(0, 200);
+      }
       const hello = function (triesLeft) {
         const sent = send({
           k: "hello",
           token: token,
+          q: q,
           nav: navigationType(),
           width: window.innerWidth,
           height: window.innerHeight,

@@ -63,6 +63,14 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
     max_aborted_episodes = 10
     max_excluded_pct = 20.0
 
+    [device]                           # optional: the device check before consent (device.py)
+    min_viewport = [1024, 640]
+
+    [recruitment]                      # optional: the open link /?study=<name> (recruitment.py)
+    platform = "prolific"
+    completion_url = "https://app.prolific.com/submissions/complete?cc={code}"
+    completion_code = "C1A2B3C4"
+
 Relative paths (texts, checkpoints) resolve against the repository root, which is the protocol
 file's parent's parent (``protocols/x.toml`` -> ``.``) unless ``root`` is given; a copy of a
 protocol stored beside participant data is loaded with ``root=`` the repository. Wherever they
@@ -88,6 +96,8 @@ from study_server.copilot.observation import COPILOT_OBS_DIM
 from study_server.lander.empowerment import ESTIMATORS, EmpowermentConfig
 from study_server.lander.env import N_ACTIONS, VELOCITY_ITERATIONS
 from study_server.paths import PROJECT
+from study_server.server.device import DeviceRules, parse_device
+from study_server.server.recruitment import RecruitmentSpec, parse_recruitment
 
 COUNTERBALANCE = ("abba",)
 TEXT_KEYS = ("consent", "instructions", "debrief")
@@ -284,6 +294,8 @@ class Protocol:
     # Half the participants read every comparison item with its copilots swapped
     # (ParticipantRecord.comparison_reversed); False: everyone reads them as written.
     counterbalance_comparison: bool = True
+    device: DeviceRules | None = None  # [device]: the check before consent (None: no check)
+    recruitment: RecruitmentSpec | None = None  # [recruitment]: the open link (None: none)
 
     @property
     def page_title(self) -> str:
@@ -558,6 +570,9 @@ def load_protocol(
         raise survey_t.fail("", f"item ids must be unique, duplicated: {', '.join(dup)}")
     survey_t.done()
     quality = _quality(_Table(file, top.get("quality", dict, default={}), "quality."))
+    device = parse_device(top.sub("device")) if "device" in data else None
+    recruitment = parse_recruitment(top.sub("recruitment")) if "recruitment" in data else None
+    top.used.update(("device", "recruitment"))  # optional tables: named among the allowed keys
     top.done()
 
     return Protocol(
@@ -584,6 +599,8 @@ def load_protocol(
         quality=quality,
         title=title,
         counterbalance_comparison=counterbalance_comparison,
+        device=device,
+        recruitment=recruitment,
     )
 
 

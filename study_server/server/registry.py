@@ -21,6 +21,7 @@ from study_server.server.session import ENDED, Phase, Session
 from study_server.server.storage import (
     ParticipantAbandoned,
     ParticipantRecord,
+    ParticipantScreenedOut,
     ParticipantStore,
     ParticipantWithdrawn,
     check_event_log,
@@ -76,7 +77,8 @@ class SessionRegistry:
 
     def session_for(self, record: ParticipantRecord, *, keys: KeySource | None = None) -> Session:
         """The live Session of ``record``; raises ``ParticipantWithdrawn`` for a withdrawn one,
-        ``ParticipantAbandoned`` for one whose session was abandoned.
+        ``ParticipantAbandoned`` for one whose session was abandoned, ``ParticipantScreenedOut``
+        for one the device check screened out.
 
         A withdrawn participant's live session is forgotten once it has ended by itself (it ends
         an episode in play first, so it is never closed from here mid-episode)."""
@@ -89,6 +91,9 @@ class SessionRegistry:
         if live is not None and live.view().phase == Phase.ABANDONED:
             self.drop(record.id)  # it has let go of the participant; nothing more is recorded
             raise ParticipantAbandoned(f"{record.id}'s session was abandoned")
+        if live is not None and live.view().phase == Phase.SCREENED_OUT:
+            self.drop(record.id)
+            raise ParticipantScreenedOut(f"{record.id} was screened out by the device check")
         with self._lock:
             session = self._sessions.get(record.id)
             if session is None:

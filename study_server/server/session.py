@@ -3,14 +3,21 @@
 Phases and the events that move between them (``TRANSITIONS`` is the whole table; any other
 (phase, event) pair is refused: the call returns False and nothing changes)::
 
+    DEVICE_CHECK --pass_device_check--> CONSENT   (only with the protocol's [device] table)
+    DEVICE_CHECK --screen_out--> SCREENED_OUT     (terminal: the device is below the thresholds)
     CONSENT --accept_consent--> INSTRUCTIONS --finish_instructions--> BREAK
     BREAK --press_start (only when can_start)--> PLAYING
     PLAYING --episode_end--> BREAK             (more episodes to play)
     PLAYING --last_episode_end--> SURVEY       (the last episode of the last block)
     PLAYING --abort_episode--> BREAK           (the page went away: the attempt is replayed)
     SURVEY --submit_survey--> DEBRIEF --finish_debrief--> DONE
-    any phase but PLAYING and ABANDONED --withdraw--> WITHDRAWN   (terminal)
-    any phase but PLAYING and DONE --abandon--> ABANDONED   (terminal: idle past a limit)
+    any phase but PLAYING, ABANDONED and SCREENED_OUT --withdraw--> WITHDRAWN   (terminal)
+    any phase but PLAYING, DONE and SCREENED_OUT --abandon--> ABANDONED   (terminal: idle past a
+    limit)
+
+A protocol with a ``[device]`` table starts a new participant at DEVICE_CHECK: the web layer
+measures the page (``web/device_check.py``) and calls ``device_checked`` with the result
+(``device.evaluate``), recorded as a ``device_check`` event.
 
 ``withdraw`` is not called by the page: the session fires it itself when the experimenter's
 ``withdrawn.json`` appears (``storage.ParticipantStore.withdraw``), at its next event, after the
@@ -107,6 +114,7 @@ from study_server.server.recorder import Recorder, read_events
 from study_server.server.storage import (
     ParticipantAbandoned,
     ParticipantRecord,
+    ParticipantScreenedOut,
     ParticipantWithdrawn,
     SessionLock,
     inside,
@@ -121,6 +129,7 @@ _WITHDRAWAL_POLL_S = 1.0  # an idle session looks for withdrawn.json this often
 __all__ = [
     "ABANDONED_TEXT",
     "ENDED",
+    "SCREENED_OUT_TEXT",
     "TRANSITIONS",
     "WITHDRAWN_TEXT",
     "Event",
@@ -133,6 +142,7 @@ __all__ = [
 
 
 class Phase(StrEnum):
+    DEVICE_CHECK = "device_check"  # before consent, with the protocol's [device] table
     CONSENT = "consent"
     INSTRUCTIONS = "instructions"
     BREAK = "break"  # between episodes (also before the first one of each block)
@@ -142,9 +152,12 @@ class Phase(StrEnum):
     DONE = "done"
     WITHDRAWN = "withdrawn"  # the experimenter withdrew the participant (storage: withdraw)
     ABANDONED = "abandoned"  # idle past the protocol's max_break_s or max_session_s
+    SCREENED_OUT = "screened_out"  # the device check found the device below the thresholds
 
 
 class Event(StrEnum):
+    PASS_DEVICE_CHECK = "pass_device_check"
+    SCREEN_OUT = "screen_out"
     ACCEPT_CONSENT = "accept_consent"
     FINISH_INSTRUCTIONS = "finish_instructions"
     PRESS_START = "press_start"
@@ -157,7 +170,11 @@ class Event(StrEnum):
     ABANDON = "abandon"
 
 
+# Phases after which the session records nothing more.
+ENDED = (Phase.WITHDRAWN, Phase.ABANDONED, Phase.SCREENED_OUT)
 TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
+    (Phase.DEVICE_CHECK, Event.PASS_DEVICE_CHECK): Phase.CONSENT,
+    (Phase.DEVICE_CHECK, Event.SCREEN_OUT): Phase.SCREENED_OUT,
     (Phase.CONSENT, Event.ACCEPT_CONSENT): Phase.INSTRUCTIONS,
     (Phase.INSTRUCTIONS, Event.FINISH_INSTRUCTIONS): Phase.BREAK,
     (Phase.BREAK, Event.PRESS_START): Phase.PLAYING,
@@ -171,18 +188,21 @@ TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
     **{
         (phase, Event.WITHDRAW): Phase.WITHDRAWN
         for phase in Phase
-        if phase not in (Phase.PLAYING, Phase.WITHDRAWN, Phase.ABANDONED)
+        if phase not in (Phase.PLAYING, Phase.WITHDRAWN, Phase.ABANDONED, Phase.SCREENED_OUT)
     },
     # Idle past a limit; never mid-episode (the episode ends first) and never after the end.
     **{
         (phase, Event.ABANDON): Phase.ABANDONED
         for phase in Phase
-        if phase not in (Phase.PLAYING, Phase.DONE, Phase.WITHDRAWN, Phase.ABANDONED)
+        if phase not in (Phase.PLAYING, Phase.DONE, *ENDED)
     },
 }
-# Phases after which the session records nothing more.
-ENDED = (Phase.WITHDRAWN, Phase.ABANDONED)
 
+SCREENED_OUT_TEXT = (
+    "**Thank you for your interest.** This study needs a computer with a physical keyboard, a "
+    "large enough browser window and a smooth connection, and this device does not meet all of "
+    "them, so the study cannot go on here. Nothing more is recorded; you may close this page."
+)
 WITHDRAWN_TEXT = "**This session has ended.** Thank you for your time; you may close this page."
 # What a participant reads when the server failed them: never a condition name, never a trace.
 FAULT_TEXT = (
@@ -322,6 +342,9 @@ class Session:
         if _last_phase(events) == Phase.ABANDONED:
             self._session_lock.release()
             raise ParticipantAbandoned(f"{record.id}'s session was abandoned")
+        if _last_phase(events) == Phase.SCREENED_OUT:
+            self._session_lock.release()
+            raise ParticipantScreenedOut(f"{record.id} was screened out by the device check")
         try:
             self.recorder = Recorder(self.pdir, record, protocol)
         except BaseException:
@@ -354,6 +377,20 @@ class Session:
         """(block, label, outcome) of every episode completed so far, in order."""
         with self._lock:
             return list(self._outcomes)
+
+    def device_checked(self, result: dict) -> bool:
+        """DEVICE_CHECK -> CONSENT when ``result["passed"]`` (``device.evaluate``'s fields,
+        recorded as a ``device_check`` event), else -> SCREENED_OUT (terminal: the participant
+        is let go of at once). False outside the device check."""
+        with self._lock:
+            if self._phase != Phase.DEVICE_CHECK or self._withdraw_if_marked():
+                return False
+            self.recorder.event("device_check", **result)
+            if result.get("passed"):
+                return self._fire(Event.PASS_DEVICE_CHECK)
+            self._fire(Event.SCREEN_OUT)
+            self._submit(self._release)  # nothing more is recorded
+            return True
 
     def accept_consent(self) -> bool:
         return self._fire(Event.ACCEPT_CONSENT)
@@ -650,6 +687,8 @@ class Session:
             return WITHDRAWN_TEXT
         if phase == Phase.ABANDONED:
             return ABANDONED_TEXT
+        if phase == Phase.SCREENED_OUT:
+            return SCREENED_OUT_TEXT
         if phase == Phase.BREAK and self._restart_reason is not None:
             return restart_text(self._restart_reason)
         if phase == Phase.BREAK and self._finetune_failed:
@@ -916,7 +955,8 @@ class Session:
         """Set the state from a previous run's events; returns a fine-tune the crash cut off."""
         phase = _last_phase(events)
         if phase is None:  # first connection of a new participant
-            self._enter(Phase.CONSENT, "connect")
+            first = Phase.DEVICE_CHECK if self.protocol.device is not None else Phase.CONSENT
+            self._enter(first, "connect")
             return None
         self._started_wall = next(
             (float(e["t"]) for e in events if e.get("type") == "phase" and _is_time(e.get("t"))),

@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from study_server.provenance import atomic_write_bytes, code_version, fsync_dir
+from study_server.server import recruitment_ids
 from study_server.server.protocol import Protocol
 
 log = logging.getLogger(__name__)
@@ -59,6 +60,8 @@ SESSION_LOCK = ".session.lock"
 # and withdrawn.json (when, why, what was deleted) stay: neither says anything about the person.
 PARTICIPANT_DATA = (EVENTS, "session.rrd", "survey.json", "rrd", "transitions", "checkpoints")
 SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
+# Statuses counterbalancing does not count as in progress: finished, or never going to finish.
+NOT_RUNNING = ("done", "withdrawn", "abandoned", "screened_out")
 
 
 # ---------------------------------------------------------------- atomic writes
@@ -193,6 +196,10 @@ class ParticipantWithdrawn(RuntimeError):
 class ParticipantAbandoned(RuntimeError):
     """The participant's session ended as abandoned (idle past a protocol limit): no session is
     built for them again."""
+
+
+class ParticipantScreenedOut(RuntimeError):
+    """The device check screened the participant out: no session is built for them again."""
 
 
 class EventLogMissing(RuntimeError):
@@ -413,12 +420,13 @@ def choose_order(
     """The condition order for participant ``number`` given ``others`` as (order, status).
 
     Balanced on completed participants (status "done"): the order with fewer completions wins;
-    a tie goes to the order fewer in-progress participants have (withdrawn and abandoned ones are
-    ignored: they will never complete); a remaining tie alternates with (protocol seed + number).
+    a tie goes to the order fewer in-progress participants have (withdrawn, abandoned and
+    screened-out ones are ignored: they will never complete); a remaining tie alternates with
+    (protocol seed + number).
     """
     orders = protocol.orders()
     done = Counter(o for o, s in others if s == "done")
-    running = Counter(o for o, s in others if s not in ("done", "withdrawn", "abandoned"))
+    running = Counter(o for o, s in others if s not in NOT_RUNNING)
     key = {o: (done[o], running[o]) for o in orders}
     best = min(key.values())
     tied = [o for o in orders if key[o] == best]
@@ -443,7 +451,7 @@ def choose_comparison_reversed(
         return False
     same = [(r, s) for o, r, s in others if o == order]
     done = Counter(r for r, s in same if s == "done")
-    running = Counter(r for r, s in same if s not in ("done", "withdrawn"))
+    running = Counter(r for r, s in same if s not in NOT_RUNNING)
     key = {r: (done[r], running[r]) for r in (False, True)}
     best = min(key.values())
     tied = [r for r in (False, True) if key[r] == best]
@@ -456,6 +464,7 @@ class ParticipantStore:
     def __init__(self, root: str | Path):
         self.root = Path(root)
         self._told: set[str] = set()  # problems already shown (problems()) or logged
+        self._held = threading.local()  # this thread's depth in locked()
 
     def dir(self, pid: str) -> Path:
         if not PID_RE.match(pid):
@@ -463,16 +472,29 @@ class ParticipantStore:
         return self.root / pid
 
     @contextlib.contextmanager
-    def _locked(self):
+    def locked(self):
+        """The data folder's lock (``.lock``): across threads and processes; re-entrant within
+        a thread (the open link looks an ID up and creates its participant under one lock)."""
         # fcntl locks are per open file description and released when the process dies, so a
         # killed `participant new` can never leave the store locked.
-        self.root.mkdir(parents=True, exist_ok=True)
-        with open(self.root / ".lock", "a+") as f:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        if getattr(self._held, "depth", 0):
+            self._held.depth += 1
             try:
                 yield
             finally:
+                self._held.depth -= 1
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / ".lock", "a+") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            self._held.depth = 1
+            try:
+                yield
+            finally:
+                self._held.depth = 0
                 fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+    _locked = locked
 
     def _numbers(self) -> list[int]:
         if not self.root.exists():
@@ -686,6 +708,9 @@ class ParticipantStore:
                 else:
                     continue
                 deleted.append(name)
+            with self.locked():  # the recruiting ID goes too (it is personal data)
+                if recruitment_ids.forget(self.root, pid):
+                    deleted.append(recruitment_ids.RECRUITMENT_IDS)
             marker["data_deleted"] = sorted({*marker.get("data_deleted", []), *deleted})
             marker["data_deleted_at"] = datetime.now(UTC).isoformat(timespec="seconds")
             atomic_write_json(pdir / WITHDRAWN, marker)

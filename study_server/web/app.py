@@ -43,7 +43,9 @@ import viser
 
 from study_server.paths import DATA, STUDY_PROTOCOL, WEB_ASSETS
 from study_server.server.lock import check_lock
+from study_server.server.open_link import OpenLink
 from study_server.server.protocol import Protocol, ProtocolError, checks_help, load_protocol
+from study_server.server.recruitment import STUDY_PARAM
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import ENDED, Phase, Session
 from study_server.server.storage import (
@@ -51,10 +53,13 @@ from study_server.server.storage import (
     EventLogMissing,
     ParticipantAbandoned,
     ParticipantBusy,
+    ParticipantScreenedOut,
     ParticipantStore,
     ParticipantWithdrawn,
 )
 from study_server.server.survey import SurveyError
+from study_server.web import recruit
+from study_server.web.device_check import DeviceCheck
 from study_server.web.keys import KeyBridge, KeyMessage, run_js
 from study_server.web.pages import Pages
 from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
@@ -109,7 +114,10 @@ class ClientApp:
         self.renderer = SceneRenderer(client)
         client.camera.on_update(self._on_camera)
         self.pages = Pages(client, self, self.post)
+        self.pages.code_text = lambda page: recruit.code_text(self._recruitment(), page)
         self.pages.show_connecting()
+        self.device = DeviceCheck(self)
+        self._completed = False  # the completion redirect was sent
         self.bridge = KeyBridge(client, self._on_key)
         self._thread = threading.Thread(
             target=self._run, name=f"web-client-{client.client_id}", daemon=True
@@ -143,6 +151,10 @@ class ClientApp:
                 self._start(session, msg)
         elif msg.kind == "hello":
             self.post(lambda: self._hello(msg))
+        elif msg.kind == "pong" and msg.sent_ms is not None and self._phase == Phase.DEVICE_CHECK:
+            self.device.pong(msg.server_ms - msg.sent_ms)  # in its device_check event
+        elif msg.kind == "device" and msg.device is not None:
+            self.post(lambda: self.device.report(msg.device))
         elif msg.kind == "pong" and msg.sent_ms is not None:
             rtt = msg.server_ms - msg.sent_ms
             self.rtt_ms.append(rtt)
@@ -243,12 +255,37 @@ class ClientApp:
         if "nav" in self._hello_info:  # how the page was loaded: "navigate", "reload", ...
             self._hello_info["navigation"] = self._hello_info.pop("nav")
         self.reloaded = self._hello_info.get("navigation") == "reload"
-        self._attach(msg.token)
+        if not msg.token and STUDY_PARAM in msg.query:
+            self._arrive(msg.query)
+        else:
+            self._attach(msg.token)
 
-    def _attach(self, token: str) -> str | None:
-        """Find the participant for ``token``; show them where they are. Error text or None."""
+    def _arrive(self, query: dict[str, str]) -> None:
+        """The open link (``?study=...``): the participant its recruiting ID names, created on
+        the first arrival (their page's address then becomes their own link)."""
+        arrival = self.app.open_link.arrive(query)
+        if arrival.record is None:
+            self.pages.show_arrival(arrival.kind, arrival.id_param)
+            return
+        if arrival.kind == "created":
+            recruit.remember_own_link(self.client, arrival.token)
+        self._attach("", record=arrival.record)
+
+    def _recruitment(self) -> Any:
+        session = self.session
+        return (session.protocol if session is not None else self.app.protocol).recruitment
+
+    def _attach(self, token: str, record: Any = None) -> str | None:
+        """Find the participant for ``token`` (or ``record``, from the open link); show them
+        where they are. Error text or None."""
         try:
-            session = self.app.registry.get(token) if token else None
+            if record is not None:
+                session = self.app.registry.session_for(record)
+            else:
+                session = self.app.registry.get(token) if token else None
+        except ParticipantScreenedOut:
+            self.pages.show_screened_out()
+            return None
         except ParticipantWithdrawn:
             self.pages.show_withdrawn()
             return None  # the page says why; nothing is recorded for a withdrawn participant
@@ -303,6 +340,9 @@ class ClientApp:
             if entering:
                 self.bridge.ping()  # one round trip per break: cheap, and the page is idle
         self.pages.show(view)
+        if view.phase == Phase.DONE and not self._completed:
+            self._completed = True
+            self.post(self._complete)
         if view.phase == Phase.BREAK and view.break_id != self._confirming:
             # After the page's GUI messages: the page answers once it has drawn them.
             self._confirming = view.break_id
@@ -422,6 +462,30 @@ class ClientApp:
             self.bridge.remember_token(code)
         return self._attach(code)
 
+    def start_device_check(self) -> None:
+        self.device.start()
+
+    def no_keyboard(self) -> None:
+        self.device.no_keyboard()
+
+    def _complete(self) -> None:
+        """The session is done: once its worker has written its last record (a fine-tune may
+        still be running), send the page to the platform's completion address."""
+        session, spec = self.session, self._recruitment()
+        url = spec.url("completion") if spec is not None else None
+        if session is None or url is None:
+            return
+        if not session.wait_idle(timeout=60.0):
+            log.warning("client %s: %s still busy: no redirect (the page shows the code)",
+                        self.client.client_id, session.participant_id)  # fmt: skip
+            return
+        self._record("completion_redirect")  # fsynced before the page leaves
+        recruit.redirect(self.client, url)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed.is_set()
+
     def close(self) -> None:
         self.post(lambda: self.detach(show_elsewhere=False))
         self.post(self._closed.set)
@@ -438,10 +502,15 @@ class StudyApp:
         port: int = 8080,
         verbose: bool = False,
         lock_sha256: str | None = None,
+        open_link_per_minute: int = 20,
+        open_link_max: int = 1000,
     ):
         self.protocol = protocol
         self.store = store
         self.registry = SessionRegistry(store, protocol, lock_sha256=lock_sha256)
+        self.open_link = OpenLink(
+            store, protocol, per_minute=open_link_per_minute, max_participants=open_link_max
+        )
         self.server = viser.ViserServer(host=host, port=port, label="Lunar Lander", verbose=verbose)
         self.server.gui.configure_theme(
             show_logo=False, show_share_button=False, control_width="medium"
@@ -520,6 +589,15 @@ class StudyApp:
             self.stop()
 
 
+def open_link_url(base: str, study: str, spec: Any) -> str:
+    """The study's open link as the platform should send people to it (its placeholders)."""
+    if spec.platform == "mturk":  # an ExternalQuestion's URL: MTurk adds workerId and the rest
+        return f"{base}?{STUDY_PARAM}={study}"
+    fill = "{{{{%{}%}}}}" if spec.platform == "prolific" else "<{}>"
+    params = "".join(f"&{p}={fill.format(p)}" for p in (spec.id_param, *spec.params))
+    return f"{base}?{STUDY_PARAM}={study}{params}"
+
+
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
@@ -544,6 +622,11 @@ class ServeConfig:
     """A pre-registration lock (`study-server lock`): refuse to start, one line per difference,
     unless the protocol, its texts and copilots and the code are as locked; every session then
     records the lock's sha256."""
+    open_link_per_minute: int = 20
+    """The open link (the protocol's [recruitment] table) creates at most this many new
+    participants in any minute; more are asked to try again (one log line each)."""
+    open_link_max: int = 1000
+    """... and at most this many in all for the study (then it says the study is full)."""
 
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -556,15 +639,21 @@ class ServeConfig:
         for problem in store.problems():  # they are left out; everyone else is served
             print(f"warning: {problem}", flush=True)
         app = StudyApp(
-            protocol, store, self.host, self.port, lock_sha256=lock.sha256 if lock else None
-        )
+            protocol, store, self.host, self.port, lock_sha256=lock.sha256 if lock else None,
+            open_link_per_minute=self.open_link_per_minute, open_link_max=self.open_link_max,
+        )  # fmt: skip
         # A service manager stops us with SIGTERM: close the sessions as Ctrl-C does.
         signal.signal(signal.SIGTERM, _interrupt)
         print(
             f"study-server: protocol {protocol.name} ({protocol.path}), data in {self.data}\n"
             + (f"Under the lock {lock.path} (sha256 {lock.sha256}).\n" if lock else "")
-            + f"Open {app.url()}?p=<token> (the link `study-server participant new` prints). "
-            "Ctrl-C stops.",
+            + f"Open {app.url()}?p=<token> (the link `study-server participant new` prints).\n"
+            + (
+                f"Open link for {rec.platform}: {open_link_url(app.url(), protocol.name, rec)}\n"
+                if (rec := protocol.recruitment) is not None
+                else ""
+            )
+            + "Ctrl-C stops.",
             flush=True,
         )
         app.serve_forever()

@@ -23,9 +23,11 @@ from viser import _messages  # internal: RunJavascriptMessage (viser is pinned e
 
 from study_server.lander.keys import ALL_KEYS, KEY_CODES
 from study_server.paths import WEB_ASSETS
+from study_server.server.device import DeviceReport
+from study_server.web.page_reports import parse_device_report, parse_query
 
 KEYS_JS = WEB_ASSETS / "keys.js"
-KINDS = ("hello", "keys", "start", "pong", "shown", "page", "stats")
+KINDS = ("hello", "keys", "start", "pong", "shown", "page", "stats", "device")
 # "page" states: visibility ("hidden", "visible"), window focus ("blurred", "focused"), and
 # "leaving" (pagehide: the page is being closed, reloaded or navigated away).
 PAGE_STATES = ("hidden", "visible", "blurred", "focused", "leaving")
@@ -52,6 +54,8 @@ class KeyMessage:
     span_ms: float = 0.0  # "stats"
     hidden_ms: float = 0.0  # "stats": how much of ``span_ms`` the page was hidden
     segment: str = ""  # "stats": the span the server named (an episode key, "" between them)
+    query: dict[str, str] = field(default_factory=dict)  # "hello": the page's URL parameters
+    device: DeviceReport | None = None  # "device": what the device check measured
 
 
 def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
@@ -86,6 +90,9 @@ def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
         _count(frames) and _span(span) and _span(hidden) and _segment(segment)
     ):
         return None
+    device = parse_device_report(data) if kind == "device" else None
+    if kind == "device" and device is None:
+        return None
     return KeyMessage(
         kind=kind,
         seq=seq,
@@ -102,6 +109,8 @@ def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
         span_ms=float(span) if kind == "stats" else 0.0,
         hidden_ms=min(float(hidden), float(span)) if kind == "stats" else 0.0,
         segment=segment if kind == "stats" else "",
+        query=parse_query(data.get("q")) if kind == "hello" else {},
+        device=device,
     )
 
 

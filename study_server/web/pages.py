@@ -23,8 +23,10 @@ from typing import Any, Protocol
 import viser
 
 from study_server.server.protocol import SurveyItem
-from study_server.server.session import ABANDONED_TEXT, WITHDRAWN_TEXT
+from study_server.server.session import ABANDONED_TEXT, SCREENED_OUT_TEXT, WITHDRAWN_TEXT
+from study_server.web.device_check import CHECK_TEXT
 from study_server.web.keys import run_js
+from study_server.web.recruit import arrival_page
 
 OUTCOME_TEXT = {
     "success": "Landed",
@@ -73,6 +75,8 @@ class Controller(Protocol):
     def submit_survey(self, answers: dict[str, int]) -> str | None: ...  # error text or None
     def finish_debrief(self) -> None: ...
     def submit_code(self, code: str) -> str | None: ...  # error text or None
+    def start_device_check(self) -> None: ...
+    def no_keyboard(self) -> None: ...
 
 
 def hud_text(view: Any) -> str:
@@ -162,6 +166,9 @@ class Pages:
         self._rows: dict[str, Any] = {}  # survey item id -> its scale's HTML handle
         self._key: tuple = ()
         self._told_page: str | None = None  # what keys.js was last told is on screen
+        # The recruiting platform's code for a terminal page ("done", "withdrawn", ...), as
+        # Markdown ("" = none): set by the app from the protocol's [recruitment] table.
+        self.code_text: Callable[[str], str] = lambda page: ""
 
     # ---- plumbing ----
     def _clear(self) -> None:
@@ -244,6 +251,13 @@ class Pages:
     def show_abandoned(self) -> None:
         self._notice("abandoned", "Session ended", ABANDONED_TEXT)
 
+    def show_screened_out(self) -> None:
+        self._notice("screened_out", "Thank you", SCREENED_OUT_TEXT)
+
+    def show_arrival(self, kind: str, id_param: str = "") -> None:
+        """The open link could not take this browser in (``open_link.Arrival.kind``)."""
+        self._notice(kind, *arrival_page(kind, id_param))
+
     def show_unavailable(self) -> None:
         self._notice(
             "unavailable",
@@ -273,6 +287,8 @@ class Pages:
         """A page that only says something: no session is attached to this browser."""
         self._open(page, title)
         self._md(text)
+        if code := self.code_text(page):
+            self._md(code)
         self.hud.content = "**Lunar Lander**"
         self.client.flush()
 
@@ -295,12 +311,20 @@ class Pages:
             if build is None:
                 self._open(phase, "Lunar Lander study")
                 self._md(view.message)
+                if code := self.code_text(phase):  # withdrawn, abandoned, screened out
+                    self._md(code)
             else:
                 build(view)
         if phase == "break" and self._status is not None:
             self._status.content = break_status(view)
         self._key = key
         self.client.flush()
+
+    def _build_device_check(self, view: Any) -> None:
+        self._open("device_check", "Checking your computer")
+        self._md(CHECK_TEXT)
+        self._button("I have no keyboard", self.controller.no_keyboard, color=None)
+        self.controller.start_device_check()
 
     def _build_consent(self, view: Any) -> None:
         self._open("consent", "Consent")
@@ -408,6 +432,8 @@ class Pages:
     def _build_done(self, view: Any) -> None:
         self._open("done", "Thank you")
         self._md(view.message or "You have finished the study. You can close this tab now.")
+        if code := self.code_text("done"):
+            self._md(code)
 
     def remove(self) -> None:
         self._clear()

@@ -1,0 +1,112 @@
+"""``OpenLink``: a participant created, or found again, from the study's open link.
+
+A recruiting platform sends everyone to one address, ``/?study=<protocol name>&PROLIFIC_PID=...``
+(the protocol's ``[recruitment]`` table says which parameters). The first arrival of a recruiting
+ID creates a participant exactly as ``participant new`` does (``ParticipantStore.create``: the
+same balanced order) and maps the ID to it in ``recruitment.json``; every later arrival of that
+ID gets that participant back. Look-up, creation and mapping happen under the data folder's lock,
+so two tabs (or two servers) opening the link at once still make one participant.
+
+Creation is limited so that a scripted flood can fill neither the disk nor the counterbalancing:
+at most ``per_minute`` new participants in any minute and ``max_participants`` in all from the
+open link of this study; each refusal is one line in the server's log (never the ID).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from study_server.server import recruitment_ids
+from study_server.server.protocol import Protocol
+from study_server.server.recruitment import STUDY_PARAM, VALUE_RE
+from study_server.server.storage import ParticipantRecord, ParticipantStore, RecordUnreadable
+
+log = logging.getLogger(__name__)
+
+# What an arrival came to: a participant ("created", "resumed"), or why not.
+KINDS = ("created", "resumed", "closed", "bad_id", "busy", "full", "unavailable")
+
+
+@dataclass(frozen=True)
+class Arrival:
+    kind: str  # one of KINDS
+    record: ParticipantRecord | None = None
+    token: str = ""  # "created": the new participant's secret token (their own link)
+    id_param: str = ""  # the URL parameter that should carry the recruiting ID
+
+
+class OpenLink:
+    """The open link of ``protocol`` (its ``[recruitment]`` table) over ``store``; thread-safe."""
+
+    def __init__(
+        self,
+        store: ParticipantStore,
+        protocol: Protocol,
+        *,
+        per_minute: int = 20,
+        max_participants: int = 1000,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.store = store
+        self.protocol = protocol
+        self.per_minute = per_minute
+        self.max_participants = max_participants
+        self._clock = clock
+        self._created: deque[float] = deque()  # creation times in the last minute
+        self._lock = threading.Lock()
+
+    @property
+    def open(self) -> bool:
+        return self.protocol.recruitment is not None
+
+    def arrive(self, query: dict[str, str]) -> Arrival:
+        """The participant for the page's URL parameters ``query`` (already length-capped)."""
+        spec = self.protocol.recruitment
+        if spec is None or query.get(STUDY_PARAM) != self.protocol.name:
+            log.warning("open link: no open link for the study named in this address")
+            return Arrival("closed")
+        rid = query.get(spec.id_param, "")
+        if not spec.valid_id(rid):
+            what = f"malformed ({len(rid)} characters)" if rid else "missing"
+            log.warning("open link: %s %s", spec.id_param, what)
+            return Arrival("bad_id", id_param=spec.id_param)
+        params = {k: query[k] for k in spec.params if VALUE_RE.fullmatch(query.get(k, ""))}
+        study = self.protocol.name
+        with self._lock, self.store.locked():
+            try:
+                pid = recruitment_ids.lookup(self.store.root, study, rid)
+                if pid is not None:
+                    record = self.store.load(pid)
+                    if record is None:
+                        raise RecordUnreadable(f"{pid}: participant.json missing")
+                    return Arrival("resumed", record)
+                total = recruitment_ids.count(self.store.root, study)
+            except (recruitment_ids.RecruitmentFileUnreadable, RecordUnreadable, OSError) as e:
+                log.error("open link: %s", e)
+                return Arrival("unavailable")
+            if total >= self.max_participants:
+                log.warning(
+                    "open link: refused a new participant: %d created from the open link, the "
+                    "limit is %d (serve --open-link-max)", total, self.max_participants,
+                )  # fmt: skip
+                return Arrival("full")
+            now = self._clock()
+            while self._created and now - self._created[0] >= 60.0:
+                self._created.popleft()
+            if len(self._created) >= self.per_minute:
+                log.warning(
+                    "open link: refused a new participant: %d created in the last minute, the "
+                    "limit is %d (serve --open-link-per-minute)", len(self._created),
+                    self.per_minute,
+                )  # fmt: skip
+                return Arrival("busy")
+            record, token = self.store.create(self.protocol)
+            recruitment_ids.add(self.store.root, study, rid, record.id, params)
+            self._created.append(now)
+        log.info("open link: created %s", record.id)
+        return Arrival("created", record, token)

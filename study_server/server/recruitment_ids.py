@@ -1,0 +1,120 @@
+"""``<data>/recruitment.json``: recruiting ID -> participant, the only place such an ID is kept.
+
+A recruiting ID (Prolific's PROLIFIC_PID, MTurk's workerId) identifies a person on the platform,
+so it is personal data: it never goes into a participant's folder, an event, a recording, an
+export or a report. This one file of the data folder maps it to the pseudonymous participant
+(``export --recruitment-ids OUT`` writes it out for payment; ``participant withdraw
+--delete-data`` removes the participant's entry). Layout::
+
+    {"format": 1,
+     "studies": {"<protocol name>": {"<recruiting ID>": {"participant": "P003",
+                                                         "params": {"STUDY_ID": "..."},
+                                                         "created": "2026-...Z"}}}}
+
+Every change rewrites the file atomically (temp file, fsync, rename, fsync of the folder), and
+callers hold the data folder's lock (``ParticipantStore.locked``) across look-up and change, so
+two arrivals of one ID (two tabs, two servers) never make two participants.
+"""
+
+from __future__ import annotations
+
+import json
+from datetime import UTC, datetime
+from pathlib import Path
+
+from study_server.provenance import atomic_write_bytes
+
+RECRUITMENT_IDS = "recruitment.json"
+FORMAT = 1
+
+
+class RecruitmentFileUnreadable(ValueError):
+    """``recruitment.json`` exists but cannot be read: no participant is created from the open
+    link until it is restored (a new one could be a second participant for someone)."""
+
+
+def path_of(root: str | Path) -> Path:
+    return Path(root) / RECRUITMENT_IDS
+
+
+def read_ids(root: str | Path) -> dict[str, dict[str, dict]]:
+    """study -> recruiting ID -> entry; {} when there is no file yet."""
+    path = path_of(root)
+    try:
+        data = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as e:
+        raise RecruitmentFileUnreadable(f"{path}: unreadable ({e})") from None
+    studies = data.get("studies") if isinstance(data, dict) else None
+    if not isinstance(studies, dict) or data.get("format") != FORMAT:
+        raise RecruitmentFileUnreadable(f"{path}: not a recruitment file of format {FORMAT}")
+    for study, ids in studies.items():
+        if not isinstance(ids, dict) or not all(
+            isinstance(e, dict) and isinstance(e.get("participant"), str) for e in ids.values()
+        ):
+            raise RecruitmentFileUnreadable(f"{path}: study {study!r}: malformed entries")
+    return studies
+
+
+def _write(root: str | Path, studies: dict) -> None:
+    text = json.dumps({"format": FORMAT, "studies": studies}, indent=2, sort_keys=True) + "\n"
+    atomic_write_bytes(path_of(root), text.encode("utf-8"))
+
+
+def lookup(root: str | Path, study: str, recruiting_id: str) -> str | None:
+    """The participant id the recruiting ID arrived as, in ``study``; None: never seen."""
+    entry = read_ids(root).get(study, {}).get(recruiting_id)
+    return entry["participant"] if entry else None
+
+
+def count(root: str | Path, study: str) -> int:
+    """How many participants of ``study`` came through its open link."""
+    return len(read_ids(root).get(study, {}))
+
+
+def add(
+    root: str | Path, study: str, recruiting_id: str, participant: str, params: dict[str, str]
+) -> None:
+    """Map ``recruiting_id`` to ``participant`` (the caller holds the data folder's lock)."""
+    studies = read_ids(root)
+    studies.setdefault(study, {})[recruiting_id] = {
+        "participant": participant,
+        "params": dict(params),
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+    _write(root, studies)
+
+
+def forget(root: str | Path, participant: str) -> int:
+    """Remove every entry of ``participant`` (a withdrawal deleting their data); how many.
+    An unreadable file is left as it is (and says so: the caller reports it)."""
+    if not path_of(root).exists():
+        return 0
+    studies = read_ids(root)
+    removed = 0
+    for ids in studies.values():
+        for rid in [r for r, e in ids.items() if e["participant"] == participant]:
+            del ids[rid]
+            removed += 1
+    if removed:
+        _write(root, studies)
+    return removed
+
+
+def rows(root: str | Path) -> list[dict[str, str]]:
+    """One row per recruiting ID: study, recruiting_id, participant, created, and the params."""
+    out = []
+    for study, ids in sorted(read_ids(root).items()):
+        for rid, e in sorted(ids.items(), key=lambda kv: kv[1]["participant"]):
+            params = e.get("params") if isinstance(e.get("params"), dict) else {}
+            out.append(
+                {
+                    "study": study,
+                    "recruiting_id": rid,
+                    "participant": e["participant"],
+                    "created": str(e.get("created", "")),
+                    "params": ";".join(f"{k}={v}" for k, v in sorted(params.items())),
+                }
+            )
+    return out
