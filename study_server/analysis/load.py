@@ -111,7 +111,8 @@ class Participant:
 @dataclass(frozen=True)
 class Exclusion:
     pid: str
-    kind: str  # "corrupt", "withdrawn", "abandoned", "incomplete", "quality", "other protocol"
+    # "corrupt", "withdrawn", "abandoned", "screened_out", "incomplete", "quality", "other protocol"
+    kind: str
     reason: str
 
 
@@ -218,6 +219,11 @@ def load_participant(pdir: Path, read_steps: bool = True) -> Participant:
         ev = next((e for e in reversed(events) if e.get("type") == "abandoned"), {})
         why = f" ({ev.get('reason')}: {ev.get('elapsed_s')} > {ev.get('limit_s')} s)" if ev else ""
         raise _Excluded("abandoned", f"session abandoned{why}" + _progress(episodes))
+    if status == "screened_out":  # never a participant of the study: the device fell short
+        ev = next((e for e in reversed(events) if e.get("type") == "device_check"), {})
+        why = "; ".join(str(r) for r in ev.get("reasons") or [])
+        why = f" ({why})" if why else ""
+        raise _Excluded("screened_out", f"screened out by the device check{why}")
     if status != "done":
         raise _Excluded("incomplete", f"session stopped in phase {status!r}" + _progress(episodes))
     _check_blocks(episodes, protocol, record)

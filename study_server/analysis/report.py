@@ -273,6 +273,12 @@ def _header_md(ds: Dataset, cfg: AnalyzeConfig) -> list[str]:
         f"{len(ds.included)} included, {len(ds.excluded)} excluded).",
         "- Included: " + (", ".join(p.pid for p in ds.included) or "none") + ".",
     ]
+    screened = sum(e.kind == "screened_out" for e in ds.excluded)
+    if screened or (proto is not None and proto.device is not None):
+        inputs.append(
+            f"- Screened out by the device check before consent: {screened} (never participants "
+            "of the study: no episode, no survey; listed under the excluded)."
+        )
     if proto is not None:
         inputs.append(f"- Protocol: `{proto.name}` sha256 `{proto.sha256}`.")
         versions: dict[str, list[str]] = {}

@@ -21,8 +21,10 @@ from typing import Annotated
 import tyro
 
 from study_server.paths import DATA, STUDY_PROTOCOL
+from study_server.server import recruitment_ids
 from study_server.server.page_quality import FIELDS as PAGE_FIELDS
 from study_server.server.protocol import ProtocolError, load_protocol
+from study_server.server.recruitment_ids import RecruitmentFileUnreadable
 from study_server.server.storage import (
     FolderProblem,
     ParticipantBusy,
@@ -220,6 +222,25 @@ def _seq(event: dict) -> int:
     return seq if isinstance(seq, int) else -1
 
 
+RECRUITMENT_COLUMNS = ("study", "recruiting_id", "participant", "status", "created", "params")
+
+
+def recruitment_ids_csv(data: Path) -> str:
+    """``recruitment.json`` as CSV, each participant's status beside it ("done" = to be paid
+    the completion; "screened_out", "withdrawn", "abandoned" or a phase otherwise)."""
+    store = ParticipantStore(data)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(RECRUITMENT_COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for row in recruitment_ids.rows(data):
+        try:
+            status = store.status(row["participant"])
+        except (OSError, ValueError):
+            status = "?"
+        w.writerow({**row, "status": status})
+    return buf.getvalue()
+
+
 def export_csv(data: Path) -> str:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(EXPORT_COLUMNS), lineterminator="\n")
@@ -231,15 +252,31 @@ def export_csv(data: Path) -> str:
 
 @dataclass
 class ExportConfig:
-    """Write one tidy CSV row per finished episode of every participant."""
+    """Write one tidy CSV row per finished episode of every participant (--out), and on request
+    the recruiting IDs for payment (--recruitment-ids)."""
 
-    out: Path
+    out: Path | None = None
     """CSV file to write (replaced atomically)."""
     data: Path = DATA
     """Folder holding all participants' data."""
+    recruitment_ids: Path | None = None
+    """Also write recruiting ID -> participant (with status) as CSV, for paying people through
+    the recruiting platform. Personal data: keep the file only as long as payment needs it."""
 
     def run(self) -> None:
+        if self.out is None and self.recruitment_ids is None:
+            raise SystemExit("error: nothing to write: give --out and/or --recruitment-ids")
         warn_problems(ParticipantStore(self.data).problems())
+        if self.recruitment_ids is not None:
+            try:
+                text = recruitment_ids_csv(self.data)
+            except RecruitmentFileUnreadable as e:
+                raise SystemExit(f"error: {e}") from None
+            self.recruitment_ids.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(self.recruitment_ids, text.encode("utf-8"))
+            print(f"{self.recruitment_ids}: {text.count(chr(10)) - 1} recruiting IDs")
+        if self.out is None:
+            return
         text = export_csv(self.data)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(self.out, text.encode("utf-8"))
