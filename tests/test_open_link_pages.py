@@ -1,0 +1,207 @@
+"""The open study link and the device check in a real browser (headless Debian Chromium,
+playwright) against the real in-process server: an arrival from the recruiting platform creates
+P001 and the page's address becomes their own link; the same ID again resumes them; a link
+without the ID says so; the device check passes at 1280 x 720 and screens out (with the
+platform's code) under a protocol asking for a bigger window; the completion redirect comes
+after the session's last record. The recruiting ID never reaches events.jsonl or an export.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from urllib.parse import parse_qs, urlparse
+
+import pytest
+
+from study_server.bench.browser import click, running_app, wait_for
+from study_server.server import recruitment_ids
+from study_server.server.commands import export_csv
+from study_server.server.protocol import load_protocol
+from study_server.server.recorder import read_events
+from study_server.server.storage import ParticipantStore
+
+pytestmark = pytest.mark.browser
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "protocols" / "smoke.toml"
+PID = "5f3c1a2b9d8e7f6a5b4c3d2e"
+DONE_URL = "https://complete.example/done"
+RECRUITMENT = f"""
+[recruitment]
+platform = "prolific"
+completion_url = "{DONE_URL}?cc={{code}}"
+completion_code = "C1A2B3C4"
+screened_out_code = "SCREEN01"
+"""
+# Loose on what a loaded 2-core machine draws and answers; the viewport decides the verdict.
+DEVICE = "\n[device]\nmin_fps = 5\nmax_rtt_p95_ms = 2000\nmin_viewport = [{w}, {h}]\n"
+
+
+def protocol_with(tmp_path: Path, extra: str):
+    folder = tmp_path / "protocols"
+    folder.mkdir(exist_ok=True)
+    path = folder / "open.toml"
+    path.write_text(SMOKE.read_text(encoding="utf-8") + extra, encoding="utf-8")
+    return load_protocol(path, root=REPO)
+
+
+def study_link(app, **params: str) -> str:
+    return app.url() + "?" + "&".join(f"{k}={v}" for k, v in {"study": "smoke", **params}.items())
+
+
+def modal_text(page) -> str:
+    page.locator(".mantine-Modal-content").last.wait_for(timeout=60_000)
+    return page.locator(".mantine-Modal-content").last.inner_text()
+
+
+def own_token(page) -> str | None:
+    query = parse_qs(urlparse(page.url).query)
+    return query["p"][0] if list(query) == ["p"] else None
+
+
+def no_recruiting_id_outside_the_mapping(data: Path) -> None:
+    for path in data.rglob("*"):
+        if path.is_file() and path.name != recruitment_ids.RECRUITMENT_IDS:
+            assert PID.encode() not in path.read_bytes(), path
+    assert PID not in export_csv(data)
+
+
+def test_open_link_creates_the_participant_and_the_same_id_resumes_them(browser, tmp_path):
+    protocol = protocol_with(tmp_path, RECRUITMENT)
+    data = tmp_path / "participants"
+    store = ParticipantStore(data)
+    context = browser.new_context(viewport={"width": 1280, "height": 720})
+    page = context.new_page()
+    with running_app(protocol, data) as app:
+        page.goto(study_link(app, PROLIFIC_PID=PID, STUDY_ID="s1", SESSION_ID="x1"))
+        page.get_by_role("button", name="I agree").wait_for(timeout=60_000)
+        assert [r.id for r in store.list()] == ["P001"]
+        assert "P001" in modal_text(page)
+        # The address is now their own link, the recruiting parameters gone.
+        token = wait_for(lambda: own_token(page), 10, "the page's address to become ?p=<token>")
+        assert store.by_token(token).id == "P001"
+        click(page, "I agree")
+        wait_for(lambda: store.status("P001") == "instructions", 20, "consent recorded")
+        page.reload()  # their own link resumes them
+        page.get_by_role("button", name="Start practice").wait_for(timeout=60_000)
+
+        # The platform's link again, in another window: the same participant, never a second.
+        other = context.new_page()
+        other.goto(study_link(app, PROLIFIC_PID=PID, STUDY_ID="s1", SESSION_ID="x2"))
+        other.get_by_role("button", name="Start practice").wait_for(timeout=60_000)
+        assert "P001" in other.get_by_text("Participant ID").first.inner_text()
+        assert [r.id for r in store.list()] == ["P001"]
+        page.get_by_text("Opened in another window").first.wait_for(timeout=30_000)
+    context.close()
+    assert recruitment_ids.lookup(data, "smoke", PID) == "P001"
+    no_recruiting_id_outside_the_mapping(data)
+
+
+def test_a_study_link_without_the_id_says_so_and_creates_nobody(page, tmp_path):
+    protocol = protocol_with(tmp_path, RECRUITMENT)
+    data = tmp_path / "participants"
+    with running_app(protocol, data) as app:
+        page.goto(study_link(app))
+        assert "This study link is incomplete" in modal_text(page)
+        assert "PROLIFIC_PID" in modal_text(page)
+        page.goto(study_link(app, PROLIFIC_PID="not-a-prolific-id"))
+        page.get_by_text("This study link is incomplete").first.wait_for(timeout=60_000)
+        page.goto(app.url() + f"?study=another&PROLIFIC_PID={PID}")
+        page.get_by_text("This study link is not open").first.wait_for(timeout=60_000)
+    assert ParticipantStore(data).list() == []
+
+
+def test_device_check_passes_at_1280x720_then_consent(page, tmp_path):
+    protocol = protocol_with(tmp_path, RECRUITMENT + DEVICE.format(w=1024, h=640))
+    data = tmp_path / "participants"
+    store = ParticipantStore(data)
+    with running_app(protocol, data) as app:
+        page.goto(study_link(app, PROLIFIC_PID=PID))
+        assert "press any key" in modal_text(page)
+        assert store.status("P001") == "device_check"
+        time.sleep(0.5)
+        page.keyboard.press("Space")
+        page.get_by_role("button", name="I agree").wait_for(timeout=60_000)
+    events = read_events(store.dir("P001"))
+    check = next(e for e in events if e["type"] == "device_check")
+    assert check["passed"], check
+    assert check["viewport"] == [1280, 720] and check["keyboard"] and check["key"] == "Space"
+    assert check["pings"] >= 15 and check["rtt_p95_ms"] >= check["rtt_median_ms"] > 0
+    assert check["fps"] >= 5 and "Chrome" in check["ua"]
+    # Its round trips are in device_check, not one browser_rtt event each.
+    assert not [e for e in events if e["type"] == "browser_rtt" and e["seq"] < check["seq"]]
+    phases = [e["phase"] for e in events if e["type"] == "phase"]
+    assert phases == ["device_check", "consent"]
+
+
+def test_device_check_screens_out_a_small_window_with_the_platform_code(page, tmp_path):
+    protocol = protocol_with(tmp_path, RECRUITMENT + DEVICE.format(w=1600, h=1000))
+    data = tmp_path / "participants"
+    store = ParticipantStore(data)
+    with running_app(protocol, data) as app:
+        page.goto(study_link(app, PROLIFIC_PID=PID))
+        modal_text(page)
+        time.sleep(0.5)
+        page.keyboard.press("KeyK")
+        page.get_by_text("SCREEN01").first.wait_for(timeout=60_000)
+        text = modal_text(page)
+        assert "does not meet" in text and "I agree" not in text
+        link = page.get_by_role("link", name="return to Prolific")
+        assert link.get_attribute("href") == f"{DONE_URL}?cc=SCREEN01"
+        wait_for(lambda: store.status("P001") == "screened_out", 20, "screened out recorded")
+        page.reload()  # their own link: the same page and code, no session again
+        page.get_by_text("SCREEN01").first.wait_for(timeout=60_000)
+    events = read_events(store.dir("P001"))
+    check = next(e for e in events if e["type"] == "device_check")
+    assert not check["passed"] and check["reasons"] == ["viewport 1280x720, smaller than 1600x1000"]
+    assert [e["phase"] for e in events if e["type"] == "phase"] == ["device_check", "screened_out"]
+
+
+def play_to_debrief(session, timeout: float = 180.0) -> None:
+    """Through the session's own calls (the page follows) up to the debrief."""
+    deadline = time.monotonic() + timeout
+    while (v := session.view()).phase != "debrief":
+        assert time.monotonic() < deadline, f"stuck in {v}"
+        assert session.error is None, session.error
+        if v.phase == "consent":
+            session.accept_consent()
+        elif v.phase == "instructions":
+            session.finish_instructions()
+        elif v.phase == "break" and v.can_start:
+            session.break_shown(v.break_id)
+            session.press_start()
+        elif v.phase == "survey":
+            session.submit_survey({it.id: 4 for it in v.survey})
+        time.sleep(0.01)
+
+
+def test_completion_redirect_comes_after_the_last_record(page, tmp_path):
+    protocol = protocol_with(tmp_path, RECRUITMENT)
+    data = tmp_path / "participants"
+    store = ParticipantStore(data)
+    seen: list[list[str]] = []
+
+    def platform(route) -> None:  # the platform's page, and what was on disk when it was asked
+        seen.append([e["type"] for e in read_events(store.dir("P001"))])
+        route.fulfill(status=200, content_type="text/html", body="<p>Submission complete</p>")
+
+    page.route(f"{DONE_URL}*", platform)
+    with running_app(protocol, data) as app:
+        page.goto(study_link(app, PROLIFIC_PID=PID))
+        page.get_by_role("button", name="I agree").wait_for(timeout=60_000)
+        session = wait_for(lambda: app.client_for("P001"), 30, "the page to attach").session
+        play_to_debrief(session)
+        click(page, "Finish")
+        page.get_by_text("C1A2B3C4").first.wait_for(timeout=30_000)  # shown in case of a block
+        # (playwright's own wait: the route's handler runs only while playwright waits)
+        page.wait_for_url(lambda url: url.startswith(DONE_URL), timeout=30_000)
+        assert parse_qs(urlparse(page.url).query) == {"cc": ["C1A2B3C4"]}
+        page.get_by_text("Submission complete").wait_for()
+    assert len(seen) == 1 and seen[0][-1] == "completion_redirect", seen
+    # Every fine-tune was recorded before it (the last one runs while the survey is answered).
+    events = read_events(store.dir("P001"))
+    redirect = next(e["seq"] for e in events if e["type"] == "completion_redirect")
+    assert all(e["seq"] < redirect for e in events if e["type"] in ("finetune", "phase"))
+    assert store.status("P001") == "done"
+    no_recruiting_id_outside_the_mapping(data)
