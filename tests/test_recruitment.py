@@ -23,6 +23,8 @@ from study_server.server.open_link import OpenLink
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.session import Phase, Session
 from study_server.server.storage import ParticipantScreenedOut, ParticipantStore, choose_order
+from study_server.server.verify import verify_store
+from study_server.web.keys import parse_payload
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"
@@ -227,6 +229,8 @@ def test_an_unreadable_recruitment_file_refuses_new_participants(tmp_path):
     assert link.arrive(query()).kind == "unavailable"
     assert link.arrive(query(PID_B)).kind == "unavailable"
     assert [r.id for r in store.list()] == ["P001"]
+    problems = [str(p) for p in verify_store(store.root)[0]]
+    assert len(problems) == 1 and problems[0].startswith("recruitment.json: unreadable ("), problems
 
 
 def test_recruiting_ids_stay_out_of_the_participant_folders_and_exports(tmp_path):
@@ -323,3 +327,23 @@ def test_counterbalancing_counts_a_screened_out_participant_as_never_completing(
     assert (protocol.seed + 2) % 2 == 0 and choose_order(protocol, 2, []) == ab
     assert choose_order(protocol, 2, [(ab, "screened_out")]) == ab
     assert choose_order(protocol, 2, [(ab, "consent")]) == ba
+
+
+def test_the_page_reports_are_checked_and_capped():
+    hello = {"k": "hello", "seq": 1, "t": 1.0, "token": ""}
+    q = {"study": "smoke", "PROLIFIC_PID": PID_A, "long": "x" * 129, "n": 5, "bad name": "v"}
+    q |= {f"p{i}": "v" for i in range(30)}
+    msg = parse_payload(json.dumps({**hello, "q": q}), 0.0)
+    assert msg.query["study"] == "smoke" and msg.query["PROLIFIC_PID"] == PID_A
+    assert "long" not in msg.query and "n" not in msg.query and "bad name" not in msg.query
+    assert len(msg.query) <= 16
+    assert "q" not in msg.extra and PID_A not in json.dumps(msg.extra)  # browser_connected
+    assert parse_payload(json.dumps({**hello, "q": "study=smoke"}), 0.0).query == {}
+    device = {"k": "device", "seq": 2, "t": 1.0, "keyboard": True, "key": "Space",
+              "frames": 180, "ms": 3000.5, "width": 1280, "height": 720, "ua": "U" * 999,
+              "touch": 0, "coarse": False}  # fmt: skip
+    report = parse_payload(json.dumps(device), 0.0).device
+    assert report.fps == pytest.approx(59.99, abs=0.01) and len(report.ua) == 300
+    for bad in ({"frames": -1}, {"ms": float("inf")}, {"keyboard": 1}, {"width": 1e9},
+                {"key": "<script>"}, {"height": True}):  # fmt: skip
+        assert parse_payload(json.dumps({**device, **bad}), 0.0) is None, bad

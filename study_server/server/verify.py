@@ -33,6 +33,7 @@ import numpy as np
 from study_server.copilot.episode import PER_EPISODE
 from study_server.paths import DATA
 from study_server.provenance import sha256_file
+from study_server.server import recruitment_ids
 from study_server.server.storage import (
     EVENTS,
     PID_RE,
@@ -82,6 +83,11 @@ def verify_store(root: Path) -> tuple[list[FolderProblem], int]:
         err = _json_error(assignments)
         if err:
             problems.append(FolderProblem("", assignments.name, err))
+    try:
+        recruitment_ids.read_ids(root)
+    except recruitment_ids.RecruitmentFileUnreadable as e:
+        why = str(e).removeprefix(f"{recruitment_ids.path_of(root)}: ")
+        problems.append(FolderProblem("", recruitment_ids.RECRUITMENT_IDS, why))
     store = ParticipantStore(root)
     _, left_out = store.scan()
     not_dirs = [p for p in left_out if p.file == ""]
