@@ -347,3 +347,36 @@ def test_the_page_reports_are_checked_and_capped():
     for bad in ({"frames": -1}, {"ms": float("inf")}, {"keyboard": 1}, {"width": 1e9},
                 {"key": "<script>"}, {"height": True}):  # fmt: skip
         assert parse_payload(json.dumps({**device, **bad}), 0.0) is None, bad
+
+
+def test_a_bot_passes_the_device_check_and_the_report_counts_the_screened_out(tmp_path):
+    """A scripted participant (no page to measure) records a bot's pass and completes; a second
+    participant is screened out; analyze includes the first, excludes the second and counts it."""
+    from test_session import full_pilot, smoke_protocol
+
+    from study_server.analysis.report import AnalyzeConfig, analyze
+    from study_server.server.bot import BotConfig
+
+    path = smoke_protocol(tmp_path)
+    path.write_text(path.read_text(encoding="utf-8") + "\n[device]\n", encoding="utf-8")
+    protocol = load_protocol(path)
+    data = tmp_path / "participants"
+    bot = BotConfig(
+        pilot="noop", protocol=str(path), data=str(data), full_pilot=str(full_pilot(tmp_path))
+    ).run()
+    store = ParticipantStore(data)
+    assert store.status(bot.participant_id) == "done"
+    check = next(e for e in store.events(bot.participant_id) if e["type"] == "device_check")
+    assert check["passed"] and check["by"] == "bot"
+    record, _ = store.create(protocol)
+    session = Session(store.dir(record.id), record, protocol)
+    try:
+        session.device_checked(evaluate(protocol.device, report(800), [3.0] * 20))
+    finally:
+        session.close()
+    out = tmp_path / "report"
+    analyze(AnalyzeConfig(out=out, data=data, simulation=tmp_path / "none.csv"))
+    text = (out / "report.md").read_text(encoding="utf-8")
+    assert "Screened out by the device check before consent: 1 " in text
+    assert f"| {record.id} | screened_out | screened out by the device check (viewport" in text
+    assert f"- Included: {bot.participant_id}." in text

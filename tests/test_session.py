@@ -31,6 +31,7 @@ from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import (
+    ENDED,
     FINETUNE_FAILED_TEXT,
     TRANSITIONS,
     Event,
@@ -131,16 +132,24 @@ def test_transition_table_is_one_path_from_consent_to_done():
     for event in (Event.SUBMIT_SURVEY, Event.FINISH_DEBRIEF):
         phase = TRANSITIONS[(phase, event)]
     assert phase == Phase.DONE
-    # Only a withdrawal leaves DONE; it ends any phase but PLAYING and the two ends; an abandon
-    # ends any phase but PLAYING and DONE; nothing leaves WITHDRAWN or ABANDONED.
+    # Only a withdrawal leaves DONE; it ends any phase but PLAYING and the three ends; an abandon
+    # ends any phase but PLAYING and DONE; nothing leaves WITHDRAWN, ABANDONED or SCREENED_OUT.
     assert [e for p, e in TRANSITIONS if p == Phase.DONE] == [Event.WITHDRAW]
+    ends = {Phase.WITHDRAWN, Phase.ABANDONED, Phase.SCREENED_OUT}
+    assert set(ENDED) == ends
     withdrawable = {p for p, e in TRANSITIONS if e == Event.WITHDRAW}
-    assert withdrawable == set(Phase) - {Phase.PLAYING, Phase.WITHDRAWN, Phase.ABANDONED}
+    assert withdrawable == set(Phase) - {Phase.PLAYING} - ends
     assert all(TRANSITIONS[(p, Event.WITHDRAW)] == Phase.WITHDRAWN for p in withdrawable)
     abandonable = {p for p, e in TRANSITIONS if e == Event.ABANDON}
     assert abandonable == withdrawable - {Phase.DONE}
     assert all(TRANSITIONS[(p, Event.ABANDON)] == Phase.ABANDONED for p in abandonable)
-    assert not any(p in (Phase.WITHDRAWN, Phase.ABANDONED) for p, _ in TRANSITIONS)
+    assert not any(p in ends for p, _ in TRANSITIONS)
+    # The device check (with the protocol's [device]) leads to consent or ends the session.
+    assert TRANSITIONS[(Phase.DEVICE_CHECK, Event.PASS_DEVICE_CHECK)] == Phase.CONSENT
+    assert TRANSITIONS[(Phase.DEVICE_CHECK, Event.SCREEN_OUT)] == Phase.SCREENED_OUT
+    assert [p for p, e in TRANSITIONS if e in (Event.PASS_DEVICE_CHECK, Event.SCREEN_OUT)] == [
+        Phase.DEVICE_CHECK
+    ] * 2
     # An aborted episode goes back to a break (and is played again).
     assert TRANSITIONS[(Phase.PLAYING, Event.ABORT_EPISODE)] == Phase.BREAK
 

@@ -94,7 +94,9 @@ def drive(
                 seen = generation[0]
             v = session.view()
             acted = False
-            if v.phase == Phase.CONSENT:
+            if v.phase == Phase.DEVICE_CHECK:  # no page to measure: recorded as a bot's pass
+                acted = session.device_checked({"passed": True, "reasons": [], "by": "bot"})
+            elif v.phase == Phase.CONSENT:
                 acted = session.accept_consent()
             elif v.phase == Phase.INSTRUCTIONS:
                 acted = session.finish_instructions()
