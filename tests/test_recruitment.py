@@ -380,3 +380,21 @@ def test_a_bot_passes_the_device_check_and_the_report_counts_the_screened_out(tm
     assert "Screened out by the device check before consent: 1 " in text
     assert f"| {record.id} | screened_out | screened out by the device check (viewport" in text
     assert f"- Included: {bot.participant_id}." in text
+
+
+def test_each_terminal_page_shows_its_code_and_only_the_completion_is_a_redirect(tmp_path):
+    from study_server.web.recruit import code_text
+
+    spec = load(tmp_path, RECRUITMENT).recruitment
+    for page, code in [("done", "C1A2B3C4"), ("screened_out", "SCREEN01"),
+                       ("withdrawn", "WITHDR01"), ("abandoned", "ABAND001")]:  # fmt: skip
+        text = code_text(spec, page)
+        assert f"**{code}**" in text and f"complete?cc={code})" in text, text
+        assert ("taken back there" in text) == (page == "done")
+    assert code_text(spec, "consent") == "" and code_text(None, "done") == ""
+    mturk = load(tmp_path, '[recruitment]\nplatform = "mturk"\ncompletion_code = "D1"\n')
+    assert code_text(mturk.recruitment, "done") == (
+        "Your completion code for Amazon Mechanical Turk is **D1**. Please enter it on Amazon "
+        "Mechanical Turk."
+    )
+    assert code_text(mturk.recruitment, "withdrawn") == ""  # no code given for it

@@ -149,7 +149,8 @@ def _total_episodes(protocol_copy: Path) -> str:
 @dataclass
 class ParticipantWithdraw:
     """Withdraw a participant: their link stops working, the analysis leaves them out, and with
-    --delete-data their recordings, events, transitions, checkpoints and survey are deleted.
+    --delete-data their recordings, events, transitions, checkpoints and survey are deleted, and
+    their recruiting ID (recruitment.json) with them.
 
     Safe while the server runs: a live session ends within a second (after the episode being
     played, if any) and records why. participant.json stays (pseudonymous: the condition order,
