@@ -5,7 +5,11 @@ that browser's key bridge, scene renderer and pages, and one worker thread that 
 slow or order-sensitive for it: session calls, GUI rebuilds, scene pushes. Nothing about a
 participant lives here: the ``Session`` (found through the ``SessionRegistry`` by the token in
 the link, ``?p=<token>``) is the authority, so a reloaded page asks the session's view and
-resumes wherever the participant was.
+resumes wherever the participant was. With the protocol's ``[recruitment]`` table the study's
+open link (``?study=<name>&PROLIFIC_PID=...``, the hello's URL parameters) finds or creates the
+participant instead (``server/open_link.py``; ``web/recruit.py`` has its pages, the platform's
+codes and the completion redirect); with ``[device]`` the page is checked before consent
+(``web/device_check.py``).
 
 Threads, and what each may do:
 - viser's event loop runs the key callback (in arrival order): it calls ``Session.set_keys``
