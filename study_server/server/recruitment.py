@@ -82,8 +82,9 @@ def parse_recruitment(t: Any) -> RecruitmentSpec:
     preset_id, preset_params, pattern = PRESETS[platform]
     id_param = t.get("id_param", str, default=preset_id)
     if not PARAM_RE.fullmatch(id_param):
-        raise t.fail("id_param", f"must be a URL parameter name (letters, digits, _), got "
-                     f"{id_param!r}")  # fmt: skip
+        raise t.fail(
+            "id_param", f"must be a URL parameter name (letters, digits, _), got {id_param!r}"
+        )
     params_raw = t.get("params", list, default=list(preset_params))
     for i, p in enumerate(params_raw):
         if not isinstance(p, str) or not PARAM_RE.fullmatch(p):

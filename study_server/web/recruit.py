@@ -87,5 +87,6 @@ def remember_own_link(client: Any, token: str) -> None:
 
 
 def redirect(client: Any, url: str, delay_ms: int = REDIRECT_DELAY_MS) -> None:
-    run_js(client, f"setTimeout(function () {{ window.location.assign({json.dumps(url)}); }}, "
-           f"{int(delay_ms)});")  # fmt: skip
+    """Send the page to ``url`` after ``delay_ms`` (the code stays readable meanwhile)."""
+    go = f"window.location.assign({json.dumps(url)});"
+    run_js(client, f"setTimeout(function () {{ {go} }}, {int(delay_ms)});")
