@@ -34,8 +34,10 @@ completion_url = "{DONE_URL}?cc={{code}}"
 completion_code = "C1A2B3C4"
 screened_out_code = "SCREEN01"
 """
-# Loose on what a loaded 2-core machine draws and answers; the viewport decides the verdict.
-DEVICE = "\n[device]\nmin_fps = 5\nmax_rtt_p95_ms = 2000\nmin_viewport = [{w}, {h}]\n"
+# No bar on frames or round trips: a software-rendered page on a loaded test machine draws a
+# few frames a second (2.6 measured at load 23) and answers in 0.3 to 0.8 s; the viewport decides
+# the verdict here, tests/test_recruitment.py tests every threshold.
+DEVICE = "\n[device]\nmin_fps = 0\nmax_rtt_p95_ms = 60000\nmin_viewport = [{w}, {h}]\n"
 
 
 def protocol_with(tmp_path: Path, extra: str):
@@ -128,7 +130,7 @@ def test_device_check_passes_at_1280x720_then_consent(page, tmp_path):
     assert check["passed"], check
     assert check["viewport"] == [1280, 720] and check["keyboard"] and check["key"] == "Space"
     assert check["pings"] >= 15 and check["rtt_p95_ms"] >= check["rtt_median_ms"] > 0
-    assert check["fps"] >= 5 and "Chrome" in check["ua"]
+    assert check["fps"] > 0 and check["frames"] > 0 and "Chrome" in check["ua"]
     # Its round trips are in device_check, not one browser_rtt event each.
     assert not [e for e in events if e["type"] == "browser_rtt" and e["seq"] < check["seq"]]
     phases = [e["phase"] for e in events if e["type"] == "phase"]
