@@ -68,6 +68,14 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
     max_aborted_episodes = 10
     max_excluded_pct = 20.0
 
+    [device]                           # optional: the device check before consent (device.py)
+    min_viewport = [1024, 640]
+
+    [recruitment]                      # optional: the open link /?study=<name> (recruitment.py)
+    platform = "prolific"
+    completion_url = "https://app.prolific.com/submissions/complete?cc={code}"
+    completion_code = "C1A2B3C4"
+
 Relative paths (texts, checkpoints) resolve against the repository root, which is the protocol
 file's parent's parent (``protocols/x.toml`` -> ``.``) unless ``root`` is given; a copy of a
 protocol stored beside participant data is loaded with ``root=`` the repository. Wherever they
@@ -94,6 +102,8 @@ from study_server.lander.empowerment import ESTIMATORS, EmpowermentConfig
 from study_server.lander.env import N_ACTIONS, VELOCITY_ITERATIONS
 from study_server.original_modes import OriginalModes
 from study_server.paths import PROJECT
+from study_server.server.device import DeviceRules, parse_device
+from study_server.server.recruitment import RecruitmentSpec, parse_recruitment
 
 COUNTERBALANCE = ("abba",)
 TEXT_KEYS = ("consent", "instructions", "debrief")
@@ -302,6 +312,8 @@ class Protocol:
     counterbalance_comparison: bool = True
     original: OriginalModes = field(default_factory=OriginalModes)
     """The original code's behaviours the copilots run with ([original]; default: none)."""
+    device: DeviceRules | None = None  # [device]: the check before consent (None: no check)
+    recruitment: RecruitmentSpec | None = None  # [recruitment]: the open link (None: none)
 
     @property
     def page_title(self) -> str:
@@ -579,6 +591,9 @@ def load_protocol(
         raise survey_t.fail("", f"item ids must be unique, duplicated: {', '.join(dup)}")
     survey_t.done()
     quality = _quality(_Table(file, top.get("quality", dict, default={}), "quality."))
+    device = parse_device(top.sub("device")) if "device" in data else None
+    recruitment = parse_recruitment(top.sub("recruitment")) if "recruitment" in data else None
+    top.used.update(("device", "recruitment"))  # optional tables: named among the allowed keys
     top.done()
 
     return Protocol(
@@ -607,6 +622,8 @@ def load_protocol(
         title=title,
         counterbalance_comparison=counterbalance_comparison,
         original=original,
+        device=device,
+        recruitment=recruitment,
     )
 
 

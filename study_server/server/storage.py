@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from study_server.provenance import code_version
+from study_server.server import recruitment_ids
 from study_server.server.idle import idle_past_limits
 from study_server.server.protocol import Protocol
 from study_server.writes import append_synced, atomic_write_bytes, fsync_dir
@@ -64,7 +65,7 @@ PARTICIPANT_DATA = (EVENTS, "session.rrd", "survey.json", "rrd", "transitions", 
 SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 # Statuses that will never complete, or have: not counted as in progress by assignment. "idle":
 # unfinished and away past the protocol's limits (idle.py; assignment only, never recorded).
-NOT_IN_PROGRESS = ("done", "withdrawn", "abandoned", "idle")
+NOT_IN_PROGRESS = ("done", "withdrawn", "abandoned", "screened_out", "idle")
 
 
 # ---------------------------------------------------------------- atomic writes
@@ -204,6 +205,10 @@ class ParticipantWithdrawn(RuntimeError):
 class ParticipantAbandoned(RuntimeError):
     """The participant's session ended as abandoned (idle past a protocol limit): no session is
     built for them again."""
+
+
+class ParticipantScreenedOut(RuntimeError):
+    """The device check screened the participant out: no session is built for them again."""
 
 
 class EventLogMissing(RuntimeError):
@@ -424,9 +429,9 @@ def choose_order(
     """The condition order for participant ``number`` given ``others`` as (order, status).
 
     Balanced on completed participants (status "done"): the order with fewer completions wins;
-    a tie goes to the order fewer in-progress participants have (withdrawn, abandoned and idle
-    ones are ignored: they will never complete); a remaining tie alternates with (protocol seed +
-    number).
+    a tie goes to the order fewer in-progress participants have (withdrawn, abandoned,
+    screened-out and idle ones are ignored: they will never complete); a remaining tie alternates
+    with (protocol seed + number).
     """
     orders = protocol.orders()
     done = Counter(o for o, s in others if s == "done")
@@ -468,6 +473,7 @@ class ParticipantStore:
     def __init__(self, root: str | Path):
         self.root = Path(root)
         self._told: set[str] = set()  # problems already shown (problems()) or logged
+        self._held = threading.local()  # this thread's depth in locked()
 
     def dir(self, pid: str) -> Path:
         if not PID_RE.match(pid):
@@ -475,16 +481,29 @@ class ParticipantStore:
         return self.root / pid
 
     @contextlib.contextmanager
-    def _locked(self):
+    def locked(self):
+        """The data folder's lock (``.lock``): across threads and processes; re-entrant within
+        a thread (the open link looks an ID up and creates its participant under one lock)."""
         # fcntl locks are per open file description and released when the process dies, so a
         # killed `participant new` can never leave the store locked.
-        self.root.mkdir(parents=True, exist_ok=True)
-        with open(self.root / ".lock", "a+") as f:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        if getattr(self._held, "depth", 0):
+            self._held.depth += 1
             try:
                 yield
             finally:
+                self._held.depth -= 1
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / ".lock", "a+") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            self._held.depth = 1
+            try:
+                yield
+            finally:
+                self._held.depth = 0
                 fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+    _locked = locked
 
     def _numbers(self) -> list[int]:
         if not self.root.exists():
@@ -713,6 +732,9 @@ class ParticipantStore:
                 else:
                     continue
                 deleted.append(name)
+            with self.locked():  # the recruiting ID goes too (it is personal data)
+                if recruitment_ids.forget(self.root, pid):
+                    deleted.append(recruitment_ids.RECRUITMENT_IDS)
             marker["data_deleted"] = sorted({*marker.get("data_deleted", []), *deleted})
             marker["data_deleted_at"] = datetime.now(UTC).isoformat(timespec="seconds")
             atomic_write_json(pdir / WITHDRAWN, marker)

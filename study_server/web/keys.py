@@ -25,11 +25,13 @@ from viser import _messages  # internal: RunJavascriptMessage (viser is pinned e
 
 from study_server.lander.keys import ALL_KEYS, KEY_CODES
 from study_server.paths import WEB_ASSETS
+from study_server.server.device import DeviceReport
+from study_server.web.page_reports import parse_device_report, parse_query
 
 log = logging.getLogger(__name__)
 
 KEYS_JS = WEB_ASSETS / "keys.js"
-KINDS = ("hello", "keys", "start", "pong", "shown", "page", "stats")
+KINDS = ("hello", "keys", "start", "pong", "shown", "page", "stats", "device")
 # "page" states: visibility ("hidden", "visible"), window focus ("blurred", "focused"), and
 # "leaving" (pagehide: the page is being closed, reloaded or navigated away).
 PAGE_STATES = ("hidden", "visible", "blurred", "focused", "leaving")
@@ -90,6 +92,8 @@ class KeyMessage:
     span_ms: float = 0.0  # "stats"
     hidden_ms: float = 0.0  # "stats": how much of ``span_ms`` the page was hidden
     segment: str = ""  # "stats": the span the server named (an episode key, "" between them)
+    query: dict[str, str] = field(default_factory=dict)  # "hello": the page's URL parameters
+    device: DeviceReport | None = None  # "device": what the device check measured
 
 
 def parse_payload(value: str, server_ms: float) -> KeyMessage | None:
@@ -136,6 +140,7 @@ def parse(value: object, server_ms: float) -> KeyMessage:
         if data.get("nav"):
             extra["nav"] = data["nav"]
         fields["extra"] = extra
+        fields["query"] = parse_query(data.get("q"))
     elif kind == "pong":
         fields["sent_ms"] = _ms(data, "sent")
     elif kind == "shown":
@@ -153,6 +158,11 @@ def parse(value: object, server_ms: float) -> KeyMessage:
             raise BadPayload("ep: not an episode key")
         # A report's hidden time can only be part of its span (the page counts both).
         fields.update(span_ms=span, hidden_ms=min(hidden, span), segment=segment)
+    elif kind == "device":
+        device = parse_device_report(data)
+        if device is None:
+            raise BadPayload("device: not a device report")
+        fields["device"] = device
     return KeyMessage(kind=kind, seq=seq, client_ms=t, server_ms=server_ms, event_ms=te, **fields)
 
 
