@@ -7,6 +7,15 @@ import pytest
 from study_server.bench.browser import chromium_missing, launch
 
 
+def pytest_sessionstart(session):
+    """Build (or load) the DQN learner's C++ pass before any test runs: its first build on a
+    machine takes ~80 s of one core, which a test waiting on a session's worker must not absorb
+    (and the tests' subprocesses then find it built)."""
+    from study_server.copilot import native
+
+    native.load()
+
+
 def pytest_collection_modifyitems(config, items):
     """Every test marked ``browser`` is skipped, with the reason, where Debian's chromium is
     missing: the mark alone says it, whether or not the test uses the ``browser`` fixture."""

@@ -18,6 +18,10 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -216,22 +220,29 @@ def fixed_observations(obs_dim: int, n: int = 64) -> np.ndarray:
 
 @pytest.mark.parametrize("path", CHECKPOINTS, ids=lambda p: p.name)
 def test_shipped_checkpoints_q_values_unchanged(path):
-    """Each shipped network, loaded the way the study loads it, gives on fixed observations the
-    Q-values of the plain module forward of the same state dict, bit for bit: one observation at
-    a time (acting) and in the learner's batches (online 2B rows and target B rows at once).
-    (A 1-row and a 64-row matmul may round differently, so each is held to its own kind.)"""
+    """Each shipped network, loaded the way the study loads it, holds the saved weights exactly
+    and gives on fixed observations the Q-values of the plain module forward, bit for bit: one
+    observation at a time (acting) and in the learner's batches (online 2B rows and target B
+    rows at once). (A 1-row and a 64-row matmul may round differently, so each is held to its
+    own kind; and on some CPUs, an AMD EPYC measured, MKL's last bit depends on the weights'
+    16-byte alignment, so acting is held to the module forward of the very parameter tensors
+    it reads: the copilot's are views into the learner's flat tensor.)"""
     payload = torch.load(path, weights_only=True)
     plain = DuelingQNet(payload["obs_dim"], payload["n_actions"])
     plain.load_state_dict(payload["state_dict"])
     obs = torch.from_numpy(fixed_observations(plain.obs_dim))
     with torch.no_grad():
-        one_by_one = torch.cat([plain_q(plain, o[None]) for o in obs])  # as acting calls it
         batch, half = plain_q(plain, obs), plain_q(plain, obs[32:])  # as the learner does
     net, _ = load_qnet(path)
     if plain.obs_dim == COPILOT_OBS_DIM:
-        policy = Copilot.load(path, seed=0).policy  # the copilot's own evaluator
+        copilot = Copilot.load(path, seed=0)
+        policy, acting = copilot.policy, copilot.learner.q  # the copilot's own evaluator
     else:
-        policy = QEvaluator(net)  # the full pilot's (lander.pilots.FullPilot)
+        policy, acting = QEvaluator(net), net  # the full pilot's (lander.pilots.FullPilot)
+    saved = payload["state_dict"]
+    assert all(torch.equal(v, saved[k]) for k, v in acting.state_dict().items())
+    with torch.no_grad():
+        one_by_one = torch.cat([plain_q(acting, o[None]) for o in obs])  # as acting calls it
     assert torch.equal(torch.stack([policy.q_values(o) for o in obs.numpy()]), one_by_one)
     params = [p.detach() for p in net.parameters()]
     q = DuelingForward([params, params], [obs, obs[32:]]).run()
@@ -256,3 +267,99 @@ def test_qevaluator_follows_replaced_parameters_and_returns_fresh_tensors():
     with torch.no_grad():
         assert torch.equal(ev.q_values(x[0]), plain_q(other, torch.from_numpy(x[:1]))[0])
     assert ev.greedy(x[0]) == int(ev.q_values(x[0]).argmax())
+
+
+def python_pass(learner: DQNLearner) -> DQNLearner:
+    """The same learner on the Python pass (what runs where the C++ pass cannot be built)."""
+    learner._native = None
+    return learner
+
+
+@pytest.mark.parametrize("obs_dim", [COPILOT_OBS_DIM, OBS_DIM])
+def test_the_cpp_pass_is_built_and_is_the_python_pass_bit_for_bit(obs_dim):
+    """The default update (the C++ pass, built with this machine's compiler) and the Python pass
+    give the same loss at each of 1000 updates and the same weights, target and Adam state."""
+    assert shutil.which("c++") or shutil.which("g++"), "no C++ compiler on this machine"
+    cfg = DQNConfig(target_update_every=100, max_grad_norm=2.0)
+    fast, ref = filled_learner(obs_dim, cfg), python_pass(filled_learner(obs_dim, cfg))
+    assert fast._native is not None  # built here: the tests above ran the C++ pass
+    for _ in range(1000):
+        assert fast.update() == ref.update()
+    assert torch.equal(fast._flat, ref._flat) and torch.equal(fast._flat_target, ref._flat_target)
+    mine, theirs = fast.optimizer.state[fast._flat], ref.optimizer.state[ref._flat]
+    assert all(torch.equal(mine[k], theirs[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+    assert fast.buffer.rng.bit_generator.state == ref.buffer.rng.bit_generator.state
+
+
+def test_the_cpp_pass_follows_a_restored_adam_state():
+    """``load_training_state`` replaces Adam's state tensors; the C++ pass is handed them at each
+    call, so a resumed learner goes on as the Python pass does."""
+    cfg = DQNConfig(target_update_every=30)
+    first = filled_learner(COPILOT_OBS_DIM, cfg)
+    for _ in range(50):
+        first.update()
+    buf = io.BytesIO()
+    torch.save(first.training_state(), buf)
+    resumed = []
+    for make in (lambda x: x, python_pass):
+        learner = make(filled_learner(COPILOT_OBS_DIM, cfg))
+        learner.q.load_state_dict(first.q.state_dict())
+        buf.seek(0)
+        learner.load_training_state(torch.load(buf, weights_only=True))
+        resumed.append(learner)
+    fast, ref = resumed
+    assert fast._native is not None
+    for _ in range(100):
+        assert fast.update() == ref.update() == first.update()
+    assert torch.equal(fast._flat, ref._flat) and torch.equal(fast._flat, first._flat)
+
+
+def test_pretraining_with_the_cpp_pass_writes_the_python_pass_checkpoint(tmp_path, monkeypatch):
+    """A short pretraining with the bonus (the real loop: env, pilot, copilot, replay, updates)
+    gives the same checkpoint bytes and episodes on either pass."""
+    from study_server.copilot import native
+    from study_server.copilot.train import PretrainConfig
+
+    def pretrain(name: str) -> dict:
+        cfg = PretrainConfig(
+            pilot="sensor", c_emp=0.001, episodes=6, learning_starts=200, max_steps=300,
+            n_rollouts=4, horizon=3, out=str(tmp_path / f"{name}.pt"), quiet=True,
+        )  # fmt: skip
+        copilot, manifest = cfg.train(write=False)
+        assert copilot.learner.n_updates > 500
+        return {"sha256": copilot.sha256, "episodes": manifest["episodes"]}
+
+    assert native.load() is not None
+    fast = pretrain("fast")
+    monkeypatch.setattr(native, "_loaded", None)  # as where no compiler is at hand
+    assert DQNLearner(9, 6, DQNConfig(), seed=0)._native is None
+    assert pretrain("python") == fast
+
+
+def test_without_a_compiler_the_learner_warns_once_and_uses_the_python_pass(tmp_path):
+    """No C++ compiler (CXX names a missing one, an empty build folder): one warning line, and
+    the learners train, with the Python pass's results."""
+    script = """
+import warnings, torch
+from study_server.copilot.dqn import DQNConfig, DQNLearner
+torch.set_num_threads(1)
+learners = [DQNLearner(9, 6, DQNConfig(), seed=0) for _ in range(2)]
+for learner in learners:
+    assert learner._native is None
+    for i in range(40):
+        learner.buffer.add([i] * 9, i % 6, 1.0, [i + 1] * 9, False)
+    print(learner.update())
+"""
+    env = {
+        **os.environ, "CXX": str(tmp_path / "no-such-compiler"),
+        "TORCH_EXTENSIONS_DIR": str(tmp_path / "build"), "PYTHONWARNINGS": "default",
+    }  # fmt: skip
+    run = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert run.returncode == 0, run.stderr
+    warned = [line for line in run.stderr.splitlines() if "C++ pass could not be built" in line]
+    assert len(warned) == 1, run.stderr
+    assert "using the Python pass" in warned[0]
+    losses = run.stdout.split()
+    assert len(losses) == 2 and losses[0] == losses[1]

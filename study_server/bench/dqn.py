@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -121,7 +122,9 @@ def _updates(seed: int, rounds: int, per_round: int) -> list[Row]:
     rows = []
     for obs_dim, label in ((COPILOT_OBS_DIM, "copilot 129-dim"), (OBS_DIM, "full pilot 9-dim")):
         plain, ours = PlainUpdate(obs_dim, seed, cfg), _ours(obs_dim, seed, cfg)
-        plain_s, plain1_s, ours_s = [], [], []
+        python = _ours(obs_dim, seed, cfg)
+        python._native = None  # the fallback where no C++ compiler is at hand
+        plain_s, plain1_s, ours_s, python_s = [], [], [], []
         # Many short rounds, each timing all three, so that load from other processes (the
         # cores are shared) falls on all three alike.
         for _ in range(rounds):
@@ -135,7 +138,9 @@ def _updates(seed: int, rounds: int, per_round: int) -> list[Row]:
             for _ in range(2):  # interleave the two single-threaded ones call by call
                 plain1_s.append(time_calls(plain.update, per_round // 2, warmup=1))
                 ours_s.append(time_calls(ours.update, per_round // 2, warmup=1))
+                python_s.append(time_calls(python.update, per_round // 2, warmup=1))
         p, p1, o = np.concatenate(plain_s), np.concatenate(plain1_s), np.concatenate(ours_s)
+        py = np.concatenate(python_s)
         rows.append(
             summarize(
                 "dqn", f"DQN update, plain cleanrl-style ({label})", p,
@@ -143,11 +148,20 @@ def _updates(seed: int, rounds: int, per_round: int) -> list[Row]:
             )
         )  # fmt: skip
         rows.append(summarize("dqn", f"DQN update, plain, 1 thread ({label})", p1, "same code"))
+        pass_name = "C++ pass" if ours._native is not None else "Python pass: no C++ build"
         rows.append(
             summarize(
                 "dqn", f"DQN update, ours ({label})", o,
-                f"{np.median(p) / np.median(o):.2f}x faster than plain "
-                f"({np.median(p1) / np.median(o):.2f}x than plain at 1 thread), median",
+                f"{pass_name}; {np.median(p) / np.median(o):.2f}x faster than plain "
+                f"({np.median(p1) / np.median(o):.2f}x than plain at 1 thread), median; "
+                f"load average {os.getloadavg()[0]:.1f}",
+            )
+        )  # fmt: skip
+        rows.append(
+            summarize(
+                "dqn", f"DQN update, ours, Python pass ({label})", py,
+                f"the fallback; {np.median(p) / np.median(py):.2f}x faster than plain "
+                f"({np.median(p1) / np.median(py):.2f}x at 1 thread)",
             )
         )  # fmt: skip
     return rows
@@ -195,39 +209,98 @@ def _finetune(seed: int, repeats: int) -> Row:
                f"500 updates + checkpoint and learner-state save, median of {repeats}")  # fmt: skip
 
 
-def _throughput(seed: int, steps: int, c_emp: float) -> Row:
-    from study_server.copilot.full_pilot import make_pilot
-    from study_server.copilot.train import control_spec, run_copilot_episode
-    from study_server.lander.empowerment import EmpowermentConfig
+def _old_update(learner: DQNLearner) -> float:
+    """``DQNLearner.update`` as it was before the hand-written pass: module forwards, autograd,
+    ``optimizer.step`` (fused Adam), on the learner's own networks, buffer and optimizer. Its
+    backward pass sums the weight gradients over all 2B rows of the online forward (half of
+    them zero), so its last bits differ from the hand-written pass's (the losses agree to
+    ~1e-9): the two loops' episodes drift apart, which does not matter for a rate per step."""
+    b = learner.cfg.batch_size
+    obs_pair, actions, rewards, discounts = learner.buffer.sample()
+    q_pair = learner.q(obs_pair)
+    q_sa = q_pair[:b].gather(1, actions)
+    with torch.no_grad():
+        next_actions = q_pair[b:].argmax(dim=1, keepdim=True)
+        next_q = learner.target(obs_pair[b:]).gather(1, next_actions)
+        td_target = torch.addcmul(rewards.unsqueeze(1), discounts.unsqueeze(1), next_q)
+    loss = F.smooth_l1_loss(q_sa, td_target)
+    learner._flat_grad.zero_()
+    loss.backward()
+    norm = float(torch.linalg.vector_norm(learner._flat_grad))
+    if norm > learner.cfg.max_grad_norm:
+        learner._flat_grad.mul_(learner.cfg.max_grad_norm / (norm + 1e-6))
+    learner.optimizer.step()
+    learner.n_updates += 1
+    if learner.n_updates % learner.cfg.target_update_every == 0:
+        learner.sync_target()
+    return loss.item()
 
+
+class _Loop:
+    """One pretraining loop (``run_copilot_episode`` with learning), ours or the old one: the
+    old one acts through module forwards (``ModuleQEvaluator``, copilot and full pilot) and
+    learns by ``_old_update``; everything else is the same code."""
+
+    def __init__(self, seed: int, c_emp: float, old: bool):
+        from study_server.copilot.checkpoint import load_qnet
+        from study_server.copilot.full_pilot import make_pilot
+        from study_server.copilot.train import control_spec
+        from study_server.lander.empowerment import EmpowermentConfig
+
+        self.name = "laggy" if FULL_PILOT.exists() else "sensor"
+        self.pilot = make_pilot(self.name, FULL_PILOT if self.name == "laggy" else None, seed)
+        self.copilot = Copilot(seed=seed)
+        if old:
+            if self.name == "laggy":
+                old_full = ModuleQEvaluator(load_qnet(FULL_PILOT)[0])
+                self.pilot.full.greedy = lambda obs: int(old_full.q_values(obs).argmax())
+            learner = self.copilot.learner
+            self.copilot.learner.update = lambda: _old_update(learner)
+            self.copilot.policy = ModuleQEvaluator(learner.q)
+        self.spec = control_spec(0.7, c_emp, EmpowermentConfig(n_rollouts=10, horizon=5))
+        self.bonus = self.spec.bonus(seed)
+        self.env = AveLunarLander(max_steps=1000)
+        self.seed, self.episode, self.steps, self.seconds = seed, 0, 0, 0.0
+
+    def run(self, learning_starts: int, timed: bool) -> None:
+        from study_server.copilot.train import run_copilot_episode
+
+        s = self.seed + self.episode
+        t0 = time.perf_counter()
+        rec = run_copilot_episode(
+            self.env, self.pilot, self.copilot, self.spec, s, s, self.bonus, learn=True,
+            learning_starts=learning_starts,
+        )  # fmt: skip
+        if timed:
+            self.seconds += time.perf_counter() - t0
+            self.steps += rec["steps"]
+        self.episode += 1
+
+
+def _throughput(seed: int, steps: int, c_emp: float) -> list[Row]:
     torch.set_num_threads(1)
-    name = "laggy" if FULL_PILOT.exists() else "sensor"
-    pilot = make_pilot(name, FULL_PILOT if name == "laggy" else None, seed)
-    copilot = Copilot(seed=seed)
-    spec = control_spec(0.7, c_emp, EmpowermentConfig(n_rollouts=10, horizon=5))
-    bonus = spec.bonus(seed)
-    env = AveLunarLander(max_steps=1000)
+    ours, old = _Loop(seed, c_emp, old=False), _Loop(seed, c_emp, old=True)
     learning_starts = min(1000, steps // 4)
-    # Warm the buffer (this part is not timed), then time episodes with one update per step.
-    done, ep = 0, 0
-    while done < learning_starts:
-        rec = run_copilot_episode(
-            env, pilot, copilot, spec, seed + ep, seed + ep, bonus, learn=True,
-            learning_starts=10**9,
-        )  # fmt: skip
-        done += rec["steps"]
-        ep += 1
-    t0, done = time.perf_counter(), 0
-    while done < steps:
-        rec = run_copilot_episode(
-            env, pilot, copilot, spec, seed + ep, seed + ep, bonus, learn=True,
-            learning_starts=0,
-        )  # fmt: skip
-        done += rec["steps"]
-        ep += 1
-    rate = done / (time.perf_counter() - t0)
+    # Warm both buffers (not timed), then alternate episodes of the two loops (one update per
+    # step), so that load from other processes falls on both alike.
+    warm = 0
+    while warm < learning_starts:
+        for loop in (ours, old):
+            loop.run(learning_starts=10**9, timed=False)
+        warm = len(ours.copilot.learner.buffer)
+    while ours.steps < steps:
+        for loop in (old, ours):
+            loop.run(learning_starts=0, timed=True)
+    rate, old_rate = ours.steps / ours.seconds, old.steps / old.seconds
     label = "with emp (pooled, 10x5)" if c_emp > 0 else "without emp"
-    return Row("dqn", f"pretrain throughput {label}", "steps/s", rate, None, f"{name} pilot")
+    load = os.getloadavg()[0]
+    return [
+        Row("dqn", f"pretrain throughput {label}", "steps/s", rate, None,
+            f"{ours.name} pilot; {rate / old_rate:.2f}x the old loop, alternating episodes; "
+            f"load average {load:.1f}"),
+        Row("dqn", f"pretrain throughput {label}, old loop", "steps/s", old_rate, None,
+            "module forwards for acting, autograd update (before the hand-written passes)"),
+    ]  # fmt: skip
 
 
 def measure(cfg) -> list[Row]:
@@ -238,9 +311,9 @@ def measure(cfg) -> list[Row]:
     rows += _updates(cfg.seed, rounds=3 if quick else 25, per_round=20 if quick else 40)
     rows.append(_finetune(cfg.seed, 1 if quick else 3))
     steps = 500 if quick else 3000
-    rows.append(_throughput(cfg.seed, steps, 0.0))
+    rows += _throughput(cfg.seed, steps, 0.0)
     try:
-        rows.append(_throughput(cfg.seed, steps, 0.001))
+        rows += _throughput(cfg.seed, steps, 0.001)
     except ImportError as e:
         rows.append(Row("dqn", "pretrain throughput with emp", "steps/s", float("nan"), None,
                         f"not measured: {e}"))  # fmt: skip

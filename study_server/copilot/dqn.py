@@ -16,7 +16,13 @@ traffic (Adam reads and writes 4 x 190 kB). So:
   on the same shapes, into preallocated buffers, skipping what autograd computes and discards
   (the zero gradient through online(s'), which only picks a'). The forward passes are
   ``network.DuelingForward`` (online on 2B rows and target on B rows, each elementwise op over
-  both), and weight gradients land straight in the flat gradient (no zeroing).
+  both), and weight gradients land straight in the flat gradient (no zeroing), except where a
+  parameter's slot in it is not 64-byte aligned (the value head's, after the 6-float advantage
+  bias): those are computed into an aligned scratch buffer and copied in, because on some CPUs
+  MKL's last bit depends on its operands' 16-byte alignment (see below).
+- one C++ call: ``copilot/native.py`` compiles (once per machine, g++ and ninja) the same ATen
+  calls, in the same order, on the same tensors, so an update costs one Python call instead of
+  ~60; where it cannot be built, one warning and the Python pass (the same bits).
 - flat parameters: parameters and gradients live in one tensor each (``flatten_parameters``), so
   the norm clip, Adam and the target copy are one op each; Adam is torch's fused kernel called
   directly on the optimizer's own state (``Optimizer.step``'s Python machinery cost ~30 us).
@@ -59,6 +65,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from study_server.copilot import native
 from study_server.copilot.network import DuelingForward, DuelingQNet
 from study_server.copilot.replay import ReplayBuffer
 
@@ -143,6 +150,7 @@ class DQNLearner:
         )
         self.n_updates = 0
         self._pass = _UpdatePass(self)
+        self._native = self._pass.native()  # None: the Python pass (the same bits, slower)
 
     def training_state(self) -> dict:
         """What training needs, beyond the online weights and the buffer's contents, to go on
@@ -169,12 +177,35 @@ class DQNLearner:
 
     def update(self) -> float:
         """One double-DQN gradient step on a uniform batch; returns the TD (Huber) loss."""
-        loss = self._pass.gradient()
-        self._clip_and_step()
+        if self._native is not None:
+            loss = self._native_update()
+        else:
+            loss = self._pass.gradient()
+            self._clip_and_step()
         self.n_updates += 1
         if self.n_updates % self.cfg.target_update_every == 0:
             self.sync_target()
         return loss
+
+    def _native_update(self) -> float:
+        """``gradient`` + ``_clip_and_step`` as one C++ call (``copilot/native.py``); the draw
+        of the batch's indices stays here (numpy's generator is the saved sampler state)."""
+        self._pass.draw()
+        state = self.optimizer.state[self._flat]
+        if not state:
+            self._adam_state(state)
+        group = self.optimizer.param_groups[0]
+        beta1, beta2 = group["betas"]
+        return self._native.run(
+            state["exp_avg"], state["exp_avg_sq"], state["step"], group["lr"], beta1, beta2,
+            group["eps"], self.cfg.max_grad_norm,
+        )  # fmt: skip
+
+    def _adam_state(self, state: dict) -> None:
+        """Adam's state as ``Adam.step(fused=True)`` creates it at its first step."""
+        state["step"] = torch.zeros((), dtype=torch.float32)
+        state["exp_avg"] = torch.zeros_like(self._flat, memory_format=torch.preserve_format)
+        state["exp_avg_sq"] = torch.zeros_like(self._flat, memory_format=torch.preserve_format)
 
     def _clip_and_step(self) -> None:
         grad = self._flat_grad
@@ -189,9 +220,7 @@ class DQNLearner:
         group = self.optimizer.param_groups[0]
         state = self.optimizer.state[self._flat]
         if not state:
-            state["step"] = torch.zeros((), dtype=torch.float32)
-            state["exp_avg"] = torch.zeros_like(self._flat, memory_format=torch.preserve_format)
-            state["exp_avg_sq"] = torch.zeros_like(self._flat, memory_format=torch.preserve_format)
+            self._adam_state(state)
         step = state["step"]
         step.add_(1)
         beta1, beta2 = group["betas"]
@@ -217,17 +246,41 @@ class _UpdatePass:
 
     def __init__(self, learner: DQNLearner):
         self.flat = learner._flat.detach()
+        self._buffer = learner.buffer
         self.gradient = self._compile(learner)
 
-    @staticmethod
-    def _compile(learner: DQNLearner):
+    def draw(self) -> None:
+        """The batch's indices: ``ReplayBuffer.sample``'s draw (the C++ pass does the rest)."""
+        buf = self._buffer
+        if buf.size == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        buf._np_idx[:] = buf.rng.integers(0, buf.size, size=buf.batch_size)
+
+    def native(self):
+        """The C++ pass over this pass's tensors, or None where it cannot be built."""
+        module = native.load()
+        if module is None:
+            return None
+        named = [self.tensors[name] for name in native.TENSORS]
+        layers = [t for layer in self.forward.layers for net in layer for t in net]
+        return module.Update(named, layers, [t for pair in self.copies for t in pair])
+
+    def _compile(self, learner: DQNLearner):
         b, buf = learner.cfg.batch_size, learner.buffer
         # Views of the flat tensors, as flatten_parameters made them (detached: no autograd).
         params = [p.detach() for p in learner.q.parameters()]
         w1, _, w2, _, wa1, _, wa2, _, wv1, _, wv2, _ = params
-        gw1, gb1, gw2, gb2, gwa1, gba1, gwa2, gba2, gwv1, gbv1, gwv2, gbv2 = (
-            p.grad for p in learner.q.parameters()
-        )  # fmt: skip
+        # Each gradient is computed into a buffer aligned as a fresh tensor is (64 bytes), as
+        # autograd's are: MKL's result for some of these shapes depends on the output's (and
+        # operands') 16-byte alignment (measured on an AMD EPYC), and a parameter's slot in the
+        # flat gradient may not be aligned. Misaligned slots get a scratch buffer, copied in.
+        copies: list[tuple[torch.Tensor, torch.Tensor]] = []  # (flat gradient slot, scratch)
+        grads = []
+        for p in learner.q.parameters():
+            if p.grad.data_ptr() % 64:
+                copies.append((p.grad, torch.zeros(p.grad.shape)))
+            grads.append(copies[-1][1] if copies and copies[-1][0] is p.grad else p.grad)
+        gw1, gb1, gw2, gb2, gwa1, gba1, gwa2, gba2, gwv1, gbv1, gwv2, gbv2 = grads
         target = [p.detach() for p in learner.target.parameters()]
         # online(s) and online(s') in one forward of 2B rows (obs_pair), target(s') of B rows;
         # one DuelingForward for both networks, so each elementwise op covers both.
@@ -238,7 +291,7 @@ class _UpdatePass:
         q_online = f.q[f.rows_of(0)]
         q_s, q_next, q_target = q_online[:b], q_online[b:], f.q[f.rows_of(1)]
         # The B rows of s of each activation (the first rows: contiguous row blocks).
-        h1, h2, ha, hv, hidden = f.h1[:b], f.h2[:b], f.ha[:b], f.hv[:b], f.hidden[:b]
+        h1, h2, ha, hv = f.h1[:b], f.h2[:b], f.ha[:b], f.hv[:b]
         z = torch.zeros
         next_actions = torch.zeros(b, 1, dtype=torch.long)
         next_q, td_target, q_sa = z(b, 1), z(b, 1), z(b, 1)
@@ -247,16 +300,15 @@ class _UpdatePass:
         # Gradients w.r.t. the activations of the B rows of s.
         d_q = z(b, 1)  # d loss / d Q(s, a) = d loss / d V(s) (Q = V + A - mean A)
         d_adv, d_q_wide = z(b, q_s.shape[1]), d_q.expand(b, q_s.shape[1])
-        d_hidden = z(b, hidden.shape[1])
-        d_ha, d_hv = d_hidden[:, : ha.shape[1]], d_hidden[:, ha.shape[1] :]
-        d_h2, d_z2 = z(b, h2.shape[1]), z(b, h2.shape[1])
+        d_ha, d_hv = z(b, ha.shape[1]), z(b, hv.shape[1])  # contiguous, as autograd's
+        d_h2, d_h2_v, d_z2 = z(b, h2.shape[1]), z(b, h2.shape[1]), z(b, h2.shape[1])
         d_h1, d_z1 = z(b, h1.shape[1]), z(b, h1.shape[1])
         # The transposed views the weight gradients dZ^T X take, made once.
         d_adv_t, d_q_t, d_ha_t, d_hv_t, d_z2_t, d_z1_t = (
             t.t() for t in (d_adv, d_q, d_ha, d_hv, d_z2, d_z1)
         )  # fmt: skip
-        mm, rsum, div, argmax, gather, addcmul = (
-            torch.mm, torch.sum, torch.div, torch.argmax, torch.gather, torch.addcmul
+        mm, rsum, div, argmax, gather, addcmul, add = (
+            torch.mm, torch.sum, torch.div, torch.argmax, torch.gather, torch.addcmul, torch.add
         )  # fmt: skip
         huber, huber_bw, relu_bw, tanh_bw = _HUBER, _HUBER_BACKWARD, _RELU_BACKWARD, _TANH_BACKWARD
 
@@ -280,14 +332,16 @@ class _UpdatePass:
             rsum(d_q, 0, out=gbv2)
             mm(d_adv, wa2, out=d_ha)
             mm(d_q, wv2, out=d_hv)
-            relu_bw(d_hidden, hidden, 0, grad_input=d_hidden)
-            # Head hidden layers; the trunk's output feeds both, so its gradient is the sum
-            # (addmm_ adds the finished product to it: the same rounding as autograd's mm + add).
+            relu_bw(d_ha, ha, 0, grad_input=d_ha)
+            relu_bw(d_hv, hv, 0, grad_input=d_hv)
+            # Head hidden layers; the trunk's output feeds both, so its gradient is the sum of
+            # two products, added as autograd adds them (an addmm_ accumulating into the first
+            # product rounds differently on some CPUs).
             mm(d_ha_t, h2, out=gwa1)
             rsum(d_ha, 0, out=gba1)
             mm(d_hv_t, h2, out=gwv1)
             rsum(d_hv, 0, out=gbv1)
-            mm(d_ha, wa1, out=d_h2).addmm_(d_hv, wv1)
+            add(mm(d_ha, wa1, out=d_h2), mm(d_hv, wv1, out=d_h2_v), out=d_h2)
             # Trunk (tanh layers); the input needs no gradient.
             tanh_bw(d_h2, h2, grad_input=d_z2)
             mm(d_z2_t, h1, out=gw2)
@@ -295,6 +349,29 @@ class _UpdatePass:
             tanh_bw(mm(d_z2, w2, out=d_h1), h1, grad_input=d_z1)
             mm(d_z1_t, obs, out=gw1)
             rsum(d_z1, 0, out=gb1)
+            for slot, scratch in copies:
+                slot.copy_(scratch)
             return loss.item()
 
+        self.forward, self.copies = f, copies
+        # The same tensors by name, for the C++ pass (native.TENSORS).
+        self.tensors = {
+            "data": buf.data, "actions": buf.actions, "idx": buf._idx, "batch": buf._batch,
+            "b_actions": actions, "obs_pair_3d": buf._obs_pair_3d, "pair_view": buf._pair_view,
+            "h1": f.h1, "h2": f.h2, "ha": f.ha, "hv": f.hv, "adv": f.adv, "val": f.val, "q": f.q,
+            "mean": f.mean, "n_actions": f.n_actions,
+            "q_next": q_next, "q_target": q_target, "q_s": q_s, "next_actions": next_actions,
+            "next_q": next_q, "rewards": rewards, "discounts": discounts, "td_target": td_target,
+            "q_sa": q_sa, "one": one,
+            "d_q": d_q, "d_q_wide": d_q_wide, "neg_n_actions": neg_n_actions, "d_adv": d_adv,
+            "d_adv_t": d_adv_t, "d_q_t": d_q_t, "d_ha": d_ha, "d_hv": d_hv, "d_ha_t": d_ha_t,
+            "d_hv_t": d_hv_t, "h2_s": h2, "h1_s": h1,
+            "ha_s": ha, "hv_s": hv, "obs_s": obs,
+            "w2": w2, "wa1": wa1, "wa2": wa2, "wv1": wv1, "wv2": wv2,
+            "gw1": gw1, "gb1": gb1, "gw2": gw2, "gb2": gb2, "gwa1": gwa1, "gba1": gba1,
+            "gwa2": gwa2, "gba2": gba2, "gwv1": gwv1, "gbv1": gbv1, "gwv2": gwv2, "gbv2": gbv2,
+            "d_h2": d_h2, "d_h2_v": d_h2_v, "d_z2": d_z2, "d_z2_t": d_z2_t, "d_h1": d_h1,
+            "d_z1": d_z1, "d_z1_t": d_z1_t,
+            "flat": self.flat, "grad": learner._flat_grad,
+        }  # fmt: skip
         return gradient

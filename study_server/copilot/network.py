@@ -92,8 +92,10 @@ class DuelingForward:
         total = starts[-1]
         z = torch.zeros
         self.h1, self.h2 = z(total, w1.shape[0]), z(total, w2.shape[0])
-        self.hidden = z(total, head + wv1.shape[0])
-        self.ha, self.hv = self.hidden[:, :head], self.hidden[:, head:]
+        # Separate contiguous buffers (not one side by side): MKL's result for a matmul can
+        # depend on its operands' row strides (measured on an AMD EPYC), and autograd's
+        # activations are contiguous.
+        self.ha, self.hv = z(total, head), z(total, wv1.shape[0])
         self.adv, self.val = z(total, n_actions), z(total, 1)
         self.q = z(total, n_actions)
         self.run = self._compile(nets, inputs)
@@ -117,11 +119,14 @@ class DuelingForward:
             for layer, src in order
         ]  # fmt: skip
         l1, l2, la, lv, la2, lv2 = per_layer
-        h1, h2, hidden, adv, val, q = self.h1, self.h2, self.hidden, self.adv, self.val, self.q
+        h1, h2, ha, hv, adv, val, q = self.h1, self.h2, self.ha, self.hv, self.adv, self.val, self.q
         mean = torch.zeros(q.shape[0], 1)
         # A 0-dim divisor: dividing by a tensor skips wrapping a Python number on every call
         # (the same IEEE division as ``mean``'s sum / n).
         n_actions = torch.tensor(float(q.shape[1]))
+        # What the learner's C++ pass (copilot/native.py) runs the same calls on: per layer in
+        # run order, per network, (bias, W^T, input rows, output rows).
+        self.layers, self.mean, self.n_actions = per_layer, mean, n_actions
         addmm, tanh, relu_, div, add, sub, rsum = (
             torch.addmm, torch.tanh, torch.relu_, torch.div, torch.add, torch.sub, torch.sum
         )  # fmt: skip
@@ -138,7 +143,8 @@ class DuelingForward:
                 addmm(b, x, wt, out=out)
             for b, wt, x, out in lv:
                 addmm(b, x, wt, out=out)
-            relu_(hidden)
+            relu_(ha)
+            relu_(hv)
             for b, wt, x, out in la2:
                 addmm(b, x, wt, out=out)
             for b, wt, x, out in lv2:

@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 import torch
 
+from study_server.copilot import native
 from study_server.server.game_loop import Clock, KeySource, RealClock
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 from study_server.server.session import ENDED, Phase, Session
@@ -143,3 +144,4 @@ class SessionRegistry:
 
 def _warm_up_torch() -> None:
     torch.optim.Adam([torch.zeros(1, requires_grad=True)], foreach=True)
+    native.load()  # the learner's C++ pass: built once per machine (~80 s of one core), or loaded
