@@ -322,7 +322,7 @@ def test_pretraining_with_the_cpp_pass_writes_the_python_pass_checkpoint(tmp_pat
 
     def pretrain(name: str) -> dict:
         cfg = PretrainConfig(
-            pilot="sensor", c_emp=0.001, episodes=6, learning_starts=200, max_steps=300,
+            pilot="sensor", c_emp=0.001, episodes=10, learning_starts=100, max_steps=300,
             n_rollouts=4, horizon=3, out=str(tmp_path / f"{name}.pt"), quiet=True,
         )  # fmt: skip
         copilot, manifest = cfg.train(write=False)

@@ -56,6 +56,30 @@ copilot net, alternating blocks):
 - numpy: its OpenBLAS rounds differently from MKL (and took 49 us for the 64x64x256 matmul that
   takes 14 us in torch). Batching online and target through ``baddbmm``: bit for bit except the
   256 -> 1 value layer, but the target would then run 2B rows: no gain.
+
+Issue 13 (2026-12-20; this 2-core machine is now an AMD EPYC with AVX2, shared, load average
+@LOAD@ during the figures below):
+- bit identity had been lost here before any change: on this CPU, MKL's last bit for some of
+  these matmul shapes depends on where its operands and output sit (16-byte alignment, row
+  stride) and on whether it accumulates (``addmm_``) or adds a finished product, and the pass
+  differed from autograd in all three (the head's hidden activations side by side in one
+  buffer, the trunk gradient by ``addmm_``, the value head's gradient slot misaligned in the
+  flat gradient), so ``tests/test_dqn_fast.py`` failed at its first update. The pass now lays
+  its tensors out as autograd does (separate contiguous head buffers, ``mm`` + ``add``, aligned
+  scratch buffers copied into misaligned slots: +4 small ops), and matches it bit for bit here
+  again; being autograd's very calls on autograd's layout, it should on any CPU.
+- one C++ call per update (``copilot/native.py``): the same ATen calls, in the same order, on
+  the same tensors (bit for bit the Python pass, tested over 1000 updates and on a pretraining
+  with the bonus). @NATIVE@ Its first build takes ~80 s of one core (77 s at load average 1.4);
+  later processes load it in ~1.5 s. Kept: the default wherever g++ and ninja are.
+- where a training step's time goes besides the update (cProfile of a 3000-step pretraining
+  without the bonus, Python pass): the update ~60 %, ``Episode.step`` ~25 % (``Copilot.act``
+  half of it: observation, one-row forward, sharing; the env step a third), the rest the
+  replay add and the episode's bookkeeping; nothing there is worth more than a few percent of
+  a step without changing ``episode.py``, which other work owns.
+- lockstep seeds (K learners' networks stacked, ``bmm``): not built. It changes rounding
+  against a solo run (a batched matmul is not the per-seed matmul), so it could only be an
+  opt-in mode recorded as such; see the issue for the figures it would need to beat.
 """
 
 from __future__ import annotations
