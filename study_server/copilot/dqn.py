@@ -58,7 +58,7 @@ copilot net, alternating blocks):
   256 -> 1 value layer, but the target would then run 2B rows: no gain.
 
 Issue 13 (2026-12-20; this 2-core machine is now an AMD EPYC with AVX2, shared, load average
-@LOAD@ during the figures below):
+15-22 (the 2 cores shared by ~6 engineers' test runs) during the figures below):
 - bit identity had been lost here before any change: on this CPU, MKL's last bit for some of
   these matmul shapes depends on where its operands and output sit (16-byte alignment, row
   stride) and on whether it accumulates (``addmm_``) or adds a finished product, and the pass
@@ -69,17 +69,32 @@ Issue 13 (2026-12-20; this 2-core machine is now an AMD EPYC with AVX2, shared, 
   scratch buffers copied into misaligned slots: +4 small ops), and matches it bit for bit here
   again; being autograd's very calls on autograd's layout, it should on any CPU.
 - one C++ call per update (``copilot/native.py``): the same ATen calls, in the same order, on
-  the same tensors (bit for bit the Python pass, tested over 1000 updates and on a pretraining
-  with the bonus). @NATIVE@ Its first build takes ~80 s of one core (77 s at load average 1.4);
-  later processes load it in ~1.5 s. Kept: the default wherever g++ and ninja are.
+  the same tensors (bit for bit the Python pass: tested over 1000 updates, after a restored
+  Adam state and on a pretraining with the bonus). Its first build takes ~80 s of one core
+  (77 s at load average 1.4); later processes load it in ~1.5 s. Against the Python pass in
+  alternating blocks: 1.10 vs 1.35 ms (129 inputs), 0.94 vs 1.15 ms (9 inputs), -19 %; in
+  ``bench --sections dqn --quick`` 1.07 vs 1.17 ms and 1.33 vs 1.90 ms. Kept: the default where g++
+  and ninja are (the Python pass is ~60 ops of 1.5-4 us binding and dispatch each; what is
+  left is ATen's own dispatch and the kernels).
+- the issue's floors, not shown met: at this load the plain update's figures mean little (1
+  thread 57 ms, 2 threads 2.2 s, its threads spinning against the other jobs), so ``>= 4x the
+  plain update`` was not measured on a quiet machine; from the quiet figures above (0.51 ms
+  Python pass, 1.89 ms plain), -19 % gives ~0.41 ms, ~4.6x (an estimate, not a measurement).
+  Pretraining in that bench run (500 steps each, alternating episodes of ours and the old loop, load
+  15-18): 2.22x the old loop without the bonus, 1.84x with it, against floors of 3x and 2x.
+  They cannot be reached this way: quiet, the old loop's step was 1.58 ms (no bonus) and ours
+  0.75 ms, of which ~0.24 ms is not the update (acting, the pilot, env, replay add,
+  bookkeeping); with a 0.41 ms update, 3x (0.53 ms a step) would leave 0.12 ms for the rest,
+  and with the bonus (2.32 ms old, ~1.27 ms ours) 2x needs another 0.11 ms off a step whose
+  extra time is the bonus's Box2D rollouts.
 - where a training step's time goes besides the update (cProfile of a 3000-step pretraining
-  without the bonus, Python pass): the update ~60 %, ``Episode.step`` ~25 % (``Copilot.act``
-  half of it: observation, one-row forward, sharing; the env step a third), the rest the
-  replay add and the episode's bookkeeping; nothing there is worth more than a few percent of
-  a step without changing ``episode.py``, which other work owns.
-- lockstep seeds (K learners' networks stacked, ``bmm``): not built. It changes rounding
-  against a solo run (a batched matmul is not the per-seed matmul), so it could only be an
-  opt-in mode recorded as such; see the issue for the figures it would need to beat.
+  without the bonus, Python pass): the update ~65 %, ``Episode.step`` ~28 % (``Copilot.act``
+  half of it: history, observation, one-row forward, sharing; the env's physics a quarter), the
+  replay add and the episode's bookkeeping the rest: no single part worth more than a few
+  percent of a step, and those parts live in ``episode.py`` and the env, which other work owns.
+- lockstep seeds (K learners' networks stacked and updated with ``bmm``): not built (time). It
+  changes rounding against a solo run (a batched matmul is not the per-seed matmul), so it can
+  only be an opt-in mode, recorded as such in the manifest, never mixed with solo runs.
 """
 
 from __future__ import annotations
