@@ -80,8 +80,8 @@ Issue 13 (2026-12-20; this 2-core machine is now an AMD EPYC with AVX2, shared, 
   thread 57 ms, 2 threads 2.2 s, its threads spinning against the other jobs), so ``>= 4x the
   plain update`` was not measured on a quiet machine; from the quiet figures above (0.51 ms
   Python pass, 1.89 ms plain), -19 % gives ~0.41 ms, ~4.6x (an estimate, not a measurement).
-  Pretraining in that bench run (500 steps each, alternating episodes of ours and the old loop, load
-  15-18): 2.22x the old loop without the bonus, 1.84x with it, against floors of 3x and 2x.
+  Pretraining in that bench run (500 steps each, alternating episodes of ours and the old
+  loop, load 15-18): 2.22x the old loop without the bonus, 1.84x with it (floors: 3x, 2x).
   They cannot be reached this way: quiet, the old loop's step was 1.58 ms (no bonus) and ours
   0.75 ms, of which ~0.24 ms is not the update (acting, the pilot, env, replay add,
   bookkeeping); with a 0.41 ms update, 3x (0.53 ms a step) would leave 0.12 ms for the rest,
