@@ -8,12 +8,15 @@
   hand-written backward pass) and a plain cleanrl-style update doing the same math (numpy replay,
   tensors made per step, three forward passes, autograd, default Adam, default threads),
   measured in alternating blocks so that load from other processes hits both alike; the note
-  gives the speed-up (the issue asks for >= 4x).
+  gives the speed-up (the issue asks for >= 4x) and which pass ran (C++ or, where it could not
+  be built, Python); a second row times the Python pass, the fallback.
 - ``fine-tune, 500-step episode``: the server section's figure (``bench.server.finetune_seconds``:
   500 updates on a 500-transition buffer plus the checkpoint and learner-state saves), here
   beside the update it is made of.
 - ``pretrain``: env steps per second of the real training loop (``run_copilot_episode`` with
-  learning on), with and without the empowerment bonus.
+  learning on), with and without the empowerment bonus, against the old loop (module forwards
+  for acting, the autograd update: ``_Loop(old=True)``) in alternating episodes; the issue asks
+  for >= 3x without the bonus and >= 2x with it.
 """
 
 from __future__ import annotations
