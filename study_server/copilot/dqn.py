@@ -57,8 +57,8 @@ copilot net, alternating blocks):
   takes 14 us in torch). Batching online and target through ``baddbmm``: bit for bit except the
   256 -> 1 value layer, but the target would then run 2B rows: no gain.
 
-Issue 13 (2026-12-20; this 2-core machine is now an AMD EPYC with AVX2, shared, load average
-15-22 (the 2 cores shared by ~6 engineers' test runs) during the figures below):
+Issue 13 (2026-12-20; this 2-core machine is now an AMD EPYC with AVX2, shared with other
+engineers' test runs: load average 1.4-22 during the figures below):
 - bit identity had been lost here before any change: on this CPU, MKL's last bit for some of
   these matmul shapes depends on where its operands and output sit (16-byte alignment, row
   stride) and on whether it accumulates (``addmm_``) or adds a finished product, and the pass
@@ -72,21 +72,23 @@ Issue 13 (2026-12-20; this 2-core machine is now an AMD EPYC with AVX2, shared, 
   the same tensors (bit for bit the Python pass: tested over 1000 updates, after a restored
   Adam state and on a pretraining with the bonus). Its first build takes ~80 s of one core
   (77 s at load average 1.4); later processes load it in ~1.5 s. Against the Python pass in
-  alternating blocks: 1.10 vs 1.35 ms (129 inputs), 0.94 vs 1.15 ms (9 inputs), -19 %; in
-  ``bench --sections dqn --quick`` 1.07 vs 1.17 ms and 1.33 vs 1.90 ms. Kept: the default where g++
-  and ninja are (the Python pass is ~60 ops of 1.5-4 us binding and dispatch each; what is
-  left is ATen's own dispatch and the kernels).
-- the issue's floors, not shown met: at this load the plain update's figures mean little (1
-  thread 57 ms, 2 threads 2.2 s, its threads spinning against the other jobs), so ``>= 4x the
-  plain update`` was not measured on a quiet machine; from the quiet figures above (0.51 ms
-  Python pass, 1.89 ms plain), -19 % gives ~0.41 ms, ~4.6x (an estimate, not a measurement).
-  Pretraining in that bench run (500 steps each, alternating episodes of ours and the old
-  loop, load 15-18): 2.22x the old loop without the bonus, 1.84x with it (floors: 3x, 2x).
-  They cannot be reached this way: quiet, the old loop's step was 1.58 ms (no bonus) and ours
-  0.75 ms, of which ~0.24 ms is not the update (acting, the pilot, env, replay add,
-  bookkeeping); with a 0.41 ms update, 3x (0.53 ms a step) would leave 0.12 ms for the rest,
-  and with the bonus (2.32 ms old, ~1.27 ms ours) 2x needs another 0.11 ms off a step whose
-  extra time is the bonus's Box2D rollouts.
+  alternating blocks: 1.10 vs 1.35 ms (129 inputs), 0.94 vs 1.15 ms (9 inputs) at load ~18;
+  in three ``bench --sections dqn --quick`` runs (load 20, 6, 2): -8 %, -16 %, -23 % (129
+  inputs) and -30 %, -27 %, -22 % (9 inputs). Kept: the default where g++ and ninja are (the
+  Python pass is ~60 ops of 1.5-4 us binding and dispatch each; what is left is ATen's own
+  dispatch and the kernels).
+- the issue's floors, not shown met: at these loads the plain update's figures mean little
+  (1 thread 3.7-57 ms, 2 threads 12 ms-2.2 s against 1.9 ms quiet, its threads spinning against
+  the other jobs): ours was 5.7x, 11.7x, 52.8x the 1-thread plain update (129 inputs) in those
+  runs, a figure of the load, not of a quiet machine. From the quiet figures above (0.51 ms
+  Python pass, 1.89 ms plain), -20 % gives ~0.41 ms, ~4.6x: an estimate, not a measurement.
+  Pretraining in the same runs (500 steps each, alternating episodes of ours and the old
+  loop): 2.22x, 2.72x, 1.75x the old loop without the bonus and 1.84x, 1.99x, 1.73x with it
+  (floors: 3x, 2x). A faster update alone cannot get there: quiet, the old loop's step was
+  1.58 ms (no bonus) and ours 0.75 ms, of which ~0.24 ms is not the update (acting, the pilot,
+  env, replay add, bookkeeping); with a 0.41 ms update, 3x (0.53 ms a step) would leave 0.12
+  ms for the rest, and with the bonus (2.32 ms old, ~1.27 ms ours) 2x needs another 0.11 ms
+  off a step whose extra time is the bonus's Box2D rollouts.
 - where a training step's time goes besides the update (cProfile of a 3000-step pretraining
   without the bonus, Python pass): the update ~65 %, ``Episode.step`` ~28 % (``Copilot.act``
   half of it: history, observation, one-row forward, sharing; the env's physics a quarter), the
