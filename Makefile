@@ -25,10 +25,12 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/study-server bench
 
-# docs/screenshots/*.png: what a participant sees at each step (a real browser, the real server).
+# docs/screenshots/*.png: what a participant sees at each step, and the experimenter's monitor
+# (a real browser, the real server).
 screenshots: $(STAMP)
 	bash scripts/ensure-chromium.sh
-	STUDY_SCREENSHOTS=1 $(VENV)/bin/pytest tests/test_participant_pages.py -k screenshots
+	STUDY_SCREENSHOTS=1 $(VENV)/bin/pytest tests/test_participant_pages.py \
+		tests/test_open_link_pages.py tests/test_monitor.py -k screenshots
 
 clean-venv:
 	rm -rf $(VENV)

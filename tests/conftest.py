@@ -1,6 +1,12 @@
-"""Fixtures shared by the real-browser tests (tests/test_web.py, tests/test_browser.py)."""
+"""Fixtures shared by the real-browser tests (tests/test_web.py, tests/test_browser.py), and the
+``screenshot`` of the tests that write docs/screenshots/ (``make screenshots``)."""
 
 from __future__ import annotations
+
+import io
+import os
+import time
+from pathlib import Path
 
 import pytest
 
@@ -39,3 +45,38 @@ def page(browser):
     p = context.new_page()
     yield p
     context.close()
+
+
+SCREENSHOTS = Path(__file__).resolve().parents[1] / "docs" / "screenshots"
+
+
+def _save_png(png: bytes, path: Path) -> None:
+    """A small PNG: at most 1280 x 800, 64 colours (the pages are flat colours and text)."""
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(png)).convert("RGB")
+    img.thumbnail((1280, 800))
+    img.quantize(colors=64, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+
+
+@pytest.fixture
+def screenshot(tmp_path):
+    """``screenshot(page, name)`` saves what ``page`` shows as ``name``.png: into docs/screenshots/
+    when STUDY_SCREENSHOTS=1 (``make screenshots``), else into a temporary folder, so that the
+    test runs, and checks what it photographs, either way. A picture over 1280 x 800, or so small
+    a file that the page is nearly empty, fails the test."""
+    out = SCREENSHOTS if os.environ.get("STUDY_SCREENSHOTS") == "1" else tmp_path / "shots"
+    out.mkdir(parents=True, exist_ok=True)
+
+    def save(page, name: str, settle_s: float = 0.6) -> Path:
+        from PIL import Image
+
+        time.sleep(settle_s)  # the page has drawn what it was sent
+        path = out / f"{name}.png"
+        _save_png(page.screenshot(), path)
+        with Image.open(path) as img:
+            assert img.size[0] <= 1280 and img.size[1] <= 800, (name, img.size)
+        assert 5_000 < path.stat().st_size < 150_000, (name, path.stat().st_size)
+        return path
+
+    return save

@@ -4,6 +4,9 @@ and their event logs, and in a real browser the table, the watched game and the 
 Real parts throughout: the real ``StudyApp`` and ``MonitorApp`` (two viser servers in this
 process), real ``Session``s driven by the scripted participant (``bot.drive`` with ``PilotKeys``)
 against the same registry, headless Debian Chromium on the monitor page.
+
+``STUDY_SCREENSHOTS=1`` also writes the monitor's table and watch view to docs/screenshots/
+(``test_screenshots_of_the_monitor``).
 """
 
 from __future__ import annotations
@@ -229,6 +232,44 @@ def test_monitor_shows_the_table_and_the_game_live(protocol, page, tmp_path):
             if bot is not None:
                 bot.join(30)
             monitor.stop()
+
+
+@pytest.mark.browser
+def test_screenshots_of_the_monitor(protocol, browser, tmp_path, screenshot):
+    """The table with a participant's row while a bot plays, then the watch view (the link's
+    ``&w=``) drawing their game in flight."""
+    longer = dataclasses.replace(
+        protocol, practice=dataclasses.replace(protocol.practice, max_steps=1000)
+    )
+    data = tmp_path / "participants"
+    record, token = ParticipantStore(data).create(longer)
+    pid = record.id
+    page = browser.new_context(viewport={"width": 1280, "height": 800}).new_page()
+    with running_app(longer, data) as app:
+        monitor = MonitorApp(app.registry, port=0, refresh_s=0.3)
+        stop = threading.Event()
+        session = app.registry.get(token, keys=PilotKeys(make_pilot("full", FULL_PILOT, 0)))
+        bot = threading.Thread(
+            target=drive, args=(session, np.random.default_rng(0), 120, stop), daemon=True
+        )
+        try:
+            bot.start()
+            page.goto(monitor.url())
+            page.locator("#active").wait_for(timeout=30_000)
+            _phase_shown(page, pid, "playing")
+            assert "Practice" in page.locator(f'#active tr[data-pid="{pid}"]').inner_text()
+            screenshot(page, "monitor_table", settle_s=0.2)
+            page.goto(monitor.url(watch=pid))
+            page.get_by_text(f"Watching {pid}: playing").first.wait_for(timeout=30_000)
+            page.wait_for_function(f"() => ({LANDER})() && ({LANDER})()[0]", timeout=20_000)
+            assert session.view().phase == "playing"
+            screenshot(page, "monitor_watch", settle_s=0.3)
+            assert page.evaluate(ROW_PHASE, pid) == "playing"
+        finally:
+            stop.set()
+            bot.join(30)
+            monitor.stop()
+            page.context.close()
 
 
 CELLS = """(pid) => { const r = document.querySelector(`#active tr[data-pid="${pid}"]`);

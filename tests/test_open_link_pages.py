@@ -4,6 +4,9 @@ P001 and the page's address becomes their own link; the same ID again resumes th
 without the ID says so; the device check passes at 1280 x 720 and screens out (with the
 platform's code) under a protocol asking for a bigger window; the completion redirect comes
 after the session's last record. The recruiting ID never reaches events.jsonl or an export.
+
+``STUDY_SCREENSHOTS=1`` also writes the device check's pages to docs/screenshots/
+(``test_screenshots_of_the_device_check``).
 """
 
 from __future__ import annotations
@@ -158,6 +161,26 @@ def test_device_check_screens_out_a_small_window_with_the_platform_code(page, tm
     check = next(e for e in events if e["type"] == "device_check")
     assert not check["passed"] and check["reasons"] == ["viewport 1280x720, smaller than 1600x1000"]
     assert [e["phase"] for e in events if e["type"] == "phase"] == ["device_check", "screened_out"]
+
+
+def test_screenshots_of_the_device_check(browser, tmp_path, screenshot):
+    """The check page asking for a key press, then the screen-out page with its code, at the
+    other screenshots' 1280 x 800 under a protocol asking for a bigger window."""
+    protocol = protocol_with(tmp_path, RECRUITMENT + DEVICE.format(w=1600, h=1000))
+    data = tmp_path / "participants"
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = context.new_page()
+    with running_app(protocol, data) as app:
+        page.goto(study_link(app, PROLIFIC_PID=PID))
+        assert "press any key" in modal_text(page)
+        screenshot(page, "00_device_check")
+        page.keyboard.press("Space")
+        page.get_by_text("SCREEN01").first.wait_for(timeout=60_000)
+        assert "does not meet" in modal_text(page)
+        page.get_by_role("link", name="return to Prolific").wait_for()
+        screenshot(page, "00_screened_out")
+    context.close()
+    assert ParticipantStore(data).status("P001") == "screened_out"
 
 
 def play_to_debrief(session, timeout: float = 180.0) -> None:

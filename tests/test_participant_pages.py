@@ -4,7 +4,8 @@ highlighted, keyboard scrolling of text pages, their participant ID, nothing ove
 an edge marker for a lander above the view, which block a result belongs to, progress.
 
 ``STUDY_SCREENSHOTS=1`` also writes docs/screenshots/*.png (what a participant sees at each step)
-from ``test_screenshots_of_each_step``; without it the pictures go to a temporary folder.
+from ``test_screenshots_of_each_step`` (the ``screenshot`` fixture, tests/conftest.py); without
+it the pictures go to a temporary folder.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import dataclasses
 import io
 import json
 import math
-import os
 import time
 from pathlib import Path
 
@@ -36,7 +36,6 @@ from study_server.web.scene import CAMERA_Z, CENTER
 pytestmark = pytest.mark.browser
 
 REPO = Path(__file__).resolve().parents[1]
-SCREENSHOTS = REPO / "docs" / "screenshots"
 MARKER_RGB = (128, 102, 230)  # the lander's colour (web/scene.py LANDER), the marker's too
 
 
@@ -444,30 +443,16 @@ def flying(frames) -> float:
     return frames[-1].lander[1] if frames and frames[-1].step > 0 else 0.0
 
 
-def _save_png(png: bytes, path: Path) -> None:
-    """A small PNG: at most 1280 x 800, 64 colours (the pages are flat colours and text)."""
-    from PIL import Image
-
-    img = Image.open(io.BytesIO(png)).convert("RGB")
-    img.thumbnail((1280, 800))
-    img.quantize(colors=64, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
-
-
-def test_screenshots_of_each_step(protocol, browser, tmp_path):
+def test_screenshots_of_each_step(protocol, browser, tmp_path, screenshot):
     """What a participant sees at each step, written to docs/screenshots/ when
-    STUDY_SCREENSHOTS=1 (regenerate them with `STUDY_SCREENSHOTS=1 pytest -k screenshots`)."""
-    out = SCREENSHOTS if os.environ.get("STUDY_SCREENSHOTS") == "1" else tmp_path / "shots"
-    out.mkdir(parents=True, exist_ok=True)
+    STUDY_SCREENSHOTS=1 (regenerate them with `make screenshots`)."""
     longer = longer_practice(protocol, max_steps=400)
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(longer)
     page = new_page(browser, 1280, 800)
-    shots = {}
 
     def shot(name: str, settle_s: float = 0.6) -> None:
-        time.sleep(settle_s)  # the page has drawn what it was sent
-        _save_png(page.screenshot(), out / f"{name}.png")
-        shots[name] = out / f"{name}.png"
+        screenshot(page, name, settle_s)
 
     with running_app(longer, data) as app:
         client = open_session(page, app, token)
@@ -519,9 +504,3 @@ def test_screenshots_of_each_step(protocol, browser, tmp_path):
         click(page, "Submit answers")
         page.get_by_role("button", name="Finish").wait_for(timeout=20_000)
         shot("08_debrief")
-    for name, path in shots.items():
-        from PIL import Image
-
-        with Image.open(path) as img:
-            assert img.size[0] <= 1280 and img.size[1] <= 800, name
-        assert 5_000 < path.stat().st_size < 150_000, (name, path.stat().st_size)
