@@ -172,7 +172,8 @@ def test_screenshots_of_the_device_check(browser, tmp_path, screenshot):
     page = context.new_page()
     with running_app(protocol, data) as app:
         page.goto(study_link(app, PROLIFIC_PID=PID))
-        assert "press any key" in modal_text(page)
+        page.get_by_text("press any key").first.wait_for(timeout=60_000)  # not "Connecting..."
+        assert "Connecting" not in modal_text(page)
         screenshot(page, "00_device_check")
         page.keyboard.press("Space")
         page.get_by_text("SCREEN01").first.wait_for(timeout=60_000)
