@@ -123,7 +123,7 @@ def test_device_check_passes_at_1280x720_then_consent(page, tmp_path):
     store = ParticipantStore(data)
     with running_app(protocol, data) as app:
         page.goto(study_link(app, PROLIFIC_PID=PID))
-        assert "press any key" in modal_text(page)
+        page.get_by_text("press any key").first.wait_for(timeout=60_000)  # not "Connecting..."
         assert store.status("P001") == "device_check"
         time.sleep(0.5)
         page.keyboard.press("Space")
