@@ -6,9 +6,9 @@
 No training: the Laggy, Noisy and full pilots fly alone (``evaluate_with_copilot`` without a
 copilot, simulate's evaluation seeds) under each ``OriginalModes`` switch that can change a
 pilot alone, every cell on the same episode seeds (paired). Success % with a Wilson 95 %
-interval, beside the paper's Table 2 (Laggy 11.9 %, Noisy 11.6 %, full 58.2 %). The page is a
-pure function of the arguments, the full pilot and the code: the same command writes the same
-bytes.
+interval, beside the paper's Table 2 ("No Copilot", ``study_server.paper.SIMULATION``). The
+page is a pure function of the arguments, the full pilot and the code: the same command writes
+the same bytes.
 """
 
 from __future__ import annotations
@@ -134,7 +134,8 @@ def page(results: dict[tuple[str, str], dict[str, int]], args, full_sha: str) ->
         "## Reading",
         "",
         "- Against clean, on the same episodes: " + "; ".join(moved) + ".",
-        f"- {verdict} (paper: Laggy 11.9 %, Noisy 11.6 %).",
+        f"- {verdict} (paper: Laggy {paper.SIMULATION['laggy'].alone} %,"
+        f" Noisy {paper.SIMULATION['noisy'].alone} %).",
         "- `timeouts = terminal` acts on a pilot alone only through the step limit (999 agent"
         " steps instead of 1000, the original's counter counting reset's step); whether a timeout"
         " is terminal matters to learning only. `history_reset = false` acts on the Laggy pilot"
