@@ -224,6 +224,7 @@ def test_completion_redirect_comes_after_the_last_record(page, tmp_path):
         page.wait_for_url(lambda url: url.startswith(DONE_URL), timeout=30_000)
         assert parse_qs(urlparse(page.url).query) == {"cc": ["C1A2B3C4"]}
         page.get_by_text("Submission complete").wait_for()
+    # (`released`: the server let the ended session go from memory, after a grace for this.)
     assert len(seen) == 1 and seen[0][-1] == "completion_redirect", seen
     # Every fine-tune was recorded before it (the last one runs while the survey is answered).
     events = read_events(store.dir("P001"))

@@ -6,10 +6,11 @@ the first ``get`` rebuilds the participant's ``Session`` from disk (``Session`` 
 ``events.jsonl`` and resumes where the participant was; see ``session.py``).
 
 A study of hundreds runs in flat memory: a session (its copilots, replay buffers, worker and
-recorder threads: about 110 MB and two threads) is released once it has ended (done, withdrawn,
-abandoned) or no page has followed it for ``release_after_s``, and never while ``busy`` (an
-episode in play, a fine-tune, any job of its worker), so nothing is lost; the next ``get``
-rebuilds it from disk as after a restart. One thread (``session-release``) looks once a second.
+recorder threads: about 110 MB and two threads) is released ``ENDED_GRACE_S`` after it has ended
+(done, withdrawn, abandoned) or once no page has followed it for ``release_after_s``, and never
+while ``busy`` (an episode in play, a fine-tune, any job of its worker), so nothing is lost; the
+next ``get`` rebuilds it from disk as after a restart. One thread (``session-release``) looks
+once a second.
 """
 
 from __future__ import annotations
@@ -40,6 +41,9 @@ log = logging.getLogger(__name__)
 SWITCH_INTERVAL_S = 0.001
 # A page gone this long (closed, or its connection lost and not back) lets its session go.
 RELEASE_AFTER_S = 120.0
+# An ended session stays this long before it is let go, so its page's last records (the
+# completion redirect, the page's detach) still reach its log.
+ENDED_GRACE_S = 5.0
 _RELEASE_POLL_S = 1.0
 
 
@@ -69,6 +73,7 @@ class SessionRegistry:
         self.release_after_s = release_after_s
         self.on_release = on_release
         self._touched: dict[str, float] = {}  # participant id -> last get (monotonic)
+        self._ended_at: dict[str, float] = {}  # participant id -> first seen ended (monotonic)
         self._releasing: dict[str, threading.Event] = {}  # set once that session is closed
         self._closing = threading.Event()
         self._releaser: threading.Thread | None = None  # started with the first session
@@ -169,6 +174,7 @@ class SessionRegistry:
         with self._lock:
             session = self._sessions.pop(participant_id, None)
             self._touched.pop(participant_id, None)
+            self._ended_at.pop(participant_id, None)
         if session is not None:
             session.close()
 
@@ -180,11 +186,12 @@ class SessionRegistry:
             due = [
                 (pid, s, why)
                 for pid, s in self._sessions.items()
-                if (why := self._release_reason(s, now - self._touched.get(pid, now)))
+                if (why := self._release_reason(pid, s, now))
             ]
             for pid, _, _ in due:
                 del self._sessions[pid]
                 self._touched.pop(pid, None)
+                self._ended_at.pop(pid, None)
                 self._releasing[pid] = threading.Event()
         for pid, session, why in due:
             try:
@@ -199,11 +206,13 @@ class SessionRegistry:
                     self._releasing.pop(pid).set()
         return [pid for pid, _, _ in due]
 
-    def _release_reason(self, session: Session, since_get_s: float) -> str | None:
+    def _release_reason(self, pid: str, session: Session, now: float) -> str | None:
         if session.busy:
             return None
         if session.view().phase in (Phase.DONE, *ENDED):
-            return "ended"
+            ended = self._ended_at.setdefault(pid, now)
+            return "ended" if now - ended >= ENDED_GRACE_S else None
+        since_get_s = now - self._touched.get(pid, now)
         after = self.release_after_s
         if after is not None and min(session.unattended_s(), since_get_s) >= after:
             return "unattended"

@@ -695,7 +695,7 @@ class ServeConfig:
     the link's secret)."""
     release_after_s: float = RELEASE_AFTER_S
     """Let a participant's session go from memory once no page has shown it for this long (it is
-    rebuilt from disk, where it was, when their link is opened again); ended sessions go at once."""
+    rebuilt from disk, where it was, when their link is opened again); ended ones go after 5 s."""
     workers: int = 1
     """Serve from this many processes sharing the data folder (web/workers.py): this port then
     only sends each participant on to the worker that serves them (the next free ports)."""
