@@ -168,7 +168,9 @@ def test_a_message_flood_closes_its_connection(protocol, tmp_path):
                     await c.send("pong", sent=1.0)
                 except websockets.ConnectionClosed:
                     break
-            await asyncio.wait_for(c.closed.wait(), 10)
+            # A flooding client may not answer the close at once (seen: after an earlier test in
+            # the same process); websockets then drops it after its close_timeout, 10 s.
+            await asyncio.wait_for(c.closed.wait(), 30)
             assert c.ws.protocol.close_rcvd.code == CloseCode.POLICY_VIOLATION
             assert app.gate.refused["flood"] == 1
             await asyncio.sleep(0.5)
@@ -241,7 +243,9 @@ def test_wrong_codes_close_the_connection_after_the_limit(protocol, tmp_path, ca
                     break
                 await c.send("hello", token=f"wrong-code-{i}")
                 await asyncio.sleep(0.1)
-            await asyncio.wait_for(c.closed.wait(), 10)
+            # A flooding client may not answer the close at once (seen: after an earlier test in
+            # the same process); websockets then drops it after its close_timeout, 10 s.
+            await asyncio.wait_for(c.closed.wait(), 30)
             assert c.ws.protocol.close_rcvd.code == CloseCode.POLICY_VIOLATION
             assert app.gate.refused["token_tries"] == 1
 

@@ -332,8 +332,9 @@ def test_monitor_refuses_a_link_without_its_key(protocol, browser, tmp_path):
                     assert record.id not in body and page.locator("#active").count() == 0
                 finally:
                     page.close()
-            refused = [c for c in monitor.clients.values() if c.refused]
-            assert refused and not any(c.authorized for c in monitor.clients.values())
+            # (A closed page's client is gone from ``clients``: the count stays.)
+            assert monitor.refusals >= 3
+            assert not any(c.authorized for c in monitor.clients.values())
             assert REFUSED_TEXT.startswith("**Refused.**")
             page = browser.new_page()  # the printed link works
             try:

@@ -172,6 +172,8 @@ class MonitorClient:
         )
         if not ok:
             self.refused = True
+            with self.app._lock:
+                self.app.refusals += 1
             self._notice.content = REFUSED_TEXT
             log.warning("monitor: connection %s refused (no or wrong key)", self.client.client_id)
             return
@@ -350,6 +352,7 @@ class MonitorApp:
         cam.look_at = (CENTER[0], CENTER[1], 0.0)
         cam.fov = fit_fov(16 / 9)
         self.clients: dict[int, MonitorClient] = {}
+        self.refusals = 0  # connections refused for no or a wrong key (each logged once)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.server.on_client_connect(self._connect)
