@@ -67,7 +67,7 @@ from study_server.web.device_check import DeviceCheck
 from study_server.web.gate import Gate, GateLimits, OriginPolicy, check_serve_address, exposure
 from study_server.web.keys import KeyBridge, KeyMessage, run_js
 from study_server.web.pages import Pages
-from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
+from study_server.web.scene import SceneRenderer, configure_client, configure_server, fit_fov
 from study_server.writes import WriteFailed, free_space_problem
 
 log = logging.getLogger(__name__)
@@ -560,17 +560,7 @@ class StudyApp:
                 host=host, port=port, label="Lunar Lander", verbose=verbose
             )
         self.gate.bind(self.server)
-        self.server.gui.configure_theme(
-            show_logo=False, show_share_button=False, control_width="medium"
-        )
-        self.server.gui.main_panel.dock_right()
-        self.server.gui.main_panel.set_width(HUD_WIDTH_PX)
-        # The first frame already shows the world, before the per-client camera arrives.
-        cam = self.server.initial_camera
-        cam.up = (0.0, 1.0, 0.0)
-        cam.position = (CENTER[0], CENTER[1], CAMERA_Z)
-        cam.look_at = (CENTER[0], CENTER[1], 0.0)
-        cam.fov = fit_fov(16 / 9)
+        configure_server(self.server, HUD_WIDTH_PX, "medium")
         self.clients: dict[int, ClientApp] = {}
         self._owner: dict[str, ClientApp] = {}  # participant id -> the browser showing it
         self.stopping = False

@@ -48,7 +48,7 @@ from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase
 from study_server.web.app import PAGE_JS
 from study_server.web.keys import run_js
-from study_server.web.scene import CAMERA_Z, CENTER, SceneRenderer, configure_client, fit_fov
+from study_server.web.scene import SceneRenderer, configure_client, configure_server, fit_fov
 
 log = logging.getLogger(__name__)
 
@@ -341,16 +341,7 @@ class MonitorApp:
         self.refresh_s = refresh_s
         self.board.refresh()
         self.server = viser.ViserServer(host=host, port=port, label=TITLE, verbose=False)
-        self.server.gui.configure_theme(
-            show_logo=False, show_share_button=False, control_width="large"
-        )
-        self.server.gui.main_panel.dock_right()
-        self.server.gui.main_panel.set_width(PANEL_WIDTH_PX)
-        cam = self.server.initial_camera
-        cam.up = (0.0, 1.0, 0.0)
-        cam.position = (CENTER[0], CENTER[1], CAMERA_Z)
-        cam.look_at = (CENTER[0], CENTER[1], 0.0)
-        cam.fov = fit_fov(16 / 9)
+        configure_server(self.server, PANEL_WIDTH_PX, "large")
         self.clients: dict[int, MonitorClient] = {}
         self.refusals = 0  # connections refused for no or a wrong key (each logged once)
         self._lock = threading.Lock()

@@ -102,6 +102,22 @@ _SIDE_Y = SIDE_ENGINE_HEIGHT / SCALE - 0.12
 _RIGHT_FLAME = [(_SIDE_X, _SIDE_Y - 0.1), (_SIDE_X + 0.45, _SIDE_Y), (_SIDE_X, _SIDE_Y + 0.1)]
 
 
+def configure_server(server: viser.ViserServer, panel_width_px: int, control_width: str) -> None:
+    """The look every page of ``server`` starts with: no viser chrome, the panel docked beside
+    the play area, and a first frame that already shows the world (before the per-client camera
+    arrives)."""
+    server.gui.configure_theme(
+        show_logo=False, show_share_button=False, control_width=control_width
+    )
+    server.gui.main_panel.dock_right()
+    server.gui.main_panel.set_width(panel_width_px)
+    cam = server.initial_camera
+    cam.up = (0.0, 1.0, 0.0)
+    cam.position = (CENTER[0], CENTER[1], CAMERA_Z)
+    cam.look_at = (CENTER[0], CENTER[1], 0.0)
+    cam.fov = fit_fov(16 / 9)
+
+
 def configure_client(client: viser.ClientHandle) -> None:
     """Fixed flat camera on the world and a plain look; the page blocks camera input."""
     client.scene.configure_default_lights(enabled=False, cast_shadow=False)
