@@ -29,6 +29,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from study_server.copilot import native
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import load_qnet
 from study_server.copilot.dqn import DQNConfig, DQNLearner, flatten_parameters
@@ -267,6 +268,26 @@ def test_qevaluator_follows_replaced_parameters_and_returns_fresh_tensors():
     with torch.no_grad():
         assert torch.equal(ev.q_values(x[0]), plain_q(other, torch.from_numpy(x[:1]))[0])
     assert ev.greedy(x[0]) == int(ev.q_values(x[0]).argmax())
+
+
+@pytest.mark.parametrize("nets", [1, 2])
+def test_the_cpp_forward_is_the_python_forward_bit_for_bit(nets):
+    """Acting's forward is one C++ call (copilot/native.py ``Forward``: it keeps the GIL) where
+    it can be built: the same Q-values and activations as the Python closure, for one network's
+    single row (acting) and for the learner's online + target batches."""
+    assert native.load() is not None
+    net = DuelingQNet(COPILOT_OBS_DIM, seed=3)
+    params = [p.detach() for p in net.parameters()]
+    obs = torch.from_numpy(fixed_observations(COPILOT_OBS_DIM, n=64))
+    rows = [obs[:1]] if nets == 1 else [obs, obs[32:]]
+    fast, ref = DuelingForward([params] * nets, rows), DuelingForward([params] * nets, rows)
+    assert fast.run is not fast.run_python
+    for _ in range(3):  # the buffers are reused: each call reads the inputs as they are now
+        q_fast, q_ref = fast.run(), ref.run_python()
+        assert torch.equal(q_fast, q_ref)
+        for name in ("h1", "h2", "ha", "hv", "adv", "val", "mean"):
+            assert torch.equal(getattr(fast, name), getattr(ref, name)), name
+        obs.mul_(0.5)
 
 
 def python_pass(learner: DQNLearner) -> DQNLearner:

@@ -8,6 +8,8 @@ bonuses must be bit-identical.
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -23,6 +25,7 @@ from study_server.copilot.observation import CopilotObservation
 from study_server.copilot.train import run_copilot_episode
 from study_server.lander.empowerment import EmpowermentConfig
 from study_server.lander.env import AveLunarLander
+from study_server.server.bonus_pool import BonusPool
 from study_server.server.game_loop import AcceleratedClock, EpisodeSetup, PilotKeys, run_episode
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import Recorder, read_rrd_steps
@@ -42,7 +45,10 @@ def _copilot() -> Copilot:
     return Copilot.load(COPILOT, seed=0, dqn=DQNConfig(learning_starts=10**9))
 
 
-def _live(pilot_name: str, defer_bonus: bool = True, recorder=None, on_frame=None, bonus=None):
+def _live(
+    pilot_name: str, defer_bonus: bool = True, recorder=None, on_frame=None, bonus=None,
+    bonus_pool=None,
+):  # fmt: skip
     env = AveLunarLander(solo=False, max_steps=MAX_STEPS)
     obs, _ = env.reset(seed=ENV_SEED)
     keys = PilotKeys(make_pilot(pilot_name, FULL_PILOT, 0))
@@ -50,7 +56,7 @@ def _live(pilot_name: str, defer_bonus: bool = True, recorder=None, on_frame=Non
     setup = EpisodeSetup(
         key="b1e01a1", env=env, obs=obs, keys=keys, recorder=recorder, copilot=_copilot(),
         spec=SPEC, bonus=bonus or SPEC.bonus(BONUS_SEED), defer_bonus=defer_bonus,
-        on_frame=on_frame,
+        on_frame=on_frame, bonus_pool=bonus_pool,
     )  # fmt: skip
     result = run_episode(setup, AcceleratedClock(), threading.Event())
     assert result.outcome is not None
@@ -159,6 +165,71 @@ def test_deferred_bonus_is_bit_identical_to_the_per_step_bonus(pilot_name):
             continue
         assert np.array_equal(deferred[name], per_step[name], equal_nan=True), name
     assert (deferred["emp_bonus"][:-1] > 0).any()
+
+
+def _same_columns(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for name in a:
+        if name not in ("server_t", "client_ms"):  # wall-clock stamps
+            assert np.array_equal(a[name], b[name], equal_nan=True), name
+
+
+def test_bonuses_settled_in_the_child_process_are_bit_identical():
+    """``serve`` settles bonuses in a child process (server/bonus_pool.py): the columns are
+    those of the per-step bonus, and the bonus object's RNG ends where the same calls in this
+    process leave it."""
+    pool = BonusPool()
+    try:
+        here, there = SPEC.bonus(BONUS_SEED), SPEC.bonus(BONUS_SEED)
+        in_child = _live("noisy", bonus=there, bonus_pool=pool)
+        _same_columns(in_child, _live("noisy", False))
+        _same_columns(in_child, _live("noisy", bonus=here))
+        assert here.rng.bit_generator.state == there.rng.bit_generator.state
+        assert pool.in_process == 0  # the child computed them
+    finally:
+        pool.close()
+
+
+def test_a_killed_bonus_child_costs_nothing_but_its_process(caplog):
+    """A child killed (out of memory, an operator): that episode's bonuses are computed in the
+    serving process, the same values, one warning; the next settle starts a new child."""
+    pool = BonusPool()
+    try:
+        pool.start()
+        (child,) = pool._executor._processes.values()
+        child.kill()
+        child.join(10)
+        want = _live("laggy", False)
+        with caplog.at_level("WARNING", logger="study_server.server.bonus_pool"):
+            _same_columns(_live("laggy", bonus_pool=pool), want)
+        assert pool.in_process == 1
+        assert "bonus child process failed" in caplog.text
+        _same_columns(_live("laggy", bonus_pool=pool), want)
+        assert pool.in_process == 1  # a new child did this one
+    finally:
+        pool.close()
+
+
+def test_the_bonus_child_exits_when_its_serving_process_is_killed():
+    """SIGKILL leaves the serving process no chance to close its pool: the child goes anyway."""
+    import psutil
+
+    code = (
+        "from study_server.server.bonus_pool import BonusPool\n"
+        "pool = BonusPool(); pool.start()\n"
+        "print(*pool._executor._processes, flush=True)\n"
+        "import time; time.sleep(600)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        child = psutil.Process(int(parent.stdout.readline()))
+        assert child.ppid() == parent.pid
+        parent.kill()
+        parent.wait(10)
+        gone, _ = psutil.wait_procs([child], timeout=10)
+        assert gone or child.status() == psutil.STATUS_ZOMBIE
+    finally:
+        parent.kill()
 
 
 def test_deferred_bonus_reaches_the_recording(tmp_path):

@@ -117,7 +117,7 @@ class Copilot:
         """Push the pilot's action of this step, then share control; returns the executed action."""
         self.history.push(int(pilot_action))
         self._obs129 = self.history.build(obs)
-        q = self.policy.q_values(self._obs129).numpy()
+        q = self.policy.q_array(self._obs129)
         self.last_q = q
         return share_control(q, int(pilot_action), alpha)
 

@@ -46,6 +46,7 @@ from study_server.original_modes import OriginalModes
 
 if TYPE_CHECKING:  # the copilot pulls in torch; the protocol and the analysis must not
     from study_server.copilot.agent import Copilot
+    from study_server.server.bonus_pool import BonusPool
 
 
 @dataclass(frozen=True)
@@ -264,17 +265,24 @@ class Episode:
     def _deferred_at(self, t: int) -> bool:
         return bool(self._deferred) and self._deferred[-1][0] == t
 
-    def settle_bonus(self) -> int:
+    def settle_bonus(self, pool: BonusPool | None = None) -> int:
         """Compute the deferred bonuses (``defer_bonus``) into the columns; returns how many.
 
         The same calls on the same states in the same order as ``step`` would have made them
         (``EmpowermentBonus.from_snapshot`` on this env's terrain, one RNG draw each), and the
         same sum for the copilot's reward, so the columns are bit for bit those of an episode
-        that computed each bonus in its step."""
+        that computed each bonus in its step. ``pool`` makes those calls in its child process
+        (live play: ``server.bonus_pool``), the same calls."""
         cols, spec, bonus = self.columns.cols, self.spec, self.bonus
-        for t, snap in self._deferred:
-            assert bonus is not None and spec is not None
-            b = float(bonus.from_snapshot(self.env, snap))
+        snaps = [snap for _, snap in self._deferred]
+        if not snaps:
+            return 0
+        assert isinstance(bonus, EmpowermentBonus) and spec is not None
+        if pool is not None:
+            values = pool.settle(bonus, self.env, snaps)
+        else:
+            values = [float(bonus.from_snapshot(self.env, snap)) for snap in snaps]
+        for (t, _), b in zip(self._deferred, values, strict=True):
             cols["emp_bonus"][t] = b
             if "copilot_reward" in cols:
                 cols["copilot_reward"][t] = cols["reward"][t] + spec.c_emp * (b or 0.0)

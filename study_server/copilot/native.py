@@ -1,4 +1,5 @@
-"""The learner's update as one C++ call: the same ATen calls, in the same order, on the same data.
+"""The learner's update, and the acting forward pass, as one C++ call each: the same ATen calls,
+in the same order, on the same data.
 
 ``dqn._UpdatePass`` runs ~60 small torch ops per update from Python; each costs its Python
 binding (argument parsing, wrapping, the autograd dispatch layer) on top of the kernel. This
@@ -10,9 +11,17 @@ paths to each other and to autograd over 1000 updates). The replay's random draw
 (numpy's generator is the saved sampler state); the C++ call starts at the buffer's
 ``index_select``.
 
+``Forward`` is ``network.DuelingForward.run`` the same way (the copilot's Q-values at every
+step of play and training). The update releases the GIL for its whole run; the forward keeps
+it, because its ops are so small that handing the GIL back and forth around each one (as torch's
+Python bindings do) costs more than the op whenever other threads want it: with 8 participants in
+one serving process the game loop spent more time waiting to re-take the GIL inside the forward
+than anywhere else (py-spy over ``bench --sections load``).
+
 ``load()`` returns the compiled module, or ``None`` after one warning line when it cannot be
 built (no compiler, no ninja, a failed build) or is switched off with ``STUDY_SERVER_NATIVE=0``;
-the learner then runs the Python pass, bit for bit the same update.
+the learner then runs the Python pass, bit for bit the same update, and the forward its Python
+closure.
 """
 
 from __future__ import annotations
@@ -125,6 +134,39 @@ struct Update {
     return loss_value;
   }
 };
+
+// Acting: network.DuelingForward.run, call for call, for any number of networks. It keeps the
+// GIL: its 14 ops take a few microseconds each, and torch's Python bindings release and re-take
+// the GIL around every one, which on a busy server means waiting for it 14 times a step.
+struct Forward {
+  std::vector<Tensor> fwd;  // per layer in run order, per network: bias, W^T, input, output rows
+  std::vector<Tensor> b;  // h1, h2, ha, hv, adv, val, q, mean, n_actions
+  Forward(std::vector<Tensor> layers, std::vector<Tensor> buffers)
+      : fwd(std::move(layers)), b(std::move(buffers)) {
+    TORCH_CHECK(!fwd.empty() && fwd.size() % 24 == 0 && b.size() == 9, "wrong tensor count");
+  }
+
+  Tensor run() {
+    const size_t nets = fwd.size() / 24;
+    for (size_t layer = 0; layer < 6; ++layer) {
+      for (size_t net = 0; net < nets; ++net) {
+        Tensor* p = &fwd[(layer * nets + net) * 4];
+        at::addmm_out(p[3], p[0], p[2], p[1]);
+      }
+      if (layer == 0) at::tanh_out(b[0], b[0]);
+      if (layer == 1) at::tanh_out(b[1], b[1]);
+      if (layer == 3) {
+        at::relu_(b[2]);
+        at::relu_(b[3]);
+      }
+    }
+    at::sum_out(b[7], b[4], {-1}, true);
+    at::div_out(b[7], b[7], b[8]);
+    at::add_out(b[6], b[5], b[4]);
+    at::sub_out(b[6], b[6], b[7]);
+    return b[6];
+  }
+};
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -132,6 +174,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       .def(pybind11::init<std::vector<at::Tensor>, std::vector<at::Tensor>,
                           std::vector<at::Tensor>>())
       .def("run", &Update::run);
+  pybind11::class_<Forward>(m, "Forward")
+      .def(pybind11::init<std::vector<at::Tensor>, std::vector<at::Tensor>>())
+      .def("run", &Forward::run);
 }
 """
 
@@ -147,7 +192,8 @@ _lock = threading.Lock()  # the server's warm-up thread and a session may ask at
 
 
 def load():
-    """The compiled module (``Update``), or ``None`` if it cannot be had here (one warning)."""
+    """The compiled module (``Update``, ``Forward``), or ``None`` if it cannot be had here (one
+    warning)."""
     global _loaded
     with _lock:
         if _loaded is False:

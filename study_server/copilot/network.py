@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from study_server.copilot import native
 
 TRUNK = 64
 HEAD = 256
@@ -98,7 +101,16 @@ class DuelingForward:
         self.ha, self.hv = z(total, head), z(total, wv1.shape[0])
         self.adv, self.val = z(total, n_actions), z(total, 1)
         self.q = z(total, n_actions)
-        self.run = self._compile(nets, inputs)
+        self.run_python = self._compile(nets, inputs)
+        # The same calls as one C++ call where it can be built (copilot/native.py), else these.
+        module = native.load()
+        if module is None:
+            self.run = self.run_python
+        else:
+            layers = [t for layer in self.layers for net in layer for t in net]
+            buffers = [self.h1, self.h2, self.ha, self.hv, self.adv, self.val, self.q,
+                       self.mean, self.n_actions]  # fmt: skip
+            self.run = module.Forward(layers, buffers).run
 
     def rows_of(self, i: int) -> slice:
         return self._slices[i]
@@ -187,6 +199,11 @@ class QEvaluator:
     def q_values(self, obs) -> torch.Tensor:
         """The Q-values of ``obs``: a fresh tensor (callers may keep it)."""
         return self._q_row(obs).clone()
+
+    def q_array(self, obs) -> np.ndarray:
+        """The same Q-values as a fresh numpy array (copied by numpy: no torch op, whose binding
+        would hand the GIL away and wait to take it back)."""
+        return self._q_row(obs).numpy().copy()
 
     def greedy(self, obs) -> int:
         return int(self._q_row(obs).argmax())

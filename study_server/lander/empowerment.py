@@ -193,7 +193,8 @@ def _variance(values: list[float]) -> float:
     return sum([(v - mean) * (v - mean) for v in values]) / len(values)
 
 
-def _terrain_key(source: TerrainSource) -> tuple[int, tuple[tuple[float, float], ...]]:
+def terrain_key(source: TerrainSource) -> tuple[int, tuple[tuple[float, float], ...]]:
+    """The ``(pad_chunk, terrain)`` pair a shadow env is built from, of an env or a pair."""
     if isinstance(source, AveLunarLander):
         if source.lander is None:
             raise RuntimeError("the env has no world yet: call reset() first")
@@ -250,7 +251,7 @@ class EmpowermentBonus:
 
     def shadow_for(self, terrain_source: TerrainSource) -> AveLunarLander:
         """The shadow env for ``terrain_source``'s terrain, rebuilt when the terrain changed."""
-        key = _terrain_key(terrain_source)
+        key = terrain_key(terrain_source)
         if self._shadow is None or key != self._shadow_key:
             pad_chunk, terrain = key
             self._shadow = AveLunarLander.from_terrain(pad_chunk, terrain)

@@ -11,9 +11,10 @@ module adds only what live play needs, per step:
    ``alpha_idle`` applies;
 3. ``Episode.step``, with the empowerment bonus deferred (``EpisodeSetup.defer_bonus``): the
    copilot acts on Q-values, the bonus is only its training reward, so the bonuses are computed
-   after the episode's last step (``Episode.settle_bonus``, before the arrays are handed over)
-   instead of in each step, where they were about 1.4 of a step's 1.8 ms (``bench --sections
-   server``); an aborted episode feeds no copilot and its bonuses are never computed;
+   after the episode's last step (``Episode.settle_bonus``, before the arrays are handed over;
+   in a child process of their own with ``EpisodeSetup.bonus_pool``) instead of in each step,
+   where they were about 1.4 of a step's 1.8 ms (``bench --sections server``); an aborted
+   episode feeds no copilot and its bonuses are never computed;
 4. the pose after the step (lander and legs, ``read_pose``), read once for both of:
 5. ``Recorder.log_step`` (it only queues) and one ``Frame`` to the listeners.
 
@@ -30,12 +31,12 @@ The bonus is three quarters of the step and only the copilot's training reward, 
 computed after the episode from the per-step snapshots (``env.snapshot()``, 10-25 us each) with
 the same RNG draws in the same order: the columns are bit-identical (``tests/test_episode.py``).
 That takes a 500-step episode's bonuses (about 0.7 s) off the loop and puts them before the
-episode is recorded, on the session's worker, ahead of the fine-tune. It does not lower the
-process's total CPU: with many sessions in one process the others' fine-tunes and settling still
-hold the GIL against each loop, which ``serve --workers`` (``web/workers.py``) relieves by
-spreading participants over processes. Fine-tunes in a process of their own would do that for
-fine-tunes only and need each copilot's replay buffer and learner state moved there;
-``bench --sections load`` measures one process against several, through the real server.
+episode is recorded, on the session's worker, ahead of the fine-tune. Settled in this process,
+it would still hold the GIL against every other session's loop; ``serve`` settles in a child
+process instead (``server/bonus_pool.py``). The fine-tunes stay here (each copilot's replay
+buffer and learner state live with its session; the update's arithmetic runs in C++ without the
+GIL, ``copilot/native.py``), and ``serve --workers`` (``web/workers.py``) spreads participants
+over processes; ``bench --sections load`` measures them through the real server.
 
 Timing: steps are scheduled by absolute deadlines ``t0 + k / 50`` (not ``sleep(0.02)``), so the
 step cost and the sleep's overshoot never accumulate into drift. After a stall longer than
@@ -63,6 +64,7 @@ from study_server.server.recorder import Recorder, StepRecord
 
 if TYPE_CHECKING:
     from study_server.copilot.agent import Copilot
+    from study_server.server.bonus_pool import BonusPool
 
 HZ = 50.0
 MAX_LAG_S = 0.25  # a step later than this re-anchors the schedule (no catch-up burst)
@@ -253,6 +255,7 @@ class EpisodeSetup:
     spec: ControlSpec | None = None  # the condition's; needed with a copilot
     bonus: EmpowermentBonus | None = None  # spec.bonus(seed) of this episode
     defer_bonus: bool = True  # computed after the episode (Episode.settle_bonus), not per step
+    bonus_pool: BonusPool | None = None  # where settle_bonus runs (None: this thread)
     on_frame: Callable[[Frame], None] | None = None
     hz: float = HZ
 
@@ -337,7 +340,7 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
 
     t_settle = time.perf_counter()
     if outcome is not None:  # an aborted episode feeds no copilot: its bonuses stay uncomputed
-        episode.settle_bonus()
+        episode.settle_bonus(setup.bonus_pool)
         _complete(records, episode)
     settle_s = time.perf_counter() - t_settle
     transitions = {**episode.arrays(), **live.arrays()} if k else {}

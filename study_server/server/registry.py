@@ -24,6 +24,7 @@ from collections.abc import Callable
 import torch
 
 from study_server.copilot import native
+from study_server.server.bonus_pool import BonusPool
 from study_server.server.game_loop import Clock, KeySource, RealClock
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 from study_server.server.session import ENDED, Phase, Session
@@ -59,6 +60,7 @@ class SessionRegistry:
         lock_sha256: str | None = None,
         release_after_s: float | None = RELEASE_AFTER_S,
         on_release: Callable[[str, Session], None] | None = None,
+        bonus_pool: BonusPool | None = None,
     ):
         self.store = store
         self.protocol = protocol
@@ -72,6 +74,9 @@ class SessionRegistry:
         # called just before a session is released (the web app lets go of a page showing it).
         self.release_after_s = release_after_s
         self.on_release = on_release
+        # Every session's deferred bonuses go to this child process (serve's; None: each
+        # session's own worker thread settles them).
+        self.bonus_pool = bonus_pool
         self._touched: dict[str, float] = {}  # participant id -> last get (monotonic)
         self._ended_at: dict[str, float] = {}  # participant id -> first seen ended (monotonic)
         self._releasing: dict[str, threading.Event] = {}  # set once that session is closed
@@ -138,6 +143,7 @@ class SessionRegistry:
                     keys=keys,
                     # A participant going on with an older protocol's copy is not under the lock.
                     lock_sha256=self.lock_sha256 if protocol is self.protocol else None,
+                    bonus_pool=self.bonus_pool,
                 )
                 self._sessions[record.id] = session
                 if self._releaser is None or not self._releaser.is_alive():

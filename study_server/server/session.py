@@ -97,6 +97,7 @@ import numpy as np
 from study_server.lander.env import PAD_Y, AveLunarLander
 from study_server.provenance import code_version
 from study_server.server.aborts import restart_text
+from study_server.server.bonus_pool import BonusPool
 from study_server.server.condition_copilot import ConditionCopilot, PendingFinetune
 from study_server.server.game_loop import (
     Clock,
@@ -292,6 +293,7 @@ class Session:
         clock: Clock | None = None,
         keys: KeySource | None = None,
         lock_sha256: str | None = None,  # the pre-registration lock served under (lock.py)
+        bonus_pool: BonusPool | None = None,  # where deferred bonuses are settled (None: here)
     ):
         self.participant_id = record.id
         self.pdir = Path(pdir)
@@ -302,6 +304,7 @@ class Session:
         self.plan = episode_plan(protocol, record)
         self.survey_items = protocol.survey_items(record.labels, record.comparison_reversed)
         self.error: BaseException | None = None  # set when the worker failed (see _work)
+        self.bonus_pool = bonus_pool
 
         self._lock = threading.RLock()
         self._listeners: list[Callable[[str, object], None]] = []
@@ -967,6 +970,7 @@ class Session:
             spec=cc.control if cc is not None else None,
             bonus=cc.control.bonus(emp_seed) if cc is not None else None,
             on_frame=self._emit_frame,
+            bonus_pool=self.bonus_pool,
         )
         self.quality.begin(key)
         result = run_episode(setup, self.clock, stop)

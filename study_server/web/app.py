@@ -46,6 +46,7 @@ import tyro
 import viser
 
 from study_server.paths import DATA, STUDY_PROTOCOL, WEB_ASSETS
+from study_server.server.bonus_pool import BonusPool
 from study_server.server.lock import check_lock
 from study_server.server.open_link import OpenLink
 from study_server.server.protocol import Protocol, ProtocolError, checks_help, load_protocol
@@ -546,9 +547,12 @@ class StudyApp:
         self.protocol = protocol
         self.store = store
         self.base_url = base_url
+        # The sessions' deferred bonuses are settled in one child process, off this process's
+        # GIL (server/bonus_pool.py); it starts with the first settle, or ``start_children``.
+        self.bonus_pool = BonusPool()
         self.registry = SessionRegistry(
             store, protocol, lock_sha256=lock_sha256, release_after_s=release_after_s,
-            on_release=self._released,
+            on_release=self._released, bonus_pool=self.bonus_pool,
         )  # fmt: skip
         self.open_link = OpenLink(
             store, protocol, per_minute=open_link_per_minute, max_participants=open_link_max
@@ -624,6 +628,7 @@ class StudyApp:
             c._thread.join(timeout=5.0)
         self.server.stop()
         self.registry.close_all()
+        self.bonus_pool.close()
 
     def serve_forever(self) -> None:
         try:
@@ -728,6 +733,8 @@ class ServeConfig:
             limits=self.limits, base_url=self.base_url, release_after_s=self.release_after_s,
             open_link_per_minute=self.open_link_per_minute, open_link_max=self.open_link_max,
         )  # fmt: skip
+        # Its imports take a second or two: not at the first participant's first episode end.
+        threading.Thread(target=app.bonus_pool.start, name="bonus-child", daemon=True).start()
         warning = exposure(self.host, self.base_url)
         if warning is not None:
             print(warning, flush=True)

@@ -2,10 +2,13 @@
 
 The world is the env's: x in [0, W = 20 m], y in [0, H = 13.33 m], drawn in viser's x-y plane
 (z = 0) and looked at from z = CAMERA_Z with a narrow field of view, which looks flat (viser
-1.1.1 has no orthographic camera). Terrain and flags are sent once per episode; each frame only
-moves the lander and its two legs (separate bodies, as in Box2D) by position / wxyz inside
-``client.atomic()`` and then flushes, and flips a flame's visibility only when it changes. That
-costs the server about 0.5 ms per frame; sending rendered images would cost ten times more.
+1.1.1 has no orthographic camera). Terrain and flags are sent once per episode; each frame
+moves the lander by position / wxyz inside ``client.atomic()`` and then flushes. Its two legs
+(separate bodies in Box2D) are its children, posed in its frame and sent only when that pose
+changes (in flight their motors hold them still: touch-downs move them), and a flame's visibility
+is flipped only when it changes. Each message costs the server's viser thread its encoding and
+send for every page, so a frame of two messages instead of six is what lets one process serve
+more participants (``bench --sections load``).
 
 Nothing stops the lander from climbing above the view (holding Up takes it 30 m high, the view
 shows about 15 m): while its body is out of the top of the view, a marker in its colour sits at
@@ -75,6 +78,32 @@ BODY_BOTTOM = -min(y for _, y in LANDER_POLY) / SCALE  # 0.33 m
 def quat_z(angle: float) -> tuple[float, float, float, float]:
     """wxyz of a rotation by ``angle`` (rad, counter-clockwise) in the x-y plane."""
     return (math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2))
+
+
+# A leg's pose in the body's frame is sent again only once it moved more than these (m, rad) from
+# the pose sent: a pixel of the view is 1.5-2 cm, so the legs look the same, and the jiggle of a
+# leg against its joint's limit sends nothing (random play moves a leg past them in about one
+# frame in eight).
+LEG_TOLERANCE_M, LEG_TOLERANCE_RAD = 0.01, 0.01
+
+
+def leg_in_body_frame(
+    cos_a: float, sin_a: float, dx: float, dy: float, da: float
+) -> tuple[float, float, float]:
+    """A leg's (x, y, angle) in the frame of a body at angle a (``cos_a``, ``sin_a``), from its
+    offset (``dx``, ``dy``, ``da``) in the world."""
+    return (cos_a * dx + sin_a * dy, -sin_a * dx + cos_a * dy, da)
+
+
+def moved(sent: tuple[float, float, float] | None, now: tuple[float, float, float]) -> bool:
+    """Whether a leg at ``now`` has moved past the tolerances from the pose ``sent`` (None: none
+    sent yet)."""
+    return (
+        sent is None
+        or abs(now[0] - sent[0]) > LEG_TOLERANCE_M
+        or abs(now[1] - sent[1]) > LEG_TOLERANCE_M
+        or abs(now[2] - sent[2]) > LEG_TOLERANCE_RAD
+    )
 
 
 def _fan(points: Sequence[tuple[float, float]], z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -160,7 +189,10 @@ class SceneRenderer:
         v, f = _fan([(x / SCALE, y / SCALE) for x, y in LANDER_POLY])
         self.lander = _mesh(scene, "/lander", v, f, LANDER, visible=False)
         leg_box = (2 * LEG_W / SCALE, 2 * LEG_H / SCALE, 0.05)
-        self.legs = [_box(scene, f"/leg{i}", LEG, leg_box, visible=False) for i in (0, 1)]
+        # Children of /lander, posed in its frame: in flight the joints' motors hold them at
+        # their limits, so a frame moves the body alone (two messages instead of six).
+        self.legs = [_box(scene, f"/lander/leg{i}", LEG, leg_box) for i in (0, 1)]
+        self._leg_rel: list[tuple[float, float, float] | None] = [None, None]
         # Children of /lander: they move with it, only their visibility ever changes.
         v, f = _fan(_MAIN_FLAME, -0.05)
         self.main_flame = _mesh(scene, "/lander/main_flame", v, f, FLAME, visible=False)
@@ -227,9 +259,14 @@ class SceneRenderer:
             x, y, a = lander
             self.lander.position = (x, y, Z_LANDER)
             self.lander.wxyz = quat_z(a)
-            for node, (lx, ly, la) in zip(self.legs, legs, strict=True):
-                node.position = (lx, ly, Z_LEG)
-                node.wxyz = quat_z(la)
+            c, s = math.cos(a), math.sin(a)
+            for i, (lx, ly, la) in enumerate(legs):
+                rel = leg_in_body_frame(c, s, lx - x, ly - y, la - a)
+                if moved(self._leg_rel[i], rel):
+                    self._leg_rel[i] = rel
+                    node = self.legs[i]
+                    node.position = (rel[0], rel[1], Z_LEG - Z_LANDER)
+                    node.wxyz = quat_z(rel[2])
             self.set_bodies_visible(True)
             if main_on != self._main_on:
                 self._main_on = main_on
@@ -266,9 +303,7 @@ class SceneRenderer:
         if visible == self._bodies_visible:
             return
         self._bodies_visible = visible
-        self.lander.visible = visible
-        for leg in self.legs:
-            leg.visible = visible
+        self.lander.visible = visible  # its legs and flames with it
         if not visible:
             self._show_marker(False)
 
