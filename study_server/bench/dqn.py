@@ -109,6 +109,9 @@ class ModuleQEvaluator:
         with torch.inference_mode():
             return self.net(self._row)[0]
 
+    def q_array(self, obs) -> np.ndarray:  # as Copilot.act read them before
+        return self.q_values(obs).numpy()
+
 
 def _ours(obs_dim: int, seed: int, cfg: DQNConfig) -> DQNLearner:
     learner = DQNLearner(obs_dim, N_ACTIONS, cfg, seed=seed)

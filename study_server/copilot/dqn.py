@@ -94,6 +94,16 @@ engineers' test runs: load average 1.4-22 during the figures below):
   half of it: history, observation, one-row forward, sharing; the env's physics a quarter), the
   replay add and the episode's bookkeeping the rest: no single part worth more than a few
   percent of a step, and those parts live in ``episode.py`` and the env, which other work owns.
+- acting's one-row forward as one C++ call too (``native.Forward``, keeping the GIL; the same
+  ATen calls as ``DuelingForward``'s closure, bit for bit): Q-values of one observation 0.075 ms
+  against 0.105 ms the closure (0.228 ms the module forward), ``Copilot.act`` 0.119 ms. The
+  first ``bench --sections dqn`` with it, on the machine with nothing else running (load 1.6-2.5,
+  left from the run before): the update 0.89 ms, 5.3x the plain update (5.2x at 1 thread; 9
+  inputs: 6.0x, 5.0x), the fine-tune of a 500-step episode 0.39 s, pretraining 839 steps/s
+  without the bonus (2.66x the old loop's 315) and 408 with it (1.83x the old loop's 223). The
+  update's floor is met; the throughput floors (3x, 2x) are not: a step without the bonus is
+  now 1.19 ms, of which the update is about three quarters (py-spy) and the one-row forward of
+  the copilot and the pilot most of the rest.
 - lockstep seeds (K learners' networks stacked and updated with ``bmm``): not built (time). It
   changes rounding against a solo run (a batched matmul is not the per-seed matmul), so it can
   only be an opt-in mode, recorded as such in the manifest, never mixed with solo runs.
