@@ -207,6 +207,39 @@ def test_connections_without_a_valid_code_are_capped_and_get_no_thread(protocol,
         asyncio.run(main())
 
 
+def test_connections_without_a_code_are_closed_in_time_so_nobody_is_locked_out(protocol, tmp_path):
+    """Idle sockets held at the cap would refuse every participant for as long as they stay
+    open (before: for ever); now each is closed after max_unauthenticated_s, a participant's
+    own admitted connection is not, and one address cannot take the whole cap."""
+    data = tmp_path / "participants"
+    record, token = ParticipantStore(data).create(protocol)
+    limits = dict(max_unauthenticated=3, max_unauthenticated_per_address=2,
+                  max_unauthenticated_s=1.5)  # fmt: skip
+    with gate_app(protocol, data, **limits) as app:
+
+        async def main():
+            far = "203.0.113.7"  # as through the TLS proxy on this machine
+            idle = [await PageClient(app.url(), None, forwarded_for=far).connect()]
+            idle.append(await PageClient(app.url(), None, forwarded_for=far).connect())
+            with pytest.raises(InvalidStatus) as refused:  # that address's share is taken
+                await PageClient(app.url(), None, forwarded_for=far).connect()
+            assert refused.value.response.status_code == 503
+            idle.append(await PageClient(app.url(), None).connect())  # another one may
+            with pytest.raises(InvalidStatus):  # the cap: the participant too, for now
+                await PageClient(app.url(), token).connect()
+            for c in idle:  # the server closes each of them ...
+                await asyncio.wait_for(c.ws.wait_closed(), 20)
+                assert c.ws.close_code == CloseCode.POLICY_VIOLATION
+            assert app.gate.refused["idle"] == 3
+            p = await PageClient(app.url(), token).connect()  # ... and the participant is in
+            await until(lambda: app.client_for(record.id), 20, "the participant to attach")
+            await asyncio.sleep(2.5)  # past the limit: an admitted page stays
+            assert p.ws.close_code is None
+            await p.close()
+
+        asyncio.run(main())
+
+
 def test_one_address_may_open_only_so_many_websockets_a_minute(protocol, tmp_path):
     with gate_app(protocol, tmp_path / "participants", max_connects_per_min=3) as app:
 

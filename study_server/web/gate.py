@@ -11,9 +11,12 @@ server's opening handshake (websockets' ``process_request``) and in its message 
   no browser (a script can forge any value), so it is let through;
 - one address may open at most ``max_connects_per_min`` websockets a minute (429 beyond);
 - at most ``max_unauthenticated`` websockets may be open at once without having presented a
-  valid participant code; a new one beyond that is refused (503) at the handshake, before viser
-  builds a client (or the app a worker thread) for it. A page counts until its code is accepted
-  (``admitted``), so a participant typing their code counts too;
+  valid participant code, and ``max_unauthenticated_per_address`` of them from one address; a
+  new one beyond either is refused (503) at the handshake, before viser builds a client (or the
+  app a worker thread) for it. A page counts until its code is accepted (``admitted``), so a
+  participant typing their code counts too. One without a valid code after
+  ``max_unauthenticated_s`` is closed (1008; a page's viser client then reconnects on its own),
+  so idle sockets held open cannot keep every participant out for longer than that;
 - a message larger than ``max_message_kb`` closes its connection (1009) as soon as its header
   arrives: nothing of it is read, so it cannot stall the event loop every page shares;
 - a connection sending more than ``max_messages_per_s`` messages a second (over any 2 s) is
@@ -74,6 +77,14 @@ class GateLimits:
     max_unauthenticated: int = 32
     """Websockets open at once without a valid participant code (a page counts until its code is
     accepted); beyond it a new one is refused at the handshake, before anything is built for it."""
+    max_unauthenticated_per_address: int = 8
+    """Of those, how many one address may hold (behind the TLS proxy: its X-Forwarded-For; this
+    machine's own pages are not limited), so one client cannot take them all; a lab room behind
+    one NAT holds a page in this state only until its link's code arrives, milliseconds."""
+    max_unauthenticated_s: float = 120.0
+    """Seconds a websocket may stay open without a valid participant code; then it is closed (the
+    page's viser client reconnects by itself, so a participant typing a code just gets a fresh
+    connection). Without it, idle sockets held at the cap would lock every participant out."""
     max_token_tries: int = 10
     """Wrong participant codes (in the link or typed) one connection may present; then it is
     closed (a reload opens a new one, which counts against max_unauthenticated meanwhile)."""
@@ -89,10 +100,12 @@ class GateLimits:
     event loop a new client's setup."""
 
     def __post_init__(self) -> None:
-        for name in ("max_message_kb", "max_unauthenticated", "max_token_tries",
-                     "max_messages_per_s", "max_connects_per_min"):  # fmt: skip
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        for name in ("max_message_kb", "max_unauthenticated", "max_unauthenticated_per_address",
+                     "max_token_tries", "max_messages_per_s", "max_connects_per_min",
+                     "max_unauthenticated_s"):  # fmt: skip
+            value = getattr(self, name)
+            if not value >= 1 or value == float("inf"):  # NaN fails too
+                raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 1")
 
 
 def is_loopback(host: str) -> bool:
@@ -194,7 +207,7 @@ class Gate:
         self.refused: Counter[str] = Counter()
         self.port = 0  # the port served (set once viser listens)
         self._server: viser.ViserServer | None = None
-        self._pending: set[ServerConnection] = set()  # open, no valid code yet
+        self._pending: dict[ServerConnection, str] = {}  # open, no valid code yet -> its peer
         self._by_client: dict[int, ServerConnection] = {}
         self._tries: Counter[int] = Counter()
         self._peers: dict[str, Bucket] = {}  # address -> its new-connection budget
@@ -259,14 +272,22 @@ class Gate:
                          f"{self.limits.max_connects_per_min} a minute from this address "
                          "(serve --max-connects-per-min)")  # fmt: skip
             return connection.respond(http.HTTPStatus.TOO_MANY_REQUESTS, "Too many connections.\n")
+        per_address = self.limits.max_unauthenticated_per_address
         with self._lock:
             full = len(self._pending) >= self.limits.max_unauthenticated
-            if not full:
-                self._pending.add(connection)
-        if full:
-            self._refuse("capacity", f"websocket from {peer} refused: already "
-                         f"{self.limits.max_unauthenticated} open without a valid participant "
-                         "code (serve --max-unauthenticated)")  # fmt: skip
+            mine = not is_loopback(peer) and (
+                sum(p == peer for p in self._pending.values()) >= per_address
+            )
+            if not (full or mine):
+                self._pending[connection] = peer
+        if full or mine:
+            if full:
+                why = (f"already {self.limits.max_unauthenticated} open without a valid "
+                       "participant code (serve --max-unauthenticated)")  # fmt: skip
+            else:
+                why = (f"this address already holds {per_address} without a valid participant "
+                       "code (serve --max-unauthenticated-per-address)")  # fmt: skip
+            self._refuse("capacity", f"websocket from {peer} refused: {why}")
             return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "Server busy.\n")
         task = connection.loop.create_task(self._watch(connection, peer))
         self._watching.add(task)  # the loop keeps only a weak reference to a task
@@ -303,10 +324,21 @@ class Gate:
         return metered
 
     async def _watch(self, connection: ServerConnection, peer: str) -> None:
-        """Forget the connection when it closes; say so when it sent too big a message."""
-        await connection.wait_closed()
+        """Close it if it has no valid code after ``max_unauthenticated_s``; forget it when it
+        closes; say so when it sent too big a message."""
+        limit = self.limits.max_unauthenticated_s
+        try:
+            await asyncio.wait_for(connection.wait_closed(), limit)
+        except TimeoutError:
+            with self._lock:
+                idle = connection in self._pending
+            if idle:
+                self._refuse("idle", f"websocket from {peer} closed: no valid participant code "
+                             f"within {limit:g} s (serve --max-unauthenticated-s)")  # fmt: skip
+                await connection.close(CloseCode.POLICY_VIOLATION, "No participant code in time.")
+            await connection.wait_closed()
         with self._lock:
-            self._pending.discard(connection)
+            self._pending.pop(connection, None)
             for cid, conn in list(self._by_client.items()):
                 if conn is connection:
                     del self._by_client[cid]
@@ -332,7 +364,7 @@ class Gate:
         """The client presented a valid participant code: it no longer counts against the cap."""
         conn = self._connection(client_id)
         with self._lock:
-            self._pending.discard(conn)  # type: ignore[arg-type]
+            self._pending.pop(conn, None)  # type: ignore[arg-type]
 
     def wrong_code(self, client_id: int) -> bool:
         """The client presented a wrong code; True when that was its last try (it is closed)."""
