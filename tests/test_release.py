@@ -133,6 +133,66 @@ def test_a_break_let_go_keeps_counting_against_the_break_limit(tmp_path):
     assert abandoned["reason"] == "break_limit" and abandoned["elapsed_s"] >= 8.0
 
 
+def test_a_break_let_go_and_never_reopened_is_recorded_as_abandoned(tmp_path):
+    """Released mid-break and never opened again (before: unfinished in the log for ever), the
+    participant is recorded as abandoned once the break passes ``max_break_s``, with the whole
+    break's length, and the session so built is let go again."""
+    protocol = load_protocol(
+        smoke_protocol(tmp_path, **{"pause_s = 0.1": "pause_s = 0.1\nmax_break_s = 3"})
+    )
+    store = ParticipantStore(tmp_path / "participants")
+    record, token = store.create(protocol)
+    registry = SessionRegistry(store, protocol, release_after_s=0.2)  # the real clock
+    try:
+        s = registry.get(token)
+        unsubscribe = s.add_listener(lambda kind, payload: None)
+        s.accept_consent()
+        s.finish_instructions()
+        wait_for(s, lambda v: v.can_start)
+        unsubscribe()
+        until(lambda: registry.live() == [], what="the release")
+        pdir = store.dir(record.id)
+        until(lambda: any(e["type"] == "abandoned" for e in read_events(pdir)), 40,
+              "the abandoned event")  # fmt: skip
+        until(lambda: registry.live() == [], what="the woken session to be let go")
+    finally:
+        registry.close_all()
+    events = read_events(pdir)
+    (abandoned,) = [e for e in events if e["type"] == "abandoned"]
+    assert abandoned["reason"] == "break_limit" and abandoned["elapsed_s"] >= 3.0
+    assert [e["phase"] for e in events if e["type"] == "phase"][-1] == "abandoned"
+    assert [e["reason"] for e in events if e["type"] == "released"] == ["unattended"]
+    assert events[-1]["type"] == "phase"  # nothing after it (an ended session's release is not)
+
+
+def test_participants_an_earlier_run_left_unfinished_are_watched(tmp_path):
+    """A server stopped mid-break (no release: its sessions were closed) leaves the participant
+    unfinished; the next run's ``watch_unfinished`` finds them and ends them once past the
+    limit, and leaves the finished and the never-started alone."""
+    protocol = load_protocol(
+        smoke_protocol(tmp_path, **{"pause_s = 0.1": "pause_s = 0.1\nmax_break_s = 3"})
+    )
+    store = ParticipantStore(tmp_path / "participants")
+    record, token = store.create(protocol)
+    store.create(protocol)  # never opened
+    first = SessionRegistry(store, protocol)
+    try:
+        s = first.get(token)
+        s.accept_consent()
+        s.finish_instructions()
+        wait_for(s, lambda v: v.can_start)
+    finally:
+        first.close_all()  # the server stops
+    second = SessionRegistry(store, protocol)
+    try:
+        assert second.watch_unfinished() == 1
+        pdir = store.dir(record.id)
+        until(lambda: any(e["type"] == "abandoned" for e in read_events(pdir)), 40,
+              "the abandoned event")  # fmt: skip
+    finally:
+        second.close_all()
+
+
 @pytest.mark.parametrize("value", ["0", "-1", "nan"])
 def test_serve_refuses_a_release_time_that_is_not_positive(value, tmp_path):
     from study_server.web.app import ServeConfig

@@ -11,6 +11,14 @@ recorder threads: about 110 MB and two threads) is released ``ENDED_GRACE_S`` af
 while ``busy`` (an episode in play, a fine-tune, any job of its worker), so nothing is lost; the
 next ``get`` rebuilds it from disk as after a restart. One thread (``session-release``) looks
 once a second.
+
+A participant let go unfinished (released mid-break, or left so by a server that stopped) whose
+page never comes back would otherwise stay unfinished in the log for ever: nothing live checks
+their limits. The registry keeps them as dormant (``watch_unfinished`` finds those of earlier
+runs, ``serve`` calls it at start) and reads a dormant log every ``DORMANT_CHECK_S``; once
+``idle.idle_past_limits`` says a live session would have ended them, it builds their session,
+which resumes, finds the limit passed and records them as abandoned with the whole break's or
+session's length (as it would have live), and is let go as ended.
 """
 
 from __future__ import annotations
@@ -26,7 +34,9 @@ import torch
 from study_server.copilot import native
 from study_server.server.bonus_pool import BonusPool
 from study_server.server.game_loop import Clock, KeySource, RealClock
+from study_server.server.idle import idle_past_limits
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
+from study_server.server.recorder import read_events
 from study_server.server.session import ENDED, Phase, Session
 from study_server.server.storage import (
     ParticipantAbandoned,
@@ -46,6 +56,8 @@ RELEASE_AFTER_S = 120.0
 # completion redirect, the page's detach) still reach its log.
 ENDED_GRACE_S = 5.0
 _RELEASE_POLL_S = 1.0
+DORMANT_CHECK_S = 10.0  # how often a dormant participant's log is read (see the docstring)
+TERMINAL_PHASES = frozenset(p.value for p in (Phase.DONE, *ENDED))
 
 
 class SessionRegistry:
@@ -82,6 +94,10 @@ class SessionRegistry:
         self._releasing: dict[str, threading.Event] = {}  # set once that session is closed
         self._closing = threading.Event()
         self._releaser: threading.Thread | None = None  # started with the first session
+        # Unfinished participants with no live session -> when to read their log next
+        # (monotonic); woken ones are not woken again by this process (no release loop).
+        self._dormant: dict[str, float] = {}
+        self._woken: set[str] = set()
         # Acting is one 129-input forward and fine-tuning batch-32 updates: intra-op threads only
         # add synchronisation, and the cores are shared by every session's loop.
         torch.set_num_threads(1)
@@ -104,6 +120,8 @@ class SessionRegistry:
         record = self.store.by_token(token)
         if record is None:
             return None
+        with self._lock:
+            self._woken.discard(record.id)  # back in person: dormant again if let go again
         return self.session_for(record, keys=keys)
 
     def session_for(self, record: ParticipantRecord, *, keys: KeySource | None = None) -> Session:
@@ -131,6 +149,7 @@ class SessionRegistry:
             releasing.wait(60.0)
         with self._lock:
             self._touched[record.id] = time.monotonic()
+            self._dormant.pop(record.id, None)
             session = self._sessions.get(record.id)
             if session is None:
                 check_event_log(self.store.dir(record.id))  # raises EventLogMissing
@@ -146,13 +165,70 @@ class SessionRegistry:
                     bonus_pool=self.bonus_pool,
                 )
                 self._sessions[record.id] = session
-                if self._releaser is None or not self._releaser.is_alive():
-                    self._closing.clear()
-                    self._releaser = threading.Thread(
-                        target=self._release_loop, name="session-release", daemon=True
-                    )
-                    self._releaser.start()
+                self._start_releaser()
             return session
+
+    def _start_releaser(self) -> None:
+        """The release thread, if it is not running (call with ``_lock`` held)."""
+        if self._releaser is None or not self._releaser.is_alive():
+            self._closing.clear()
+            self._releaser = threading.Thread(
+                target=self._release_loop, name="session-release", daemon=True
+            )
+            self._releaser.start()
+
+    def watch_unfinished(self) -> int:
+        """Every participant on disk with no live session whose log says they started and did
+        not finish becomes dormant (checked against the limits from now on); returns how many."""
+        found = 0
+        for record in self.store.list():
+            try:
+                phases = [e["phase"] for e in read_events(self.store.dir(record.id))
+                          if e.get("type") == "phase"]  # fmt: skip
+            except Exception:  # an unreadable log: verify reports it, nothing to wake here
+                continue
+            if phases and phases[-1] not in TERMINAL_PHASES:
+                with self._lock:
+                    if record.id not in self._sessions:
+                        self._dormant.setdefault(record.id, 0.0)
+                        found += 1
+        if found:
+            with self._lock:
+                self._start_releaser()
+        return found
+
+    def wake_past_limits(self, now: float | None = None) -> list[str]:
+        """Build the session of each dormant participant whose log is past the protocol's
+        limits (it records them as abandoned itself); returns their ids."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            due = [pid for pid, at in self._dormant.items() if at <= now]
+            for pid in due:
+                self._dormant[pid] = now + DORMANT_CHECK_S
+        woken = []
+        for pid in due:
+            record = self.store.load(pid)
+            if record is None or self.store.withdrawal(pid) is not None:
+                with self._lock:
+                    self._dormant.pop(pid, None)
+                continue
+            try:
+                past = idle_past_limits(read_events(self.store.dir(pid)), self._protocol_of(record))
+            except Exception:
+                log.exception("%s: could not check the limits of a participant away", pid)
+                past = False
+            if not past:
+                continue
+            with self._lock:
+                self._dormant.pop(pid, None)
+                self._woken.add(pid)
+            try:
+                if self.session_for(record).end_if_over_limits():
+                    log.info("%s: away past the protocol's limits: recorded as abandoned", pid)
+                woken.append(pid)
+            except Exception:  # abandoned or withdrawn meanwhile, a missing log: nothing to end
+                log.exception("%s: could not wake the session of a participant away", pid)
+        return woken
 
     def _protocol_of(self, record: ParticipantRecord) -> Protocol:
         """The protocol the participant was created under: a participant whose study changed
@@ -205,6 +281,9 @@ class SessionRegistry:
                     self.on_release(pid, session)
                 session.release(why)
                 log.info("%s: session released (%s)", pid, why)
+                if why == "unattended" and pid not in self._woken:
+                    with self._lock:
+                        self._dormant.setdefault(pid, now + DORMANT_CHECK_S)
             except Exception:  # the next get rebuilds it from disk all the same
                 log.exception("%s: release failed", pid)
             finally:
@@ -228,6 +307,7 @@ class SessionRegistry:
         while not self._closing.wait(_RELEASE_POLL_S):
             try:
                 self.release_due()
+                self.wake_past_limits()
             except Exception:  # never stop releasing because of one bad pass
                 log.exception("session release pass failed")
 

@@ -684,6 +684,12 @@ class Session:
                 if self._phase not in ENDED:
                     self.recorder.event("heartbeat", last_seen=self._seen_for_log())
 
+    def end_if_over_limits(self) -> bool:
+        """End the session as ABANDONED now if it is past the protocol's limits (the worker
+        checks once a second while idle; the registry asks at once when it wakes a session
+        for this); True if it is."""
+        return self._abandon_if_over()
+
     def _abandon_if_over(self) -> bool:
         """End the session as ABANDONED past ``max_break_s`` or ``max_session_s``; True if so."""
         with self._lock:

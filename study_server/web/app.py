@@ -735,6 +735,10 @@ class ServeConfig:
         )  # fmt: skip
         # Its imports take a second or two: not at the first participant's first episode end.
         threading.Thread(target=app.bonus_pool.start, name="bonus-child", daemon=True).start()
+        # Participants an earlier run left unfinished: ended as abandoned once past the limits.
+        threading.Thread(
+            target=app.registry.watch_unfinished, name="watch-unfinished", daemon=True
+        ).start()
         warning = exposure(self.host, self.base_url)
         if warning is not None:
             print(warning, flush=True)
