@@ -255,3 +255,24 @@ def test_sigkilled_writer_leaves_every_completed_event(tmp_path):
 def test_code_version_names_the_checkout():
     v = code_version()
     assert v and (len(v.removesuffix("-dirty")) == 40 or v[0].isdigit())
+
+
+def test_wrong_codes_do_not_reread_every_record(tmp_path, protocol):
+    """A code (wrong ones included: anyone can send them) costs a listing and a stat per
+    participant, not a parse of every participant.json (before: each one re-read them all); a
+    new participant, a damaged record and a restored one are each seen at the next code."""
+    store = ParticipantStore(tmp_path / "participants")
+    made = [store.create(protocol) for _ in range(20)]
+    assert store.by_token(made[5][1]).id == made[5][0].id
+    reads = store.record_reads
+    for i in range(100):
+        assert store.by_token(f"wrong-{i}") is None
+    assert store.record_reads == reads
+    record, token = store.create(protocol)
+    assert store.by_token(token).id == record.id  # a new folder: scanned again
+    path = store.dir(made[3][0].id) / "participant.json"
+    good = path.read_bytes()
+    path.write_bytes(good[:10])  # damaged in place
+    assert store.by_token(made[3][1]) is None
+    path.write_bytes(good)
+    assert store.by_token(made[3][1]).id == made[3][0].id

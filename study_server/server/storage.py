@@ -474,6 +474,11 @@ class ParticipantStore:
         self.root = Path(root)
         self._told: set[str] = set()  # problems already shown (problems()) or logged
         self._held = threading.local()  # this thread's depth in locked()
+        # by_token's last scan and the stat of every record it read: a code (a wrong one
+        # included) costs a listing and a stat per participant, not a parse of every record.
+        self._scanned: tuple[tuple, list[ParticipantRecord], list[FolderProblem]] | None = None
+        self._scan_lock = threading.Lock()
+        self.record_reads = 0  # participant.json files parsed (load), for the tests and bench
 
     def dir(self, pid: str) -> Path:
         if not PID_RE.match(pid):
@@ -597,6 +602,7 @@ class ParticipantStore:
         path = self.dir(pid) / RECORD
         if not path.is_file():
             return None
+        self.record_reads += 1
         try:
             rec = ParticipantRecord.from_json(json.loads(path.read_bytes()))
         except ValueError as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
@@ -660,7 +666,7 @@ class ParticipantStore:
         if not token:
             return None
         digest = hash_token(token)
-        records, problems = self.scan()
+        records, problems = self._scan_if_changed()
         for p in problems:  # the server's log names each folder left out, once
             if str(p) not in self._told:
                 self._told.add(str(p))
@@ -669,6 +675,26 @@ class ParticipantStore:
             if hmac.compare_digest(rec.token_sha256, digest):
                 return rec
         return None
+
+    def _scan_if_changed(self) -> tuple[list[ParticipantRecord], list[FolderProblem]]:
+        """``scan``, again only when a folder or a record changed since the last one (its
+        stamp: every participant folder's name and its record's inode, size and mtime)."""
+        stamp = []
+        for n in self._numbers():
+            path = self.root / f"P{n:03d}" / RECORD
+            try:
+                st = path.stat()
+                stamp.append((n, st.st_ino, st.st_size, st.st_mtime_ns))
+            except OSError:  # no record (yet, or any more): scan says what that means
+                stamp.append((n, None, None, None))
+        key = tuple(stamp)
+        with self._scan_lock:
+            if self._scanned is not None and self._scanned[0] == key:
+                return self._scanned[1], self._scanned[2]
+        records, problems = self.scan()
+        with self._scan_lock:
+            self._scanned = (key, records, problems)
+        return records, problems
 
     def events(self, pid: str) -> list[dict]:
         return read_jsonl(self.dir(pid) / EVENTS)[0]
