@@ -290,6 +290,20 @@ def test_the_cpp_forward_is_the_python_forward_bit_for_bit(nets):
         obs.mul_(0.5)
 
 
+def test_a_build_lock_left_by_a_killed_process_does_not_hang_the_next_load():
+    """torch's build lock is a file only its owner deletes: a server SIGKILLed while loading
+    the module (every load holds it for about a second) left one, and every later process
+    waited on it for ever, its sessions stuck loading their copilots. Now the next load goes."""
+    assert native.load() is not None  # built (conftest), so the child only loads
+    stale = Path(native.build_directory()) / "lock"
+    stale.touch()
+    code = "from study_server.copilot import native; assert native.load() is not None"
+    try:
+        subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    finally:
+        stale.unlink(missing_ok=True)
+
+
 def python_pass(learner: DQNLearner) -> DQNLearner:
     """The same learner on the Python pass (what runs where the C++ pass cannot be built)."""
     learner._native = None

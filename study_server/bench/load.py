@@ -14,7 +14,8 @@ Figures per N, all from the server's side:
   frame left the game loop, in ``transitions/*.npz`` and the aborted journals), p99 and the share
   over 25 ms; ``late`` is the game loop's own count (steps later than one period after their
   deadline) summed over the episodes that ended in the window;
-- ``server CPU`` (per cent of one core, over the window, every server process) and peak RSS.
+- ``server CPU`` (per cent of one core, over the window, every server process and child) and
+  peak RSS; ``pages' CPU``, the pages' own process, which shares the machine's cores.
 
 The last row is the most participants whose p99 interval stayed <= 25 ms (and at every smaller
 N). Options, as ``--extra`` key value pairs: ``load_n 1,4,8`` (the Ns), ``load_seconds 30``,
@@ -59,6 +60,7 @@ class LoadResult:
     episode_hz: list[float]  # per episode (or the part of it in the window)
     late: int
     cpu_percent: float
+    pages_cpu_percent: float  # the websocket pages' process, on the same cores
     rss_mb: float
     load: float
     frames: int  # frames the pages received in play
@@ -181,18 +183,22 @@ def run_load(tmp: Path, n: int, seconds: float, workers: int) -> LoadResult:
         for t in tokens:
             client_cmd.append(f"--token={t}")  # a token may begin with "-"
         client = subprocess.Popen(client_cmd, stdout=subprocess.PIPE, text=True)
+        pages = ProcessSampler(client.pid)
         t_start = t_end = None
-        cpu0 = 0.0
+        cpu0 = pages0 = pages1 = 0.0
         counts: list[dict] = []
         assert client.stdout is not None
         for line in client.stdout:
             msg = json.loads(line)
             if "all_playing" in msg:
                 t_start, cpu0 = float(msg["all_playing"]), sampler.cpu_seconds()
+                pages0 = pages.cpu_seconds()
                 sampler.peak_rss = 0  # the figure is the peak while everyone plays
             elif "end" in msg:
                 t_end, counts = float(msg["end"]), msg["participants"]
+                pages1 = pages.cpu_seconds()
         cpu1 = sampler.cpu_seconds()
+        pages.close()
         if client.wait(30) != 0 or t_start is None or t_end is None:
             raise RuntimeError(f"the websocket clients failed (exit {client.returncode})")
         load = os.getloadavg()[0]
@@ -223,6 +229,7 @@ def run_load(tmp: Path, n: int, seconds: float, workers: int) -> LoadResult:
         episode_hz=episode_hz,
         late=late,
         cpu_percent=100.0 * (cpu1 - cpu0) / (t_end - t_start),
+        pages_cpu_percent=100.0 * (pages1 - pages0) / (t_end - t_start),
         rss_mb=sampler.peak_rss / 2**20 if sampler is not None else float("nan"),
         load=load,
         frames=sum(int(c["frames"]) for c in counts),
@@ -244,6 +251,8 @@ def rows_for(r: LoadResult) -> list[Row]:
             f"{over:.1f} % > 25 ms; late steps {r.late}; goal p99 <= 25 ms"),
         Row("load", f"server CPU, {who}", "% of a core", r.cpu_percent, None,
             f"load average {r.load:.1f} on {os.cpu_count()} cores"),
+        Row("load", f"pages' CPU, {who}", "% of a core", r.pages_cpu_percent, None,
+            "the websocket pages' own process, on the same cores"),
         Row("load", f"server RSS, {who}", "MB", r.rss_mb, None,
             f"peak while all play; {r.frames} frames reached the pages"),
     ]  # fmt: skip

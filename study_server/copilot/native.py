@@ -26,9 +26,16 @@ closure.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 import threading
 import warnings
+
+try:
+    import fcntl
+except ImportError:  # not a POSIX system: no guard against a stale torch build lock
+    fcntl = None  # type: ignore[assignment]
 
 # The tensors the C++ update reads and writes besides the forward's layers (``_UpdatePass``
 # names them so); the C++ source below declares one reference per name, in this order.
@@ -201,18 +208,44 @@ def load():
         return _loaded
 
 
+NAME = "study_server_dqn_update"
+
+
+def build_directory() -> str:
+    """Where the module is built and cached: torch's default extension folder for this Python
+    (``TORCH_EXTENSIONS_DIR`` overrides its root), one folder per module name."""
+    from torch.utils.cpp_extension import get_default_build_root
+
+    tag = f"py{sys.version_info.major}{sys.version_info.minor}_cpu"
+    return os.path.join(get_default_build_root(), tag, NAME)
+
+
 def _build():
     if os.environ.get("STUDY_SERVER_NATIVE", "1") == "0":
         return None
     try:
         from torch.utils.cpp_extension import load_inline
 
-        module = load_inline(
-            name="study_server_dqn_update",
-            cpp_sources=[source()],
-            extra_cflags=["-O2"],
-            verbose=False,
-        )
+        folder = build_directory()
+        os.makedirs(folder, exist_ok=True)
+        # torch's own build lock is a file that only its owner deletes: a process killed while
+        # holding it (it does at every load, for the ~1 s ninja takes to check the build, and
+        # for a whole build) leaves it behind, and every later load_inline waits for it for ever
+        # (seen: a SIGKILLed server's left every new session stuck loading its copilot). Every
+        # load here first takes this fcntl lock, which the OS drops with its process; holding
+        # it, a torch lock file can only be stale, and is removed.
+        with open(folder + ".flock", "w") as held:
+            if fcntl is not None:
+                fcntl.flock(held, fcntl.LOCK_EX)
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(os.path.join(folder, "lock"))
+            module = load_inline(
+                name=NAME,
+                cpp_sources=[source()],
+                extra_cflags=["-O2"],
+                build_directory=folder,
+                verbose=False,
+            )
         return module
     except Exception as e:  # no compiler, no ninja, a failed build: the Python pass instead
         first = (str(e).strip().splitlines() or [type(e).__name__])[-1]
