@@ -151,7 +151,9 @@ def test_tab_closed_mid_episode_is_aborted_and_replayed(protocol, browser, tmp_p
         a = events_of(pdir, "episode_aborted")[0]
         assert a["episode_key"] == "b1e01a1" and a["reason"] == "detached"
         assert 0 < a["steps"] < 150  # stopped when the page went, not flown to the end
-        assert session.view().phase == "break"
+        # The event is written just before the session moves to the break (ci under load
+        # once read the phase in between).
+        wait_for(lambda: session.view().phase == "break", 10, "the break after the abort")
 
         page = browser.new_page()
         try:
