@@ -230,3 +230,26 @@ def test_a_page_showing_the_end_lets_its_session_go_and_a_reload_shows_it_again(
     assert [e["reason"] for e in events if e["type"] == "released"] == ["ended", "ended"]
     resumed = [e for e in events if e["type"] == "resumed"]
     assert [(e["phase"], e["recorded_phase"]) for e in resumed] == [("done", "done")]
+
+
+def test_a_participant_of_an_older_protocol_goes_on_with_its_copy_loaded_once(tmp_path, caplog):
+    """The study's protocol changed after a participant was created: their session runs their
+    own copy (sha256 checked), and rebuilding it (after a release, or to check a dormant log's
+    limits every few seconds) does not load and announce the copy again each time."""
+    old = load_protocol(smoke_protocol(tmp_path))
+    store = ParticipantStore(tmp_path / "participants")
+    record, token = store.create(old)
+    new = load_protocol(
+        smoke_protocol(tmp_path, **{"pause_s = 0.1": "pause_s = 0.2"}), allow_outside=True
+    )
+    assert new.sha256 != old.sha256
+    registry = SessionRegistry(store, new)
+    try:
+        with caplog.at_level("WARNING", logger="study_server.server.registry"):
+            for _ in range(3):
+                s = registry.get(token)
+                assert s.protocol.sha256 == record.protocol_sha256 == old.sha256
+                registry.drop(record.id)
+        assert caplog.text.count("was created under protocol") == 1
+    finally:
+        registry.close_all()

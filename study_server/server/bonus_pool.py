@@ -13,7 +13,7 @@ lower CPU priority (``NICE``), so the cores go to the game loops first and the s
 time they leave. What travels is the episode's bonus object before any call (its config and its
 seeded RNG: nothing computed yet), the terrain and the recorded snapshots; what comes back is
 the bonuses and the RNG's state after them. The same calls on the same states in the same order
-as ``Episode.settle_bonus`` makes in-process, so the same bits (``tests/test_bonus_pool.py``).
+as ``Episode.settle_bonus`` makes in-process, so the same bits (``tests/test_episode.py``).
 
 A child that died (killed, out of memory) or failed: that settle runs in-process instead, one
 warning line says why, and the next settle starts a new child. Nothing waits forever: a settle

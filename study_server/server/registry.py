@@ -98,6 +98,7 @@ class SessionRegistry:
         # (monotonic); woken ones are not woken again by this process (no release loop).
         self._dormant: dict[str, float] = {}
         self._woken: set[str] = set()
+        self._copies: dict[str, Protocol] = {}  # participant id -> their older protocol's copy
         # Acting is one 129-input forward and fine-tuning batch-32 updates: intra-op threads only
         # add synchronisation, and the cores are shared by every session's loop.
         torch.set_num_threads(1)
@@ -207,16 +208,21 @@ class SessionRegistry:
                 self._dormant[pid] = now + DORMANT_CHECK_S
         woken = []
         for pid in due:
-            record = self.store.load(pid)
+            try:
+                record = self.store.load(pid)
+            except ValueError:  # an unreadable record: left out everywhere (store.scan says so)
+                record = None
             if record is None or self.store.withdrawal(pid) is not None:
                 with self._lock:
                     self._dormant.pop(pid, None)
                 continue
             try:
                 past = idle_past_limits(read_events(self.store.dir(pid)), self._protocol_of(record))
-            except Exception:
-                log.exception("%s: could not check the limits of a participant away", pid)
-                past = False
+            except Exception as e:  # one line, then left alone (its link still opens as ever)
+                log.warning("%s: could not check the limits of a participant away: %s", pid, e)
+                with self._lock:
+                    self._dormant.pop(pid, None)
+                continue
             if not past:
                 continue
             with self._lock:
@@ -235,6 +241,10 @@ class SessionRegistry:
         protocol since (another file or an edit) goes on with the exact copy beside their data."""
         if record.protocol_sha256 == self.protocol.sha256:
             return self.protocol
+        # Not self._lock: session_for calls this holding it.
+        known = self._copies.get(record.id)
+        if known is not None and known.sha256 == record.protocol_sha256:
+            return known  # loaded and checked once (a session rebuilt, a dormant log read)
         copy = self.store.dir(record.id) / "protocol.toml"
         log.warning(
             "%s was created under protocol %s (%s), not %s: using %s",
@@ -245,6 +255,7 @@ class SessionRegistry:
         )
         if protocol.sha256 != record.protocol_sha256:
             raise ProtocolError(f"{copy}: sha256 does not match participant.json")
+        self._copies[record.id] = protocol  # one dict store: atomic under the GIL
         return protocol
 
     def live(self) -> list[Session]:

@@ -4,10 +4,11 @@ The world is the env's: x in [0, W = 20 m], y in [0, H = 13.33 m], drawn in vise
 (z = 0) and looked at from z = CAMERA_Z with a narrow field of view, which looks flat (viser
 1.1.1 has no orthographic camera). Terrain and flags are sent once per episode; each frame
 moves the lander by position / wxyz inside ``client.atomic()`` and then flushes. Its two legs
-(separate bodies in Box2D) are its children, posed in its frame and sent only when that pose
-changes (in flight their motors hold them still: touch-downs move them), and a flame's visibility
-is flipped only when it changes. Each message costs the server's viser thread its encoding and
-send for every page, so a frame of two messages instead of six is what lets one process serve
+(separate bodies in Box2D) are its children, posed in its frame and sent again only when that
+pose has moved past ``LEG_TOLERANCE_M`` / ``LEG_TOLERANCE_RAD`` (a leg jiggling against its
+joint's limit sends nothing; touch-downs and hard thrust move them), and a flame's visibility is
+flipped only when it changes. Each message costs the server's viser thread its encoding and send
+for every page, so a frame of about 2.5 messages instead of six is what lets one process serve
 more participants (``bench --sections load``).
 
 Nothing stops the lander from climbing above the view (holding Up takes it 30 m high, the view
@@ -189,8 +190,8 @@ class SceneRenderer:
         v, f = _fan([(x / SCALE, y / SCALE) for x, y in LANDER_POLY])
         self.lander = _mesh(scene, "/lander", v, f, LANDER, visible=False)
         leg_box = (2 * LEG_W / SCALE, 2 * LEG_H / SCALE, 0.05)
-        # Children of /lander, posed in its frame: in flight the joints' motors hold them at
-        # their limits, so a frame moves the body alone (two messages instead of six).
+        # Children of /lander, posed in its frame: most frames move the body alone (its two
+        # messages), a leg only once it has moved past the tolerances.
         self.legs = [_box(scene, f"/lander/leg{i}", LEG, leg_box) for i in (0, 1)]
         self._leg_rel: list[tuple[float, float, float] | None] = [None, None]
         # Children of /lander: they move with it, only their visibility ever changes.
