@@ -104,10 +104,9 @@ def test_a_followed_session_is_kept_and_a_left_one_released_between_episodes(tmp
     assert types[released + 1 :] == []
 
 
-def test_a_break_let_go_keeps_counting_against_the_break_limit(tmp_path):
-    """Released mid-break, the break goes on while the participant is away: reopened past
-    ``max_break_s``, the session is abandoned with the whole break's length, as a session kept
-    live would have been (a fresh break would give the participant the limit again)."""
+def _let_go_mid_break(tmp_path):
+    """A participant at their first break (``max_break_s`` 3) whose page left, their session
+    released: (store, record, token, registry); the caller closes the registry."""
     protocol = load_protocol(
         smoke_protocol(tmp_path, **{"pause_s = 0.1": "pause_s = 0.1\nmax_break_s = 3"})
     )
@@ -122,6 +121,18 @@ def test_a_break_let_go_keeps_counting_against_the_break_limit(tmp_path):
         wait_for(s, lambda v: v.can_start)
         unsubscribe()
         until(lambda: registry.live() == [], what="the release")
+    except BaseException:
+        registry.close_all()
+        raise
+    return store, record, token, registry
+
+
+def test_a_break_let_go_keeps_counting_against_the_break_limit(tmp_path):
+    """Released mid-break, the break goes on while the participant is away: reopened past
+    ``max_break_s``, the session is abandoned with the whole break's length, as a session kept
+    live would have been (a fresh break would give the participant the limit again)."""
+    store, record, token, registry = _let_go_mid_break(tmp_path)
+    try:
         time.sleep(8.0)  # away longer than the limit
         s = registry.get(token)
         s.add_listener(lambda kind, payload: None)  # the page, back
@@ -137,20 +148,8 @@ def test_a_break_let_go_and_never_reopened_is_recorded_as_abandoned(tmp_path):
     """Released mid-break and never opened again (before: unfinished in the log for ever), the
     participant is recorded as abandoned once the break passes ``max_break_s``, with the whole
     break's length, and the session so built is let go again."""
-    protocol = load_protocol(
-        smoke_protocol(tmp_path, **{"pause_s = 0.1": "pause_s = 0.1\nmax_break_s = 3"})
-    )
-    store = ParticipantStore(tmp_path / "participants")
-    record, token = store.create(protocol)
-    registry = SessionRegistry(store, protocol, release_after_s=0.2)  # the real clock
+    store, record, token, registry = _let_go_mid_break(tmp_path)
     try:
-        s = registry.get(token)
-        unsubscribe = s.add_listener(lambda kind, payload: None)
-        s.accept_consent()
-        s.finish_instructions()
-        wait_for(s, lambda v: v.can_start)
-        unsubscribe()
-        until(lambda: registry.live() == [], what="the release")
         pdir = store.dir(record.id)
         until(lambda: any(e["type"] == "abandoned" for e in read_events(pdir)), 40,
               "the abandoned event")  # fmt: skip

@@ -60,7 +60,9 @@ def _child_init(parent: int) -> None:
 
 def _exit_with(parent: int) -> None:
     """A serving process killed outright (SIGKILL, out of memory) cannot close its pool: the
-    child, reparented, notices within a second and exits instead of idling on forever."""
+    child, reparented, notices within a second and exits instead of idling on forever. (Not
+    PR_SET_PDEATHSIG, as ``web/workers.py`` gives its workers: it fires when the *thread* that
+    started the child ends, and here that is whichever session's worker settled first.)"""
     while os.getppid() == parent:
         time.sleep(1.0)
     os._exit(0)

@@ -16,7 +16,8 @@ A participant let go unfinished (released mid-break, or left so by a server that
 page never comes back would otherwise stay unfinished in the log for ever: nothing live checks
 their limits. The registry keeps them as dormant (``watch_unfinished`` finds those of earlier
 runs, ``serve`` calls it at start) and reads a dormant log every ``DORMANT_CHECK_S``; once
-``idle.idle_past_limits`` says a live session would have ended them, it builds their session,
+``store.assignment_status`` calls them idle (``idle.idle_past_limits``: a live session would
+have ended them), it builds their session,
 which resumes, finds the limit passed and records them as abandoned with the whole break's or
 session's length (as it would have live), and is let go as ended.
 """
@@ -34,11 +35,10 @@ import torch
 from study_server.copilot import native
 from study_server.server.bonus_pool import BonusPool
 from study_server.server.game_loop import Clock, KeySource, RealClock
-from study_server.server.idle import idle_past_limits
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
-from study_server.server.recorder import read_events
 from study_server.server.session import ENDED, Phase, Session
 from study_server.server.storage import (
+    NOT_IN_PROGRESS,
     ParticipantAbandoned,
     ParticipantRecord,
     ParticipantScreenedOut,
@@ -57,7 +57,6 @@ RELEASE_AFTER_S = 120.0
 ENDED_GRACE_S = 5.0
 _RELEASE_POLL_S = 1.0
 DORMANT_CHECK_S = 10.0  # how often a dormant participant's log is read (see the docstring)
-TERMINAL_PHASES = frozenset(p.value for p in (Phase.DONE, *ENDED))
 
 
 class SessionRegistry:
@@ -184,11 +183,10 @@ class SessionRegistry:
         found = 0
         for record in self.store.list():
             try:
-                phases = [e["phase"] for e in read_events(self.store.dir(record.id))
-                          if e.get("type") == "phase"]  # fmt: skip
+                status = self.store.status(record.id)
             except Exception:  # an unreadable log: verify reports it, nothing to wake here
                 continue
-            if phases and phases[-1] not in TERMINAL_PHASES:
+            if status != "new" and status not in NOT_IN_PROGRESS:
                 with self._lock:
                     if record.id not in self._sessions:
                         self._dormant.setdefault(record.id, 0.0)
@@ -210,20 +208,16 @@ class SessionRegistry:
         for pid in due:
             try:
                 record = self.store.load(pid)
-            except ValueError:  # an unreadable record: left out everywhere (store.scan says so)
-                record = None
-            if record is None or self.store.withdrawal(pid) is not None:
-                with self._lock:
-                    self._dormant.pop(pid, None)
-                continue
-            try:
-                past = idle_past_limits(read_events(self.store.dir(pid)), self._protocol_of(record))
+                status = None if record is None else (
+                    self.store.assignment_status(pid, self._protocol_of(record))
+                )  # fmt: skip
             except Exception as e:  # one line, then left alone (its link still opens as ever)
                 log.warning("%s: could not check the limits of a participant away: %s", pid, e)
-                with self._lock:
-                    self._dormant.pop(pid, None)
-                continue
-            if not past:
+                status = None
+            if status != "idle":  # still within the limits, or ended (withdrawn, ...) meanwhile
+                if status is None or status in NOT_IN_PROGRESS:
+                    with self._lock:
+                        self._dormant.pop(pid, None)
                 continue
             with self._lock:
                 self._dormant.pop(pid, None)
