@@ -234,6 +234,22 @@ def test_monitor_shows_the_table_and_the_game_live(protocol, page, tmp_path):
             monitor.stop()
 
 
+class _Hovering:
+    """The full pilot, with the main engine forced on whenever the lander sinks below the pad's
+    height + 0.4: it never lands, so the episode is still in flight when the test looks (a full
+    pilot alone landed before the watch view was drawn on a loaded CI machine)."""
+
+    def __init__(self, pilot):
+        self.pilot = pilot
+
+    def reset(self, seed=None, keep_memory=False):
+        self.pilot.reset(seed)
+
+    def act(self, obs):
+        a = int(self.pilot.act(obs))
+        return a % 3 + 3 if obs[1] < 0.4 and obs[3] < 0 else a
+
+
 @pytest.mark.browser
 def test_screenshots_of_the_monitor(protocol, browser, tmp_path, screenshot):
     """The table with a participant's row while a bot plays, then the watch view (the link's
@@ -248,7 +264,8 @@ def test_screenshots_of_the_monitor(protocol, browser, tmp_path, screenshot):
     with running_app(longer, data) as app:
         monitor = MonitorApp(app.registry, port=0, refresh_s=0.3)
         stop = threading.Event()
-        session = app.registry.get(token, keys=PilotKeys(make_pilot("full", FULL_PILOT, 0)))
+        keys = PilotKeys(_Hovering(make_pilot("full", FULL_PILOT, 0)))
+        session = app.registry.get(token, keys=keys)
         bot = threading.Thread(
             target=drive, args=(session, np.random.default_rng(0), 120, stop), daemon=True
         )
