@@ -14,6 +14,7 @@ from scipy import special
 
 from study_server.analysis.stats import (
     Alpha,
+    PairedInterval,
     PairedTTest,
     _item_matrix,
     _paired,
@@ -40,6 +41,25 @@ def paired_ttest_textbook(a: Sequence[float], b: Sequence[float]) -> PairedTTest
     df = n - 1
     p = float(special.betainc(df / 2.0, 0.5, df / (df + t * t)))
     return PairedTTest(int(n), mean, sd, t, int(df), p, "")
+
+
+def paired_interval_textbook(
+    a: Sequence[float], b: Sequence[float], level: float = 0.95
+) -> PairedInterval:
+    """The same interval from the formula, its t quantile found by bisection on the two-sided
+    tail P(|T| >= t) = I_{df / (df + t^2)}(df / 2, 1 / 2) (no t-distribution code shared)."""
+    d = _paired(a, b)
+    n = d.size
+    mean = math.fsum(d) / n
+    sd = math.sqrt(math.fsum((v - mean) ** 2 for v in d) / (n - 1))
+    df = n - 1
+    lo, hi = 0.0, 1e3
+    for _ in range(200):
+        mid = (lo + hi) / 2.0
+        tail = float(special.betainc(df / 2.0, 0.5, df / (df + mid * mid)))
+        lo, hi = (mid, hi) if tail > 1.0 - level else (lo, mid)
+    half = (lo + hi) / 2.0 * sd / math.sqrt(n)
+    return PairedInterval(int(n), mean, mean - half, mean + half, level, "")
 
 
 def cronbach_alpha_textbook(items: Sequence[Sequence[float]]) -> Alpha:

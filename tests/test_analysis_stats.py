@@ -7,13 +7,14 @@ import math
 import numpy as np
 import pytest
 from scipy import stats
-from stat_oracles import cronbach_alpha_textbook, paired_ttest_textbook
+from stat_oracles import cronbach_alpha_textbook, paired_interval_textbook, paired_ttest_textbook
 
 from study_server.analysis.stats import (
     bonferroni,
     cronbach_alpha,
     fmt,
     fmt_p,
+    paired_interval,
     paired_ttest,
     summarize,
 )
@@ -39,6 +40,29 @@ def test_paired_ttest_agrees_with_scipy_and_formula(seed, n, effect):
     d = a - b
     assert abs(book.mean_diff - d.mean()) < TOL
     assert abs(book.sd_diff - d.std(ddof=1)) < TOL
+
+
+@pytest.mark.parametrize("seed,n,level", [(0, 6, 0.95), (1, 4, 0.95), (2, 20, 0.9)])
+def test_paired_interval_agrees_with_the_formula(seed, n, level):
+    a, b = _pairs(seed, n, 0.1)
+    ours, book = paired_interval(a, b, level), paired_interval_textbook(a, b, level)
+    assert ours.note == "" and ours.n == n
+    for x, y in ((ours.mean_diff, book.mean_diff), (ours.low, book.low), (ours.high, book.high)):
+        assert abs(x - y) < TOL
+    # The interval excludes 0 exactly when the paired t-test's p is below 1 - level.
+    assert (ours.low > 0 or ours.high < 0) == (paired_ttest(a, b).p < 1 - level)
+
+
+def test_paired_interval_hand_computed_and_undefined():
+    # d = (1, 2, 3): mean 2, sd 1, half-width t_{0.975, 2} / sqrt 3 = 4.302653 / 1.732051.
+    iv = paired_interval([2, 4, 6], [1, 2, 3])
+    assert abs(iv.low - (2 - 2.4841377)) < 1e-6 and abs(iv.high - (2 + 2.4841377)) < 1e-6
+    same = paired_interval([2, 3], [1, 2])
+    assert (same.low, same.high, same.note) == (1.0, 1.0, "n/a: all paired differences are equal")
+    one = paired_interval([2], [1])
+    assert one.low is None and one.note.startswith("n/a: n = 1")
+    with pytest.raises(ValueError, match="level"):
+        paired_interval([1, 2], [0, 0], level=95)
 
 
 def test_paired_ttest_hand_computed():

@@ -1,4 +1,5 @@
-"""Statistics of the paper's user study: paired t-test, Bonferroni, Cronbach's alpha, mode.
+"""Statistics of the paper's user study: paired t-test and interval, Bonferroni, Cronbach's alpha,
+mode.
 
 Every function takes plain sequences and returns a small frozen result whose fields are either
 numbers or ``None`` with a ``note`` saying why the number is undefined (n < 2, zero variance):
@@ -69,6 +70,34 @@ def paired_ttest(a: Sequence[float], b: Sequence[float]) -> PairedTTest:
         p=float(res.pvalue),
         note="",
     )
+
+
+@dataclass(frozen=True)
+class PairedInterval:
+    """The mean of the paired differences ``a - b`` with its t confidence interval."""
+
+    n: int
+    mean_diff: float | None
+    low: float | None
+    high: float | None
+    level: float
+    note: str  # "" when every number is defined, else why not
+
+
+def paired_interval(a: Sequence[float], b: Sequence[float], level: float = 0.95) -> PairedInterval:
+    """mean(d) +/- t_{(1 + level) / 2, n - 1} * sd(d) / sqrt(n), d = a - b (Student's t)."""
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    d = _paired(a, b)
+    bad = _undefined(d)
+    if bad is not None:
+        mean = bad.mean_diff
+        if bad.sd_diff == 0.0:  # every difference the same: the interval is that point
+            return PairedInterval(bad.n, mean, mean, mean, level, bad.note)
+        return PairedInterval(bad.n, mean, None, None, level, bad.note)
+    n, mean, sd = int(d.size), float(d.mean()), float(d.std(ddof=1))
+    half = float(stats.t.ppf((1.0 + level) / 2.0, n - 1)) * sd / math.sqrt(n)
+    return PairedInterval(n, mean, mean - half, mean + half, level, "")
 
 
 def bonferroni(p: float | None, m: int) -> float | None:

@@ -1,0 +1,326 @@
+"""The original code versus the fix (issue 14): what the original's switches do to the paper's
+simulation results, paired on seed, from `study-server simulate` runs.
+
+    .venv/bin/python analysis/original_vs_fixed.py --out docs/results/original-vs-fixed.md \
+        docs/results/original-noisy-shadow.csv docs/results/original-noisy-in_place_original.csv \
+        docs/results/original-noisy-in_place_contacts_restored.csv ...
+
+Each CSV is one simulate run (the grid's commands: `analysis/sweeps/original.toml`); its run
+record's `original` names its switches (`OriginalModes`), and one pilot's runs must share their
+seeds. The no-emp copilots of the rollout modes are the same trainings (no bonus, no rollouts),
+which the script checks by checkpoint sha256. Two outcomes per copilot, side by side:
+
+- evaluation: `success_pct` of its frozen evaluation episodes with the run's switches (no
+  bonus is computed there, so a success is a landing: `landing_pct`);
+- training: its last 100 training episodes, success as the original counted it (the contact
+  flags the in-place rollouts may have left) and true landings (the env's own rule on the
+  contacts its physics made), from the manifest (`train_success_last_100`,
+  `train_landing_last_100`).
+
+Every contrast is a mean of per-seed differences in percentage points with its 95 % Student t
+interval (`study_server.analysis.stats.paired_interval`). The copilots' manifests are read beside
+their checkpoints or, in a clone without the checkpoints, from `--manifests` (default: the
+`original-copilots/` folder beside `--out`), for the trainings' wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from study_server.analysis.simulation import (
+    SimulationRow,
+    SimulationRun,
+    mean_sd,
+    mean_sd_text,
+    read_rows,
+    run_path,
+)
+from study_server.analysis.stats import PairedInterval, paired_interval
+from study_server.original_modes import ROLLOUTS, OriginalModes
+from study_server.provenance import atomic_write_bytes
+
+REPO = Path(__file__).resolve().parent.parent
+LEVEL = 0.95
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One simulate run: its switches, and its rows by condition and seed."""
+
+    modes: OriginalModes
+    path: Path
+    run: SimulationRun
+    rows: dict[str, dict[int, SimulationRow]]
+
+    @property
+    def label(self) -> str:
+        return self.modes.label()
+
+    def order(self) -> tuple:
+        m = self.modes
+        return (m.pilot_queries_per_step, ROLLOUTS.index(m.rollouts), m.timeouts, m.history_reset)
+
+
+def load_arm(path: Path) -> tuple[str, Arm]:
+    """``(pilot, arm)`` of one simulate CSV and its run record."""
+    run = SimulationRun.read(run_path(path))
+    rows: dict[str, dict[int, SimulationRow]] = {}
+    pilots = set()
+    for r in read_rows(path):
+        if r.condition in ("noemp", "emp") and r.train_pilot is None:
+            rows.setdefault(r.condition, {})[r.seed] = r
+            pilots.add(r.pilot)
+    if len(pilots) != 1 or rows.keys() != {"noemp", "emp"}:
+        raise SystemExit(f"{path}: need noemp and emp rows of one pilot, got {sorted(pilots)}")
+    if sorted(rows["noemp"]) != sorted(rows["emp"]):
+        raise SystemExit(f"{path}: its emp and noemp seeds differ")
+    return pilots.pop(), Arm(OriginalModes(**(run.original or {})), path, run, rows)
+
+
+def _pct(value: float | None) -> float:
+    return float("nan") if value is None else 100.0 * value
+
+
+MEASURES = {
+    # name: (what it is, the row's value in %)
+    "eval": ("evaluation success %", lambda r: r.success_pct),
+    "counted": ("training success % as counted", lambda r: _pct(r.train_success_last_100)),
+    "landed": ("training true landings %", lambda r: _pct(r.train_landing_last_100)),
+}
+
+
+def _values(arm: Arm, condition: str, measure: str, seeds: list[int]) -> np.ndarray:
+    get = MEASURES[measure][1]
+    return np.array([get(arm.rows[condition][s]) for s in seeds], dtype=np.float64)
+
+
+def _interval(iv: PairedInterval) -> str:
+    if iv.mean_diff is None:
+        return iv.note
+    if iv.low is None:
+        return f"{iv.mean_diff:+.1f} ({iv.note})"
+    if iv.note:  # every seed's difference the same
+        return f"{iv.mean_diff:+.1f} (every seed)"
+    return f"{iv.mean_diff:+.1f} ({iv.low:+.1f} to {iv.high:+.1f})"
+
+
+@dataclass(frozen=True)
+class Contrast:
+    name: str
+    """What the difference measures."""
+    a: tuple[OriginalModes, str]
+    b: tuple[OriginalModes, str]
+
+
+CLEAN = OriginalModes()
+IN_PLACE = OriginalModes(rollouts="in_place_original")
+RESTORED = OriginalModes(rollouts="in_place_contacts_restored")
+Q2 = OriginalModes(pilot_queries_per_step=2)
+
+CONTRASTS = (
+    Contrast("the original's emp effect: in-place rollouts' emp - no emp", (IN_PLACE, "emp"),
+             (CLEAN, "noemp")),
+    Contrast("the bonus on a clean game: shadow emp - no emp", (CLEAN, "emp"), (CLEAN, "noemp")),
+    Contrast("the perturbed game: in-place emp - shadow emp", (IN_PLACE, "emp"), (CLEAN, "emp")),
+    Contrast("of it, the stale contact flags: in-place emp - in-place, flags restored, emp",
+             (IN_PLACE, "emp"), (RESTORED, "emp")),
+    Contrast("of it, the rest: in-place, flags restored, emp - shadow emp", (RESTORED, "emp"),
+             (CLEAN, "emp")),
+    Contrast("the double query alone: q2 no emp - no emp", (Q2, "noemp"), (CLEAN, "noemp")),
+    Contrast("the bonus with the double query: q2 emp - q2 no emp", (Q2, "emp"), (Q2, "noemp")),
+)  # fmt: skip
+
+
+def _arms_by_modes(arms: list[Arm]) -> dict[OriginalModes, Arm]:
+    out: dict[OriginalModes, Arm] = {}
+    for arm in arms:
+        if arm.modes in out:
+            raise SystemExit(f"{arm.path} and {out[arm.modes].path}: the same switches twice")
+        out[arm.modes] = arm
+    return out
+
+
+def _check_shared_noemp(arms: list[Arm], seeds: list[int]) -> None:
+    """The rollout modes' no-emp copilots are one training per seed (no bonus, no rollouts)."""
+    q1 = [a for a in arms if a.modes.pilot_queries_per_step == 1]
+    for arm in q1[1:]:
+        for s in seeds:
+            if arm.rows["noemp"][s].checkpoint_sha256 != q1[0].rows["noemp"][s].checkpoint_sha256:
+                raise SystemExit(
+                    f"{arm.path}: its no-emp copilot of seed {s} is not {q1[0].path}'s (sha256)"
+                )
+
+
+def pilot_section(pilot: str, arms: list[Arm]) -> tuple[str, dict[str, PairedInterval]]:
+    """The pilot's tables, and its contrasts' evaluation intervals by name (for the summary)."""
+    arms = sorted(arms, key=Arm.order)
+    seeds = sorted(arms[0].rows["emp"])
+    for arm in arms[1:]:
+        if sorted(arm.rows["emp"]) != seeds:
+            raise SystemExit(f"{arm.path}: seeds {sorted(arm.rows['emp'])}, not {seeds}")
+    _check_shared_noemp(arms, seeds)
+    by_modes = _arms_by_modes(arms)
+    lines = [
+        f"## {pilot.capitalize()} ({len(seeds)} seeds: {', '.join(map(str, seeds))})",
+        "",
+        "Mean ± sd over seeds; the differences are per seed, mean (95 % interval), in points.",
+        "",
+        "| switches | no emp: eval % | emp: eval % | emp - no emp, eval | emp training: "
+        "counted % | emp training: landings % | counted - landings | run |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for arm in arms:
+        ev = {c: _values(arm, c, "eval", seeds) for c in ("noemp", "emp")}
+        counted = _values(arm, "emp", "counted", seeds)
+        landed = _values(arm, "emp", "landed", seeds)
+        lines.append(
+            f"| {arm.label} | {mean_sd_text(*mean_sd(ev['noemp']))} "
+            f"| {mean_sd_text(*mean_sd(ev['emp']))} "
+            f"| {_interval(paired_interval(ev['emp'], ev['noemp'], LEVEL))} "
+            f"| {mean_sd_text(*mean_sd(counted))} | {mean_sd_text(*mean_sd(landed))} "
+            f"| {_interval(paired_interval(counted, landed, LEVEL))} "
+            f"| `{_rel(arm.path)}` |"
+        )
+    lines += [
+        "",
+        "| contrast | evaluation | training, as counted | training, true landings |",
+        "|---|---|---|---|",
+    ]
+    found: dict[str, PairedInterval] = {}
+    for c in CONTRASTS:
+        if c.a[0] not in by_modes or c.b[0] not in by_modes:
+            continue
+        cells = []
+        for measure in MEASURES:
+            a = _values(by_modes[c.a[0]], c.a[1], measure, seeds)
+            b = _values(by_modes[c.b[0]], c.b[1], measure, seeds)
+            iv = paired_interval(a, b, LEVEL)
+            cells.append(_interval(iv))
+            if measure == "eval":
+                found[c.name] = iv
+        lines.append(f"| {c.name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n", found
+
+
+def _rel(path: Path) -> str:
+    path = path.resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
+def _manifest(row: SimulationRow, manifests: Path) -> dict:
+    beside = (REPO / row.checkpoint).with_suffix(".json")
+    committed = manifests / beside.name
+    for path in (beside, committed):
+        if path.exists():
+            return json.loads(path.read_text())
+    raise SystemExit(f"no manifest for {row.checkpoint} (looked at {beside}, {committed})")
+
+
+def scale(arms: list[Arm], manifests: Path) -> str:
+    """How much was trained and evaluated, and the wall time it took."""
+    copilots: dict[str, dict] = {}
+    for arm in arms:
+        for by_seed in arm.rows.values():
+            for r in by_seed.values():
+                copilots.setdefault(r.checkpoint_sha256, _manifest(r, manifests))
+    steps = sum(int(m["env_steps"]) for m in copilots.values())
+    train_h = sum(float(m["wall_seconds"]) for m in copilots.values()) / 3600
+    episodes = sorted({int(m["episodes_done"]) for m in copilots.values()})
+    eval_min = sum(a.run.wall_minutes for a in arms)
+    evals = sorted({a.run.eval_episodes for a in arms})
+    commits = sorted({str(m["code_version"]) for m in copilots.values()})
+    return (
+        f"{len(copilots)} copilots trained ({'/'.join(map(str, episodes))} episodes each, "
+        f"{steps:,} env steps in all, {train_h:.1f} h of training wall time summed over the "
+        f"trainings, which ran in parallel); {len(arms)} simulate runs "
+        f"({'/'.join(map(str, evals))} frozen evaluation episodes per cell, {eval_min:.0f} min). "
+        f"Trained at commit {', '.join(c[:12] for c in commits)}.\n"
+    )
+
+
+def conclusion(found: dict[str, dict[str, PairedInterval]]) -> str:
+    """One sentence per pilot from its contrasts' evaluation intervals (those it has)."""
+    out = []
+    for pilot, ivs in found.items():
+        parts = []
+        for name, what in (
+            (CONTRASTS[0].name, "the original's emp effect (in-place rollouts)"),
+            (CONTRASTS[1].name, "the bonus on a clean game"),
+            (CONTRASTS[2].name, "the perturbed game"),
+            (CONTRASTS[3].name, "the stale contact flags"),
+        ):
+            if name in ivs:
+                iv = ivs[name]
+                sign = (
+                    ""
+                    if iv.low is None
+                    else (
+                        " (interval excludes 0)" if iv.low > 0 or iv.high < 0 else " (includes 0)"
+                    )
+                )
+                parts.append(f"{what} {_interval(iv)}{sign}")
+        if parts:
+            out.append(
+                f"- {pilot.capitalize()}, evaluation success, points: " + "; ".join(parts) + "."
+            )
+    return "\n".join(out) + "\n"
+
+
+def page(csvs: list[Path], out: Path, manifests: Path) -> str:
+    """The Markdown file ``--out`` writes."""
+    by_pilot: dict[str, list[Arm]] = {}
+    for path in csvs:
+        pilot, arm = load_arm(path.resolve())
+        by_pilot.setdefault(pilot, []).append(arm)
+    sections, found = [], {}
+    for pilot in sorted(
+        by_pilot, key=lambda p: ("noisy", "laggy").index(p) if p in ("noisy", "laggy") else 2
+    ):
+        text, found[pilot] = pilot_section(pilot, by_pilot[pilot])
+        sections.append(text)
+    arms = [a for group in by_pilot.values() for a in group]
+    where = _rel(out)
+    command = (
+        f"python analysis/original_vs_fixed.py --out {where}"
+        + ("" if manifests == _default_manifests(out) else f" --manifests {_rel(manifests)}")
+        + " "
+        + " ".join(_rel(p) for p in csvs)
+    )
+    return (
+        "# The original code versus the fix\n\n"
+        "Each of the original code's behaviours (github.com/yuqingd/ave; `OriginalModes`, "
+        "`docs/paper.md` \"What the original code did differently\") switched back on alone, "
+        "copilots paired on seed with the clean ones. Evaluation: frozen episodes with the run's "
+        "switches (a success there is a true landing). Training: the emp copilots' last 100 "
+        "training episodes, success as the original counted it beside the true landings.\n\n"
+        "Scale: " + scale(arms, manifests) + "\n"
+        "## Summary\n\n" + conclusion(found) + "\n"
+        + "\n".join(sections)
+        + f"\nMade by `{command}`.\n"
+    )  # fmt: skip
+
+
+def _default_manifests(out: Path) -> Path:
+    return out.resolve().parent / "original-copilots"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("csv", type=Path, nargs="+", help="simulate CSVs, one per set of switches")
+    ap.add_argument("--out", type=Path, required=True, help="the Markdown page to write")
+    ap.add_argument("--manifests", type=Path, help="committed copilot manifests (default: "
+                    "original-copilots/ beside --out)")  # fmt: skip
+    args = ap.parse_args()
+    manifests = (args.manifests or _default_manifests(args.out)).resolve()
+    text = page(args.csv, args.out, manifests)
+    atomic_write_bytes(args.out, text.encode())
+    print(text, end="")
+
+
+if __name__ == "__main__":
+    main()

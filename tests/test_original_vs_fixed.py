@@ -1,0 +1,138 @@
+"""analysis/original_vs_fixed.py on simulate runs written by simulate's own writers: the contrasts
+are the per-seed differences of the right arms, with their t intervals, and bad inputs stop it
+with one line."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+from scipy import stats
+from test_session import REPO
+
+from study_server.analysis.simulation import SimulationRow, SimulationRun, csv_bytes, run_path
+from study_server.original_modes import OriginalModes
+
+SEEDS = [0, 1, 2, 3, 4, 5]
+ARMS = {
+    "shadow": OriginalModes(),
+    "in_place_original": OriginalModes(rollouts="in_place_original"),
+    "in_place_contacts_restored": OriginalModes(rollouts="in_place_contacts_restored"),
+}
+
+
+def _write_run(folder, name, modes, emp, noemp, counted, landed, noemp_sha):
+    rows = []
+    for i, s in enumerate(SEEDS):
+        for cond, success, sha in (("noemp", noemp[i], noemp_sha[i]), ("emp", emp[i], None)):
+            stem = f"{name}_{cond}_s{s}"
+            ckpt = f"runs/test/{stem}.pt"
+            sha = sha or f"{stem}-sha"
+            rows.append(SimulationRow(
+                pilot="noisy", condition=cond, seed=s, alpha=0.6, episodes=100,
+                success_pct=success, landing_pct=success, success_not_landing_pct=0.0,
+                train_success_last_100=counted[i] / 100 if cond == "emp" else 0.1,
+                train_landing_last_100=landed[i] / 100 if cond == "emp" else 0.1,
+                c_emp=0.001 if cond == "emp" else 0.0, checkpoint=ckpt, checkpoint_sha256=sha,
+                original=modes.label(),
+            ))  # fmt: skip
+            manifest = {"env_steps": 1000, "wall_seconds": 36.0, "episodes_done": 500,
+                        "code_version": "abcdef1234567890"}  # fmt: skip
+            (folder / "original-copilots" / f"{stem}.json").write_text(json.dumps(manifest))
+    csv_path = folder / f"original-noisy-{name}.csv"
+    csv_path.write_bytes(csv_bytes(rows))
+    run = SimulationRun(
+        command="study-server simulate", commit=None, dirty=None, wall_minutes=2.0,
+        full_pilot="checkpoints/full_pilot.pt", full_pilot_sha256=None, seeds=tuple(SEEDS),
+        seed_offset=0, eval_episodes=100, max_steps=1000, c_emp=0.001, estimator="pooled",
+        original=None if modes.is_clean else asdict(modes),
+    )  # fmt: skip
+    run_path(csv_path).write_bytes(run.json_bytes())
+    return csv_path
+
+
+def _runs(tmp_path, bad_noemp=False):
+    (tmp_path / "original-copilots").mkdir()
+    rng = np.random.default_rng(0)
+    noemp = rng.uniform(5, 15, size=6).round(1)
+    data, paths = {}, []
+    for k, (name, modes) in enumerate(ARMS.items()):
+        emp = (noemp + rng.normal(3 * k, 2, size=6)).round(1)
+        landed = rng.uniform(5, 20, size=6).round(1)
+        counted = (landed + (4 if name == "in_place_original" else 0)).round(1)
+        shas = [f"noemp_s{s}-sha" for s in SEEDS]
+        if bad_noemp and k == 2:
+            shas[3] = "another"
+        data[name] = (emp, counted, landed)
+        paths.append(_write_run(tmp_path, name, modes, emp, noemp, counted, landed, shas))
+    return paths, noemp, data
+
+
+def _script(tmp_path, paths):
+    out = tmp_path / "original-vs-fixed.md"
+    cmd = [sys.executable, "analysis/original_vs_fixed.py", "--out", str(out), *map(str, paths)]
+    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True), out
+
+
+def _interval(d):
+    half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
+    return f"{d.mean():+.1f} ({d.mean() - half:+.1f} to {d.mean() + half:+.1f})"
+
+
+def test_contrasts_are_the_paired_differences_of_their_arms(tmp_path):
+    paths, noemp, data = _runs(tmp_path)
+    done, out = _script(tmp_path, paths)
+    assert done.returncode == 0, done.stderr
+    page = out.read_text()
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in page.splitlines()}
+    perturbed = rows["the perturbed game: in-place emp - shadow emp"]
+    ev, counted, landed = perturbed.strip("| ").split(" | ")[1:]
+    assert ev == _interval(data["in_place_original"][0] - data["shadow"][0])
+    assert counted == _interval(data["in_place_original"][1] - data["shadow"][1])
+    assert landed == _interval(data["in_place_original"][2] - data["shadow"][2])
+    bonus = rows["the bonus on a clean game: shadow emp - no emp"].strip("| ").split(" | ")[1]
+    assert bonus == _interval(data["shadow"][0] - noemp)
+    # The in-place arm counts 4 points more successes than it landed, every seed.
+    arm = rows["rollouts=in_place_original"].strip("| ").split(" | ")
+    assert arm[6] == "+4.0 (every seed)"
+    # No double-query run given: its contrasts are left out, not shown empty.
+    assert "double query" not in page
+    assert "24 copilots trained" in page  # 6 shared no-emp + 3 x 6 emp
+    assert re.search(r"Made by `python analysis/original_vs_fixed.py --out \S+ ", page)
+    # The page is a function of its inputs: a second run writes the same bytes.
+    first = out.read_bytes()
+    assert _script(tmp_path, paths)[0].returncode == 0 and out.read_bytes() == first
+
+
+def test_different_noemp_copilots_across_rollout_modes_are_refused(tmp_path):
+    paths, _, _ = _runs(tmp_path, bad_noemp=True)
+    done, out = _script(tmp_path, paths)
+    assert done.returncode == 1 and not out.exists()
+    assert "no-emp copilot of seed 3 is not" in done.stderr.strip().splitlines()[-1]
+
+
+def test_the_same_switches_twice_are_refused(tmp_path):
+    paths, _, _ = _runs(tmp_path)
+    copy = tmp_path / "copy.csv"
+    copy.write_bytes(paths[0].read_bytes())
+    run_path(copy).write_bytes(run_path(paths[0]).read_bytes())
+    done, _ = _script(tmp_path, [*paths, copy])
+    assert done.returncode == 1 and "the same switches twice" in done.stderr
+
+
+@pytest.mark.parametrize("missing", ["run", "manifest"])
+def test_missing_inputs_say_which(tmp_path, missing):
+    paths, _, _ = _runs(tmp_path)
+    if missing == "run":
+        run_path(paths[1]).unlink()
+        want = "not a `study-server simulate` run record"
+    else:
+        next((tmp_path / "original-copilots").glob("shadow_emp_s0.json")).unlink()
+        want = "no manifest for runs/test/shadow_emp_s0.pt"
+    done, _ = _script(tmp_path, paths)
+    assert done.returncode == 1 and want in done.stderr.strip().splitlines()[-1]
