@@ -25,6 +25,7 @@ from study_server.copilot.sweep import (
     code_inputs,
     finished,
     plan,
+    resume_path,
     run_trainings,
     train_one,
     training_inputs,
@@ -163,6 +164,36 @@ def test_an_interrupted_sweep_goes_on_with_the_rest(tmp_path, full_pilot):
         m = manifests[t.key]
         assert (m["episodes_done"], m["config"]["c_emp"]) == (t.config.episodes, t.config.c_emp)
     assert {t.key: os.stat(t.path).st_mtime_ns for t in done} == stamps  # not retrained
+
+
+def test_a_sweep_training_stopped_mid_way_goes_on_from_its_resume_file(tmp_path, full_pilot):
+    """A worker's training saves its state beside its checkpoint; stopped after a save, the same
+    training goes on from it to the bytes of the training never stopped, and removes the file."""
+    import study_server.copilot.resume as resume
+
+    cfg = tiny(full_pilot, episodes=4, save_every=1, c_emp=0.001, learning_starts=50)
+    (t,) = plan([cfg], tmp_path / "out")
+    t.path.parent.mkdir(parents=True)
+    saved, calls = resume.save, []
+
+    def save_then_stop(*a, **k):
+        saved(*a, **k)
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    resume.save = save_then_stop
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train_one(t, quiet=True)
+    finally:
+        resume.save = saved
+    assert resume_path(t.path).exists()
+    result = train_one(t, quiet=True)
+    assert not resume_path(t.path).exists()
+    whole = alone(cfg, tmp_path / "alone.pt")
+    assert result.manifest["checkpoint_sha256"] == whole["checkpoint_sha256"]
+    assert result.manifest["episodes"] == whole["episodes"]
 
 
 def test_a_training_that_fails_does_not_stop_the_others(tmp_path, full_pilot):

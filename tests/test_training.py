@@ -202,3 +202,74 @@ def test_pretrain_keeps_the_best_evaluated_weights(tmp_path):
         assert long["checkpoint_sha256"] == short["checkpoint_sha256"]
     else:  # the later weights won: they differ from the 2-episode ones
         assert long["checkpoint_sha256"] != short["checkpoint_sha256"]
+
+
+@pytest.mark.parametrize(
+    "original",
+    [[], ["--original.rollouts", "in_place_original", "--original.no-history-reset"]],
+    ids=["clean", "in-place-keep-history"],
+)
+def test_a_killed_pretraining_goes_on_from_its_resume_file_bit_for_bit(tmp_path, original):
+    """SIGKILL a pretraining once it has saved its state, run the same command again: it goes on
+    from the save and ends with the checkpoint and episodes of the run never stopped (with the
+    bonus's RNG, the Laggy pilot's memory and the copilot's history carried over)."""
+    import signal
+    import time
+
+    def args(name: str) -> list[str]:
+        return [
+            "pretrain", "--pilot", "laggy", "--c-emp", "0.001", "--episodes", "10",
+            "--save-every", "2", "--eval-every", "3", "--eval-episodes", "2",
+            "--max-steps", "80", "--learning-starts", "40", "--seed", "3", "--quiet",
+            "--out", str(tmp_path / f"{name}.pt"), *original,
+        ]  # fmt: skip
+
+    _cli(*args("whole"))
+    state = tmp_path / "state.pt"
+    resumed = [*args("resumed"), "--resume-file", str(state)]
+    proc = subprocess.Popen([*CLI, *resumed], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 240
+    while not state.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(30)
+    assert state.exists(), "the run ended before its first save: nothing was resumed"
+    second = _cli(*resumed)
+    assert "going on from episode" in second.stdout
+    assert not state.exists()  # removed once the training ended
+    whole = json.loads((tmp_path / "whole.json").read_text())
+    again = json.loads((tmp_path / "resumed.json").read_text())
+    assert sha256_file(tmp_path / "resumed.pt") == sha256_file(tmp_path / "whole.pt")
+    assert again["episodes"] == whole["episodes"] and again["updates"] == whole["updates"]
+    assert again["selection"] == whole["selection"]
+
+
+def test_a_resume_file_of_other_settings_is_refused(tmp_path):
+    state = tmp_path / "state.pt"
+    common = ["pretrain", "--pilot", "laggy", "--c-emp", "0", "--episodes", "4", "--save-every",
+              "2", "--max-steps", "60", "--learning-starts", "30", "--quiet",
+              "--resume-file", str(state)]  # fmt: skip
+    cfg = PretrainConfig(
+        pilot="laggy", c_emp=0.0, episodes=4, save_every=2, max_steps=60, learning_starts=30,
+        seed=1, quiet=True, out=str(tmp_path / "a.pt"), resume_file=str(state),
+    )  # fmt: skip
+    # Keep the state of episode 2: stop the run right after its save.
+    import study_server.copilot.resume as resume
+
+    saved = resume.save
+
+    def save_then_stop(*a, **k):
+        saved(*a, **k)
+        raise KeyboardInterrupt
+
+    resume.save = save_then_stop
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            cfg.train(write=False)
+    finally:
+        resume.save = saved
+    assert state.exists()
+    out = subprocess.run([*CLI, *common, "--seed", "2", "--out", str(tmp_path / "b.pt")],
+                         capture_output=True, text=True, timeout=240)  # fmt: skip
+    assert out.returncode == 1 and "written by a training with other settings" in out.stderr
+    assert "Traceback" not in out.stderr and state.exists()

@@ -15,7 +15,10 @@ checkpoint goes to ``<dir>/<stem>-<key[:12]>.pt``, with ``pretrain``'s manifest 
   by its key and used where it is;
 - an interrupted sweep goes on where it stopped: the finished trainings are found, anything else
   at a path (killed before its manifest was written, a manifest of other inputs, a checkpoint
-  that is not the one its manifest names) is trained again and overwritten.
+  that is not the one its manifest names) is trained again and overwritten;
+- a training killed mid-way goes on from its last save: each worker trains with
+  ``resume_file`` = ``<stem>-<key[:12]>.resume.pt`` beside the checkpoint (the whole state every
+  ``save_every`` episodes, ``copilot.resume``; removed when the training ends).
 
 A dirty tree: the key holds the source's sha256 beside the commit, so trainings made with
 uncommitted edits to ``study_server/`` are cached under exactly that code, any further edit trains
@@ -67,7 +70,7 @@ from study_server.provenance import (
 )
 
 # PretrainConfig fields that do not change what is trained (full_pilot enters by its sha256).
-NOT_IN_KEY = ("out", "quiet", "save_every", "full_pilot")
+NOT_IN_KEY = ("out", "quiet", "save_every", "full_pilot", "resume_file")
 # The bonus's settings (PretrainConfig.control): without a bonus (c_emp = 0) they change nothing,
 # so the no-emp copilot of runs that differ only in them is one training.
 BONUS_FIELDS = ("estimator", "n_rollouts", "horizon", "settled_velocity_iterations")
@@ -219,6 +222,11 @@ def finished(t: Training) -> dict | None:
     return manifest if ok and manifest.get("checkpoint_sha256") == digest else None
 
 
+def resume_path(checkpoint: Path) -> Path:
+    """Where a sweep's training saves its state while it runs: ``<stem>.resume.pt`` beside it."""
+    return checkpoint.with_name(checkpoint.stem + ".resume.pt")
+
+
 def train_one(t: Training, quiet: bool = False) -> TrainingResult:
     """Train ``t`` here (in a worker or this process) and return its files' content."""
     set_threads()
@@ -231,6 +239,8 @@ def train_one(t: Training, quiet: bool = False) -> TrainingResult:
                 f"{value} here, {want[what]} in the key); run the same commit everywhere"
             )
     cfg = replace(t.config, quiet=True) if quiet else t.config
+    if cfg.resume_file is None:  # a worker killed mid-training goes on from its last save
+        cfg = replace(cfg, resume_file=str(resume_path(t.path)))
     copilot, manifest = cfg.train(write=False)
     data = qnet_bytes(copilot.learner.q)
     if sha256_bytes(data) != manifest["checkpoint_sha256"]:

@@ -6,13 +6,16 @@ from __future__ import annotations
 
 import copy
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from study_server.copilot import resume
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import command_line, manifest_path, save_qnet
 from study_server.copilot.dqn import DQNConfig, DQNLearner
@@ -325,6 +328,11 @@ class PretrainConfig:
     physics everywhere, as the copilots made before this option were trained)."""
     save_every: int = 50
     """Also write the checkpoint and manifest every this many episodes (a killed run keeps them)."""
+    resume_file: str | None = None
+    """Also save the training's whole state here every --save-every episodes, and go on from it
+    when it is there at the start (a killed run then loses at most --save-every episodes; the
+    result is bit for bit the uninterrupted run's); removed when the training ends. A file of
+    other settings or code is refused."""
     eval_every: int = 0
     """Every this many episodes, a frozen greedy evaluation with the same pilot; the best
     evaluated weights are the ones written at the end (0 = keep the last weights). Plain DQN
@@ -368,13 +376,21 @@ class PretrainConfig:
         env = AveLunarLander(solo=False, max_steps=self.original.step_limit(self.max_steps))
         episodes: list[dict] = []
         total_steps = 0
-        bar = tqdm(
-            range(self.episodes), desc=f"pretrain {self.pilot} c_emp={self.c_emp}",
-            mininterval=2.0, disable=self.quiet,
-        )  # fmt: skip
         manifest: dict = {}
         selection: list[dict] = []
         best: tuple[float, int, dict] | None = None  # (success, episodes trained, weights)
+        key = resume.fingerprint(self._resume_config()) if self.resume_file else ""
+        loop = self.resume_file and resume.load(self.resume_file, key, copilot, pilot, bonus)
+        first = 0
+        if loop:
+            episodes, total_steps = loop["episodes"], loop["total_steps"]
+            selection, best, first = loop["selection"], loop["best"], loop["next_episode"]
+            t_start = time.time() - loop["elapsed"]
+            print(f"{self.resume_file}: going on from episode {first}", flush=True)
+        bar = tqdm(
+            range(first, self.episodes), desc=f"pretrain {self.pilot} c_emp={self.c_emp}",
+            mininterval=2.0, disable=self.quiet, initial=first, total=self.episodes,
+        )  # fmt: skip
         for ep in bar:
             rec = run_copilot_episode(
                 env, pilot, copilot, spec,
@@ -410,12 +426,37 @@ class PretrainConfig:
                 manifest = self._manifest(pilot, copilot, episodes, total_steps, t_start, last)
                 manifest["selection"] = self._selection(selection, best)
                 copilot.save(self.out, manifest)
+            if self.resume_file and not last and (ep + 1) % self.save_every == 0:
+                state = {
+                    "next_episode": ep + 1, "episodes": episodes, "total_steps": total_steps,
+                    "selection": selection, "best": best, "elapsed": time.time() - t_start,
+                }  # fmt: skip
+                self._save_resume(key, state, copilot, pilot, bonus)
             if last:
                 break
+        if self.resume_file:
+            Path(self.resume_file).unlink(missing_ok=True)
         manifest = self._manifest(pilot, copilot, episodes, total_steps, t_start, True)
         manifest["selection"] = self._selection(selection, best)
         manifest["checkpoint_sha256"] = copilot.sha256
         return copilot, manifest
+
+    def _resume_config(self) -> dict:
+        """What a resume file must have been written with: every setting but where it writes."""
+        skip = ("out", "quiet", "save_every", "resume_file")
+        return {k: v for k, v in asdict(self).items() if k not in skip}
+
+    def _save_resume(self, key: str, state: dict, copilot, pilot, bonus) -> None:
+        # Saving is what lets a killed run go on; failing to save must not stop the run itself.
+        try:
+            resume.save(self.resume_file, key, state, copilot, pilot, bonus)
+        except Exception as e:
+            warnings.warn(
+                f"{self.resume_file}: cannot save the training's state ({e}); a killed run "
+                "will start over",
+                RuntimeWarning,
+                stacklevel=2,
+            )
 
     def _selection(self, selection: list[dict], best) -> dict:
         """What the manifest says about checkpoint selection."""
