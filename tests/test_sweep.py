@@ -247,6 +247,8 @@ def test_the_committed_example_grid_and_one_line_errors_for_careless_ones(tmp_pa
         "g: base.quiet: not a grid setting (sweep trainings are always quiet)": {
             "base": {"quiet": False}
         },
+        "g: base.resume_file: not a grid setting (each training saves its state beside its "
+        "checkpoint; save_every: how often)": {"base": {"resume_file": "x.pt"}},
         "g: base.episodes: must be an integer, got a boolean True": {"base": {"episodes": True}},
         "g: trainings: unknown table (allowed: base, grid)": {"trainings": {}},
         "g: base: must be a table, got an integer 1": {"base": 1},

@@ -17,7 +17,8 @@ against the field's type (a Literal's choices, integer, number, string, boolean)
 numbers with a natural range, that range. A key stands in ``[base]`` or in ``[grid]``, not both.
 Trainings come in product order, the last ``[grid]`` key varying fastest. Relative paths
 (``full_pilot``) are relative to the current directory, as on the command line. ``out``,
-``quiet`` and ``save_every`` belong to the sweep, not to the file (see ``NOT_IN_GRID``).
+``quiet`` and ``resume_file`` belong to the sweep, not to the file (see ``NOT_IN_GRID``);
+``save_every`` is how often each training saves its state to go on from if killed.
 
 Every problem is one line naming the file and the key, e.g.
 ``sweep.toml: grid.seed: item 2 must be an integer, got a string 'x'``.
@@ -40,7 +41,7 @@ from study_server.copilot.train import PretrainConfig
 NOT_IN_GRID = {
     "out": "the sweep names each checkpoint itself, under --out",
     "quiet": "sweep trainings are always quiet",
-    "save_every": "a sweep writes each checkpoint once, when its training ends",
+    "resume_file": "each training saves its state beside its checkpoint; save_every: how often",
 }
 # Inclusive (low, high) bounds of the numeric fields that have one.
 BOUNDS: dict[str, tuple[float | None, float | None]] = {
