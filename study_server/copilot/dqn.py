@@ -104,9 +104,20 @@ engineers' test runs: load average 1.4-22 during the figures below):
   update's floor is met; the throughput floors (3x, 2x) are not: a step without the bonus is
   now 1.19 ms, of which the update is about three quarters (py-spy) and the one-row forward of
   the copilot and the pilot most of the rest.
-- lockstep seeds (K learners' networks stacked and updated with ``bmm``): not built (time). It
-  changes rounding against a solo run (a batched matmul is not the per-seed matmul), so it can
-  only be an opt-in mode, recorded as such in the manifest, never mixed with solo runs.
+- lockstep seeds (K learners' networks stacked and updated with ``bmm``): a prototype (autograd
+  over ``baddbmm`` forwards, one fused Adam over the K flat parameter vectors, one thread, the
+  sweep's two trainings running at nice 10 beside it) took 2.68, 2.39, 1.42, 1.51 and 1.58 ms
+  per seed per update at K = 1, 2, 4, 6, 8, against 0.62 ms for this pass alone in the same
+  conditions: past K = 4 the time grows with K, i.e. the batched matmuls' own arithmetic, not
+  per-op overhead, is what is left, and stacking seeds does not make it cheaper on a CPU (it
+  would also change rounding against a solo run). Not built.
+- the C++ pass calling the CPU kernels directly (``at::cpu::``, skipping the dispatcher; the same
+  kernels, bit for bit over 1000 updates): 0.634 against 0.619 ms, no gain. In a pretraining
+  step the update's time is now mostly MKL's sgemm (about 40 % of the update, py-spy with native
+  frames) and tanh (7 %), near their peak for these shapes, and the bonus's time Box2D's solver
+  (its 180 velocity iterations per rollout step). Both are the same math by requirement (any
+  change of rounding changes every trained copilot), so the throughput floors are not reachable
+  by removing overhead on this 2-core machine: the closing note of issue 13 says so.
 """
 
 from __future__ import annotations
