@@ -108,9 +108,10 @@ engineers' test runs: load average 1.4-22 during the figures below):
   over ``baddbmm`` forwards, one fused Adam over the K flat parameter vectors, one thread, the
   sweep's two trainings running at nice 10 beside it) took 2.68, 2.39, 1.42, 1.51 and 1.58 ms
   per seed per update at K = 1, 2, 4, 6, 8, against 0.62 ms for this pass alone in the same
-  conditions: past K = 4 the time grows with K, i.e. the batched matmuls' own arithmetic, not
-  per-op overhead, is what is left, and stacking seeds does not make it cheaper on a CPU (it
-  would also change rounding against a solo run). Not built.
+  conditions. Past K = 4 the time grows with K: at K = 8, 120 MFLOP in 12.6 ms is ~10 GFLOP/s,
+  where this pass's per-seed ``mm`` calls reach ~40 (their share of its time, below), so on this
+  CPU torch's batched matmuls lose more than the per-op overhead they share out (and stacking
+  would change rounding against a solo run). Not built.
 - the C++ pass calling the CPU kernels directly (``at::cpu::``, skipping the dispatcher; the same
   kernels, bit for bit over 1000 updates): 0.634 against 0.619 ms, no gain. In a pretraining
   step the update's time is now mostly MKL's sgemm (about 40 % of the update, py-spy with native
