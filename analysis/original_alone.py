@@ -1,7 +1,7 @@
 """Pilots alone under the original code's switches that act on a pilot alone (issue 14).
 
     .venv/bin/python analysis/original_alone.py [--episodes 200] [--seed 0] [--workers 1] \
-        [--out docs/results/original-alone.md]
+        [--full-pilot checkpoints/full_pilot.pt] [--out docs/results/original-alone.md]
 
 No training: the Laggy, Noisy and full pilots fly alone (``evaluate_with_copilot`` without a
 copilot, simulate's evaluation seeds) under each ``OriginalModes`` switch that can change a
@@ -35,8 +35,10 @@ MODES = {
     "timeouts = terminal": (OriginalModes(timeouts="terminal"), PILOTS),
     "history_reset = false": (OriginalModes(history_reset=False), ("laggy",)),
     "both": (OriginalModes(timeouts="terminal", history_reset=False), ("laggy",)),
+    "full pilot epsilon = 0.02": (OriginalModes(full_pilot_epsilon=0.02), PILOTS),
 }
 Z95 = 1.959963984540054
+DEFAULT_FULL = str(FULL_PILOT.relative_to(REPO))
 
 
 @dataclass(frozen=True)
@@ -51,7 +53,7 @@ class Cell:
 def run_cell(cell: Cell) -> dict[str, int]:
     set_threads()
     modes = MODES[cell.mode][0]
-    pilot = make_pilot(cell.pilot, cell.full_pilot, cell.seed)
+    pilot = make_pilot(cell.pilot, cell.full_pilot, cell.seed, modes.full_pilot_epsilon)
     alpha = 1.0 if cell.pilot == "full" else DEFAULT_ALPHA[cell.pilot]
     episodes = evaluate_with_copilot(pilot, None, alpha, cell.episodes, cell.seed, original=modes)
     counts: dict[str, int] = {}
@@ -71,7 +73,8 @@ def wilson(k: int, n: int) -> tuple[float, float]:
 def page(results: dict[tuple[str, str], dict[str, int]], args, full_sha: str) -> str:
     command = (
         f"python analysis/original_alone.py --episodes {args.episodes} --seed {args.seed}"
-        f" --out {args.out_rel}"
+        + (f" --full-pilot {args.full_pilot_rel}" if args.full_pilot_rel != DEFAULT_FULL else "")
+        + f" --out {args.out_rel}"
     )
     lines = [
         "# Pilots alone under the original code's switches (issue 14)",
@@ -146,13 +149,14 @@ def page(results: dict[tuple[str, str], dict[str, int]], args, full_sha: str) ->
         " only where a copilot shared control (its pilots alone ran on an env without"
         " `pilot_policy`, ave:run_scripts/train_copilot.py:113,127-130). `rollouts` needs a"
         " bonus, which no evaluation computes.",
-        "- What else differs for a pilot alone is not a switch: the full pilot (ours is greedy"
-        " and one for all runs; the original's acted epsilon-greedy, one per run, docs/paper.md"
-        " item 8).",
+        "- `full_pilot_epsilon = 0.02`: the full pilot under each pilot acts at random with"
+        " that chance, as the original's did (docs/paper.md item 8). The original also trained"
+        " one full pilot per run: `train-pilot --lr 1e-3 --steps 500000 --selection mean_reward"
+        " --seed S` trains one as it did, and `--full-pilot` gives this page for it.",
         "",
         "## Setup",
         "",
-        f"- Full pilot: `checkpoints/full_pilot.pt` (sha256 `{full_sha}`).",
+        f"- Full pilot: `{args.full_pilot_rel}` (sha256 `{full_sha}`).",
         "- alpha is irrelevant without a copilot; episodes up to 1000 steps; seeds"
         f" `episode_seed({args.seed}, i, EVAL_STREAM, role)` for i < {args.episodes}, as"
         " `study-server simulate --seeds "
@@ -169,18 +173,21 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--out", type=Path, default=RESULTS / "original-alone.md")
+    parser.add_argument("--full-pilot", type=Path, default=FULL_PILOT, help="its checkpoint")
     args = parser.parse_args()
     out = args.out.resolve()
     args.out_rel = out.relative_to(REPO) if out.is_relative_to(REPO) else out.name
+    full = args.full_pilot.resolve()
+    args.full_pilot_rel = str(full.relative_to(REPO) if full.is_relative_to(REPO) else full)
     cells = [
-        Cell(pilot, mode, args.episodes, args.seed, str(FULL_PILOT))
+        Cell(pilot, mode, args.episodes, args.seed, str(full))
         for mode, (_, pilots) in MODES.items()
         for pilot in pilots
     ]
     counts = parallel_map(run_cell, cells, args.workers)
     results = {(c.pilot, c.mode): r for c, r in zip(cells, counts, strict=True)}
     ordered = {(p, m): results[p, m] for p in PILOTS for m in MODES if (p, m) in results}
-    text = page(ordered, args, sha256_file(FULL_PILOT))
+    text = page(ordered, args, sha256_file(full))
     atomic_write_bytes(out, text.encode())
     print(text)
 

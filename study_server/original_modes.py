@@ -17,6 +17,8 @@ Where each switch acts:
   through), and in simulation (``copilot.train``) the env's step limit.
 - ``history_reset``: the copilot's history between training episodes, and the Laggy pilot's
   memory between all episodes.
+- ``full_pilot_epsilon``: the full pilot under every simulated pilot (``copilot.full_pilot``),
+  in training, evaluation and the pilots alone.
 
 Training records the switches in its manifest (``config.original``), so they enter the sweep's
 cache key; a study protocol may set them only with ``[original] allow = true``.
@@ -64,6 +66,14 @@ class OriginalModes:
     between training episodes (ave:envs/lunar_lander_emp.py:123, reset at :168-269 does not touch
     it; frozen evaluations zeroed their own, ave:run_scripts/train_copilot.py:77), and Laggy's
     last_laggy_pilot_act is never reset (ave:policies/laggy_pilot.py:7,16-19)."""
+    full_pilot_epsilon: float = 0.0
+    """The full pilot's chance, at each query, of a uniform random action instead of its greedy
+    one (drawn from its own generator, seeded from the episode's pilot seed). 0: greedy (clean).
+    0.02: as the original, whose simulated pilots called baselines' ``act`` with the exploration
+    epsilon stored in the restored checkpoint (ave:policies/laggy_pilot.py:17,
+    ave:policies/noisy_pilot.py:16, ave:policies/full_pilot.py:29; baselines
+    deepq/build_graph.py:188-197), 0.02 for a checkpoint kept after the exploration phase
+    (docs/paper.md item 8)."""
 
     def __post_init__(self) -> None:
         if self.rollouts not in ROLLOUTS:
@@ -78,6 +88,9 @@ class OriginalModes:
             raise ValueError(f"timeouts must be one of {TIMEOUTS}, got {self.timeouts!r}")
         if not isinstance(self.history_reset, bool):
             raise ValueError(f"history_reset must be a boolean, got {self.history_reset!r}")
+        eps = self.full_pilot_epsilon
+        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 <= eps <= 1.0:
+            raise ValueError(f"full_pilot_epsilon must be a number in [0, 1], got {eps!r}")
 
     @property
     def is_clean(self) -> bool:
@@ -113,6 +126,8 @@ class OriginalModes:
             parts.append("terminal")
         if not self.history_reset:
             parts.append("keep_history")
+        if self.full_pilot_epsilon:
+            parts.append(f"eps{self.full_pilot_epsilon:g}")
         return "-".join(parts)
 
     def label(self) -> str:

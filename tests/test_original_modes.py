@@ -235,6 +235,9 @@ def test_double_query_makes_laggy_draw_its_lag_twice():
     class Full:
         sha256 = None
 
+        def reset(self, seed=None, keep_memory=False):
+            pass
+
         def act(self, obs):
             return 4
 
@@ -310,6 +313,24 @@ def test_switches_are_in_the_manifest_and_the_cache_key():
     _, manifest = cfg.train(write=False)
     assert manifest["config"]["original"]["rollouts"] == "in_place_contacts_restored"
     assert "landed" in manifest["episodes"][0]
+
+
+def test_the_full_pilot_epsilon_switch_acts_in_training_and_is_checked():
+    cfg = PretrainConfig(
+        pilot="laggy", c_emp=0.0, episodes=2, max_steps=60, learning_starts=30, quiet=True,
+        original=OriginalModes(full_pilot_epsilon=0.3),
+    )  # fmt: skip
+    _, explored = cfg.train(write=False)
+    _, greedy = replace(cfg, original=OriginalModes()).train(write=False)
+    assert explored["config"]["original"]["full_pilot_epsilon"] == 0.3
+    assert explored["episodes"] != greedy["episodes"]
+    code = code_inputs()
+    assert training_inputs(cfg, code, "x") != training_inputs(PretrainConfig(), code, "x")
+    assert OriginalModes(full_pilot_epsilon=0.02).tag() == "eps0.02"
+    assert OriginalModes(full_pilot_epsilon=0.02).label() == "full_pilot_epsilon=0.02"
+    for bad in (-0.1, 1.5, True, "0.02", float("nan")):
+        with pytest.raises(ValueError, match="full_pilot_epsilon must be a number in"):
+            OriginalModes(full_pilot_epsilon=bad)
 
 
 def test_grid_files_take_original_keys_and_several_grids():

@@ -173,3 +173,30 @@ def test_shipped_full_pilot_lands():
     net, _ = load_qnet(SHIPPED_FULL_PILOT)
     counts = evaluate_solo_pilot(net, 6, seed0=2_000_000)
     assert counts.get("success", 0) >= 1  # 59 % over 100 episodes of up to 1000 steps
+
+
+def test_full_pilot_epsilon_explores_from_its_own_stream(full_ckpt):
+    """epsilon: a uniform random action with that chance, from the full pilot's own generator
+    (reseeded with each reset), so the Noisy pilot's noise is the same draw for draw; epsilon 0
+    draws nothing at all."""
+    rng = np.random.default_rng(1)
+    obs = [rng.normal(0, 0.5, 9).astype(np.float32) for _ in range(3000)]
+    greedy = load_full_pilot(full_ckpt)
+    explorer = load_full_pilot(full_ckpt, epsilon=0.2)
+    explorer.reset(seed=7)
+    acts = [explorer.act(o) for o in obs]
+    # A random action differs from the greedy one 5 times in 6.
+    differ = np.mean([a != greedy.act(o) for a, o in zip(acts, obs, strict=True)])
+    assert abs(differ - 0.2 * 5 / 6) < 0.03
+    explorer.reset(seed=7)
+    assert [explorer.act(o) for o in obs] == acts
+    before = greedy.rng.bit_generator.state
+    [greedy.act(o) for o in obs]
+    assert greedy.rng.bit_generator.state == before
+    states = []
+    for eps in (0.0, 0.5):
+        noisy = make_pilot("noisy", full_ckpt, 0, epsilon=eps)
+        noisy.reset(seed=3)
+        [noisy.act(o) for o in obs]
+        states.append(noisy.rng.bit_generator.state)
+    assert states[0] == states[1]

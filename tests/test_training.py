@@ -273,3 +273,29 @@ def test_a_resume_file_of_other_settings_is_refused(tmp_path):
                          capture_output=True, text=True, timeout=240)  # fmt: skip
     assert out.returncode == 1 and "written by a training with other settings" in out.stderr
     assert "Traceback" not in out.stderr and state.exists()
+
+
+def test_train_pilot_keeps_the_originals_best_mean_return(tmp_path):
+    """--selection mean_reward (baselines deepq.learn's rule): its checks, recomputed here from
+    the episodes the manifest records, and the kept step is the last check that beat all before
+    it."""
+    out = tmp_path / "full.pt"
+    _cli(
+        "train-pilot", "--steps", "3000", "--max-steps", "20", "--learning-starts", "100",
+        "--selection", "mean_reward", "--checkpoint-every", "200", "--eval-every", "1000",
+        "--eval-episodes", "2", "--test-episodes", "2", "--lr", "1e-3", "--out", str(out),
+    )  # fmt: skip
+    m = json.loads(out.with_suffix(".json").read_text())
+    ends, checks = m["episode_ends"], m["mean_reward_checks"]
+    want, best = [], None
+    for t in range(0, 3000, 200):
+        ended = [r for step, r in ends if step <= t]
+        if t <= 100 or len(ended) < 100:  # baselines: more than 100 episodes begun
+            continue
+        mean = round(float(np.mean(ended[-100:])), 1)
+        kept = best is None or mean > best
+        best = mean if kept else best
+        want.append({"step": t, "mean_100_return": mean, "kept": kept})
+    assert checks == want and len(want) >= 3
+    assert m["selected"]["step"] == [c["step"] for c in want if c["kept"]][-1]
+    assert len(m["evaluations"]) == 3  # the greedy evaluations still run, and are recorded

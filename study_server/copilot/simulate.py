@@ -72,7 +72,7 @@ class Cell:
 def evaluate_cell(cell: Cell) -> list[dict]:
     """The frozen evaluation episodes of ``cell`` (in a worker process or this one)."""
     set_threads()
-    pilot = make_pilot(cell.pilot, cell.full_pilot, cell.seed)
+    pilot = make_pilot(cell.pilot, cell.full_pilot, cell.seed, cell.original.full_pilot_epsilon)
     alpha = 1.0 if cell.pilot == "full" else DEFAULT_ALPHA[cell.pilot]
     copilot = None if cell.checkpoint is None else Copilot.load(cell.checkpoint, seed=cell.seed)
     return evaluate_with_copilot(

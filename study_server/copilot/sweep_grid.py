@@ -58,6 +58,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "settled_velocity_iterations": (1, None),
     "eval_every": (0, None),
     "eval_episodes": (1, None),
+    "original.full_pilot_epsilon": (0, 1),
 }
 TABLES = ("base", "grid")
 

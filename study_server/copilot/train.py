@@ -102,6 +102,15 @@ class TrainPilotConfig:
     """Env steps before the first update."""
     max_steps: int = 1000
     """Episode step limit."""
+    selection: Literal["evaluation", "mean_reward"] = "evaluation"
+    """Which weights are kept. evaluation: the best of the greedy evaluations (ours). mean_reward:
+    the original's (baselines deepq.learn, which the original's full pilot ran, ave:
+    policies/full_pilot.py:15-23): every --checkpoint-every steps past --learning-starts once
+    more than 100 episodes began, the weights whose mean return over the last 100 ended episodes,
+    rounded to 0.1, beat every earlier such check; the last weights if no check ever passed.
+    The greedy evaluations still run, and are recorded, either way."""
+    checkpoint_every: int = 10_000
+    """--selection mean_reward: steps between its checks (baselines' checkpoint_freq)."""
 
     def run(self) -> None:
         set_threads()
@@ -117,6 +126,9 @@ class TrainPilotConfig:
         best = {"success": -1.0}
         best_net: DuelingQNet | None = None
         losses: list[float] = []
+        returns = [0.0]  # baselines' episode_rewards: the last one is the episode in flight
+        checks: list[dict] = []
+        ends: list[list] = []  # [step, return] of each ended episode (checks' record)
         bar = tqdm(range(self.steps), desc="train-pilot", mininterval=2.0, smoothing=0.05)
         for step in bar:
             eps = linear_schedule(
@@ -127,8 +139,11 @@ class TrainPilotConfig:
             # Bootstrap through truncation (timeout) but not through a real episode end.
             learner.buffer.add(obs, action, reward, next_obs, terminated)
             obs = next_obs
+            returns[-1] += float(reward)
             if terminated or truncated:
                 outcomes.append(info["outcome"])
+                ends.append([step, returns[-1]])
+                returns.append(0.0)
                 obs, _ = env.reset()
                 recent = outcomes[-100:]
                 bar.set_postfix(
@@ -139,22 +154,36 @@ class TrainPilotConfig:
                 )
             if step >= self.learning_starts:
                 losses.append(learner.update())
+            if (
+                self.selection == "mean_reward" and step > self.learning_starts
+                and len(returns) > 100 and step % self.checkpoint_every == 0
+            ):  # fmt: skip
+                mean100 = round(float(np.mean(returns[-101:-1])), 1)
+                kept = not checks or mean100 > max(c["mean_100_return"] for c in checks)
+                checks.append({"step": step, "mean_100_return": mean100, "kept": kept})
+                if kept:
+                    best = {**checks[-1], "selection": "mean_reward"}
+                    best_net = copy.deepcopy(learner.q)
+                    self._write(best_net, best, evals, outcomes, t_start, None, (checks, ends))
             if (step + 1) % self.eval_every == 0 or step + 1 == self.steps:
                 counts = evaluate_solo_pilot(
                     learner.q, self.eval_episodes, PILOT_SELECT_SEED, self.max_steps
                 )
                 success = counts.get("success", 0) / self.eval_episodes
                 evals.append({"step": step + 1, "success": success, "outcomes": counts})
-                kept = success > best["success"]
+                kept = self.selection == "evaluation" and success > best["success"]
                 if kept:
                     best = evals[-1]
                     best_net = copy.deepcopy(learner.q)
                     self._write(best_net, best, evals, outcomes, t_start, final=None)
-                tqdm.write(
-                    f"eval step {step + 1}: success {success:.2f} {counts}"
-                    + (" (kept)" if kept else f" (best {best['success']:.2f} @ {best['step']})")
-                )
-        assert best_net is not None
+                if self.selection == "evaluation":
+                    note = " (kept)" if kept else f" (best {best['success']:.2f} @ {best['step']})"
+                else:
+                    note = ""
+                tqdm.write(f"eval step {step + 1}: success {success:.2f} {counts}{note}")
+        if best_net is None:  # --selection mean_reward and no check ever passed
+            best = {"step": self.steps, "selection": "mean_reward: no check, the last weights"}
+            best_net = copy.deepcopy(learner.q)
         test = evaluate_solo_pilot(best_net, self.test_episodes, PILOT_TEST_SEED, self.max_steps)
         final = {
             "step": best["step"],
@@ -163,14 +192,19 @@ class TrainPilotConfig:
             "success": test.get("success", 0) / self.test_episodes,
             "outcomes": test,
         }
-        digest = self._write(best_net, best, evals, outcomes, t_start, final=final)
+        digest = self._write(best_net, best, evals, outcomes, t_start, final, (checks, ends))
+        why = (
+            f"selection success {best['success']:.2f}"
+            if self.selection == "evaluation"
+            else f"mean return of 100 episodes {best.get('mean_100_return', 'n/a')}"
+        )
         print(
-            f"kept step {best['step']}: selection success {best['success']:.2f}, "
+            f"kept step {best['step']}: {why}, "
             f"test success {final['success']:.2f} on {self.test_episodes} fresh episodes; "
             f"wrote {self.out} (sha256 {digest[:12]}) and {manifest_path(self.out)}"
         )
 
-    def _write(self, net, best, evals, outcomes, t_start, final) -> str:
+    def _write(self, net, best, evals, outcomes, t_start, final, checks=None) -> str:
         manifest = {
             "kind": "full_pilot",
             "command": command_line(),
@@ -185,6 +219,11 @@ class TrainPilotConfig:
             "test": final,  # None while training runs (the file is rewritten at each new best)
             "train_episodes": len(outcomes),
             "train_success_rate": outcomes.count("success") / max(len(outcomes), 1),
+            **(
+                {"mean_reward_checks": checks[0], "episode_ends": checks[1]}
+                if checks is not None and self.selection == "mean_reward"
+                else {}
+            ),
             "wall_seconds": round(time.time() - t_start, 1),
         }
         return save_qnet(self.out, net, manifest)
@@ -369,7 +408,10 @@ class PretrainConfig:
         t_start = time.time()
         alpha = self.resolved_alpha()
         needs_full = self.pilot in ("laggy", "noisy", "full")
-        pilot = make_pilot(self.pilot, self.full_pilot if needs_full else None, self.seed)
+        pilot = make_pilot(
+            self.pilot, self.full_pilot if needs_full else None, self.seed,
+            self.original.full_pilot_epsilon,
+        )  # fmt: skip
         copilot = Copilot(seed=self.seed, dqn=self.dqn())
         spec = self.control()
         bonus = spec.bonus(self.seed)

@@ -33,6 +33,8 @@ from study_server.lander.keys import ALL_KEYS, keys_to_action
 LAG_P = 0.85
 NOISE_P = 0.3
 SENSOR_DEADBAND = 0.1
+# The full pilot's exploration draws: a stream of their own beside the pilot seed's.
+EXPLORATION_STREAM = 1
 PILOTS = ("full", "laggy", "noisy", "noop", "sensor")
 
 
@@ -60,15 +62,31 @@ class Pilot:
 
 
 class FullPilot(Pilot):
-    """Greedy argmax of the full-pilot Q-network on the 9-dim solo observation."""
+    """Greedy argmax of the full-pilot Q-network on the 9-dim solo observation; with
+    ``epsilon`` > 0, a uniform random action with that chance (``OriginalModes.full_pilot_epsilon``)
+    from its own generator, seeded with ``[seed, EXPLORATION_STREAM]`` at each reset, so the
+    pilots built on it keep their own streams. At 0 it draws nothing."""
 
     name = "full"
 
-    def __init__(self, greedy: Callable[[np.ndarray], int], sha256: str | None, seed: int = 0):
+    def __init__(
+        self,
+        greedy: Callable[[np.ndarray], int],
+        sha256: str | None,
+        seed: int = 0,
+        epsilon: float = 0.0,
+    ):
         super().__init__(seed)
-        self.greedy, self.sha256 = greedy, sha256
+        self.greedy, self.sha256, self.epsilon = greedy, sha256, float(epsilon)
+        self.reset(seed)
+
+    def reset(self, seed: int | None = None, keep_memory: bool = False) -> None:
+        if seed is not None:
+            self.rng = np.random.default_rng([seed, EXPLORATION_STREAM])
 
     def act(self, obs: np.ndarray) -> int:
+        if self.epsilon > 0.0 and self.rng.random() < self.epsilon:
+            return int(self.rng.integers(N_ACTIONS))
         return int(self.greedy(obs))
 
 
@@ -86,6 +104,7 @@ class LaggyPilot(Pilot):
 
     def reset(self, seed: int | None = None, keep_memory: bool = False) -> None:
         super().reset(seed)
+        self.full.reset(seed)
         if not keep_memory:
             self.prev = None  # the first step of an episode has nothing to repeat
 
@@ -105,6 +124,10 @@ class NoisyPilot(Pilot):
         super().__init__(seed)
         self.full, self.p = full, p
         self.sha256 = full.sha256
+
+    def reset(self, seed: int | None = None, keep_memory: bool = False) -> None:
+        super().reset(seed)
+        self.full.reset(seed)
 
     def act(self, obs: np.ndarray) -> int:
         action = self.full.act(obs)
