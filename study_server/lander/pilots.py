@@ -90,21 +90,31 @@ class FullPilot(Pilot):
         return int(self.greedy(obs))
 
 
-class LaggyPilot(Pilot):
+class _DegradedPilot(Pilot):
+    """A pilot that degrades the full pilot with chance ``p``; each reset reseeds both."""
+
+    def __init__(self, full: FullPilot, seed: int, p: float):
+        super().__init__(seed)
+        self.full, self.p = full, p
+        self.sha256 = full.sha256
+
+    def reset(self, seed: int | None = None, keep_memory: bool = False) -> None:
+        super().reset(seed)
+        self.full.reset(seed)
+
+
+class LaggyPilot(_DegradedPilot):
     """Repeats its previous action with p = 0.85, else asks the full pilot."""
 
     name = "laggy"
 
     def __init__(self, full: FullPilot, seed: int = 0, p: float = LAG_P):
-        super().__init__(seed)
-        self.full, self.p = full, p
-        self.sha256 = full.sha256
+        super().__init__(full, seed, p)
         self.prev: int | None = None
         self.n_asked = 0  # how often it asked the full pilot (for tests and logs)
 
     def reset(self, seed: int | None = None, keep_memory: bool = False) -> None:
         super().reset(seed)
-        self.full.reset(seed)
         if not keep_memory:
             self.prev = None  # the first step of an episode has nothing to repeat
 
@@ -115,19 +125,13 @@ class LaggyPilot(Pilot):
         return self.prev
 
 
-class NoisyPilot(Pilot):
+class NoisyPilot(_DegradedPilot):
     """With p = 0.3 flips the full pilot's main engine and changes its steering."""
 
     name = "noisy"
 
     def __init__(self, full: FullPilot, seed: int = 0, p: float = NOISE_P):
-        super().__init__(seed)
-        self.full, self.p = full, p
-        self.sha256 = full.sha256
-
-    def reset(self, seed: int | None = None, keep_memory: bool = False) -> None:
-        super().reset(seed)
-        self.full.reset(seed)
+        super().__init__(full, seed, p)
 
     def act(self, obs: np.ndarray) -> int:
         action = self.full.act(obs)
