@@ -1,0 +1,47 @@
+"""analysis/original_full_pilots.py on two full pilots trained as the original did (tiny runs):
+the page lists each with its kept step, the seeds' mean, and is made again from its CSV alone."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+from test_session import REPO
+
+CLI = [sys.executable, "-m", "study_server.cli"]
+
+
+def _run(args):
+    done = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done
+
+
+def test_full_pilots_page_and_its_render_from_the_csv(tmp_path):
+    pilots = []
+    for seed in (0, 1):
+        out = tmp_path / f"full_pilot_s{seed}.pt"
+        _run([*CLI, "train-pilot", "--steps", "2500", "--max-steps", "20", "--learning-starts",
+              "100", "--selection", "mean_reward", "--checkpoint-every", "200", "--eval-every",
+              "1250", "--eval-episodes", "2", "--test-episodes", "2", "--lr", "1e-3", "--seed",
+              str(seed), "--out", str(out)])  # fmt: skip
+        pilots.append(out)
+    page = tmp_path / "pilots.md"
+    _run([sys.executable, "analysis/original_full_pilots.py", "--episodes", "3", "--out",
+          str(page), *map(str, pilots)])  # fmt: skip
+    text = page.read_text()
+    rows = list(csv.DictReader(open(page.with_suffix(".csv"), newline="")))
+    assert len(rows) == 3 * 3 * 2  # (shipped + 2) full pilots x 3 pilots x 2 epsilons
+    outcomes = ("success", "crash", "off_screen", "timeout", "asleep_off_pad")
+    assert all(sum(int(r[k]) for k in outcomes) == 3 for r in rows)
+    for seed, path in enumerate(pilots):
+        kept = json.loads(path.with_suffix(".json").read_text())["selected"]["step"]
+        line = next(x for x in text.splitlines() if x.startswith(f"| `{path.name}` |"))
+        assert line.split(" | ")[1:3] == [str(seed), str(kept)]
+    assert "| mean ± sd of the 2 seeds |" in text and "| shipped (ours" in text
+    page.unlink()
+    _run([sys.executable, "analysis/original_full_pilots.py", "--render",
+          str(page.with_suffix(".csv"))])  # fmt: skip
+    assert page.read_text() == text
