@@ -19,8 +19,9 @@ Figures per N, all from the server's side:
 
 The last row is the most participants whose p99 interval stayed <= 25 ms (and at every smaller
 N). Options, as ``--extra`` key value pairs: ``load_n 1,4,8`` (the Ns), ``load_seconds 30``,
-``load_workers 2`` (``serve --workers``). The machine's other load counts: the load average is
-in the CPU row's note.
+``load_workers 2`` (``serve --workers``), ``load_protocol study`` (``VARIANTS``: the bench
+protocol with one load taken away, to see what the p99 is made of). The machine's other load
+counts: the load average is in the CPU row's note.
 """
 
 from __future__ import annotations
@@ -49,6 +50,37 @@ from study_server.web.workers import STOP_S as WORKER_STOP_S
 
 NS = (1, 4, 8, 12)
 P99_GOAL_MS = 25.0
+# ``load_protocol``: the bench protocol as it is, or with one load taken away, to see what the
+# p99 is made of (each edits the bench protocol's text).
+VARIANTS = {
+    "bench": "the bonus in both conditions, 0.5 s breaks",
+    "study": "the no-emp condition without the bonus and 1.5 s breaks, as the study's protocol",
+    "no_finetune": "no fine-tunes",
+    "no_bonus": "no bonus in either condition",
+}
+
+
+def protocol_variant_check(variant: str) -> None:
+    if variant not in VARIANTS:
+        raise SystemExit(f"load_protocol must be one of {', '.join(VARIANTS)}, got {variant!r}")
+
+
+def protocol_variant(path: Path, variant: str) -> Path:
+    """Edit the bench protocol at ``path`` into ``variant`` (``VARIANTS``); returns ``path``."""
+    protocol_variant_check(variant)
+    t = path.read_text()
+    if variant == "study":
+        i = t.index("[conditions.noemp]")
+        t = t[:i] + t[i:].replace("c_emp = 0.001\n", "c_emp = 0.0\n", 1)
+        t = t.replace("pause_s = 0.5", "pause_s = 1.5")
+    elif variant == "no_finetune":
+        t = t.replace("finetune = true", "finetune = false")
+    elif variant == "no_bonus":
+        t = t.replace("c_emp = 0.001\n", "c_emp = 0.0\n")
+    path.write_text(t)
+    return path
+
+
 SERVER_START_S = 180.0  # a loaded machine imports torch and viser slowly
 STOP_S = WORKER_STOP_S + 30.0  # SIGTERM, then this long before SIGKILL (workers stop first)
 
@@ -160,8 +192,8 @@ def step_times(pdir: Path) -> list[np.ndarray]:
     return out
 
 
-def run_load(tmp: Path, n: int, seconds: float, workers: int) -> LoadResult:
-    protocol_path = bench_protocol(tmp)
+def run_load(tmp: Path, n: int, seconds: float, workers: int, variant: str = "bench") -> LoadResult:
+    protocol_path = protocol_variant(bench_protocol(tmp), variant)
     protocol = load_protocol(protocol_path, allow_outside=True)
     data = tmp / f"participants_{n}"
     store = ParticipantStore(data)
@@ -272,15 +304,19 @@ def measure(cfg) -> list[Row]:
     ns = tuple(int(x) for x in cfg.extra.get("load_n", ",".join(map(str, NS))).split(","))
     seconds = float(cfg.extra.get("load_seconds", 10.0 if cfg.quick else 30.0))
     workers = int(cfg.extra.get("load_workers", 1))
+    variant = cfg.extra.get("load_protocol", "bench")
+    protocol_variant_check(variant)
     rows: list[Row] = []
     results = []
     with tempfile.TemporaryDirectory(prefix="bench-load-") as d:
         for n in ns:
-            r = run_load(Path(d), n, seconds, workers)
+            r = run_load(Path(d), n, seconds, workers, variant)
             results.append(r)
             rows += rows_for(r)
     best = most_within_goal(results)
     note = f"of N = {', '.join(map(str, ns))}; serve --workers {workers}"
+    if variant != "bench":
+        note += f"; load_protocol {variant}: {VARIANTS[variant]}"
     rows.append(
         Row("load", "most participants with p99 <= 25 ms", "participants", best, None, note)
     )
