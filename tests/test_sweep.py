@@ -276,5 +276,8 @@ def test_ray_tasks_write_the_same_manifests_as_local_workers(tmp_path, full_pilo
         here, there = dict(local[t.key]), dict(manifests[t.key])
         assert here.pop("wall_seconds") > 0 and there.pop("wall_seconds") > 0
         here_config, there_config = here.pop("config"), there.pop("config")
-        assert here_config.pop("out") != there_config.pop("out") and here_config == there_config
+        # Where each wrote (its checkpoint, its resume file) differs; every setting is the same.
+        for where in ("out", "resume_file"):
+            assert here_config.pop(where) != there_config.pop(where)
+        assert here_config == there_config
         assert here == there  # checkpoint sha256, episodes, cache key, code version, ...
