@@ -176,12 +176,14 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--out", type=Path, help="the page (the CSV goes beside it)")
+    ap.add_argument("--out", type=Path, help="the page (the CSV goes beside it; with --render, "
+                    "where the page goes, by default beside the CSV)")  # fmt: skip
     ap.add_argument("--render", type=Path, help="make the page again from this CSV alone")
     args = ap.parse_args()
     if args.render is not None:
         csv_path = args.render.resolve()
-        atomic_write_bytes(csv_path.with_suffix(".md"), page(read_csv(csv_path), csv_path).encode())
+        out = args.out or csv_path.with_suffix(".md")
+        atomic_write_bytes(out, page(read_csv(csv_path), csv_path).encode())
         return
     if not args.checkpoint or args.out is None:
         ap.error("give the full pilots' checkpoints and --out (or --render CSV)")
