@@ -45,3 +45,13 @@ def test_full_pilots_page_and_its_render_from_the_csv(tmp_path):
     _run([sys.executable, "analysis/original_full_pilots.py", "--render",
           str(page.with_suffix(".csv"))])  # fmt: skip
     assert page.read_text() == text
+
+
+def test_full_pilots_page_is_rendered_from_its_committed_csv(tmp_path):
+    """The committed page of the original's per-seed full pilots is, byte for byte, what
+    `--render` makes of its committed CSV and the committed pilots' manifests."""
+    committed = REPO / "docs" / "results" / "original-full-pilots.md"
+    out = tmp_path / "page.md"
+    _run([sys.executable, "analysis/original_full_pilots.py", "--render",
+          str(committed.with_suffix(".csv")), "--out", str(out)])  # fmt: skip
+    assert out.read_bytes() == committed.read_bytes()
