@@ -14,11 +14,11 @@ the same bytes.
 from __future__ import annotations
 
 import argparse
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 from study_server import paper
+from study_server.analysis.stats import wilson
 from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.sweep import parallel_map
 from study_server.copilot.train import DEFAULT_ALPHA, evaluate_with_copilot, set_threads
@@ -37,7 +37,6 @@ MODES = {
     "both": (OriginalModes(timeouts="terminal", history_reset=False), ("laggy",)),
     "full pilot epsilon = 0.02": (OriginalModes(full_pilot_epsilon=0.02), PILOTS),
 }
-Z95 = 1.959963984540054
 DEFAULT_FULL = str(FULL_PILOT.relative_to(REPO))
 
 
@@ -60,14 +59,6 @@ def run_cell(cell: Cell) -> dict[str, int]:
     for e in episodes:
         counts[e["outcome"]] = counts.get(e["outcome"], 0) + 1
     return counts
-
-
-def wilson(k: int, n: int) -> tuple[float, float]:
-    """Wilson score 95 % interval of a proportion k / n, in %."""
-    p = k / n
-    centre = (p + Z95**2 / (2 * n)) / (1 + Z95**2 / n)
-    half = Z95 * math.sqrt(p * (1 - p) / n + Z95**2 / (4 * n * n)) / (1 + Z95**2 / n)
-    return 100 * (centre - half), 100 * (centre + half)
 
 
 def page(results: dict[tuple[str, str], dict[str, int]], args, full_sha: str) -> str:

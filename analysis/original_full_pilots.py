@@ -20,16 +20,15 @@ import argparse
 import csv
 import io
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from study_server import paper
-from study_server.copilot.full_pilot import make_pilot
+from study_server.analysis.stats import wilson
+from study_server.copilot import simulate
 from study_server.copilot.sweep import parallel_map
-from study_server.copilot.train import DEFAULT_ALPHA, evaluate_with_copilot, set_threads
 from study_server.original_modes import OriginalModes
 from study_server.paths import FULL_PILOT
 from study_server.provenance import atomic_write_bytes, sha256_file
@@ -37,9 +36,9 @@ from study_server.provenance import atomic_write_bytes, sha256_file
 REPO = Path(__file__).resolve().parent.parent
 PILOTS = ("full", "laggy", "noisy")
 EPSILONS = (0.0, 0.02)
+MAX_STEPS = 1000  # simulate's episode limit
 OUTCOMES = ("success", "crash", "off_screen", "timeout", "asleep_off_pad")
 COLUMNS = ("checkpoint", "sha256", "pilot", "epsilon", "episodes", "seed", *OUTCOMES)
-Z95 = 1.959963984540054
 
 
 @dataclass(frozen=True)
@@ -52,11 +51,11 @@ class Cell:
 
 
 def run_cell(cell: Cell) -> dict[str, int]:
-    set_threads()
-    pilot = make_pilot(cell.pilot, cell.checkpoint, cell.seed, cell.epsilon)
-    alpha = 1.0 if cell.pilot == "full" else DEFAULT_ALPHA[cell.pilot]
+    """The pilot alone: simulate's evaluation of a cell without a copilot."""
     modes = OriginalModes(full_pilot_epsilon=cell.epsilon)
-    episodes = evaluate_with_copilot(pilot, None, alpha, cell.episodes, cell.seed, original=modes)
+    alone = simulate.Cell(cell.pilot, "none", cell.seed, None, cell.checkpoint, cell.episodes,
+                          MAX_STEPS, modes)  # fmt: skip
+    episodes = simulate.evaluate_cell(alone)
     counts = dict.fromkeys(OUTCOMES, 0)
     for e in episodes:
         counts[e["outcome"]] += 1
@@ -101,10 +100,8 @@ def _rate(r: dict) -> float:
 
 
 def _wilson(k: int, n: int) -> str:
-    p = k / n
-    centre = (p + Z95**2 / (2 * n)) / (1 + Z95**2 / n)
-    half = Z95 * math.sqrt(p * (1 - p) / n + Z95**2 / (4 * n * n)) / (1 + Z95**2 / n)
-    return f"{100 * p:.1f} ({100 * (centre - half):.1f}-{100 * (centre + half):.1f})"
+    lo, hi = wilson(k, n)
+    return f"{100 * k / n:.1f} ({lo:.1f}-{hi:.1f})"
 
 
 def page(rows: list[dict], csv_path: Path) -> str:

@@ -100,6 +100,17 @@ def paired_interval(a: Sequence[float], b: Sequence[float], level: float = 0.95)
     return PairedInterval(n, mean, mean - half, mean + half, level, "")
 
 
+Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
+
+
+def wilson(k: int, n: int) -> tuple[float, float]:
+    """Wilson score 95 % interval of a proportion k / n, in %."""
+    p = k / n
+    centre = (p + Z95**2 / (2 * n)) / (1 + Z95**2 / n)
+    half = Z95 * math.sqrt(p * (1 - p) / n + Z95**2 / (4 * n * n)) / (1 + Z95**2 / n)
+    return 100 * (centre - half), 100 * (centre + half)
+
+
 def bonferroni(p: float | None, m: int) -> float | None:
     """Bonferroni-corrected p for one of ``m`` comparisons: min(1, m * p)."""
     if m < 1:

@@ -60,7 +60,7 @@ from study_server.copilot.checkpoint import (
 )
 from study_server.copilot.full_pilot import NEEDS_FULL_PILOT
 from study_server.copilot.sweep_grid import GridError, load_grid
-from study_server.copilot.train import PretrainConfig, set_threads
+from study_server.copilot.train import WHERE_IT_WRITES, PretrainConfig, set_threads
 from study_server.provenance import (
     atomic_write_bytes,
     sha256_bytes,
@@ -70,7 +70,7 @@ from study_server.provenance import (
 )
 
 # PretrainConfig fields that do not change what is trained (full_pilot enters by its sha256).
-NOT_IN_KEY = ("out", "quiet", "save_every", "full_pilot", "resume_file")
+NOT_IN_KEY = (*WHERE_IT_WRITES, "full_pilot")  # the full pilot enters by its sha256
 # The bonus's settings (PretrainConfig.control): without a bonus (c_emp = 0) they change nothing,
 # so the no-emp copilot of runs that differ only in them is one training.
 BONUS_FIELDS = ("estimator", "n_rollouts", "horizon", "settled_velocity_iterations")

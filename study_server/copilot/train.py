@@ -329,6 +329,11 @@ def evaluate_with_copilot(
     ]  # fmt: skip
 
 
+# PretrainConfig's fields that say where a training writes and how it reports, never what it
+# computes (left out of a resume file's fingerprint and of the sweep's cache key).
+WHERE_IT_WRITES = ("out", "quiet", "save_every", "resume_file")
+
+
 @dataclass
 class PretrainConfig:
     """Pretrain a copilot with a simulated pilot (non-solo env: the pad is not in its reward)."""
@@ -485,8 +490,7 @@ class PretrainConfig:
 
     def _resume_config(self) -> dict:
         """What a resume file must have been written with: every setting but where it writes."""
-        skip = ("out", "quiet", "save_every", "resume_file")
-        return {k: v for k, v in asdict(self).items() if k not in skip}
+        return {k: v for k, v in asdict(self).items() if k not in WHERE_IT_WRITES}
 
     def _save_resume(self, key: str, state: dict, copilot, pilot, bonus) -> None:
         # Saving is what lets a killed run go on; failing to save must not stop the run itself.
