@@ -10,7 +10,13 @@ import viser
 
 from study_server.lander.env import AveLunarLander
 from study_server.server.game_loop import read_pose
-from study_server.web.scene import LEG_TOLERANCE_M, LEG_TOLERANCE_RAD, SceneRenderer
+from study_server.web.scene import (
+    LEG_TOLERANCE_M,
+    LEG_TOLERANCE_RAD,
+    SceneRenderer,
+    quat_z,
+    set_pose,
+)
 
 
 @pytest.fixture
@@ -84,3 +90,34 @@ def test_the_legs_are_drawn_where_the_env_has_them(counted):
                 worst_rad = max(worst_rad, abs(da))
     assert worst_m <= math.sqrt(2) * LEG_TOLERANCE_M + 1e-4, worst_m
     assert worst_rad <= LEG_TOLERANCE_RAD + 1e-4, worst_rad
+
+
+def test_set_pose_queues_the_messages_viser_setters_queue():
+    """``set_pose`` skips viser's setters (their ``np.allclose`` per value was most of a frame's
+    drawing): it must queue the same messages, owner stamp included, and leave the node's pose
+    where the setters would."""
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    sent: list = []
+    ws = server._websock_server
+    queue = ws.queue_message
+    ws.queue_message = lambda m: (sent.append(m), queue(m))[1]
+    try:
+        renderer = SceneRenderer(server)
+        node = renderer.lander
+        for position, wxyz in [((1.0, 2.0, 0.2), quat_z(0.3)), ((1.5, 2.5, 0.2), quat_z(-0.7))]:
+            n = len(sent)
+            node.position, node.wxyz = position, wxyz
+            by_setters = sent[n:]
+            set_pose(node, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))  # elsewhere, so both queue
+            n = len(sent)
+            set_pose(node, position, wxyz)
+            ours = sent[n:]
+            assert [vars(m) for m in ours] == [vars(m) for m in by_setters]
+            assert [type(m) for m in ours] == [type(m) for m in by_setters]
+            np.testing.assert_array_equal(node.position, position)
+            np.testing.assert_array_equal(node.wxyz, wxyz)
+        n = len(sent)
+        set_pose(node, None, None)
+        assert sent[n:] == []
+    finally:
+        server.stop()

@@ -15,8 +15,11 @@ Crash safety (nothing completed is lost when the server is killed):
   ending) such a file is renamed to ``<episode_key>.aborted.jsonl`` and listed in
   ``Recorder.aborted``.
 
-``log_step`` only puts the record on a queue (about 1.5 us with the StepRecord built); the worker
-thread does the JSON journal (about 9 us a step). ``end_episode`` waits for the worker to write
+``log_step`` only appends the record to a list (about 1 us with the StepRecord built) and wakes
+nobody: the worker thread takes the steps in batches, when its next job arrives or every
+``_STEP_POLL_S``, and does the JSON journal (about 9 us a step). Woken at every step, each
+recorder of a serving process took the GIL 50 times a second, and each such handover can delay
+some game loop's step (``bench --sections load``). ``end_episode`` waits for the worker to write
 the episode's ``.rrd`` (about 25 ms for 500 steps: the steps are sent as columns, the 2D
 geometry is computed there with numpy), then writes the transitions and the event.
 
@@ -49,6 +52,7 @@ ms), and a session.rrd rebuild gives the gate up to any episode file that is wai
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import hashlib
 import io
@@ -108,6 +112,7 @@ WORLD_STYLE = {
     "/world/legs": ((110, 90, 205), 0.02),
 }
 _FLUSH_EVERY_S = 1.0  # how often the partial-episode journal reaches the OS
+_STEP_POLL_S = 0.2  # how often the worker takes the steps logged since (well under the flush)
 _END_TIMEOUT_S = 60.0  # longest end_episode waits for the episode's .rrd
 # Longest a rerun flush (encoding into memory: ~25 ms for 500 steps, ~1 s for a whole session
 # on a loaded machine) or a wait for the process-wide rerun gate may take before it fails.
@@ -296,6 +301,9 @@ class Recorder:
         self._built = -1
         self.aborted: list[str] = self._rename_partials()
         self._q: queue.SimpleQueue = queue.SimpleQueue()
+        # Steps wait here, in order, until the worker takes them (before any later job: each
+        # job's put happens after the steps logged before it were appended).
+        self._steps: collections.deque[tuple[str, StepRecord]] = collections.deque()
         # The first write the worker thread could not do (a session.rrd rebuild, a step journal):
         # ``check()`` raises it. end_episode raises its own failures at once.
         self.failure: WriteFailed | None = None
@@ -314,7 +322,7 @@ class Recorder:
 
     def log_step(self, episode_key: str, step: StepRecord) -> None:
         """Queue one step (cheap enough for the 50 Hz game loop; the worker does the I/O)."""
-        self._q.put(("step", episode_key, step))
+        self._steps.append((episode_key, step))  # atomic; no wake-up (see the module docstring)
 
     def end_episode(
         self,
@@ -412,9 +420,10 @@ class Recorder:
         _warm_up_rerun()
         while True:
             try:
-                item = self._q.get(timeout=_FLUSH_EVERY_S)
+                item = self._q.get(timeout=_STEP_POLL_S)
             except queue.Empty:
                 item = None
+            self._take_steps(buffers, journals)
             try:
                 stop = self._handle(item, buffers, journals)
             except Exception as e:  # never die: end_episode and flush wait on this thread
@@ -431,8 +440,18 @@ class Recorder:
                 last_flush = now
             # Rebuild only between episodes: it is the slowest job (up to ~1 s for a whole
             # session on a loaded machine) and, run during play, it delays game-loop steps.
-            if self._rebuild_pending and not buffers and self._q.empty():
+            if self._rebuild_pending and not buffers and not self._steps and self._q.empty():
                 self._rebuild_pending = not self._rebuild_session(abortable=True)
+
+    def _take_steps(self, buffers: dict[str, list[StepRecord]], journals: dict) -> None:
+        """The steps logged since the last time, in order, each on its own (one that fails is
+        logged and the others still go in)."""
+        while self._steps:
+            item = ("step", *self._steps.popleft())
+            try:
+                self._handle(item, buffers, journals)
+            except Exception:
+                log.exception("recorder %s: a step failed", self.record.id)
 
     def _handle(self, item, buffers: dict[str, list[StepRecord]], journals: dict) -> bool:
         """Do one queued job; True when the worker should stop."""
@@ -696,7 +715,7 @@ class Recorder:
             s = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=self.record.id)
             sink = _sink_with_blueprint(s)
             for rel in episodes:
-                if abortable and (not self._q.empty() or _GATE.urgent_waiting()):
+                if abortable and (self._steps or not self._q.empty() or _GATE.urgent_waiting()):
                     s.disconnect()
                     return False
                 s.send_chunks(rr.chunk.RrdReader(inside(self.pdir, rel)).stream())

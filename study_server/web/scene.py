@@ -9,7 +9,10 @@ pose has moved past ``LEG_TOLERANCE_M`` / ``LEG_TOLERANCE_RAD`` (a leg jiggling 
 joint's limit sends nothing; touch-downs and hard thrust move them), and a flame's visibility is
 flipped only when it changes. Each message costs the server's viser thread its encoding and send
 for every page, so a frame of about 2.5 messages instead of six is what lets one process serve
-more participants (``bench --sections load``).
+more participants (``bench --sections load``). The bodies' poses go through ``set_pose``, not
+viser's setters: those compare every new value with ``np.allclose`` (about 38 us each, the
+largest part of a frame's drawing at 8 participants, where the page threads held the GIL a fifth
+of the time), and here the caller already knows what moved.
 
 Nothing stops the lander from climbing above the view (holding Up takes it 30 m high, the view
 shows about 15 m): while its body is out of the top of the view, a marker in its colour sits at
@@ -32,6 +35,7 @@ from gymnasium.envs.box2d.lunar_lander import (
     SIDE_ENGINE_AWAY,
     SIDE_ENGINE_HEIGHT,
 )
+from viser import _messages  # internal, pinned viser (set_pose)
 
 from study_server.lander.env import H, W
 
@@ -94,6 +98,23 @@ def leg_in_body_frame(
     """A leg's (x, y, angle) in the frame of a body at angle a (``cos_a``, ``sin_a``), from its
     offset (``dx``, ``dy``, ``da``) in the world."""
     return (cos_a * dx + sin_a * dy, -sin_a * dx + cos_a * dy, da)
+
+
+def set_pose(
+    node: Any,
+    position: tuple[float, float, float] | None,
+    wxyz: tuple[float, float, float, float] | None,
+) -> None:
+    """``node.position = position`` and ``node.wxyz = wxyz`` (None: unchanged), queueing the
+    messages viser's setters queue, without their ``np.allclose`` check: the caller sends only
+    what changed (tests/test_scene.py compares the two paths' messages)."""
+    impl = node._impl
+    if position is not None:
+        impl.position[:] = position
+        impl.api._queue_scene_message(_messages.SetPositionMessage(impl.name, position))
+    if wxyz is not None:
+        impl.wxyz[:] = wxyz
+        impl.api._queue_scene_message(_messages.SetOrientationMessage(impl.name, wxyz))
 
 
 def moved(sent: tuple[float, float, float] | None, now: tuple[float, float, float]) -> bool:
@@ -194,6 +215,7 @@ class SceneRenderer:
         # messages), a leg only once it has moved past the tolerances.
         self.legs = [_box(scene, f"/lander/leg{i}", LEG, leg_box) for i in (0, 1)]
         self._leg_rel: list[tuple[float, float, float] | None] = [None, None]
+        self._body: tuple[Any, Any] = (None, None)  # the body's last sent position and wxyz
         # Children of /lander: they move with it, only their visibility ever changes.
         v, f = _fan(_MAIN_FLAME, -0.05)
         self.main_flame = _mesh(scene, "/lander/main_flame", v, f, FLAME, visible=False)
@@ -258,16 +280,19 @@ class SceneRenderer:
         """Move the bodies to one frame's poses; one atomic batch, flushed at once."""
         with self.client.atomic():
             x, y, a = lander
-            self.lander.position = (x, y, Z_LANDER)
-            self.lander.wxyz = quat_z(a)
+            position, wxyz = (x, y, Z_LANDER), quat_z(a)
+            set_pose(
+                self.lander,
+                position if position != self._body[0] else None,
+                wxyz if wxyz != self._body[1] else None,
+            )
+            self._body = (position, wxyz)
             c, s = math.cos(a), math.sin(a)
             for i, (lx, ly, la) in enumerate(legs):
                 rel = leg_in_body_frame(c, s, lx - x, ly - y, la - a)
                 if moved(self._leg_rel[i], rel):
                     self._leg_rel[i] = rel
-                    node = self.legs[i]
-                    node.position = (rel[0], rel[1], Z_LEG - Z_LANDER)
-                    node.wxyz = quat_z(rel[2])
+                    set_pose(self.legs[i], (rel[0], rel[1], Z_LEG - Z_LANDER), quat_z(rel[2]))
             self.set_bodies_visible(True)
             if main_on != self._main_on:
                 self._main_on = main_on
