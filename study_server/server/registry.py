@@ -24,6 +24,7 @@ session's length (as it would have live), and is let go as ended.
 
 from __future__ import annotations
 
+import gc
 import logging
 import sys
 import threading
@@ -107,7 +108,37 @@ class SessionRegistry:
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         # The first torch optimizer of a process imports torch._dynamo (3-5 s here): pay it now,
         # in the background, not when a participant's first copilot block is being prepared.
-        threading.Thread(target=_warm_up_torch, name="torch-warm-up", daemon=True).start()
+        self._warmed_up = threading.Event()
+        threading.Thread(target=self._warm_up, name="torch-warm-up", daemon=True).start()
+
+    def _warm_up(self) -> None:
+        try:
+            _warm_up_torch()
+        finally:
+            self._warmed_up.set()
+
+    def freeze_gc_when_warm(self) -> None:
+        """Once the imports are done (the warm-up's too), move every object then alive out of
+        the cyclic garbage collector's reach (``gc.freeze``), in the background.
+
+        Serving calls it. Without it, each full collection walked all of torch's, viser's and
+        the rest's objects and held the GIL for 160-330 ms: once or twice a minute every
+        participant's game froze for that long (8 participants in one process, ``bench
+        --sections load``); frozen, it took 13-24 ms. Frozen objects are still freed by their
+        reference counts; only cycles among them would stay. That is why it is skipped when a
+        session already exists: a session's cycles would then outlive its release.
+        """
+
+        def freeze() -> None:
+            self._warmed_up.wait()
+            with self._lock:
+                if self._sessions:
+                    log.info("gc.freeze skipped: a session started before the imports ended")
+                    return
+                gc.freeze()
+            log.info("gc.freeze: %d objects out of the collector's reach", gc.get_freeze_count())
+
+        threading.Thread(target=freeze, name="gc-freeze", daemon=True).start()
 
     def get(self, token: str, *, keys: KeySource | None = None) -> Session | None:
         """The participant's live Session (built or resumed on first use); None: unknown token.
