@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import re
 import subprocess
 import sys
@@ -186,6 +187,8 @@ def test_serve_is_a_command_with_the_default_protocol():
         text=True,
         cwd=REPO,
         timeout=120,
+        # Wide enough that the default's absolute path is not wrapped (a clone's path can be long).
+        env={**os.environ, "COLUMNS": "400"},
     )
     assert out.returncode == 0, out.stderr
     for flag in ("--protocol", "--data", "--host", "--port"):
