@@ -15,7 +15,7 @@ Crash safety (nothing completed is lost when the server is killed):
   ending) such a file is renamed to ``<episode_key>.aborted.jsonl`` and listed in
   ``Recorder.aborted``.
 
-``log_step`` only appends the record to a list (about 1 us with the StepRecord built) and wakes
+``log_step`` only appends the record to a deque (2.4 us with the StepRecord built) and wakes
 nobody: the worker thread takes the steps in batches, when its next job arrives or every
 ``_STEP_POLL_S``, and does the JSON journal (about 9 us a step). Woken at every step, each
 recorder of a serving process took the GIL 50 times a second, and each such handover can delay

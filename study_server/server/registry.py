@@ -122,11 +122,11 @@ class SessionRegistry:
         the cyclic garbage collector's reach (``gc.freeze``), in the background.
 
         Serving calls it. Without it, each full collection walked all of torch's, viser's and
-        the rest's objects and held the GIL for 160-330 ms: once or twice a minute every
-        participant's game froze for that long (8 participants in one process, ``bench
-        --sections load``); frozen, it took 13-24 ms. Frozen objects are still freed by their
-        reference counts; only cycles among them would stay. That is why it is skipped when a
-        session already exists: a session's cycles would then outlive its release.
+        the rest's objects and held the GIL for 285-333 ms, about once in each 30 s of play,
+        during which every participant's game stood still (8 participants in one process,
+        ``bench --sections load``); frozen, it took 13-24 ms. Frozen objects are still freed by
+        their reference counts; only cycles among them would stay. That is why it is skipped
+        when a session already exists: a session's cycles would then outlive its release.
         """
 
         def freeze() -> None:
