@@ -279,7 +279,13 @@ def test_screenshots_of_the_monitor(protocol, browser, tmp_path, screenshot):
             page.goto(monitor.url(watch=pid))
             page.get_by_text(f"Watching {pid}: playing").first.wait_for(timeout=30_000)
             page.wait_for_function(f"() => ({LANDER})() && ({LANDER})()[0]", timeout=20_000)
+            # The hovering pilot can still drift off the screen (one did, after 6.7 s, on a CI
+            # run): then the bot starts the next episode, in flight again a moment later.
+            deadline = time.monotonic() + 30
+            while session.view().phase != "playing" and time.monotonic() < deadline:
+                time.sleep(0.05)
             assert session.view().phase == "playing"
+            page.wait_for_function(f"() => ({LANDER})() && ({LANDER})()[0]", timeout=20_000)
             screenshot(page, "monitor_watch", settle_s=0.3)
             assert page.evaluate(ROW_PHASE, pid) == "playing"
         finally:
