@@ -228,7 +228,7 @@ def test_window_losing_focus_mid_episode_is_aborted(protocol, browser, tmp_path)
 
 
 def test_reload_and_takeover_mid_episode_are_aborted(protocol, browser, tmp_path):
-    proto = shaped(protocol, practice={"max_steps": 150})
+    proto = shaped(protocol, practice={"max_steps": 500})
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(proto)
     pdir = data / record.id
@@ -246,9 +246,12 @@ def test_reload_and_takeover_mid_episode_are_aborted(protocol, browser, tmp_path
             second.goto(app.url())
             second.get_by_text("This page needs the personal link").wait_for(timeout=60_000)
             box = second.get_by_role("textbox").first
-            start(first, session)
-            flying(session)
             box.fill(token)
+            start(first, session)
+            # Up held: a lander left alone crashed 1.6 s after its start, before the takeover
+            # (2.6 s after it on one CI run), and then there was no episode to abort.
+            first.keyboard.down("ArrowUp")
+            flying(session)
             click(second, "Continue")
             first.get_by_text("Opened in another window").wait_for(timeout=30_000)
             wait_for(lambda: len(events_of(pdir, "episode_aborted")) > 1, 10, "the takeover abort")
