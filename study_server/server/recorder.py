@@ -447,35 +447,35 @@ class Recorder:
         """The steps logged since the last time, in order, each on its own (one that fails is
         logged and the others still go in)."""
         while self._steps:
-            item = ("step", *self._steps.popleft())
+            key, step = self._steps.popleft()
             try:
-                self._handle(item, buffers, journals)
+                self._add_step(key, step, buffers, journals)
             except Exception:
                 log.exception("recorder %s: a step failed", self.record.id)
+
+    def _add_step(self, key: str, step: StepRecord, buffers: dict, journals: dict) -> None:
+        if key not in buffers:
+            # One episode at a time: steps of a new key mean an earlier unfinished episode
+            # was abandoned (e.g. aborted by the session); keep its steps aside.
+            for old in list(buffers):
+                self._set_aside(old, buffers, journals)
+            buffers[key] = []
+            path = inside(self.rrd_dir, f"{key}.partial.jsonl")
+            try:
+                journals[key] = open(path, "a")  # noqa: SIM115 (open for the episode)
+            except OSError as e:
+                self._fail(failed(path, e))
+        buffers[key].append(step)
+        if key in journals:
+            try:
+                journals[key].write(dumps(_step_json(step)) + "\n")
+            except OSError as e:
+                self._drop_journal(key, journals, e)
 
     def _handle(self, item, buffers: dict[str, list[StepRecord]], journals: dict) -> bool:
         """Do one queued job; True when the worker should stop."""
         kind = item[0] if item else None
-        if kind == "step":
-            _, key, step = item
-            if key not in buffers:
-                # One episode at a time: steps of a new key mean an earlier unfinished episode
-                # was abandoned (e.g. aborted by the session); keep its steps aside.
-                for old in list(buffers):
-                    self._set_aside(old, buffers, journals)
-                buffers[key] = []
-                path = inside(self.rrd_dir, f"{key}.partial.jsonl")
-                try:
-                    journals[key] = open(path, "a")  # noqa: SIM115 (open for the episode)
-                except OSError as e:
-                    self._fail(failed(path, e))
-            buffers[key].append(step)
-            if key in journals:
-                try:
-                    journals[key].write(dumps(_step_json(step)) + "\n")
-                except OSError as e:
-                    self._drop_journal(key, journals, e)
-        elif kind == "end":
+        if kind == "end":
             _, key, summary, world, done = item
             steps = buffers.pop(key, [])
             try:
