@@ -28,7 +28,7 @@ from study_server.server.game_loop import (
     RealClock,
 )
 from study_server.server.protocol import load_protocol
-from study_server.server.recorder import read_events
+from study_server.server.recorder import read_events, read_rrd_steps
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import (
     ENDED,
@@ -199,6 +199,34 @@ def test_break_waits_for_press_start_and_episodes_follow_the_plan(tmp_path):
         assert first not in v.message and "emp" not in v.message  # neutral names only
     finally:
         s.close()
+
+
+def test_session_rrd_is_rebuilt_at_each_block_end_not_after_every_episode(tmp_path):
+    # A rebuild re-reads every episode so far: after every episode, recording a 125-episode
+    # session took 70 s of CPU instead of 11 (bench --sections server), for a file that nothing
+    # reads mid-block (the server never does).
+    s = new_session(tmp_path)
+    try:
+        s.accept_consent()
+        s.finish_instructions()
+        session_rrd = s.pdir / "session.rrd"
+        play_one(s)  # practice 1 of 2
+        s.recorder.flush()  # everything asked of the recorder so far is done
+        assert not session_rrd.exists()
+        assert (s.pdir / "rrd" / "b0e01a1.rrd").is_file()  # the episode itself is on disk
+        play_one(s)  # the practice block's end
+        s.recorder.flush()
+        assert read_rrd_steps(session_rrd)["episode_key"].unique().tolist() == [
+            "b0e01a1", "b0e02a1"
+        ]  # fmt: skip
+        built = session_rrd.stat().st_mtime_ns
+        play_one(s)  # the first copilot episode: no rebuild
+        s.recorder.flush()
+        assert session_rrd.stat().st_mtime_ns == built
+    finally:
+        s.close()
+    keys = read_rrd_steps(session_rrd)["episode_key"].unique().tolist()
+    assert keys == ["b0e01a1", "b0e02a1", "b1e01a1"]  # close rebuilds what is left
 
 
 def test_pause_and_realtime_rate(tmp_path):

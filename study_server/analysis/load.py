@@ -411,10 +411,11 @@ def _check_recording(
 ) -> tuple[dict[str, Path], list[str]]:
     """Where each episode's steps are, checking their count against the event log.
 
-    ``session.rrd`` is rebuilt after every episode on a worker thread; a server killed between an
-    episode's end and that rebuild leaves it one episode short while ``rrd/<key>.rrd`` (written
-    before the ``episode_end`` event, its sha256 in the event) is complete. Such episodes are
-    read from their own file, with a warning; an episode in neither file is corruption.
+    ``session.rrd`` is rebuilt at each block's end and when the session closes; a server killed
+    before that rebuild leaves it short of that block's episodes while each ``rrd/<key>.rrd``
+    (written before the ``episode_end`` event, its sha256 in the event) is complete. Such
+    episodes are read from their own file, with a warning; an episode in neither file is
+    corruption.
     """
     from study_server.analysis.steps import StepsError, episode_step_counts
 

@@ -32,7 +32,7 @@ from study_server.bench import Row, summarize
 from study_server.copilot.agent import Copilot
 from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.observation import COPILOT_OBS_DIM
-from study_server.paths import PROJECT
+from study_server.paths import PROJECT, STUDY_PROTOCOL
 from study_server.server.bot import drive
 from study_server.server.game_loop import MAX_LAG_S, PilotKeys, RealClock
 from study_server.server.protocol import load_protocol
@@ -171,6 +171,14 @@ def measure(cfg) -> list[Row]:
     note = "500 updates + checkpoint and learner-state save; floor <= 2 s"
     rows.append(Row("server", "fine-tune, 500-step episode", "s", float(np.median(ft)),
                     float(ft.max()), note))  # fmt: skip
+    per_block, n = session_rrd_cpu(False, cfg.quick, cfg.seed)
+    per_episode, _ = session_rrd_cpu(True, cfg.quick, cfg.seed)
+    rows.append(Row("server", "recording a whole session, session.rrd per block", "s", per_block,
+                    None, f"CPU over {n} episodes of the default protocol, episode files "
+                    "included; as the session does it"))  # fmt: skip
+    rows.append(Row("server", "recording a whole session, session.rrd per episode", "s",
+                    per_episode, None, f"same episodes; {per_episode / per_block:.1f}x: each "
+                    "rebuild re-reads every episode so far"))  # fmt: skip
     return rows
 
 
@@ -201,3 +209,47 @@ def _sessions_rows(seconds: float, seed: int, reference: list) -> list[Row]:
             rows.append(summarize("server", f"step compute, {who}", costs,
                                   "keys+copilot+env+snapshot+record+frame"))  # fmt: skip
     return rows
+
+
+def session_rrd_cpu(every_episode: bool, quick: bool, seed: int) -> tuple[float, int]:
+    """(CPU seconds, episodes): one participant's whole plan on the default protocol recorded
+    through a Recorder (500 random-valued steps per full-length episode, the env's real scene),
+    ``session.rrd`` rebuilt after every episode or, as the session does, at each block's end."""
+    from study_server.lander.env import AveLunarLander
+    from study_server.server.game_loop import read_pose
+    from study_server.server.plan import episode_plan
+    from study_server.server.recorder import Recorder, StepRecord
+
+    protocol = load_protocol(STUDY_PROTOCOL, check_files=False)
+    rng = np.random.default_rng(seed)
+    env = AveLunarLander()
+    with tempfile.TemporaryDirectory(prefix="bench-rrd-") as d:
+        store = ParticipantStore(Path(d))
+        record, _ = store.create(protocol)
+        plan = episode_plan(protocol, record)
+        if quick:
+            plan = tuple(s for s in plan if s.episode > s.episodes - 5)  # each block's last 5
+        recorder = Recorder(store.dir(record.id), record, protocol)
+        cpu0 = time.process_time()
+        for slot in plan:
+            key = slot.key(1)
+            env.reset(seed=int(rng.integers(2**31)))
+            world = {"terrain": [list(map(float, p)) for p in env.terrain],
+                     "flag_x": [env.helipad_x1, env.helipad_x2], "pad_y": 10 / 3,
+                     "pad_chunk": env.pad_chunk, "start_pose": list(read_pose(env))}  # fmt: skip
+            recorder.event("episode_start", episode_key=key)
+            obs = rng.normal(size=(slot.max_steps, 9)).astype(np.float32)
+            for k in range(slot.max_steps):
+                recorder.log_step(key, StepRecord(
+                    step=k, frame_seq=k, client_ms=20.0 * k, obs=obs[k], keys=1,
+                    human_action=int(rng.integers(6)), copilot_action=int(rng.integers(6)),
+                    executed_action=int(rng.integers(6)), reward=float(rng.normal()),
+                    emp_bonus=float(rng.uniform()), copilot_reward=float(rng.normal()),
+                    server_t=0.02 * k, pose=tuple(rng.uniform(-1, 15, size=9).tolist()),
+                ))  # fmt: skip
+            recorder.end_episode(key, {"steps": slot.max_steps}, {"obs": obs}, world)
+            if every_episode or slot.ends_block:
+                recorder.rebuild_session_soon()
+                recorder.flush()  # the rebuild, done now rather than in the break
+        recorder.close()
+        return time.process_time() - cpu0, len(plan)

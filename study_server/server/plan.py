@@ -29,6 +29,10 @@ class Slot:
     def key(self, attempt: int) -> str:
         return f"b{self.block}e{self.episode:02d}a{attempt}"
 
+    @property
+    def ends_block(self) -> bool:
+        return self.episode == self.episodes
+
 
 def episode_plan(protocol: Protocol, record: ParticipantRecord) -> tuple[Slot, ...]:
     """Practice, then one block per condition in the participant's order."""

@@ -7,8 +7,13 @@ Crash safety (nothing completed is lost when the server is killed):
   so each episode is written as its own complete recording ``rrd/<episode_key>.rrd`` (temp file,
   fsync, read back with rerun's reader, rename) when it ends, **before** its ``episode_end``
   event. ``session.rrd`` is rebuilt atomically from those files (in ``episode_end`` order) on a
-  worker thread between episodes (it gives up when the next episode's first step arrives and
-  retries at the next break), so it is always either the previous or the new complete recording.
+  worker thread, when the session asks at the end of each block (``rebuild_session_soon``) and
+  when the recorder closes, so it is always either the previous or the new complete recording.
+  A rebuild re-reads every episode so far, so its total grows with the square of the session's
+  length: recording a 125-episode session took 70 s of CPU with a rebuild after every episode,
+  as it once was, and 11 s with one per block, episode files included (``bench --sections
+  server``). It runs only between episodes (it gives up when the next episode's first step
+  arrives and retries at the next break).
 - While an episode runs, its steps also go to ``rrd/<episode_key>.partial.jsonl`` (JSON lines,
   flushed about once a second) so that an episode cut off by a crash still has its steps; at
   the next start (or when the session aborts the episode, or another one starts without this one
@@ -359,10 +364,15 @@ class Recorder:
             atomic_write_bytes(inside(self.pdir, rel), buf.getvalue(), check=_check_npz)
             extra["transitions"] = rel
         event = self.event("episode_end", **summary, **extra)
-        if "rrd" in extra:  # in session.rrd from now on (an episode not ended never is)
+        if "rrd" in extra:  # in session.rrd from its next rebuild (never an unended one)
             self._q.put(("commit", extra["rrd"], extra["global_step0"] + extra["steps_logged"]))
-            self._q.put(("rebuild",))
         return event
+
+    def rebuild_session_soon(self) -> None:
+        """Rebuild ``session.rrd`` from every episode ended so far, when the worker is next idle
+        (between episodes: it gives up when a step arrives and tries again at the next break).
+        The session asks at the end of each block; ``close`` always rebuilds."""
+        self._q.put(("rebuild",))
 
     def abort_episode(self, episode_key: str) -> None:
         """The episode will never end (the session aborted it): its steps go aside now, to
@@ -730,7 +740,7 @@ class Recorder:
         log.debug(
             "rebuilt %s from %d episodes in %.3f s",
             final,
-            len(self._episodes),
+            len(episodes),
             time.perf_counter() - t0,
         )
         return True

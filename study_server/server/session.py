@@ -999,6 +999,8 @@ class Session:
             "last_seen": self._seen_for_log(),
         }
         self.recorder.end_episode(key, summary, result.transitions, world)
+        if slot.ends_block:
+            self.recorder.rebuild_session_soon()  # per block: a rebuild re-reads every episode
         pending = None
         if cc is not None and cc.spec.finetune:
             cc.feed(key, result.transitions)

@@ -15,7 +15,7 @@ Per folder (``docs/data-format.md`` has what each file is):
 
 One line per problem (``P003/events.jsonl: ...``); exit status 1 when there is any. Read-only.
 A participant being recorded while this runs can show a passing problem (their session.rrd is
-rebuilt between episodes): run it with the server stopped, or run it again.
+rebuilt at each block's end): run it with the server stopped, or run it again.
 """
 
 from __future__ import annotations
