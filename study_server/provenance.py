@@ -38,6 +38,20 @@ def git_version() -> dict:
     return {"commit": head.stdout.strip(), "dirty": dirty}
 
 
+def portable_command(argv: list[str]) -> list[str]:
+    """``argv`` as a command anyone can run in a clone: the program's path, which names this
+    machine's folders (``/home/x/.venv/bin/study-server``, or ``.../study_server/cli.py`` under
+    ``python -m``), becomes ``study-server``, or the script's path within the project."""
+    if not argv:
+        return []
+    program = Path(argv[0])
+    if program.name == "study-server" or program.parts[-2:] == ("study_server", "cli.py"):
+        return ["study-server", *argv[1:]]
+    with contextlib.suppress(ValueError):
+        return [program.resolve().relative_to(REPO.resolve()).as_posix(), *argv[1:]]
+    return [program.name, *argv[1:]]
+
+
 @functools.cache
 def startup_git_version() -> dict:
     """``git_version()`` as it was when this process first asked (``study-server`` asks at

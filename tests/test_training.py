@@ -299,3 +299,38 @@ def test_train_pilot_keeps_the_originals_best_mean_return(tmp_path):
     assert checks == want and len(want) >= 3
     assert m["selected"]["step"] == [c["step"] for c in want if c["kept"]][-1]
     assert len(m["evaluations"]) == 3  # the greedy evaluations still run, and are recorded
+
+
+def test_manifests_record_a_command_without_this_machines_paths():
+    from study_server.paths import PROJECT
+    from study_server.provenance import portable_command
+
+    venv = "/home/someone/lab/.venv/bin/study-server"
+    assert portable_command([venv, "pretrain", "--seed", "3"]) == [
+        "study-server", "pretrain", "--seed", "3"
+    ]  # fmt: skip
+    # python -m study_server.cli: argv[0] is the module's file
+    module = str(PROJECT / "study_server" / "cli.py")
+    assert portable_command([module, "sweep"]) == ["study-server", "sweep"]
+    script = str(PROJECT / "analysis" / "cemp_sweep.py")
+    assert portable_command([script, "--out", "x"]) == ["analysis/cemp_sweep.py", "--out", "x"]
+    assert portable_command(["/opt/elsewhere/run.py"]) == ["run.py"]
+
+
+def test_portable_manifests_rewrites_only_the_command(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from study_server.paths import PROJECT
+
+    src = tmp_path / "runs" / "x.json"
+    src.parent.mkdir()
+    manifest = {"command": ["/somewhere/study_server/cli.py", "sweep"], "seed": 3, "out": "a"}
+    src.write_text(json.dumps(manifest))
+    subprocess.run(
+        [sys.executable, "analysis/portable_manifests.py", "--to", str(tmp_path / "d"), str(src)],
+        cwd=PROJECT, check=True,
+    )  # fmt: skip
+    got = json.loads((tmp_path / "d" / "x.json").read_text())
+    assert got == {**manifest, "command": ["study-server", "sweep"]}

@@ -23,7 +23,7 @@ from typing import Any
 import torch
 
 from study_server.copilot.network import DuelingQNet
-from study_server.provenance import atomic_write_bytes, sha256_bytes
+from study_server.provenance import atomic_write_bytes, portable_command, sha256_bytes
 
 FORMAT = "study_server.qnet/1"
 LEARNER_FORMAT = "study_server.learner/1"
@@ -123,4 +123,5 @@ def _payload(data: bytes, path: str | os.PathLike, fmt: str) -> dict:
 
 
 def command_line() -> list[str]:
-    return list(sys.argv)
+    """This process's command, as manifests record it (``provenance.portable_command``)."""
+    return portable_command(sys.argv)
