@@ -1,15 +1,12 @@
 """A participant's page without a browser: a websocket client that speaks viser's protocol.
 
-``WsParticipant`` connects to a running ``study-server serve`` the way viser's page does (the
-``viser-v<version>`` subprotocol; the server's batches are 16 header bytes, zstd-compressed
-msgpack, then raw buffers) and sends what ``web_assets/keys.js`` sends, as ``GuiUpdateMessage``s
-to the hidden key input whose uuid the server's ``attach({uuid, bits})`` call names: ``hello``
-with the token, ``keys`` on every change of the held mask, ``start`` on the break page, ``shown``
-when asked to confirm a break (``confirmShown``), ``pong`` for each ``ping`` and ``stats`` once a
-second. Buttons are clicked as viser's page clicks them (``{"value": true}`` to the button's uuid):
-"I agree" on consent, "Start practice" on the instructions. Nothing is rendered; the scene
-updates of the lander are read, and a scripted pilot (``HoverPilot``: it hovers, so episodes run
-to their step limit, the costliest case) decides the keys from them at 50 Hz.
+``WsParticipant`` is a ``page_client.PageClient`` (viser's wire protocol, the key bridge's
+``hello``, ``pong`` and ``shown``) that plays as a participant: it sends what
+``web_assets/keys.js`` sends, ``keys`` on every change of the held mask, ``start`` on the break
+page and ``stats`` once a second. It clicks "I agree" on consent and "Start practice" on the
+instructions as soon as they show. Nothing is rendered; a scripted pilot (``HoverPilot``: it
+hovers, so episodes run to their step limit, the costliest case) decides the keys at 50 Hz from
+the lander's pose in the scene updates.
 
 The link is opened first as a browser would (``follow_link``: the entry port of ``serve
 --workers`` redirects it to the participant's worker). It plays episode after episode until
@@ -26,7 +23,6 @@ import argparse
 import asyncio
 import http.client
 import json
-import math
 import re
 import sys
 import time
@@ -34,41 +30,14 @@ import urllib.parse
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-import msgpack
-import viser
-import websockets
-import zstandard
-from viser import _messages  # viser is pinned exactly: its message classes are the protocol
-
+from study_server.bench.page_client import LANDER, PageClient, now_ms
 from study_server.lander.keys import KEY_LEFT, KEY_RIGHT, KEY_UP
-from study_server.web.scene import CAMERA_Z, CENTER, fit_fov
 
 HZ = 50.0
 STATS_EVERY_S = 1.0
 BUTTONS = ("I agree", "Start practice")  # clicked as soon as they are on the page
 START_EVERY_S = 0.2  # on the break page, a start key this often until the episode runs
-_ATTACH = re.compile(r"window\.__aveKeys\.attach\((\{.*?\})\);")
-_CONFIRM = re.compile(r"__aveKeys\.confirmShown\((\d+),")
-_PING = re.compile(r"__aveKeys\.ping\(([0-9.]+)\)")
-_SEGMENT = re.compile(r"__aveKeys\.segment\((\"[^\"]*\")\)")
 _BLOCK = re.compile(r"b(\d+)e")  # episode keys: b{block}e{episode:02d}a{attempt}
-
-
-def now_ms() -> float:
-    return time.time() * 1e3
-
-
-def decode_batch(raw: bytes) -> list[dict[str, Any]]:
-    """The messages of one server -> client websocket message (viser's hybrid wire format)."""
-    inner_len = int.from_bytes(raw[0:8], "little")
-    packed_len = int.from_bytes(raw[8:16], "little")
-    inner = zstandard.ZstdDecompressor().decompress(raw[16 : 16 + packed_len], inner_len)
-    return list(msgpack.unpackb(inner, raw=False, strict_map_key=False)["messages"])
-
-
-def encode(message: _messages.Message) -> bytes:
-    """One client -> server message, as viser's page packs it."""
-    return msgpack.packb(message.as_serializable_dict(), use_bin_type=True)
 
 
 def follow_link(url: str, token: str, hops: int = 3) -> str:
@@ -86,15 +55,6 @@ def follow_link(url: str, token: str, hops: int = 3) -> str:
             return f"{parts.scheme}://{parts.netloc}/"
         url = urllib.parse.urljoin(url, resp.getheader("Location") or "/")
     raise RuntimeError(f"too many redirects from {url}")
-
-
-def camera_message(width: int = 1600, height: int = 900) -> _messages.ViewerCameraMessage:
-    """The camera a page reports: where the app put it (web/scene.py), looking down -z."""
-    return _messages.ViewerCameraMessage(
-        wxyz=(0.0, 1.0, 0.0, 0.0), position=(CENTER[0], CENTER[1], CAMERA_Z),
-        fov=fit_fov(width / height), near=1.0, far=500.0, image_height=height,
-        image_width=width, look_at=(CENTER[0], CENTER[1], 0.0), up_direction=(0.0, 1.0, 0.0),
-    )  # fmt: skip
 
 
 class HoverPilot:
@@ -132,71 +92,38 @@ class Counts:
     frame_gaps_ms: list[float] = field(default_factory=list)  # between lander updates, in play
 
 
-class WsParticipant:
+class WsParticipant(PageClient):
     """One participant's page (see the module docstring). ``run`` returns when ``stop`` is set."""
 
     def __init__(self, url: str, token: str, pilot: HoverPilot | None = None):
-        self.url = url
-        self.token = token
+        super().__init__(url, token, ua="study-server wsclient")
         self.pilot = pilot or HoverPilot()
         self.counts = Counts(token_chars=len(token))
-        self.uuid: str | None = None
-        self.bits: dict[str, int] = {}
         self.playing = asyncio.Event()  # set once an episode of a copilot block began
-        self.buttons: dict[str, str] = {}  # uuid -> label of the buttons on the page
-        self.segment = ""  # the episode key the page was told it shows ("" between episodes)
-        self.pose: tuple[float, float, float] | None = None
-        self._angle = 0.0
-        self._seq = 0
         self._mask = 0
-        self._shown = 0  # the last break confirmed
-        self._shown_at = 0.0
         self._last_frame = 0.0
-        self._ws: Any = None
 
     async def run(self, stop: asyncio.Event) -> Counts:
         # As a browser opening the link: the entry of ``serve --workers`` redirects it.
-        url = await asyncio.to_thread(follow_link, self.url, self.token)
-        async with websockets.connect(
-            url.replace("http://", "ws://").replace("https://", "wss://"),
-            subprotocols=[f"viser-v{viser.__version__}"],
-            max_size=None,
-            compression=None,
-            open_timeout=30,
-        ) as ws:
-            self._ws = ws
-            # viser counts a client as connected (and runs the app's connect callback) at its
-            # first camera message, as a page sends once its canvas exists.
-            await self._send(camera_message())
-            reader = asyncio.create_task(self._read())
-            try:
-                await self._act(stop)
-            finally:
-                reader.cancel()
-                await asyncio.gather(reader, return_exceptions=True)
+        self.url = await asyncio.to_thread(follow_link, self.url, self.token)
+        await self.connect(open_timeout=30)
+        try:
+            await self._act(stop)
+        finally:
+            await self.close()
+        self.counts.pings = self.pings
         return self.counts
-
-    # ---- sending: exactly what keys.js and viser's page send ----
-    async def _send(self, message: _messages.Message) -> None:
-        await self._ws.send(encode(message))
-
-    async def _payload(self, **payload: Any) -> None:
-        if self.uuid is None:
-            return
-        self._seq += 1
-        payload.setdefault("t", now_ms())
-        payload["seq"] = self._seq
-        value = json.dumps(payload)
-        await self._send(_messages.GuiUpdateMessage(uuid=self.uuid, updates={"value": value}))
 
     async def _act(self, stop: asyncio.Event) -> None:
         period = 1.0 / HZ
         t0 = time.perf_counter()
         k = 0
         next_stats = next_start = 0.0
-        while not stop.is_set():
+        while not stop.is_set() and not self.closed.is_set():
             k += 1
             await asyncio.sleep(max(0.0, t0 + k * period - time.perf_counter()))
+            if not self.attached.is_set():
+                continue  # keys.js sends nothing before the bridge is attached
             now = time.monotonic()
             if self.segment:
                 mask = self.pilot.keys(self.pose)
@@ -204,74 +131,33 @@ class WsParticipant:
                     self._mask = mask
                     self.counts.key_messages += 1
                     t = now_ms()
-                    await self._payload(k="keys", mask=mask, t=t, te=t)
+                    await self.send("keys", mask=mask, t=t, te=t)
             elif self._mask:
                 self._mask = 0  # the episode ended: keys.js keeps sending changes only
-                await self._payload(k="keys", mask=0)
-            elif self._shown and now >= next_start and now_ms() > self._shown_at:
+                await self.send("keys", mask=0)
+            elif self.break_id and now >= next_start and now_ms() > self.shown_ms:
                 next_start = now + START_EVERY_S
                 self.counts.starts_sent += 1
                 t = now_ms()
-                await self._payload(k="start", t=t, te=t)
+                await self.send("start", t=t, te=t)
             if now >= next_stats:
                 next_stats = now + STATS_EVERY_S
                 frames = int(STATS_EVERY_S * 60)  # a page drawing at 60 Hz, never hidden
                 span = 1e3 * STATS_EVERY_S
-                await self._payload(
-                    k="stats", ep=self.segment, frames=frames, ms=span, hidden_ms=0.0
-                )
+                await self.send("stats", ep=self.segment or "", frames=frames, ms=span,
+                                hidden_ms=0.0)  # fmt: skip
 
-    # ---- receiving ----
-    async def _read(self) -> None:
-        async for raw in self._ws:
-            if isinstance(raw, str):
-                continue
-            for m in decode_batch(raw):
-                await self._handle(m)
-
-    async def _handle(self, m: dict[str, Any]) -> None:
+    def on_message(self, m: dict[str, Any]) -> None:
         kind = m.get("type")
-        if kind == "RunJavascriptMessage":
-            await self._script(m["source"])
-        elif kind == "GuiButtonMessage":
-            label = (m.get("props") or {}).get("label")
-            self.buttons[m["uuid"]] = label
-            if label in BUTTONS:
-                await self._send(
-                    _messages.GuiUpdateMessage(uuid=m["uuid"], updates={"value": True})
-                )
-        elif kind == "GuiRemoveMessage":
-            self.buttons.pop(m.get("uuid"), None)
-        elif kind == "SetOrientationMessage" and m.get("name") == "/lander":
-            w, _, _, z = m["wxyz"]  # a turn about z (scene.quat_z); sent before the position
-            self._angle = 2.0 * math.atan2(float(z), float(w))
-        elif kind == "SetPositionMessage" and m.get("name") == "/lander":
-            x, y, _ = m["position"]
-            self.pose = (float(x), float(y), self._angle)
-            if self.segment:
-                t = time.perf_counter()
-                self.counts.frames += 1
-                if self._last_frame:
-                    self.counts.frame_gaps_ms.append((t - self._last_frame) * 1e3)
-                self._last_frame = t
-
-    async def _script(self, source: str) -> None:
-        if "window.__aveKeys.attach(" in source:
-            match = _ATTACH.search(source)
-            if match:
-                cfg = json.loads(match.group(1))
-                self.uuid, self.bits = cfg["uuid"], cfg["bits"]
-                await self._payload(k="hello", token=self.token, nav="navigate", width=1600,
-                                    height=900, ua="study-server wsclient")  # fmt: skip
-        if (match := _CONFIRM.search(source)) is not None:
-            self._shown = int(match.group(1))
-            self._shown_at = now_ms()
-            await self._payload(k="shown", id=self._shown, t=self._shown_at)
-        if (match := _PING.search(source)) is not None:
-            self.counts.pings += 1
-            await self._payload(k="pong", sent=float(match.group(1)))
-        if (match := _SEGMENT.search(source)) is not None:
-            self.segment = json.loads(match.group(1))
+        if kind == "GuiButtonMessage" and m["props"]["label"] in BUTTONS:
+            self.later(self.press(m["uuid"]))
+        elif kind == "SetPositionMessage" and self.segment and m.get("name") == LANDER:
+            t = time.perf_counter()
+            self.counts.frames += 1
+            if self._last_frame:
+                self.counts.frame_gaps_ms.append((t - self._last_frame) * 1e3)
+            self._last_frame = t
+        elif kind == "RunJavascriptMessage" and "__aveKeys.segment(" in m["source"]:
             self._last_frame = 0.0
             if self.segment:
                 self.counts.episodes_started += 1
