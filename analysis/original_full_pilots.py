@@ -30,7 +30,7 @@ from study_server.analysis.stats import wilson
 from study_server.copilot import simulate
 from study_server.copilot.sweep import parallel_map
 from study_server.original_modes import OriginalModes
-from study_server.paths import FULL_PILOT
+from study_server.paths import FULL_PILOT, shown
 from study_server.provenance import atomic_write_bytes, sha256_file
 
 REPO = Path(__file__).resolve().parent.parent
@@ -60,11 +60,6 @@ def run_cell(cell: Cell) -> dict[str, int]:
     for e in episodes:
         counts[e["outcome"]] += 1
     return counts
-
-
-def _rel(path: Path) -> str:
-    path = path.resolve()
-    return str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)
 
 
 def csv_text(rows: list[dict]) -> str:
@@ -109,7 +104,7 @@ def page(rows: list[dict], csv_path: Path) -> str:
     order = list(dict.fromkeys(r["checkpoint"] for r in rows))
     cell = {(r["checkpoint"], r["pilot"], r["epsilon"]): r for r in rows}
     n, seed = rows[0]["episodes"], rows[0]["seed"]
-    shipped = _rel(FULL_PILOT)
+    shipped = str(shown(FULL_PILOT))
     heads = [f"{p} {'greedy' if e == 0 else f'eps {e:g}'}" for p in PILOTS for e in EPSILONS]
     lines = [
         "# The original's full pilots, one per seed, and their pilots alone (issue 14)",
@@ -161,7 +156,7 @@ def page(rows: list[dict], csv_path: Path) -> str:
             f"({sum(x['kept'] for x in checks)} kept a new best), "
             f"{m['wall_seconds'] / 60:.0f} min, code {str(m['code_version']['commit'])[:12]}."
         )
-    csv_rel = _rel(csv_path)
+    csv_rel = str(shown(csv_path))
     lines += ["", f"Made from `{csv_rel}` by `python analysis/original_full_pilots.py "
               f"--render {csv_rel}`.", ""]  # fmt: skip
     return "\n".join(lines)
@@ -194,7 +189,7 @@ def main() -> None:
     counts = parallel_map(run_cell, cells, args.workers)
     shas = {c: sha256_file(c) for c in checkpoints}
     rows = [
-        {"checkpoint": _rel(Path(c.checkpoint)), "sha256": shas[Path(c.checkpoint)],
+        {"checkpoint": str(shown(Path(c.checkpoint))), "sha256": shas[Path(c.checkpoint)],
          "pilot": c.pilot, "epsilon": c.epsilon, "episodes": c.episodes, "seed": c.seed, **k}
         for c, k in zip(cells, counts, strict=True)
     ]  # fmt: skip

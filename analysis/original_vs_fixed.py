@@ -42,6 +42,7 @@ from study_server.analysis.simulation import (
 )
 from study_server.analysis.stats import PairedInterval, paired_interval
 from study_server.original_modes import ROLLOUTS, OriginalModes
+from study_server.paths import shown
 from study_server.provenance import atomic_write_bytes
 
 REPO = Path(__file__).resolve().parent.parent
@@ -184,7 +185,7 @@ def pilot_section(pilot: str, arms: list[Arm]) -> tuple[str, dict[str, PairedInt
             f"| {_interval(paired_interval(ev['emp'], ev['noemp'], LEVEL))} "
             f"| {mean_sd_text(*mean_sd(counted))} | {mean_sd_text(*mean_sd(landed))} "
             f"| {_interval(paired_interval(counted, landed, LEVEL))} "
-            f"| `{_rel(arm.path)}` |"
+            f"| `{shown(arm.path)}` |"
         )
     lines += [
         "",
@@ -207,9 +208,10 @@ def pilot_section(pilot: str, arms: list[Arm]) -> tuple[str, dict[str, PairedInt
     return "\n".join(lines) + "\n", found
 
 
-def _rel(path: Path) -> str:
-    path = path.resolve()
-    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+def _commit(version: dict) -> str:
+    """A manifest's ``code_version`` (``{"commit", "dirty"}``) as the page names it."""
+    commit = (version.get("commit") or "unknown")[:12]
+    return commit + (" (with uncommitted edits)" if version.get("dirty") else "")
 
 
 def _manifest(row: SimulationRow, manifests: Path) -> dict:
@@ -233,13 +235,13 @@ def scale(arms: list[Arm], manifests: Path) -> str:
     episodes = sorted({int(m["episodes_done"]) for m in copilots.values()})
     eval_min = sum(a.run.wall_minutes for a in arms)
     evals = sorted({a.run.eval_episodes for a in arms})
-    commits = sorted({str(m["code_version"]) for m in copilots.values()})
+    commits = sorted({_commit(m["code_version"]) for m in copilots.values()})
     return (
         f"{len(copilots)} copilots trained ({'/'.join(map(str, episodes))} episodes each, "
         f"{steps:,} env steps in all, {train_h:.1f} h of training wall time summed over the "
         f"trainings, which ran in parallel); {len(arms)} simulate runs "
         f"({'/'.join(map(str, evals))} frozen evaluation episodes per cell, {eval_min:.0f} min). "
-        f"Trained at commit {', '.join(c[:12] for c in commits)}.\n"
+        f"Trained at commit {', '.join(commits)}.\n"
     )
 
 
@@ -284,12 +286,12 @@ def page(csvs: list[Path], out: Path, manifests: Path) -> str:
         text, found[pilot] = pilot_section(pilot, by_pilot[pilot])
         sections.append(text)
     arms = [a for group in by_pilot.values() for a in group]
-    where = _rel(out)
+    where = str(shown(out))
     command = (
         f"python analysis/original_vs_fixed.py --out {where}"
-        + ("" if manifests == _default_manifests(out) else f" --manifests {_rel(manifests)}")
+        + ("" if manifests == _default_manifests(out) else f" --manifests {shown(manifests)}")
         + " "
-        + " ".join(_rel(p) for p in csvs)
+        + " ".join(str(shown(p)) for p in csvs)
     )
     return (
         "# The original code versus the fix\n\n"

@@ -42,7 +42,7 @@ def _write_run(folder, name, modes, emp, noemp, counted, landed, noemp_sha):
                 original=modes.label(),
             ))  # fmt: skip
             manifest = {"env_steps": 1000, "wall_seconds": 36.0, "episodes_done": 500,
-                        "code_version": "abcdef1234567890"}  # fmt: skip
+                        "code_version": {"commit": "abcdef1234567890", "dirty": False}}  # fmt: skip
             (folder / "original-copilots" / f"{stem}.json").write_text(json.dumps(manifest))
     csv_path = folder / f"original-noisy-{name}.csv"
     csv_path.write_bytes(csv_bytes(rows))
@@ -103,6 +103,7 @@ def test_contrasts_are_the_paired_differences_of_their_arms(tmp_path):
     # No double-query run given: its contrasts are left out, not shown empty.
     assert "double query" not in page
     assert "24 copilots trained" in page  # 6 shared no-emp + 3 x 6 emp
+    assert "Trained at commit abcdef123456.\n" in page  # the manifests' code_version
     assert re.search(r"Made by `python analysis/original_vs_fixed.py --out \S+ ", page)
     # The page is a function of its inputs: a second run writes the same bytes.
     first = out.read_bytes()

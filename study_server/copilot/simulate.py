@@ -37,7 +37,7 @@ from study_server.copilot.train import (
     set_threads,
 )
 from study_server.original_modes import OriginalModes
-from study_server.paths import FULL_PILOT, RESULTS
+from study_server.paths import FULL_PILOT, RESULTS, shown
 from study_server.provenance import atomic_write_bytes, sha256_file, startup_git_version
 
 # The table's conditions with a copilot: trained without the bonus, with it.
@@ -278,7 +278,7 @@ class SimulateConfig:
             commit=version["commit"],
             dirty=version["dirty"],
             wall_minutes=round(seconds / 60, 1),
-            full_pilot=self.full_pilot,
+            full_pilot=str(shown(self.full_pilot)),  # the page names no machine's folders
             full_pilot_sha256=full_sha,
             seeds=tuple(self.seeds),
             seed_offset=self.seed,
