@@ -239,7 +239,8 @@ def scale(arms: list[Arm], manifests: Path) -> str:
     return (
         f"{len(copilots)} copilots trained ({'/'.join(map(str, episodes))} episodes each, "
         f"{steps:,} env steps in all, {train_h:.1f} h of training wall time summed over the "
-        f"trainings, which ran in parallel); {len(arms)} simulate runs "
+        f"trainings, which ran in parallel; a manifest's wall time counts the time its process "
+        f"was paused, not the time between a kill and the resume); {len(arms)} simulate runs "
         f"({'/'.join(map(str, evals))} frozen evaluation episodes per cell, {eval_min:.0f} min). "
         f"Trained at commit {', '.join(commits)}.\n"
     )
