@@ -203,8 +203,8 @@ def test_break_waits_for_press_start_and_episodes_follow_the_plan(tmp_path):
 
 def test_session_rrd_is_rebuilt_at_each_block_end_not_after_every_episode(tmp_path):
     # A rebuild re-reads every episode so far: after every episode, recording a 125-episode
-    # session took 70 s of CPU instead of 11 (bench --sections server), for a file that nothing
-    # reads mid-block (the server never does).
+    # session took 95 s of CPU instead of 13 (bench --sections server), for a file the server
+    # never reads.
     s = new_session(tmp_path)
     try:
         s.accept_consent()

@@ -10,6 +10,9 @@
   frame), without sleep; the bonuses are computed after the episode (``game_loop``).
 - ``fine-tune, 500-step episode``: what a participant waits for after a full-length episode:
   500 updates on a 500-transition buffer plus the atomic checkpoint save. Floor: <= 2 s.
+- ``recording a whole session``: the CPU seconds of recording one participant's whole plan on
+  the default protocol through a ``Recorder``, ``session.rrd`` rebuilt at each block's end (as
+  the session does) beside rebuilt after every episode (as it once did).
 """
 
 from __future__ import annotations

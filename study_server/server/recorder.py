@@ -10,8 +10,8 @@ Crash safety (nothing completed is lost when the server is killed):
   worker thread, when the session asks at the end of each block (``rebuild_session_soon``) and
   when the recorder closes, so it is always either the previous or the new complete recording.
   A rebuild re-reads every episode so far, so its total grows with the square of the session's
-  length: recording a 125-episode session took 70 s of CPU with a rebuild after every episode,
-  as it once was, and 11 s with one per block, episode files included (``bench --sections
+  length: recording a 125-episode session took 95 s of CPU with a rebuild after every episode,
+  as it once was, and 13 s with one per block, episode files included (``bench --sections
   server``). It runs only between episodes (it gives up when the next episode's first step
   arrives and retries at the next break).
 - While an episode runs, its steps also go to ``rrd/<episode_key>.partial.jsonl`` (JSON lines,
