@@ -20,7 +20,10 @@ Figures per N, all from the server's side:
 The last row is the most participants whose p99 interval stayed <= 25 ms (and at every smaller
 N). Options, as ``--extra`` key value pairs: ``load_n 1,4,8`` (the Ns), ``load_seconds 30``,
 ``load_workers 2`` (``serve --workers``), ``load_protocol study`` (``VARIANTS``: the bench
-protocol with one load taken away, to see what the p99 is made of). The machine's other load
+protocol with one load taken away, to see what the p99 is made of), ``load_history 60`` (each
+participant has already played that many full-length practice episodes, by a Laggy bot on an
+accelerated clock before the server starts, as late in a study session: what grows with a
+participant's recordings is then in the figures). The machine's other load
 counts: the load average is in the CPU row's note.
 """
 
@@ -29,6 +32,7 @@ from __future__ import annotations
 import http.client
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -43,8 +47,13 @@ import numpy as np
 
 from study_server.bench import Row
 from study_server.bench.server import bench_protocol
+from study_server.copilot.full_pilot import make_pilot
+from study_server.paths import FULL_PILOT
+from study_server.server.bot import drive
+from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
+from study_server.server.registry import SessionRegistry
 from study_server.server.storage import ParticipantStore
 from study_server.web.workers import STOP_S as WORKER_STOP_S
 
@@ -192,12 +201,58 @@ def step_times(pdir: Path) -> list[np.ndarray]:
     return out
 
 
-def run_load(tmp: Path, n: int, seconds: float, workers: int, variant: str = "bench") -> LoadResult:
+def with_history(path: Path, episodes: int) -> Path:
+    """The protocol at ``path`` with a practice block of ``episodes`` 500-step episodes."""
+    t = re.sub(r"\[practice\][^\n]*\nepisodes = \d+\nmax_steps = \d+",
+               f"[practice]\nepisodes = {episodes}\nmax_steps = 500", path.read_text())  # fmt: skip
+    path.write_text(t)
+    return path
+
+
+def play_history(store: ParticipantStore, protocol, tokens: list[str], seed: int) -> None:
+    """Each participant through consent and the whole practice block, by Laggy bots at once on
+    an accelerated clock, stopped at the first copilot episode's break."""
+    registry = SessionRegistry(store, protocol, clock_factory=AcceleratedClock)
+    practice = protocol.practice.episodes
+    try:
+        threads = []
+        for i, token in enumerate(tokens):
+            keys = PilotKeys(make_pilot("laggy", str(FULL_PILOT), seed + i))
+            session = registry.get(token, keys=keys)
+            stop = threading.Event()
+            session.add_listener(
+                lambda kind, _p, s=session, stop=stop: (
+                    kind == "view" and len(s.outcomes()) >= practice and stop.set()
+                )
+            )
+            rng = np.random.default_rng(seed + i)
+            threads.append(threading.Thread(target=drive, args=(session, rng, 1800.0, stop)))
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        registry.close_all()
+    for token in tokens:
+        rec = store.by_token(token)
+        assert rec is not None
+        done = sum(e.get("type") == "episode_end" for e in read_events(store.dir(rec.id)))
+        if done != practice:
+            raise RuntimeError(f"{rec.id}: {done} history episodes, not {practice}")
+
+
+def run_load(
+    tmp: Path, n: int, seconds: float, workers: int, variant: str = "bench", history: int = 0
+) -> LoadResult:
     protocol_path = protocol_variant(bench_protocol(tmp), variant)
+    if history:
+        with_history(protocol_path, history)
     protocol = load_protocol(protocol_path, allow_outside=True)
     data = tmp / f"participants_{n}"
     store = ParticipantStore(data)
     tokens = [store.create(protocol)[1] for _ in range(n)]
+    if history:
+        play_history(store, protocol, tokens, seed=n)
     port = free_port()
     serve = [sys.executable, "-m", "study_server.cli", "serve", "--protocol", str(protocol_path),
              "--data", str(data), "--port", str(port), "--allow-outside-paths"]  # fmt: skip
@@ -306,17 +361,20 @@ def measure(cfg) -> list[Row]:
     workers = int(cfg.extra.get("load_workers", 1))
     variant = cfg.extra.get("load_protocol", "bench")
     protocol_variant_check(variant)
+    history = int(cfg.extra.get("load_history", 0))
     rows: list[Row] = []
     results = []
     with tempfile.TemporaryDirectory(prefix="bench-load-") as d:
         for n in ns:
-            r = run_load(Path(d), n, seconds, workers, variant)
+            r = run_load(Path(d), n, seconds, workers, variant, history)
             results.append(r)
             rows += rows_for(r)
     best = most_within_goal(results)
     note = f"of N = {', '.join(map(str, ns))}; serve --workers {workers}"
     if variant != "bench":
         note += f"; load_protocol {variant}: {VARIANTS[variant]}"
+    if history:
+        note += f"; load_history {history}: {history} practice episodes played before"
     rows.append(
         Row("load", "most participants with p99 <= 25 ms", "participants", best, None, note)
     )
