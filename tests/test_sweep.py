@@ -118,10 +118,11 @@ def test_the_key_holds_every_setting_that_changes_a_training_and_nothing_else(fu
 def test_an_interrupted_sweep_goes_on_with_the_rest(tmp_path, full_pilot):
     grid = tmp_path / "grid.toml"
     # Two short trainings run first on the two workers, then two longer ones: killing the sweep
-    # when the first checkpoint appears leaves the longer ones unfinished.
+    # when the first checkpoint appears leaves the longer ones unfinished. Long by a margin: with
+    # 5 episodes, a clean-clone run once saw a long one end before the first manifest was there.
     grid.write_text(
         f'[base]\npilot = "laggy"\nfull_pilot = "{full_pilot}"\nlearning_starts = 100\n'
-        "max_steps = 200\n[grid]\nepisodes = [3, 5]\nc_emp = [0.0, 0.001]\n"
+        "max_steps = 200\n[grid]\nepisodes = [3, 20]\nc_emp = [0.0, 0.001]\n"
     )
     out = tmp_path / "out"
     cmd = [*CLI, "sweep", "--grid", str(grid), "--out", str(out)]
@@ -156,7 +157,7 @@ def test_an_interrupted_sweep_goes_on_with_the_rest(tmp_path, full_pilot):
     assert f"4 trainings in {grid}: {len(done)} finished, {4 - len(done)} to train" in dry.stdout
     assert dry.stdout.count(" finished  ") == len(done)
     # What varies across the grid, per training.
-    assert dry.stdout.count("  c_emp=0.001 episodes=5\n") == 1
+    assert dry.stdout.count("  c_emp=0.001 episodes=20\n") == 1
 
     manifests = run_trainings(trainings, workers=2)
     assert len(manifests) == 4 and all(finished(t) == manifests[t.key] for t in trainings)

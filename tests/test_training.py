@@ -165,7 +165,8 @@ def test_simulate_tiny(tmp_path, capsys):
     assert text == page_of(out.with_suffix(".csv"))
     run = SimulationRun.read(out.with_suffix(".run.json"))
     assert run.seeds == (0,) and run.eval_episodes == 2 and run.max_steps == 60
-    assert run.full_pilot == str(full) and len(run.full_pilot_sha256) == 64
+    # Within the project, as the project names it: the page names no machine's folders.
+    assert run.full_pilot == "checkpoints/full_pilot.pt" and len(run.full_pilot_sha256) == 64
     emp = sorted(ck.glob("sensor_emp_s0-*.pt"))
     assert len(emp) == 1
     # Again in one process: the copilots come from the cache, the evaluations run one after
