@@ -218,7 +218,7 @@ def session_rrd_cpu(every_episode: bool, quick: bool, seed: int) -> tuple[float,
     """(CPU seconds, episodes): one participant's whole plan on the default protocol recorded
     through a Recorder (500 random-valued steps per full-length episode, the env's real scene),
     ``session.rrd`` rebuilt after every episode or, as the session does, at each block's end."""
-    from study_server.lander.env import AveLunarLander
+    from study_server.lander.env import PAD_Y, AveLunarLander
     from study_server.server.game_loop import read_pose
     from study_server.server.plan import episode_plan
     from study_server.server.recorder import Recorder, StepRecord
@@ -238,7 +238,7 @@ def session_rrd_cpu(every_episode: bool, quick: bool, seed: int) -> tuple[float,
             key = slot.key(1)
             env.reset(seed=int(rng.integers(2**31)))
             world = {"terrain": [list(map(float, p)) for p in env.terrain],
-                     "flag_x": [env.helipad_x1, env.helipad_x2], "pad_y": 10 / 3,
+                     "flag_x": [env.helipad_x1, env.helipad_x2], "pad_y": PAD_Y,
                      "pad_chunk": env.pad_chunk, "start_pose": list(read_pose(env))}  # fmt: skip
             recorder.event("episode_start", episode_key=key)
             obs = rng.normal(size=(slot.max_steps, 9)).astype(np.float32)
