@@ -13,12 +13,17 @@ episodes ended, and the bonus's share of the training return, from the emp copil
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
-from study_server.analysis.simulation import SimulationRow, mean_sd, mean_sd_text, read_rows
+from study_server.analysis.simulation import (
+    SimulationRow,
+    mean_sd,
+    mean_sd_text,
+    read_rows,
+    row_manifest,
+)
 from study_server.analysis.stats import paired_ttest
 from study_server.provenance import atomic_write_bytes
 
@@ -36,14 +41,8 @@ def _rows(path: Path, pilot: str) -> dict[str, dict[int, SimulationRow]]:
 
 
 def _manifest(row: SimulationRow, csv_path: Path) -> dict:
-    """The copilot's manifest: beside its checkpoint, or (a clean clone, checkpoints not in git)
-    in the ``<csv name>-copilots/`` folder committed beside the CSV."""
-    beside = (REPO / row.checkpoint).with_suffix(".json")
-    committed = csv_path.with_name(f"{csv_path.stem}-copilots") / beside.name
-    for path in (beside, committed):
-        if path.exists():
-            return json.loads(path.read_text())
-    raise SystemExit(f"no manifest for {row.checkpoint} (looked at {beside}, {committed})")
+    # In a clean clone (checkpoints not in git), the ``<csv name>-copilots/`` folder beside the CSV.
+    return row_manifest(row, csv_path.with_name(f"{csv_path.stem}-copilots"))
 
 
 def _bonus_share(emp_rows: dict[int, SimulationRow], csv_path: Path) -> float:

@@ -26,7 +26,6 @@ their checkpoints or, in a clone without the checkpoints, from `--manifests` (de
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,6 +37,7 @@ from study_server.analysis.simulation import (
     mean_sd,
     mean_sd_text,
     read_rows,
+    row_manifest,
     run_path,
 )
 from study_server.analysis.stats import PairedInterval, paired_interval
@@ -214,22 +214,13 @@ def _commit(version: dict) -> str:
     return commit + (" (with uncommitted edits)" if version.get("dirty") else "")
 
 
-def _manifest(row: SimulationRow, manifests: Path) -> dict:
-    beside = (REPO / row.checkpoint).with_suffix(".json")
-    committed = manifests / beside.name
-    for path in (beside, committed):
-        if path.exists():
-            return json.loads(path.read_text())
-    raise SystemExit(f"no manifest for {row.checkpoint} (looked at {beside}, {committed})")
-
-
 def scale(arms: list[Arm], manifests: Path) -> str:
     """How much was trained and evaluated, and the wall time it took."""
     copilots: dict[str, dict] = {}
     for arm in arms:
         for by_seed in arm.rows.values():
             for r in by_seed.values():
-                copilots.setdefault(r.checkpoint_sha256, _manifest(r, manifests))
+                copilots.setdefault(r.checkpoint_sha256, row_manifest(r, manifests))
     steps = sum(int(m["env_steps"]) for m in copilots.values())
     train_h = sum(float(m["wall_seconds"]) for m in copilots.values()) / 3600
     episodes = sorted({int(m["episodes_done"]) for m in copilots.values()})

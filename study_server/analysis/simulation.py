@@ -22,6 +22,7 @@ from study_server import paper
 from study_server.analysis.stats import fmt
 from study_server.analysis.tables import Row, Table
 from study_server.original_modes import OriginalModes
+from study_server.paths import PROJECT
 
 # The copilot conditions of a row: the pilot alone, a copilot trained without the bonus, with it.
 CONDITIONS = ("none", "noemp", "emp")
@@ -193,6 +194,19 @@ class SimulationRun:
             return cls(**{**data, "seeds": tuple(data["seeds"])})
         except (OSError, ValueError, TypeError, KeyError) as e:
             raise SystemExit(f"{path}: not a `study-server simulate` run record ({e})") from None
+
+
+def row_manifest(row: SimulationRow, committed: Path) -> dict:
+    """The manifest of ``row``'s copilot: beside its checkpoint (``row.checkpoint``, within the
+    project), or, in a clean clone without the checkpoints, in the folder ``committed`` where the
+    results keep them; a one-line SystemExit when it is in neither."""
+    beside = (PROJECT / row.checkpoint).with_suffix(".json")
+    for path in (beside, committed / beside.name):
+        if path.exists():
+            return json.loads(path.read_text())
+    raise SystemExit(
+        f"no manifest for {row.checkpoint} (looked at {beside}, {committed / beside.name})"
+    )
 
 
 def run_path(csv_path: Path) -> Path:
