@@ -15,6 +15,7 @@ import subprocess
 from pathlib import Path
 
 from study_server.paths import PROJECT as REPO
+from study_server.paths import shown
 
 # Re-exported for their importers; the one definition is in writes.
 from study_server.writes import atomic_write_bytes as atomic_write_bytes
@@ -47,9 +48,8 @@ def portable_command(argv: list[str]) -> list[str]:
     program = Path(argv[0])
     if program.name == "study-server" or program.parts[-2:] == ("study_server", "cli.py"):
         return ["study-server", *argv[1:]]
-    with contextlib.suppress(ValueError):
-        return [program.resolve().relative_to(REPO.resolve()).as_posix(), *argv[1:]]
-    return [program.name, *argv[1:]]
+    within = shown(program.resolve())  # the project's one rule for a path inside it
+    return [within.as_posix() if not within.is_absolute() else program.name, *argv[1:]]
 
 
 @functools.cache
