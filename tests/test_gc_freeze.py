@@ -28,6 +28,10 @@ if sys.argv[3] == "with_session":
     _, token = store.create(protocol)
     session = registry.get(token)
 registry.freeze_gc_when_warm()
+if sys.argv[3] == "page_first":  # a page opens its link as soon as the server listens
+    _, token = store.create(protocol)
+    assert not registry._imported.is_set()  # the imports take seconds
+    session = registry.get(token)
 deadline = time.monotonic() + 300  # the warm-up may build the C++ pass first (~80 s)
 while not registry._warmed_up.is_set() and time.monotonic() < deadline:
     time.sleep(0.1)
@@ -59,3 +63,10 @@ def test_no_freeze_once_a_session_exists(tmp_path):
     """Its cycles would never be collected after its release (flat memory over a long study)."""
     _, frozen, _ = _run(tmp_path, "with_session")
     assert frozen == 0
+
+
+def test_a_page_opened_before_the_freeze_waits_for_it(tmp_path):
+    """Pages connect as soon as the port answers: the freeze was skipped, and each full
+    collection stopped every game for about 300 ms (``bench --sections load``, 8 participants)."""
+    tracked, frozen, _ = _run(tmp_path, "page_first")
+    assert frozen >= tracked

@@ -57,6 +57,8 @@ RELEASE_AFTER_S = 120.0
 # completion redirect, the page's detach) still reach its log.
 ENDED_GRACE_S = 5.0
 _RELEASE_POLL_S = 1.0
+# Longest a page opening a link waits for ``gc.freeze`` (``freeze_gc_when_warm``).
+FREEZE_WAIT_S = 60.0
 DORMANT_CHECK_S = 10.0  # how often a dormant participant's log is read (see the docstring)
 
 
@@ -108,35 +110,54 @@ class SessionRegistry:
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         # The first torch optimizer of a process imports torch._dynamo (3-5 s here): pay it now,
         # in the background, not when a participant's first copilot block is being prepared.
+        self._imported = threading.Event()  # the warm-up's imports are done (not the build)
         self._warmed_up = threading.Event()
         threading.Thread(target=self._warm_up, name="torch-warm-up", daemon=True).start()
+        # Set while no freeze is due (``freeze_gc_when_warm``): a new session waits for it.
+        self._gc_settled = threading.Event()
+        self._gc_settled.set()
 
     def _warm_up(self) -> None:
         try:
-            _warm_up_torch()
+            torch.optim.Adam([torch.zeros(1, requires_grad=True)], foreach=True)
+            self._imported.set()
+            # The learner's C++ pass: built once per machine (~80 s of one core), or loaded.
+            native.load()
         finally:
+            self._imported.set()
             self._warmed_up.set()
 
     def freeze_gc_when_warm(self) -> None:
-        """Once the imports are done (the warm-up's too), move every object then alive out of
-        the cyclic garbage collector's reach (``gc.freeze``), in the background.
+        """Once the imports are done (the warm-up's too, not the C++ pass's first build), move
+        every object then alive out of the cyclic garbage collector's reach (``gc.freeze``), in
+        the background.
 
         Serving calls it. Without it, each full collection walked all of torch's, viser's and
         the rest's objects and held the GIL for 285-333 ms, about once in each 30 s of play,
         during which every participant's game stood still (8 participants in one process,
         ``bench --sections load``); frozen, it took 13-24 ms. Frozen objects are still freed by
-        their reference counts; only cycles among them would stay. That is why it is skipped
-        when a session already exists: a session's cycles would then outlive its release.
+        their reference counts; only cycles among them would stay, so no session may exist when
+        it runs (a session's cycles would then outlive its release): a page that opens a link
+        before it has run waits for it (``FREEZE_WAIT_S`` at most; the imports take 3-5 s).
+        Pages connect as soon as the port answers, so without that wait the freeze was skipped
+        whenever participants were waiting for a (re)started server, and the full collections
+        came back.
         """
+        self._gc_settled.clear()
 
         def freeze() -> None:
-            self._warmed_up.wait()
-            with self._lock:
-                if self._sessions:
-                    log.info("gc.freeze skipped: a session started before the imports ended")
-                    return
-                gc.freeze()
-            log.info("gc.freeze: %d objects out of the collector's reach", gc.get_freeze_count())
+            try:
+                self._imported.wait()
+                with self._lock:
+                    if self._sessions:  # one waited longer than FREEZE_WAIT_S
+                        log.info("gc.freeze skipped: a session started before the imports ended")
+                        return
+                    gc.freeze()
+                log.info(
+                    "gc.freeze: %d objects out of the collector's reach", gc.get_freeze_count()
+                )
+            finally:
+                self._gc_settled.set()
 
         threading.Thread(target=freeze, name="gc-freeze", daemon=True).start()
 
@@ -178,6 +199,8 @@ class SessionRegistry:
             releasing = self._releasing.get(record.id)
         if releasing is not None:  # it holds the participant's lock until it is closed
             releasing.wait(60.0)
+        if live is None:  # a new session is built after the freeze, never before it
+            self._gc_settled.wait(FREEZE_WAIT_S)
         with self._lock:
             self._touched[record.id] = time.monotonic()
             self._dormant.pop(record.id, None)
@@ -356,8 +379,3 @@ class SessionRegistry:
             sessions, self._sessions = list(self._sessions.values()), {}
         for s in sessions:
             s.close()
-
-
-def _warm_up_torch() -> None:
-    torch.optim.Adam([torch.zeros(1, requires_grad=True)], foreach=True)
-    native.load()  # the learner's C++ pass: built once per machine (~80 s of one core), or loaded
