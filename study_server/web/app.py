@@ -693,7 +693,8 @@ class ServeConfig:
     rebuilt from disk, where it was, when their link is opened again); ended ones go after 5 s."""
     workers: int = 1
     """Serve from this many processes sharing the data folder (web/workers.py): this port then
-    only sends each participant on to the worker that serves them (the next free ports)."""
+    only sends each participant on to the worker that serves them (the next free ports). One per
+    participant expected at once (about 550 MB each) held 8 at 50 Hz on 2 cores (README)."""
     open_link_per_minute: int = 20
     """The open link (the protocol's [recruitment] table) creates at most this many new
     participants in any minute; more are asked to try again (one log line each)."""
