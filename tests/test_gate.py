@@ -56,7 +56,8 @@ async def to_first_episode(c: PageClient) -> None:
         await player
 
 
-def test_a_seq_too_big_is_dropped_and_the_episode_ends_normally(protocol, tmp_path):
+def test_a_seq_too_big_is_dropped_and_the_episode_ends_normally(protocol, tmp_path, caplog):
+    caplog.set_level(logging.WARNING, logger="study_server.web.keys")
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(protocol)
     with running_app(protocol, data) as app:
@@ -79,6 +80,9 @@ def test_a_seq_too_big_is_dropped_and_the_episode_ends_normally(protocol, tmp_pa
     ends = [e for e in events if e["type"] == "episode_end"]
     assert [e["episode_key"] for e in ends] == ["b0e01a1"]
     assert not [e for e in events if e["type"] == "error"]
+    # Logged once per client, however many are dropped.
+    dropped = [r for r in caplog.records if "page message dropped" in r.getMessage()]
+    assert len(dropped) == 1, [r.getMessage() for r in dropped]
 
 
 def test_a_pong_flood_writes_a_bounded_number_of_event_lines(protocol, tmp_path):
