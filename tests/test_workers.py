@@ -24,7 +24,7 @@ from study_server.bench.wsclient import WsParticipant
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
-from study_server.web.workers import STOP_S, child_args
+from study_server.web.workers import STOP_S, child_args, worker_location
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"
@@ -154,3 +154,16 @@ def test_a_worker_dies_with_its_parent(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_the_redirect_keeps_the_base_urls_scheme_and_host():
+    """Behind a TLS proxy (``--base-url https://...``) the entry sent pages to plain http on
+    the Host header's name: a downgrade to a port the proxy does not serve that way."""
+    base = "https://study.example.org"
+    assert worker_location(base, "127.0.0.1", 8082, "p=ab-c") == (
+        "https://study.example.org:8082/?p=ab-c"
+    )
+    assert worker_location(base + ":8443/", "x", 8081, "") == "https://study.example.org:8081/"
+    # Without a base URL: the host the browser asked for, as before.
+    assert worker_location(None, "localhost", 8081, "p=t") == "http://localhost:8081/?p=t"
+    assert worker_location(None, "localhost", 8081, "") == "http://localhost:8081/"

@@ -18,8 +18,9 @@ SIGTERM from the kernel if this process dies without stopping them (``PR_SET_PDE
 worker that exits on its own stops the others and this process with an error (a service manager
 then restarts the whole; every session resumes from its folder).
 
-Each worker needs its port reachable by the participants' browsers (the redirect names it); behind
-a reverse proxy, give each worker port a route of its own.
+Each worker needs its port reachable by the participants' browsers (the redirect names it, on
+``--base-url``'s scheme and host when one is given, as each worker's own base URL does); behind a
+reverse proxy, give each worker port a route of its own.
 """
 
 from __future__ import annotations
@@ -160,7 +161,19 @@ class Router:
             return worker
 
 
-def _handler(router: Router, default_host: str) -> type[http.server.BaseHTTPRequestHandler]:
+def worker_location(base_url: str | None, host: str, port: int, query: str) -> str:
+    """Where the entry sends a page: its worker's port on ``--base-url`` (its scheme and host:
+    https behind a TLS proxy, which must route that port to the worker), else on the host the
+    browser asked for, over plain http."""
+    if base_url:
+        parts = urllib.parse.urlsplit(_with_port(base_url, port))
+        return urllib.parse.urlunsplit((parts.scheme, parts.netloc, "/", query, ""))
+    return f"http://{host}:{port}/" + (f"?{query}" if query else "")
+
+
+def _handler(
+    router: Router, default_host: str, base_url: str | None = None
+) -> type[http.server.BaseHTTPRequestHandler]:
     class Redirect(http.server.BaseHTTPRequestHandler):
         def do_GET(self) -> None:  # noqa: N802 (http.server's name)
             url = urllib.parse.urlsplit(self.path)
@@ -170,9 +183,8 @@ def _handler(router: Router, default_host: str) -> type[http.server.BaseHTTPRequ
             token = urllib.parse.parse_qs(url.query).get("p", [""])[0][:200]
             worker = router.worker_for(token.strip())
             host = (self.headers.get("Host") or default_host).rsplit(":", 1)[0]
-            query = f"?{url.query}" if url.query else ""
             self.send_response(302)
-            self.send_header("Location", f"http://{host}:{worker.port}/{query}")
+            self.send_header("Location", worker_location(base_url, host, worker.port, url.query))
             self.send_header("Cache-Control", "no-store")
             self.end_headers()
 
@@ -210,7 +222,9 @@ def serve_workers(cfg: Any) -> None:
                     raise SystemExit(
                         f"error: serve worker {w.index} did not start (see its output)"
                     )
-        httpd.RequestHandlerClass = _handler(Router(ParticipantStore(cfg.data), workers), cfg.host)
+        httpd.RequestHandlerClass = _handler(
+            Router(ParticipantStore(cfg.data), workers), cfg.host, cfg.base_url
+        )
         threading.Thread(target=httpd.serve_forever, name="entry", daemon=True).start()
         serving = True
         ports = ", ".join(str(w.port) for w in workers)
