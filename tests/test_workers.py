@@ -24,7 +24,7 @@ from study_server.bench.wsclient import WsParticipant
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
-from study_server.web.workers import STOP_S, child_args, worker_location
+from study_server.web.workers import STOP_S, _request_host, child_args, worker_location
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"
@@ -167,3 +167,18 @@ def test_the_redirect_keeps_the_base_urls_scheme_and_host():
     # Without a base URL: the host the browser asked for, as before.
     assert worker_location(None, "localhost", 8081, "p=t") == "http://localhost:8081/?p=t"
     assert worker_location(None, "localhost", 8081, "") == "http://localhost:8081/"
+
+
+def test_an_ipv6_address_keeps_its_brackets_in_the_redirect():
+    """urllib's ``hostname`` takes an IPv6 address's brackets off: the redirect (and each
+    worker's base URL) went to ``https://2001:db8::1:8081/``, which no browser can open."""
+    assert worker_location("https://[2001:db8::1]:8443", "x", 8081, "p=a") == (
+        "https://[2001:db8::1]:8081/?p=a"
+    )
+    assert worker_location(None, "::1", 8082, "") == "http://[::1]:8082/"
+    # The Host header's forms: a name or an address, with or without a port.
+    assert _request_host("[::1]:8080", "127.0.0.1") == "::1"
+    assert _request_host("[::1]", "127.0.0.1") == "::1"
+    assert _request_host("Study.Example.org:80", "127.0.0.1") == "study.example.org"
+    assert _request_host("[::1", "127.0.0.1") == "127.0.0.1"  # malformed: the server's name
+    assert _request_host(None, "127.0.0.1") == "127.0.0.1"

@@ -90,7 +90,23 @@ def child_args(cfg: Any, port: int) -> list[str]:
 
 def _with_port(url: str, port: int) -> str:
     parts = urllib.parse.urlsplit(url)
-    return parts._replace(netloc=f"{parts.hostname}:{port}").geturl()
+    return parts._replace(netloc=_netloc(parts.hostname or "", port)).geturl()
+
+
+def _netloc(hostname: str, port: int) -> str:
+    """``host:port``; an IPv6 address goes back into the brackets that urllib's ``hostname``
+    takes off (``[::1]:8081``, not ``::1:8081``, which no browser can open)."""
+    return f"[{hostname}]:{port}" if ":" in hostname else f"{hostname}:{port}"
+
+
+def _request_host(header: str | None, default: str) -> str:
+    """The host name of a ``Host`` header (``name``, ``name:port``, ``[v6]`` or ``[v6]:port``)."""
+    if not header:
+        return default
+    try:
+        return urllib.parse.urlsplit("//" + header).hostname or default
+    except ValueError:  # a malformed header (an unclosed bracket): the server's own name
+        return default
 
 
 class Worker:
@@ -168,7 +184,7 @@ def worker_location(base_url: str | None, host: str, port: int, query: str) -> s
     if base_url:
         parts = urllib.parse.urlsplit(_with_port(base_url, port))
         return urllib.parse.urlunsplit((parts.scheme, parts.netloc, "/", query, ""))
-    return f"http://{host}:{port}/" + (f"?{query}" if query else "")
+    return f"http://{_netloc(host, port)}/" + (f"?{query}" if query else "")
 
 
 def _handler(
@@ -182,7 +198,7 @@ def _handler(
                 return
             token = urllib.parse.parse_qs(url.query).get("p", [""])[0][:200]
             worker = router.worker_for(token.strip())
-            host = (self.headers.get("Host") or default_host).rsplit(":", 1)[0]
+            host = _request_host(self.headers.get("Host"), default_host)
             self.send_response(302)
             self.send_header("Location", worker_location(base_url, host, worker.port, url.query))
             self.send_header("Cache-Control", "no-store")
