@@ -167,6 +167,37 @@ def test_an_interrupted_sweep_goes_on_with_the_rest(tmp_path, full_pilot):
     assert {t.key: os.stat(t.path).st_mtime_ns for t in done} == stamps  # not retrained
 
 
+def test_a_sweep_goes_on_from_committed_manifests_and_checkpoints(tmp_path, full_pilot, capsys):
+    """A sweep longer than one machine's life: its finished trainings are committed (the
+    portable manifest and the checkpoint, ``analysis/portable_manifests.py
+    --with-checkpoints``), and a fresh machine's sweep, given that folder's files as its
+    ``--out``, trains only the rest."""
+    configs = [tiny(full_pilot, c_emp=0.0), tiny(full_pilot, c_emp=0.0, seed=1)]
+    first = plan(configs[:1], tmp_path / "machine1")
+    run_trainings(first, workers=1)
+    committed = tmp_path / "committed"
+    export = [sys.executable, "analysis/portable_manifests.py", "--with-checkpoints", "--to"]
+    subprocess.run([*export, str(committed), str(first[0].path.with_suffix(".json"))],
+                   cwd=REPO, check=True)  # fmt: skip
+    assert sorted(p.suffix for p in committed.iterdir()) == [".json", ".pt"]
+    # A checkpoint that is not the one its manifest names is refused, not copied.
+    first[0].path.write_bytes(b"torn")
+    bad = subprocess.run([*export, str(tmp_path / "x"), str(first[0].path.with_suffix(".json"))],
+                         cwd=REPO, capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode == 1 and "not the checkpoint" in bad.stderr
+    assert not (tmp_path / "x" / first[0].path.name).exists()
+
+    fresh = tmp_path / "machine2"
+    fresh.mkdir()
+    for f in committed.iterdir():
+        (fresh / f.name).write_bytes(f.read_bytes())
+    capsys.readouterr()
+    trainings = plan(configs, fresh)
+    assert finished(trainings[0]) is not None
+    run_trainings(trainings, workers=1)
+    assert "2 trainings: 1 finished before, 1 to train" in capsys.readouterr().out
+
+
 def test_a_sweep_training_stopped_mid_way_goes_on_from_its_resume_file(tmp_path, full_pilot):
     """A worker's training saves its state beside its checkpoint; stopped after a save, the same
     training goes on from it to the bytes of the training never stopped, and removes the file."""
