@@ -52,8 +52,21 @@ def longer_practice(protocol, max_steps: int = 500):
     )
 
 
-def new_page(browser, width: int, height: int):
-    return browser.new_context(viewport={"width": width, "height": height}).new_page()
+@pytest.fixture
+def new_page(browser):
+    """``new_page(width, height)``: a page in a context of its own, closed after the test. A page
+    left open goes on drawing (software GL) and reconnecting to its stopped server for the rest
+    of the module: with five of them and a loaded machine, the later tests' pages fell behind
+    their timeouts."""
+    contexts = []
+
+    def make(width: int, height: int):
+        contexts.append(browser.new_context(viewport={"width": width, "height": height}))
+        return contexts[-1].new_page()
+
+    yield make
+    for context in contexts:
+        context.close()
 
 
 def play_until(session, phase: str, timeout: float = 120.0) -> None:
@@ -126,12 +139,12 @@ def scroller_top(page) -> float:
 
 
 def test_survey_answers_survive_a_reload_highlighted_with_the_scale_beside(
-    protocol, browser, tmp_path
+    protocol, new_page, tmp_path
 ):
     data = tmp_path / "participants"
     store = ParticipantStore(data)
     record, token = store.create(protocol)
-    page = new_page(browser, 1280, 800)
+    page = new_page(1280, 800)
     with running_app(protocol, data) as app:
         session = open_session(page, app, token).session
         play_until(session, "survey")
@@ -197,7 +210,7 @@ def answer_favouring_emp(page, session, record, want: dict[str, int]) -> None:
 
 
 def test_both_comparison_directions_through_the_page_are_analysed_as_favouring_emp(
-    protocol, browser, tmp_path
+    protocol, new_page, tmp_path
 ):
     """Two participants, one per direction of the comparison items, answer on the page;
     analyze maps both to "favours emp" with the means they meant. (A software-rendered headless
@@ -220,7 +233,7 @@ def test_both_comparison_directions_through_the_page_are_analysed_as_favouring_e
         for want in favour:
             record, token = store.create(protocol)
             records.append(record)
-            page = new_page(browser, 1280, 800)
+            page = new_page(1280, 800)
             session = open_session(page, app, token).session
             play_until(session, "survey")
             answer_favouring_emp(page, session, record, want)
@@ -240,11 +253,11 @@ def test_both_comparison_directions_through_the_page_are_analysed_as_favouring_e
 
 
 def test_keyboard_scrolls_text_pages_and_never_clicks_or_moves_the_camera(
-    protocol, browser, tmp_path
+    protocol, new_page, tmp_path
 ):
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(protocol)
-    page = new_page(browser, 800, 600)
+    page = new_page(800, 600)
     with running_app(protocol, data) as app:
         session = open_session(page, app, token).session
         page.get_by_role("button", name="I agree").wait_for(timeout=30_000)
@@ -271,11 +284,11 @@ def test_keyboard_scrolls_text_pages_and_never_clicks_or_moves_the_camera(
 
 
 def test_participant_id_is_shown_and_the_secret_is_called_the_access_code(
-    protocol, browser, tmp_path
+    protocol, new_page, tmp_path
 ):
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(protocol)
-    page = new_page(browser, 1280, 800)
+    page = new_page(1280, 800)
     with running_app(protocol, data) as app:
         page.goto(app.url())
         page.get_by_text("access code").first.wait_for(timeout=60_000)
@@ -333,12 +346,12 @@ COVER_JS = """(pts) => pts.filter(([x, y]) => {
 
 @pytest.mark.parametrize("size", [(1280, 800), (800, 600)])
 def test_nothing_covers_the_play_area_and_the_tab_has_the_study_title(
-    size, protocol, browser, tmp_path
+    size, protocol, new_page, tmp_path
 ):
     longer = longer_practice(protocol)
     data = tmp_path / "participants"
     _, token = ParticipantStore(data).create(longer)
-    page = new_page(browser, *size)
+    page = new_page(*size)
     with running_app(longer, data) as app:
         client = open_session(page, app, token)
         session = client.session
@@ -376,11 +389,11 @@ def _marker_pixels(png: bytes, r: dict, x_m: float) -> tuple[int, int]:
     return int(near.sum()), int(light.sum())
 
 
-def test_a_lander_above_the_view_has_an_edge_marker_with_its_height(protocol, browser, tmp_path):
+def test_a_lander_above_the_view_has_an_edge_marker_with_its_height(protocol, new_page, tmp_path):
     longer = longer_practice(protocol)
     data = tmp_path / "participants"
     _, token = ParticipantStore(data).create(longer)
-    page = new_page(browser, 1280, 800)
+    page = new_page(1280, 800)
     with running_app(longer, data) as app:
         client = open_session(page, app, token)
         session = client.session
@@ -409,11 +422,11 @@ def test_a_lander_above_the_view_has_an_edge_marker_with_its_height(protocol, br
 
 
 def test_a_block_change_says_which_block_the_last_result_was_and_what_is_left(
-    protocol, browser, tmp_path
+    protocol, new_page, tmp_path
 ):
     data = tmp_path / "participants"
     _, token = ParticipantStore(data).create(protocol)
-    page = new_page(browser, 1280, 800)
+    page = new_page(1280, 800)
     with running_app(protocol, data) as app:
         session = open_session(page, app, token).session
         n_practice = protocol.practice.episodes
@@ -443,13 +456,13 @@ def flying(frames) -> float:
     return frames[-1].lander[1] if frames and frames[-1].step > 0 else 0.0
 
 
-def test_screenshots_of_each_step(protocol, browser, tmp_path, screenshot):
+def test_screenshots_of_each_step(protocol, new_page, tmp_path, screenshot):
     """What a participant sees at each step, written to docs/screenshots/ when
     STUDY_SCREENSHOTS=1 (regenerate them with `make screenshots`)."""
     longer = longer_practice(protocol, max_steps=400)
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(longer)
-    page = new_page(browser, 1280, 800)
+    page = new_page(1280, 800)
 
     def shot(name: str, settle_s: float = 0.6) -> None:
         screenshot(page, name, settle_s)
