@@ -20,11 +20,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 from pathlib import Path
 
 from study_server.copilot.checkpoint import atomic_write_json
-from study_server.provenance import portable_command, sha256_file
+from study_server.provenance import atomic_write_bytes, portable_command, sha256_bytes
 
 
 def portable(manifest: dict) -> dict:
@@ -50,10 +49,10 @@ def main(argv: list[str] | None = None) -> None:
         manifest = json.loads(path.read_text())
         if args.with_checkpoints:
             checkpoint = path.with_suffix(".pt")
-            want = manifest.get("checkpoint_sha256")
-            if not checkpoint.is_file() or sha256_file(checkpoint) != want:
+            data = checkpoint.read_bytes() if checkpoint.is_file() else b""
+            if sha256_bytes(data) != manifest.get("checkpoint_sha256"):
                 raise SystemExit(f"{checkpoint}: missing, or not the checkpoint {path} names")
-            shutil.copyfile(checkpoint, args.to / checkpoint.name)
+            atomic_write_bytes(args.to / checkpoint.name, data)
         out = (args.to / path.name) if args.to is not None else path
         atomic_write_json(out, portable(manifest))
 

@@ -182,8 +182,9 @@ def worker_location(base_url: str | None, host: str, port: int, query: str) -> s
     https behind a TLS proxy, which must route that port to the worker), else on the host the
     browser asked for, over plain http."""
     if base_url:
-        parts = urllib.parse.urlsplit(_with_port(base_url, port))
-        return urllib.parse.urlunsplit((parts.scheme, parts.netloc, "/", query, ""))
+        parts = urllib.parse.urlsplit(base_url)
+        netloc = _netloc(parts.hostname or "", port)
+        return urllib.parse.urlunsplit((parts.scheme, netloc, "/", query, ""))
     return f"http://{_netloc(host, port)}/" + (f"?{query}" if query else "")
 
 
