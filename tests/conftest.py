@@ -48,12 +48,28 @@ def browser():
 
 
 @pytest.fixture
-def page(browser):
-    """A fresh 1280 x 720 page in its own context (no cookies or storage shared)."""
-    context = browser.new_context(viewport={"width": 1280, "height": 720})
-    p = context.new_page()
-    yield p
-    context.close()
+def new_page(browser):
+    """``new_page(width=1280, height=720, **options)``: a page in a browser context of its own
+    (no cookies or storage shared; ``options`` go to ``browser.new_context``), closed after the
+    test, passed or failed. A page left open goes on drawing (software GL) and reconnecting to
+    its stopped server for the rest of the module: with five of them on a loaded machine, the
+    later tests' pages fell behind their timeouts."""
+    contexts = []
+
+    def make(width: int = 1280, height: int = 720, **options):
+        viewport = {"width": width, "height": height}
+        contexts.append(browser.new_context(viewport=viewport, **options))
+        return contexts[-1].new_page()
+
+    yield make
+    for context in contexts:
+        context.close()
+
+
+@pytest.fixture
+def page(new_page):
+    """A fresh 1280 x 720 page in its own context."""
+    return new_page()
 
 
 SCREENSHOTS = Path(__file__).resolve().parents[1] / "docs" / "screenshots"

@@ -200,30 +200,25 @@ def test_hidden_tab_mid_episode_is_aborted_and_replayed(protocol, page, tmp_path
     assert end["episode_key"] == "b0e01a2" and end["hidden_ms"] == 0
 
 
-def test_window_losing_focus_mid_episode_is_aborted(protocol, browser, tmp_path):
+def test_window_losing_focus_mid_episode_is_aborted(protocol, page, tmp_path):
     proto = shaped(protocol, practice={"max_steps": 150})
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(proto)
     pdir = data / record.id
-    context = browser.new_context(viewport={"width": 1280, "height": 720})
-    try:
-        page = context.new_page()
-        with running_app(proto, data) as app:
-            _, session = to_break(page, app, token)
-            # Off after the page loaded (playwright turns it on again for each new document).
-            cdp = context.new_cdp_session(page)
-            cdp.send("Emulation.setFocusEmulationEnabled", {"enabled": False})
-            start(page, session)
-            flying(session)
-            other = context.new_page()
-            other.bring_to_front()  # another window comes to the front: a real blur
-            wait_for(lambda: events_of(pdir, "episode_aborted"), 10, "the abort")
-            page.bring_to_front()
-            page.get_by_text("another window came to the front").wait_for(timeout=30_000)
-            start(page, session)
-            finish(session, 1)
-    finally:
-        context.close()
+    with running_app(proto, data) as app:
+        _, session = to_break(page, app, token)
+        # Off after the page loaded (playwright turns it on again for each new document).
+        cdp = page.context.new_cdp_session(page)
+        cdp.send("Emulation.setFocusEmulationEnabled", {"enabled": False})
+        start(page, session)
+        flying(session)
+        other = page.context.new_page()
+        other.bring_to_front()  # another window comes to the front: a real blur
+        wait_for(lambda: events_of(pdir, "episode_aborted"), 10, "the abort")
+        page.bring_to_front()
+        page.get_by_text("another window came to the front").wait_for(timeout=30_000)
+        start(page, session)
+        finish(session, 1)
     assert_replayed(pdir, session, "b0e01a1", "blurred")
 
 

@@ -159,7 +159,7 @@ def get(port: int, path: str) -> http.client.HTTPResponse:
     return conn.getresponse()
 
 
-def test_a_session_through_nginx_with_tls(browser, tmp_path):
+def test_a_session_through_nginx_with_tls(new_page, tmp_path):
     protocol = smoke_protocol()
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(protocol)
@@ -184,35 +184,29 @@ def test_a_session_through_nginx_with_tls(browser, tmp_path):
         moved = get(plain, f"/?p={token}")
         assert moved.status == 301 and moved.getheader("Location") == f"{public}/?p={token}"
 
-        context = browser.new_context(
-            ignore_https_errors=True, viewport={"width": 1280, "height": 720}
-        )
-        try:
-            page = context.new_page()
-            page.goto(f"{public}/?p={token}")
-            page.get_by_role("button", name="I agree").wait_for(timeout=120_000)
-            click(page, "I agree")
-            click(page, "Start practice")
-            # Every episode starts on Space (ignored while one plays or the pause runs).
-            questionnaire = page.get_by_text("Questionnaire").first
+        page = new_page(ignore_https_errors=True)  # the test's own self-signed certificate
+        page.goto(f"{public}/?p={token}")
+        page.get_by_role("button", name="I agree").wait_for(timeout=120_000)
+        click(page, "I agree")
+        click(page, "Start practice")
+        # Every episode starts on Space (ignored while one plays or the pause runs).
+        questionnaire = page.get_by_text("Questionnaire").first
 
-            def survey_shown() -> bool:
-                if questionnaire.is_visible():
-                    return True
-                page.keyboard.press("Space")
-                time.sleep(0.2)
-                return False
+        def survey_shown() -> bool:
+            if questionnaire.is_visible():
+                return True
+            page.keyboard.press("Space")
+            time.sleep(0.2)
+            return False
 
-            wait_for(survey_shown, 300, "the survey after every episode")
-            items = protocol.survey_items(record.labels)
-            for n in range(len(items)):
-                answer_group(page, n, 1 + n % 7)
-            time.sleep(0.3)
-            click(page, "Submit answers")
-            click(page, "Finish")
-            page.get_by_text("Thank you").first.wait_for(timeout=30_000)
-        finally:
-            context.close()
+        wait_for(survey_shown, 300, "the survey after every episode")
+        items = protocol.survey_items(record.labels)
+        for n in range(len(items)):
+            answer_group(page, n, 1 + n % 7)
+        time.sleep(0.3)
+        click(page, "Submit answers")
+        click(page, "Finish")
+        page.get_by_text("Thank you").first.wait_for(timeout=30_000)
 
     # The server's record of it, read back after both stopped.
     store = ParticipantStore(data)

@@ -251,7 +251,7 @@ class _Hovering:
 
 
 @pytest.mark.browser
-def test_screenshots_of_the_monitor(protocol, browser, tmp_path, screenshot):
+def test_screenshots_of_the_monitor(protocol, new_page, tmp_path, screenshot):
     """The table with a participant's row while a bot plays, then the watch view (the link's
     ``&w=``) drawing their game in flight."""
     longer = dataclasses.replace(
@@ -260,7 +260,7 @@ def test_screenshots_of_the_monitor(protocol, browser, tmp_path, screenshot):
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(longer)
     pid = record.id
-    page = browser.new_context(viewport={"width": 1280, "height": 800}).new_page()
+    page = new_page(1280, 800)
     with running_app(longer, data) as app:
         monitor = MonitorApp(app.registry, port=0, refresh_s=0.3)
         stop = threading.Event()
@@ -292,7 +292,6 @@ def test_screenshots_of_the_monitor(protocol, browser, tmp_path, screenshot):
             stop.set()
             bot.join(30)
             monitor.stop()
-            page.context.close()
 
 
 CELLS = """(pid) => { const r = document.querySelector(`#active tr[data-pid="${pid}"]`);

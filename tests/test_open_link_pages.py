@@ -72,12 +72,10 @@ def no_recruiting_id_outside_the_mapping(data: Path) -> None:
     assert PID not in export_csv(data)
 
 
-def test_open_link_creates_the_participant_and_the_same_id_resumes_them(browser, tmp_path):
+def test_open_link_creates_the_participant_and_the_same_id_resumes_them(page, tmp_path):
     protocol = protocol_with(tmp_path, RECRUITMENT)
     data = tmp_path / "participants"
     store = ParticipantStore(data)
-    context = browser.new_context(viewport={"width": 1280, "height": 720})
-    page = context.new_page()
     with running_app(protocol, data) as app:
         page.goto(study_link(app, PROLIFIC_PID=PID, STUDY_ID="s1", SESSION_ID="x1"))
         page.get_by_role("button", name="I agree").wait_for(timeout=60_000)
@@ -92,13 +90,12 @@ def test_open_link_creates_the_participant_and_the_same_id_resumes_them(browser,
         page.get_by_role("button", name="Start practice").wait_for(timeout=60_000)
 
         # The platform's link again, in another window: the same participant, never a second.
-        other = context.new_page()
+        other = page.context.new_page()
         other.goto(study_link(app, PROLIFIC_PID=PID, STUDY_ID="s1", SESSION_ID="x2"))
         other.get_by_role("button", name="Start practice").wait_for(timeout=60_000)
         assert "P001" in other.get_by_text("Participant ID").first.inner_text()
         assert [r.id for r in store.list()] == ["P001"]
         page.get_by_text("Opened in another window").first.wait_for(timeout=30_000)
-    context.close()
     assert recruitment_ids.lookup(data, "smoke", PID) == "P001"
     no_recruiting_id_outside_the_mapping(data)
 
@@ -163,13 +160,12 @@ def test_device_check_screens_out_a_small_window_with_the_platform_code(page, tm
     assert [e["phase"] for e in events if e["type"] == "phase"] == ["device_check", "screened_out"]
 
 
-def test_screenshots_of_the_device_check(browser, tmp_path, screenshot):
+def test_screenshots_of_the_device_check(new_page, tmp_path, screenshot):
     """The check page asking for a key press, then the screen-out page with its code, at the
     other screenshots' 1280 x 800 under a protocol asking for a bigger window."""
     protocol = protocol_with(tmp_path, RECRUITMENT + DEVICE.format(w=1600, h=1000))
     data = tmp_path / "participants"
-    context = browser.new_context(viewport={"width": 1280, "height": 800})
-    page = context.new_page()
+    page = new_page(1280, 800)
     with running_app(protocol, data) as app:
         page.goto(study_link(app, PROLIFIC_PID=PID))
         page.get_by_text("press any key").first.wait_for(timeout=60_000)  # not "Connecting..."
@@ -180,7 +176,6 @@ def test_screenshots_of_the_device_check(browser, tmp_path, screenshot):
         assert "does not meet" in modal_text(page)
         page.get_by_role("link", name="return to Prolific").wait_for()
         screenshot(page, "00_screened_out")
-    context.close()
     assert ParticipantStore(data).status("P001") == "screened_out"
 
 

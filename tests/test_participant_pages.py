@@ -52,23 +52,6 @@ def longer_practice(protocol, max_steps: int = 500):
     )
 
 
-@pytest.fixture
-def new_page(browser):
-    """``new_page(width, height)``: a page in a context of its own, closed after the test. A page
-    left open goes on drawing (software GL) and reconnecting to its stopped server for the rest
-    of the module: with five of them and a loaded machine, the later tests' pages fell behind
-    their timeouts."""
-    contexts = []
-
-    def make(width: int, height: int):
-        contexts.append(browser.new_context(viewport={"width": width, "height": height}))
-        return contexts[-1].new_page()
-
-    yield make
-    for context in contexts:
-        context.close()
-
-
 def play_until(session, phase: str, timeout: float = 120.0) -> None:
     """Through the session's own calls (the page follows): consent, instructions and every
     episode (started as the page's Space would) until ``phase``."""
