@@ -43,6 +43,21 @@ def test_simulate_pages_are_rendered_from_their_csv_and_run_record():
         assert rest == "" or rest.startswith("\n## Reading (hand-written"), csv_path.name
 
 
+def test_pilots_alone_page_is_regenerated_by_its_command(tmp_path):
+    """analysis/original_alone.py run again with the committed page's own arguments writes that
+    page byte for byte, its --out aside (no training: 11 cells of pilots alone, about a minute
+    on two workers, which leave the page as it is)."""
+    page = RESULTS / "original-alone.md"
+    command = page.read_text().splitlines()[-1]
+    args = command.removeprefix("- Command: `").removesuffix("`").split()
+    assert args[:2] == ["python", "analysis/original_alone.py"] and "--out" in args, command
+    out = tmp_path / "original-alone.md"
+    args[args.index("--out") + 1] = str(out)
+    subprocess.run([sys.executable, *args[1:], "--workers", "2"], cwd=REPO, check=True,
+                   stdout=subprocess.DEVNULL)  # fmt: skip
+    assert out.read_text().splitlines()[:-1] == page.read_text().splitlines()[:-1]
+
+
 def test_gridworld_page_quotes_the_papers_table_1():
     from study_server import paper
 
