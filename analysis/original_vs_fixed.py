@@ -291,7 +291,11 @@ def page(csvs: list[Path], out: Path, manifests: Path) -> str:
         "`docs/paper.md` \"What the original code did differently\") switched back on alone, "
         "copilots paired on seed with the clean ones. Evaluation: frozen episodes with the run's "
         "switches (a success there is a true landing). Training: the emp copilots' last 100 "
-        "training episodes, success as the original counted it beside the true landings.\n\n"
+        "training episodes, success as the original counted it beside the true landings. "
+        "The switches that act on a pilot alone (terminal timeouts, the action history kept "
+        "across episodes, the full pilot's epsilon) are measured in "
+        "[original-alone.md](original-alone.md), and the original's own full pilots, one per "
+        "seed, in [original-full-pilots.md](original-full-pilots.md).\n\n"
         "Scale: " + scale(arms, manifests) + "\n"
         "## Summary\n\n" + conclusion(found) + "\n"
         + "\n".join(sections)
