@@ -4,7 +4,8 @@ The test fills in ``deploy/nginx-study.conf`` (the template the recipe installs)
 throw-away nginx of its own on free loopback ports, with a self-signed certificate made by the
 ``openssl`` command; starts the real server with the recipe's command line on loopback behind it;
 and takes headless Chromium through ``https://`` (and the game's websocket through ``wss://``)
-from consent to a finished smoke session. It installs nothing: ``make test`` installs nginx
+from consent to a finished smoke session; and, filled in for `serve --workers 2`, sends two
+participants through the entry to a worker each. It installs nothing: ``make test`` installs nginx
 first (scripts/ensure-nginx.sh); where nginx is not there, the test says so and skips.
 """
 
@@ -22,6 +23,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.parse
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -63,10 +65,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def listening(port: int) -> bool:
+def listening(port: int, host: str = "127.0.0.1") -> bool:
     with socket.socket() as s:
         s.settimeout(0.5)
-        return s.connect_ex(("127.0.0.1", port)) == 0
+        return s.connect_ex((host, port)) == 0
 
 
 def fill(template: str, values: dict[str, str]) -> str:
@@ -78,21 +80,24 @@ def fill(template: str, values: dict[str, str]) -> str:
     return template
 
 
-def self_signed_certificate(folder: Path) -> tuple[Path, Path]:
+def self_signed_certificate(folder: Path, ip: str = "127.0.0.1") -> tuple[Path, Path]:
     cert, key = folder / "cert.pem", folder / "key.pem"
     subprocess.run(
         ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2",
-         "-keyout", str(key), "-out", str(cert), "-subj", "/CN=127.0.0.1",
-         "-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"],
+         "-keyout", str(key), "-out", str(cert), "-subj", f"/CN={ip}",
+         "-addext", f"subjectAltName=IP:{ip},DNS:localhost"],
         check=True, capture_output=True, timeout=60,
     )  # fmt: skip
     return cert, key
 
 
 @contextlib.contextmanager
-def running_nginx(prefix: Path, site: str, ports: tuple[int, ...]) -> Iterator[None]:
-    """nginx in the foreground with ``site`` (the filled-in template) in its http block and
-    everything it writes under ``prefix``; stopped on exit."""
+def running_nginx(
+    prefix: Path, site: str, ports: tuple[int, ...], host: str = "127.0.0.1"
+) -> Iterator[None]:
+    """nginx in the foreground with ``site`` (the filled-in template) in its http block,
+    listening on ``host``'s ``ports``, and everything it writes under ``prefix``; stopped on
+    exit."""
     (prefix / "study.conf").write_text(site)
     # A root master hands requests to workers of the ``user`` directive (default "nobody"),
     # which could not enter the test's private temporary folder.
@@ -113,7 +118,9 @@ def running_nginx(prefix: Path, site: str, ports: tuple[int, ...]) -> Iterator[N
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_for(
-            lambda: proc.poll() is not None or all(map(listening, ports)), 30, "nginx to listen"
+            lambda: proc.poll() is not None or all(listening(p, host) for p in ports),
+            30,
+            "nginx to listen",
         )
         assert proc.poll() is None, (prefix / "error.log").read_text()
         yield
@@ -127,10 +134,15 @@ def running_nginx(prefix: Path, site: str, ports: tuple[int, ...]) -> Iterator[N
 
 
 @contextlib.contextmanager
-def serving(folder: Path, data: Path, port: int, public_url: str) -> Iterator[None]:
-    """`study-server serve` as the recipe runs it: bound to loopback behind the proxy."""
+def serving(
+    folder: Path, data: Path, port: int, public_url: str, workers: int = 0
+) -> Iterator[None]:
+    """`study-server serve` as the recipe runs it: bound to loopback behind the proxy (with
+    ``workers``, the entry on ``port`` and its workers on the ports after it)."""
     args = ["serve", "--host", "127.0.0.1", "--port", str(port)]
     args += ["--protocol", str(SMOKE), "--data", str(data)]
+    if workers:
+        args += ["--workers", str(workers)]
     if "base_url" in {f.name for f in dataclasses.fields(ServeConfig)}:
         args += ["--base-url", public_url]
     with open(folder / "serve.log", "wb") as log:
@@ -177,6 +189,8 @@ def test_a_session_through_nginx_with_tls(new_page, tmp_path):
             "KEY": str(key),
             "ACCESS_LOG": str(tmp_path / "access.log"),
             "UPSTREAM": f"127.0.0.1:{upstream}",
+            "WORKER_LISTENS": "",
+            "WORKER_ROUTES": "",
         },
     )
     with running_nginx(tmp_path, site, (https, plain)), serving(tmp_path, data, upstream, public):
@@ -220,3 +234,63 @@ def test_a_session_through_nginx_with_tls(new_page, tmp_path):
     log = (tmp_path / "access.log").read_text()
     assert '"GET /" 200' in log and '"GET /" 101' in log, log
     assert token not in log
+
+
+def ports_in_a_row(n: int) -> int:
+    """The first of ``n`` consecutive ports free on loopback (the entry, then its workers)."""
+    for _ in range(100):
+        first = free_port()
+        if first + n <= 65536 and not any(listening(first + i) for i in range(1, n)):
+            return first
+    raise RuntimeError(f"no {n} free ports in a row")
+
+
+def test_serve_workers_through_nginx_with_tls(new_page, tmp_path):
+    """docs/deployment.md's `serve --workers` recipe: the template's worker lines route each
+    worker's port on the public address to that worker, so the entry's redirect
+    (`https://<public host>:<worker port>/`) and then the page's websocket reach it through
+    nginx. Public address 127.0.0.2, the servers on 127.0.0.1: the same port numbers on both."""
+    protocol = smoke_protocol()
+    data = tmp_path / "participants"
+    store = ParticipantStore(data)
+    (first, token1), (second, token2) = (store.create(protocol) for _ in range(2))
+    entry, public_host = ports_in_a_row(3), "127.0.0.2"
+    worker_ports = (entry + 1, entry + 2)
+    https, plain = entry, free_port()  # nginx on the public address, the entry's own number
+    public = f"https://{public_host}:{https}"
+    cert, key = self_signed_certificate(tmp_path, public_host)
+    site = fill(
+        TEMPLATE.read_text(),
+        {
+            "SERVER_NAME": public_host,
+            "PUBLIC_URL": public,
+            "HTTP_LISTEN": f"{public_host}:{plain}",
+            "HTTPS_LISTEN": f"{public_host}:{https}",
+            "CERT": str(cert),
+            "KEY": str(key),
+            "ACCESS_LOG": str(tmp_path / "access.log"),
+            "UPSTREAM": f"127.0.0.1:{entry}",
+            "WORKER_LISTENS": " ".join(f"listen {public_host}:{w} ssl;" for w in worker_ports),
+            "WORKER_ROUTES": " ".join(f"{w} 127.0.0.1:{w};" for w in worker_ports),
+        },
+    )
+    up = (entry, *worker_ports)
+    with (
+        serving(tmp_path, data, entry, public, workers=2),
+        running_nginx(tmp_path, site, (plain, *up), public_host),
+    ):
+        wait_for(lambda: all(map(listening, up)), 300, "the entry and both workers")
+        pages = {}
+        for record, token in ((first, token1), (second, token2)):
+            page = new_page(ignore_https_errors=True)  # the test's own self-signed certificate
+            page.goto(f"{public}/?p={token}")
+            page.get_by_role("button", name="I agree").wait_for(timeout=120_000)
+            click(page, "I agree")
+            wait_for(lambda r=record: store.status(r.id) == "instructions", 30, "consent")
+            pages[record.id] = page.url
+    # Each participant was sent to a worker of their own, at its port on the public host.
+    where = sorted(urllib.parse.urlsplit(u)[:2] for u in pages.values())
+    assert where == [("https", f"{public_host}:{w}") for w in worker_ports], pages
+    log = (tmp_path / "access.log").read_text()
+    assert log.count('"GET /" 302') == 2 and log.count('"GET /" 101') >= 2, log
+    assert token1 not in log and token2 not in log
