@@ -52,7 +52,9 @@ def main() -> None:
     # Pin the code version now: a training that runs for an hour must not record the commit
     # that HEAD has moved to by the time it writes its manifest.
     startup_git_version()
-    config = tyro.extras.subcommand_cli_from_dict(_commands())
+    # The help and its errors name the command as the README does, not the path that started
+    # it (`python -m study_server.cli` put this checkout's path in every usage line).
+    config = tyro.extras.subcommand_cli_from_dict(_commands(), prog="study-server")
     config.run()
 
 

@@ -1,5 +1,6 @@
 """A bad protocol or a bad participant id gets one line on stderr from every command, through
-the real CLI (`participant new`, `bot`, `serve`, `replay`), never a traceback."""
+the real CLI (`participant new`, `bot`, `serve`, `replay`), never a traceback; and the help
+names the command, not the path it was started from."""
 
 from __future__ import annotations
 
@@ -71,3 +72,10 @@ def test_replay_takes_participant_ids_not_paths(tmp_path):
         with pytest.raises(SystemExit, match="not a participant id"):
             ReplayConfig(pid, data=tmp_path / "outside", list=True).run()
     assert ReplayConfig(record.id, data=tmp_path / "outside", list=True).run() == 0
+
+
+def test_help_names_the_command_not_the_path_it_was_started_from(tmp_path):
+    res = cli("sweep", "--help", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.startswith("usage: study-server sweep "), res.stdout[:200]
+    assert str(REPO) not in res.stdout
