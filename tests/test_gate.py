@@ -341,3 +341,35 @@ def test_serve_on_every_interface_needs_a_base_url(tmp_path):
         "error: --host 0.0.0.0 needs --base-url, the address participants open (as in "
         "`participant new --base-url`): a page's origin is checked against it"
     ]
+
+
+@pytest.mark.parametrize("base_url", ["http://192.0.2.10:{port}", "https://study.example.org"])
+def test_serve_warns_at_start_only_over_plain_http_beyond_loopback(tmp_path, base_url):
+    """The running server's start, not just ``exposure()``: on every interface with a plain-http
+    base URL it warns once, before it says where to open; with an https one (a TLS proxy in
+    front) it does not."""
+    from study_server.bench.load import free_port
+
+    port = free_port()
+    log = tmp_path / "serve.log"
+    cmd = [sys.executable, "-m", "study_server.cli", "serve", "--host", "0.0.0.0",
+           "--port", str(port), "--base-url", base_url.format(port=port),
+           "--data", str(tmp_path / "participants")]  # fmt: skip
+    with open(log, "w") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while "Ctrl-C stops." not in log.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.2)
+    finally:
+        proc.terminate()
+        proc.wait(60)
+    lines = log.read_text().splitlines()
+    starts = [i for i, ln in enumerate(lines) if ln.startswith("study-server: protocol")]
+    warnings = [ln for ln in lines if ln.startswith("warning: serving on 0.0.0.0")]
+    if base_url.startswith("http://"):
+        assert len(warnings) == 1 and starts and lines.index(warnings[0]) < starts[0], lines
+        assert "plain http" in warnings[0]
+    else:
+        assert warnings == [] and starts, lines
