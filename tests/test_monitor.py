@@ -166,6 +166,27 @@ def test_serve_prints_the_monitor_link_with_a_fresh_secret(tmp_path):
     assert hosts_keys[0].group(2) != hosts_keys[1].group(2)
 
 
+def test_a_sigterm_right_after_the_start_still_stops_the_server_cleanly(tmp_path):
+    """A service manager's stop as soon as `serve` says it is up, while the monitor is still
+    starting: the sessions and the monitor are closed as after any SIGTERM, exit 0 (it was a
+    KeyboardInterrupt traceback and exit 1, the app never stopped)."""
+    data = str(tmp_path / "participants")
+    cmd = [sys.executable, "-m", "study_server.cli", "serve", "--protocol", str(SMOKE_PROTOCOL),
+           "--data", data, "--port", "0", "--monitor-port", "0"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in proc.stdout:
+            if line.startswith("Ctrl-C stops."):
+                proc.send_signal(signal.SIGTERM)
+                break
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and "Traceback" not in out, out
+
+
 # ---------------------------------------------------------------- in a real browser
 
 ROW_PHASE = """(pid) => { const r = document.querySelector(`#active tr[data-pid="${pid}"]`);

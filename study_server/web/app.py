@@ -630,15 +630,6 @@ class StudyApp:
         self.registry.close_all()
         self.bonus_pool.close()
 
-    def serve_forever(self) -> None:
-        try:
-            while True:
-                time.sleep(3600)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            self.stop()
-
 
 def open_link_url(base: str, study: str, spec: Any) -> str:
     """The study's open link as the platform should send people to it (its placeholders)."""
@@ -649,8 +640,27 @@ def open_link_url(base: str, study: str, spec: Any) -> str:
     return f"{base}?{STUDY_PARAM}={study}{params}"
 
 
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
+class StopSignal:
+    """Ctrl-C or SIGTERM (a service manager's stop) as a flag that ``serve`` polls before it
+    closes the sessions. The handler only sets the flag: a KeyboardInterrupt raised wherever the
+    main thread happened to be could land inside an import (the monitor's, right after the
+    start), leave the import lock held, and the stop then hung for ever on the bonus child's
+    start. A second signal stops at once (the default action), as a second Ctrl-C should."""
+
+    POLL_S = 0.2
+
+    def __init__(self) -> None:
+        self.requested = False
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self._handle)
+
+    def _handle(self, signum: int, frame: object) -> None:
+        self.requested = True
+        signal.signal(signum, signal.SIG_DFL)
+
+    def wait(self) -> None:
+        while not self.requested:
+            time.sleep(self.POLL_S)
 
 
 @dataclass
@@ -734,6 +744,9 @@ class ServeConfig:
             limits=self.limits, base_url=self.base_url, release_after_s=self.release_after_s,
             open_link_per_minute=self.open_link_per_minute, open_link_max=self.open_link_max,
         )  # fmt: skip
+        # First thing once the app exists: a stop that comes during the rest of the start (a
+        # service manager's, right after it) closes the sessions too.
+        stop = StopSignal()
         # Its imports take a second or two: not at the first participant's first episode end.
         threading.Thread(target=app.bonus_pool.start, name="bonus-child", daemon=True).start()
         app.registry.freeze_gc_when_warm()
@@ -744,8 +757,6 @@ class ServeConfig:
         warning = exposure(self.host, self.base_url)
         if warning is not None:
             print(warning, flush=True)
-        # A service manager stops us with SIGTERM: close the sessions as Ctrl-C does.
-        signal.signal(signal.SIGTERM, _interrupt)
         print(
             f"study-server: protocol {protocol.name} ({protocol.path}), data in {self.data}\n"
             + (f"Under the lock {lock.path} (sha256 {lock.sha256}).\n" if lock else "")
@@ -759,13 +770,16 @@ class ServeConfig:
             flush=True,
         )
         monitor = None
-        if self.monitor_port is not None:
-            from study_server.web.monitor import MonitorApp
-
-            monitor = MonitorApp(app.registry, self.monitor_host, self.monitor_port)
-            print(f"Monitor, for the experimenter only: {monitor.url()}", flush=True)
         try:
-            app.serve_forever()
+            if self.monitor_port is not None:
+                from study_server.web.monitor import MonitorApp
+
+                monitor = MonitorApp(app.registry, self.monitor_host, self.monitor_port)
+                print(f"Monitor, for the experimenter only: {monitor.url()}", flush=True)
+            stop.wait()
         finally:
-            if monitor is not None:
-                monitor.stop()
+            try:
+                app.stop()
+            finally:
+                if monitor is not None:
+                    monitor.stop()
