@@ -370,6 +370,12 @@ class SessionRegistry:
             except Exception:  # never stop releasing because of one bad pass
                 log.exception("session release pass failed")
 
+    def wait_for_warm_up_imports(self, timeout: float) -> bool:
+        """Until the warm-up's imports are done (not the C++ pass's build), at most ``timeout``
+        seconds: a process that exits in the middle of them prints a traceback from the
+        warm-up's daemon thread, torn down mid-import."""
+        return self._imported.wait(timeout)
+
     def close_all(self) -> None:
         self._closing.set()
         releaser = self._releaser

@@ -640,6 +640,10 @@ def open_link_url(base: str, study: str, spec: Any) -> str:
     return f"{base}?{STUDY_PARAM}={study}{params}"
 
 
+# A stop right after the start waits this long at most for the torch warm-up's imports.
+WARM_UP_IMPORTS_S = 30.0
+
+
 class StopSignal:
     """Ctrl-C or SIGTERM (a service manager's stop) as a flag that ``serve`` polls before it
     closes the sessions. The handler only sets the flag: a KeyboardInterrupt raised wherever the
@@ -783,3 +787,4 @@ class ServeConfig:
             finally:
                 if monitor is not None:
                     monitor.stop()
+                app.registry.wait_for_warm_up_imports(WARM_UP_IMPORTS_S)
