@@ -59,6 +59,7 @@ ENDED_GRACE_S = 5.0
 _RELEASE_POLL_S = 1.0
 # Longest a page opening a link waits for ``gc.freeze`` (``freeze_gc_when_warm``).
 FREEZE_WAIT_S = 60.0
+WARM_UP_IMPORTS_S = 30.0  # the longest close_all waits for the warm-up's imports
 DORMANT_CHECK_S = 10.0  # how often a dormant participant's log is read (see the docstring)
 
 
@@ -370,12 +371,6 @@ class SessionRegistry:
             except Exception:  # never stop releasing because of one bad pass
                 log.exception("session release pass failed")
 
-    def wait_for_warm_up_imports(self, timeout: float) -> bool:
-        """Until the warm-up's imports are done (not the C++ pass's build), at most ``timeout``
-        seconds: a process that exits in the middle of them prints a traceback from the
-        warm-up's daemon thread, torn down mid-import."""
-        return self._imported.wait(timeout)
-
     def close_all(self) -> None:
         self._closing.set()
         releaser = self._releaser
@@ -385,3 +380,7 @@ class SessionRegistry:
             sessions, self._sessions = list(self._sessions.values()), {}
         for s in sessions:
             s.close()
+        # A process that exits right after a close at its start would tear the warm-up's daemon
+        # thread down mid-import, which prints a traceback (not the C++ build: that is waited for
+        # nowhere).
+        self._imported.wait(WARM_UP_IMPORTS_S)

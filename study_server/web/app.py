@@ -33,7 +33,6 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import signal
 import threading
 import time
 from collections import deque
@@ -69,6 +68,7 @@ from study_server.web.gate import Gate, GateLimits, OriginPolicy, check_serve_ad
 from study_server.web.keys import KeyBridge, KeyMessage, run_js
 from study_server.web.pages import Pages
 from study_server.web.scene import SceneRenderer, configure_client, configure_server, fit_fov
+from study_server.web.stop_signal import StopSignal
 from study_server.writes import WriteFailed, free_space_problem
 
 log = logging.getLogger(__name__)
@@ -640,33 +640,6 @@ def open_link_url(base: str, study: str, spec: Any) -> str:
     return f"{base}?{STUDY_PARAM}={study}{params}"
 
 
-# A stop right after the start waits this long at most for the torch warm-up's imports.
-WARM_UP_IMPORTS_S = 30.0
-
-
-class StopSignal:
-    """Ctrl-C or SIGTERM (a service manager's stop) as a flag that ``serve`` polls before it
-    closes the sessions. The handler only sets the flag: a KeyboardInterrupt raised wherever the
-    main thread happened to be could land inside an import (the monitor's, right after the
-    start), leave the import lock held, and the stop then hung for ever on the bonus child's
-    start. A second signal stops at once (the default action), as a second Ctrl-C should."""
-
-    POLL_S = 0.2
-
-    def __init__(self) -> None:
-        self.requested = False
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, self._handle)
-
-    def _handle(self, signum: int, frame: object) -> None:
-        self.requested = True
-        signal.signal(signum, signal.SIG_DFL)
-
-    def wait(self) -> None:
-        while not self.requested:
-            time.sleep(self.POLL_S)
-
-
 @dataclass
 class ServeConfig:
     """Serve the study to participants' browsers (open the link `participant new` printed)."""
@@ -787,4 +760,3 @@ class ServeConfig:
             finally:
                 if monitor is not None:
                     monitor.stop()
-                app.registry.wait_for_warm_up_imports(WARM_UP_IMPORTS_S)

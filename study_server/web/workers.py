@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from study_server.server.storage import ParticipantStore
+from study_server.web.stop_signal import StopSignal
 
 log = logging.getLogger(__name__)
 
@@ -214,13 +215,9 @@ def _handler(
 def serve_workers(cfg: Any) -> None:
     """Run ``cfg`` (a ``ServeConfig``) as ``cfg.workers`` processes behind a redirecting entry."""
     workers: list[Worker] = []
-    stopping = threading.Event()
-
-    def on_signal(signum: int, frame: object) -> None:
-        stopping.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    # Not stopped at once by a second Ctrl-C: the workers' death signal would then cut their own
+    # stops short.
+    stop = StopSignal(second_stops_at_once=False)
     # The entry's port first: a busy one fails before any worker starts.
     httpd = http.server.ThreadingHTTPServer(
         (cfg.host, cfg.port), http.server.BaseHTTPRequestHandler
@@ -233,7 +230,7 @@ def serve_workers(cfg: Any) -> None:
         deadline = time.monotonic() + START_S
         for w in workers:
             while not w.listening.wait(0.2):
-                if stopping.is_set():
+                if stop.requested:
                     return
                 if w.proc.poll() is not None or time.monotonic() > deadline:
                     raise SystemExit(
@@ -252,7 +249,8 @@ def serve_workers(cfg: Any) -> None:
             "worker. Ctrl-C stops.",
             flush=True,
         )
-        while not stopping.wait(0.5):
+        while not stop.requested:
+            time.sleep(StopSignal.POLL_S)
             gone = [w for w in workers if w.proc.poll() is not None]
             if gone:
                 raise SystemExit(
