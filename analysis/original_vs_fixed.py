@@ -20,7 +20,9 @@ which the script checks by checkpoint sha256. Two outcomes per copilot, side by 
 Every contrast is a mean of per-seed differences in percentage points with its 95 % Student t
 interval (`study_server.analysis.stats.paired_interval`). The copilots' manifests are read beside
 their checkpoints or, in a clone without the checkpoints, from `--manifests` (default: the
-`original-copilots/` folder beside `--out`), for the trainings' wall time.
+`original-copilots/` folder beside `--out`), for the trainings' wall time. With `--grid` (the
+sweep's grid file), the page also names the grid's sets of switches that have no simulate run on
+it yet, so a page made while the sweep is still going says what it waits for.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from study_server.analysis.simulation import (
     run_path,
 )
 from study_server.analysis.stats import PairedInterval, paired_interval
+from study_server.copilot.sweep_grid import GridError, load_grid
 from study_server.original_modes import ROLLOUTS, OriginalModes
 from study_server.paths import shown
 from study_server.provenance import atomic_write_bytes
@@ -265,7 +268,37 @@ def conclusion(found: dict[str, dict[str, PairedInterval]]) -> str:
     return "\n".join(out) + "\n"
 
 
-def page(csvs: list[Path], out: Path, manifests: Path) -> str:
+def grid_arms(grid: Path) -> dict[str, list[OriginalModes]]:
+    """The sets of switches the grid trains emp copilots with, by pilot, in the grid's order."""
+    try:
+        configs = load_grid(grid)
+    except GridError as e:
+        raise SystemExit(str(e)) from None
+    out: dict[str, list[OriginalModes]] = {}
+    for cfg in configs:
+        if cfg.c_emp > 0 and cfg.original not in out.setdefault(cfg.pilot, []):
+            out[cfg.pilot].append(cfg.original)
+    return out
+
+
+def still_to_run(by_pilot: dict[str, list[Arm]], grid: Path) -> str:
+    """The grid's arms that have no simulate run on the page ("" when none)."""
+    missing = []
+    for pilot, modes in grid_arms(grid).items():
+        have = {a.modes for a in by_pilot.get(pilot, [])}
+        labels = [m.label() for m in modes if m not in have]
+        if labels:
+            missing.append(f"- {pilot.capitalize()}: " + ", ".join(f"`{x}`" for x in labels))
+    if not missing:
+        return ""
+    return (
+        f"## Still to run\n\nThese sets of switches are in `{shown(grid)}` and have no "
+        "simulate run on this page yet; the contrasts that need them are left out until they "
+        "do:\n\n" + "\n".join(missing) + "\n\n"
+    )
+
+
+def page(csvs: list[Path], out: Path, manifests: Path, grid: Path | None = None) -> str:
     """The Markdown file ``--out`` writes."""
     by_pilot: dict[str, list[Arm]] = {}
     for path in csvs:
@@ -282,6 +315,7 @@ def page(csvs: list[Path], out: Path, manifests: Path) -> str:
     command = (
         f"python analysis/original_vs_fixed.py --out {where}"
         + ("" if manifests == _default_manifests(out) else f" --manifests {shown(manifests)}")
+        + ("" if grid is None else f" --grid {shown(grid)}")
         + " "
         + " ".join(str(shown(p)) for p in csvs)
     )
@@ -297,7 +331,8 @@ def page(csvs: list[Path], out: Path, manifests: Path) -> str:
         "[original-alone.md](original-alone.md), and the original's own full pilots, one per "
         "seed, in [original-full-pilots.md](original-full-pilots.md).\n\n"
         "Scale: " + scale(arms, manifests) + "\n"
-        "## Summary\n\n" + conclusion(found) + "\n"
+        + ("" if grid is None else still_to_run(by_pilot, grid))
+        + "## Summary\n\n" + conclusion(found) + "\n"
         + "\n".join(sections)
         + f"\nMade by `{command}`.\n"
     )  # fmt: skip
@@ -313,9 +348,11 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True, help="the Markdown page to write")
     ap.add_argument("--manifests", type=Path, help="committed copilot manifests (default: "
                     "original-copilots/ beside --out)")  # fmt: skip
+    ap.add_argument("--grid", type=Path, help="the sweep's grid file: the page names its sets of "
+                    "switches that have no run here yet")  # fmt: skip
     args = ap.parse_args()
     manifests = (args.manifests or _default_manifests(args.out)).resolve()
-    text = page(args.csv, args.out, manifests)
+    text = page(args.csv, args.out, manifests, args.grid and args.grid.resolve())
     atomic_write_bytes(args.out, text.encode())
     print(text, end="")
 

@@ -137,3 +137,33 @@ def test_missing_inputs_say_which(tmp_path, missing):
         want = "no manifest for runs/test/shadow_emp_s0.pt"
     done, _ = _script(tmp_path, paths)
     assert done.returncode == 1 and want in done.stderr.strip().splitlines()[-1]
+
+
+def test_the_grids_arms_without_a_run_are_named_as_still_to_run(tmp_path):
+    """A page made while the sweep goes on says which of the grid's sets of switches it waits
+    for, and leaves out the contrasts that need them."""
+    paths, _, _ = _runs(tmp_path)
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        '[base]\nepisodes = 500\n[[grid]]\npilot = ["noisy"]\nseed = [0, 1]\n'
+        '"original.rollouts" = ["shadow", "in_place_original", "in_place_contacts_restored"]\n'
+        'c_emp = [0.0, 0.001]\n[[grid]]\npilot = ["laggy"]\nseed = [0]\n'
+        '"original.pilot_queries_per_step" = [2]\nc_emp = [0.0, 0.001]\n'
+    )
+    out = tmp_path / "original-vs-fixed.md"
+    cmd = [sys.executable, "analysis/original_vs_fixed.py", "--out", str(out), "--grid", str(grid)]
+    done = subprocess.run([*cmd, *map(str, paths[:2])], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    page = out.read_text()
+    section = page.split("## Still to run\n")[1].split("\n## ")[0]
+    assert section.strip().splitlines()[-2:] == [
+        "- Noisy: `rollouts=in_place_contacts_restored`",
+        "- Laggy: `pilot_queries_per_step=2`",
+    ]
+    assert "flags restored" not in page.split("## Noisy")[1]  # its contrasts wait for the run
+    assert f"--grid {grid}" in page.splitlines()[-1]
+    # With every arm of the grid run, the section goes.
+    grid.write_text(grid.read_text().split('[[grid]]\npilot = ["laggy"]')[0])
+    done = subprocess.run([*cmd, *map(str, paths)], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "Still to run" not in out.read_text()
