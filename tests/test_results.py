@@ -5,10 +5,17 @@ from __future__ import annotations
 import csv
 import subprocess
 import sys
+from pathlib import Path
 
 from test_session import REPO
 
 RESULTS = REPO / "docs" / "results"
+# The simulate runs of the original-versus-fixed ablation (analysis/sweeps/original.toml).
+ORIGINAL_CSVS = [
+    "original-noisy-in_place_contacts_restored.csv",
+    "original-noisy-in_place_original.csv",
+    "original-noisy-shadow.csv",
+]
 
 
 def test_cemp_sweep_page_is_regenerated_from_the_committed_runs(tmp_path):
@@ -29,8 +36,12 @@ def test_simulate_pages_are_rendered_from_their_csv_and_run_record():
     of its committed CSV and run record (the hand-written reading below it aside)."""
     from study_server.analysis.simulation import page_of, run_path
 
-    csvs = sorted(p for p in RESULTS.glob("simulation*.csv") if run_path(p).exists())
+    csvs = sorted(
+        p for p in [*RESULTS.glob("simulation*.csv"), *RESULTS.glob("original-*.csv")]
+        if run_path(p).exists()
+    )  # fmt: skip
     assert [p.name for p in csvs] == [
+        *ORIGINAL_CSVS,
         "simulation-cemp0.01.csv",
         "simulation-cemp0.1.csv",
         "simulation.csv",
@@ -41,6 +52,26 @@ def test_simulate_pages_are_rendered_from_their_csv_and_run_record():
         assert committed.startswith(rendered), csv_path.name
         rest = committed[len(rendered) :]
         assert rest == "" or rest.startswith("\n## Reading (hand-written"), csv_path.name
+
+
+def test_original_vs_fixed_page_is_regenerated_from_the_committed_runs(tmp_path):
+    """analysis/original_vs_fixed.py with the committed page's own arguments, on the committed
+    simulate runs and copilot manifests, writes that page byte for byte (its --out, and with it
+    the command line, aside; the hand-written reading below the command is not generated)."""
+    page = (RESULTS / "original-vs-fixed.md").read_text()
+    head, made_by, reading = page.partition("\nMade by `")
+    command, _, reading = reading.partition("`.\n")
+    args = command.split()
+    assert args[:2] == ["python", "analysis/original_vs_fixed.py"], command
+    csvs = [a for a in args if a.endswith(".csv")]
+    assert sorted(Path(c).name for c in csvs) == ORIGINAL_CSVS
+    out = tmp_path / "original-vs-fixed.md"
+    args[args.index("--out") + 1] = str(out)
+    if "--manifests" not in args:
+        args += ["--manifests", "docs/results/original-copilots"]
+    subprocess.run([sys.executable, *args[1:]], cwd=REPO, check=True, stdout=subprocess.DEVNULL)
+    assert out.read_text().partition("\nMade by `")[0] == head
+    assert reading == "" or reading.startswith("\n## Reading (hand-written"), reading[:80]
 
 
 def test_pilots_alone_page_is_regenerated_by_its_command(tmp_path):
