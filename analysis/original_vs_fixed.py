@@ -45,6 +45,7 @@ from study_server.analysis.simulation import (
 from study_server.analysis.stats import PairedInterval, paired_interval
 from study_server.copilot.sweep_grid import GridError, load_grid
 from study_server.original_modes import ROLLOUTS, OriginalModes
+from study_server.paper import SIMULATION
 from study_server.paths import shown
 from study_server.provenance import atomic_write_bytes
 
@@ -264,8 +265,22 @@ def conclusion(found: dict[str, dict[str, PairedInterval]]) -> str:
         if parts:
             out.append(
                 f"- {pilot.capitalize()}, evaluation success, points: " + "; ".join(parts) + "."
-            )
+                + _against_paper(pilot, ivs.get(CONTRASTS[0].name))
+            )  # fmt: skip
     return "\n".join(out) + "\n"
+
+
+def _against_paper(pilot: str, iv: PairedInterval | None) -> str:
+    """Where the paper's Table 2 emp - no emp falls against the original's emp effect here."""
+    cell = SIMULATION.get(pilot)
+    if cell is None or cell.noemp is None or iv is None or iv.low is None:
+        return ""
+    paper = cell.emp - cell.noemp
+    where = "inside" if iv.low <= paper <= iv.high else "outside"
+    return (
+        f" The paper's Table 2 has emp - no emp {paper:+.1f} ({cell.emp} - {cell.noemp}, each the "
+        f"best copilot of its selection), {where} the original's emp effect's interval here."
+    )
 
 
 def grid_arms(grid: Path) -> dict[str, list[OriginalModes]]:

@@ -100,6 +100,8 @@ def test_contrasts_are_the_paired_differences_of_their_arms(tmp_path):
     # The in-place arm counts 4 points more successes than it landed, every seed.
     arm = rows["rollouts=in_place_original"].strip("| ").split(" | ")
     assert arm[6] == "+4.0 (every seed)"
+    # The paper's Noisy effect (+22.2) lies far above this data's (about +3 +- 2 per seed).
+    assert "+22.2 (30.7 - 8.5, each the best copilot of its selection), outside" in page
     # No double-query run given: its contrasts are left out, not shown empty.
     assert "double query" not in page
     assert "24 copilots trained" in page  # 6 shared no-emp + 3 x 6 emp
