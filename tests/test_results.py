@@ -60,8 +60,8 @@ def test_original_vs_fixed_page_is_regenerated_from_the_committed_runs(tmp_path)
     simulate runs and copilot manifests, writes that page byte for byte (its --out, and with it
     the command line, aside; the hand-written reading below the command is not generated)."""
     page = (RESULTS / "original-vs-fixed.md").read_text()
-    head, made_by, reading = page.partition("\nMade by `")
-    command, _, reading = reading.partition("`.\n")
+    head, _, rest = page.partition("\nMade by `")
+    command, _, reading = rest.partition("`.\n")
     args = command.split()
     assert args[:2] == ["python", "analysis/original_vs_fixed.py"], command
     csvs = [a for a in args if a.endswith(".csv")]
