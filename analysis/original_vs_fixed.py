@@ -251,6 +251,7 @@ def conclusion(found: dict[str, dict[str, PairedInterval]]) -> str:
             (CONTRASTS[1].name, "the bonus on a clean game"),
             (CONTRASTS[2].name, "the perturbed game"),
             (CONTRASTS[3].name, "the stale contact flags"),
+            (CONTRASTS[5].name, "the double query alone (no emp copilots)"),
         ):
             if name in ivs:
                 iv = ivs[name]
