@@ -12,6 +12,8 @@ from test_session import REPO
 RESULTS = REPO / "docs" / "results"
 # The simulate runs of the original-versus-fixed ablation (analysis/sweeps/original.toml).
 ORIGINAL_CSVS = [
+    "original-laggy-in_place_contacts_restored.csv",
+    "original-laggy-in_place_original.csv",
     "original-laggy-q2.csv",
     "original-laggy-shadow.csv",
     "original-noisy-in_place_contacts_restored.csv",
