@@ -120,6 +120,8 @@ class Contrast:
     """What the difference measures."""
     a: tuple[OriginalModes, str]
     b: tuple[OriginalModes, str]
+    summary: str | None = None
+    """Its name in the page's summary (None: not in the summary)."""
 
 
 CLEAN = OriginalModes()
@@ -127,16 +129,24 @@ IN_PLACE = OriginalModes(rollouts="in_place_original")
 RESTORED = OriginalModes(rollouts="in_place_contacts_restored")
 Q2 = OriginalModes(pilot_queries_per_step=2)
 
+ORIGINAL_EFFECT = Contrast(
+    "the original's emp effect: in-place rollouts' emp - no emp",
+    (IN_PLACE, "emp"),
+    (CLEAN, "noemp"),
+    "the original's emp effect (in-place rollouts)",
+)
 CONTRASTS = (
-    Contrast("the original's emp effect: in-place rollouts' emp - no emp", (IN_PLACE, "emp"),
-             (CLEAN, "noemp")),
-    Contrast("the bonus on a clean game: shadow emp - no emp", (CLEAN, "emp"), (CLEAN, "noemp")),
-    Contrast("the perturbed game: in-place emp - shadow emp", (IN_PLACE, "emp"), (CLEAN, "emp")),
+    ORIGINAL_EFFECT,
+    Contrast("the bonus on a clean game: shadow emp - no emp", (CLEAN, "emp"), (CLEAN, "noemp"),
+             "the bonus on a clean game"),
+    Contrast("the perturbed game: in-place emp - shadow emp", (IN_PLACE, "emp"), (CLEAN, "emp"),
+             "the perturbed game"),
     Contrast("of it, the stale contact flags: in-place emp - in-place, flags restored, emp",
-             (IN_PLACE, "emp"), (RESTORED, "emp")),
+             (IN_PLACE, "emp"), (RESTORED, "emp"), "the stale contact flags"),
     Contrast("of it, the rest: in-place, flags restored, emp - shadow emp", (RESTORED, "emp"),
              (CLEAN, "emp")),
-    Contrast("the double query alone: q2 no emp - no emp", (Q2, "noemp"), (CLEAN, "noemp")),
+    Contrast("the double query alone: q2 no emp - no emp", (Q2, "noemp"), (CLEAN, "noemp"),
+             "the double query alone (no emp copilots)"),
     Contrast("the bonus with the double query: q2 emp - q2 no emp", (Q2, "emp"), (Q2, "noemp")),
 )  # fmt: skip
 
@@ -245,30 +255,24 @@ def conclusion(found: dict[str, dict[str, PairedInterval]]) -> str:
     """One sentence per pilot from its contrasts' evaluation intervals (those it has)."""
     out = []
     for pilot, ivs in found.items():
-        parts = []
-        for name, what in (
-            (CONTRASTS[0].name, "the original's emp effect (in-place rollouts)"),
-            (CONTRASTS[1].name, "the bonus on a clean game"),
-            (CONTRASTS[2].name, "the perturbed game"),
-            (CONTRASTS[3].name, "the stale contact flags"),
-            (CONTRASTS[5].name, "the double query alone (no emp copilots)"),
-        ):
-            if name in ivs:
-                iv = ivs[name]
-                sign = (
-                    ""
-                    if iv.low is None
-                    else (
-                        " (interval excludes 0)" if iv.low > 0 or iv.high < 0 else " (includes 0)"
-                    )
-                )
-                parts.append(f"{what} {_interval(iv)}{sign}")
+        parts = [
+            f"{c.summary} {_interval(ivs[c.name])}{_zero(ivs[c.name])}"
+            for c in CONTRASTS
+            if c.summary and c.name in ivs
+        ]
         if parts:
             out.append(
                 f"- {pilot.capitalize()}, evaluation success, points: " + "; ".join(parts) + "."
-                + _against_paper(pilot, ivs.get(CONTRASTS[0].name))
+                + _against_paper(pilot, ivs.get(ORIGINAL_EFFECT.name))
             )  # fmt: skip
     return "\n".join(out) + "\n"
+
+
+def _zero(iv: PairedInterval) -> str:
+    """Whether the interval holds 0 ("" where there is no interval)."""
+    if iv.low is None:
+        return ""
+    return " (interval excludes 0)" if iv.low > 0 or iv.high < 0 else " (includes 0)"
 
 
 def _against_paper(pilot: str, iv: PairedInterval | None) -> str:
@@ -292,7 +296,7 @@ def grid_arms(grid: Path) -> dict[str, list[OriginalModes]]:
         raise SystemExit(str(e)) from None
     out: dict[str, list[OriginalModes]] = {}
     for cfg in configs:
-        if cfg.c_emp > 0 and cfg.original not in out.setdefault(cfg.pilot, []):
+        if cfg.control().uses_bonus and cfg.original not in out.setdefault(cfg.pilot, []):
             out[cfg.pilot].append(cfg.original)
     return out
 
