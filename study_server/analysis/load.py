@@ -111,7 +111,8 @@ class Participant:
 @dataclass(frozen=True)
 class Exclusion:
     pid: str
-    # "corrupt", "withdrawn", "abandoned", "screened_out", "incomplete", "quality", "other protocol"
+    # "corrupt", "withdrawn", "abandoned", "screened_out", "returned", "timed_out", "incomplete",
+    # "quality", "other protocol"
     kind: str
     reason: str
 
@@ -224,6 +225,9 @@ def load_participant(pdir: Path, read_steps: bool = True) -> Participant:
         why = "; ".join(str(r) for r in ev.get("reasons") or [])
         why = f" ({why})" if why else ""
         raise _Excluded("screened_out", f"screened out by the device check{why}")
+    if status in ("returned", "timed_out"):  # the recruiting platform ended them (platform.json)
+        what = "returned their submission" if status == "returned" else "timed out"
+        raise _Excluded(status, f"{what} on the recruiting platform" + _progress(episodes))
     if status != "done":
         raise _Excluded("incomplete", f"session stopped in phase {status!r}" + _progress(episodes))
     _check_blocks(episodes, protocol, record)

@@ -12,7 +12,12 @@ with the platform's codes; without it the study has no open link and only the pe
     screened_out_code = "S9X8Y7Z6"     # optional: shown to whoever the device check screens out
     withdrawn_code = "W1W2W3W4"        # optional: shown once the experimenter withdrew them
     abandoned_code = "A1A2A3A4"        # optional: shown once the session was abandoned
+    screen_out = "return_request"      # how `study-server prolific` screens out (SCREEN_OUT)
     # id_param / params: only to name other URL parameters than the platform's ("custom")
+
+    [recruitment.bonus]                # optional: the bonus rule (study_server/platform/bonus.py)
+    per_landing = 0.05
+    max = 1.00
 
 The recruiting ID (the value of ``id_param``) is personal data: it is kept only in the data
 folder's ``recruitment.json`` (``recruitment_ids``), never in events, recordings or exports.
@@ -23,6 +28,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from typing import Any
+
+from study_server.platform.bonus import BonusRule, parse_bonus
 
 # (ID parameter, the others read with it, the ID's form) per platform. Prolific's IDs are 24 hex
 # digits; MTurk's worker IDs are upper-case letters and digits (A1B2..., 12 to 14 today).
@@ -37,6 +44,10 @@ VALUE_RE = re.compile(r"[A-Za-z0-9_.:-]{1,128}")
 CODE_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 STUDY_PARAM = "study"  # /?study=<protocol name>: the open link of the protocol served
 CODE_KINDS = ("completion", "screened_out", "withdrawn", "abandoned")
+# How a participant the device check screened out is ended on the platform: "in_study" where the
+# workspace has Prolific's in-study screening (the submission is completed with screened_out_code,
+# set up there with the screen-out action), otherwise "return_request" (they are asked to return).
+SCREEN_OUT = ("return_request", "in_study")
 
 
 @dataclass(frozen=True)
@@ -55,6 +66,10 @@ class RecruitmentSpec:
     """Where a finished participant is sent; ``{code}`` becomes the code ("" = nowhere)."""
     codes: dict[str, str]
     """Code per kind (CODE_KINDS); a kind left out has none."""
+    screen_out: str = "return_request"
+    """How a screened-out participant is ended on the platform (SCREEN_OUT)."""
+    bonus: BonusRule | None = None
+    """The bonus rule ([recruitment.bonus]); None: no bonuses."""
 
     def valid_id(self, value: str) -> bool:
         return re.fullmatch(self.id_pattern, value) is not None
@@ -110,5 +125,11 @@ def parse_recruitment(t: Any) -> RecruitmentSpec:
         codes[kind] = code
     if "completion" not in codes:
         raise t.fail("completion_code", "missing (what a finished participant is paid with)")
+    screen_out = t.get("screen_out", str, default="return_request")
+    if screen_out not in SCREEN_OUT:
+        raise t.fail("screen_out", f"must be one of {SCREEN_OUT}, got {screen_out!r}")
+    if screen_out == "in_study" and "screened_out" not in codes:
+        raise t.fail("screen_out", '"in_study" needs screened_out_code (its screen-out code)')
+    bonus = parse_bonus(t.sub("bonus")) if t.get("bonus", dict, default=None) is not None else None
     t.done()
-    return RecruitmentSpec(platform, id_param, params, pattern, url, codes)
+    return RecruitmentSpec(platform, id_param, params, pattern, url, codes, screen_out, bonus)

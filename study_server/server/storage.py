@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from study_server.platform.marks import marked_status
 from study_server.provenance import code_version
 from study_server.server import recruitment_ids
 from study_server.server.idle import idle_past_limits
@@ -65,7 +66,10 @@ PARTICIPANT_DATA = (EVENTS, "session.rrd", "survey.json", "rrd", "transitions", 
 SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 # Statuses that will never complete, or have: not counted as in progress by assignment. "idle":
 # unfinished and away past the protocol's limits (idle.py; assignment only, never recorded).
-NOT_IN_PROGRESS = ("done", "withdrawn", "abandoned", "screened_out", "idle")
+# "returned", "timed_out": the recruiting platform ended them (platform/marks.py).
+NOT_IN_PROGRESS = (
+    "done", "withdrawn", "abandoned", "screened_out", "idle", "returned", "timed_out"
+)  # fmt: skip
 
 
 # ---------------------------------------------------------------- atomic writes
@@ -369,8 +373,12 @@ def read_withdrawal(pdir: str | Path) -> dict | None:
 
 
 def participant_status(pdir: str | Path, events: list[dict]) -> str:
-    """ "withdrawn" once ``withdrawn.json`` exists, else ``status_from_events(events)``."""
-    return "withdrawn" if read_withdrawal(pdir) is not None else status_from_events(events)
+    """ "withdrawn" once ``withdrawn.json`` exists, else "returned" / "timed_out" once the
+    platform ended them (``platform.json``, even after they finished: a returned submission is
+    not to be used), else ``status_from_events(events)``."""
+    if read_withdrawal(pdir) is not None:
+        return "withdrawn"
+    return marked_status(pdir) or status_from_events(events)
 
 
 def recorded_data(pdir: str | Path) -> list[str]:
