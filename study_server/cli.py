@@ -26,6 +26,7 @@ def _commands() -> dict[str, type]:
     from study_server.server.dry_run import DryRunConfig
     from study_server.server.lock import LockConfig
     from study_server.server.verify import VerifyConfig
+    from study_server.serving.nginx import DeployNginx
     from study_server.web.app import ServeConfig
 
     return {
@@ -45,6 +46,7 @@ def _commands() -> dict[str, type]:
         "serve": ServeConfig,
         "lock": LockConfig,
         "dry-run": DryRunConfig,
+        "deploy-nginx": DeployNginx,
     }
 
 

@@ -1,12 +1,13 @@
 """docs/deployment.md, for real: Debian's nginx with TLS in front of `study-server serve`.
 
-The test fills in ``deploy/nginx-study.conf`` (the template the recipe installs) for a
-throw-away nginx of its own on free loopback ports, with a self-signed certificate made by the
-``openssl`` command; starts the real server with the recipe's command line on loopback behind it;
-and takes headless Chromium through ``https://`` (and the game's websocket through ``wss://``)
-from consent to a finished smoke session; and, filled in for `serve --workers 2`, sends two
-participants through the entry to a worker each. It installs nothing: ``make test`` installs nginx
-first (scripts/ensure-nginx.sh); where nginx is not there, the test says so and skips.
+The test installs what ``study-server deploy-nginx`` writes (``deploy/nginx-study.conf``
+filled in, as the recipe installs it) in a throw-away nginx of its own on free loopback ports,
+with a self-signed certificate made by the ``openssl`` command; starts the real server with the
+recipe's command line on loopback behind it; and takes headless Chromium through ``https://``
+(and the game's websocket through ``wss://``) from consent to a finished smoke session; and,
+written for `serve --workers 2`, sends two participants through the entry to a worker each, by
+path (``/s/a1/``, ``/s/a2/``). It installs nothing: ``make test`` installs nginx first
+(scripts/ensure-nginx.sh); where nginx is not there, the test says so and skips.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ import dataclasses
 import http.client
 import os
 import pwd
-import re
 import shutil
 import signal
 import socket
@@ -33,10 +33,10 @@ from test_browser import answer_group
 from study_server.bench.browser import click, smoke_protocol, wait_for
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
+from study_server.serving.nginx import DeployNginx
 from study_server.web.app import ServeConfig
 
 REPO = Path(__file__).resolve().parents[1]
-TEMPLATE = REPO / "deploy" / "nginx-study.conf"
 SMOKE = REPO / "protocols" / "smoke.toml"
 NGINX = Path("/usr/sbin/nginx")
 
@@ -71,13 +71,19 @@ def listening(port: int, host: str = "127.0.0.1") -> bool:
         return s.connect_ex((host, port)) == 0
 
 
-def fill(template: str, values: dict[str, str]) -> str:
-    """The template with every ``@NAME@`` replaced; none may be left over."""
-    for name, value in values.items():
-        template = template.replace(f"@{name}@", value)
-    left = sorted(set(re.findall(r"@[A-Z_]+@", template)))
-    assert not left, f"{TEMPLATE.name}: not filled in: {left}"
-    return template
+def site(tmp_path: Path, https: int, plain: int, cert: Path, key: Path, **options) -> str:
+    """What `study-server deploy-nginx` writes for a front on loopback ``https``/``plain``."""
+    return DeployNginx(
+        server_name="127.0.0.1",
+        public_url=f"https://127.0.0.1:{https}",
+        http_listen=f"127.0.0.1:{plain}",
+        https_listen=f"127.0.0.1:{https}",
+        cert=str(cert),
+        key=str(key),
+        access_log=str(tmp_path / "access.log"),
+        error_log=str(tmp_path / "study-error.log"),
+        **options,
+    ).render()
 
 
 def self_signed_certificate(folder: Path, ip: str = "127.0.0.1") -> tuple[Path, Path]:
@@ -178,22 +184,8 @@ def test_a_session_through_nginx_with_tls(new_page, tmp_path):
     upstream, https, plain = free_port(), free_port(), free_port()
     public = f"https://127.0.0.1:{https}"
     cert, key = self_signed_certificate(tmp_path)
-    site = fill(
-        TEMPLATE.read_text(),
-        {
-            "SERVER_NAME": "127.0.0.1",
-            "PUBLIC_URL": public,
-            "HTTP_LISTEN": f"127.0.0.1:{plain}",
-            "HTTPS_LISTEN": f"127.0.0.1:{https}",
-            "CERT": str(cert),
-            "KEY": str(key),
-            "ACCESS_LOG": str(tmp_path / "access.log"),
-            "UPSTREAM": f"127.0.0.1:{upstream}",
-            "WORKER_LISTENS": "",
-            "WORKER_ROUTES": "",
-        },
-    )
-    with running_nginx(tmp_path, site, (https, plain)), serving(tmp_path, data, upstream, public):
+    conf = site(tmp_path, https, plain, cert, key, entry=f"127.0.0.1:{upstream}")
+    with running_nginx(tmp_path, conf, (https, plain)), serving(tmp_path, data, upstream, public):
         # Plain http is sent to https.
         moved = get(plain, f"/?p={token}")
         assert moved.status == 301 and moved.getheader("Location") == f"{public}/?p={token}"
@@ -236,50 +228,26 @@ def test_a_session_through_nginx_with_tls(new_page, tmp_path):
     assert token not in log
 
 
-def ports_in_a_row(n: int) -> int:
-    """The first of ``n`` consecutive ports free on loopback (the entry, then its workers)."""
-    for _ in range(100):
-        first = free_port()
-        if first + n <= 65536 and not any(listening(first + i) for i in range(1, n)):
-            return first
-    raise RuntimeError(f"no {n} free ports in a row")
-
-
 def test_serve_workers_through_nginx_with_tls(new_page, tmp_path):
-    """docs/deployment.md's `serve --workers` recipe: the template's worker lines route each
-    worker's port on the public address to that worker, so the entry's redirect
-    (`https://<public host>:<worker port>/`) and then the page's websocket reach it through
-    nginx. Public address 127.0.0.2, the servers on 127.0.0.1: the same port numbers on both."""
+    """docs/deployment.md's `serve --workers` recipe: `deploy-nginx --workers 2` routes each
+    worker's path to its port on loopback, the entry redirects each participant to their
+    worker's path on the one public address (`https://<front>/s/a<n>/`), and the page's
+    websocket (`wss://<front>/s/a<n>`) reaches the same worker through nginx. No worker port
+    is exposed, and serve prints one link whatever the number of workers."""
     protocol = smoke_protocol()
     data = tmp_path / "participants"
     store = ParticipantStore(data)
     (first, token1), (second, token2) = (store.create(protocol) for _ in range(2))
-    entry, public_host = ports_in_a_row(3), "127.0.0.2"
-    worker_ports = (entry + 1, entry + 2)
-    https, plain = entry, free_port()  # nginx on the public address, the entry's own number
-    public = f"https://{public_host}:{https}"
-    cert, key = self_signed_certificate(tmp_path, public_host)
-    site = fill(
-        TEMPLATE.read_text(),
-        {
-            "SERVER_NAME": public_host,
-            "PUBLIC_URL": public,
-            "HTTP_LISTEN": f"{public_host}:{plain}",
-            "HTTPS_LISTEN": f"{public_host}:{https}",
-            "CERT": str(cert),
-            "KEY": str(key),
-            "ACCESS_LOG": str(tmp_path / "access.log"),
-            "UPSTREAM": f"127.0.0.1:{entry}",
-            "WORKER_LISTENS": " ".join(f"listen {public_host}:{w} ssl;" for w in worker_ports),
-            "WORKER_ROUTES": " ".join(f"{w} 127.0.0.1:{w};" for w in worker_ports),
-        },
-    )
-    up = (entry, *worker_ports)
+    entry, https, plain = free_port(), free_port(), free_port()
+    public = f"https://127.0.0.1:{https}"
+    cert, key = self_signed_certificate(tmp_path)
+    conf = site(tmp_path, https, plain, cert, key, entry=f"127.0.0.1:{entry}", workers=2,
+                port=entry)  # fmt: skip
     with (
         serving(tmp_path, data, entry, public, workers=2),
-        running_nginx(tmp_path, site, (plain, *up), public_host),
+        running_nginx(tmp_path, conf, (plain, https)),
     ):
-        wait_for(lambda: all(map(listening, up)), 300, "the entry and both workers")
+        wait_for(lambda: listening(entry + 1) and listening(entry + 2), 300, "both workers")
         pages = {}
         for record, token in ((first, token1), (second, token2)):
             page = new_page(ignore_https_errors=True)  # the test's own self-signed certificate
@@ -288,9 +256,13 @@ def test_serve_workers_through_nginx_with_tls(new_page, tmp_path):
             click(page, "I agree")
             wait_for(lambda r=record: store.status(r.id) == "instructions", 30, "consent")
             pages[record.id] = page.url
-    # Each participant was sent to a worker of their own, at its port on the public host.
-    where = sorted(urllib.parse.urlsplit(u)[:2] for u in pages.values())
-    assert where == [("https", f"{public_host}:{w}") for w in worker_ports], pages
+    # Each participant was sent to a worker of their own, by path on the one public address.
+    where = sorted(urllib.parse.urlsplit(u)[:3] for u in pages.values())
+    assert where == [("https", f"127.0.0.1:{https}", f"/s/a{n}/") for n in (1, 2)], pages
     log = (tmp_path / "access.log").read_text()
-    assert log.count('"GET /" 302') == 2 and log.count('"GET /" 101') >= 2, log
+    assert log.count('"GET /" 302') == 2, log
+    assert '"GET /s/a1" 101' in log and '"GET /s/a2" 101' in log, log
     assert token1 not in log and token2 not in log
+    # One link printed, on the public address; no worker's own.
+    out = (tmp_path / "serve.log").read_text()
+    assert out.count("Open ") == 1 and f"Open {public}/?p=<token>" in out, out

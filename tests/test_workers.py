@@ -24,6 +24,7 @@ from study_server.bench.wsclient import WsParticipant
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
+from study_server.serving.routes import process_url
 from study_server.web.workers import STOP_S, _request_host, child_args, worker_location
 
 REPO = Path(__file__).resolve().parents[1]
@@ -68,6 +69,10 @@ def test_child_args_pass_every_option_but_the_workers():
     assert args[args.index("--port") + 1] == "9005"
     assert args[args.index("--data") + 1] == "d"
     assert "--allow-outside-paths" in args and "--lock" not in args
+    # Behind the front every worker keeps the public address: its pages' origin is the front's.
+    cfg = ServeConfig(data=Path("d"), base_url="https://study.example.org", workers=2)
+    args = child_args(cfg, 8082)
+    assert args[args.index("--base-url") + 1] == "https://study.example.org"
 
 
 def test_workers_route_each_participant_and_stop_on_sigterm(tmp_path):
@@ -156,26 +161,25 @@ def test_a_worker_dies_with_its_parent(tmp_path):
             parent.kill()
 
 
-def test_the_redirect_keeps_the_base_urls_scheme_and_host():
-    """Behind a TLS proxy (``--base-url https://...``) the entry sent pages to plain http on
-    the Host header's name: a downgrade to a port the proxy does not serve that way."""
+def test_the_redirect_behind_the_front_is_the_workers_path_on_the_public_address():
+    """Behind a TLS proxy (``--base-url https://...``) the entry sent pages to the worker's own
+    port on the public host (every worker port exposed, a proxy line per port); it now sends
+    them to the worker's path prefix on the one public address, which nginx routes."""
     base = "https://study.example.org"
-    assert worker_location(base, "127.0.0.1", 8082, "p=ab-c") == (
-        "https://study.example.org:8082/?p=ab-c"
-    )
-    assert worker_location(base + ":8443/", "x", 8081, "") == "https://study.example.org:8081/"
-    # Without a base URL: the host the browser asked for, as before.
-    assert worker_location(None, "localhost", 8081, "p=t") == "http://localhost:8081/?p=t"
-    assert worker_location(None, "localhost", 8081, "") == "http://localhost:8081/"
+    assert process_url(base, "a", 1, "p=ab-c") == "https://study.example.org/s/a2/?p=ab-c"
+    assert process_url(base + ":8443/", "b", 0, "") == "https://study.example.org:8443/s/b1/"
+    # Without a base URL: the worker's port on the host the browser asked for, as before.
+    assert worker_location("localhost", 8081, "p=t") == "http://localhost:8081/?p=t"
+    assert worker_location("localhost", 8081, "") == "http://localhost:8081/"
 
 
 def test_an_ipv6_address_keeps_its_brackets_in_the_redirect():
     """urllib's ``hostname`` takes an IPv6 address's brackets off: the redirect (and each
     worker's base URL) went to ``https://2001:db8::1:8081/``, which no browser can open."""
-    assert worker_location("https://[2001:db8::1]:8443", "x", 8081, "p=a") == (
-        "https://[2001:db8::1]:8081/?p=a"
+    assert process_url("https://[2001:db8::1]:8443", "a", 0, "p=a") == (
+        "https://[2001:db8::1]:8443/s/a1/?p=a"
     )
-    assert worker_location(None, "::1", 8082, "") == "http://[::1]:8082/"
+    assert worker_location("::1", 8082, "") == "http://[::1]:8082/"
     # The Host header's forms: a name or an address, with or without a port.
     assert _request_host("[::1]:8080", "127.0.0.1") == "::1"
     assert _request_host("[::1]", "127.0.0.1") == "::1"

@@ -18,9 +18,11 @@ SIGTERM from the kernel if this process dies without stopping them (``PR_SET_PDE
 worker that exits on its own stops the others and this process with an error (a service manager
 then restarts the whole; every session resumes from its folder).
 
-Each worker needs its port reachable by the participants' browsers (the redirect names it, on
-``--base-url``'s scheme and host when one is given, as each worker's own base URL does); behind a
-reverse proxy, give each worker port a route of its own.
+Behind nginx (``--base-url``, the public address) the entry sends each page to its worker's
+path on that address, ``/s/a<n>/`` (``serving/routes.py``), which nginx routes to the worker's
+fixed port on this machine (``study-server deploy-nginx --workers N`` writes the routes): no
+worker port is exposed, and the entry prints the study's one link and open link. Without
+``--base-url`` (this machine only) the redirect names the worker's own port.
 """
 
 from __future__ import annotations
@@ -40,13 +42,15 @@ from pathlib import Path
 from typing import Any
 
 from study_server.server.storage import ParticipantStore
+from study_server.serving.entry import busy_ports, entry_links
+from study_server.serving.routes import DEFAULT_HOST_ID, process_url
 from study_server.web.stop_signal import StopSignal
 
 log = logging.getLogger(__name__)
 
 STOP_S = 20.0  # a worker still running this long after SIGTERM is killed
 START_S = 180.0  # longest a worker may take to listen (imports torch and viser)
-_OPEN = re.compile(r"Open (https?://\S+?):(\d+)/")
+_OPEN = re.compile(r"Open (https?://[^\s/]+?)(?::(\d+))?/")
 _PR_SET_PDEATHSIG = 1
 
 
@@ -74,8 +78,8 @@ def child_args(cfg: Any, port: int) -> list[str]:
             values[f.name] = value
     values.pop("workers")
     values["port"] = port
-    if values.get("base_url"):
-        values["base_url"] = _with_port(values["base_url"], port)
+    # --base-url stays the public address: behind the front each worker is a path on it
+    # (serving/routes.py), so its pages' origin is the front's.
     for name, value in values.items():
         flag = "--" + name.replace("_", "-")
         if value is None:
@@ -84,14 +88,12 @@ def child_args(cfg: Any, port: int) -> list[str]:
             out.append(flag if value else "--no-" + name.replace("_", "-"))
         elif isinstance(value, str | int | float | Path):
             out += [flag, str(value)]
+        elif isinstance(value, tuple):  # tyro's nargs: the flag once, then every value
+            if value:
+                out += [flag, *map(str, value)]
         else:
             raise TypeError(f"serve --workers cannot pass --{name} ({type(value).__name__})")
     return out
-
-
-def _with_port(url: str, port: int) -> str:
-    parts = urllib.parse.urlsplit(url)
-    return parts._replace(netloc=_netloc(parts.hostname or "", port)).geturl()
 
 
 def _netloc(hostname: str, port: int) -> str:
@@ -113,7 +115,7 @@ def _request_host(header: str | None, default: str) -> str:
 class Worker:
     """One ``serve`` child: its process, the port it listens on, its participants."""
 
-    def __init__(self, index: int, argv: list[str]):
+    def __init__(self, index: int, argv: list[str], port: int | None = None):
         self.index = index
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "study_server.cli", *argv],
@@ -122,7 +124,8 @@ class Worker:
             # passes one SIGTERM on (a second signal would cut the worker's own stop short).
             start_new_session=True, preexec_fn=_die_with_parent,
         )  # fmt: skip
-        self.port: int | None = None
+        # Behind the front the port is fixed (nginx routes to it); else read from its output.
+        self.port: int | None = port
         self.listening = threading.Event()
         self.participants: set[str] = set()
         self._thread = threading.Thread(target=self._relay, name=f"worker-{index}", daemon=True)
@@ -133,9 +136,12 @@ class Worker:
         assert self.proc.stdout is not None
         for line in self.proc.stdout:
             match = _OPEN.search(line)
-            if match and self.port is None:
-                self.port = int(match.group(2))
+            if match and not self.listening.is_set():
+                if self.port is None:
+                    self.port = int(match.group(2))
                 self.listening.set()
+            if line.startswith("Open "):  # the entry prints the study's links, once
+                continue
             sys.stdout.write(f"[worker {self.index}] {line}")
             sys.stdout.flush()
 
@@ -178,14 +184,9 @@ class Router:
             return worker
 
 
-def worker_location(base_url: str | None, host: str, port: int, query: str) -> str:
-    """Where the entry sends a page: its worker's port on ``--base-url`` (its scheme and host:
-    https behind a TLS proxy, which must route that port to the worker), else on the host the
-    browser asked for, over plain http."""
-    if base_url:
-        parts = urllib.parse.urlsplit(base_url)
-        netloc = _netloc(parts.hostname or "", port)
-        return urllib.parse.urlunsplit((parts.scheme, netloc, "/", query, ""))
+def worker_location(host: str, port: int, query: str) -> str:
+    """Where the entry sends a page without ``--base-url`` (this machine only): its worker's
+    port on the host the browser asked for, over plain http."""
     return f"http://{_netloc(host, port)}/" + (f"?{query}" if query else "")
 
 
@@ -200,9 +201,13 @@ def _handler(
                 return
             token = urllib.parse.parse_qs(url.query).get("p", [""])[0][:200]
             worker = router.worker_for(token.strip())
-            host = _request_host(self.headers.get("Host"), default_host)
+            if base_url:  # behind the front (nginx): the worker's path prefix on it
+                where = process_url(base_url, DEFAULT_HOST_ID, worker.index, url.query)
+            else:
+                host = _request_host(self.headers.get("Host"), default_host)
+                where = worker_location(host, worker.port, url.query)
             self.send_response(302)
-            self.send_header("Location", worker_location(base_url, host, worker.port, url.query))
+            self.send_header("Location", where)
             self.send_header("Cache-Control", "no-store")
             self.end_headers()
 
@@ -224,9 +229,15 @@ def serve_workers(cfg: Any) -> None:
     )
     serving = False
     try:
-        # Started together (each imports torch and viser for seconds); a worker whose port is
-        # busy takes the next free one and says which.
-        workers += [Worker(i, child_args(cfg, cfg.port + 1 + i)) for i in range(cfg.workers)]
+        # Started together (each imports torch and viser for seconds). Behind the front each
+        # port is named in nginx's configuration (`deploy-nginx`): a busy one is an error;
+        # else a worker whose port is busy takes the next free one and says which.
+        ports = [cfg.port + 1 + i for i in range(cfg.workers)]
+        if cfg.base_url:
+            busy_ports(cfg.host, ports)
+        workers += [
+            Worker(i, child_args(cfg, p), p if cfg.base_url else None) for i, p in enumerate(ports)
+        ]
         deadline = time.monotonic() + START_S
         for w in workers:
             while not w.listening.wait(0.2):
@@ -241,12 +252,12 @@ def serve_workers(cfg: Any) -> None:
         )
         threading.Thread(target=httpd.serve_forever, name="entry", daemon=True).start()
         serving = True
-        ports = ", ".join(str(w.port) for w in workers)
+        listed = ", ".join(str(w.port) for w in workers)
         pids = ", ".join(str(w.proc.pid) for w in workers)
         print(
-            f"study-server: {cfg.workers} workers on ports {ports} (pids {pids}).\n"
-            f"Open http://{cfg.host}:{cfg.port}/?p=<token>: each participant is sent to one "
-            "worker. Ctrl-C stops.",
+            f"study-server: {cfg.workers} workers on ports {listed} (pids {pids}).\n"
+            + entry_links(cfg, DEFAULT_HOST_ID)
+            + "Each participant is sent on to one worker. Ctrl-C stops.",
             flush=True,
         )
         while not stop.requested:
