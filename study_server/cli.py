@@ -21,6 +21,7 @@ def _commands() -> dict[str, type]:
     from study_server.copilot.train import PretrainConfig, TrainPilotConfig
     from study_server.gridworld.experiment import GridworldConfig
     from study_server.pendulum.landscape import PendulumConfig
+    from study_server.platform.command import ProlificConfig
     from study_server.server.bot import BotConfig
     from study_server.server.commands import ExportConfig, ParticipantCommand
     from study_server.server.dry_run import DryRunConfig
@@ -47,6 +48,7 @@ def _commands() -> dict[str, type]:
         "lock": LockConfig,
         "dry-run": DryRunConfig,
         "deploy-nginx": DeployNginx,
+        "prolific": ProlificConfig,
     }
 
 
