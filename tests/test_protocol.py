@@ -154,7 +154,7 @@ def test_missing_checkpoint_is_reported_unless_skipped(tmp_path):
         (
             "copilot {emp} to copilot {noemp}",
             "copilot {emp} to copilot {other}",
-            "survey.comparison[0].text: unknown condition slot(s) ['other']",
+            "survey.comparison[0].text: the only slots it may hold are {emp}, {noemp}, got {other}",
         ),
         (
             'consent = "web_assets/consent.md"',

@@ -86,10 +86,8 @@ class ParticipantNew:
                 self.protocol,
                 check_files=not self.allow_missing_checkpoints,
                 allow_outside=self.allow_outside_paths,
+                require_texts=True,  # participants read them, checkpoints or not
             )
-            missing = [k for k, text in protocol.texts.items() if not text]
-            if missing:  # check_files=False lets texts be missing too; participants need them
-                raise ProtocolError(f"{self.protocol}: texts.{missing[0]}: file missing or empty")
         except ProtocolError as e:
             raise SystemExit(f"error: {e}") from None
         store = ParticipantStore(self.data)
