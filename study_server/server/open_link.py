@@ -10,6 +10,11 @@ so two tabs (or two servers) opening the link at once still make one participant
 Creation is limited so that a scripted flood can fill neither the disk nor the counterbalancing:
 at most ``per_minute`` new participants in any minute and ``max_participants`` in all from the
 open link of this study; each refusal is one line in the server's log (never the ID).
+
+``recruitment.json`` missing while participants came through the open link (their ``created``
+events say so: ``recruitment_ids.RecruitmentFileMissing``) stops the open link: every arrival
+gets the "unavailable" page, and the log says why once (again once it is restored and lost
+again), since a returning ID would otherwise get a second participant.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from dataclasses import dataclass
 from study_server.server import recruitment_ids
 from study_server.server.protocol import Protocol
 from study_server.server.recruitment import STUDY_PARAM, VALUE_RE
+from study_server.server.recruitment_ids import RECRUITMENT_IDS as RECRUITMENT
 from study_server.server.storage import ParticipantRecord, ParticipantStore, RecordUnreadable
 
 log = logging.getLogger(__name__)
@@ -59,6 +65,7 @@ class OpenLink:
         self._clock = clock
         self._created: deque[float] = deque()  # creation times in the last minute
         self._lock = threading.Lock()
+        self._stopped = False  # recruitment.json found missing (logged once)
 
     @property
     def open(self) -> bool:
@@ -80,12 +87,20 @@ class OpenLink:
         with self._lock, self.store.locked():
             try:
                 pid = recruitment_ids.lookup(self.store.root, study, rid)
+                if self._stopped:
+                    self._stopped = False
+                    log.warning("open link: %s is back: the open link is open again", RECRUITMENT)
                 if pid is not None:
                     record = self.store.load(pid)
                     if record is None:
                         raise RecordUnreadable(f"{pid}: participant.json missing")
                     return Arrival("resumed", record)
                 total = recruitment_ids.count(self.store.root, study)
+            except recruitment_ids.RecruitmentFileMissing as e:
+                if not self._stopped:
+                    self._stopped = True
+                    log.error("open link stopped: %s", e)
+                return Arrival("unavailable")
             except (recruitment_ids.RecruitmentFileUnreadable, RecordUnreadable, OSError) as e:
                 log.error("open link: %s", e)
                 return Arrival("unavailable")
@@ -105,7 +120,11 @@ class OpenLink:
                     self.per_minute,
                 )  # fmt: skip
                 return Arrival("busy")
-            record, token = self.store.create(self.protocol)
+            # The file exists before the first open-link participant: from then on, its absence
+            # is damage (read_ids), never taken as an empty study.
+            recruitment_ids.ensure_file(self.store.root)
+            by = recruitment_ids.created_by(spec.platform, study)
+            record, token = self.store.create(self.protocol, created_by=by)
             recruitment_ids.add(self.store.root, study, rid, record.id, params)
             self._created.append(now)
         log.info("open link: created %s", record.id)

@@ -11,6 +11,13 @@ export or a report. This one file of the data folder maps it to the pseudonymous
                                                          "params": {"STUDY_ID": "..."},
                                                          "created": "2026-...Z"}}}}
 
+The file is written before the open link's first participant is created, and each participant
+created from the open link says so in its ``created`` event (``created_by``: ``OPEN_LINK``, the
+platform and the study; never the ID). So the file missing while such a participant exists is
+damage, not an empty study: ``read_ids`` raises ``RecruitmentFileMissing`` then, and the open
+link (no arrival is given a second participant), ``verify`` and ``export --recruitment-ids``
+all stop on it until the file is restored from a backup.
+
 Every change rewrites the file atomically (temp file, fsync, rename, fsync of the folder), and
 callers hold the data folder's lock (``ParticipantStore.locked``) across look-up and change, so
 two arrivals of one ID (two tabs, two servers) never make two participants.
@@ -19,6 +26,7 @@ two arrivals of one ID (two tabs, two servers) never make two participants.
 from __future__ import annotations
 
 import json
+import re
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -26,6 +34,8 @@ from study_server.provenance import atomic_write_bytes
 
 RECRUITMENT_IDS = "recruitment.json"
 FORMAT = 1
+OPEN_LINK = "open link"  # the ``created_by.command`` of a participant the open link created
+EVENTS = "events.jsonl"  # storage.EVENTS (storage imports this module)
 
 
 class RecruitmentFileUnreadable(ValueError):
@@ -33,16 +43,57 @@ class RecruitmentFileUnreadable(ValueError):
     link until it is restored (a new one could be a second participant for someone)."""
 
 
+class RecruitmentFileMissing(RecruitmentFileUnreadable):
+    """``recruitment.json`` is gone while participants came through the open link."""
+
+
 def path_of(root: str | Path) -> Path:
     return Path(root) / RECRUITMENT_IDS
 
 
+def created_by(platform: str, study: str) -> dict[str, str]:
+    """What the ``created`` event of an open-link participant records (no recruiting ID)."""
+    return {"command": OPEN_LINK, "platform": platform, "study": study}
+
+
+def came_through_open_link(pdir: Path) -> bool:
+    """Whether the participant folder's ``created`` event (its log's first line) says the open
+    link created it."""
+    try:
+        with open(pdir / EVENTS, "rb") as f:
+            first = json.loads(f.readline(1 << 16))
+    except (OSError, ValueError):
+        return False  # no log or a damaged one: verify names that on its own
+    if not isinstance(first, dict) or first.get("type") != "created":
+        return False
+    by = first.get("created_by")
+    return isinstance(by, dict) and by.get("command") == OPEN_LINK
+
+
+def open_link_participants(root: str | Path) -> list[str]:
+    """The participant folders under ``root`` that the open link created, by number."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    found = [p for p in root.iterdir() if re.fullmatch(r"P\d{3,}", p.name) and p.is_dir()]
+    found.sort(key=lambda p: int(p.name[1:]))
+    return [p.name for p in found if came_through_open_link(p)]
+
+
 def read_ids(root: str | Path) -> dict[str, dict[str, dict]]:
-    """study -> recruiting ID -> entry; {} when there is no file yet."""
+    """study -> recruiting ID -> entry; {} when there is no file yet (no participant came
+    through the open link); ``RecruitmentFileMissing`` when it is gone while some did."""
     path = path_of(root)
     try:
         data = json.loads(path.read_bytes())
     except FileNotFoundError:
+        came = open_link_participants(root)
+        if came:
+            many = f"{len(came)} participants" if len(came) > 3 else ", ".join(came)
+            raise RecruitmentFileMissing(
+                f"{path}: missing, while {many} came through the open link (each created event "
+                "says so): restore it from a backup; until then the open link creates nobody"
+            ) from None
         return {}
     except (OSError, ValueError) as e:
         raise RecruitmentFileUnreadable(f"{path}: unreadable ({e})") from None
@@ -55,6 +106,14 @@ def read_ids(root: str | Path) -> dict[str, dict[str, dict]]:
         ):
             raise RecruitmentFileUnreadable(f"{path}: study {study!r}: malformed entries")
     return studies
+
+
+def ensure_file(root: str | Path) -> None:
+    """Write an empty file if there is none (the caller has read it, or found no open-link
+    participant, under the data folder's lock): from the first open-link participant on, the
+    file's absence is damage."""
+    if not path_of(root).exists():
+        _write(root, {})
 
 
 def _write(root: str | Path, studies: dict) -> None:
