@@ -58,6 +58,8 @@ from websockets.asyncio.server import ServerConnection
 from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
 
+from study_server.serving.proxy import client_address, parse_trusted
+
 log = logging.getLogger(__name__)
 
 LOCAL_NAMES = ("localhost", "127.0.0.1", "::1")
@@ -99,6 +101,12 @@ class GateLimits:
     address is its X-Forwarded-For; this machine's own pages are not limited); each costs the
     event loop a new client's setup."""
 
+    trusted_proxy: tuple[str, ...] = ()
+    """Proxies whose X-Forwarded-For is believed (addresses or CIDRs: the front's, when nginx
+    runs on another machine; serving/proxy.py), so the limits above count each participant's
+    own address; this machine's loopback is always trusted. From anyone else the header is
+    ignored."""
+
     def __post_init__(self) -> None:
         for name in ("max_message_kb", "max_unauthenticated", "max_unauthenticated_per_address",
                      "max_token_tries", "max_messages_per_s", "max_connects_per_min",
@@ -106,6 +114,7 @@ class GateLimits:
             value = getattr(self, name)
             if not value >= 1 or value == float("inf"):  # NaN fails too
                 raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 1")
+        parse_trusted(self.trusted_proxy)  # ValueError naming a bad one
 
 
 def is_loopback(host: str) -> bool:
@@ -204,6 +213,7 @@ class Gate:
     def __init__(self, limits: GateLimits, policy: OriginPolicy):
         self.limits = limits
         self.policy = policy
+        self.trusted = parse_trusted(limits.trusted_proxy)
         self.refused: Counter[str] = Counter()
         self.port = 0  # the port served (set once viser listens)
         self._server: viser.ViserServer | None = None
@@ -260,7 +270,7 @@ class Gate:
         return process_request
 
     def _admit(self, connection: ServerConnection, request: Request) -> Response | None:
-        peer = _peer(connection, request)
+        peer = _peer(connection, request, self.trusted)
         origin = request.headers.get("Origin")
         if not self.policy.allows(origin, self.port):
             shown = origin if origin is None or len(origin) <= 100 else origin[:100] + "..."
@@ -407,13 +417,9 @@ class _NoRejectionLines(logging.Filter):
 logging.getLogger("websockets.server").addFilter(_NoRejectionLines())
 
 
-def _peer(connection: ServerConnection, request: Request) -> str:
-    """Who knocked: the socket's peer, or the X-Forwarded-For of a proxy on this machine (the TLS
-    proxy in front: docs/deployment.md; from anywhere else the header is anyone's word)."""
+def _peer(connection: ServerConnection, request: Request, trusted: tuple = ()) -> str:
+    """Who knocked: the socket's peer, or the client a trusted proxy forwarded for (the TLS
+    proxy in front: docs/deployment.md; serving/proxy.py reads X-Forwarded-For)."""
     address = connection.remote_address
     peer = str(address[0]) if address else "?"
-    forwarded = request.headers.get("X-Forwarded-For")
-    if forwarded and is_loopback(peer):
-        # nginx appends the address it saw last ($proxy_add_x_forwarded_for).
-        return forwarded.split(",")[-1].strip()[:64]
-    return peer
+    return client_address(peer, request.headers.get("X-Forwarded-For"), trusted)
