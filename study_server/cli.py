@@ -18,7 +18,8 @@ def _commands() -> dict[str, type]:
     from study_server.bench import BenchConfig
     from study_server.copilot.simulate import SimulateConfig
     from study_server.copilot.sweep import SweepConfig
-    from study_server.copilot.train import PretrainConfig, TrainPilotConfig
+    from study_server.copilot.train import PretrainConfig
+    from study_server.copilot.train_pilot import TrainPilotConfig
     from study_server.gridworld.experiment import GridworldConfig
     from study_server.pendulum.landscape import PendulumConfig
     from study_server.platform.command import ProlificConfig

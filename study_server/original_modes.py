@@ -19,6 +19,11 @@ Where each switch acts:
   memory between all episodes.
 - ``full_pilot_epsilon``: the full pilot under every simulated pilot (``copilot.full_pilot``),
   in training, evaluation and the pilots alone.
+- ``selection``: which weights a pretraining keeps (``copilot.step_selection``, from
+  ``PretrainConfig.train``); pretraining only.
+- ``history_source``: what the newest slot of the copilot's history holds in pretraining
+  (``train.run_copilot_episode`` with ``learn``); evaluations always hold the submitted action.
+- ``budget``: how long a pretraining runs (``PretrainConfig.train``).
 
 Training records the switches in its manifest (``config.original``), so they enter the sweep's
 cache key; a study protocol may set them only with ``[original] allow = true``.
@@ -32,6 +37,9 @@ from typing import Literal
 ROLLOUTS = ("shadow", "in_place_original", "in_place_contacts_restored")
 TIMEOUTS = ("truncate", "terminal")
 QUERIES = (1, 2)
+SELECTIONS = ("configured", "mean_step_reward")
+HISTORY_SOURCES = ("submitted", "env_query")
+BUDGETS = ("episodes", "env_steps")
 
 
 @dataclass(frozen=True)
@@ -52,8 +60,8 @@ class OriginalModes:
     (ave:policies/co_pilot.py:222 in training, :352 in evaluation), the first answer discarded: a
     Laggy pilot then draws its lag twice per executed action (repeat probability about
     0.85^2). Pilots alone are queried once either way (ave:run_scripts/train_copilot.py:113,
-    127-130). The original's training history held the first answer (docs/paper.md, item 4);
-    here the history holds the submitted one in both settings."""
+    127-130). The original's training history held the first answer (docs/paper.md, item 4):
+    history_source = env_query; by default the history holds the submitted one."""
     timeouts: Literal["truncate", "terminal"] = "truncate"
     """truncate: a timeout is a truncation that training bootstraps through (clean). terminal:
     stored with done = 1 as the original (ave:envs/lunar_lander_emp.py:393,
@@ -74,6 +82,30 @@ class OriginalModes:
     ave:policies/noisy_pilot.py:16, ave:policies/full_pilot.py:29; baselines
     deepq/build_graph.py:188-197), 0.02 for a checkpoint kept after the exploration phase
     (docs/paper.md item 8)."""
+    selection: Literal["configured", "mean_step_reward"] = "configured"
+    """Which weights a pretraining keeps. configured: as its own settings say (the best of
+    --eval-every's frozen evaluations on the clean game, or the last weights; clean).
+    mean_step_reward: the original's (ave:policies/co_pilot.py:241,244,271,277,289-301): every
+    --checkpoint-every (10,000) env steps t past the first 1,000 (t > learning_starts), the
+    weights are kept when round(mean of the last 100 entries of the per-step reward list, 1)
+    beats the best so far; an entry is one step's reward, bonus included, and each episode end
+    adds a 0 entry; the kept weights are restored at the end (the last weights if no check
+    passed). --eval-every's evaluations, if any, still run and are recorded, but select
+    nothing."""
+    history_source: Literal["submitted", "env_query"] = "submitted"
+    """What the newest slot of the copilot's history holds in pretraining. submitted: the action
+    the pilot gave control sharing (clean). env_query: as the original's training, the env's own
+    query of the pilot at the same state, drawn separately just before the submitted one
+    (ave:envs/lunar_lander_emp.py:426-428, ave:policies/co_pilot.py:215,222; docs/paper.md item
+    4): the first of the two queries of pilot_queries_per_step = 2, which it needs. Every older
+    slot is such a query too. Evaluations hold the submitted actions either way
+    (ave:policies/co_pilot.py:352-357)."""
+    budget: Literal["episodes", "env_steps"] = "episodes"
+    """How long a pretraining runs. episodes: --episodes episodes (clean; --steps, if set, stops
+    after the episode that reaches it). env_steps: as the original, exactly --episodes x
+    --max-steps env steps (500 x 1000 = 500,000; ave:run_scripts/train_copilot.py:110-115,159,
+    ave:policies/co_pilot.py:214), or exactly --steps if set, the last episode cut where the
+    budget ends (recorded with the outcome "budget_end")."""
 
     def __post_init__(self) -> None:
         if self.rollouts not in ROLLOUTS:
@@ -91,6 +123,16 @@ class OriginalModes:
         eps = self.full_pilot_epsilon
         if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 <= eps <= 1.0:
             raise ValueError(f"full_pilot_epsilon must be a number in [0, 1], got {eps!r}")
+        for name, allowed in (
+            ("selection", SELECTIONS), ("history_source", HISTORY_SOURCES), ("budget", BUDGETS),
+        ):  # fmt: skip
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.history_source == "env_query" and self.pilot_queries_per_step != 2:
+            raise ValueError(
+                "history_source = env_query needs pilot_queries_per_step = 2 (the env's query is "
+                "the first of the original's two)"
+            )
 
     @property
     def is_clean(self) -> bool:
@@ -104,6 +146,14 @@ class OriginalModes:
     @property
     def terminal_timeouts(self) -> bool:
         return self.timeouts == "terminal"
+
+    @property
+    def step_reward_selection(self) -> bool:
+        return self.selection == "mean_step_reward"
+
+    @property
+    def env_step_budget(self) -> bool:
+        return self.budget == "env_steps"
 
     def step_limit(self, max_steps: int) -> int:
         """The env's step limit in simulation for an episode limit of ``max_steps``."""
@@ -128,6 +178,12 @@ class OriginalModes:
             parts.append("keep_history")
         if self.full_pilot_epsilon:
             parts.append(f"eps{self.full_pilot_epsilon:g}")
+        if self.step_reward_selection:
+            parts.append("stepmean")
+        if self.history_source != "submitted":
+            parts.append("envq")
+        if self.env_step_budget:
+            parts.append("stepbudget")
         return "-".join(parts)
 
     def label(self) -> str:

@@ -168,7 +168,7 @@ def test_each_pilot_queried_exactly_once_per_step(full_ckpt, name):
 @pytest.mark.skipif(not SHIPPED_FULL_PILOT.exists(), reason="no shipped full pilot")
 def test_shipped_full_pilot_lands():
     from study_server.copilot.checkpoint import load_qnet
-    from study_server.copilot.train import evaluate_solo_pilot
+    from study_server.copilot.train_pilot import evaluate_solo_pilot
 
     net, _ = load_qnet(SHIPPED_FULL_PILOT)
     counts = evaluate_solo_pilot(net, 6, seed0=2_000_000)

@@ -86,7 +86,9 @@ def test_parallel_sweep_is_bit_identical_to_each_training_alone_and_is_never_red
 
 def test_the_key_holds_every_setting_that_changes_a_training_and_nothing_else(full_pilot):
     code = code_inputs()
-    base = tiny(full_pilot, c_emp=0.001, eval_every=2)
+    # The original's checkpoint rule on, so that its check interval is read (off: below).
+    ruled = OriginalModes(selection="mean_step_reward")
+    base = tiny(full_pilot, c_emp=0.001, eval_every=2, original=ruled)
 
     def key(cfg: PretrainConfig, sha: str | None = "f" * 64, code=code) -> str:
         return cache_key(training_inputs(cfg, code, sha))
@@ -112,6 +114,8 @@ def test_the_key_holds_every_setting_that_changes_a_training_and_nothing_else(fu
     noemp = replace(base, c_emp=0.0)
     assert key(replace(noemp, estimator="trace", horizon=3)) == key(noemp) != key(base)
     assert key(replace(base, eval_every=0, eval_episodes=7)) == key(replace(base, eval_every=0))
+    clean = replace(base, original=OriginalModes())
+    assert key(replace(clean, checkpoint_every=7)) == key(clean) != key(base)
     assert key(base, code={**code, "source_sha256": "0" * 64}) != key(base)
 
 

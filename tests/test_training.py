@@ -15,12 +15,8 @@ import torch
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import load_qnet
 from study_server.copilot.dqn import DQNConfig, DQNLearner
-from study_server.copilot.train import (
-    PretrainConfig,
-    TrainPilotConfig,
-    control_spec,
-    run_copilot_episode,
-)
+from study_server.copilot.train import PretrainConfig, control_spec, run_copilot_episode
+from study_server.copilot.train_pilot import TrainPilotConfig
 from study_server.lander.env import AveLunarLander
 from study_server.lander.pilots import SensorPilot
 from study_server.provenance import sha256_file
@@ -207,8 +203,31 @@ def test_pretrain_keeps_the_best_evaluated_weights(tmp_path):
 
 @pytest.mark.parametrize(
     "original",
-    [[], ["--original.rollouts", "in_place_original", "--original.no-history-reset"]],
-    ids=["clean", "in-place-keep-history"],
+    [
+        [],
+        ["--original.rollouts", "in_place_original", "--original.no-history-reset"],
+        pytest.param(
+            [
+                "--original.rollouts",
+                "in_place_original",
+                "--original.no-history-reset",
+                "--original.pilot-queries-per-step",
+                "2",
+                "--original.history-source",
+                "env_query",
+                "--original.selection",
+                "mean_step_reward",
+                "--checkpoint-every",
+                "150",
+                "--original.budget",
+                "env_steps",
+                "--original.timeouts",
+                "terminal",
+            ],
+            marks=pytest.mark.slow,
+        ),  # fmt: skip
+    ],
+    ids=["clean", "in-place-keep-history", "every-original-switch"],
 )
 def test_a_killed_pretraining_goes_on_from_its_resume_file_bit_for_bit(tmp_path, original):
     """SIGKILL a pretraining once it has saved its state, run the same command again: it goes on

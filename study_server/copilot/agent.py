@@ -113,9 +113,14 @@ class Copilot:
             self.history.reset()
         self._obs129 = None
 
-    def act(self, obs: np.ndarray, pilot_action: int, alpha: float) -> int:
-        """Push the pilot's action of this step, then share control; returns the executed action."""
-        self.history.push(int(pilot_action))
+    def act(
+        self, obs: np.ndarray, pilot_action: int, alpha: float, history_action: int | None = None
+    ) -> int:
+        """Push the pilot's action of this step, then share control; returns the executed action.
+        ``history_action``: push this one instead (the original's training pushed another query
+        of the pilot, ``OriginalModes.history_source``); control sharing still gets
+        ``pilot_action``."""
+        self.history.push(int(pilot_action if history_action is None else history_action))
         self._obs129 = self.history.build(obs)
         q = self.policy.q_array(self._obs129)
         self.last_q = q

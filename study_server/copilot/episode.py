@@ -219,15 +219,20 @@ class Episode:
         if bonus is not None:
             bonus.start_episode(env)
 
-    def step(self, pilot_action: int, pilot_active: bool = True) -> Step:
-        """One env step with ``pilot_action`` for the current observation."""
+    def step(
+        self, pilot_action: int, pilot_active: bool = True, history_action: int | None = None
+    ) -> Step:
+        """One env step with ``pilot_action`` for the current observation; ``history_action``
+        goes into the copilot's history in its place (ORIGINAL MODE: the env's own query in the
+        original's training, ``OriginalModes.history_source``)."""
         if self.ended:
             raise RuntimeError("the episode has ended")
         obs, copilot, spec = self.obs, self.copilot, self.spec
         pilot_action = int(pilot_action)
         if copilot is not None:
             assert spec is not None
-            executed = int(copilot.act(obs, pilot_action, spec.tolerance(pilot_active)))
+            alpha = spec.tolerance(pilot_active)
+            executed = int(copilot.act(obs, pilot_action, alpha, history_action))
             greedy: int | None = int(np.argmax(copilot.last_q))
         else:
             executed, greedy = pilot_action, None

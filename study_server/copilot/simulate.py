@@ -30,6 +30,7 @@ from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import command_line
 from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.sweep import parallel_map, plan, run_trainings
+from study_server.copilot.sweep_grid import per_seed
 from study_server.copilot.train import (
     DEFAULT_ALPHA,
     PretrainConfig,
@@ -108,7 +109,8 @@ class SimulateConfig:
     estimator: str = "pooled"
     """Empowerment estimator of the emp copilot (pooled or trace)."""
     full_pilot: str = str(FULL_PILOT)
-    """Full-pilot checkpoint."""
+    """Full-pilot checkpoint; ``{seed}`` in it is each seed (one full pilot per seed, as the
+    original trained: ``full_pilot_s{seed}.pt``)."""
     max_steps: int = 1000
     """Episode step limit."""
     checkpoint_dir: str = "runs/simulate"
@@ -166,31 +168,40 @@ class SimulateConfig:
                     train["train_pilot"] = cell.train_pilot
             rows.append(self._row(cell.pilot, cell.condition, cell.seed, rec, train))
             self._log(rows[-1])
-        full_sha = sha256_file(self.full_pilot) if seeds else None
-        self._write(rows, full_sha, time.time() - t0)
+        if "{seed}" in self.full_pilot:  # one full pilot per seed
+            shas = [(s, sha256_file(per_seed(self.full_pilot, s))) for s in seeds]
+            full_sha = "; ".join(f"s{s}: {sha}" for s, sha in shas)
+        else:
+            full_sha = sha256_file(self.full_pilot) if seeds else None
+        self._write(rows, full_sha or None, time.time() - t0)
 
     def _cell(
         self, pilot: str, condition: str, seed: int, path: Path | None,
         train_pilot: str | None = None, c_emp: float | None = None,
     ) -> Cell:  # fmt: skip
         return Cell(
-            pilot, condition, seed, None if path is None else str(path), self.full_pilot,
+            pilot, condition, seed, None if path is None else str(path),
+            per_seed(self.full_pilot, seed),
             self.eval_episodes, self.max_steps, self.original,
             None if train_pilot == pilot else train_pilot, c_emp,
         )  # fmt: skip
 
-    def _train(self, wanted: list[tuple[str, str, float, int]]) -> dict[tuple, tuple[Path, dict]]:
-        """Every copilot of the table, trained in parallel unless already cached: by (pilot,
-        condition, c_emp, seed), its checkpoint path and manifest."""
-        configs = [
+    def train_configs(self, wanted: list[tuple[str, str, float, int]]) -> list[PretrainConfig]:
+        """The pretrainings of (pilot, condition, c_emp, seed) as this table trains them."""
+        return [
             PretrainConfig(
                 pilot=pilot, c_emp=c_emp, episodes=self.train_episodes, steps=self.train_steps,
-                seed=seed, estimator=self.estimator, full_pilot=self.full_pilot,
+                seed=seed, estimator=self.estimator, full_pilot=per_seed(self.full_pilot, seed),
                 max_steps=self.max_steps, eval_every=self.train_eval_every,
                 eval_episodes=self.train_eval_episodes, quiet=self.quiet, original=self.original,
             )
             for pilot, condition, c_emp, seed in wanted
         ]  # fmt: skip
+
+    def _train(self, wanted: list[tuple[str, str, float, int]]) -> dict[tuple, tuple[Path, dict]]:
+        """Every copilot of the table, trained in parallel unless already cached: by (pilot,
+        condition, c_emp, seed), its checkpoint path and manifest."""
+        configs = self.train_configs(wanted)
         # The emp copilots of a c_emp sweep are told apart by their c_emp; --c-emp's keep the
         # plain name (and so the cache of per-pilot runs).
         stems = [

@@ -118,6 +118,8 @@ def training_inputs(cfg: PretrainConfig, code: dict, full_pilot_sha256: str | No
         config["original"] = {**config["original"], "rollouts": None}
     if cfg.eval_every <= 0:  # no selection evaluations: their size changes nothing
         config["eval_episodes"] = None
+    if not cfg.original.step_reward_selection:  # the original's checks are not made
+        config["checkpoint_every"] = None
     return {
         "config": config,
         "dqn": cfg.dqn().to_dict(),

@@ -16,7 +16,9 @@ Keys are ``PretrainConfig`` field names (``pretrain``'s flags with ``_`` for ``-
 against the field's type (a Literal's choices, integer, number, string, boolean) and, for the
 numbers with a natural range, that range. A key stands in ``[base]`` or in ``[grid]``, not both.
 Trainings come in product order, the last ``[grid]`` key varying fastest. Relative paths
-(``full_pilot``) are relative to the current directory, as on the command line. ``out``,
+(``full_pilot``) are relative to the current directory, as on the command line; ``{seed}`` in
+``full_pilot`` is each training's seed (``full_pilot_s{seed}.pt``: one full pilot per seed, as
+the original trained). ``out``,
 ``quiet`` and ``resume_file`` belong to the sweep, not to the file (see ``NOT_IN_GRID``);
 ``save_every`` is how often each training saves its state to go on from if killed.
 
@@ -58,6 +60,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "settled_velocity_iterations": (1, None),
     "eval_every": (0, None),
     "eval_episodes": (1, None),
+    "checkpoint_every": (1, None),
     "original.full_pilot_epsilon": (0, 1),
 }
 TABLES = ("base", "grid")
@@ -160,7 +163,13 @@ def _config(values: dict[str, Any]) -> PretrainConfig:
             outer, inner = key.split(".", 1)
             subs.setdefault(outer, {})[inner] = value
     cfg = replace(PretrainConfig(quiet=True), **flat)
-    return replace(cfg, **{k: replace(getattr(cfg, k), **v) for k, v in subs.items()})
+    cfg = replace(cfg, **{k: replace(getattr(cfg, k), **v) for k, v in subs.items()})
+    return replace(cfg, full_pilot=per_seed(cfg.full_pilot, cfg.seed))
+
+
+def per_seed(path: str, seed: int) -> str:
+    """``path`` with ``{seed}`` replaced by ``seed`` (one full pilot per seed)."""
+    return path.replace("{seed}", str(seed))
 
 
 def _axes(raw: dict[str, Any], where: str, base: dict, types_: dict) -> dict[str, list[Any]]:
@@ -218,10 +227,11 @@ def parse_grid(data: dict[str, Any], file: str) -> list[PretrainConfig]:
     out: list[PretrainConfig] = []
     for where, _ in tables[1:]:
         axes = _axes(flat[where], f"{file}: {where}", base, types_)
-        out.extend(
-            _config({**base, **dict(zip(axes, combo, strict=True))})
-            for combo in itertools.product(*axes.values())
-        )
+        for combo in itertools.product(*axes.values()):
+            try:
+                out.append(_config({**base, **dict(zip(axes, combo, strict=True))}))
+            except ValueError as e:  # settings that do not go together (OriginalModes checks)
+                raise GridError(f"{file}: {where}: {e}") from None
     return out
 
 

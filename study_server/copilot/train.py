@@ -1,10 +1,12 @@
-"""Training commands: ``train-pilot`` (the full pilot) and ``pretrain`` (a copilot with a simulated
-pilot). cleanrl ``dqn.py`` style: a typed config, one flat loop per command.
+"""``pretrain``: a copilot trained with a simulated pilot, and the episode loop and frozen
+evaluations that ``simulate`` and ``sweep`` share (``train-pilot``, the full pilot:
+``copilot.train_pilot``). cleanrl ``dqn.py`` style: a typed config, one flat loop.
 """
 
 from __future__ import annotations
 
 import copy
+import itertools
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -17,22 +19,18 @@ from tqdm import tqdm
 
 from study_server.copilot import resume
 from study_server.copilot.agent import Copilot
-from study_server.copilot.checkpoint import command_line, manifest_path, save_qnet
-from study_server.copilot.dqn import DQNConfig, DQNLearner
+from study_server.copilot.checkpoint import command_line, manifest_path
+from study_server.copilot.dqn import DQNConfig
 from study_server.copilot.episode import ControlSpec, Episode
 from study_server.copilot.full_pilot import make_pilot
-from study_server.copilot.network import DuelingQNet, QEvaluator
+from study_server.copilot.step_selection import StepRewardSelection
 from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
-from study_server.lander.env import N_ACTIONS, OBS_DIM, AveLunarLander
+from study_server.lander.env import AveLunarLander
 from study_server.lander.pilots import Pilot
 from study_server.original_modes import OriginalModes
 from study_server.paths import CHECKPOINTS, FULL_PILOT
 from study_server.provenance import startup_git_version
 
-# Seeds of the episodes that select the full pilot's checkpoint, and disjoint ones for the
-# figure we report (selecting and reporting on the same episodes would overstate its skill).
-PILOT_SELECT_SEED = 1_000_000
-PILOT_TEST_SEED = 2_000_000
 # alpha (pilot tolerance) per simulated pilot, from the original's simulation configs.
 DEFAULT_ALPHA = {"noop": 0.0, "laggy": 0.7, "noisy": 0.3, "sensor": 0.1, "full": 1.0}
 # Streams of per-episode seeds, so that training and evaluation episodes never share one.
@@ -52,181 +50,6 @@ def set_threads() -> None:
     # synchronisation than they save), and the cores are assumed shared with other trainings
     # and sessions: one thread per training process.
     torch.set_num_threads(1)
-
-
-def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
-    slope = (end - start) / max(duration, 1)
-    return max(slope * t + start, end)
-
-
-def evaluate_solo_pilot(
-    net: DuelingQNet, episodes: int, seed0: int, max_steps: int = 1000
-) -> dict[str, int]:
-    """Greedy episodes of ``net`` on the solo env with seeds ``seed0 .. seed0 + episodes - 1``."""
-    env = AveLunarLander(solo=True, max_steps=max_steps)
-    policy = QEvaluator(net)
-    counts: dict[str, int] = {}
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed0 + i)
-        while True:
-            obs, _, terminated, truncated, info = env.step(policy.greedy(obs))
-            if terminated or truncated:
-                counts[info["outcome"]] = counts.get(info["outcome"], 0) + 1
-                break
-    return counts
-
-
-@dataclass
-class TrainPilotConfig:
-    """Train the full pilot: the DQN on the solo env (pad visible), kept by greedy evaluation."""
-
-    steps: int = 400_000
-    """Env steps of training (the original: 500k)."""
-    seed: int = 0
-    """Seed of the env, the network init, exploration and replay sampling."""
-    out: str = str(FULL_PILOT)
-    """Where to write the best checkpoint (a JSON manifest goes beside it)."""
-    lr: float = 3e-4
-    """Adam learning rate (1e-3 is the original's; 3e-4 reached higher success here)."""
-    eval_every: int = 20_000
-    """Greedy evaluation every this many steps; the best one so far is written to --out."""
-    eval_episodes: int = 100
-    """Episodes per selection evaluation (fixed seeds, the same at every evaluation)."""
-    test_episodes: int = 100
-    """Episodes of the final report of the kept checkpoint, on seeds disjoint from selection."""
-    exploration_fraction: float = 0.1
-    """Epsilon goes 1 -> final_epsilon over this fraction of the steps."""
-    final_epsilon: float = 0.02
-    """Epsilon after the exploration phase."""
-    learning_starts: int = 1000
-    """Env steps before the first update."""
-    max_steps: int = 1000
-    """Episode step limit."""
-    selection: Literal["evaluation", "mean_reward"] = "evaluation"
-    """Which weights are kept. evaluation: the best of the greedy evaluations (ours). mean_reward:
-    the original's (baselines deepq.learn, which the original's full pilot ran, ave:
-    policies/full_pilot.py:15-23): every --checkpoint-every steps past --learning-starts once
-    more than 100 episodes began, the weights whose mean return over the last 100 ended episodes,
-    rounded to 0.1, beat every earlier such check; the last weights if no check ever passed.
-    The greedy evaluations still run, and are recorded, either way."""
-    checkpoint_every: int = 10_000
-    """--selection mean_reward: steps between its checks (baselines' checkpoint_freq)."""
-
-    def run(self) -> None:
-        set_threads()
-        t_start = time.time()
-        dqn_cfg = DQNConfig(lr=self.lr, learning_starts=self.learning_starts)
-        learner = DQNLearner(OBS_DIM, N_ACTIONS, dqn_cfg, seed=self.seed)
-        policy = QEvaluator(learner.q)
-        rng = np.random.default_rng(self.seed)
-        env = AveLunarLander(solo=True, max_steps=self.max_steps)
-        obs, _ = env.reset(seed=self.seed)  # later resets continue the env's seeded RNG
-        outcomes: list[str] = []
-        evals: list[dict] = []
-        best = {"success": -1.0}
-        best_net: DuelingQNet | None = None
-        losses: list[float] = []
-        returns = [0.0]  # baselines' episode_rewards: the last one is the episode in flight
-        checks: list[dict] = []
-        ends: list[list] = []  # [step, return] of each ended episode (checks' record)
-        bar = tqdm(range(self.steps), desc="train-pilot", mininterval=2.0, smoothing=0.05)
-        for step in bar:
-            eps = linear_schedule(
-                1.0, self.final_epsilon, int(self.exploration_fraction * self.steps), step
-            )
-            action = int(rng.integers(N_ACTIONS)) if rng.random() < eps else policy.greedy(obs)
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            # Bootstrap through truncation (timeout) but not through a real episode end.
-            learner.buffer.add(obs, action, reward, next_obs, terminated)
-            obs = next_obs
-            returns[-1] += float(reward)
-            if terminated or truncated:
-                outcomes.append(info["outcome"])
-                ends.append([step, returns[-1]])
-                returns.append(0.0)
-                obs, _ = env.reset()
-                recent = outcomes[-100:]
-                bar.set_postfix(
-                    episode=len(outcomes),
-                    success=f"{recent.count('success') / len(recent):.2f}",
-                    eps=f"{eps:.2f}",
-                    loss=f"{np.mean(losses[-1000:]) if losses else 0:.3f}",
-                )
-            if step >= self.learning_starts:
-                losses.append(learner.update())
-            if (
-                self.selection == "mean_reward" and step > self.learning_starts
-                and len(returns) > 100 and step % self.checkpoint_every == 0
-            ):  # fmt: skip
-                mean100 = round(float(np.mean(returns[-101:-1])), 1)
-                kept = not checks or mean100 > max(c["mean_100_return"] for c in checks)
-                checks.append({"step": step, "mean_100_return": mean100, "kept": kept})
-                if kept:
-                    best = {**checks[-1], "selection": "mean_reward"}
-                    best_net = copy.deepcopy(learner.q)
-                    self._write(best_net, best, evals, outcomes, t_start, None, (checks, ends))
-            if (step + 1) % self.eval_every == 0 or step + 1 == self.steps:
-                counts = evaluate_solo_pilot(
-                    learner.q, self.eval_episodes, PILOT_SELECT_SEED, self.max_steps
-                )
-                success = counts.get("success", 0) / self.eval_episodes
-                evals.append({"step": step + 1, "success": success, "outcomes": counts})
-                kept = self.selection == "evaluation" and success > best["success"]
-                if kept:
-                    best = evals[-1]
-                    best_net = copy.deepcopy(learner.q)
-                    self._write(best_net, best, evals, outcomes, t_start, final=None)
-                if self.selection == "evaluation":
-                    note = " (kept)" if kept else f" (best {best['success']:.2f} @ {best['step']})"
-                else:
-                    note = ""
-                tqdm.write(f"eval step {step + 1}: success {success:.2f} {counts}{note}")
-        if best_net is None:  # --selection mean_reward and no check ever passed
-            best = {"step": self.steps, "selection": "mean_reward: no check, the last weights"}
-            best_net = copy.deepcopy(learner.q)
-        test = evaluate_solo_pilot(best_net, self.test_episodes, PILOT_TEST_SEED, self.max_steps)
-        final = {
-            "step": best["step"],
-            "episodes": self.test_episodes,
-            "seed0": PILOT_TEST_SEED,
-            "success": test.get("success", 0) / self.test_episodes,
-            "outcomes": test,
-        }
-        digest = self._write(best_net, best, evals, outcomes, t_start, final, (checks, ends))
-        why = (
-            f"selection success {best['success']:.2f}"
-            if self.selection == "evaluation"
-            else f"mean return of 100 episodes {best.get('mean_100_return', 'n/a')}"
-        )
-        print(
-            f"kept step {best['step']}: {why}, "
-            f"test success {final['success']:.2f} on {self.test_episodes} fresh episodes; "
-            f"wrote {self.out} (sha256 {digest[:12]}) and {manifest_path(self.out)}"
-        )
-
-    def _write(self, net, best, evals, outcomes, t_start, final, checks=None) -> str:
-        manifest = {
-            "kind": "full_pilot",
-            "command": command_line(),
-            "code_version": startup_git_version(),
-            "config": asdict(self),
-            "dqn": DQNConfig(lr=self.lr, learning_starts=self.learning_starts).to_dict(),
-            "obs_dim": OBS_DIM,
-            "env": {"solo": True, "max_steps": self.max_steps},
-            "selected": best,
-            "selection_seed0": PILOT_SELECT_SEED,
-            "evaluations": evals,
-            "test": final,  # None while training runs (the file is rewritten at each new best)
-            "train_episodes": len(outcomes),
-            "train_success_rate": outcomes.count("success") / max(len(outcomes), 1),
-            **(
-                {"mean_reward_checks": checks[0], "episode_ends": checks[1]}
-                if checks is not None and self.selection == "mean_reward"
-                else {}
-            ),
-            "wall_seconds": round(time.time() - t_start, 1),
-        }
-        return save_qnet(self.out, net, manifest)
 
 
 def control_spec(
@@ -252,6 +75,8 @@ def run_copilot_episode(
     bonus: EmpowermentBonus | None = None,
     learn: bool = False,
     learning_starts: int = 0,
+    step_budget: int | None = None,
+    rule: StepRewardSelection | None = None,
 ) -> dict:
     """One episode of ``pilot`` (+ ``copilot`` sharing control by ``spec``); optionally learns.
 
@@ -260,8 +85,11 @@ def run_copilot_episode(
     gradient step follows every env step once the buffer holds ``learning_starts`` transitions
     (counted over the copilot's whole life). ``bonus`` is ``spec.bonus(seed)``, made once per
     run so its rollouts' random stream goes on across episodes. ``spec.original`` may switch on
-    the original code's pilot double query (with a copilot), and its never-cleared histories (the
-    copilot's in training, ``learn``; the pilot's always).
+    the original code's pilot double query (with a copilot), its never-cleared histories (the
+    copilot's in training, ``learn``; the pilot's always) and, with ``learn``, its history of the
+    env's own queries (the first of the two). ``step_budget``: stop after this many steps even
+    mid-episode (outcome "budget_end"; ``OriginalModes.budget``). ``rule``: the original's
+    checkpoint rule, told each step's copilot reward after its gradient step.
     """
     modes = spec.original
     obs, _ = env.reset(seed=env_seed)
@@ -273,24 +101,32 @@ def run_copilot_episode(
     # The original asked the pilot once more per step where a copilot shared control, first, and
     # discarded that answer (OriginalModes.pilot_queries_per_step).
     extra_queries = modes.pilot_queries_per_step - 1 if copilot is not None else 0
+    # ORIGINAL MODE (history_source = env_query): in training the history holds the env's query.
+    env_history = learn and modes.history_source == "env_query" and copilot is not None
     losses: list[float] = []
     landed = False
     while True:
+        first = None
         for _ in range(extra_queries):
-            pilot.act(episode.obs)
-        step = episode.step(pilot.act(episode.obs))  # the pilot's query for control sharing
+            first = pilot.act(episode.obs)
+        history_action = first if env_history else None
+        # The pilot's query for control sharing.
+        step = episode.step(pilot.act(episode.obs), history_action=history_action)
         landed = bool(episode.info["landed"])
         if copilot is not None and learn:
             for transition in episode.new_transitions():
                 copilot.add_transition(*transition)
             if len(copilot.learner.buffer) >= learning_starts:
                 losses.append(copilot.train_step())
-        if step.ended:
+        if rule is not None and copilot is not None:
+            rule.after_step(float(step.copilot_reward), step.ended, copilot.learner.q)
+        cut = step_budget is not None and step.t + 1 >= step_budget and not step.ended
+        if step.ended or cut:
             steps = step.t + 1
             sums = episode.totals()
             ret = sums.env_return if copilot is None else sums.copilot_return
             return {
-                "outcome": step.outcome,
+                "outcome": "budget_end" if cut else step.outcome,
                 "landed": landed,
                 "steps": steps,
                 "return": round(ret, 3),
@@ -383,6 +219,9 @@ class PretrainConfig:
     oscillates on this task, so the last weights are often not the best ones."""
     eval_episodes: int = 50
     """Episodes per selection evaluation (seeds disjoint from training and from simulate's)."""
+    checkpoint_every: int = 10_000
+    """--original.selection mean_step_reward: env steps between its checks (the original's
+    checkpoint_freq, 10,000)."""
     original: OriginalModes = field(default_factory=OriginalModes)
     """The original code's behaviours to reproduce (issue 14's ablation; the defaults: none).
     Recorded in the manifest's config, so in the sweep's cache key."""
@@ -391,6 +230,12 @@ class PretrainConfig:
 
     def resolved_alpha(self) -> float:
         return DEFAULT_ALPHA[self.pilot] if self.alpha is None else self.alpha
+
+    def step_budget(self) -> int | None:
+        """The exact env steps of an --original.budget env_steps training (None: episodes)."""
+        if not self.original.env_step_budget:
+            return None
+        return self.steps if self.steps is not None else self.episodes * self.max_steps
 
     def dqn(self) -> DQNConfig:
         return DQNConfig(lr=self.lr, learning_starts=self.learning_starts)
@@ -426,17 +271,25 @@ class PretrainConfig:
         manifest: dict = {}
         selection: list[dict] = []
         best: tuple[float, int, dict] | None = None  # (success, episodes trained, weights)
+        # ORIGINAL MODE (selection = mean_step_reward): the original's checkpoint rule.
+        rule = None
+        if self.original.step_reward_selection:
+            rule = StepRewardSelection(self.checkpoint_every, self.learning_starts)
+        budget = self.step_budget()  # ORIGINAL MODE (budget = env_steps): exact env steps
         key = resume.fingerprint(self._resume_config()) if self.resume_file else ""
         loop = self.resume_file and resume.load(self.resume_file, key, copilot, pilot, bonus)
         first = 0
         if loop:
             episodes, total_steps = loop["episodes"], loop["total_steps"]
             selection, best, first = loop["selection"], loop["best"], loop["next_episode"]
+            if rule is not None:
+                rule = StepRewardSelection.from_state(loop["rule"])
             t_start = time.time() - loop["elapsed"]
             print(f"{self.resume_file}: going on from episode {first}", flush=True)
         bar = tqdm(
-            range(first, self.episodes), desc=f"pretrain {self.pilot} c_emp={self.c_emp}",
-            mininterval=2.0, disable=self.quiet, initial=first, total=self.episodes,
+            range(first, self.episodes) if budget is None else itertools.count(first),
+            desc=f"pretrain {self.pilot} c_emp={self.c_emp}", mininterval=2.0,
+            disable=self.quiet, initial=first, total=self.episodes if budget is None else None,
         )  # fmt: skip
         for ep in bar:
             rec = run_copilot_episode(
@@ -444,6 +297,7 @@ class PretrainConfig:
                 env_seed=episode_seed(self.seed, ep, TRAIN_STREAM, 0),
                 pilot_seed=episode_seed(self.seed, ep, TRAIN_STREAM, 1),
                 bonus=bonus, learn=True, learning_starts=self.learning_starts,
+                step_budget=None if budget is None else budget - total_steps, rule=rule,
             )  # fmt: skip
             episodes.append(rec)
             total_steps += rec["steps"]
@@ -454,7 +308,12 @@ class PretrainConfig:
                 steps=total_steps,
                 sps=f"{total_steps / elapsed:.0f}",
             )
-            last = ep + 1 == self.episodes or (self.steps is not None and total_steps >= self.steps)
+            if budget is None:
+                last = ep + 1 == self.episodes or (
+                    self.steps is not None and total_steps >= self.steps
+                )
+            else:
+                last = total_steps >= budget
             if self.eval_every > 0 and ((ep + 1) % self.eval_every == 0 or last):
                 evals = evaluate_with_copilot(
                     pilot, copilot, alpha, self.eval_episodes, self.seed, self.max_steps,
@@ -465,18 +324,22 @@ class PretrainConfig:
                 if best is None or success > best[0]:
                     weights = copy.deepcopy(copilot.learner.q.state_dict())
                     best = (success, ep + 1, weights)
-            if last and best is not None:
-                copilot.learner.q.load_state_dict(best[2])
+            kept = best[2] if best is not None else None
+            if rule is not None:  # the original's rule selects; evaluations are only recorded
+                kept = rule.best_weights
+            if last and kept is not None:
+                copilot.learner.q.load_state_dict(kept)
                 copilot.learner.sync_target()
                 copilot._sha256 = None
             if write and (last or (ep + 1) % self.save_every == 0):
                 manifest = self._manifest(pilot, copilot, episodes, total_steps, t_start, last)
-                manifest["selection"] = self._selection(selection, best)
+                manifest["selection"] = self._selection(selection, best, rule)
                 copilot.save(self.out, manifest)
             if self.resume_file and not last and (ep + 1) % self.save_every == 0:
                 state = {
                     "next_episode": ep + 1, "episodes": episodes, "total_steps": total_steps,
                     "selection": selection, "best": best, "elapsed": time.time() - t_start,
+                    "rule": None if rule is None else rule.state(),
                 }  # fmt: skip
                 self._save_resume(key, state, copilot, pilot, bonus)
             if last:
@@ -484,7 +347,7 @@ class PretrainConfig:
         if self.resume_file:
             Path(self.resume_file).unlink(missing_ok=True)
         manifest = self._manifest(pilot, copilot, episodes, total_steps, t_start, True)
-        manifest["selection"] = self._selection(selection, best)
+        manifest["selection"] = self._selection(selection, best, rule)
         manifest["checkpoint_sha256"] = copilot.sha256
         return copilot, manifest
 
@@ -504,8 +367,13 @@ class PretrainConfig:
                 stacklevel=2,
             )
 
-    def _selection(self, selection: list[dict], best) -> dict:
+    def _selection(self, selection: list[dict], best, rule=None) -> dict:
         """What the manifest says about checkpoint selection."""
+        if rule is not None:
+            out = rule.manifest()
+            if self.eval_every > 0:  # run and recorded, selecting nothing
+                out["evaluations"] = selection
+            return out
         if self.eval_every <= 0:
             return {"method": "last weights"}
         return {
