@@ -38,6 +38,7 @@ from study_server.server.session import (
     Phase,
     Session,
 )
+from study_server.server.session.texts import survey_prompt
 from study_server.server.storage import ParticipantStore
 from study_server.server.survey import SurveyError
 
@@ -423,7 +424,7 @@ def test_survey_instructions_follow_the_protocol_scale(tmp_path):
     )
     try:
         assert s.survey_items[0].scale == 5
-        assert s._message(Phase.SURVEY) == (
+        assert survey_prompt(s.survey_items) == (
             "Please answer every question (1 = strongly disagree, 5 = agree completely)."
         )
     finally:

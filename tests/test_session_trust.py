@@ -11,13 +11,13 @@ import time
 import pytest
 from test_session import new_session, play_one, ready_to_play, wait_for
 
-from study_server.server import session as session_module
-from study_server.server.aborts import restart_text
 from study_server.server.game_loop import RealClock
 from study_server.server.page_quality import FIELDS
 from study_server.server.recorder import read_events
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import ABANDONED_TEXT, Phase
+from study_server.server.session import limits as session_limits
+from study_server.server.session.texts import restart_text
 from study_server.server.storage import (
     ParticipantAbandoned,
     ParticipantStore,
@@ -156,7 +156,7 @@ def test_idle_past_a_limit_ends_as_abandoned(tmp_path, limit, reason, phase):
 
 
 def test_last_seen_reaches_the_log_without_a_line_per_message(tmp_path, monkeypatch):
-    monkeypatch.setattr(session_module, "HEARTBEAT_S", 0.0)
+    monkeypatch.setattr(session_limits, "HEARTBEAT_S", 0.0)
     s = new_session(tmp_path, clock=RealClock)
     try:
         before = time.time()

@@ -1,5 +1,6 @@
-"""Why an episode is aborted: the reasons an ``episode_aborted`` event records, and what the
-break page says about each (docs/data-format.md defines them for the analyst).
+"""Why an episode is aborted: the reasons an ``episode_aborted`` event records
+(docs/data-format.md defines them for the analyst; ``session.texts.ABORT_WHY`` says each to the
+participant).
 
 An aborted attempt is replayed with the same seed as attempt + 1; it feeds no copilot and
 counts in no outcome. The page's reasons are the participant's doing (or their browser's);
@@ -8,25 +9,14 @@ the server's are not, and the analysis counts only the former against a particip
 
 from __future__ import annotations
 
-# reason -> how the break page says it ("Your last episode was interrupted (...)").
-PAGE_REASONS = {
-    "detached": "the page was closed or lost its connection",
-    "reloaded": "the page was reloaded",
-    "taken_over": "the study was opened in another window",
-    "hidden": "the page was hidden",
-    "blurred": "another window came to the front",
-}
-SERVER_REASONS = {
-    "closed": "the server stopped",
-    "server_restart": "the server restarted",
-}
-REASONS = {**PAGE_REASONS, **SERVER_REASONS}
+PAGE_REASONS = ("detached", "reloaded", "taken_over", "hidden", "blurred")
+SERVER_REASONS = ("closed", "server_restart")
+REASONS = (*PAGE_REASONS, *SERVER_REASONS)
+
+# How telling a page's reason is: a later, higher one replaces an earlier one (a page being
+# closed is hidden and blurred a moment before it goes; see ``Session.abort_episode``).
+ABORT_RANK = {"blurred": 0, "hidden": 1, "detached": 2, "reloaded": 2, "taken_over": 2}
 
 
-def restart_text(reason: str) -> str:
-    """The break page's notice after an aborted attempt."""
-    why = REASONS.get(reason, "it was interrupted")
-    return (
-        f"Your last episode was interrupted ({why}), so it does not count: it will be played "
-        "again from the start."
-    )
+def abort_rank(reason: str) -> int:
+    return ABORT_RANK.get(reason, 2)

@@ -1,7 +1,7 @@
 """Whether an unfinished participant has been away past the protocol's limits.
 
 A live session ends itself as abandoned past ``max_break_s`` (a break) or ``max_session_s``
-(since consent, any phase); see ``session.py``. A participant whose session is not live (the
+(since consent, any phase); see ``session/``. A participant whose session is not live (the
 server, or the bot driving them, was killed; or the session was released from memory) is judged
 here from their event log by the same two limits, so that balanced assignment stops counting
 them as in progress (``storage.choose_order``) and ``bot`` does not pick them up again. A
