@@ -143,12 +143,17 @@ def test_first_arrival_creates_a_participant_and_the_same_id_resumes_it(tmp_path
     first = link.arrive(query(STUDY_ID="study1", SESSION_ID="sess1", other="x"))
     assert first.kind == "created" and first.record.id == "P001" and first.token
     assert store.by_token(first.token) == first.record  # their own ?p= link works too
-    again = link.arrive(query(SESSION_ID="sess2"))
+    # Their submission's session again (Prolific's link re-opened, any browser), or their
+    # browser's cookie with another: them; another session without the cookie: refused.
+    again = link.arrive(query(SESSION_ID="sess1"))
     assert (again.kind, again.record.id, again.token) == ("resumed", "P001", "")
+    assert link.arrive(query(SESSION_ID="sess2"), cookie=first.cookie).record.id == "P001"
+    assert link.arrive(query(SESSION_ID="sess2")).kind == "elsewhere"
     other = link.arrive(query(PID_B))
     assert (other.kind, other.record.id) == ("created", "P002")
     # A second server on the same folder (a fresh OpenLink and store) finds them too.
-    assert OpenLink(ParticipantStore(store.root), protocol).arrive(query()).record.id == "P001"
+    found = OpenLink(ParticipantStore(store.root), protocol).arrive(query(SESSION_ID="sess1"))
+    assert found.record.id == "P001"
     ids = recruitment_ids.read_ids(store.root)["smoke"]
     assert ids[PID_A]["participant"] == "P001"
     assert ids[PID_A]["params"] == {"STUDY_ID": "study1", "SESSION_ID": "sess1"}
@@ -167,7 +172,7 @@ def test_concurrent_arrivals_of_one_id_make_one_participant(tmp_path):
         # Each thread as its own server: its own store and open link on the same folder.
         link = OpenLink(ParticipantStore(root), protocol)
         barrier.wait()
-        results.append(link.arrive(query()))
+        results.append(link.arrive(query(SESSION_ID="s1")))  # one person's tabs
 
     threads = [threading.Thread(target=arrive) for _ in range(n)]
     for t in threads:
@@ -209,8 +214,10 @@ def test_creation_is_rate_limited_per_minute_and_capped_in_all(tmp_path, caplog)
     now = [1000.0]
     link = OpenLink(store, protocol, per_minute=3, max_participants=5, clock=lambda: now[0])
     ids = [f"{i:024x}" for i in range(10)]
-    assert [link.arrive(query(r)).kind for r in ids[:4]] == ["created"] * 3 + ["busy"]
-    assert link.arrive(query(ids[0])).kind == "resumed"  # a known ID is never refused
+    arrivals = [link.arrive(query(r, SESSION_ID=f"s{i}")).kind for i, r in enumerate(ids[:4])]
+    assert arrivals == ["created"] * 3 + ["busy"]
+    # A known ID is never refused by the limits (their session, or their browser's cookie).
+    assert link.arrive(query(ids[0], SESSION_ID="s0")).kind == "resumed"
     now[0] += 61.0
     assert [link.arrive(query(r)).kind for r in ids[3:7]] == ["created", "created", "full", "full"]
     assert len(store.list()) == 5

@@ -257,6 +257,9 @@
           k: "hello",
           token: token,
           q: q,
+          // The open link's cookie, set at this browser's first arrival (server/open_link.py):
+          // what lets this browser, and no other, resume through the open link.
+          ck: (document.cookie.match(/(?:^|; )ave_open=([A-Za-z0-9_-]{1,64})/) || [])[1] || "",
           nav: navigationType(),
           width: window.innerWidth,
           height: window.innerHeight,

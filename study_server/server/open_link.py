@@ -7,6 +7,14 @@ same balanced order) and maps the ID to it in ``recruitment.json``; every later 
 ID gets that participant back. Look-up, creation and mapping happen under the data folder's lock,
 so two tabs (or two servers) opening the link at once still make one participant.
 
+Nobody takes over someone else's session: knowing a recruiting ID is not enough to resume its
+participant through the open link. A later arrival must carry what only that participant has:
+the platform's session parameter of the first arrival (``SESSION_PARAMS``: Prolific's SESSION_ID,
+MTurk's assignmentId, new for each person's submission), or the secret cookie (``COOKIE``) set
+in the first arrival's browser (only its sha256 is kept, in ``recruitment.json``). Anyone else
+gets the page saying the session is open elsewhere (``elsewhere``), logged once per participant
+and never with the ID. Their own ``?p=<token>`` link keeps working as ever.
+
 Creation is limited so that a scripted flood can fill neither the disk nor the counterbalancing:
 at most ``per_minute`` new participants in any minute and ``max_participants`` in all from the
 open link of this study; each refusal is one line in the server's log (never the ID).
@@ -19,7 +27,10 @@ again), since a returning ID would otherwise get a second participant.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import logging
+import secrets
 import threading
 import time
 from collections import deque
@@ -35,7 +46,14 @@ from study_server.server.storage import ParticipantRecord, ParticipantStore, Rec
 log = logging.getLogger(__name__)
 
 # What an arrival came to: a participant ("created", "resumed"), or why not.
-KINDS = ("created", "resumed", "closed", "bad_id", "busy", "full", "unavailable")
+KINDS = ("created", "resumed", "closed", "bad_id", "busy", "full", "unavailable", "elsewhere")
+COOKIE = "ave_open"  # the cookie set at a first arrival (web/recruit.remember_arrival)
+# The platform's parameter that is new for each person's take of the study (per platform).
+SESSION_PARAMS = {"prolific": "SESSION_ID", "mturk": "assignmentId"}
+
+
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -44,6 +62,7 @@ class Arrival:
     record: ParticipantRecord | None = None
     token: str = ""  # "created": the new participant's secret token (their own link)
     id_param: str = ""  # the URL parameter that should carry the recruiting ID
+    cookie: str = ""  # "created": the secret cookie for this browser (``COOKIE``)
 
 
 class OpenLink:
@@ -66,13 +85,15 @@ class OpenLink:
         self._created: deque[float] = deque()  # creation times in the last minute
         self._lock = threading.Lock()
         self._stopped = False  # recruitment.json found missing (logged once)
+        self._refused: set[str] = set()  # participants whose refused resumption was logged
 
     @property
     def open(self) -> bool:
         return self.protocol.recruitment is not None
 
-    def arrive(self, query: dict[str, str]) -> Arrival:
-        """The participant for the page's URL parameters ``query`` (already length-capped)."""
+    def arrive(self, query: dict[str, str], cookie: str = "") -> Arrival:
+        """The participant for the page's URL parameters ``query`` (already length-capped);
+        ``cookie``: the page's ``COOKIE``, if it has one."""
         spec = self.protocol.recruitment
         if spec is None or query.get(STUDY_PARAM) != self.protocol.name:
             log.warning("open link: no open link for the study named in this address")
@@ -86,11 +107,20 @@ class OpenLink:
         study = self.protocol.name
         with self._lock, self.store.locked():
             try:
-                pid = recruitment_ids.lookup(self.store.root, study, rid)
+                entry = recruitment_ids.entry(self.store.root, study, rid)
                 if self._stopped:
                     self._stopped = False
                     log.warning("open link: %s is back: the open link is open again", RECRUITMENT)
-                if pid is not None:
+                if entry is not None:
+                    pid = entry["participant"]
+                    if not self._theirs(entry, query, cookie):
+                        if pid not in self._refused:
+                            self._refused.add(pid)
+                            log.warning(
+                                "open link: refused to resume %s: another session ID and not "
+                                "the cookie of their first arrival (open elsewhere)", pid,
+                            )  # fmt: skip
+                        return Arrival("elsewhere")
                     record = self.store.load(pid)
                     if record is None:
                         raise RecordUnreadable(f"{pid}: participant.json missing")
@@ -125,7 +155,22 @@ class OpenLink:
             recruitment_ids.ensure_file(self.store.root)
             by = recruitment_ids.created_by(spec.platform, study)
             record, token = self.store.create(self.protocol, created_by=by)
-            recruitment_ids.add(self.store.root, study, rid, record.id, params)
+            secret = secrets.token_urlsafe(24)
+            recruitment_ids.add(self.store.root, study, rid, record.id, params, _sha256(secret))
             self._created.append(now)
         log.info("open link: created %s", record.id)
-        return Arrival("created", record, token)
+        return Arrival("created", record, token, cookie=secret)
+
+    def _theirs(self, entry: dict, query: dict[str, str], cookie: str) -> bool:
+        """Whether this arrival is the participant of ``entry``: the session parameter of their
+        first arrival, or the cookie set in its browser. An entry holding neither (made before
+        either was kept) has nothing to tell them apart by, and resumes as before."""
+        param = SESSION_PARAMS.get(self.protocol.recruitment.platform, "")
+        params = entry.get("params") if isinstance(entry.get("params"), dict) else {}
+        first = params.get(param, "") if param else ""
+        if first and hmac.compare_digest(query.get(param, ""), first):
+            return True
+        kept = entry.get("cookie_sha256", "")
+        if kept and cookie and hmac.compare_digest(_sha256(cookie), kept):
+            return True
+        return not first and not kept

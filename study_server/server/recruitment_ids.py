@@ -9,6 +9,7 @@ export or a report. This one file of the data folder maps it to the pseudonymous
     {"format": 1,
      "studies": {"<protocol name>": {"<recruiting ID>": {"participant": "P003",
                                                          "params": {"STUDY_ID": "..."},
+                                                         "cookie_sha256": "...",
                                                          "created": "2026-...Z"}}}}
 
 The file is written before the open link's first participant is created, and each participant
@@ -17,6 +18,9 @@ platform and the study; never the ID). So the file missing while such a particip
 damage, not an empty study: ``read_ids`` raises ``RecruitmentFileMissing`` then, and the open
 link (no arrival is given a second participant), ``verify`` and ``export --recruitment-ids``
 all stop on it until the file is restored from a backup.
+
+``cookie_sha256``: the hash of the secret cookie set in the browser of the ID's first arrival
+(``open_link``: what resumes that participant through the open link, with their SESSION_ID).
 
 Every change rewrites the file atomically (temp file, fsync, rename, fsync of the folder), and
 callers hold the data folder's lock (``ParticipantStore.locked``) across look-up and change, so
@@ -133,16 +137,30 @@ def count(root: str | Path, study: str) -> int:
 
 
 def add(
-    root: str | Path, study: str, recruiting_id: str, participant: str, params: dict[str, str]
+    root: str | Path,
+    study: str,
+    recruiting_id: str,
+    participant: str,
+    params: dict[str, str],
+    cookie_sha256: str = "",
 ) -> None:
-    """Map ``recruiting_id`` to ``participant`` (the caller holds the data folder's lock)."""
+    """Map ``recruiting_id`` to ``participant`` (the caller holds the data folder's lock);
+    ``cookie_sha256``: the hash of the cookie set in the first arrival's browser."""
     studies = read_ids(root)
-    studies.setdefault(study, {})[recruiting_id] = {
+    entry = {
         "participant": participant,
         "params": dict(params),
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
     }
+    if cookie_sha256:
+        entry["cookie_sha256"] = cookie_sha256
+    studies.setdefault(study, {})[recruiting_id] = entry
     _write(root, studies)
+
+
+def entry(root: str | Path, study: str, recruiting_id: str) -> dict | None:
+    """The recruiting ID's entry in ``study`` (participant, params, ...); None: never seen."""
+    return read_ids(root).get(study, {}).get(recruiting_id)
 
 
 def forget(root: str | Path, participant: str) -> int:

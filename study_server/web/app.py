@@ -272,18 +272,19 @@ class ClientApp:
             self._hello_info["navigation"] = self._hello_info.pop("nav")
         self.reloaded = self._hello_info.get("navigation") == "reload"
         if not msg.token and STUDY_PARAM in msg.query:
-            self._arrive(msg.query)
+            self._arrive(msg.query, msg.cookie)
         else:
             self._attach(msg.token)
 
-    def _arrive(self, query: dict[str, str]) -> None:
+    def _arrive(self, query: dict[str, str], cookie: str = "") -> None:
         """The open link (``?study=...``): the participant its recruiting ID names, created on
         the first arrival (their page's address then becomes their own link)."""
-        arrival = self.app.open_link.arrive(query)
+        arrival = self.app.open_link.arrive(query, cookie)
         if arrival.record is None:
             self.pages.show_arrival(arrival.kind, arrival.id_param)
             return
         if arrival.kind == "created":
+            recruit.remember_arrival(self.client, arrival.cookie)
             recruit.remember_own_link(self.client, arrival.token)
         self._attach("", record=arrival.record)
 

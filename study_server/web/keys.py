@@ -93,6 +93,7 @@ class KeyMessage:
     hidden_ms: float = 0.0  # "stats": how much of ``span_ms`` the page was hidden
     segment: str = ""  # "stats": the span the server named (an episode key, "" between them)
     query: dict[str, str] = field(default_factory=dict)  # "hello": the page's URL parameters
+    cookie: str = ""  # "hello": the open link's cookie of this browser (open_link.COOKIE), or ""
     device: DeviceReport | None = None  # "device": what the device check measured
 
 
@@ -141,6 +142,10 @@ def parse(value: object, server_ms: float) -> KeyMessage:
             extra["nav"] = data["nav"]
         fields["extra"] = extra
         fields["query"] = parse_query(data.get("q"))
+        cookie = data.get("ck", "")
+        if not isinstance(cookie, str) or len(cookie) > MAX_TOKEN_CHARS:
+            raise BadPayload(f"ck: not a string of at most {MAX_TOKEN_CHARS} characters")
+        fields["cookie"] = cookie
     elif kind == "pong":
         fields["sent_ms"] = _ms(data, "sent")
     elif kind == "shown":

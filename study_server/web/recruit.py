@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from study_server.server.open_link import COOKIE
 from study_server.server.recruitment import RecruitmentSpec
 from study_server.web.keys import run_js
 
@@ -36,6 +37,12 @@ ARRIVAL_PAGES = {
         "Study full",
         "**This study is not taking new participants any more.** Thank you for your interest; "
         "please return to the recruiting site.",
+    ),
+    "elsewhere": (
+        "Session open elsewhere",
+        "**This session is already open in another browser.** Please go on in the browser "
+        "where you started it. If you did not start this study before, please contact the "
+        "experimenter through the recruiting site.",
     ),
     "unavailable": (
         "Session unavailable",
@@ -78,6 +85,15 @@ def code_text(spec: RecruitmentSpec | None, page: str) -> str:
     else:
         text += f" Please enter it on {name}."
     return text
+
+
+def remember_arrival(client: Any, cookie: str) -> None:
+    """The open link's secret cookie in this browser (``open_link.COOKIE``): with it, this
+    browser (and no other) resumes the participant through the open link again. Strict
+    same-site, the whole site's path, 30 days; Secure on https."""
+    value = json.dumps(f"{COOKIE}={cookie}; path=/; max-age=2592000; SameSite=Strict")
+    secure = "(window.location.protocol === 'https:' ? '; Secure' : '')"
+    run_js(client, f"document.cookie = {value} + {secure};")
 
 
 def remember_own_link(client: Any, token: str) -> None:
