@@ -90,13 +90,16 @@ def test_seeds_are_derived_and_distinct():
     assert participant_seeds(7, 1) != a
 
 
-def test_choose_order_balances_on_completions(protocol):
+def test_choose_order_balances_finished_and_in_progress_together(protocol):
     n = 10
-    # Fewer completions wins, even against many in-progress participants of the other order.
-    assert choose_order(protocol, n, [(AB, "done"), (BA, "consent"), (BA, "survey")]) == BA
-    # Tie on completions: fewer in progress wins; withdrawn participants count for nothing.
+    # Finished and in progress count alike (issue 27: counting completions only sent every
+    # arrival of a launch to the other order): one done AB against two BA in progress.
+    assert choose_order(protocol, n, [(AB, "done"), (BA, "consent"), (BA, "survey")]) == AB
     assert choose_order(protocol, n, [(AB, "done"), (BA, "done"), (AB, "playing")]) == BA
+    # Withdrawn participants count for nothing.
     assert choose_order(protocol, n, [(AB, "withdrawn"), (BA, "new")]) == AB
+    # A tie over both: fewer completions wins.
+    assert choose_order(protocol, n, [(AB, "done"), (BA, "playing")]) == BA
     # Full tie: alternates deterministically with the participant number.
     picks = {choose_order(protocol, k, []) for k in (1, 2)}
     assert picks == {AB, BA}

@@ -25,6 +25,7 @@ from study_server.server import recruitment_ids
 from study_server.server.page_quality import FIELDS as PAGE_FIELDS
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.recruitment_ids import RecruitmentFileUnreadable
+from study_server.server.serve_address import link_base
 from study_server.server.storage import (
     FolderProblem,
     ParticipantBusy,
@@ -73,8 +74,10 @@ class ParticipantNew:
     """Folder holding all participants' data."""
     protocol: Path = STUDY_PROTOCOL
     """The protocol this participant will run (validated, hashed and copied beside the data)."""
-    base_url: str = "http://127.0.0.1:8080"
-    """Address of the running server as the participant's browser reaches it."""
+    base_url: str | None = None
+    """Address of the running server as the participant's browser reaches it (default: the one
+    serve last recorded for --data, else serve's default http://127.0.0.1:8080; a warning says
+    when this one differs from serve's: server/serve_address.py)."""
     allow_missing_checkpoints: bool = False
     """Create the participant even if a copilot checkpoint does not exist yet (texts must)."""
     allow_outside_paths: bool = False
@@ -100,7 +103,10 @@ class ParticipantNew:
             record, token = store.create(protocol)
         except WriteFailed as e:
             raise SystemExit(f"error: {e}") from None
-        print(f"{record.id} {participant_link(self.base_url, token)}")
+        base, mismatch = link_base(self.data, self.base_url)
+        if mismatch is not None:
+            print(mismatch, file=sys.stderr)
+        print(f"{record.id} {participant_link(base, token)}")
         print(
             "The link is shown only once (only a hash of its token is stored); "
             "give it to the participant and keep no other copy.",

@@ -2,8 +2,8 @@
 
 N bots (``bot.py``: the real session, game loop, copilots, fine-tuning and recorder, on an
 accelerated clock) take part one after another, Laggy and Noisy pilots alternating; each is created
-only after the one before has finished, so counterbalancing, which balances completed
-participants, gives them both orders. Then ``analyze`` writes the report, marked as a dry run.
+only after the one before has finished, so counterbalancing (finished and in-progress participants
+balanced together) gives them both orders. Then ``analyze`` writes the report, marked as a dry run.
 
 The data go to a fresh folder under ``runs/dry-run/`` (git ignores ``/runs/``) unless ``--data``
 names another empty one: bots never join real participants.

@@ -436,15 +436,16 @@ def choose_order(
 ) -> tuple[str, ...]:
     """The condition order for participant ``number`` given ``others`` as (order, status).
 
-    Balanced on completed participants (status "done"): the order with fewer completions wins;
-    a tie goes to the order fewer in-progress participants have (withdrawn, abandoned,
-    screened-out and idle ones are ignored: they will never complete); a remaining tie alternates
-    with (protocol seed + number).
+    Balanced on those finished (status "done") and those still in progress together: the order
+    fewer of them have wins (withdrawn, abandoned, screened-out and idle ones are given back:
+    they will never complete); a tie goes to the order with fewer completions, and a remaining
+    tie alternates with (protocol seed + number). Counting completions only overshot under a
+    launch: after one completion every new arrival got the other order (issue 27).
     """
     orders = protocol.orders()
     done = Counter(o for o, s in others if s == "done")
     running = Counter(o for o, s in others if s not in NOT_IN_PROGRESS)
-    key = {o: (done[o], running[o]) for o in orders}
+    key = {o: (done[o] + running[o], done[o]) for o in orders}
     best = min(key.values())
     tied = [o for o in orders if key[o] == best]
     return tied[(protocol.seed + number) % len(tied)]
@@ -460,7 +461,7 @@ def choose_comparison_reversed(
     ``others`` are (order, reversed, status) of the protocol's other participants.
 
     Balanced within each order (so direction and order are crossed), as ``choose_order`` is:
-    fewer completed participants, then fewer in progress; a remaining tie alternates with
+    fewer finished and in progress together, then fewer finished; a remaining tie alternates with
     (protocol seed + number // 2), so two consecutive participants (who get different orders)
     also get different directions. Always False when the protocol does not counterbalance.
     """
@@ -469,7 +470,7 @@ def choose_comparison_reversed(
     same = [(r, s) for o, r, s in others if o == order]
     done = Counter(r for r, s in same if s == "done")
     running = Counter(r for r, s in same if s not in NOT_IN_PROGRESS)
-    key = {r: (done[r], running[r]) for r in (False, True)}
+    key = {r: (done[r] + running[r], done[r]) for r in (False, True)}
     best = min(key.values())
     tied = [r for r in (False, True) if key[r] == best]
     return tied[(protocol.seed + number // 2) % len(tied)]

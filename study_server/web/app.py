@@ -51,6 +51,7 @@ from study_server.server.open_link import OpenLink
 from study_server.server.protocol import Protocol, ProtocolError, checks_help, load_protocol
 from study_server.server.recruitment import STUDY_PARAM
 from study_server.server.registry import RELEASE_AFTER_S, SessionRegistry
+from study_server.server.serve_address import record as record_serve_address
 from study_server.server.session import ENDED, Phase, Session
 from study_server.server.storage import (
     PID_RE,
@@ -732,6 +733,7 @@ class ServeConfig:
         threading.Thread(
             target=app.registry.watch_unfinished, name="watch-unfinished", daemon=True
         ).start()
+        record_serve_address(self.data, app.url())  # participant new's links use it
         warning = exposure(self.host, self.base_url)
         if warning is not None:
             print(warning, flush=True)

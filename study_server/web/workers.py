@@ -41,6 +41,7 @@ import urllib.parse
 from pathlib import Path
 from typing import Any
 
+from study_server.server.serve_address import record as record_serve_address
 from study_server.server.storage import ParticipantStore
 from study_server.serving.entry import busy_ports, entry_links
 from study_server.serving.routes import DEFAULT_HOST_ID, process_url
@@ -252,6 +253,8 @@ def serve_workers(cfg: Any) -> None:
         )
         threading.Thread(target=httpd.serve_forever, name="entry", daemon=True).start()
         serving = True
+        # After the workers' own records: participant new's links name the entry, not a worker.
+        record_serve_address(cfg.data, cfg.base_url or f"http://{_netloc(cfg.host, cfg.port)}/")
         listed = ", ".join(str(w.port) for w in workers)
         pids = ", ".join(str(w.proc.pid) for w in workers)
         print(

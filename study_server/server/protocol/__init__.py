@@ -18,7 +18,7 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
     title = "Lunar Lander study"       # optional: the browser tab's title (default: name)
     seed = 2020                        # root of every per-participant seed
     labels = ["A", "B"]                # neutral copilot names, by block position
-    counterbalance = "abba"            # AB / BA orders, balanced on completed participants
+    counterbalance = "abba"            # AB / BA orders, balanced on finished + in progress
     pause_s = 1.5                      # minimum break between episodes (from the page showing it)
     max_break_s = 1200                 # optional: a longer break ends the session as abandoned
     max_session_s = 14400              # optional: so does a longer whole session
