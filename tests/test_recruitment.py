@@ -342,7 +342,8 @@ def test_the_page_reports_are_checked_and_capped():
     q |= {f"p{i}": "v" for i in range(30)}
     msg = parse_payload(json.dumps({**hello, "q": q}), 0.0)
     assert msg.query["study"] == "smoke" and msg.query["PROLIFIC_PID"] == PID_A
-    assert "long" not in msg.query and "n" not in msg.query and "bad name" not in msg.query
+    # Unusable values are kept as None (the open link refuses its own such parameters).
+    assert msg.query["long"] is None and msg.query["n"] is None and "bad name" not in msg.query
     assert len(msg.query) <= 16
     assert "q" not in msg.extra and PID_A not in json.dumps(msg.extra)  # browser_connected
     assert parse_payload(json.dumps({**hello, "q": "study=smoke"}), 0.0).query == {}

@@ -250,7 +250,9 @@
       const q = {};
       let n = 0;
       for (const [name, value] of search) {
-        if (name !== "p" && n++ < 16) q[name] = value.slice(0, 200);
+        // A parameter given twice is sent as null: the open link refuses it (which one is meant?).
+        if (name === "p" || n++ >= 16) continue;
+        q[name] = Object.prototype.hasOwnProperty.call(q, name) ? null : value.slice(0, 200);
       }
       const hello = function (triesLeft) {
         const sent = send({

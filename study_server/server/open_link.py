@@ -91,19 +91,22 @@ class OpenLink:
     def open(self) -> bool:
         return self.protocol.recruitment is not None
 
-    def arrive(self, query: dict[str, str], cookie: str = "") -> Arrival:
-        """The participant for the page's URL parameters ``query`` (already length-capped);
-        ``cookie``: the page's ``COOKIE``, if it has one."""
+    def arrive(self, query: dict[str, str | None], cookie: str = "") -> Arrival:
+        """The participant for the page's URL parameters ``query`` (``page_reports.parse_query``:
+        length-capped; None for a value over-long or given twice); ``cookie``: the page's
+        ``COOKIE``, if it has one."""
         spec = self.protocol.recruitment
-        if spec is None or query.get(STUDY_PARAM) != self.protocol.name:
+        if spec is None or query.get(STUDY_PARAM, "") not in (self.protocol.name, None):
             log.warning("open link: no open link for the study named in this address")
             return Arrival("closed")
-        rid = query.get(spec.id_param, "")
-        if not spec.valid_id(rid):
-            what = f"malformed ({len(rid)} characters)" if rid else "missing"
-            log.warning("open link: %s %s", spec.id_param, what)
+        # Every parameter of the open link's own whole and once, or the link is incomplete: a
+        # payment parameter dropped, or one of two IDs taken, would be silently wrong.
+        problem = link_problem(query, spec.id_param, spec.params, spec.valid_id)
+        if problem is not None:
+            log.warning("open link: %s", problem)
             return Arrival("bad_id", id_param=spec.id_param)
-        params = {k: query[k] for k in spec.params if VALUE_RE.fullmatch(query.get(k, ""))}
+        rid = query[spec.id_param] or ""
+        params = {k: v for k in spec.params if (v := query.get(k)) is not None}
         study = self.protocol.name
         with self._lock, self.store.locked():
             try:
@@ -168,9 +171,32 @@ class OpenLink:
         param = SESSION_PARAMS.get(self.protocol.recruitment.platform, "")
         params = entry.get("params") if isinstance(entry.get("params"), dict) else {}
         first = params.get(param, "") if param else ""
-        if first and hmac.compare_digest(query.get(param, ""), first):
+        if first and hmac.compare_digest(query.get(param) or "", first):
             return True
         kept = entry.get("cookie_sha256", "")
         if kept and cookie and hmac.compare_digest(_sha256(cookie), kept):
             return True
         return not first and not kept
+
+
+def link_problem(
+    query: dict[str, str | None],
+    id_param: str,
+    params: tuple[str, ...],
+    valid_id: Callable[[str], bool],
+) -> str | None:
+    """What is wrong with the open link's own parameters in ``query`` (one log line, never a
+    value: the ID is personal data), or None. The ID must be there in its form; the study and
+    the platform's other parameters, when there, once each and of ``VALUE_RE``'s form."""
+    for name in (STUDY_PARAM, id_param, *params):
+        if name not in query:
+            if name == id_param:
+                return f"{id_param} missing"
+            continue
+        value = query[name]
+        if value is None:
+            return f"{name} given twice or over-long: the link is refused"
+        ok = valid_id(value) if name == id_param else VALUE_RE.fullmatch(value) is not None
+        if not ok:
+            return f"{name} malformed ({len(value)} characters): the link is refused"
+    return None

@@ -277,7 +277,7 @@ class ClientApp:
         else:
             self._attach(msg.token)
 
-    def _arrive(self, query: dict[str, str], cookie: str = "") -> None:
+    def _arrive(self, query: dict[str, str | None], cookie: str = "") -> None:
         """The open link (``?study=...``): the participant its recruiting ID names, created on
         the first arrival (their page's address then becomes their own link)."""
         arrival = self.app.open_link.arrive(query, cookie)

@@ -92,7 +92,7 @@ class KeyMessage:
     span_ms: float = 0.0  # "stats"
     hidden_ms: float = 0.0  # "stats": how much of ``span_ms`` the page was hidden
     segment: str = ""  # "stats": the span the server named (an episode key, "" between them)
-    query: dict[str, str] = field(default_factory=dict)  # "hello": the page's URL parameters
+    query: dict[str, str | None] = field(default_factory=dict)  # "hello": the URL parameters
     cookie: str = ""  # "hello": the open link's cookie of this browser (open_link.COOKIE), or ""
     device: DeviceReport | None = None  # "device": what the device check measured
 

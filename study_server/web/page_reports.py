@@ -17,21 +17,18 @@ NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 KEY_CODE_RE = re.compile(r"[A-Za-z0-9]{0,32}")
 
 
-def parse_query(raw: object) -> dict[str, str]:
-    """The page's URL parameters (``q`` of its hello): name -> value, names plain words, values
-    strings; over-long ones are dropped, not cut (a cut ID would be someone else's)."""
+def parse_query(raw: object) -> dict[str, str | None]:
+    """The page's URL parameters (``q`` of its hello): name -> value, names plain words. A value
+    that is not a string of at most MAX_PARAM_VALUE characters (over-long, or null: keys.js
+    sends a parameter given twice so) is None, never cut (a cut ID would be someone else's):
+    the open link refuses a parameter of its own that is None (``open_link.OpenLink``)."""
     if not isinstance(raw, dict):
         return {}
-    out: dict[str, str] = {}
+    out: dict[str, str | None] = {}
     for name, value in list(raw.items())[:MAX_PARAMS]:
-        if (
-            isinstance(name, str)
-            and len(name) <= MAX_PARAM_NAME
-            and NAME_RE.fullmatch(name)
-            and isinstance(value, str)
-            and len(value) <= MAX_PARAM_VALUE
-        ):
-            out[name] = value
+        if isinstance(name, str) and len(name) <= MAX_PARAM_NAME and NAME_RE.fullmatch(name):
+            ok = isinstance(value, str) and len(value) <= MAX_PARAM_VALUE
+            out[name] = value if ok else None
     return out
 
 

@@ -80,8 +80,12 @@ def code_text(spec: RecruitmentSpec | None, page: str) -> str:
     text = f"Your {KIND_WORDS[kind]} for {name} is **{code}**."
     url = spec.url(kind)
     if url is not None:
-        back = "You are taken back there in a moment; if not, " if kind == "completion" else ""
-        text += f" {back}[return to {name}]({url}) or enter the code there."
+        # Every sentence starts with a capital (issue 27: "[return to ..." began one in lower case).
+        if kind == "completion":
+            text += f" You are taken back there in a moment; if not, [return to {name}]({url})"
+        else:
+            text += f" [Return to {name}]({url})"
+        text += " or enter the code there."
     else:
         text += f" Please enter it on {name}."
     return text
