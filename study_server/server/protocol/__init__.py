@@ -24,7 +24,8 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
     max_session_s = 14400              # optional: so does a longer whole session
     min_free_mb = 250                  # optional: serve refuses to start with less free space
 
-    [texts]                            # Markdown files, relative to the repository root
+    [texts]                            # Markdown; {max_break}, {max_session}, {practice_episodes},
+                                       # {block_episodes} become this protocol's values (text_slots)
     consent = "web_assets/consent.md"
     instructions = "web_assets/instructions.md"
     debrief = "web_assets/debrief.md"
@@ -124,6 +125,7 @@ from study_server.server.protocol.model import (
     Protocol,
     QualityRules,
     SurveyItem,
+    about_copilot,
     reverse_slots,
     slots,
 )
@@ -137,6 +139,6 @@ __all__ = [
     "MAX_ROLLOUT_STEPS", "MAX_SCALE", "MAX_STEPS", "MAX_TEXT_BYTES", "MAX_VELOCITY_ITERATIONS",
     "NAME_RE", "NAME_RULE", "PROJECT_ROOT", "SHA256_RE", "TEXT_KEYS", "BlockSpec",
     "ConditionSpec", "Limit", "Protocol", "ProtocolError", "QualityRules", "SurveyItem",
-    "allowed_folders", "checks_help", "default_root", "limit_text", "load_protocol",
-    "reverse_slots", "slots", "within",
+    "about_copilot", "allowed_folders", "checks_help", "default_root", "limit_text",
+    "load_protocol", "reverse_slots", "slots", "within",
 ]  # fmt: skip

@@ -52,6 +52,7 @@ from study_server.server.protocol.model import (
     slots,
 )
 from study_server.server.protocol.table import ProtocolError, Table
+from study_server.server.protocol.text_slots import render_text
 from study_server.server.recruitment import parse_recruitment
 
 COUNTERBALANCE = ("abba",)
@@ -131,6 +132,11 @@ def load_protocol(
 
     practice = _block(top.sub("practice"), "practice")
     condition_block = _block(top.sub("condition_block"), "condition")
+    values = {
+        "max_break_s": max_break_s, "max_session_s": max_session_s,
+        "practice_episodes": practice.episodes, "block_episodes": condition_block.episodes,
+    }  # fmt: skip
+    texts = {k: render_text(texts_t, k, v, values) for k, v in texts.items()}
 
     emp_t = top.sub("empowerment")
     empowerment = EmpowermentConfig(
@@ -238,11 +244,9 @@ def _render_survey(protocol: Protocol, survey_t: Table) -> None:
         labels = {c: protocol.labels[i] for i, c in enumerate(order)}
         for reversed_ in (False, True) if protocol.counterbalance_comparison else (False,):
             try:
-                items = protocol.survey_items(labels, reversed_)
+                protocol.survey_items(labels, reversed_)
             except (ValueError, KeyError, IndexError) as e:  # the checks above should prevent it
                 raise survey_t.fail("", f"cannot be rendered with labels {labels}: {e!r}") from None
-            for it in items:
-                check_size(survey_t, it.id, it.text)
 
 
 def _original(t: Table) -> OriginalModes:

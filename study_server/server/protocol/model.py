@@ -52,6 +52,13 @@ class SurveyItem:
     reversed: bool = False
 
 
+def about_copilot(text: str, label: str) -> str:
+    """A per-copilot item as the participant reads it: it names its copilot (issue 27: the two
+    copilots' items read the same). At the end, so that the protocol's wording (the paper's)
+    still opens it: "I had sufficient control over the lander's movement. (copilot A)"."""
+    return f"{text} (copilot {label})"
+
+
 def slots(text: str) -> list[str]:
     """The ``{condition}`` slots of a template, in reading order."""
     return [f for _, f, _, _ in string.Formatter().parse(text) if f]
@@ -166,17 +173,20 @@ class Protocol:
         the direction of their comparison items (``ParticipantRecord.comparison_reversed``).
 
         Per-copilot items are repeated for each copilot in label order with ids
-        ``"<label>.<item id>"`` and ``about=<label>``; comparison items get their ``{condition}``
-        slots filled with labels, so the answer always means the same thing about the conditions
-        whichever label a participant saw. Reversed, a comparison item's two slots are swapped
-        ("copilot {noemp} to copilot {emp}"; same id, ``reversed=True``): its answer a on a
-        scale of k then means what k + 1 - a means as written (``analysis.tables`` maps it).
+        ``"<label>.<item id>"``, ``about=<label>`` and the copilot named in the item itself
+        (``about_copilot``: the two copilots' items read differently); comparison items get
+        their ``{condition}`` slots filled with labels, so the answer always means the same
+        thing about the conditions whichever label a participant saw. Reversed, a comparison
+        item's two slots are swapped ("copilot {noemp} to copilot {emp}"; same id,
+        ``reversed=True``): its answer a on a scale of k then means what k + 1 - a means as
+        written (``analysis.tables`` maps it).
         """
         items: list[SurveyItem] = []
         by_label = sorted(labels.items(), key=lambda kv: self.labels.index(kv[1]))
         for _, label in by_label:
             for it in self.survey_per_copilot:
-                items.append(SurveyItem(f"{label}.{it.id}", it.text, it.scale, label, it.anchors))
+                text = about_copilot(it.text, label)
+                items.append(SurveyItem(f"{label}.{it.id}", text, it.scale, label, it.anchors))
         for it in self.survey_comparison:
             template = reverse_slots(it.text) if comparison_reversed else it.text
             text = template.format(**labels)
