@@ -134,6 +134,10 @@ def test_apply_approves_pays_marks_and_requests_the_return_and_a_second_run_does
         calls = [ln for ln in lines if ln["kind"] == "call"]
         answered = {ln["call"] for ln in lines if ln["kind"] == "answer"}
         assert all(c["call"] in answered for c in calls)  # every call has its answer on disk
+        # Made in the printed order: the mark, the approvals, the return request, the bonus.
+        order = [ln.get("what", ln["kind"]) for ln in lines if ln["kind"] in ("call", "mark")]
+        whats = [w for w in order if w not in ("list_submissions", "get_submission")]
+        assert whats == ["mark", "approve", "approve", "request_return", "bonus_setup", "bonus_pay"]
         pay = next(c for c in calls if c["what"] == "bonus_pay")
         row = pay["rows"][0]
         assert (row["participant"], row["landings"], row["per_landing_cents"]) == (
@@ -145,7 +149,7 @@ def test_apply_approves_pays_marks_and_requests_the_return_and_a_second_run_does
         before = len(posts(server))
         code, out, _ = run(protocol, data, server.url, capsys, apply=True)
         assert code == 0 and len(posts(server)) == before
-        assert "nothing to do" in out and "bonus paid by an earlier run" in out
+        assert "nothing to do" in out and "its bonus was paid by an earlier run" in out
         assert server.paid(S1) == [5 * landings(store, "P001")]
 
 

@@ -32,6 +32,8 @@ from study_server.server.storage import ParticipantStore, read_jsonl
 # Sent with a return request to a participant the device check screened out (free text; the
 # platform builds its message around it).
 SCREENED_OUT_REASON = "Your device did not meet the study's requirements (screened out)"
+# The order steps are printed and made in: marks (local), approvals, then screen-outs and returns.
+STEP_ORDER = {"mark": 0, "approve": 1, "screen_out": 2, "request_return": 2}
 
 
 def norm(status: object) -> str:
@@ -157,6 +159,7 @@ def make_plan(
     for pid, _ in known.values():
         if pid not in seen:
             plan.listed.append((pid, "", "no submission on the platform carries their session"))
+    plan.steps.sort(key=lambda s: STEP_ORDER[s.what])  # stable: submissions' order within
     if spec.bonus is not None:
         for pid, sid in approved:
             _bonus(plan, spec, store, ledger, bonus_payments, pid, sid)
@@ -221,10 +224,11 @@ def _bonus(plan, spec, store, ledger, bonus_payments, pid, sid) -> None:
     events, _ = read_jsonl(store.dir(pid) / "events.jsonl")
     due = spec.bonus.due(events)
     if due["cents"] <= 0:
-        plan.listed.append((pid, sid, f"approved; no bonus due ({due['landings']} landings)"))
+        why = f"no bonus due ({due['landings']} landings in {due['episodes']} episodes)"
+        plan.listed.append((pid, sid, why))
         return
     if sid in ledger.paid:
-        plan.listed.append((pid, sid, "approved; bonus paid by an earlier run"))
+        plan.listed.append((pid, sid, "approved; its bonus was paid by an earlier run"))
         return
     if sid in ledger.pay_unknown:
         why = ledger.pay_unknown[sid]
