@@ -23,6 +23,12 @@ their checkpoints or, in a clone without the checkpoints, from `--manifests` (de
 `original-copilots/` folder beside `--out`), for the trainings' wall time. With `--grid` (the
 sweep's grid file), the page also names the grid's sets of switches that have no simulate run on
 it yet, so a page made while the sweep is still going says what it waits for.
+
+Below the contrasts, how strong each evaluation contrast is (its paired t p-value, that p
+adjusted by Holm over the page's family of evaluation contrasts, the exact sign-flip p-value and
+the effect detectable with 80 % power: `study_server.analysis.paired_tests`), and what the page
+does not test: every switch on in no arm, and the differences from the original that are not
+switches (`original_vs_fixed_scope.py`, made from the page's own arms).
 """
 
 from __future__ import annotations
@@ -32,7 +38,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from original_vs_fixed_scope import not_tested, varied
 
+from study_server.analysis.paired_tests import (
+    detectable_effect,
+    holm,
+    sign_flip_floor,
+    sign_flip_p,
+)
 from study_server.analysis.simulation import (
     SimulationRow,
     SimulationRun,
@@ -42,7 +55,7 @@ from study_server.analysis.simulation import (
     row_manifest,
     run_path,
 )
-from study_server.analysis.stats import PairedInterval, paired_interval
+from study_server.analysis.stats import PairedInterval, fmt_p, paired_interval, paired_ttest
 from study_server.copilot.sweep_grid import GridError, load_grid
 from study_server.original_modes import ROLLOUTS, OriginalModes
 from study_server.paper import SIMULATION
@@ -171,8 +184,17 @@ def _check_shared_noemp(arms: list[Arm], seeds: list[int]) -> None:
                 )
 
 
-def pilot_section(pilot: str, arms: list[Arm]) -> tuple[str, dict[str, PairedInterval]]:
-    """The pilot's tables, and its contrasts' evaluation intervals by name (for the summary)."""
+@dataclass(frozen=True)
+class Tested:
+    """One contrast's evaluation differences, per seed, and their interval."""
+
+    interval: PairedInterval
+    differences: np.ndarray
+
+
+def pilot_section(pilot: str, arms: list[Arm]) -> tuple[str, dict[str, Tested]]:
+    """The pilot's tables, and its contrasts' evaluation differences by name (for the summary
+    and the tests)."""
     arms = sorted(arms, key=Arm.order)
     seeds = sorted(arms[0].rows["emp"])
     for arm in arms[1:]:
@@ -206,7 +228,7 @@ def pilot_section(pilot: str, arms: list[Arm]) -> tuple[str, dict[str, PairedInt
         "| contrast | evaluation | training, as counted | training, true landings |",
         "|---|---|---|---|",
     ]
-    found: dict[str, PairedInterval] = {}
+    found: dict[str, Tested] = {}
     for c in CONTRASTS:
         if c.a[0] not in by_modes or c.b[0] not in by_modes:
             continue
@@ -217,7 +239,7 @@ def pilot_section(pilot: str, arms: list[Arm]) -> tuple[str, dict[str, PairedInt
             iv = paired_interval(a, b, LEVEL)
             cells.append(_interval(iv))
             if measure == "eval":
-                found[c.name] = iv
+                found[c.name] = Tested(iv, a - b)
         lines.append(f"| {c.name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n", found
 
@@ -251,28 +273,72 @@ def scale(arms: list[Arm], manifests: Path) -> str:
     )
 
 
-def conclusion(found: dict[str, dict[str, PairedInterval]]) -> str:
-    """One sentence per pilot from its contrasts' evaluation intervals (those it has)."""
+def conclusion(found: dict[str, dict[str, Tested]], adjusted: dict[tuple, float | None]) -> str:
+    """One sentence per pilot from its contrasts' evaluation intervals (those it has), each with
+    its Holm-adjusted p (``adjusted``, by (pilot, contrast name))."""
     out = []
-    for pilot, ivs in found.items():
+    for pilot, tested in found.items():
         parts = [
-            f"{c.summary} {_interval(ivs[c.name])}{_zero(ivs[c.name])}"
+            f"{c.summary} {_interval(tested[c.name].interval)}"
+            f"{_zero(tested[c.name].interval, adjusted.get((pilot, c.name)))}"
             for c in CONTRASTS
-            if c.summary and c.name in ivs
+            if c.summary and c.name in tested
         ]
         if parts:
+            effect = tested.get(ORIGINAL_EFFECT.name)
             out.append(
                 f"- {pilot.capitalize()}, evaluation success, points: " + "; ".join(parts) + "."
-                + _against_paper(pilot, ivs.get(ORIGINAL_EFFECT.name))
+                + _against_paper(pilot, effect and effect.interval)
             )  # fmt: skip
     return "\n".join(out) + "\n"
 
 
-def _zero(iv: PairedInterval) -> str:
-    """Whether the interval holds 0 ("" where there is no interval)."""
+def _zero(iv: PairedInterval, holm_p: float | None = None) -> str:
+    """Whether the interval holds 0, and the Holm-adjusted p ("" where there is no interval)."""
     if iv.low is None:
         return ""
-    return " (interval excludes 0)" if iv.low > 0 or iv.high < 0 else " (includes 0)"
+    where = "interval excludes 0" if iv.low > 0 or iv.high < 0 else "includes 0"
+    return f" ({where}" + ("" if holm_p is None else f"; Holm-adjusted p {fmt_p(holm_p)}") + ")"
+
+
+def tests_section(found: dict[str, dict[str, Tested]]) -> tuple[str, dict[tuple, float | None]]:
+    """The table of how strong each evaluation contrast is, and the Holm-adjusted p-values by
+    (pilot, contrast name): the family is every evaluation contrast on the page."""
+    keys = [(pilot, name) for pilot, tested in found.items() for name in tested]
+    t_tests = {}
+    for pilot, name in keys:
+        d = found[pilot][name].differences
+        t_tests[pilot, name] = paired_ttest(d, np.zeros_like(d))
+    adjusted = dict(zip(keys, holm([t_tests[k].p for k in keys]), strict=True))
+    rows = []
+    for pilot, name in keys:
+        tested, t = found[pilot][name], t_tests[pilot, name]
+        d = tested.differences
+        mde = detectable_effect(d.size, t.sd_diff)
+        rows.append(
+            f"| {pilot.capitalize()} | {name} | {d.size} | {_interval(tested.interval)} "
+            f"| {'n/a' if t.sd_diff is None else f'{t.sd_diff:.1f}'} | {fmt_p(t.p)} "
+            f"| {fmt_p(adjusted[pilot, name])} | {fmt_p(sign_flip_p(d))} "
+            f"| {'n/a' if mde is None else f'{mde:.1f}'} |"
+        )
+    sizes = sorted({found[p][n].differences.size for p, n in keys})
+    floors = ", ".join(f"{sign_flip_floor(n):.3f} at {n} seeds" for n in sizes)
+    text = (
+        "## How strong each evaluation contrast is\n\n"
+        f"The family: the {len(keys)} evaluation contrasts on this page. p: the two-sided paired "
+        "t-test of the per-seed differences (the intervals' test); Holm: that p adjusted over "
+        "the family (Holm's step-down, which keeps the chance of any false positive among them "
+        "at 5 %); sign-flip: the exact two-sided p over the 2^n sign patterns of the per-seed "
+        "differences, which needs no normality but cannot go below 2 / 2^n whatever the data "
+        f"({floors}); detectable: the true difference a paired t-test at 5 % detects with 80 % "
+        "power at this many seeds and this contrast's sd of differences (noncentral t). An "
+        "interval that holds 0 and a detectable effect larger than the difference looked for "
+        "say that the contrast is not resolved, not that it is 0.\n\n"
+        "| pilot | contrast | seeds | mean (95 % interval) | sd of differences | p | Holm p "
+        "| sign-flip p | detectable at 80 % |\n"
+        "|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
+    )
+    return text, adjusted
 
 
 def _against_paper(pilot: str, iv: PairedInterval | None) -> str:
@@ -331,6 +397,14 @@ def page(csvs: list[Path], out: Path, manifests: Path, grid: Path | None = None)
         text, found[pilot] = pilot_section(pilot, by_pilot[pilot])
         sections.append(text)
     arms = [a for group in by_pilot.values() for a in group]
+    tests, adjusted = tests_section(found)
+    modes = {pilot: [a.modes for a in group] for pilot, group in by_pilot.items()}
+    selected = {
+        pilot: [row_manifest(r, manifests) for a in group if a.modes.is_clean
+                for by_seed in a.rows.values() for r in by_seed.values()]
+        for pilot, group in by_pilot.items()
+    }  # fmt: skip
+    untested = not_tested(modes, selected, [a.run.full_pilot for a in arms])
     where = str(shown(out))
     command = (
         f"python analysis/original_vs_fixed.py --out {where}"
@@ -341,19 +415,18 @@ def page(csvs: list[Path], out: Path, manifests: Path, grid: Path | None = None)
     )
     return (
         "# The original code versus the fix\n\n"
-        "Each of the original code's behaviours (github.com/yuqingd/ave; `OriginalModes`, "
-        "`docs/paper.md` \"What the original code did differently\") switched back on alone, "
-        "copilots paired on seed with the clean ones. Evaluation: frozen episodes with the run's "
+        "The original code's behaviours (github.com/yuqingd/ave; `OriginalModes`, "
+        "`docs/paper.md` \"What the original code did differently\") switched back on in "
+        "copilot training. " + varied(modes) + " Evaluation: frozen episodes with the run's "
         "switches (a success there is a true landing). Training: the emp copilots' last 100 "
         "training episodes, success as the original counted it beside the true landings. "
-        "The switches that act on a pilot alone (terminal timeouts, the action history kept "
-        "across episodes, the full pilot's epsilon) are measured in "
-        "[original-alone.md](original-alone.md), and the original's own full pilots, one per "
-        "seed, in [original-full-pilots.md](original-full-pilots.md).\n\n"
+        "Pilots alone under the switches that can act on one: "
+        "[original-alone.md](original-alone.md); the original's own full pilots, one per "
+        "seed: [original-full-pilots.md](original-full-pilots.md).\n\n"
         "Scale: " + scale(arms, manifests) + "\n"
         + ("" if grid is None else still_to_run(by_pilot, grid))
-        + "## Summary\n\n" + conclusion(found) + "\n"
-        + "\n".join(sections)
+        + "## Summary\n\n" + conclusion(found, adjusted) + "\n"
+        + "\n".join(sections) + "\n" + tests + "\n" + untested
         + f"\nMade by `{command}`.\n"
     )  # fmt: skip
 

@@ -3,7 +3,8 @@
 Issue 14 asks how much of the paper's Table 2 each behaviour of the original code (Du et al.,
 NeurIPS 2020, github.com/yuqingd/ave) carries. Each field below brings one of them back; the
 defaults are this project's clean behaviour, so ``OriginalModes()`` changes nothing and every
-result made before the switches existed is reproduced bit for bit. ``docs/paper.md`` ("What the
+result made before the switches existed is reproduced bit for bit (on the same kind of CPU:
+``copilot/dqn.py``). ``docs/paper.md`` ("What the
 original code did differently") has the line-by-line reading each field cites, as
 ``ave:PATH:LINE`` relative to ``empowerment_lander/`` at commit ``bae5961``.
 

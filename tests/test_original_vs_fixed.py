@@ -102,14 +102,59 @@ def test_contrasts_are_the_paired_differences_of_their_arms(tmp_path):
     assert arm[6] == "+4.0 (every seed)"
     # The paper's Noisy effect (+22.2) lies far above this data's (about +3 +- 2 per seed).
     assert "+22.2 (30.7 - 8.5, each the best copilot of its selection), outside" in page
-    # No double-query run given: its contrasts are left out, not shown empty.
-    assert "double query" not in page
+    # No double-query run given: its contrasts are left out, not shown empty, and the page names
+    # the switch among those on in no copilot training.
+    assert "the double query alone" not in page and "q2" not in page
+    untested = page.partition("## What this does not test")[2]
+    assert "- the pilot's double query (`pilot_queries_per_step = 2`)." in untested
+    assert "Noisy: `rollouts`, one at a time." in page
+    _check_tests_table(page, data, noemp)
     assert "24 copilots trained" in page  # 6 shared no-emp + 3 x 6 emp
     assert "Trained at commit abcdef123456.\n" in page  # the manifests' code_version
     assert re.search(r"Made by `python analysis/original_vs_fixed.py --out \S+ ", page)
     # The page is a function of its inputs: a second run writes the same bytes.
     first = out.read_bytes()
     assert _script(tmp_path, paths)[0].returncode == 0 and out.read_bytes() == first
+
+
+def _check_tests_table(page, data, noemp):
+    """The table of how strong each contrast is, against scipy and Holm's rule written out."""
+    diffs = {
+        "the original's emp effect: in-place rollouts' emp - no emp":
+            data["in_place_original"][0] - noemp,
+        "the bonus on a clean game: shadow emp - no emp": data["shadow"][0] - noemp,
+        "the perturbed game: in-place emp - shadow emp":
+            data["in_place_original"][0] - data["shadow"][0],
+        "of it, the stale contact flags: in-place emp - in-place, flags restored, emp":
+            data["in_place_original"][0] - data["in_place_contacts_restored"][0],
+        "of it, the rest: in-place, flags restored, emp - shadow emp":
+            data["in_place_contacts_restored"][0] - data["shadow"][0],
+    }  # fmt: skip
+    table = {
+        cells[1]: cells
+        for line in page.splitlines()
+        if line.startswith("| Noisy | ") and (cells := line.strip("| ").split(" | "))
+    }
+    assert set(table) == set(diffs) and "The family: the 5 evaluation contrasts" in page
+    p = {name: stats.ttest_1samp(d, 0.0).pvalue for name, d in diffs.items()}
+    order = sorted(p, key=p.get)
+    holm, running = {}, 0.0
+    for rank, name in enumerate(order):
+        running = max(running, min(1.0, (len(order) - rank) * p[name]))
+        holm[name] = running
+    for name, d in diffs.items():
+        _, _, n, interval, sd, p_t, p_holm, p_flip, mde = table[name]
+        assert (n, interval, sd) == ("6", _interval(d), f"{d.std(ddof=1):.1f}")
+        assert (p_t, p_holm) == (f"{p[name]:.4f}", f"{holm[name]:.4f}")
+        flip = stats.permutation_test((d,), np.mean, permutation_type="samples",
+                                      n_resamples=np.inf).pvalue  # fmt: skip
+        assert p_flip == f"{flip:.4f}"
+        # 80 % power at the printed effect, to its rounding.
+        crit = stats.t.ppf(0.975, 5)
+        power = [stats.nct.sf(crit, 5, x * np.sqrt(6) / d.std(ddof=1))
+                 for x in (float(mde) - 0.05, float(mde) + 0.05)]  # fmt: skip
+        assert power[0] < 0.8 < power[1]
+    assert "0.031 at 6 seeds" in page
 
 
 def test_different_noemp_copilots_across_rollout_modes_are_refused(tmp_path):

@@ -128,9 +128,12 @@ class SimulateConfig:
     """The original code's behaviours, in the copilots' training and in every evaluation
     (issue 14's ablation; default: none). The no-emp copilots do not depend on the rollouts."""
     metric: Literal["per-pilot", "paper"] = "per-pilot"
-    """per-pilot: each pilot with the copilots trained with it. paper: also Table 2's selection
-    beside it, every pilot evaluated with every pilot's copilots and, emp only, over --c-emps,
-    the best per evaluation pilot (the selection named in the output)."""
+    """per-pilot: each pilot with the copilots trained with it. paper: also a reading of Table
+    2's selection beside it, every pilot evaluated with every pilot's copilots and, emp only,
+    over --c-emps, the best per evaluation pilot on the mean over seeds (the selection named in
+    the output). Not the paper's: only --pilots train copilots (the original: noop, laggy,
+    noisy, sensor), emp picks among more candidates than no emp, no per-seed reading, one full
+    pilot for both columns (docs/paper.md, item 10)."""
     c_emps: tuple[float, ...] = ()
     """--metric paper: the emp copilots' c_emp sweep (default: --c-emp alone; --c-emp is always
     in it and is the per-pilot table's)."""

@@ -483,7 +483,8 @@ class SweepConfig:
     "local" to start one here with --workers CPUs); needs the study-server[cluster] extra and
     this code (same commit) on every node."""
     retrain: bool = False
-    """Train again even the trainings that are finished (they come out bit-identical)."""
+    """Train again even the trainings that are finished (they come out bit-identical on the same
+    kind of CPU)."""
 
     def trainings(self) -> list[Training]:
         try:
