@@ -2,7 +2,7 @@
 playwright) against the real in-process server: an arrival from the recruiting platform creates
 P001 and the page's address becomes their own link; the same ID again resumes them; a link
 without the ID says so; the device check passes at 1280 x 720 and screens out (with the
-platform's code) under a protocol asking for a bigger window; the completion redirect comes
+platform's code) a participant without a keyboard; the completion redirect comes
 after the session's last record. The recruiting ID never reaches events.jsonl or an export.
 
 ``STUDY_SCREENSHOTS=1`` also writes the device check's pages to docs/screenshots/
@@ -137,18 +137,18 @@ def test_device_check_passes_at_1280x720_then_consent(page, tmp_path):
     assert phases == ["device_check", "consent"]
 
 
-def test_device_check_screens_out_a_small_window_with_the_platform_code(page, tmp_path):
-    protocol = protocol_with(tmp_path, RECRUITMENT + DEVICE.format(w=1600, h=1000))
+def test_device_check_screens_out_without_a_keyboard_with_the_platform_code(page, tmp_path):
+    protocol = protocol_with(tmp_path, RECRUITMENT + DEVICE.format(w=1024, h=640))
     data = tmp_path / "participants"
     store = ParticipantStore(data)
     with running_app(protocol, data) as app:
         page.goto(study_link(app, PROLIFIC_PID=PID))
-        modal_text(page)
-        time.sleep(0.5)
-        page.keyboard.press("KeyK")
+        page.get_by_text("press any key").first.wait_for(timeout=60_000)
+        click(page, "I have no keyboard")
+        click(page, "Yes, I have no keyboard")
         page.get_by_text("SCREEN01").first.wait_for(timeout=60_000)
         text = modal_text(page)
-        assert "does not meet" in text and "I agree" not in text
+        assert "it needs a physical keyboard" in text and "I agree" not in text
         link = page.get_by_role("link", name="return to Prolific")
         assert link.get_attribute("href") == f"{DONE_URL}?cc=SCREEN01"
         wait_for(lambda: store.status("P001") == "screened_out", 20, "screened out recorded")
@@ -156,13 +156,14 @@ def test_device_check_screens_out_a_small_window_with_the_platform_code(page, tm
         page.get_by_text("SCREEN01").first.wait_for(timeout=60_000)
     events = read_events(store.dir("P001"))
     check = next(e for e in events if e["type"] == "device_check")
-    assert not check["passed"] and check["reasons"] == ["viewport 1280x720, smaller than 1600x1000"]
+    assert not check["passed"] and check["reasons"] == ["no physical keyboard (no key press)"]
     assert [e["phase"] for e in events if e["type"] == "phase"] == ["device_check", "screened_out"]
 
 
 def test_screenshots_of_the_device_check(new_page, tmp_path, screenshot):
-    """The check page asking for a key press, then the screen-out page with its code, at the
-    other screenshots' 1280 x 800 under a protocol asking for a bigger window."""
+    """The check page asking for a key press, the page asking for a bigger window under a
+    protocol asking for one, the confirmation "I have no keyboard" asks for, then the
+    screen-out page with its code, at the other screenshots' 1280 x 800."""
     protocol = protocol_with(tmp_path, RECRUITMENT + DEVICE.format(w=1600, h=1000))
     data = tmp_path / "participants"
     page = new_page(1280, 800)
@@ -171,9 +172,16 @@ def test_screenshots_of_the_device_check(new_page, tmp_path, screenshot):
         page.get_by_text("press any key").first.wait_for(timeout=60_000)  # not "Connecting..."
         assert "Connecting" not in modal_text(page)
         screenshot(page, "00_device_check")
+        time.sleep(0.5)
         page.keyboard.press("Space")
+        page.get_by_text("window is too small").first.wait_for(timeout=60_000)
+        screenshot(page, "00_device_check_window_too_small")
+        click(page, "I have no keyboard")
+        page.get_by_text("Are you sure you have none?").first.wait_for(timeout=30_000)
+        screenshot(page, "00_device_check_no_keyboard")
+        click(page, "Yes, I have no keyboard")
         page.get_by_text("SCREEN01").first.wait_for(timeout=60_000)
-        assert "does not meet" in modal_text(page)
+        assert "it needs a physical keyboard" in modal_text(page)
         page.get_by_role("link", name="return to Prolific").wait_for()
         screenshot(page, "00_screened_out")
     assert ParticipantStore(data).status("P001") == "screened_out"

@@ -15,6 +15,7 @@ MAX_PARAM_VALUE = 128
 MAX_UA = 300
 NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 KEY_CODE_RE = re.compile(r"[A-Za-z0-9]{0,32}")
+REPORT_STAGES = ("start", "done")  # DeviceReport.stage
 
 
 def parse_query(raw: object) -> dict[str, str | None]:
@@ -37,8 +38,10 @@ def parse_device_report(data: dict) -> DeviceReport | None:
     frames, span = data.get("frames"), data.get("ms")
     width, height = data.get("width"), data.get("height")
     touch, key = data.get("touch", 0), data.get("key", "")
+    stage = data.get("stage", "done")
     if not (
-        _int(frames, 0, 10**6)
+        stage in REPORT_STAGES
+        and _int(frames, 0, 10**6)
         and _int(width, 0, MAX_VIEWPORT_PX)
         and _int(height, 0, MAX_VIEWPORT_PX)
         and _int(touch, 0, 1000)
@@ -63,6 +66,7 @@ def parse_device_report(data: dict) -> DeviceReport | None:
         ua=ua[:MAX_UA] if isinstance(ua, str) else "",
         touch_points=touch,
         coarse_pointer=data.get("coarse", False),
+        stage=stage,
     )
 
 

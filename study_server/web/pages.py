@@ -26,10 +26,9 @@ from study_server.server.protocol import SurveyItem
 from study_server.server.session import (
     ABANDONED_TEXT,
     RECORDING_FAILED_TEXT,
-    SCREENED_OUT_TEXT,
     WITHDRAWN_TEXT,
 )
-from study_server.web.device_check import CHECK_TEXT
+from study_server.web.device_pages import DevicePages, screened_out_text
 from study_server.web.keys import run_js
 from study_server.web.recruit import arrival_page
 
@@ -174,6 +173,7 @@ class Pages:
         # The recruiting platform's code for a terminal page ("done", "withdrawn", ...), as
         # Markdown ("" = none): set by the app from the protocol's [recruitment] table.
         self.code_text: Callable[[str], str] = lambda page: ""
+        self.device = DevicePages(self)  # the device check's pages
 
     # ---- plumbing ----
     def _clear(self) -> None:
@@ -257,7 +257,7 @@ class Pages:
         self._notice("abandoned", "Session ended", ABANDONED_TEXT)
 
     def show_screened_out(self) -> None:
-        self._notice("screened_out", "Thank you", SCREENED_OUT_TEXT)
+        self._notice("screened_out", "Thank you", screened_out_text(self.device.verdict))
 
     def show_arrival(self, kind: str, id_param: str = "") -> None:
         """The open link could not take this browser in (``open_link.Arrival.kind``)."""
@@ -330,10 +330,13 @@ class Pages:
         self.client.flush()
 
     def _build_device_check(self, view: Any) -> None:
-        self._open("device_check", "Checking your computer")
-        self._md(CHECK_TEXT)
-        self._button("I have no keyboard", self.controller.no_keyboard, color=None)
-        self.controller.start_device_check()
+        self.device.check()
+
+    def _build_screened_out(self, view: Any) -> None:
+        self._open("screened_out", "Thank you")
+        self._md(screened_out_text(self.device.verdict))  # why, when this page's check decided
+        if code := self.code_text("screened_out"):
+            self._md(code)
 
     def _build_consent(self, view: Any) -> None:
         self._open("consent", "Consent")
