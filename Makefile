@@ -1,9 +1,10 @@
-# Two entry points (see README): `make serve` and `make test`. Both create or refresh .venv/ first.
+# Entry points (see README): `make serve`, `make test` (the whole suite, what .ci/run runs) and
+# `make test-fast` (all but the browser and slow tiers). Each creates or refreshes .venv/ first.
 VENV  := .venv
 PY    := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: serve test lint bench screenshots clean-venv
+.PHONY: serve test test-fast lint bench screenshots clean-venv
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -15,12 +16,20 @@ $(STAMP): pyproject.toml constraints.txt
 serve: $(STAMP)
 	$(VENV)/bin/study-server serve
 
+# The whole suite: the fast tier, the real-browser tests (`browser`) and the trainings and
+# subprocess studies (`slow`).
 test: $(STAMP)
 	bash scripts/ensure-chromium.sh
 	bash scripts/ensure-nginx.sh
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/pytest
+
+# Everything not marked `browser` or `slow`: a few minutes, for while you work.
+test-fast: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/pytest -m "not browser and not slow"
 
 bench: $(STAMP)
 	$(VENV)/bin/study-server bench

@@ -1,5 +1,6 @@
-"""Fixtures shared by the real-browser tests (tests/test_web.py, tests/test_browser.py), and the
-``screenshot`` of the tests that write docs/screenshots/ (``make screenshots``)."""
+"""The tests' fixtures: the real browser and its pages, the ``screenshot`` of the tests that write
+docs/screenshots/ (``make screenshots``), and a small played study. What the tests share that is
+not a fixture is in helpers.py."""
 
 from __future__ import annotations
 
@@ -8,9 +9,16 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+from helpers import full_pilot, shipped_smoke
 
 from study_server.bench.browser import chromium_missing, launch
+from study_server.copilot.full_pilot import make_pilot
+from study_server.server.bot import drive
+from study_server.server.game_loop import AcceleratedClock, PilotKeys
+from study_server.server.registry import SessionRegistry
+from study_server.server.storage import ParticipantStore
 
 
 def pytest_sessionstart(session):
@@ -105,3 +113,25 @@ def screenshot(tmp_path):
         return path
 
     return save
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    """One small study shared by a module's tests (copy it with ``helpers.copy_of`` before
+    damaging it): P001 and P002 played to the end by noop bots, P003 created and never opened;
+    (the data folder, {participant id: token})."""
+    tmp = tmp_path_factory.mktemp("study")
+    protocol = shipped_smoke()
+    store = ParticipantStore(tmp / "participants")
+    registry = SessionRegistry(store, protocol, clock_factory=AcceleratedClock)
+    tokens = {}
+    try:
+        for _ in range(2):
+            record, token = store.create(protocol)
+            keys = PilotKeys(make_pilot("noop", full_pilot(tmp), seed=0))
+            drive(registry.get(token, keys=keys), np.random.default_rng(0), timeout_s=120)
+            tokens[record.id] = token
+    finally:
+        registry.close_all()
+    record, tokens["P003"] = store.create(protocol)
+    return store.root, tokens

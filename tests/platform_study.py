@@ -48,7 +48,7 @@ def submission_id(i: int) -> str:
 
 def make_study(tmp: Path) -> tuple[Path, Path]:
     """(protocol path, data folder) of the finished smoke study under ``tmp``."""
-    from test_session import full_pilot, smoke_protocol
+    from helpers import full_pilot, smoke_protocol
 
     path = smoke_protocol(tmp, **{PRACTICE[0]: PRACTICE[1]})
     path.write_text(path.read_text(encoding="utf-8") + RECRUITMENT, encoding="utf-8")

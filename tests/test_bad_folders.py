@@ -10,16 +10,12 @@ then damaged the way a careless hand or a bad copy would.
 from __future__ import annotations
 
 import hashlib
-import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
-from test_session import full_pilot
+from helpers import copy_of, full_pilot, running_app, shipped_smoke, wait_for
 
-from study_server.bench.browser import running_app, smoke_protocol, wait_for
 from study_server.copilot.full_pilot import make_pilot
-from study_server.server.bot import drive
 from study_server.server.commands import (
     ExportConfig,
     ParticipantList,
@@ -33,7 +29,6 @@ from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase
 from study_server.server.storage import (
     EventLogMissing,
-    ParticipantStore,
     ParticipantWithdrawn,
     choose_order,
 )
@@ -51,32 +46,6 @@ BAD_RECORDS = {
     "token not hex": lambda b: b.replace(b'"token_sha256": "', b'"token_sha256": "\xc3\xa9'),
     "order a string": lambda b: b.replace(b'"order": [', b'"order": "emp", "x": ['),
 }
-
-
-@pytest.fixture(scope="module")
-def study(tmp_path_factory):
-    """P001 and P002 played to the end, P003 created and never opened; their tokens."""
-    tmp = tmp_path_factory.mktemp("study")
-    protocol = smoke_protocol()
-    store = ParticipantStore(tmp / "participants")
-    registry = SessionRegistry(store, protocol, clock_factory=AcceleratedClock)
-    tokens = {}
-    try:
-        for _ in range(2):
-            record, token = store.create(protocol)
-            keys = PilotKeys(make_pilot("noop", full_pilot(tmp), seed=0))
-            drive(registry.get(token, keys=keys), np.random.default_rng(0), timeout_s=120)
-            tokens[record.id] = token
-    finally:
-        registry.close_all()
-    record, tokens["P003"] = store.create(protocol)
-    return store.root, tokens
-
-
-def copy_of(study, tmp_path) -> ParticipantStore:
-    root, _ = study
-    shutil.copytree(root, tmp_path / "participants")
-    return ParticipantStore(tmp_path / "participants")
 
 
 def hashes(pdir: Path) -> dict[str, str]:
@@ -109,7 +78,7 @@ def test_a_damaged_record_is_reported_and_left_out_everywhere_else(study, tmp_pa
     assert "6 episodes" in out
 
     # participant new: balanced over the participants that can be read (P001 is unknown).
-    protocol = smoke_protocol()
+    protocol = shipped_smoke()
     others = [(store.load(p).order, store.status(p)) for p in ("P002", "P003")]
     ParticipantNew(data=store.root, protocol=SMOKE, base_url="http://lab").run()
     out, err = capsys.readouterr()
@@ -139,7 +108,7 @@ def test_the_registry_serves_everyone_else_when_a_record_is_garbage(study, tmp_p
     store = copy_of(study, tmp_path)
     _, tokens = study
     (store.dir("P001") / "participant.json").write_bytes(b"{ not json")
-    registry = SessionRegistry(store, smoke_protocol(), clock_factory=AcceleratedClock)
+    registry = SessionRegistry(store, shipped_smoke(), clock_factory=AcceleratedClock)
     try:
         assert registry.get(tokens["P001"]) is None  # unknown: the record holding it is gone
         assert registry.get(tokens["P002"]).view().phase == Phase.DONE
@@ -162,7 +131,7 @@ def test_a_lost_event_log_refuses_the_participant_and_overwrites_nothing(
     else:
         log.write_bytes(b"")
     before = hashes(pdir)
-    registry = SessionRegistry(store, smoke_protocol(), clock_factory=AcceleratedClock)
+    registry = SessionRegistry(store, shipped_smoke(), clock_factory=AcceleratedClock)
     try:
         with pytest.raises(EventLogMissing) as e:
             registry.get(
@@ -185,7 +154,7 @@ def test_a_lost_event_log_refuses_the_participant_and_overwrites_nothing(
 
     # A participant whose log went missing before anything was recorded starts as usual.
     (store.dir("P003") / "events.jsonl").unlink()
-    registry = SessionRegistry(store, smoke_protocol(), clock_factory=AcceleratedClock)
+    registry = SessionRegistry(store, shipped_smoke(), clock_factory=AcceleratedClock)
     try:
         assert registry.get(tokens["P003"]).view().phase == Phase.CONSENT
     finally:
@@ -193,7 +162,7 @@ def test_a_lost_event_log_refuses_the_participant_and_overwrites_nothing(
 
     # The experimenter decides: the restored log serves the participant again ...
     log.write_bytes(saved)
-    registry = SessionRegistry(store, smoke_protocol(), clock_factory=AcceleratedClock)
+    registry = SessionRegistry(store, shipped_smoke(), clock_factory=AcceleratedClock)
     try:
         assert registry.get(tokens["P001"]).view().phase == Phase.DONE
     finally:
@@ -202,7 +171,7 @@ def test_a_lost_event_log_refuses_the_participant_and_overwrites_nothing(
     # ... or withdrawing them (here with their data deleted) ends it for good.
     log.unlink()
     store.withdraw("P001", reason="log lost", delete_data=True, wait_s=5)
-    registry = SessionRegistry(store, smoke_protocol(), clock_factory=AcceleratedClock)
+    registry = SessionRegistry(store, shipped_smoke(), clock_factory=AcceleratedClock)
     with pytest.raises(ParticipantWithdrawn):
         registry.get(tokens["P001"])
     assert store.problems() == []
@@ -221,7 +190,7 @@ def test_every_link_works_while_one_folder_is_broken(study, tmp_path, page):
     whose folder cannot be resumed) is told so."""
     store = copy_of(study, tmp_path)
     _, tokens = study
-    protocol = smoke_protocol()
+    protocol = shipped_smoke()
     record, token4 = store.create(protocol)
     (store.dir("P001") / "participant.json").write_bytes(b"\x00garbage")
     (store.dir("P002") / "events.jsonl").unlink()

@@ -13,8 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from test_resume import wait_event
-from test_session import REPO, full_pilot, smoke_protocol
+from helpers import REPO, full_pilot, smoke_protocol, wait_event
 
 from study_server.server.bot import BotConfig
 from study_server.server.commands import export_rows
@@ -121,6 +120,7 @@ def test_the_analysis_names_the_code_that_ran_the_sessions(bots):
         assert p.session_code_versions == (code_version(),)
 
 
+@pytest.mark.slow
 def test_a_killed_bot_is_picked_up_by_the_next_run(tmp_path):
     """SIGKILL mid-episode leaves the bot's participant playing; the same command run again goes
     on with that participant (the cut-off episode replayed) to the end instead of creating a new

@@ -13,14 +13,8 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import answer_group, click, open_session, running_app, shipped_smoke, wait_for
 
-from study_server.bench.browser import (
-    click,
-    open_session,
-    running_app,
-    smoke_protocol,
-    wait_for,
-)
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore, SessionLock
 
@@ -32,7 +26,7 @@ ARTIFACTS = REPO / "tests" / "artifacts"
 
 @pytest.fixture(scope="module")
 def protocol():
-    return smoke_protocol()
+    return shipped_smoke()
 
 
 class FrameLog:
@@ -64,11 +58,6 @@ def play_episode(page, session, keys_down=(), hold_s=0.0, taps=()):
     for k in keys_down:
         page.keyboard.up(k)
     wait_for(lambda: len(session.outcomes()) > played, 60, "the episode to end")
-
-
-def answer_group(page, index, value):
-    """Click ``value`` in the ``index``-th survey item's 1..7 button group."""
-    page.get_by_role("button", name=str(value), exact=True).nth(index).click()
 
 
 def test_full_session_through_the_browser(protocol, page, tmp_path):

@@ -16,15 +16,9 @@ import dataclasses
 import time
 
 import pytest
+from helpers import click, open_session, running_app, shipped_smoke, wait_for
 
 from study_server.analysis.load import episodes_from_events
-from study_server.bench.browser import (
-    click,
-    open_session,
-    running_app,
-    smoke_protocol,
-    wait_for,
-)
 from study_server.server.commands import export_rows
 from study_server.server.recorder import read_events
 from study_server.server.session import ABANDONED_TEXT
@@ -67,7 +61,7 @@ def shaped(protocol, practice=None, block=None, **fields):
 
 @pytest.fixture(scope="module")
 def protocol():
-    return smoke_protocol()
+    return shipped_smoke()
 
 
 def events_of(pdir, kind):

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from helpers import cli
 
 from study_server.analysis.replay import ReplayConfig
 from study_server.server.protocol import load_protocol
@@ -19,16 +19,6 @@ REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"
 
 
-def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "study_server.cli", *args],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-        timeout=120,
-    )
-
-
 def one_line_error(res: subprocess.CompletedProcess) -> str:
     assert res.returncode == 1, (res.returncode, res.stdout, res.stderr)
     assert "Traceback" not in res.stderr and res.stderr.count("\n") == 1, res.stderr
@@ -36,6 +26,7 @@ def one_line_error(res: subprocess.CompletedProcess) -> str:
     return res.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("old", "new", "problem"),
     [
@@ -60,6 +51,7 @@ def test_bot_serve_and_new_print_the_same_line_for_a_bad_protocol(tmp_path, old,
     assert not data.exists() or ParticipantStore(data).list() == []
 
 
+@pytest.mark.slow
 def test_replay_takes_participant_ids_not_paths(tmp_path):
     # A complete participant folder outside the data folder: replay must not read it.
     elsewhere = ParticipantStore(tmp_path / "outside")
@@ -74,6 +66,7 @@ def test_replay_takes_participant_ids_not_paths(tmp_path):
     assert ReplayConfig(record.id, data=tmp_path / "outside", list=True).run() == 0
 
 
+@pytest.mark.slow
 def test_help_names_the_command_not_the_path_it_was_started_from(tmp_path):
     res = cli("sweep", "--help", cwd=tmp_path)
     assert res.returncode == 0, res.stderr

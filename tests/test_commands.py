@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_cli_errors import cli as run_cli
+from helpers import cli as run_cli
 
 from study_server.server.commands import (
     EXPORT_COLUMNS,

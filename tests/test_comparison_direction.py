@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 
 import pytest
+from helpers import drive_to
 
 from study_server.analysis.report import AnalyzeConfig, analyze
 from study_server.copilot.full_pilot import make_pilot
@@ -26,22 +27,6 @@ SMOKE = REPO / "protocols" / "smoke.toml"
 FULL_PILOT = REPO / "checkpoints" / "full_pilot.pt"
 # How much each participant favours the empowerment copilot, per comparison item (1..7).
 FAVOUR_EMP = [{"prefer": 6, "more_successful": 7}, {"prefer": 5, "more_successful": 3}]
-
-
-def _play_to_survey(session, timeout_s: float = 120.0) -> None:
-    import time
-
-    session.accept_consent()
-    session.finish_instructions()
-    deadline = time.monotonic() + timeout_s
-    while (v := session.view()).phase != "survey":
-        assert time.monotonic() < deadline, f"stuck in {v}"
-        assert session.error is None, session.error
-        if v.phase == "break" and not v.break_shown:
-            session.break_shown(v.break_id)  # as the page reports once the break is drawn
-        elif v.phase == "break" and v.can_start:
-            session.press_start()
-        time.sleep(0.005)
 
 
 def _answer(session, record, favour: dict[str, int]) -> dict[str, int]:
@@ -69,7 +54,7 @@ def test_both_comparison_directions_are_analysed_as_favouring_emp(tmp_path):
             record, token = store.create(protocol)
             records.append(record)
             session = registry.get(token, keys=PilotKeys(make_pilot("noop", FULL_PILOT, 0)))
-            _play_to_survey(session)
+            drive_to(session, "survey")
             answers = _answer(session, record, favour)
             assert session.submit_survey(answers)
             assert session.finish_debrief()

@@ -15,11 +15,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import http.client
-import os
-import pwd
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -28,115 +24,31 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from test_browser import answer_group
+from helpers import (
+    answer_group,
+    click,
+    free_port,
+    listening,
+    nginx_missing,
+    running_nginx,
+    self_signed_certificate,
+    shipped_smoke,
+    site,
+    wait_for,
+)
 
-from study_server.bench.browser import click, smoke_protocol, wait_for
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
-from study_server.serving.nginx import DeployNginx
 from study_server.web.app import ServeConfig
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"
-NGINX = Path("/usr/sbin/nginx")
-
-
-def nginx_missing() -> str | None:
-    """Why the proxy cannot run here, or None."""
-    if not NGINX.exists():
-        return (
-            f"{NGINX} not found: `make test` installs it (scripts/ensure-nginx.sh, as root), "
-            "or apt-get install nginx"
-        )
-    if shutil.which("openssl") is None:
-        return "the openssl command is not installed (apt-get install openssl)"
-    return None
 
 
 pytestmark = [
     pytest.mark.browser,
     pytest.mark.skipif(nginx_missing() is not None, reason=str(nginx_missing())),
 ]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def listening(port: int, host: str = "127.0.0.1") -> bool:
-    with socket.socket() as s:
-        s.settimeout(0.5)
-        return s.connect_ex((host, port)) == 0
-
-
-def site(tmp_path: Path, https: int, plain: int, cert: Path, key: Path, **options) -> str:
-    """What `study-server deploy-nginx` writes for a front on loopback ``https``/``plain``."""
-    return DeployNginx(
-        server_name="127.0.0.1",
-        public_url=f"https://127.0.0.1:{https}",
-        http_listen=f"127.0.0.1:{plain}",
-        https_listen=f"127.0.0.1:{https}",
-        cert=str(cert),
-        key=str(key),
-        access_log=str(tmp_path / "access.log"),
-        error_log=str(tmp_path / "study-error.log"),
-        **options,
-    ).render()
-
-
-def self_signed_certificate(folder: Path, ip: str = "127.0.0.1") -> tuple[Path, Path]:
-    cert, key = folder / "cert.pem", folder / "key.pem"
-    subprocess.run(
-        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2",
-         "-keyout", str(key), "-out", str(cert), "-subj", f"/CN={ip}",
-         "-addext", f"subjectAltName=IP:{ip},DNS:localhost"],
-        check=True, capture_output=True, timeout=60,
-    )  # fmt: skip
-    return cert, key
-
-
-@contextlib.contextmanager
-def running_nginx(
-    prefix: Path, site: str, ports: tuple[int, ...], host: str = "127.0.0.1"
-) -> Iterator[None]:
-    """nginx in the foreground with ``site`` (the filled-in template) in its http block,
-    listening on ``host``'s ``ports``, and everything it writes under ``prefix``; stopped on
-    exit."""
-    (prefix / "study.conf").write_text(site)
-    # A root master hands requests to workers of the ``user`` directive (default "nobody"),
-    # which could not enter the test's private temporary folder.
-    user = f"user {pwd.getpwuid(os.geteuid()).pw_name};" if os.geteuid() == 0 else ""
-    temp = "\n".join(
-        f"    {kind}_temp_path {prefix / kind};"
-        for kind in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi")
-    )
-    conf = prefix / "nginx.conf"
-    conf.write_text(
-        f"{user}\ndaemon off;\nworker_processes 1;\npid {prefix / 'nginx.pid'};\n"
-        f"error_log {prefix / 'error.log'} info;\nevents {{ worker_connections 256; }}\n"
-        f"http {{\n{temp}\n    include {prefix / 'study.conf'};\n}}\n"
-    )
-    cmd = [str(NGINX), "-p", str(prefix), "-c", str(conf), "-e", str(prefix / "error.log")]
-    check = subprocess.run([*cmd, "-t"], capture_output=True, text=True, timeout=30)
-    assert check.returncode == 0, check.stderr
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        wait_for(
-            lambda: proc.poll() is not None or all(listening(p, host) for p in ports),
-            30,
-            "nginx to listen",
-        )
-        assert proc.poll() is None, (prefix / "error.log").read_text()
-        yield
-    finally:
-        proc.send_signal(signal.SIGQUIT)  # graceful: open connections are closed and logged
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 @contextlib.contextmanager
@@ -178,7 +90,7 @@ def get(port: int, path: str) -> http.client.HTTPResponse:
 
 
 def test_a_session_through_nginx_with_tls(new_page, tmp_path):
-    protocol = smoke_protocol()
+    protocol = shipped_smoke()
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(protocol)
     upstream, https, plain = free_port(), free_port(), free_port()
@@ -234,7 +146,7 @@ def test_serve_workers_through_nginx_with_tls(new_page, tmp_path):
     worker's path on the one public address (`https://<front>/s/a<n>/`), and the page's
     websocket (`wss://<front>/s/a<n>`) reaches the same worker through nginx. No worker port
     is exposed, and serve prints one link whatever the number of workers."""
-    protocol = smoke_protocol()
+    protocol = shipped_smoke()
     data = tmp_path / "participants"
     store = ParticipantStore(data)
     (first, token1), (second, token2) = (store.create(protocol) for _ in range(2))

@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import click, running_app, wait_for
 
-from study_server.bench.browser import click, running_app, wait_for
 from study_server.server.device import MEASURE_S, SLOW_TRIES, verdict
 from study_server.server.game_loop import HZ
 from study_server.server.protocol import load_protocol

@@ -8,13 +8,15 @@ import subprocess
 import sys
 from pathlib import Path
 
-from test_cli_errors import cli
+import pytest
+from helpers import cli
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"
 FULL_PILOT = REPO / "checkpoints" / "full_pilot.pt"
 
 
+@pytest.mark.slow
 def test_dry_run_reports_both_orders_and_says_so(tmp_path):
     res = subprocess.run(
         [sys.executable, "-m", "study_server.cli", "dry-run", "--protocol", str(SMOKE),
@@ -46,6 +48,7 @@ def test_dry_run_reports_both_orders_and_says_so(tmp_path):
     assert "| emp>noemp |" in text and "| noemp>emp |" in text  # the per-participant table
 
 
+@pytest.mark.slow
 def test_dry_run_never_mixes_with_existing_participants(tmp_path):
     data = tmp_path / "participants"
     (data / "P001").mkdir(parents=True)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import cli, free_port
 
 from study_server.paths import PROJECT, SMOKE_PROTOCOL
 from study_server.server import recorder
@@ -81,22 +81,6 @@ finally:
 """
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def cli(*args: str, timeout: float = BOT_TIMEOUT_S) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "study_server.cli", *args],
-        capture_output=True,
-        text=True,
-        cwd=PROJECT,
-        timeout=timeout,  # a hang fails here
-    )
-
-
 def assert_good_files_intact(pdir: Path) -> list[dict]:
     """Every file the log says is complete reads back; nothing torn lies around. The events."""
     events, warnings = read_events_checked(pdir)
@@ -120,10 +104,20 @@ def assert_good_files_intact(pdir: Path) -> list[dict]:
 
 # Sizes where the unfixed server failed: 3 MB (the rerun sink failed silently and a torn
 # session.rrd replaced the good one) and 420 KB (the recorder hung in RecordingStream.flush).
+@pytest.mark.slow
 @pytest.mark.parametrize("size", ["3m", "420k"])
 def test_bot_on_a_full_disk_stops_cleanly_and_keeps_what_it_recorded(tmp_path, size):
     with tmpfs(tmp_path / "disk", size) as data:
-        res = cli("bot", "--pilot", "laggy", "--data", str(data), "--timeout-s", "120")
+        res = cli(
+            "bot",
+            "--pilot",
+            "laggy",
+            "--data",
+            str(data),
+            "--timeout-s",
+            "120",
+            timeout=BOT_TIMEOUT_S,
+        )
         pdir = data / "P001"
         events = assert_good_files_intact(pdir)
         assert res.returncode == 1, (res.returncode, res.stdout, res.stderr)
@@ -227,6 +221,7 @@ def test_the_page_says_the_study_cannot_record_and_nothing_more_starts(tmp_path)
         assert_good_files_intact(data / "P001")
 
 
+@pytest.mark.slow
 def test_serve_refuses_and_participant_new_warns_below_min_free_mb(tmp_path):
     floor_mb = Protocol.min_free_mb
     with tmpfs(tmp_path / "disk", f"{int(floor_mb) + 20}m") as disk:
@@ -236,13 +231,29 @@ def test_serve_refuses_and_participant_new_warns_below_min_free_mb(tmp_path):
         assert res.returncode == 1, (res.returncode, res.stdout, res.stderr)
         assert res.stderr.startswith("error: ") and res.stderr.count("\n") == 1, res.stderr
         assert f"min_free_mb is {floor_mb:g}" in res.stderr and "MB free" in res.stderr
-        new = cli("participant", "new", "--protocol", str(SMOKE_PROTOCOL), "--data", str(data))
+        new = cli(
+            "participant",
+            "new",
+            "--protocol",
+            str(SMOKE_PROTOCOL),
+            "--data",
+            str(data),
+            timeout=BOT_TIMEOUT_S,
+        )
         assert new.returncode == 0 and new.stdout.startswith("P001 "), (new.stdout, new.stderr)
         warning = [ln for ln in new.stderr.splitlines() if ln.startswith("warning: ")]
         assert len(warning) == 1 and f"min_free_mb is {floor_mb:g}" in warning[0], new.stderr
         # Above the floor, serve starts (and stops on SIGTERM).
         (disk / "filler").unlink()
-        again = cli("participant", "new", "--protocol", str(SMOKE_PROTOCOL), "--data", str(data))
+        again = cli(
+            "participant",
+            "new",
+            "--protocol",
+            str(SMOKE_PROTOCOL),
+            "--data",
+            str(data),
+            timeout=BOT_TIMEOUT_S,
+        )
         assert again.returncode == 0 and "min_free_mb" not in again.stderr, again.stderr
         serve = subprocess.Popen(
             [sys.executable, "-m", "study_server.cli", "serve", "--protocol",

@@ -16,10 +16,10 @@ import time
 
 import pytest
 import websockets
+from helpers import running_app, shipped_smoke
 from websockets.exceptions import InvalidStatus
 from websockets.frames import CloseCode
 
-from study_server.bench.browser import running_app, smoke_protocol
 from study_server.bench.page_client import PageClient
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
@@ -29,7 +29,7 @@ from study_server.web.gate import GateLimits, OriginPolicy, check_serve_address,
 
 @pytest.fixture(scope="module")
 def protocol():
-    return smoke_protocol()
+    return shipped_smoke()
 
 
 async def until(pred, timeout: float = 20.0, what: str = "condition"):
@@ -348,7 +348,7 @@ def test_serve_warns_at_start_only_over_plain_http_beyond_loopback(tmp_path, bas
     """The running server's start, not just ``exposure()``: on every interface with a plain-http
     base URL it warns once, before it says where to open; with an https one (a TLS proxy in
     front) it does not."""
-    from study_server.bench.load import free_port
+    from helpers import free_port
 
     port = free_port()
     log = tmp_path / "serve.log"

@@ -11,7 +11,8 @@ import subprocess
 import sys
 import textwrap
 
-from test_session import REPO, smoke_protocol
+import pytest
+from helpers import REPO, smoke_protocol
 
 SCRIPT = """
 import gc, sys, time
@@ -52,6 +53,7 @@ def _run(tmp_path, case: str) -> tuple[int, int, int]:
     return tracked, frozen, after
 
 
+@pytest.mark.slow
 def test_serving_freezes_what_the_imports_made(tmp_path):
     tracked, frozen, after = _run(tmp_path, "no_session")
     assert tracked > 100_000  # torch, viser, rerun...: what each full collection walked
@@ -59,12 +61,14 @@ def test_serving_freezes_what_the_imports_made(tmp_path):
     assert after < tracked // 20  # what the collector still walks
 
 
+@pytest.mark.slow
 def test_no_freeze_once_a_session_exists(tmp_path):
     """Its cycles would never be collected after its release (flat memory over a long study)."""
     _, frozen, _ = _run(tmp_path, "with_session")
     assert frozen == 0
 
 
+@pytest.mark.slow
 def test_a_page_opened_before_the_freeze_waits_for_it(tmp_path):
     """Pages connect as soon as the port answers: the freeze was skipped, and each full
     collection stopped every game for about 300 ms (``bench --sections load``, 8 participants)."""

@@ -19,20 +19,22 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from netns_hosts import Host, netns_missing, network_hosts
-from test_deploy import (
+from helpers import (
     SMOKE,
+    click,
     free_port,
     listening,
     nginx_missing,
     running_nginx,
     self_signed_certificate,
+    shipped_smoke,
     site,
+    wait_for,
 )
+from netns_hosts import Host, netns_missing, network_hosts
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
-from study_server.bench.browser import click, smoke_protocol, wait_for
 from study_server.server.storage import ParticipantStore
 
 _why_not = nginx_missing() or netns_missing()
@@ -108,7 +110,7 @@ def test_hosts_behind_one_front_by_path_prefix(new_page, tmp_path):
     trusts the front (--trusted-proxy), so it sees the client's own address; host b does not,
     so every client is the front to it. Then host b goes down: its page says the study is
     restarting, and no log nginx wrote holds a code or a recruiting ID."""
-    protocol = smoke_protocol()
+    protocol = shipped_smoke()
     port = free_port()
     recruiting_id = "5f0c3a9d2e7b4c1a8f6e0d29"
     with network_hosts(2) as hosts, contextlib.ExitStack() as stack:

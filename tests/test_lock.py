@@ -13,8 +13,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from test_cli_errors import cli
-from test_session import full_pilot, smoke_protocol
+from helpers import cli, full_pilot, smoke_protocol
 
 from study_server.analysis.report import AnalyzeConfig
 from study_server.copilot.agent import Copilot

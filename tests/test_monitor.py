@@ -22,8 +22,8 @@ import urllib.request
 
 import numpy as np
 import pytest
+from helpers import running_app, shipped_smoke, start_practice, wait_for
 
-from study_server.bench.browser import running_app, smoke_protocol, start_practice, wait_for
 from study_server.copilot.full_pilot import make_pilot
 from study_server.paths import FULL_PILOT, SMOKE_PROTOCOL
 from study_server.server.bot import drive
@@ -37,7 +37,7 @@ from study_server.web.monitor import REFUSED_TEXT, MonitorApp, table_html
 
 @pytest.fixture(scope="module")
 def protocol():
-    return smoke_protocol()
+    return shipped_smoke()
 
 
 # ---------------------------------------------------------------- the board

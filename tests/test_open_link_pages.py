@@ -16,8 +16,8 @@ from pathlib import Path
 from urllib.parse import parse_qs, urlparse
 
 import pytest
+from helpers import click, drive_to, running_app, wait_for
 
-from study_server.bench.browser import click, running_app, wait_for
 from study_server.server import recruitment_ids
 from study_server.server.commands import export_csv
 from study_server.server.protocol import load_protocol
@@ -187,24 +187,6 @@ def test_screenshots_of_the_device_check(new_page, tmp_path, screenshot):
     assert ParticipantStore(data).status("P001") == "screened_out"
 
 
-def play_to_debrief(session, timeout: float = 180.0) -> None:
-    """Through the session's own calls (the page follows) up to the debrief."""
-    deadline = time.monotonic() + timeout
-    while (v := session.view()).phase != "debrief":
-        assert time.monotonic() < deadline, f"stuck in {v}"
-        assert session.error is None, session.error
-        if v.phase == "consent":
-            session.accept_consent()
-        elif v.phase == "instructions":
-            session.finish_instructions()
-        elif v.phase == "break" and v.can_start:
-            session.break_shown(v.break_id)
-            session.press_start()
-        elif v.phase == "survey":
-            session.submit_survey({it.id: 4 for it in v.survey})
-        time.sleep(0.01)
-
-
 def test_completion_redirect_comes_after_the_last_record(page, tmp_path):
     protocol = protocol_with(tmp_path, RECRUITMENT)
     data = tmp_path / "participants"
@@ -220,7 +202,7 @@ def test_completion_redirect_comes_after_the_last_record(page, tmp_path):
         page.goto(study_link(app, PROLIFIC_PID=PID))
         page.get_by_role("button", name="I agree").wait_for(timeout=60_000)
         session = wait_for(lambda: app.client_for("P001"), 30, "the page to attach").session
-        play_to_debrief(session)
+        drive_to(session, "debrief", 180.0)
         click(page, "Finish")
         page.get_by_text("C1A2B3C4").first.wait_for(timeout=30_000)  # shown in case of a block
         # (playwright's own wait: the route's handler runs only while playwright waits)

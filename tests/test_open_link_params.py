@@ -11,8 +11,8 @@ import re
 from pathlib import Path
 
 import pytest
+from helpers import running_app
 
-from study_server.bench.browser import running_app
 from study_server.server.open_link import OpenLink
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore

@@ -10,8 +10,8 @@ import logging
 from pathlib import Path
 
 import pytest
+from helpers import click, running_app, wait_for
 
-from study_server.bench.browser import click, running_app, wait_for
 from study_server.server import recruitment_ids
 from study_server.server.open_link import OpenLink
 from study_server.server.protocol import load_protocol

@@ -8,7 +8,8 @@ import json
 import subprocess
 import sys
 
-from test_session import REPO
+import pytest
+from helpers import REPO
 
 CLI = [sys.executable, "-m", "study_server.cli"]
 
@@ -19,6 +20,7 @@ def _run(args):
     return done
 
 
+@pytest.mark.slow
 def test_full_pilots_page_and_its_render_from_the_csv(tmp_path):
     pilots = []
     for seed in (0, 1):

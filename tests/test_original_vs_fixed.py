@@ -12,8 +12,8 @@ from dataclasses import asdict
 
 import numpy as np
 import pytest
+from helpers import REPO
 from scipy import stats
-from test_session import REPO
 
 from study_server.analysis.simulation import SimulationRow, SimulationRun, csv_bytes, run_path
 from study_server.original_modes import OriginalModes

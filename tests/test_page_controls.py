@@ -8,8 +8,8 @@ away."""
 from __future__ import annotations
 
 import pytest
+from helpers import click, running_app, shipped_smoke, wait_for
 
-from study_server.bench.browser import click, running_app, smoke_protocol, wait_for
 from study_server.server.storage import ParticipantStore
 
 pytestmark = pytest.mark.browser
@@ -56,7 +56,7 @@ def click_everything_reachable(page) -> list[str]:
 
 
 def test_viser_developer_controls_are_out_of_reach_on_every_page(page, tmp_path):
-    protocol = smoke_protocol()
+    protocol = shipped_smoke()
     data = tmp_path / "participants"
     _, token = ParticipantStore(data).create(protocol)
     with running_app(protocol, data) as app:

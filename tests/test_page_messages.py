@@ -9,7 +9,7 @@ import json
 import re
 
 import pytest
-from test_protocol import REAL, edited, make_repo
+from helpers import REAL, edited, make_repo
 
 from study_server.lander.keys import ALL_KEYS
 from study_server.server.page_quality import FIELDS, PageQuality

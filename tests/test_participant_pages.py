@@ -20,14 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import click, drive_to, open_session, running_app, shipped_smoke, wait_for
 
-from study_server.bench.browser import (
-    click,
-    open_session,
-    running_app,
-    smoke_protocol,
-    wait_for,
-)
 from study_server.lander.env import H, W
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
@@ -41,7 +35,7 @@ MARKER_RGB = (128, 102, 230)  # the lander's colour (web/scene.py LANDER), the m
 
 @pytest.fixture(scope="module")
 def protocol():
-    return smoke_protocol()
+    return shipped_smoke()
 
 
 def longer_practice(protocol, max_steps: int = 500):
@@ -50,22 +44,6 @@ def longer_practice(protocol, max_steps: int = 500):
     return dataclasses.replace(
         protocol, practice=dataclasses.replace(protocol.practice, max_steps=max_steps)
     )
-
-
-def play_until(session, phase: str, timeout: float = 120.0) -> None:
-    """Through the session's own calls (the page follows): consent, instructions and every
-    episode (started as the page's Space would) until ``phase``."""
-    deadline = time.monotonic() + timeout
-    while (v := session.view()).phase != phase:
-        assert time.monotonic() < deadline, f"stuck in {v}"
-        assert session.error is None, session.error
-        if v.phase == "consent":
-            session.accept_consent()
-        elif v.phase == "instructions":
-            session.finish_instructions()
-        elif v.phase == "break" and v.can_start:
-            session.press_start()
-        time.sleep(0.01)
 
 
 def modal_text(page) -> str:
@@ -130,7 +108,7 @@ def test_survey_answers_survive_a_reload_highlighted_with_the_scale_beside(
     page = new_page(1280, 800)
     with running_app(protocol, data) as app:
         session = open_session(page, app, token).session
-        play_until(session, "survey")
+        drive_to(session, "survey", page=False)
         items = session.view().survey
         page.get_by_text("Questionnaire").first.wait_for(timeout=30_000)
         lo, hi = items[0].anchors
@@ -218,7 +196,7 @@ def test_both_comparison_directions_through_the_page_are_analysed_as_favouring_e
             records.append(record)
             page = new_page(1280, 800)
             session = open_session(page, app, token).session
-            play_until(session, "survey")
+            drive_to(session, "survey", page=False)
             answer_favouring_emp(page, session, record, want)
             page.context.close()
     assert sorted(r.comparison_reversed for r in records) == [False, True]
@@ -289,7 +267,7 @@ def test_participant_id_is_shown_and_the_secret_is_called_the_access_code(
         session = wait_for(lambda: app.client_for(record.id), 30, "the code to attach").session
         page.get_by_role("button", name="I agree").wait_for()
         assert record.id in modal_text(page)  # the consent names it
-        play_until(session, "break")
+        drive_to(session, "break", page=False)
         page.locator(".mantine-Modal-content").last.wait_for()
         # ... and the panel beside the game shows it all along.
         hud = page.get_by_text(f"Participant ID: {record.id}")
@@ -338,7 +316,7 @@ def test_nothing_covers_the_play_area_and_the_tab_has_the_study_title(
     with running_app(longer, data) as app:
         client = open_session(page, app, token)
         session = client.session
-        play_until(session, "break")
+        drive_to(session, "break", page=False)
         wait_for(lambda: session.view().can_start, 60, "the first episode")
         time.sleep(1.5)  # the page's own notices (software GL) have shown up by now
         page.keyboard.press("Space")
@@ -382,7 +360,7 @@ def test_a_lander_above_the_view_has_an_edge_marker_with_its_height(protocol, ne
         session = client.session
         frames = []
         session.add_listener(lambda k, p: frames.append(p) if k == "frame" else None)
-        play_until(session, "break")
+        drive_to(session, "break", page=False)
         wait_for(lambda: session.view().can_start, 60, "the first episode")
         time.sleep(1.5)
         r = world_rect(page)
@@ -414,11 +392,11 @@ def test_a_block_change_says_which_block_the_last_result_was_and_what_is_left(
         session = open_session(page, app, token).session
         n_practice = protocol.practice.episodes
         total = n_practice + 2 * protocol.condition_block.episodes
-        play_until(session, "break")
+        drive_to(session, "break", page=False)
         text = modal_text(page)
         assert f"1 of {total}" in text and "minute" in text, text
         while len(session.outcomes()) < n_practice:
-            play_until(session, "playing")
+            drive_to(session, "playing", page=False)
             wait_for(lambda: session.view().phase != "playing", 60, "the episode to end")
         wait_for(lambda: session.view().block_index == 1, 20, "block 1")
         page.get_by_text("Block 1 of 2").first.wait_for(timeout=20_000)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import COPILOTS, REAL, edited, make_repo
 
 from study_server.copilot.checkpoint import save_qnet
 from study_server.copilot.network import DuelingQNet
@@ -19,29 +20,7 @@ from study_server.server import protocol as P
 from study_server.server.protocol import ProtocolError, load_protocol
 
 REPO = Path(__file__).resolve().parents[1]
-REAL = REPO / "protocols" / "ave_lunar_lander.toml"
 SMOKE = REPO / "protocols" / "smoke.toml"
-COPILOTS = ("copilot_laggy_emp.pt", "copilot_laggy_noemp.pt")
-
-
-def make_repo(tmp_path: Path, text: str | None = None, checkpoints: bool = True) -> Path:
-    """A throwaway repository layout (protocols/, web_assets/, checkpoints/ with the shipped
-    copilots, whose sha256 the real protocol pins); the protocol path."""
-    (tmp_path / "protocols").mkdir(parents=True)
-    shutil.copytree(REPO / "web_assets", tmp_path / "web_assets")
-    if checkpoints:
-        (tmp_path / "checkpoints").mkdir()
-        for name in COPILOTS:
-            shutil.copyfile(REPO / "checkpoints" / name, tmp_path / "checkpoints" / name)
-    path = tmp_path / "protocols" / "p.toml"
-    path.write_text(REAL.read_text() if text is None else text)
-    return path
-
-
-def edited(old: str, new: str) -> str:
-    text = REAL.read_text()
-    assert text.count(old) == 1, old
-    return text.replace(old, new)
 
 
 def test_real_protocol_is_the_papers_study():

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import make_steps
 
 from study_server.lander.env import AveLunarLander
 from study_server.lander.geometry import body_outlines, flag_strips, leg_outlines
@@ -33,30 +34,6 @@ from study_server.server.storage import ParticipantStore, read_jsonl
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"
-
-
-def make_steps(seed: int, n: int, solo: bool) -> list[StepRecord]:
-    rng = np.random.default_rng(seed)
-    out = []
-    for k in range(n):
-        out.append(
-            StepRecord(
-                step=k,
-                frame_seq=1000 * seed + k,
-                client_ms=float(rng.uniform(0, 1e6)),
-                obs=rng.normal(size=9).astype(np.float32),
-                keys=int(rng.integers(0, 8)),
-                human_action=int(rng.integers(0, 6)),
-                copilot_action=None if solo else int(rng.integers(0, 6)),
-                executed_action=int(rng.integers(0, 6)),
-                reward=float(rng.normal()),
-                emp_bonus=None if solo or k == n - 1 else float(rng.uniform()),
-                copilot_reward=None if solo else float(rng.normal()),
-                server_t=1.7e9 + seed + k * 0.02,
-                pose=tuple(float(v) for v in rng.uniform(-1, 15, size=9)),
-            )
-        )
-    return out
 
 
 def make_world(seed: int) -> dict:
@@ -330,7 +307,7 @@ def test_sigkill_mid_episode_keeps_every_completed_episode(participant):
         f"""
         import sys, time
         sys.path.insert(0, {str(Path(__file__).parent)!r})
-        from test_recorder import make_steps
+        from helpers import make_steps
         from study_server.server.protocol import load_protocol
         from study_server.server.recorder import Recorder
         from study_server.server.storage import ParticipantStore

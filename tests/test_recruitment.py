@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import full_pilot, smoke_protocol
 
 from study_server.analysis.load import load_dataset
 from study_server.server import recruitment_ids
@@ -360,7 +361,6 @@ def test_the_page_reports_are_checked_and_capped():
 def test_a_bot_passes_the_device_check_and_the_report_counts_the_screened_out(tmp_path):
     """A scripted participant (no page to measure) records a bot's pass and completes; a second
     participant is screened out; analyze includes the first, excludes the second and counts it."""
-    from test_session import full_pilot, smoke_protocol
 
     from study_server.analysis.report import AnalyzeConfig, analyze
     from study_server.server.bot import BotConfig

@@ -10,8 +10,16 @@ import time
 
 import numpy as np
 import pytest
-from test_session import full_pilot, smoke_protocol, wait_for
-from test_threads import os_threads
+from helpers import (
+    full_pilot,
+    open_session,
+    os_threads,
+    running_app,
+    shipped_smoke,
+    smoke_protocol,
+    wait_for,
+    wait_view,
+)
 
 from study_server.copilot.full_pilot import make_pilot
 from study_server.server.bot import drive
@@ -21,16 +29,6 @@ from study_server.server.recorder import read_events
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase
 from study_server.server.storage import ParticipantStore
-
-
-def until(pred, timeout: float = 30.0, what: str = "the condition"):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise TimeoutError(what)
 
 
 def test_sessions_are_released_when_done_threads_and_sessions_back_to_baseline(tmp_path):
@@ -46,8 +44,8 @@ def test_sessions_are_released_when_done_threads_and_sessions_back_to_baseline(t
             _, token = store.create(protocol)
             session = registry.get(token, keys=PilotKeys(make_pilot("laggy", fp, seed=i)))
             drive(session, np.random.default_rng(i), timeout_s=120)
-            until(lambda: registry.live() == [], what="the done session to be released")
-            until(lambda s=session: not s._worker.is_alive(), what="its worker to end")
+            wait_for(lambda: registry.live() == [], what="the done session to be released")
+            wait_for(lambda s=session: not s._worker.is_alive(), what="its worker to end")
             python_threads.append(threading.active_count())
             os_counts.append(sum(os_threads().values()))
             done.append(session)
@@ -84,15 +82,15 @@ def test_a_followed_session_is_kept_and_a_left_one_released_between_episodes(tmp
         s.accept_consent()
         s.finish_instructions()
         for _ in range(3):  # practice x 2, then the first copilot's first episode
-            wait_for(s, lambda v: v.can_start)  # reporting each break on screen, as a page
+            wait_view(s, lambda v: v.can_start)  # reporting each break on screen, as a page
             time.sleep(0.5)  # longer than release_after_s: a followed session stays
             assert registry.live() == [s]
             n = len(s.outcomes())
             assert s.press_start()
             if n == 2:
                 unsubscribe()  # the page goes while the copilot flies
-            until(lambda n=n: len(s.outcomes()) > n)
-        until(lambda: registry.live() == [], what="the release")
+            wait_for(lambda n=n: len(s.outcomes()) > n)
+        wait_for(lambda: registry.live() == [], what="the release")
     finally:
         registry.close_all()
     events = read_events(store.dir(record.id))
@@ -118,9 +116,9 @@ def _let_go_mid_break(tmp_path):
         unsubscribe = s.add_listener(lambda kind, payload: None)
         s.accept_consent()
         s.finish_instructions()
-        wait_for(s, lambda v: v.can_start)
+        wait_view(s, lambda v: v.can_start)
         unsubscribe()
-        until(lambda: registry.live() == [], what="the release")
+        wait_for(lambda: registry.live() == [], what="the release")
     except BaseException:
         registry.close_all()
         raise
@@ -136,7 +134,7 @@ def test_a_break_let_go_keeps_counting_against_the_break_limit(tmp_path):
         time.sleep(8.0)  # away longer than the limit
         s = registry.get(token)
         s.add_listener(lambda kind, payload: None)  # the page, back
-        wait_for(s, lambda v: v.phase == Phase.ABANDONED, timeout=30, page=False)
+        wait_view(s, lambda v: v.phase == Phase.ABANDONED, timeout=30, page=False)
     finally:
         registry.close_all()
     events = read_events(store.dir(record.id))
@@ -151,9 +149,9 @@ def test_a_break_let_go_and_never_reopened_is_recorded_as_abandoned(tmp_path):
     store, record, token, registry = _let_go_mid_break(tmp_path)
     try:
         pdir = store.dir(record.id)
-        until(lambda: any(e["type"] == "abandoned" for e in read_events(pdir)), 40,
+        wait_for(lambda: any(e["type"] == "abandoned" for e in read_events(pdir)), 40,
               "the abandoned event")  # fmt: skip
-        until(lambda: registry.live() == [], what="the woken session to be let go")
+        wait_for(lambda: registry.live() == [], what="the woken session to be let go")
     finally:
         registry.close_all()
     events = read_events(pdir)
@@ -179,14 +177,14 @@ def test_participants_an_earlier_run_left_unfinished_are_watched(tmp_path):
         s = first.get(token)
         s.accept_consent()
         s.finish_instructions()
-        wait_for(s, lambda v: v.can_start)
+        wait_view(s, lambda v: v.can_start)
     finally:
         first.close_all()  # the server stops
     second = SessionRegistry(store, protocol)
     try:
         assert second.watch_unfinished() == 1
         pdir = store.dir(record.id)
-        until(lambda: any(e["type"] == "abandoned" for e in read_events(pdir)), 40,
+        wait_for(lambda: any(e["type"] == "abandoned" for e in read_events(pdir)), 40,
               "the abandoned event")  # fmt: skip
     finally:
         second.close_all()
@@ -206,23 +204,20 @@ def test_a_page_showing_the_end_lets_its_session_go_and_a_reload_shows_it_again(
     """A real page follows its participant to the end: the server releases the done session
     at once (the page is let go, still showing the thank-you text), and a reload rebuilds it
     from disk, done."""
-    from study_server.bench.browser import open_session, running_app, smoke_protocol
-    from study_server.bench.browser import wait_for as wait
-
-    protocol = smoke_protocol()
+    protocol = shipped_smoke()
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(protocol)
     with running_app(protocol, data) as app:
         client = open_session(page, app, token)
         session = client.session
         drive(session, np.random.default_rng(0), timeout_s=300)  # no key held: noop flights
-        wait(lambda: app.registry.live() == [], 30, "the done session to be released")
-        wait(lambda: client.session is None, 10, "the page to let it go")
+        wait_for(lambda: app.registry.live() == [], 30, "the done session to be released")
+        wait_for(lambda: client.session is None, 10, "the page to let it go")
         assert not session._worker.is_alive()
         page.get_by_text("Thank you!").wait_for(timeout=10_000)
         page.reload()
         # The rebuilt session is done too, so it is let go again as soon as it is shown.
-        wait(lambda: sum(e["type"] == "released" for e in read_events(data / record.id)) == 2,
+        wait_for(lambda: sum(e["type"] == "released" for e in read_events(data / record.id)) == 2,
              60, "the rebuilt session to be released")  # fmt: skip
         page.get_by_text("Thank you!").wait_for(timeout=30_000)
     events = read_events(data / record.id)

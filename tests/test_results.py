@@ -7,7 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from test_session import REPO
+import pytest
+from helpers import REPO
 
 RESULTS = REPO / "docs" / "results"
 # The simulate runs of the original-versus-fixed ablation (analysis/sweeps/original.toml).
@@ -78,6 +79,7 @@ def test_original_vs_fixed_page_is_regenerated_from_the_committed_runs(tmp_path)
     assert reading == "" or reading.startswith("\n## Reading (hand-written"), reading[:80]
 
 
+@pytest.mark.slow
 def test_pilots_alone_page_is_regenerated_by_its_command(tmp_path):
     """analysis/original_alone.py run again with the committed page's own arguments writes that
     page byte for byte, its --out aside (no training: 11 cells of pilots alone, about a minute

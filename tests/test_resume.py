@@ -14,7 +14,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from test_session import REPO, full_pilot, smoke_protocol, wait_for
+import pytest
+from helpers import REPO, full_pilot, play_one, smoke_protocol, wait_event, wait_view
 
 from study_server.copilot.full_pilot import make_pilot
 from study_server.server.bot import drive
@@ -38,18 +39,7 @@ def resume(data: Path, protocol_path: Path, pid: str, pilot: str, fp: Path):
     return registry, registry.session_for(store.load(pid), keys=keys)
 
 
-def wait_event(pdir: Path, pred, proc: subprocess.Popen, timeout: float = 90.0) -> dict:
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if (pdir / "events.jsonl").exists():
-            for e in read_events(pdir):
-                if pred(e):
-                    return e
-        assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-        time.sleep(0.05)
-    raise TimeoutError("event not seen")
-
-
+@pytest.mark.slow
 def test_sigkill_mid_episode_then_resume(tmp_path):
     protocol_path = smoke_protocol(tmp_path)
     fp = full_pilot(tmp_path)
@@ -81,7 +71,7 @@ def test_sigkill_mid_episode_then_resume(tmp_path):
 
     registry, s = resume(data, protocol_path, "P001", "laggy", fp)
     try:
-        v = wait_for(s, lambda v: v.can_start)
+        v = wait_view(s, lambda v: v.can_start)
         assert (v.phase, v.block_index, v.episode) == (Phase.BREAK, 1, 2)  # the same episode
         assert s.terrain().episode_key == "b1e02a2"
         drive(s, np.random.default_rng(0), timeout_s=120)
@@ -116,6 +106,7 @@ def test_sigkill_mid_episode_then_resume(tmp_path):
     assert ParticipantStore(data).status("P001") == "done"
 
 
+@pytest.mark.slow
 def test_crash_before_finetune_reruns_it(tmp_path):
     """Cut the log right after an episode_end (what a kill during fine-tuning leaves): the
     fine-tune is run again before the next episode can start."""
@@ -130,7 +121,7 @@ def test_crash_before_finetune_reruns_it(tmp_path):
 
     registry, s = resume(data, protocol_path, "P001", "noop", fp)
     try:
-        v = wait_for(s, lambda v: v.can_start)
+        v = wait_view(s, lambda v: v.can_start)
         assert (v.block_index, v.episode) == (1, 2)
         events = read_events(pdir)
         ft = [e for e in events if e["type"] == "finetune"]
@@ -142,6 +133,7 @@ def test_crash_before_finetune_reruns_it(tmp_path):
         registry.close_all()
 
 
+@pytest.mark.slow
 def test_rerun_finetune_after_a_crash_is_bit_identical(tmp_path):
     """A kill during a condition's second fine-tune: the rerun after the restart writes the very
     checkpoint and learner state the killed run wrote (weights, target, Adam, update count and
@@ -165,7 +157,7 @@ def test_rerun_finetune_after_a_crash_is_bit_identical(tmp_path):
         log.write_text("".join(prefix))
         registry, s = resume(data, protocol_path, "P001", "noop", fp)
         try:
-            wait_for(s, lambda v: v.can_start)
+            wait_view(s, lambda v: v.can_start)
         finally:
             registry.close_all()
         return [e for e in read_events(pdir) if e["type"] == "finetune"][-1]
@@ -196,10 +188,7 @@ def play_new(data: Path, protocol_path: Path, fp: Path, episodes: int) -> Path:
         s.accept_consent()
         s.finish_instructions()
         for _ in range(episodes):
-            wait_for(s, lambda v: v.can_start)
-            n = len(s.outcomes())
-            s.press_start()
-            wait_for(s, lambda v, n=n: len(s.outcomes()) > n)
+            play_one(s)
         s.wait_idle(30)
     finally:
         registry.close_all()
@@ -260,17 +249,17 @@ def test_a_released_session_reopened_by_its_link_resumes_where_it_was(tmp_path):
             s.accept_consent()
             s.finish_instructions()
             for _ in range(3):  # practice x 2 and the first copilot's first episode
-                wait_for(s, lambda v: v.can_start)
+                wait_view(s, lambda v: v.can_start)
                 n = len(s.outcomes())
                 s.press_start()
-                wait_for(s, lambda v, n=n: len(s.outcomes()) > n and v.can_start)
+                wait_view(s, lambda v, n=n: len(s.outcomes()) > n and v.can_start)
             views.append(s.view())
             if release:
                 unsubscribe()  # the page is gone and does not come back in time
-                wait_for(s, lambda v: registry.live() == [], page=False)
+                wait_view(s, lambda v: registry.live() == [], page=False)
                 s = registry.get(token, keys=PilotKeys(make_pilot("noop", fp, seed=0)))
                 s.add_listener(lambda kind, payload: None)  # the link opened again
-                views.append(wait_for(s, lambda v: v.can_start))
+                views.append(wait_view(s, lambda v: v.can_start))
             drive(s, np.random.default_rng(0), timeout_s=120)
         finally:
             registry.close_all()

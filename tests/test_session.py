@@ -1,124 +1,35 @@
 """Session: the state machine refuses out-of-order events, breaks wait for press_start, the game
 loop follows the per-step contract, fine-tuning changes the copilot. Real env, real torch
 copilots (fresh random weights saved with the copilot package's own API), real files.
-
-``smoke_protocol`` and ``full_pilot`` are shared with test_bot.py and test_resume.py.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import new_session, play_one, wait_view
 
 from study_server.copilot.agent import Copilot
-from study_server.copilot.checkpoint import save_qnet
-from study_server.copilot.full_pilot import make_pilot
-from study_server.copilot.network import DuelingQNet
 from study_server.lander.env import N_ACTIONS, OBS_DIM, PAD_OBS_INDEX
 from study_server.lander.keys import action_to_mask, keys_to_action
 from study_server.server.game_loop import (
     MAX_LAG_S,
-    AcceleratedClock,
-    PilotKeys,
     RealClock,
 )
-from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events, read_rrd_steps
-from study_server.server.registry import SessionRegistry
 from study_server.server.session import (
     ENDED,
     FINETUNE_FAILED_TEXT,
     TRANSITIONS,
     Event,
     Phase,
-    Session,
 )
 from study_server.server.session.texts import survey_prompt
-from study_server.server.storage import ParticipantStore
 from study_server.server.survey import SurveyError
-
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
-
-
-def smoke_protocol(tmp: Path, **replace: str) -> Path:
-    """protocols/smoke.toml with fresh copilot checkpoints in ``tmp`` (the trained ones may not
-    exist yet; the tests check mechanics, not skill) and absolute paths, so that it can be passed
-    to a subprocess too. ``replace`` maps 'old line' -> 'new line' for tweaks."""
-    text = SMOKE.read_text()
-    for i, cond in enumerate(("emp", "noemp")):
-        ckpt = tmp / f"copilot_{cond}.pt"
-        if not ckpt.exists():
-            Copilot(seed=100 + i).save(ckpt)
-        text = text.replace(f'"checkpoints/copilot_laggy_{cond}.pt"', f'"{ckpt}"')
-    text = text.replace('"web_assets/', f'"{REPO}/web_assets/')
-    for old, new in replace.items():
-        assert old in text, old
-        text = text.replace(old, new)
-    path = tmp / "protocols" / "smoke.toml"
-    path.parent.mkdir(exist_ok=True)
-    path.write_text(text)
-    return path
-
-
-def full_pilot(tmp: Path) -> Path:
-    """The trained full pilot when there is one, else a fresh network (same code path)."""
-    trained = REPO / "checkpoints" / "full_pilot.pt"
-    if trained.exists():
-        return trained
-    path = tmp / "full_pilot.pt"
-    if not path.exists():
-        torch.manual_seed(0)
-        save_qnet(path, DuelingQNet(OBS_DIM, N_ACTIONS))
-    return path
-
-
-def new_session(tmp: Path, pilot: str = "noop", clock=None, **replace: str) -> Session:
-    protocol = load_protocol(smoke_protocol(tmp, **replace))
-    store = ParticipantStore(tmp / "participants")
-    _, token = store.create(protocol)
-    registry = SessionRegistry(store, protocol, clock_factory=clock or AcceleratedClock)
-    keys = PilotKeys(make_pilot(pilot, full_pilot(tmp), seed=0))
-    session = registry.get(token, keys=keys)
-    assert session is not None
-    return session
-
-
-def wait_for(session: Session, pred, timeout: float = 60.0, page: bool = True):
-    """Poll the view until ``pred``; ``page``: act as the page, reporting each break on screen."""
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        v = session.view()
-        if page and v.phase == Phase.BREAK and not v.break_shown:
-            session.break_shown(v.break_id)
-            v = session.view()
-        if pred(v):
-            return v
-        if session.error is not None:
-            raise session.error
-        time.sleep(0.005)
-    raise TimeoutError(f"still {session.view()}")
-
-
-def ready_to_play(session: Session) -> None:
-    """Through consent and instructions to the first episode's break, once it can start."""
-    session.accept_consent()
-    session.finish_instructions()
-    wait_for(session, lambda v: v.can_start)
-
-
-def play_one(session: Session) -> None:
-    """Start the next episode once allowed and wait until it is over."""
-    n = len(session.outcomes())
-    wait_for(session, lambda v: v.can_start)
-    assert session.press_start()
-    wait_for(session, lambda v: len(session.outcomes()) > n and v.phase != Phase.PLAYING)
-
 
 # ---------------------------------------------------------------- the state machine
 
@@ -169,7 +80,7 @@ def test_out_of_order_events_are_refused(tmp_path):
         assert not s.press_start()
         assert s.view().phase == Phase.INSTRUCTIONS
         assert s.finish_instructions()
-        v = wait_for(s, lambda v: v.can_start)
+        v = wait_view(s, lambda v: v.can_start)
         assert (v.phase, v.block_index, v.block_title, v.episode) == (Phase.BREAK, 0, "Practice", 1)
         assert v.copilot_label is None and v.last_outcome is None
         assert not s.accept_consent() and not s.finish_debrief()
@@ -186,14 +97,14 @@ def test_break_waits_for_press_start_and_episodes_follow_the_plan(tmp_path):
         s.finish_instructions()
         play_one(s)
         # The accelerated clock lets the pause pass at once, but nothing starts by itself.
-        v = wait_for(s, lambda v: v.can_start)
+        v = wait_view(s, lambda v: v.can_start)
         s.wait_idle(10)
         time.sleep(0.05)
         assert s.view().phase == Phase.BREAK and len(s.outcomes()) == 1
         assert (v.block_index, v.episode, v.episodes_in_block) == (0, 2, 2)
         assert v.last_outcome == s.outcomes()[0][2]
         play_one(s)
-        v = wait_for(s, lambda v: v.can_start)
+        v = wait_view(s, lambda v: v.can_start)
         first = s.record.order[0]
         assert (v.block_index, v.block_title, v.episode) == (1, "Block 1 of 2", 1)
         assert v.copilot_label == s.record.labels[first] == "A"
@@ -242,11 +153,11 @@ def test_pause_and_realtime_rate(tmp_path):
     try:
         s.accept_consent()
         s.finish_instructions()
-        wait_for(s, lambda v: v.can_start)
+        wait_view(s, lambda v: v.can_start)
         s.add_listener(on_event)
         t0 = time.monotonic()
         assert s.press_start()
-        v = wait_for(s, lambda v: v.can_start, timeout=30)
+        v = wait_view(s, lambda v: v.can_start, timeout=30)
         assert time.monotonic() - t0 >= 0.5  # pause_s after the episode's end
         assert early == [False]
         assert v.phase == Phase.BREAK and v.episode == 2
@@ -269,7 +180,7 @@ def test_survey_must_be_complete_and_in_range(tmp_path):
         s.finish_instructions()
         for _ in range(len(s.plan)):
             play_one(s)
-        v = wait_for(s, lambda v: v.phase == Phase.SURVEY)
+        v = wait_view(s, lambda v: v.phase == Phase.SURVEY)
         ids = [it.id for it in v.survey]
         assert ids[:2] == ["A.control", "A.overrode"] and "prefer" in ids
         answers = {i: 4 for i in ids}
@@ -362,7 +273,7 @@ def test_close_mid_episode_records_the_lost_attempt(tmp_path):
     s = new_session(tmp_path, clock=RealClock)
     s.accept_consent()
     s.finish_instructions()
-    wait_for(s, lambda v: v.can_start)
+    wait_view(s, lambda v: v.can_start)
     playing = threading.Event()
     s.add_listener(lambda kind, p: kind == "frame" and p.step >= 5 and playing.set())
     assert s.press_start()
@@ -397,7 +308,7 @@ def test_a_failing_finetune_is_recorded_and_the_session_goes_on(tmp_path, monkey
         s.finish_instructions()
         for _ in range(3):  # practice x 2, then block 1's first episode (its fine-tune fails)
             play_one(s)
-        v = wait_for(s, lambda v: v.can_start)
+        v = wait_view(s, lambda v: v.can_start)
         assert v.message == FINETUNE_FAILED_TEXT and not v.failed
         play_one(s)  # block 1's second episode, with the last good (= the protocol's) weights
         s.wait_idle(30)

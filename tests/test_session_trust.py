@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from test_session import new_session, play_one, ready_to_play, wait_for
+from helpers import new_session, play_one, ready_to_play, wait_view
 
 from study_server.server.game_loop import RealClock
 from study_server.server.page_quality import FIELDS
@@ -42,12 +42,12 @@ def test_an_aborted_episode_is_replayed_and_feeds_no_copilot(tmp_path):
         ready_to_play(s)
         play_one(s)
         play_one(s)  # practice done
-        wait_for(s, lambda v: v.can_start and v.block_index == 1)
+        wait_view(s, lambda v: v.can_start and v.block_index == 1)
         assert s.press_start()
-        v = wait_for(s, lambda v: v.phase == Phase.BREAK and v.message)
+        v = wait_view(s, lambda v: v.phase == Phase.BREAK and v.message)
         assert v.message == restart_text("hidden") and "hidden" in v.message
         assert (v.block_index, v.episode, v.last_outcome) == (1, 1, None)
-        wait_for(s, lambda v: v.can_start)  # the replay is prepared
+        wait_view(s, lambda v: v.can_start)  # the replay is prepared
         assert s.terrain().episode_key == "b1e01a2"
         (a,) = events_of(s.pdir, "episode_aborted")
         assert (a["episode_key"], a["reason"], a["steps"]) == (key, "hidden", 5)
@@ -81,7 +81,7 @@ def test_a_page_gone_names_the_abort_over_hidden(tmp_path):
     try:
         ready_to_play(s)
         assert s.press_start()
-        wait_for(s, lambda v: v.phase == Phase.BREAK and v.message)
+        wait_view(s, lambda v: v.phase == Phase.BREAK and v.message)
         (a,) = events_of(s.pdir, "episode_aborted")
         assert a["reason"] == "detached"
     finally:
@@ -104,15 +104,15 @@ def test_a_break_starts_only_after_its_page_was_on_screen(tmp_path):
         t0 = time.monotonic()
         assert s.break_shown(v.break_id)
         assert not s.break_shown(v.break_id)  # the first report counts
-        v = wait_for(s, lambda v: v.can_start, page=False)
+        v = wait_view(s, lambda v: v.can_start, page=False)
         assert time.monotonic() - t0 >= 0.5
         assert not s.press_start(break_id=v.break_id - 1)  # typed before this page showed
         assert not s.press_start(deliberate=False)  # the practice block's first episode
         assert s.press_start(break_id=v.break_id)
-        v = wait_for(s, lambda v: v.phase == Phase.BREAK and v.episode == 2, page=False)
+        v = wait_view(s, lambda v: v.phase == Phase.BREAK and v.episode == 2, page=False)
         assert v.break_id == 2 and not v.can_start
         s.break_shown(v.break_id)
-        wait_for(s, lambda v: v.can_start, page=False)
+        wait_view(s, lambda v: v.can_start, page=False)
         assert s.press_start(deliberate=False)  # within a block a held key may start
         starts = events_of(s.pdir, "episode_start")
         assert starts[0]["break_s"] >= starts[0]["break_shown_s"] + 0.5
@@ -132,7 +132,7 @@ def test_idle_past_a_limit_ends_as_abandoned(tmp_path, limit, reason, phase):
         if phase == "break":
             s.accept_consent()
             s.finish_instructions()
-        v = wait_for(s, lambda v: v.phase == Phase.ABANDONED, timeout=15, page=False)
+        v = wait_view(s, lambda v: v.phase == Phase.ABANDONED, timeout=15, page=False)
         assert v.message == ABANDONED_TEXT and not v.can_start
         (ev,) = events_of(s.pdir, "abandoned")
         assert ev["reason"] == reason and ev["limit_s"] == 1.0 and ev["elapsed_s"] >= 1.0
@@ -162,7 +162,7 @@ def test_last_seen_reaches_the_log_without_a_line_per_message(tmp_path, monkeypa
         before = time.time()
         for _ in range(100):
             s.seen()
-        wait_for(s, lambda v: events_of(s.pdir, "heartbeat"), timeout=10, page=False)
+        wait_view(s, lambda v: events_of(s.pdir, "heartbeat"), timeout=10, page=False)
         beats = events_of(s.pdir, "heartbeat")
         assert len(beats) == 1 and beats[0]["last_seen"] >= before - 0.01
         time.sleep(2.5)  # idle polls without new messages write nothing more

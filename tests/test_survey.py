@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from test_session import new_session, play_one, smoke_protocol, wait_for
+from helpers import drive_to, new_session, smoke_protocol
 
 from study_server.server.game_loop import AcceleratedClock
 from study_server.server.protocol import ProtocolError, load_protocol
@@ -20,20 +20,12 @@ from study_server.server.storage import ParticipantRecord, ParticipantStore
 from study_server.server.survey import SurveyError
 
 
-def _to_survey(s) -> None:
-    s.accept_consent()
-    s.finish_instructions()
-    for _ in range(len(s.plan)):
-        play_one(s)
-    wait_for(s, lambda v: v.phase == Phase.SURVEY)
-
-
 def test_each_answer_is_recorded_and_comes_back_after_a_server_restart(tmp_path):
     s = new_session(tmp_path)
     pdir, pid = s.pdir, s.participant_id
     try:
         assert not s.answer_survey("A.control", 3)  # not in the survey yet: ignored
-        _to_survey(s)
+        drive_to(s, "survey")
         assert s.answer_survey("A.control", 3)
         assert s.answer_survey("prefer", 6)
         assert s.answer_survey("A.control", 5)  # changed: the latest counts
@@ -74,7 +66,7 @@ def test_each_answer_is_recorded_and_comes_back_after_a_server_restart(tmp_path)
 def test_a_hostile_answer_is_refused_and_leaves_no_trace(item, value, why, tmp_path):
     s = new_session(tmp_path)
     try:
-        _to_survey(s)
+        drive_to(s, "survey")
         before = len(read_events(s.pdir))
         with pytest.raises(SurveyError, match=why) as err:
             s.answer_survey(item, value)

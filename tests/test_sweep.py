@@ -55,6 +55,7 @@ def alone(cfg: PretrainConfig, path: Path) -> dict:
     return json.loads(path.with_suffix(".json").read_text())
 
 
+@pytest.mark.slow
 def test_parallel_sweep_is_bit_identical_to_each_training_alone_and_is_never_redone(
     tmp_path, full_pilot, capsys
 ):
@@ -119,6 +120,7 @@ def test_the_key_holds_every_setting_that_changes_a_training_and_nothing_else(fu
     assert key(base, code={**code, "source_sha256": "0" * 64}) != key(base)
 
 
+@pytest.mark.slow
 def test_an_interrupted_sweep_goes_on_with_the_rest(tmp_path, full_pilot):
     grid = tmp_path / "grid.toml"
     # Two short trainings run first on the two workers, then two longer ones: killing the sweep
@@ -171,6 +173,7 @@ def test_an_interrupted_sweep_goes_on_with_the_rest(tmp_path, full_pilot):
     assert {t.key: os.stat(t.path).st_mtime_ns for t in done} == stamps  # not retrained
 
 
+@pytest.mark.slow
 def test_a_sweep_goes_on_from_committed_manifests_and_checkpoints(tmp_path, full_pilot, capsys):
     """A sweep longer than one machine's life: its finished trainings are committed (the
     portable manifest and the checkpoint, ``analysis/portable_manifests.py
@@ -202,6 +205,7 @@ def test_a_sweep_goes_on_from_committed_manifests_and_checkpoints(tmp_path, full
     assert "2 trainings: 1 finished before, 1 to train" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_a_sweep_training_stopped_mid_way_goes_on_from_its_resume_file(tmp_path, full_pilot):
     """A worker's training saves its state beside its checkpoint; stopped after a save, the same
     training goes on from it to the bytes of the training never stopped, and removes the file."""
@@ -232,6 +236,7 @@ def test_a_sweep_training_stopped_mid_way_goes_on_from_its_resume_file(tmp_path,
     assert result.manifest["episodes"] == whole["episodes"]
 
 
+@pytest.mark.slow
 def test_a_training_that_fails_does_not_stop_the_others(tmp_path, full_pilot):
     broken = tmp_path / "broken_pilot.pt"
     broken.write_bytes(b"not a checkpoint")  # read and hashed for the key; fails to load
@@ -301,6 +306,7 @@ def test_the_committed_example_grid_and_one_line_errors_for_careless_ones(tmp_pa
         load_grid(tmp_path / "missing.toml")
 
 
+@pytest.mark.slow
 def test_ray_tasks_write_the_same_manifests_as_local_workers(tmp_path, full_pilot):
     pytest.importorskip("ray", reason="Ray is not installed: pip install 'study-server[cluster]'")
     configs = [tiny(full_pilot, c_emp=c, seed=1) for c in (0.0, 0.001)]

@@ -9,15 +9,14 @@ the process's threads (``/proc/self/task``) does.
 
 from __future__ import annotations
 
-import collections
 import faulthandler
-import os
 import sys
 import threading
 import time
 
 import numpy as np
 import pytest
+from helpers import os_threads
 
 from study_server.analysis.synthetic import full_pilot_checkpoint, protocol_root
 from study_server.copilot.full_pilot import make_pilot
@@ -30,18 +29,6 @@ from study_server.server.storage import ParticipantStore
 
 RERUN_THREADS = ("RecordingStream", "ChunkBatcher")  # name prefixes of a stream's threads
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-
-
-def os_threads() -> collections.Counter:
-    """The process's OS threads by name (Linux: /proc/self/task/*/comm)."""
-    names: collections.Counter = collections.Counter()
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            with open(f"/proc/self/task/{tid}/comm") as f:
-                names[f.read().strip()] += 1
-        except OSError:  # the thread ended while we looked
-            pass
-    return names
 
 
 def settled(want_python: int, want_os: int | None, timeout: float = 20.0) -> tuple[int, int]:

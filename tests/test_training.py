@@ -31,6 +31,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     return out
 
 
+@pytest.mark.slow
 def test_train_pilot_then_pretrain_cli_smoke_with_emp(tmp_path):
     # train-pilot in process (the same config object the CLI builds), pretrain as a real CLI
     # subprocess: one process start-up (importing every command) is enough for the smoke test.
@@ -132,6 +133,7 @@ def test_copilot_pretraining_loop_learns_and_terminal_is_not_bootstrapped():
     np.testing.assert_array_equal(buf.next_obs[: ends[0]].numpy(), buf.obs[1 : ends[0] + 1].numpy())
 
 
+@pytest.mark.slow
 def test_simulate_tiny(tmp_path, capsys):
     from study_server.analysis.simulation import SimulationRun, page_of
     from study_server.copilot.simulate import SimulateConfig
@@ -171,13 +173,15 @@ def test_simulate_tiny(tmp_path, capsys):
     assert "2 trainings: 2 finished before, 0 to train" in capsys.readouterr().out
     assert out.with_suffix(".csv").read_bytes() == csv
     # Another c_emp is another emp copilot, trained beside the first (never mislabelled as it);
-    # the no-emp copilot is the same training and is reused.
-    replace(cfg, c_emp=0.01).run()
+    # the no-emp copilot is the same training and is reused. (In this process: the worker
+    # processes' start-up was most of this test's time, and the first run covered them.)
+    replace(cfg, c_emp=0.01, workers=1).run()
     assert "2 trainings: 1 finished before, 1 to train" in capsys.readouterr().out
     assert len(list(ck.glob("sensor_emp_s0-*.pt"))) == 2 and emp[0].exists()
     assert len(list(ck.glob("sensor_noemp_s0-*.pt"))) == 1
 
 
+@pytest.mark.slow
 def test_pretrain_keeps_the_best_evaluated_weights(tmp_path):
     # Frozen selection evaluations do not disturb training (their own seeds, no learning), so the
     # weights a 4-episode run selected at episode 2 are exactly those a 2-episode run ends with.
@@ -201,6 +205,7 @@ def test_pretrain_keeps_the_best_evaluated_weights(tmp_path):
         assert long["checkpoint_sha256"] != short["checkpoint_sha256"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "original",
     [
@@ -264,6 +269,7 @@ def test_a_killed_pretraining_goes_on_from_its_resume_file_bit_for_bit(tmp_path,
     assert again["selection"] == whole["selection"]
 
 
+@pytest.mark.slow
 def test_a_resume_file_of_other_settings_is_refused(tmp_path):
     state = tmp_path / "state.pt"
     common = ["pretrain", "--pilot", "laggy", "--c-emp", "0", "--episodes", "4", "--save-every",
@@ -295,6 +301,7 @@ def test_a_resume_file_of_other_settings_is_refused(tmp_path):
     assert "Traceback" not in out.stderr and state.exists()
 
 
+@pytest.mark.slow
 def test_train_pilot_keeps_the_originals_best_mean_return(tmp_path):
     """--selection mean_reward (baselines deepq.learn's rule): its checks, recomputed here from
     the episodes the manifest records, and the kept step is the last check that beat all before

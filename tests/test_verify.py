@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_bad_folders import REPO, copy_of, study  # noqa: F401 (the fixture)
+from helpers import REPO, copy_of, shipped_smoke
 
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
@@ -177,13 +177,11 @@ DAMAGE = {
 
 
 @pytest.fixture
-def folder(study, tmp_path):  # noqa: F811
+def folder(study, tmp_path):
     """A copy of the study plus P004, withdrawn with their data deleted, and an empty P005
     (a creation killed after its mkdir): neither is a problem."""
     store = copy_of(study, tmp_path)
-    from study_server.bench.browser import smoke_protocol
-
-    record, _ = store.create(smoke_protocol())
+    record, _ = store.create(shipped_smoke())
     store.withdraw(record.id, reason="test", delete_data=True, wait_s=5)
     (store.root / "P005").mkdir()
     return store

@@ -20,14 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import click, open_session, running_app, shipped_smoke, wait_for
 
-from study_server.bench.browser import (
-    click,
-    open_session,
-    running_app,
-    smoke_protocol,
-    wait_for,
-)
 from study_server.lander.env import OUTCOMES, AveLunarLander, H, W
 from study_server.lander.keys import (
     ALL_KEYS,
@@ -48,7 +42,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def protocol():
-    return smoke_protocol()
+    return shipped_smoke()
 
 
 # ---------------------------------------------------------------- key payloads

@@ -8,7 +8,7 @@ import subprocess
 import sys
 
 import pytest
-from test_session import REPO, full_pilot, ready_to_play, smoke_protocol, wait_for
+from helpers import REPO, full_pilot, ready_to_play, smoke_protocol, wait_view
 
 from study_server.analysis.load import load_dataset
 from study_server.copilot.full_pilot import make_pilot
@@ -43,7 +43,7 @@ def test_withdraw_a_live_session_then_delete_its_data(tmp_path):
         with pytest.raises(ParticipantBusy):  # the live session holds the participant
             SessionLock(pdir)
         store.withdraw(pid, reason="asked to stop")  # from outside, the server running
-        v = wait_for(s, lambda v: v.phase == Phase.WITHDRAWN, timeout=10)
+        v = wait_view(s, lambda v: v.phase == Phase.WITHDRAWN, timeout=10)
         assert v.message == WITHDRAWN_TEXT and not v.can_start
         assert not s.press_start()
         events = read_events(pdir)
@@ -81,12 +81,12 @@ def test_withdraw_mid_episode_ends_the_episode_first(tmp_path):
     try:
         ready_to_play(s)
         assert s.press_start()
-        wait_for(s, lambda v: v.phase == Phase.PLAYING)
+        wait_view(s, lambda v: v.phase == Phase.PLAYING)
         store.withdraw(pid)
         with pytest.raises(ParticipantWithdrawn):  # a reload now: refused, the episode goes on
             registry.get(token)
         assert registry.live() == [s] and s.view().phase == Phase.PLAYING
-        wait_for(s, lambda v: v.phase == Phase.WITHDRAWN, timeout=10)
+        wait_view(s, lambda v: v.phase == Phase.WITHDRAWN, timeout=10)
     finally:
         registry.close_all()
     types = [e["type"] for e in read_events(store.dir(pid))]

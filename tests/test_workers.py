@@ -19,7 +19,9 @@ import time
 import urllib.parse
 from pathlib import Path
 
-from study_server.bench.load import free_port
+import pytest
+from helpers import free_port
+
 from study_server.bench.wsclient import WsParticipant
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
@@ -75,6 +77,7 @@ def test_child_args_pass_every_option_but_the_workers():
     assert args[args.index("--base-url") + 1] == "https://study.example.org"
 
 
+@pytest.mark.slow
 def test_workers_route_each_participant_and_stop_on_sigterm(tmp_path):
     protocol = load_protocol(SMOKE)
     store = ParticipantStore(tmp_path / "data")
@@ -136,6 +139,7 @@ def test_workers_must_be_positive(tmp_path):
     assert out.returncode != 0 and "--workers must be >= 1" in out.stderr + out.stdout
 
 
+@pytest.mark.slow
 def test_a_worker_dies_with_its_parent(tmp_path):
     """A worker is started with PR_SET_PDEATHSIG: the parent killed outright (no chance to stop
     them) still takes its workers along."""

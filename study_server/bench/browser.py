@@ -4,8 +4,10 @@ The page stamps each key event with ``performance.timeOrigin + performance.now()
 epoch) and the server stamps its receipt in the key callback with ``time.time()``: same machine,
 same clock, so the difference is the whole path (browser event -> keys.js -> viser websocket ->
 server event loop). The participant is in a practice episode meanwhile, so the page renders the
-game at 50 Hz as in the study. Also here: the helpers the browser tests share (launching
-Chromium, a running app, the smoke protocol, driving the page).
+game at 50 Hz as in the study. Also here: launching Debian's Chromium (the one definition, which
+the browser tests' fixture uses too) and the steps this measurement's participant takes to a
+practice episode (the tests have their own, in tests/helpers.py: the bench is not a test
+library).
 """
 
 from __future__ import annotations
@@ -55,11 +57,6 @@ def launch(playwright) -> object:
     return playwright.chromium.launch(
         executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
     )
-
-
-def smoke_protocol() -> Protocol:
-    """``protocols/smoke.toml``: the study's shape in seconds (2 + 2 + 2 short episodes)."""
-    return load_protocol(SMOKE)
 
 
 @contextlib.contextmanager
@@ -113,7 +110,7 @@ def measure_latency(n: int, workdir: Path) -> dict[str, np.ndarray]:
     """Press and release ArrowLeft ``n`` times during a practice episode; latencies in ms."""
     from playwright.sync_api import sync_playwright
 
-    protocol = smoke_protocol()
+    protocol = load_protocol(SMOKE)
     data = workdir / "participants"
     _, token = ParticipantStore(data).create(protocol)
     with running_app(protocol, data) as app, sync_playwright() as pw:

@@ -1,15 +1,15 @@
 """The learner's update, and the acting forward pass, as one C++ call each: the same ATen calls,
 in the same order, on the same data.
 
-``dqn._UpdatePass`` runs ~60 small torch ops per update from Python; each costs its Python
-binding (argument parsing, wrapping, the autograd dispatch layer) on top of the kernel. This
-module compiles (``torch.utils.cpp_extension.load_inline``, the machine's g++ and ninja, once per
-source version, cached in torch's extension build folder) a C++ object that holds the very
-tensors the Python pass binds and calls the very ATen functions the Python pass calls, in the
-same order, with the same arguments: the same kernels, so the same bits (the tests hold the two
-paths to each other and to autograd over 1000 updates). The replay's random draw stays in Python
-(numpy's generator is the saved sampler state); the C++ call starts at the buffer's
-``index_select``.
+``dqn._UpdatePass`` runs ~60 small torch ops per update from Python; each costs its Python binding
+(argument parsing, wrapping, the autograd dispatch layer) on top of the kernel. This module
+compiles (``torch.utils.cpp_extension.load_inline``, the machine's g++ and ninja, once per
+environment, torch and source: ``build_key``, cached in torch's extension build folder) a C++
+object that holds the very tensors the Python pass binds and calls the very ATen functions the
+Python pass calls, in the same order, with the same arguments: the same kernels, so the same bits
+(the tests hold the two paths to each other and to autograd over 1000 updates). The replay's random
+draw stays in Python (numpy's generator is the saved sampler state); the C++ call starts at the
+buffer's ``index_select``.
 
 ``Forward`` is ``network.DuelingForward.run`` the same way (the copilot's Q-values at every
 step of play and training). The update releases the GIL for its whole run; the forward keeps
@@ -27,6 +27,7 @@ closure.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import sys
 import threading
@@ -209,15 +210,28 @@ def load():
 
 
 NAME = "study_server_dqn_update"
+CFLAGS = ["-O2"]
+
+
+def build_key() -> str:
+    """What decides the build, hashed: the environment (``sys.prefix``: each virtual environment
+    has its own), torch's version and where it is installed (the headers and libraries the build
+    names), the source and the compiler flags. Keyed by the module name alone, two environments
+    on one machine shared one folder, and each load from the other rewrote its build file and
+    rebuilt (10+ rebuilds of 28-110 s in 20 minutes with two checkouts)."""
+    import torch
+
+    parts = (sys.prefix, torch.__version__, os.path.dirname(torch.__file__), source(), *CFLAGS)
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
 
 
 def build_directory() -> str:
     """Where the module is built and cached: torch's default extension folder for this Python
-    (``TORCH_EXTENSIONS_DIR`` overrides its root), one folder per module name."""
+    (``TORCH_EXTENSIONS_DIR`` overrides its root), one folder per ``build_key``."""
     from torch.utils.cpp_extension import get_default_build_root
 
     tag = f"py{sys.version_info.major}{sys.version_info.minor}_cpu"
-    return os.path.join(get_default_build_root(), tag, NAME)
+    return os.path.join(get_default_build_root(), tag, f"{NAME}_{build_key()}")
 
 
 def _build():
@@ -242,7 +256,7 @@ def _build():
             module = load_inline(
                 name=NAME,
                 cpp_sources=[source()],
-                extra_cflags=["-O2"],
+                extra_cflags=CFLAGS,
                 build_directory=folder,
                 verbose=False,
             )

@@ -1,0 +1,422 @@
+"""What the tests share, defined once: the smoke protocol with copilots of their own, a session
+and the participant's way through its phases, waiting for a condition, a running app and a real
+page driven like a participant, the CLI as a subprocess, nginx in front, and small makers of
+test data.
+
+Test modules import from here (``from helpers import ...``; pytest puts tests/ on the path) and
+never from one another; nothing here is a test. The fixtures are in conftest.py.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import os
+import pwd
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from study_server.copilot.agent import Copilot
+from study_server.copilot.checkpoint import save_qnet
+from study_server.copilot.full_pilot import make_pilot
+from study_server.copilot.network import DuelingQNet
+from study_server.lander.env import N_ACTIONS, OBS_DIM
+from study_server.paths import PROJECT
+from study_server.server.game_loop import AcceleratedClock, PilotKeys
+from study_server.server.protocol import Protocol, load_protocol
+from study_server.server.recorder import StepRecord, read_events
+from study_server.server.registry import SessionRegistry
+from study_server.server.session import Phase, Session
+from study_server.server.storage import ParticipantStore
+from study_server.serving.nginx import DeployNginx
+
+REPO = PROJECT
+SMOKE = REPO / "protocols" / "smoke.toml"
+REAL = REPO / "protocols" / "ave_lunar_lander.toml"
+COPILOTS = ("copilot_laggy_emp.pt", "copilot_laggy_noemp.pt")
+
+# ---------------------------------------------------------------- protocols and pilots
+
+
+def smoke_protocol(tmp: Path, **replace: str) -> Path:
+    """protocols/smoke.toml with fresh copilot checkpoints in ``tmp`` (the tests check mechanics,
+    not skill) and absolute paths, so that it can be passed to a subprocess too. ``replace`` maps
+    'old line' -> 'new line' for tweaks. (The shipped smoke protocol as it is, trained copilots
+    and all, is the ``smoke`` fixture.)"""
+    text = SMOKE.read_text()
+    for i, cond in enumerate(("emp", "noemp")):
+        ckpt = tmp / f"copilot_{cond}.pt"
+        if not ckpt.exists():
+            Copilot(seed=100 + i).save(ckpt)
+        text = text.replace(f'"checkpoints/copilot_laggy_{cond}.pt"', f'"{ckpt}"')
+    text = text.replace('"web_assets/', f'"{REPO}/web_assets/')
+    for old, new in replace.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp / "protocols" / "smoke.toml"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(text)
+    return path
+
+
+def shipped_smoke() -> Protocol:
+    """``protocols/smoke.toml`` as shipped: the study's shape in seconds (2 + 2 + 2 short
+    episodes) with the trained copilots."""
+    return load_protocol(SMOKE)
+
+
+def full_pilot(tmp: Path) -> Path:
+    """The trained full pilot when there is one, else a fresh network (same code path)."""
+    trained = REPO / "checkpoints" / "full_pilot.pt"
+    if trained.exists():
+        return trained
+    path = tmp / "full_pilot.pt"
+    if not path.exists():
+        torch.manual_seed(0)
+        save_qnet(path, DuelingQNet(OBS_DIM, N_ACTIONS))
+    return path
+
+
+def make_repo(tmp_path: Path, text: str | None = None, checkpoints: bool = True) -> Path:
+    """A throwaway repository layout (protocols/, web_assets/, checkpoints/ with the shipped
+    copilots, whose sha256 the real protocol pins); the protocol path."""
+    (tmp_path / "protocols").mkdir(parents=True)
+    shutil.copytree(REPO / "web_assets", tmp_path / "web_assets")
+    if checkpoints:
+        (tmp_path / "checkpoints").mkdir()
+        for name in COPILOTS:
+            shutil.copyfile(REPO / "checkpoints" / name, tmp_path / "checkpoints" / name)
+    path = tmp_path / "protocols" / "p.toml"
+    path.write_text(REAL.read_text() if text is None else text)
+    return path
+
+
+def edited(old: str, new: str) -> str:
+    """The study's protocol text with its one line ``old`` replaced by ``new``."""
+    text = REAL.read_text()
+    assert text.count(old) == 1, old
+    return text.replace(old, new)
+
+
+# ---------------------------------------------------------------- waiting
+
+
+def wait_for(
+    pred: Callable[[], object],
+    timeout: float = 30.0,
+    what: str = "condition",
+    interval: float = 0.02,
+) -> object:
+    """Poll ``pred`` until it returns something truthy, and return that; TimeoutError naming
+    ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(interval)
+    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def wait_view(session: Session, pred, timeout: float = 60.0, page: bool = True):
+    """Poll the session's view until ``pred(view)``; the view. ``page``: act as the page,
+    reporting each break on screen. A failure on the session's worker is raised here."""
+
+    def check():
+        v = session.view()
+        if page and v.phase == Phase.BREAK and not v.break_shown:
+            session.break_shown(v.break_id)
+            v = session.view()
+        if session.error is not None:
+            raise session.error
+        return v if pred(v) else None
+
+    try:
+        return wait_for(check, timeout, interval=0.005)
+    except TimeoutError:
+        raise TimeoutError(f"still {session.view()}") from None
+
+
+def wait_event(pdir: Path, pred, proc: subprocess.Popen, timeout: float = 90.0) -> dict:
+    """The first event in ``pdir``'s log that ``pred`` accepts, written by the running
+    ``proc`` (its output is the failure's message if it ends first)."""
+
+    def seen():
+        if (pdir / "events.jsonl").exists():
+            for e in read_events(pdir):
+                if pred(e):
+                    return e
+        assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+        return None
+
+    return wait_for(seen, timeout, "the event", interval=0.05)
+
+
+# ---------------------------------------------------------------- a session through its phases
+
+
+def new_session(tmp: Path, pilot: str = "noop", clock=None, **replace: str) -> Session:
+    """A new participant's live session on the smoke protocol (``replace`` as in
+    ``smoke_protocol``), keys from ``pilot``, the accelerated clock unless ``clock``."""
+    protocol = load_protocol(smoke_protocol(tmp, **replace))
+    store = ParticipantStore(tmp / "participants")
+    _, token = store.create(protocol)
+    registry = SessionRegistry(store, protocol, clock_factory=clock or AcceleratedClock)
+    keys = PilotKeys(make_pilot(pilot, full_pilot(tmp), seed=0))
+    session = registry.get(token, keys=keys)
+    assert session is not None
+    return session
+
+
+def ready_to_play(session: Session) -> None:
+    """Through consent and instructions to the first episode's break, once it can start."""
+    session.accept_consent()
+    session.finish_instructions()
+    wait_view(session, lambda v: v.can_start)
+
+
+def play_one(session: Session) -> None:
+    """Start the next episode once allowed and wait until it is over."""
+    n = len(session.outcomes())
+    wait_view(session, lambda v: v.can_start)
+    assert session.press_start()
+    wait_view(session, lambda v: len(session.outcomes()) > n and v.phase != Phase.PLAYING)
+
+
+def drive_to(session: Session, phase: str, timeout: float = 120.0, page: bool = True) -> None:
+    """Through the session's own calls, as a participant would, until it is in ``phase``:
+    consent, instructions, every episode (started once it can be), a survey answered 4 to every
+    item, the debrief. ``page``: also report each break as drawn (leave it False when a real
+    page is attached and reports it itself)."""
+    deadline = time.monotonic() + timeout
+    while (v := session.view()).phase != phase:
+        assert time.monotonic() < deadline, f"stuck in {v}"
+        assert session.error is None, session.error
+        if v.phase == Phase.CONSENT:
+            session.accept_consent()
+        elif v.phase == Phase.INSTRUCTIONS:
+            session.finish_instructions()
+        elif v.phase == Phase.BREAK and page and not v.break_shown:
+            session.break_shown(v.break_id)
+        elif v.phase == Phase.BREAK and v.can_start:
+            session.press_start()
+        elif v.phase == Phase.SURVEY:
+            session.submit_survey({it.id: 4 for it in v.survey})
+        elif v.phase == Phase.DEBRIEF:
+            session.finish_debrief()
+        time.sleep(0.005)
+
+
+def copy_of(study, tmp_path: Path) -> ParticipantStore:
+    """A copy of the ``study`` fixture's participant folders in ``tmp_path``, to damage."""
+    root, _ = study
+    shutil.copytree(root, tmp_path / "participants")
+    return ParticipantStore(tmp_path / "participants")
+
+
+# ---------------------------------------------------------------- the app and a real page
+
+
+@contextlib.contextmanager
+def running_app(protocol: Protocol, data: Path) -> Iterator[object]:
+    """A StudyApp on a free loopback port, stopped (sessions closed) on exit."""
+    from study_server.web.app import StudyApp
+
+    app = StudyApp(protocol, ParticipantStore(data), host="127.0.0.1", port=0)
+    try:
+        yield app
+    finally:
+        app.stop()
+
+
+def open_session(page, app, token: str):
+    """Open the participant's link; returns the ClientApp once it is attached to the session."""
+    page.goto(app.url(token))
+    session = app.registry.get(token)
+    return wait_for(lambda: app.client_for(session.participant_id), 60, "the page to attach")
+
+
+def click(page, name: str, timeout: float = 30.0) -> None:
+    """Click the button named exactly ``name``."""
+    page.get_by_role("button", name=name, exact=True).click(timeout=timeout * 1e3)
+
+
+def start_practice(page, app, token: str):
+    """Consent, instructions, Space: returns (client, session) with an episode playing."""
+    client = open_session(page, app, token)
+    session = client.session
+    click(page, "I agree")
+    wait_for(lambda: session.view().phase == "instructions", what="instructions")
+    click(page, "Start practice")
+    wait_for(lambda: session.view().can_start, 60, "the first episode to be ready")
+    page.keyboard.press("Space")
+    wait_for(lambda: session.view().phase == "playing", what="the episode to start")
+    return client, session
+
+
+def answer_group(page, index, value):
+    """Click ``value`` in the ``index``-th survey item's 1..7 button group."""
+    page.get_by_role("button", name=str(value), exact=True).nth(index).click()
+
+
+# ---------------------------------------------------------------- processes
+
+
+def cli(*args: str, cwd: Path = REPO, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    """``study-server ARGS`` run from ``cwd`` (a hang fails at ``timeout``)."""
+    return subprocess.run(
+        [sys.executable, "-m", "study_server.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=timeout,
+    )
+
+
+def free_port() -> int:
+    """A loopback port free at the moment of asking."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def os_threads() -> collections.Counter:
+    """The process's OS threads by name (Linux: /proc/self/task/*/comm)."""
+    names: collections.Counter = collections.Counter()
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                names[f.read().strip()] += 1
+        except OSError:  # the thread ended while we looked
+            pass
+    return names
+
+
+# ---------------------------------------------------------------- recorded steps
+
+
+def make_steps(seed: int, n: int, solo: bool) -> list[StepRecord]:
+    """``n`` seeded random steps of one episode (``solo``: no copilot, as in practice)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        out.append(
+            StepRecord(
+                step=k,
+                frame_seq=1000 * seed + k,
+                client_ms=float(rng.uniform(0, 1e6)),
+                obs=rng.normal(size=9).astype(np.float32),
+                keys=int(rng.integers(0, 8)),
+                human_action=int(rng.integers(0, 6)),
+                copilot_action=None if solo else int(rng.integers(0, 6)),
+                executed_action=int(rng.integers(0, 6)),
+                reward=float(rng.normal()),
+                emp_bonus=None if solo or k == n - 1 else float(rng.uniform()),
+                copilot_reward=None if solo else float(rng.normal()),
+                server_t=1.7e9 + seed + k * 0.02,
+                pose=tuple(float(v) for v in rng.uniform(-1, 15, size=9)),
+            )
+        )
+    return out
+
+
+# ---------------------------------------------------------------- nginx in front
+
+NGINX = Path("/usr/sbin/nginx")
+
+
+def nginx_missing() -> str | None:
+    """Why the proxy cannot run here, or None."""
+    if not NGINX.exists():
+        return (
+            f"{NGINX} not found: `make test` installs it (scripts/ensure-nginx.sh, as root), "
+            "or apt-get install nginx"
+        )
+    if shutil.which("openssl") is None:
+        return "the openssl command is not installed (apt-get install openssl)"
+    return None
+
+
+def listening(port: int, host: str = "127.0.0.1") -> bool:
+    """Something accepts connections on ``host``:``port``."""
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex((host, port)) == 0
+
+
+def site(tmp_path: Path, https: int, plain: int, cert: Path, key: Path, **options) -> str:
+    """What `study-server deploy-nginx` writes for a front on loopback ``https``/``plain``."""
+    return DeployNginx(
+        server_name="127.0.0.1",
+        public_url=f"https://127.0.0.1:{https}",
+        http_listen=f"127.0.0.1:{plain}",
+        https_listen=f"127.0.0.1:{https}",
+        cert=str(cert),
+        key=str(key),
+        access_log=str(tmp_path / "access.log"),
+        error_log=str(tmp_path / "study-error.log"),
+        **options,
+    ).render()
+
+
+def self_signed_certificate(folder: Path, ip: str = "127.0.0.1") -> tuple[Path, Path]:
+    """(cert, key) of a two-day certificate for ``ip`` (and localhost), by openssl."""
+    cert, key = folder / "cert.pem", folder / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2",
+         "-keyout", str(key), "-out", str(cert), "-subj", f"/CN={ip}",
+         "-addext", f"subjectAltName=IP:{ip},DNS:localhost"],
+        check=True, capture_output=True, timeout=60,
+    )  # fmt: skip
+    return cert, key
+
+
+@contextlib.contextmanager
+def running_nginx(
+    prefix: Path, site: str, ports: tuple[int, ...], host: str = "127.0.0.1"
+) -> Iterator[None]:
+    """nginx in the foreground with ``site`` (the filled-in template) in its http block,
+    listening on ``host``'s ``ports``, and everything it writes under ``prefix``; stopped on
+    exit."""
+    (prefix / "study.conf").write_text(site)
+    # A root master hands requests to workers of the ``user`` directive (default "nobody"),
+    # which could not enter the test's private temporary folder.
+    user = f"user {pwd.getpwuid(os.geteuid()).pw_name};" if os.geteuid() == 0 else ""
+    temp = "\n".join(
+        f"    {kind}_temp_path {prefix / kind};"
+        for kind in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi")
+    )
+    conf = prefix / "nginx.conf"
+    conf.write_text(
+        f"{user}\ndaemon off;\nworker_processes 1;\npid {prefix / 'nginx.pid'};\n"
+        f"error_log {prefix / 'error.log'} info;\nevents {{ worker_connections 256; }}\n"
+        f"http {{\n{temp}\n    include {prefix / 'study.conf'};\n}}\n"
+    )
+    cmd = [str(NGINX), "-p", str(prefix), "-c", str(conf), "-e", str(prefix / "error.log")]
+    check = subprocess.run([*cmd, "-t"], capture_output=True, text=True, timeout=30)
+    assert check.returncode == 0, check.stderr
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(
+            lambda: proc.poll() is not None or all(listening(p, host) for p in ports),
+            30,
+            "nginx to listen",
+        )
+        assert proc.poll() is None, (prefix / "error.log").read_text()
+        yield
+    finally:
+        proc.send_signal(signal.SIGQUIT)  # graceful: open connections are closed and logged
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
