@@ -116,6 +116,7 @@ def test_export_has_one_row_per_episode_end_in_a_fixed_order(tmp_path, capsys):
     assert out.read_bytes() == first
 
 
+@pytest.mark.slow
 def test_cli_entry_points(tmp_path):
     def cli(*args):
         return run_cli(*args, cwd=REPO)

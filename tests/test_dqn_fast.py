@@ -290,6 +290,7 @@ def test_the_cpp_forward_is_the_python_forward_bit_for_bit(nets):
         obs.mul_(0.5)
 
 
+@pytest.mark.slow
 def test_a_build_lock_left_by_a_killed_process_does_not_hang_the_next_load():
     """torch's build lock is a file only its owner deletes: a server SIGKILLed while loading
     the module (every load holds it for about a second) left one, and every later process
@@ -349,6 +350,7 @@ def test_the_cpp_pass_follows_a_restored_adam_state():
     assert torch.equal(fast._flat, ref._flat) and torch.equal(fast._flat, first._flat)
 
 
+@pytest.mark.slow
 def test_pretraining_with_the_cpp_pass_writes_the_python_pass_checkpoint(tmp_path, monkeypatch):
     """A short pretraining with the bonus (the real loop: env, pilot, copilot, replay, updates)
     gives the same checkpoint bytes and episodes on either pass."""
@@ -371,6 +373,7 @@ def test_pretraining_with_the_cpp_pass_writes_the_python_pass_checkpoint(tmp_pat
     assert pretrain("python") == fast
 
 
+@pytest.mark.slow
 def test_without_a_compiler_the_learner_warns_once_and_uses_the_python_pass(tmp_path):
     """No C++ compiler (CXX names a missing one, an empty build folder): one warning line, and
     the learners train, with the Python pass's results."""

@@ -174,6 +174,7 @@ def _same_columns(a: dict, b: dict) -> None:
             assert np.array_equal(a[name], b[name], equal_nan=True), name
 
 
+@pytest.mark.slow
 def test_bonuses_settled_in_the_child_process_are_bit_identical():
     """``serve`` settles bonuses in a child process (server/bonus_pool.py): the columns are
     those of the per-step bonus, and the bonus object's RNG ends where the same calls in this
@@ -190,6 +191,7 @@ def test_bonuses_settled_in_the_child_process_are_bit_identical():
         pool.close()
 
 
+@pytest.mark.slow
 def test_a_killed_bonus_child_costs_nothing_but_its_process(caplog):
     """A child killed (out of memory, an operator): that episode's bonuses are computed in the
     serving process, the same values, one warning; the next settle starts a new child."""

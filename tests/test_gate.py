@@ -330,6 +330,7 @@ def test_the_address_served_is_checked_and_warned_about():
     assert exposure("0.0.0.0", "https://study.example.org") is None  # TLS in front
 
 
+@pytest.mark.slow
 def test_serve_on_every_interface_needs_a_base_url(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "study_server.cli", "serve", "--host", "0.0.0.0", "--port", "0",
@@ -343,6 +344,7 @@ def test_serve_on_every_interface_needs_a_base_url(tmp_path):
     ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("base_url", ["http://192.0.2.10:{port}", "https://study.example.org"])
 def test_serve_warns_at_start_only_over_plain_http_beyond_loopback(tmp_path, base_url):
     """The running server's start, not just ``exposure()``: on every interface with a plain-http

@@ -63,6 +63,7 @@ def test_lock_records_every_file_and_matches_itself(tmp_path):
     assert read_lock(path).sha256 == lock.sha256
 
 
+@pytest.mark.slow
 def test_serve_refuses_a_changed_checkpoint_text_and_protocol(tmp_path):
     protocol = study(tmp_path)
     lock = make_lock(tmp_path, protocol)
@@ -88,6 +89,7 @@ def test_serve_refuses_a_changed_checkpoint_text_and_protocol(tmp_path):
     assert not data.exists() or not any(data.iterdir())
 
 
+@pytest.mark.slow
 def test_serve_refuses_another_code_version(tmp_path):
     protocol = study(tmp_path)
     lock = make_lock(tmp_path, protocol)
@@ -103,6 +105,7 @@ def test_serve_refuses_another_code_version(tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_a_malformed_lock_is_one_line(tmp_path):
     protocol = study(tmp_path)
     bad = tmp_path / "bad.lock"

@@ -138,6 +138,7 @@ def test_the_table_escapes_every_cell(protocol, tmp_path):
 # ---------------------------------------------------------------- serve --monitor-port
 
 
+@pytest.mark.slow
 def test_serve_prints_the_monitor_link_with_a_fresh_secret(tmp_path):
     """The hook in `serve`: the monitor listens on loopback with its own secret, drawn anew at
     every start, and stops with the server (SIGTERM, as a service manager stops it)."""
@@ -166,6 +167,7 @@ def test_serve_prints_the_monitor_link_with_a_fresh_secret(tmp_path):
     assert hosts_keys[0].group(2) != hosts_keys[1].group(2)
 
 
+@pytest.mark.slow
 def test_a_sigterm_right_after_the_start_still_stops_the_server_cleanly(tmp_path):
     """A service manager's stop as soon as `serve` says it is up, while the monitor is still
     starting: the sessions and the monitor are closed as after any SIGTERM, exit 0 (it was a

@@ -26,6 +26,9 @@ ARMS = {
 }
 
 
+pytestmark = pytest.mark.slow  # every test runs the script as a subprocess
+
+
 def _write_run(folder, name, modes, emp, noemp, counted, landed, noemp_sha):
     rows = []
     for i, s in enumerate(SEEDS):

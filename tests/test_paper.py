@@ -15,6 +15,7 @@ from study_server import paper
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_analysis_and_the_papers_numbers_load_without_torch():
     # `study-server analyze` runs where torch is slow to import or absent; so must the renderer
     # of simulate's table, which the analysis shares.

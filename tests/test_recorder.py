@@ -301,6 +301,7 @@ def test_read_events_reports_a_torn_last_line(participant):
     assert read_events(pdir) == events
 
 
+@pytest.mark.slow
 def test_sigkill_mid_episode_keeps_every_completed_episode(participant):
     store, rec, protocol = participant
     code = textwrap.dedent(

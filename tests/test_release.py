@@ -31,6 +31,7 @@ from study_server.server.session import Phase
 from study_server.server.storage import ParticipantStore
 
 
+@pytest.mark.slow
 def test_sessions_are_released_when_done_threads_and_sessions_back_to_baseline(tmp_path):
     """Bots one after another through one registry (as a study's server sees them): after each
     one is done, no session is live and the process has the threads it had before."""

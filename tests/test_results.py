@@ -59,6 +59,7 @@ def test_simulate_pages_are_rendered_from_their_csv_and_run_record():
         assert rest == "" or rest.startswith("\n## Reading (hand-written"), csv_path.name
 
 
+@pytest.mark.slow
 def test_original_vs_fixed_page_is_regenerated_from_the_committed_runs(tmp_path):
     """analysis/original_vs_fixed.py with the committed page's own arguments, on the committed
     simulate runs and copilot manifests, writes that page byte for byte (its --out, and with it

@@ -78,6 +78,7 @@ def test_bots_in_one_process_leave_no_threads(tmp_path):
     assert after[1] == after[0] and after[2] == after[0], (after, dict(os_threads()))
 
 
+@pytest.mark.slow
 @linux_only
 def test_concurrent_sessions_finish_and_leave_no_rerun_threads(tmp_path):
     # Four participants playing at once in one process, as on the study server. Releasing

@@ -202,6 +202,7 @@ def test_each_damage_is_one_line(folder: ParticipantStore, damage):
     assert len(problems) <= (most[0] if most else 1), problems
 
 
+@pytest.mark.slow
 def test_the_command_line_exits_1_on_a_problem_and_0_when_none(folder):
     def verify():
         return subprocess.run(

@@ -174,6 +174,7 @@ def test_hud_never_names_a_condition(protocol, tmp_path):
 # ---------------------------------------------------------------- serve command
 
 
+@pytest.mark.slow
 def test_serve_is_a_command_with_the_default_protocol():
     out = subprocess.run(
         [sys.executable, "-m", "study_server.cli", "serve", "--help"],

@@ -119,6 +119,7 @@ def test_delete_waits_for_the_session_and_refuses_when_it_cannot(tmp_path):
         registry2.close_all()
 
 
+@pytest.mark.slow
 def test_withdraw_command_line(tmp_path):
     protocol = load_protocol(smoke_protocol(tmp_path))
     store = ParticipantStore(tmp_path / "participants")
