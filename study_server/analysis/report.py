@@ -17,6 +17,7 @@ from study_server.analysis import figures, simulation, tables
 from study_server.analysis.load import PRACTICE, Dataset, Participant, load_dataset
 from study_server.analysis.steps import episode_steps, episode_terrain
 from study_server.paths import DATA, RESULTS, shown
+from study_server.server import texts_seen
 from study_server.server.lock import Lock, LockError, read_lock
 from study_server.server.storage import atomic_write_bytes, code_version
 
@@ -259,6 +260,16 @@ def _lock_md(ds: Dataset, lock: Lock | None) -> list[str]:
     return ["## Pre-registration lock\n\n" + "\n".join(lines) + "\n\n" + verdict]
 
 
+def texts_md(records: list) -> list[str]:
+    """The report's lines on the texts the participants read (sha256 kept in their records):
+    one per version set, then one per text that differs (edited mid-study)."""
+    groups: dict[str, list[str]] = {}
+    for r in records:
+        groups.setdefault(texts_seen.short(r.texts_sha256), []).append(r.id)
+    lines = [f"- Texts read (sha256) `{k}`: {', '.join(v)}." for k, v in sorted(groups.items())]
+    return lines + [f"- **Note**: {line}." for line in texts_seen.changes(records)]
+
+
 def _header_md(ds: Dataset, cfg: AnalyzeConfig) -> list[str]:
     proto = ds.protocol
     lines = [
@@ -287,6 +298,7 @@ def _header_md(ds: Dataset, cfg: AnalyzeConfig) -> list[str]:
                 versions.setdefault(v, []).append(p.pid)
         for v, pids in sorted(versions.items()):
             inputs.append(f"- Sessions' code version `{v}`: {', '.join(pids)}.")
+        inputs.extend(texts_md([p.record for p in ds.included]))
         roles = tables.Roles.of(proto)
         inputs.append(
             f"- Conditions: `{roles.treatment}` (c_emp = "

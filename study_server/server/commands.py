@@ -21,7 +21,7 @@ from typing import Annotated
 import tyro
 
 from study_server.paths import DATA, STUDY_PROTOCOL
-from study_server.server import recruitment_ids
+from study_server.server import recruitment_ids, texts_seen
 from study_server.server.page_quality import FIELDS as PAGE_FIELDS
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.recruitment_ids import RecruitmentFileUnreadable
@@ -131,8 +131,12 @@ def format_participants(data: Path) -> str:
     be read; ``ParticipantStore.problems`` names the others). A participant refused a session
     because their event log is gone (``event_log_problem``) has the status ``refused``."""
     store = ParticipantStore(data)
-    rows = ["| id | order | status | episodes | created | protocol |", "|---|---|---|---|---|---|"]
-    for rec in store.list():
+    rows = [
+        "| id | order | status | episodes | created | protocol | texts (sha256) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    records = store.list()
+    for rec in records:
         events, _ = read_jsonl(store.dir(rec.id) / "events.jsonl")
         done = sum(1 for e in events if e.get("type") == "episode_end")
         total = _total_episodes(store.dir(rec.id) / "protocol.toml")
@@ -142,9 +146,9 @@ def format_participants(data: Path) -> str:
             status = "refused"
         rows.append(
             f"| {rec.id} | {order} | {status} | {done}/{total} "
-            f"| {rec.created} | {rec.protocol_name} |"
+            f"| {rec.created} | {rec.protocol_name} | {texts_seen.short(rec.texts_sha256)} |"
         )
-    return "\n".join(rows)
+    return "\n".join(rows + [f"\nnote: {line}" for line in texts_seen.changes(records)])
 
 
 def _total_episodes(protocol_copy: Path) -> str:

@@ -38,7 +38,7 @@ import shutil
 import threading
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -285,6 +285,10 @@ class ParticipantRecord:
     # The comparison items are shown with their two copilots swapped (Protocol.survey_items);
     # records written before this field existed read as False (the wording as written).
     comparison_reversed: bool = False
+    # sha256 of each text the participant reads (consent, instructions, debrief) as the protocol
+    # held it at their creation: a text edited mid-study shows in `participant list` and the
+    # report. Records written before this field existed read as {}.
+    texts_sha256: dict[str, str] = field(default_factory=dict)
 
     @property
     def number(self) -> int:
@@ -319,6 +323,12 @@ class ParticipantRecord:
         reversed_ = d.get("comparison_reversed", False)
         if not isinstance(reversed_, bool):
             raise ValueError(f"field 'comparison_reversed' is malformed: {_short(reversed_)}")
+        texts = d.get("texts_sha256", {})
+        if not isinstance(texts, dict) or not all(
+            isinstance(k, str) and isinstance(v, str) and SHA256_RE.match(v)
+            for k, v in texts.items()
+        ):
+            raise ValueError(f"field 'texts_sha256' is malformed: {_short(texts)}")
         return cls(
             id=get("id", str, PID_RE.match),
             token_sha256=get("token_sha256", str, SHA256_RE.match),
@@ -330,7 +340,13 @@ class ParticipantRecord:
             code_version=get("code_version", str),
             created=get("created", str),
             comparison_reversed=reversed_,
+            texts_sha256=dict(texts),
         )
+
+
+def texts_sha256(protocol: Protocol) -> dict[str, str]:
+    """sha256 of each of the protocol's texts (consent, instructions, debrief) as written."""
+    return {k: hashlib.sha256(t.encode("utf-8")).hexdigest() for k, t in protocol.texts.items()}
 
 
 def _short(v: Any, n: int = 40) -> str:
@@ -560,6 +576,7 @@ class ParticipantStore:
                 code_version=code_version(),
                 created=datetime.now(UTC).isoformat(timespec="seconds"),
                 comparison_reversed=reversed_,
+                texts_sha256=texts_sha256(protocol),
             )
             pdir = self.root / pid
             pdir.mkdir()
