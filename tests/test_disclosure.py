@@ -14,21 +14,25 @@ from study_server.server.disclosure import ALWAYS_NAMED, PAGE_FIELDS, PAGE_SCRIP
 from study_server.server.protocol import load_protocol
 
 REPO = Path(__file__).resolve().parents[1]
-SEND = re.compile(r"send\(\s*\{(.*?)\}\s*\);", re.S)  # to the call's end: a regex inside holds "})"
+# A page message: an object literal whose first field is its kind (``k: "..."``), sent as it is
+# or returned by a helper; to the statement's end (a regex inside one holds "})").
+MESSAGE = re.compile(r"\{\s*k\s*:\s*\"\w+\"(.*?)\}\s*\)?;", re.S)
 FIELD = re.compile(r"(?:^|[{,]|\n)\s*([A-Za-z_]\w*)\s*:")
 
 
 def page_fields(text: str) -> set[str]:
-    """The field names of every ``send({...})`` object literal in a page script."""
+    """The field names of every page message (object literal) in a page script."""
     out = set()
-    for body in SEND.findall(re.sub(r"//[^\n]*", "", text)):
-        out.update(FIELD.findall(body))
+    for body in MESSAGE.findall(re.sub(r"//[^\n]*", "", text)):
+        out.update({"k"} | set(FIELD.findall(body)))
     return out
 
 
 def test_the_field_reader_finds_what_a_message_sends():
     js = 'send({ k: "x", a: 1,\n  // b: 2\n  c: d ? "e" : f, g: h(i) });  send({k: "y"});'
     assert page_fields(js) == {"k", "a", "c", "g"}
+    helper = 'function p(s) {\n  return {\n    k: "device", stage: s, w: innerWidth,\n  };\n}'
+    assert page_fields(helper) == {"k", "stage", "w"}
 
 
 def test_every_field_the_page_sends_is_in_the_table():

@@ -33,6 +33,7 @@ PAGE_FIELDS: dict[str, tuple[str | None, str]] = {
     "ua": ("user agent", "the browser's user agent string (browser_connected, device_check)"),
     "sent": ("round-trip", "echoes a ping: the round-trip time (browser_rtt, export)"),
     "id": (None, "echoes the break page the server drew (the time it showed is kept: times)"),
+    "stage": (None, "which report of the device check it is (its start or its end)"),
     "keyboard": ("keyboard", "whether the device check got a key press"),
     "key": ("keyboard", "which key it was"),
     "touch": ("touch points", "navigator.maxTouchPoints (device_check)"),
