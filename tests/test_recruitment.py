@@ -72,12 +72,21 @@ def test_recruitment_table_parsed_with_the_platform_presets(tmp_path):
     assert spec.url("completion") == "https://app.prolific.com/submissions/complete?cc=C1A2B3C4"
     assert spec.url("screened_out").endswith("cc=SCREEN01")
     assert spec.valid_id(PID_A) and not spec.valid_id("5F3C") and not spec.valid_id(PID_A + "0")
-    mturk = load(
-        tmp_path, '[recruitment]\nplatform = "mturk"\ncompletion_code = "DONE-1"\n'
+    custom = load(
+        tmp_path,
+        '[recruitment]\nplatform = "custom"\nid_param = "uid"\ncompletion_code = "DONE-1"\n',
     ).recruitment
-    assert (mturk.id_param, mturk.params) == ("workerId", ("assignmentId", "hitId"))
-    assert mturk.url("completion") is None  # no completion URL: the code is shown only
-    assert mturk.code("screened_out") is None
+    assert (custom.id_param, custom.params) == ("uid", ())
+    assert custom.url("completion") is None  # no completion URL: the code is shown only
+    assert custom.code("screened_out") is None
+
+
+def test_mturk_is_refused_at_load_rather_than_half_supported(tmp_path):
+    # Its ExternalQuestion flow (a preview without a worker ID, the submit to turkSubmitTo) is
+    # not built: only Prolific and custom links are supported (README says so).
+    with pytest.raises(ProtocolError) as e:
+        load(tmp_path, '[recruitment]\nplatform = "mturk"\ncompletion_code = "D1"\n')
+    assert "recruitment.platform: MTurk is not supported" in str(e.value)
 
 
 @pytest.mark.parametrize(
@@ -400,9 +409,11 @@ def test_each_terminal_page_shows_its_code_and_only_the_completion_is_a_redirect
         assert f"**{code}**" in text and f"complete?cc={code})" in text, text
         assert ("taken back there" in text) == (page == "done")
     assert code_text(spec, "consent") == "" and code_text(None, "done") == ""
-    mturk = load(tmp_path, '[recruitment]\nplatform = "mturk"\ncompletion_code = "D1"\n')
-    assert code_text(mturk.recruitment, "done") == (
-        "Your completion code for Amazon Mechanical Turk is **D1**. Please enter it on Amazon "
-        "Mechanical Turk."
+    custom = load(
+        tmp_path, '[recruitment]\nplatform = "custom"\nid_param = "uid"\ncompletion_code = "D1"\n'
     )
-    assert code_text(mturk.recruitment, "withdrawn") == ""  # no code given for it
+    assert code_text(custom.recruitment, "done") == (
+        "Your completion code for the recruiting site is **D1**. Please enter it on the "
+        "recruiting site."
+    )
+    assert code_text(custom.recruitment, "withdrawn") == ""  # no code given for it

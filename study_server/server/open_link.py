@@ -10,7 +10,7 @@ so two tabs (or two servers) opening the link at once still make one participant
 Nobody takes over someone else's session: knowing a recruiting ID is not enough to resume its
 participant through the open link. A later arrival must carry what only that participant has:
 the platform's session parameter of the first arrival (``SESSION_PARAMS``: Prolific's SESSION_ID,
-MTurk's assignmentId, new for each person's submission), or the secret cookie (``COOKIE``) set
+new for each person's submission), or the secret cookie (``COOKIE``) set
 in the first arrival's browser (only its sha256 is kept, in ``recruitment.json``). Anyone else
 gets the page saying the session is open elsewhere (``elsewhere``), logged once per participant
 and never with the ID. Their own ``?p=<token>`` link keeps working as ever.
@@ -49,7 +49,7 @@ log = logging.getLogger(__name__)
 KINDS = ("created", "resumed", "closed", "bad_id", "busy", "full", "unavailable", "elsewhere")
 COOKIE = "ave_open"  # the cookie set at a first arrival (web/recruit.remember_arrival)
 # The platform's parameter that is new for each person's take of the study (per platform).
-SESSION_PARAMS = {"prolific": "SESSION_ID", "mturk": "assignmentId"}
+SESSION_PARAMS = {"prolific": "SESSION_ID"}
 
 
 def _sha256(text: str) -> str:

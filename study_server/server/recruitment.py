@@ -6,7 +6,7 @@ with the platform's codes; without it the study has no open link and only the pe
 ``?p=<token>`` links work. Layout::
 
     [recruitment]
-    platform = "prolific"              # or "mturk": which URL parameters carry what (PRESETS)
+    platform = "prolific"              # or "custom": which URL parameters carry what (PRESETS)
     completion_url = "https://app.prolific.com/submissions/complete?cc={code}"
     completion_code = "C1A2B3C4"       # the finished participant is sent to completion_url
     screened_out_code = "S9X8Y7Z6"     # optional: shown to whoever the device check screens out
@@ -32,11 +32,16 @@ from typing import Any
 from study_server.platform.bonus import BonusRule, parse_bonus
 
 # (ID parameter, the others read with it, the ID's form) per platform. Prolific's IDs are 24 hex
-# digits; MTurk's worker IDs are upper-case letters and digits (A1B2..., 12 to 14 today).
+# digits. Only Prolific and custom links: MTurk's ExternalQuestion flow (a preview without a
+# worker ID, the finished page submitting to turkSubmitTo with the assignment ID) is not built,
+# so a protocol naming it fails at load rather than half-working (NOT_SUPPORTED).
 PRESETS: dict[str, tuple[str, tuple[str, ...], str]] = {
     "prolific": ("PROLIFIC_PID", ("STUDY_ID", "SESSION_ID"), r"[0-9a-f]{24}"),
-    "mturk": ("workerId", ("assignmentId", "hitId"), r"[A-Z0-9]{6,40}"),
     "custom": ("", (), r"[A-Za-z0-9_-]{1,64}"),
+}
+NOT_SUPPORTED = {
+    "mturk": "MTurk is not supported (its ExternalQuestion flow is not implemented): use "
+    '"prolific", or "custom" with id_param for a link of your own',
 }
 PARAM_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,39}")
 # What a platform's other parameters may hold (they are only stored, for payment).
@@ -55,9 +60,9 @@ class RecruitmentSpec:
     """A validated ``[recruitment]`` table."""
 
     platform: str
-    """"prolific", "mturk" or "custom": which URL parameters carry the recruiting ID."""
+    """"prolific" or "custom": which URL parameters carry the recruiting ID."""
     id_param: str
-    """The URL parameter holding the recruiting ID (PROLIFIC_PID, workerId, ...)."""
+    """The URL parameter holding the recruiting ID (PROLIFIC_PID, or a custom link's own)."""
     params: tuple[str, ...]
     """Further URL parameters kept beside the ID in recruitment.json (STUDY_ID, SESSION_ID)."""
     id_pattern: str
@@ -92,6 +97,8 @@ def parse_recruitment(t: Any) -> RecruitmentSpec:
     """The ``[recruitment]`` table read from ``t`` (protocol._Table); ProtocolError naming the
     key on any problem."""
     platform = t.get("platform", str, default="prolific")
+    if platform in NOT_SUPPORTED:
+        raise t.fail("platform", NOT_SUPPORTED[platform])
     if platform not in PRESETS:
         raise t.fail("platform", f"must be one of {tuple(PRESETS)}, got {platform!r}")
     preset_id, preset_params, pattern = PRESETS[platform]

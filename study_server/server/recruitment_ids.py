@@ -1,6 +1,6 @@
 """``<data>/recruitment.json``: recruiting ID -> participant, the only place such an ID is kept.
 
-A recruiting ID (Prolific's PROLIFIC_PID, MTurk's workerId) identifies a person on the platform,
+A recruiting ID (Prolific's PROLIFIC_PID, a custom link's own) identifies a person on the platform,
 so it is personal data: it never goes into a participant's folder, an event, a recording, an
 export or a report. This one file of the data folder maps it to the pseudonymous participant
 (``export --recruitment-ids OUT`` writes it out for payment; ``participant withdraw

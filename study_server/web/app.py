@@ -635,8 +635,6 @@ class StudyApp:
 
 def open_link_url(base: str, study: str, spec: Any) -> str:
     """The study's open link as the platform should send people to it (its placeholders)."""
-    if spec.platform == "mturk":  # an ExternalQuestion's URL: MTurk adds workerId and the rest
-        return f"{base}?{STUDY_PARAM}={study}"
     fill = "{{{{%{}%}}}}" if spec.platform == "prolific" else "<{}>"
     params = "".join(f"&{p}={fill.format(p)}" for p in (spec.id_param, *spec.params))
     return f"{base}?{STUDY_PARAM}={study}{params}"

@@ -12,7 +12,7 @@ from study_server.server.open_link import COOKIE
 from study_server.server.recruitment import RecruitmentSpec
 from study_server.web.keys import run_js
 
-PLATFORM_NAMES = {"prolific": "Prolific", "mturk": "Amazon Mechanical Turk", "custom": ""}
+PLATFORM_NAMES = {"prolific": "Prolific", "custom": ""}
 REDIRECT_DELAY_MS = 3000  # the completion page is readable (code included) before it goes
 # The page each refused arrival shows (Arrival.kind), as (title, text); {id_param} is filled in.
 ARRIVAL_PAGES = {
