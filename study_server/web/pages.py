@@ -15,9 +15,8 @@ highlighted is what is saved.
 
 from __future__ import annotations
 
-import html
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import viser
@@ -28,9 +27,11 @@ from study_server.server.session import (
     RECORDING_FAILED_TEXT,
     WITHDRAWN_TEXT,
 )
+from study_server.web import break_warning
 from study_server.web.device_pages import DevicePages, screened_out_text
 from study_server.web.keys import run_js
 from study_server.web.recruit import arrival_page
+from study_server.web.survey_scale import likert_html, missing_items
 
 OUTCOME_TEXT = {
     "success": "Landed",
@@ -46,7 +47,6 @@ KEY_HELP = (
 
 
 GAME_PAGES = ("break", "playing")  # the pages where the arrow keys and Space fly (keys.js)
-BLUE = "#228be6"  # viser's (Mantine's) blue, as its own buttons have it
 
 
 def outcome_text(outcome: str | None) -> str:
@@ -104,45 +104,6 @@ def break_status(view: Any) -> str:
     if view.can_start:
         return "### Press Space to start\n\n(an arrow key starts it, too)"
     return "_Get ready..._"
-
-
-def likert_html(item: SurveyItem, chosen: int | None) -> str:
-    """One item's scale: a row of buttons 1..scale, ``chosen`` filled (``aria-pressed``), the
-    protocol's anchors under its two ends. A click calls ``window.__aveSurvey`` (``Pages``)."""
-    buttons = []
-    for v in range(1, item.scale + 1):
-        on = v == chosen
-        style = (
-            f"flex:1 1 0;min-width:0;height:34px;border-radius:4px;font-size:15px;cursor:pointer;"
-            f"border:2px solid {BLUE};font-weight:{700 if on else 500};"
-            f"background:{BLUE if on else '#fff'};color:{'#fff' if on else BLUE}"
-        )
-        click = html.escape(f"window.__aveSurvey({json.dumps(item.id)}, {v})", quote=True)
-        buttons.append(
-            f'<button type="button" aria-pressed="{str(on).lower()}" style="{style}" '
-            f'onclick="{click}">{v}</button>'
-        )
-    lo, hi = (html.escape(a) for a in item.anchors)
-    return (
-        '<div style="padding:0 12px 10px 12px">'
-        f'<div style="display:flex;gap:5px">{"".join(buttons)}</div>'
-        '<div style="display:flex;justify-content:space-between;font-size:12px;color:#495057;'
-        f'margin-top:3px"><span>1 = {lo}</span><span>{item.scale} = {hi}</span></div></div>'
-    )
-
-
-def missing_items(items: Sequence[SurveyItem], answers: dict[str, int]) -> str:
-    """The unanswered items by their number on the page, e.g. "4, 9 and 16"; with only a few
-    missing, each with the start of its text (per-copilot items repeat, so with its copilot)."""
-    missing = [(n, it) for n, it in enumerate(items, 1) if it.id not in answers]
-    if len(missing) > 3:
-        nums = [str(n) for n, _ in missing]
-        return ", ".join(nums[:-1]) + " and " + nums[-1]
-    out = []
-    for n, it in missing:
-        short = it.text if len(it.text) <= 48 else it.text[:45].rstrip() + "..."
-        out.append(f"{n} ({f'copilot {it.about}: ' if it.about else ''}{short})")
-    return ", ".join(out)
 
 
 class Pages:
@@ -326,6 +287,11 @@ class Pages:
                 build(view)
         if phase == "break" and self._status is not None:
             self._status.content = break_status(view)
+            if view.break_left_s is not None and view.max_break_s is not None:
+                # Every break view: the first one may come before the break's clock started.
+                left, limit = view.break_left_s, view.max_break_s
+                self.client.flush()
+                run_js(self.client, break_warning.countdown_js(left, limit))
         self._key = key
         self.client.flush()
 
@@ -371,6 +337,8 @@ class Pages:
             self._md(f"_{view.message}_")
         # Built from the view's fields, not its message: the key to press is this page's business.
         self._status = self._md(break_status(view))
+        with self._modal:  # hidden until the limit nears (show() keeps its countdown)
+            self._handles.append(self.gui.add_html(break_warning.HTML))
 
     def _build_survey(self, view: Any) -> None:
         self._open("survey", "Questionnaire")

@@ -424,6 +424,8 @@ class Session(SessionJobs):
             fault_text=self._fault_text if self._fault is not None else None,
             break_id=self._break_id, shown=self._shown_at is not None,
             restart_reason=self._restart_reason, finetune_failed=self._finetune_failed,
+            break_left_s=self.protocol.max_break_s - (self.clock.now() - self._break_since),
+            max_break_s=self.protocol.max_break_s,
         )  # fmt: skip
 
     # ------------------------------------------------------------ listeners

@@ -36,6 +36,8 @@ class SessionView:
     plan_episode: int = 0  # 1-based over the whole session: the next (BREAK) or current episode
     plan_episodes: int = 0  # episodes in the whole session
     time_left_s: float | None = None  # BREAK: roughly how long the rest of the session takes
+    break_left_s: float | None = None  # BREAK: seconds until max_break_s ends it as abandoned
+    max_break_s: float | None = None  # BREAK: the protocol's limit (the page warns before it)
 
 
 @dataclass(frozen=True)
@@ -69,6 +71,8 @@ def session_view(
     shown: bool,
     restart_reason: str | None,
     finetune_failed: bool,
+    break_left_s: float | None = None,
+    max_break_s: float | None = None,
 ) -> SessionView:
     """The view of a session in ``phase`` at plan index ``pos`` (the next episode in BREAK, the
     current one in PLAYING). ``fault_text``: the server failed it (None: it did not)."""
@@ -109,4 +113,6 @@ def session_view(
         plan_episode=slot.index + 1 if slot else 0,
         plan_episodes=len(plan),
         time_left_s=left,
+        break_left_s=break_left_s if phase == Phase.BREAK else None,
+        max_break_s=max_break_s if phase == Phase.BREAK else None,
     )
