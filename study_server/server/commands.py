@@ -16,7 +16,7 @@ import io
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -272,7 +272,10 @@ class ExportConfig:
     the recruiting IDs for payment (--recruitment-ids)."""
 
     out: Path | None = None
-    """CSV file to write (replaced atomically)."""
+    """CSV file to write (replaced atomically); with --format psych-ds, the dataset's folder."""
+    format: Literal["csv", "psych-ds"] = "csv"
+    """csv: one file; psych-ds: a Psych-DS dataset (dataset_description.json describing every
+    column, data/study-<protocol>_data.csv), checked against the specification's rules."""
     data: Path = DATA
     """Folder holding all participants' data."""
     recruitment_ids: Path | None = None
@@ -293,9 +296,27 @@ class ExportConfig:
             print(f"{self.recruitment_ids}: {text.count(chr(10)) - 1} recruiting IDs")
         if self.out is None:
             return
+        if self.format == "psych-ds":
+            self._psychds(self.out)
+            return
         text = export_csv(self.data)
         try:
             atomic_write_bytes(self.out, text.encode("utf-8"))
         except WriteFailed as e:
             raise SystemExit(f"error: {e}") from None
         print(f"{self.out}: {text.count(chr(10)) - 1} episodes")
+
+    def _psychds(self, out: Path) -> None:
+        from study_server.server import psychds
+
+        if out.exists() and not out.is_dir():
+            raise SystemExit(f"error: {out}: --format psych-ds writes a folder; this is a file")
+        rows = export_rows(self.data)
+        try:
+            psychds.write_dataset(out, EXPORT_COLUMNS, rows, f"study-server episodes: {out.name}")
+        except WriteFailed as e:
+            raise SystemExit(f"error: {e}") from None
+        problems = psychds.check_dataset(out)
+        for p in problems:
+            print(f"warning: Psych-DS: {p}", file=sys.stderr)
+        print(f"{out}: Psych-DS dataset, {len(rows)} episodes")
