@@ -21,7 +21,7 @@ import pytest
 from helpers import cli, free_port
 
 from study_server.paths import PROJECT, SMOKE_PROTOCOL
-from study_server.server import recorder
+from study_server.server import recorder, rerun_internals
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.protocol import MAX_MIN_FREE_MB, Protocol, ProtocolError, load_protocol
 from study_server.server.recorder import check_rrd, read_events_checked, read_rrd_steps
@@ -175,7 +175,7 @@ def test_a_recording_that_does_not_read_back_never_replaces_the_good_one(tmp_pat
 
     good = tmp_path / "session.rrd"
     s = rr.RecordingStream(application_id=recorder.APPLICATION_ID, recording_id="P001")
-    data = recorder._encoded(s, recorder._sink_with_blueprint(s))  # as the recorder makes one
+    data = rerun_internals.encoded(s, rerun_internals.sink_with_blueprint(s))  # as recorded
     atomic_write_bytes(good, data, check=check_rrd)
     for torn in (data[: len(data) // 2], data[:-10]):
         with pytest.raises(WriteFailed, match="did not read back") as err:

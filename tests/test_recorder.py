@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -351,3 +352,18 @@ def test_sigkill_mid_episode_keeps_every_completed_episode(participant):
     assert (pdir / "rrd" / "b0e03a0.aborted.jsonl").is_file()
     df = read_rrd_steps(pdir / "session.rrd")
     assert df["episode_key"].unique().tolist() == ["b0e01a0", "b0e02a0"] and len(df) == 80
+
+
+def test_the_rerun_workarounds_name_the_version_they_are_pinned_to():
+    """rerun_internals.py relies on the pinned rerun's internals: the version it names is the
+    one pyproject and constraints.txt pin, and the one installed."""
+    import rerun
+
+    from study_server.server import rerun_internals
+
+    pinned = rerun_internals.RERUN_VERSION
+    pyproject = (REPO / "pyproject.toml").read_text()
+    constraints = (REPO / "constraints.txt").read_text()
+    assert re.findall(r'"rerun-sdk\S*==([\d.]+)"', pyproject) == [pinned]
+    assert re.findall(r"^rerun-sdk==([\d.]+)$", constraints, re.M) == [pinned]
+    assert rerun.__version__ == pinned
