@@ -1,16 +1,13 @@
 """The hand-written DQN update and forward pass compute what plain torch computes.
 
-``DQNLearner.update`` runs its own backward pass (``dqn._UpdatePass``) and ``QEvaluator`` its own
-forward (``network.DuelingForward``); these tests hold both to plain torch: ``nn.Module``
-forward, ``loss.backward()``, gradient clipping and ``torch.optim.Adam``. DQN training is chaotic
-in the last bit (a one-ulp difference in one weight grows to ~1e-2 relative within a few hundred
-updates, measured: an argmax or a Huber branch flips), so a long trajectory can only agree with a
-reference that rounds exactly as the learner does. The trajectory test therefore uses the same
-float recipe as the learner: Adam's fused kernel over the parameters as one flat tensor (the
-kernel rounds a tensor's tail elements differently from its vectorised body, so per-layer Adam
-moves a few weights by an ulp) and the clip coefficient in double (``clip_grad_norm_`` computes
-it in float32: a different last bit in ~40 % of clipped steps). The per-step test then checks
-each update against the stock pieces themselves (per-layer parameters, ``clip_grad_norm_``,
+``DQNLearner.update`` runs its own backward pass (``dqn._UpdatePass``, one C++ call by
+``native.py``) and ``QEvaluator`` its own forward (``network.DuelingForward``); these tests hold
+both to plain torch. The trajectory tests hold the learner to the reference update
+(``copilot/reference_dqn.py``: module forwards, ``loss.backward()``, the norm clip, Adam) bit for
+bit over 1000 updates, which only a reference rounding exactly as the learner does can pass (DQN
+grows a one-ulp difference to ~1e-2 relative within a few hundred updates: the reference's
+docstring says which two details of its float recipe are the learner's). The per-step test then
+checks each update against the stock pieces themselves (per-layer parameters, ``clip_grad_norm_``,
 ``torch.optim.Adam`` with its defaults) from the learner's own state, where no chaos builds up.
 """
 
@@ -27,7 +24,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from study_server.copilot import native
 from study_server.copilot.agent import Copilot
@@ -35,18 +31,12 @@ from study_server.copilot.checkpoint import load_qnet
 from study_server.copilot.dqn import DQNConfig, DQNLearner, flatten_parameters
 from study_server.copilot.network import DuelingForward, DuelingQNet, QEvaluator
 from study_server.copilot.observation import COPILOT_OBS_DIM, CopilotObservation
+from study_server.copilot.reference_dqn import ReferenceDQN, q_values, td_loss
 from study_server.lander.env import OBS_DIM, AveLunarLander
 
 torch.set_num_threads(1)
 
 CHECKPOINTS = sorted((Path(__file__).resolve().parents[1] / "checkpoints").glob("*.pt"))
-
-
-def plain_q(net: DuelingQNet, x: torch.Tensor) -> torch.Tensor:
-    """The dueling forward written the usual way: each Sequential called as a module."""
-    h = net.trunk(x)
-    adv = net.advantage(h)
-    return net.value(h) + adv - adv.mean(dim=1, keepdim=True)
 
 
 def filled_learner(obs_dim: int, cfg: DQNConfig, seed: int = 0, n: int = 3000) -> DQNLearner:
@@ -67,60 +57,13 @@ def next_batch(learner: DQNLearner) -> tuple[torch.Tensor, ...]:
     return batch
 
 
-def td_loss(q: DuelingQNet, target: DuelingQNet, batch, b: int) -> torch.Tensor:
-    """Double-DQN Huber loss of ``batch`` by autograd: online(s) with grad, online(s') picks a',
-    target(s') rates it; the TD target ``r + discount * Q'`` as the learner forms it (addcmul)."""
-    obs_pair, actions, rewards, discounts = batch
-    q_sa = plain_q(q, obs_pair[:b]).gather(1, actions)
-    with torch.no_grad():
-        next_actions = plain_q(q, obs_pair[b:]).argmax(dim=1, keepdim=True)
-        next_q = plain_q(target, obs_pair[b:]).gather(1, next_actions)
-        y = torch.addcmul(rewards.unsqueeze(1), discounts.unsqueeze(1), next_q)
-    return F.smooth_l1_loss(q_sa, y)
-
-
-class FlatAutogradDQN:
-    """The learner's math by plain autograd, with the learner's rounding recipe (module doc)."""
-
-    def __init__(self, learner: DQNLearner):
-        self.cfg = learner.cfg
-        d, n = learner.q.obs_dim, learner.q.n_actions
-        self.q, self.target = DuelingQNet(d, n), DuelingQNet(d, n)
-        self.q.load_state_dict(learner.q.state_dict())
-        self.target.load_state_dict(learner.target.state_dict())
-        self.params = list(self.q.parameters())
-        self.flat = torch.nn.Parameter(torch.cat([p.detach().reshape(-1) for p in self.params]))
-        offset = 0
-        for p in self.params:  # the module's parameters become views of the flat one
-            p.data = self.flat.data[offset : offset + p.numel()].view_as(p)
-            offset += p.numel()
-        self.optimizer = torch.optim.Adam([self.flat], lr=self.cfg.lr, fused=True)
-        self.n_updates, self.clipped = 0, 0
-
-    def update(self, batch) -> float:
-        for p in self.params:
-            p.grad = None
-        loss = td_loss(self.q, self.target, batch, self.cfg.batch_size)
-        loss.backward()
-        self.flat.grad = torch.cat([p.grad.reshape(-1) for p in self.params])
-        norm = float(torch.linalg.vector_norm(self.flat.grad))
-        if norm > self.cfg.max_grad_norm:  # grad *= min(max / (norm + 1e-6), 1), in double
-            self.flat.grad.mul_(self.cfg.max_grad_norm / (norm + 1e-6))
-            self.clipped += 1
-        self.optimizer.step()
-        self.n_updates += 1
-        if self.n_updates % self.cfg.target_update_every == 0:
-            self.target.load_state_dict(self.q.state_dict())
-        return loss.item()
-
-
 @pytest.mark.parametrize("obs_dim", [COPILOT_OBS_DIM, OBS_DIM])
 def test_1000_updates_bit_for_bit_those_of_plain_autograd(obs_dim):
     # A small clip threshold so that clipping binds in some updates and not in others, and a
     # target copy every 100 updates (10 copies).
     cfg = DQNConfig(target_update_every=100, max_grad_norm=2.0)
     learner = filled_learner(obs_dim, cfg)
-    ref = FlatAutogradDQN(learner)
+    ref = ReferenceDQN.copy_of(learner)
     for _ in range(1000):
         ref_loss = ref.update(next_batch(learner))
         assert learner.update() == ref_loss
@@ -176,7 +119,7 @@ def test_learner_states_in_the_stock_adam_format_restore_and_train_on_identicall
     bit as the autograd one; and the fast learner's states carry the same bytes."""
     cfg = DQNConfig(target_update_every=30)
     learner = filled_learner(COPILOT_OBS_DIM, cfg)
-    ref = FlatAutogradDQN(learner)
+    ref = ReferenceDQN.copy_of(learner)
     for _ in range(40):
         batch = next_batch(learner)
         learner.buffer.sample()  # the sampler moves on as the learner's would
@@ -233,7 +176,7 @@ def test_shipped_checkpoints_q_values_unchanged(path):
     plain.load_state_dict(payload["state_dict"])
     obs = torch.from_numpy(fixed_observations(plain.obs_dim))
     with torch.no_grad():
-        batch, half = plain_q(plain, obs), plain_q(plain, obs[32:])  # as the learner does
+        batch, half = q_values(plain, obs), q_values(plain, obs[32:])  # as the learner does
     net, _ = load_qnet(path)
     if plain.obs_dim == COPILOT_OBS_DIM:
         copilot = Copilot.load(path, seed=0)
@@ -243,7 +186,7 @@ def test_shipped_checkpoints_q_values_unchanged(path):
     saved = payload["state_dict"]
     assert all(torch.equal(v, saved[k]) for k, v in acting.state_dict().items())
     with torch.no_grad():
-        one_by_one = torch.cat([plain_q(acting, o[None]) for o in obs])  # as acting calls it
+        one_by_one = torch.cat([q_values(acting, o[None]) for o in obs])  # as acting calls it
     assert torch.equal(torch.stack([policy.q_values(o) for o in obs.numpy()]), one_by_one)
     params = [p.detach() for p in net.parameters()]
     q = DuelingForward([params, params], [obs, obs[32:]]).run()
@@ -262,11 +205,11 @@ def test_qevaluator_follows_replaced_parameters_and_returns_fresh_tensors():
     with torch.no_grad():
         flat.mul_(0.5)
     with torch.no_grad():
-        assert torch.equal(ev.q_values(x[0]), plain_q(net, torch.from_numpy(x[:1]))[0])
+        assert torch.equal(ev.q_values(x[0]), q_values(net, torch.from_numpy(x[:1]))[0])
     other = DuelingQNet(9, seed=1)
     net.load_state_dict(other.state_dict(), assign=True)  # new parameter tensors
     with torch.no_grad():
-        assert torch.equal(ev.q_values(x[0]), plain_q(other, torch.from_numpy(x[:1]))[0])
+        assert torch.equal(ev.q_values(x[0]), q_values(other, torch.from_numpy(x[:1]))[0])
     assert ev.greedy(x[0]) == int(ev.q_values(x[0]).argmax())
 
 

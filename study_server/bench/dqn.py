@@ -1,21 +1,23 @@
-"""Bench section ``dqn``: copilot acting, one DQN update (ours vs plain), fine-tune, pretraining.
+"""Bench section ``dqn``: copilot acting, one DQN update (ours vs the reference), fine-tune,
+pretraining.
 
 - ``copilot act``: ``Copilot.act`` end to end (history push, 129-dim obs, Q-values, sharing), the
   call a 50 Hz game loop makes every step, and its Q-values alone; ours (``QEvaluator``: a
   ``DuelingForward`` of one row) against the module forward under ``inference_mode`` (what
   ``QEvaluator`` did before, same Q-values bit for bit), alternating call blocks.
 - ``DQN update``: one double-DQN gradient step on batch 32, ours (``DQNLearner.update``, the
-  hand-written backward pass) and a plain cleanrl-style update doing the same math (numpy replay,
-  tensors made per step, three forward passes, autograd, default Adam, default threads),
-  measured in alternating blocks so that load from other processes hits both alike; the note
-  gives the speed-up (the issue asks for >= 4x) and which pass ran (C++ or, where it could not
-  be built, Python); a second row times the Python pass, the fallback.
+  hand-written backward pass) and the reference update (``copilot/reference_dqn.py``: the same
+  math by module forwards and autograd, cleanrl style, which ours equals bit for bit) on batches
+  from the same kind of buffer, at torch's default threads and at 1, measured in alternating
+  blocks so that load from other processes hits both alike; the note gives the speed-up (the
+  issue asks for >= 4x) and which pass ran (C++ or, where it could not be built, Python); a
+  second row times the Python pass, the fallback.
 - ``fine-tune, 500-step episode``: the server section's figure (``bench.server.finetune_seconds``:
   500 updates on a 500-transition buffer plus the checkpoint and learner-state saves), here
   beside the update it is made of.
 - ``pretrain``: env steps per second of the real training loop (``run_copilot_episode`` with
   learning on), with and without the empowerment bonus, against the old loop (module forwards
-  for acting, the autograd update: ``_Loop(old=True)``) in alternating episodes; the issue asks
+  for acting, the reference update: ``_Loop(old=True)``) in alternating episodes; the issue asks
   for >= 3x without the bonus and >= 2x with it.
 """
 
@@ -26,73 +28,18 @@ import time
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from study_server.bench import Row, summarize, time_calls
 from study_server.copilot.agent import Copilot
 from study_server.copilot.dqn import DQNConfig, DQNLearner
 from study_server.copilot.network import DuelingQNet
 from study_server.copilot.observation import COPILOT_OBS_DIM
+from study_server.copilot.reference_dqn import ReferenceDQN
 from study_server.lander.env import N_ACTIONS, OBS_DIM, AveLunarLander
 from study_server.paths import FULL_PILOT
 
 # torch's default intra-op thread count, read before anything in this process changes it.
 DEFAULT_THREADS = torch.get_num_threads()
-
-
-class PlainDuelingQNet(torch.nn.Module):
-    """The same network written the usual way (Sequentials called as modules, as cleanrl does)."""
-
-    def __init__(self, obs_dim: int):
-        super().__init__()
-        nn = torch.nn
-        self.trunk = nn.Sequential(nn.Linear(obs_dim, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh())
-        self.advantage = nn.Sequential(nn.Linear(64, 256), nn.ReLU(), nn.Linear(256, N_ACTIONS))
-        self.value = nn.Sequential(nn.Linear(64, 256), nn.ReLU(), nn.Linear(256, 1))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.trunk(x)
-        adv = self.advantage(h)
-        return self.value(h) + adv - adv.mean(dim=1, keepdim=True)
-
-
-class PlainUpdate:
-    """The cleanrl ``dqn.py`` way (plus double DQN, Huber and clipping, to match our math)."""
-
-    def __init__(self, obs_dim: int, seed: int, cfg: DQNConfig):
-        torch.manual_seed(seed)
-        self.cfg = cfg
-        self.q = PlainDuelingQNet(obs_dim)
-        self.target = PlainDuelingQNet(obs_dim)
-        self.target.load_state_dict(self.q.state_dict())
-        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.lr)
-        rng = np.random.default_rng(seed)
-        n = 5000
-        self.obs = rng.standard_normal((n, obs_dim)).astype(np.float32)
-        self.next_obs = rng.standard_normal((n, obs_dim)).astype(np.float32)
-        self.actions = rng.integers(0, N_ACTIONS, n)
-        self.rewards = rng.standard_normal(n).astype(np.float32)
-        self.dones = (rng.random(n) < 0.01).astype(np.float32)
-        self.rng = rng
-
-    def update(self) -> float:
-        idx = self.rng.integers(0, len(self.obs), self.cfg.batch_size)
-        obs = torch.tensor(self.obs[idx])
-        next_obs = torch.tensor(self.next_obs[idx])
-        actions = torch.tensor(self.actions[idx])
-        rewards = torch.tensor(self.rewards[idx])
-        dones = torch.tensor(self.dones[idx])
-        with torch.no_grad():
-            next_actions = self.q(next_obs).argmax(dim=1, keepdim=True)
-            next_q = self.target(next_obs).gather(1, next_actions).squeeze(1)
-            td_target = rewards + self.cfg.gamma * next_q * (1 - dones)
-        q_sa = self.q(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
-        loss = F.smooth_l1_loss(q_sa, td_target)
-        self.optimizer.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.q.parameters(), self.cfg.max_grad_norm)
-        self.optimizer.step()
-        return loss.item()
 
 
 class ModuleQEvaluator:
@@ -123,50 +70,63 @@ def _ours(obs_dim: int, seed: int, cfg: DQNConfig) -> DQNLearner:
     return learner
 
 
+class _Reference:
+    """The reference update (``copilot/reference_dqn.py``) on batches drawn as ours draws them,
+    from a buffer filled as ours is."""
+
+    def __init__(self, obs_dim: int, seed: int, cfg: DQNConfig):
+        self.source = _ours(obs_dim, seed, cfg)
+        self.ref = ReferenceDQN.copy_of(self.source)
+
+    def update(self) -> float:
+        return self.ref.update(self.source.buffer.sample())
+
+
 def _updates(seed: int, rounds: int, per_round: int) -> list[Row]:
     cfg = DQNConfig()
     rows = []
     for obs_dim, label in ((COPILOT_OBS_DIM, "copilot 129-dim"), (OBS_DIM, "full pilot 9-dim")):
-        plain, ours = PlainUpdate(obs_dim, seed, cfg), _ours(obs_dim, seed, cfg)
+        ref, ours = _Reference(obs_dim, seed, cfg), _ours(obs_dim, seed, cfg)
         python = _ours(obs_dim, seed, cfg)
         python._native = None  # the fallback where no C++ compiler is at hand
-        plain_s, plain1_s, ours_s, python_s = [], [], [], []
+        ref_s, ref1_s, ours_s, python_s = [], [], [], []
         # Many short rounds, each timing all three, so that load from other processes (the
         # cores are shared) falls on all three alike.
         for _ in range(rounds):
             torch.set_num_threads(DEFAULT_THREADS)
-            plain_s.append(time_calls(plain.update, per_round, warmup=3))
+            ref_s.append(time_calls(ref.update, per_round, warmup=3))
             # Ours runs single-threaded, as train/eval set it: batch-32 matmuls lose more to
             # thread synchronisation than they gain. Let the multi-threaded pool's spinning
             # workers go idle before timing single-threaded code.
             torch.set_num_threads(1)
             time.sleep(0.05)
             for _ in range(2):  # interleave the two single-threaded ones call by call
-                plain1_s.append(time_calls(plain.update, per_round // 2, warmup=1))
+                ref1_s.append(time_calls(ref.update, per_round // 2, warmup=1))
                 ours_s.append(time_calls(ours.update, per_round // 2, warmup=1))
                 python_s.append(time_calls(python.update, per_round // 2, warmup=1))
-        p, p1, o = np.concatenate(plain_s), np.concatenate(plain1_s), np.concatenate(ours_s)
+        p, p1, o = np.concatenate(ref_s), np.concatenate(ref1_s), np.concatenate(ours_s)
         py = np.concatenate(python_s)
         rows.append(
             summarize(
-                "dqn", f"DQN update, plain cleanrl-style ({label})", p,
-                f"batch 32, tensors per step, 3 forwards, default Adam, {DEFAULT_THREADS} threads",
+                "dqn", f"DQN update, reference ({label})", p,
+                "copilot/reference_dqn.py: batch 32, 3 module forwards, autograd, fused Adam; "
+                f"{DEFAULT_THREADS} threads",
             )
         )  # fmt: skip
-        rows.append(summarize("dqn", f"DQN update, plain, 1 thread ({label})", p1, "same code"))
+        rows.append(summarize("dqn", f"DQN update, reference, 1 thread ({label})", p1, "same code"))
         pass_name = "C++ pass" if ours._native is not None else "Python pass: no C++ build"
         rows.append(
             summarize(
                 "dqn", f"DQN update, ours ({label})", o,
-                f"{pass_name}; {np.median(p) / np.median(o):.2f}x faster than plain "
-                f"({np.median(p1) / np.median(o):.2f}x than plain at 1 thread), median; "
+                f"{pass_name}; {np.median(p) / np.median(o):.2f}x faster than the reference "
+                f"({np.median(p1) / np.median(o):.2f}x at 1 thread), median; "
                 f"load average {os.getloadavg()[0]:.1f}",
             )
         )  # fmt: skip
         rows.append(
             summarize(
                 "dqn", f"DQN update, ours, Python pass ({label})", py,
-                f"the fallback; {np.median(p) / np.median(py):.2f}x faster than plain "
+                f"the fallback; {np.median(p) / np.median(py):.2f}x faster than the reference "
                 f"({np.median(p1) / np.median(py):.2f}x at 1 thread)",
             )
         )  # fmt: skip
@@ -215,37 +175,10 @@ def _finetune(seed: int, repeats: int) -> Row:
                f"500 updates + checkpoint and learner-state save, median of {repeats}")  # fmt: skip
 
 
-def _old_update(learner: DQNLearner) -> float:
-    """``DQNLearner.update`` as it was before the hand-written pass: module forwards, autograd,
-    ``optimizer.step`` (fused Adam), on the learner's own networks, buffer and optimizer. Its
-    backward pass sums the weight gradients over all 2B rows of the online forward (half of
-    them zero), so its last bits differ from the hand-written pass's (the losses agree to
-    ~1e-9): the two loops' episodes drift apart, which does not matter for a rate per step."""
-    b = learner.cfg.batch_size
-    obs_pair, actions, rewards, discounts = learner.buffer.sample()
-    q_pair = learner.q(obs_pair)
-    q_sa = q_pair[:b].gather(1, actions)
-    with torch.no_grad():
-        next_actions = q_pair[b:].argmax(dim=1, keepdim=True)
-        next_q = learner.target(obs_pair[b:]).gather(1, next_actions)
-        td_target = torch.addcmul(rewards.unsqueeze(1), discounts.unsqueeze(1), next_q)
-    loss = F.smooth_l1_loss(q_sa, td_target)
-    learner._flat_grad.zero_()
-    loss.backward()
-    norm = float(torch.linalg.vector_norm(learner._flat_grad))
-    if norm > learner.cfg.max_grad_norm:
-        learner._flat_grad.mul_(learner.cfg.max_grad_norm / (norm + 1e-6))
-    learner.optimizer.step()
-    learner.n_updates += 1
-    if learner.n_updates % learner.cfg.target_update_every == 0:
-        learner.sync_target()
-    return loss.item()
-
-
 class _Loop:
     """One pretraining loop (``run_copilot_episode`` with learning), ours or the old one: the
     old one acts through module forwards (``ModuleQEvaluator``, copilot and full pilot) and
-    learns by ``_old_update``; everything else is the same code."""
+    learns by the reference update; everything else is the same code."""
 
     def __init__(self, seed: int, c_emp: float, old: bool):
         from study_server.copilot.checkpoint import load_qnet
@@ -261,7 +194,8 @@ class _Loop:
                 old_full = ModuleQEvaluator(load_qnet(FULL_PILOT)[0])
                 self.pilot.full.greedy = lambda obs: int(old_full.q_values(obs).argmax())
             learner = self.copilot.learner
-            self.copilot.learner.update = lambda: _old_update(learner)
+            ref = ReferenceDQN(learner.q, learner.target, learner.cfg)  # takes over its nets
+            learner.update = lambda: ref.update(learner.buffer.sample())
             self.copilot.policy = ModuleQEvaluator(learner.q)
         self.spec = control_spec(0.7, c_emp, EmpowermentConfig(n_rollouts=10, horizon=5))
         self.bonus = self.spec.bonus(seed)
@@ -305,13 +239,13 @@ def _throughput(seed: int, steps: int, c_emp: float) -> list[Row]:
             f"{ours.name} pilot; {rate / old_rate:.2f}x the old loop, alternating episodes; "
             f"load average {load:.1f}"),
         Row("dqn", f"pretrain throughput {label}, old loop", "steps/s", old_rate, None,
-            "module forwards for acting, autograd update (before the hand-written passes)"),
+            "module forwards for acting, the reference update (autograd)"),
     ]  # fmt: skip
 
 
 def measure(cfg) -> list[Row]:
     quick = cfg.quick
-    # Few calls per block: on a loaded machine a multi-threaded plain update can take 100x its
+    # Few calls per block: on a loaded machine a multi-threaded reference update can take 100x its
     # idle time (threads spin against other processes), and the bench must still finish.
     rows = _act(cfg.seed, 200 if quick else 3000, rounds=2 if quick else 10)
     rows += _updates(cfg.seed, rounds=3 if quick else 25, per_round=20 if quick else 40)

@@ -4,121 +4,25 @@ Hyperparameters are those of the original (baselines ``deepq`` as configured by 
 AvE): Adam lr 1e-3, gamma 0.99, replay 50k, batch 32, one update per env step after 1000 steps,
 hard target update every 500 updates, double DQN, Huber loss (delta 1), gradient-norm clip 10.
 
-How one update is made fast, and why this way (``study-server bench --sections dqn`` measures
-it against a plain cleanrl-style update, side by side). The arithmetic of one update (batch 32,
-~48k parameters) is ~15 MFLOP of small matmuls, ~0.12 ms on one core; the rest is per-op overhead
-(each torch call costs 1.5-4 us in dispatch and kernel set-up whatever its size) and memory
-traffic (Adam reads and writes 4 x 190 kB). So:
-- one thread: batch-32 matmuls lose more to intra-op synchronisation than they gain (on a loaded
-  machine a 2-thread update can take 100x longer); callers set ``torch.set_num_threads(1)``.
-- no autograd: ``_UpdatePass`` writes the backward pass out by hand, the very kernels autograd
-  runs (``mm``, ``sum``, ``tanh_backward``, ``threshold_backward``, ``smooth_l1_loss_backward``)
-  on the same shapes, into preallocated buffers, skipping what autograd computes and discards
-  (the zero gradient through online(s'), which only picks a'). The forward passes are
-  ``network.DuelingForward`` (online on 2B rows and target on B rows, each elementwise op over
-  both), and weight gradients land straight in the flat gradient (no zeroing), except where a
-  parameter's slot in it is not 64-byte aligned (the value head's, after the 6-float advantage
-  bias): those are computed into an aligned scratch buffer and copied in, because on some CPUs
-  MKL's last bit depends on its operands' 16-byte alignment (see below).
-- one C++ call: ``copilot/native.py`` compiles (once per machine, g++ and ninja) the same ATen
-  calls, in the same order, on the same tensors, so an update costs one Python call instead of
-  ~60; where it cannot be built, one warning and the Python pass (the same bits).
-- flat parameters: parameters and gradients live in one tensor each (``flatten_parameters``), so
-  the norm clip, Adam and the target copy are one op each; Adam is torch's fused kernel called
-  directly on the optimizer's own state (``Optimizer.step``'s Python machinery cost ~30 us).
-- the replay fills preallocated batch tensors (``ReplayBuffer.sample``, the same RNG draws).
-The result is bit for bit the autograd learner's: the same loss, weights, Adam moments and saved
-states over 1000 updates (``tests/test_dqn_fast.py``; pretraining runs of 25 episodes without
-and 10 with the bonus gave the same checkpoint sha256 before and after), so trainings and
-shipped checkpoints reproduce exactly. That is a constraint, not a nicety: DQN training
-amplifies a one-ulp difference to ~1e-2 relative within a few hundred updates (measured), so any
-change of rounding (fused kernels, a float32 clip coefficient, per-layer Adam) fails a 1000-update
-comparison with autograd and changes every trained copilot. What was tried, measured on the
-2-core machine while other jobs loaded it (load average 1-13; per-update times of the 129-input
-copilot net, alternating blocks):
-- the autograd learner (flat parameters, fused Adam through ``optimizer.step``; this module
-  before): 1.02-1.18 ms, 1.5x faster than the plain update at 1 thread.
-- this hand-written pass: 0.39-0.57 ms, 2.5-2.7x the autograd learner. In ``bench --sections
-  dqn`` (4 runs): 3.5-4.5x the plain update at torch's default 2 threads on a quiet machine (40-80x
-  on a loaded one, where those threads spin) and 3.6-4.5x the plain update at 1 thread, for the
-  129-input copilot net; 3.9-4.5x and 4.0-4.3x for the 9-input pilot net. Per part, hot: forward
-  126 us (the matmuls 103 us, near MKL's peak for these shapes), backward 85 us, Adam and clip
-  37 us, sampling 12 us; run in sequence the small ops cost 2-4x their hot time (cold code and
-  data), which is most of what is left. Closures instead of attribute look-ups: -7 %.
-- ``torch.compile`` (inductor, this torch 2.13 CPU build with gcc 12) of the same hand-derived
-  update as one graph (forward, backward, clip, Adam): works, but takes 60 s to compile in every
-  new process, runs 0.66 ms per update (3.4x), and its fused kernels round differently: 6e-2
-  relative off the autograd weights after 1000 updates (DQN amplifies one ulp; see the tests).
-- TorchScript (``torch.jit.script``) of the hand-written forward: no faster than Python (88 vs
-  86 us): the per-op cost is ATen's dispatch and kernel set-up, not the interpreter's.
-- ``torch.inference_mode`` around the update: no gain (397 vs 404 us, best of 6000).
-- a hand-written 6-op Adam over the flat tensor: 59 us, against 34 us for the fused kernel.
-- numpy: its OpenBLAS rounds differently from MKL (and took 49 us for the 64x64x256 matmul that
-  takes 14 us in torch). Batching online and target through ``baddbmm``: bit for bit except the
-  256 -> 1 value layer, but the target would then run 2B rows: no gain.
+Contract: ``DQNLearner.update`` is bit for bit the reference update (``copilot/reference_dqn.py``:
+module forwards and autograd): the same loss, weights, Adam moments and saved states
+(tests/test_dqn_fast.py), so trainings and shipped checkpoints reproduce exactly. That is a
+constraint, not a nicety: DQN training grows a one-ulp difference to ~1e-2 relative within a few
+hundred updates, so any change of rounding (fused kernels, a float32 clip coefficient, per-layer
+Adam) changes every trained copilot.
 
-Issue 13 (2026-12-20; this 2-core machine is now an AMD EPYC with AVX2, shared with other
-engineers' test runs: load average 1.4-22 during the figures below):
-- bit identity had been lost here before any change: on this CPU, MKL's last bit for some of
-  these matmul shapes depends on where its operands and output sit (16-byte alignment, row
-  stride) and on whether it accumulates (``addmm_``) or adds a finished product, and the pass
-  differed from autograd in all three (the head's hidden activations side by side in one
-  buffer, the trunk gradient by ``addmm_``, the value head's gradient slot misaligned in the
-  flat gradient), so ``tests/test_dqn_fast.py`` failed at its first update. The pass now lays
-  its tensors out as autograd does (separate contiguous head buffers, ``mm`` + ``add``, aligned
-  scratch buffers copied into misaligned slots: +4 small ops), and matches it bit for bit here
-  again; being autograd's very calls on autograd's layout, it should on any CPU.
-- one C++ call per update (``copilot/native.py``): the same ATen calls, in the same order, on
-  the same tensors (bit for bit the Python pass: tested over 1000 updates, after a restored
-  Adam state and on a pretraining with the bonus). Its first build takes ~80 s of one core
-  (77 s at load average 1.4); later processes load it in ~1.5 s. Against the Python pass in
-  alternating blocks: 1.10 vs 1.35 ms (129 inputs), 0.94 vs 1.15 ms (9 inputs) at load ~18;
-  in three ``bench --sections dqn --quick`` runs (load 20, 6, 2): -8 %, -16 %, -23 % (129
-  inputs) and -30 %, -27 %, -22 % (9 inputs). Kept: the default where g++ and ninja are (the
-  Python pass is ~60 ops of 1.5-4 us binding and dispatch each; what is left is ATen's own
-  dispatch and the kernels).
-- the issue's floors, not shown met: at these loads the plain update's figures mean little
-  (1 thread 3.7-57 ms, 2 threads 12 ms-2.2 s against 1.9 ms quiet, its threads spinning against
-  the other jobs): ours was 5.7x, 11.7x, 52.8x the 1-thread plain update (129 inputs) in those
-  runs, a figure of the load, not of a quiet machine. From the quiet figures above (0.51 ms
-  Python pass, 1.89 ms plain), -20 % gives ~0.41 ms, ~4.6x: an estimate, not a measurement.
-  Pretraining in the same runs (500 steps each, alternating episodes of ours and the old
-  loop): 2.22x, 2.72x, 1.75x the old loop without the bonus and 1.84x, 1.99x, 1.73x with it
-  (floors: 3x, 2x). A faster update alone cannot get there: quiet, the old loop's step was
-  1.58 ms (no bonus) and ours 0.75 ms, of which ~0.24 ms is not the update (acting, the pilot,
-  env, replay add, bookkeeping); with a 0.41 ms update, 3x (0.53 ms a step) would leave 0.12
-  ms for the rest, and with the bonus (2.32 ms old, ~1.27 ms ours) 2x needs another 0.11 ms
-  off a step whose extra time is the bonus's Box2D rollouts.
-- where a training step's time goes besides the update (cProfile of a 3000-step pretraining
-  without the bonus, Python pass): the update ~65 %, ``Episode.step`` ~28 % (``Copilot.act``
-  half of it: history, observation, one-row forward, sharing; the env's physics a quarter), the
-  replay add and the episode's bookkeeping the rest: no single part worth more than a few
-  percent of a step, and those parts live in ``episode.py`` and the env, which other work owns.
-- acting's one-row forward as one C++ call too (``native.Forward``, keeping the GIL; the same
-  ATen calls as ``DuelingForward``'s closure, bit for bit): Q-values of one observation 0.075 ms
-  against 0.105 ms the closure (0.228 ms the module forward), ``Copilot.act`` 0.119 ms. The
-  first ``bench --sections dqn`` with it, on the machine with nothing else running (load 1.6-2.5,
-  left from the run before): the update 0.89 ms, 5.3x the plain update (5.2x at 1 thread; 9
-  inputs: 6.0x, 5.0x), the fine-tune of a 500-step episode 0.39 s, pretraining 839 steps/s
-  without the bonus (2.66x the old loop's 315) and 408 with it (1.83x the old loop's 223). The
-  update's floor is met; the throughput floors (3x, 2x) are not: a step without the bonus is
-  now 1.19 ms, of which the update is about three quarters (py-spy) and the one-row forward of
-  the copilot and the pilot most of the rest.
-- lockstep seeds (K learners' networks stacked and updated with ``bmm``): a prototype (autograd
-  over ``baddbmm`` forwards, one fused Adam over the K flat parameter vectors, one thread, the
-  sweep's two trainings running at nice 10 beside it) took 2.68, 2.39, 1.42, 1.51 and 1.58 ms
-  per seed per update at K = 1, 2, 4, 6, 8, against 0.62 ms for this pass alone in the same
-  conditions. Past K = 4 the time grows with K: at K = 8, 120 MFLOP in 12.6 ms is ~10 GFLOP/s,
-  where this pass's per-seed ``mm`` calls reach ~40 (their share of its time, below), so on this
-  CPU torch's batched matmuls lose more than the per-op overhead they share out (and stacking
-  would change rounding against a solo run). Not built.
-- the C++ pass calling the CPU kernels directly (``at::cpu::``, skipping the dispatcher; the same
-  kernels, bit for bit over 1000 updates): 0.634 against 0.619 ms, no gain. In a pretraining
-  step the update's time is now mostly MKL's sgemm (about 40 % of the update, py-spy with native
-  frames) and tanh (7 %), near their peak for these shapes, and the bonus's time Box2D's solver
-  (its 180 velocity iterations per rollout step). Both are the same math by requirement (any
-  change of rounding changes every trained copilot), so the throughput floors are not reachable
-  by removing overhead on this 2-core machine: the closing note of issue 13 says so.
+How it is fast while equal: ``_UpdatePass`` writes the backward pass out by hand, the very kernels
+autograd runs (``mm``, ``sum``, ``tanh_backward``, ``threshold_backward``,
+``smooth_l1_loss_backward``) on the same shapes and memory layout as autograd's (on some CPUs
+MKL's last bit depends on its operands' alignment, so misaligned gradient slots go through
+aligned scratch buffers), into preallocated buffers; parameters and gradients live in one flat
+tensor each (``flatten_parameters``), so the clip, Adam (torch's fused kernel on the optimizer's
+own state) and the target copy are one op each; and ``copilot/native.py`` runs the whole pass as
+one C++ call where g++ and ninja are (else one warning and the Python pass, the same bits).
+Callers set ``torch.set_num_threads(1)``: batch-32 matmuls lose more to intra-op
+synchronisation than they gain. What was measured and tried on the way, and the figures:
+``bench/results.md`` ("dqn: how the update was made fast"); ``study-server bench --sections
+dqn`` measures it against the reference.
 """
 
 from __future__ import annotations
