@@ -8,8 +8,8 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import click, running_app, wait_for
 
-from study_server.bench.browser import click, running_app, wait_for
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
 from study_server.web.break_warning import warn_s
