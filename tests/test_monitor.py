@@ -389,3 +389,63 @@ def test_monitor_refuses_a_link_without_its_key(protocol, browser, tmp_path):
                 page.close()
         finally:
             monitor.stop()
+
+
+def test_a_participant_released_in_a_break_stays_in_session_until_they_end(protocol, tmp_path):
+    """Before: let go from memory in a break, they showed under "Today: finished, abandoned or
+    gone" while their link would rebuild them where they were."""
+    store = ParticipantStore(tmp_path)
+    record, token = store.create(protocol)
+    registry = SessionRegistry(store, protocol, release_after_s=0.0)
+    try:
+        board = StatusBoard(registry)
+        session = registry.get(token)
+        session.accept_consent()
+        session.finish_instructions()
+        session.wait_idle(60)
+        wait_for(lambda: record.id in registry.release_due() or not registry.live(), 30, "release")
+        assert registry.live() == []
+        (row,), today = board.refresh()
+        assert today == [] and row.participant_id == record.id and row.released
+        assert row.phase == "break" and not row.live and board.session(record.id) is None
+        assert "released from memory" in table_html([row], "In session", "active")
+        # Their link again: in memory, and still the one row in session.
+        session = registry.get(token)
+        (row,), today = board.refresh()
+        assert row.live and not row.released and today == []
+    finally:
+        registry.close_all()
+    # Past the break limit with no word from them: gone (what idle.py judges from the log).
+    later = StatusBoard(SessionRegistry(store, protocol))
+    active, (gone,) = later.refresh(now=time.time() + protocol.max_break_s + 60)
+    assert active == [] and gone.participant_id == record.id and not gone.released
+
+
+@pytest.mark.browser
+def test_a_watch_link_opened_early_follows_the_participant_when_they_arrive(
+    protocol, browser, tmp_path
+):
+    """``&w=P001`` before P001's link is opened: the page says it waits, then follows them;
+    ``&w=`` of an ID this study does not have says so. Before: "Watching nobody." either way,
+    and it stayed so."""
+    data = tmp_path / "participants"
+    store = ParticipantStore(data)
+    record, token = store.create(protocol)
+    with running_app(protocol, data) as app:
+        monitor = MonitorApp(app.registry, port=0, refresh_s=0.3)
+        try:
+            early = browser.new_context().new_page()
+            early.goto(monitor.url(watch=record.id))
+            early.get_by_text(f"Waiting for {record.id}").first.wait_for(timeout=30_000)
+            unknown = browser.new_context().new_page()
+            unknown.goto(monitor.url(watch="P999"))
+            unknown.get_by_text("No participant P999").first.wait_for(timeout=30_000)
+            session = app.registry.get(token)  # they arrive
+            early.get_by_text(f"Watching {record.id}").first.wait_for(timeout=30_000)
+            clients = list(monitor.clients.values())
+            assert any(c.watched == record.id for c in clients)
+            assert session.view().phase == "consent"
+            early.context.close()
+            unknown.context.close()
+        finally:
+            monitor.stop()

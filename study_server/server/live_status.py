@@ -32,7 +32,7 @@ from study_server.server.session import Phase, Session
 from study_server.server.storage import PID_RE
 
 # Phases after which a participant moves to today's list.
-FINISHED = (Phase.DONE, Phase.WITHDRAWN, Phase.ABANDONED)
+FINISHED = (Phase.DONE, Phase.WITHDRAWN, Phase.ABANDONED, Phase.SCREENED_OUT)
 
 
 class EventTail:
@@ -132,6 +132,9 @@ class ParticipantStatus:
     participant_id: str
     phase: str
     live: bool  # a session runs in this process
+    # In session, but let go from memory (a break with no page): rebuilt when their page comes
+    # back, so "In session" until they end (or the break limit passes with no word from them).
+    released: bool = False
     block: str = ""  # "Practice", "Block 1 of 2, copilot A"
     episode: str = ""  # "2 of 10" within the block, "" outside the game
     progress: str = ""  # "7 / 22" episodes of the whole session
@@ -256,8 +259,10 @@ class StatusBoard:
                                  page=False, last_seen_s=None, aborted=seen.tally.aborted,
                                  disconnects=seen.tally.disconnects, errors=seen.tally.errors,
                                  last_event_t=seen.tally.last_t)  # fmt: skip
+            if pid not in live and self._in_session(seen.tally, now):
+                status = replace(status, released=True)
             seen.last = status
-            if status.live:
+            if status.live or status.released:
                 active.append(status)
             elif seen.tally.phase is not None and (seen.tally.last_t or 0.0) >= midnight:
                 # (a participant created and never started has no phase: not listed)
@@ -267,6 +272,15 @@ class StatusBoard:
             shown = {a.participant_id for a in active}
             self._sessions = {pid: s for pid, s in live.items() if pid in shown}
         return active, today
+
+    def _in_session(self, tally: LogTally, now: float) -> bool:
+        """A participant not in memory who has not ended: their log's last phase is not a
+        finished one, and the break limit has not passed since its last line."""
+        return (
+            tally.phase is not None
+            and tally.phase not in {p.value for p in FINISHED}
+            and now - (tally.last_t or 0.0) <= self.registry.protocol.max_break_s
+        )
 
     def active(self) -> list[ParticipantStatus]:
         with self._lock:

@@ -46,6 +46,7 @@ from study_server.paths import WEB_ASSETS
 from study_server.server.live_status import ParticipantStatus, StatusBoard
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase
+from study_server.server.storage import PID_RE
 from study_server.web.app import PAGE_JS
 from study_server.web.keys import run_js
 from study_server.web.scene import SceneRenderer, configure_client, configure_server, fit_fov
@@ -67,7 +68,14 @@ REFUSED_TEXT = (
 # Columns of both tables: (heading, the cell of a row).
 COLUMNS: tuple[tuple[str, Callable[[ParticipantStatus], str]], ...] = (
     ("participant", lambda s: s.participant_id),
-    ("phase", lambda s: s.phase + (" (failed)" if s.failed else "")),
+    (
+        "phase",
+        lambda s: (
+            s.phase
+            + (" (failed)" if s.failed else "")
+            + (" (released from memory until their page returns)" if s.released else "")
+        ),
+    ),
     ("block", lambda s: s.block),
     ("episode", lambda s: s.episode + (f" [{s.progress}]" if s.progress else "")),
     ("last seen", lambda s: "" if s.last_seen_s is None else f"{s.last_seen_s:.0f} s ago"),
@@ -130,6 +138,7 @@ class MonitorClient:
         self._drawn: tuple[Any, Any] = (None, None)
         self._phase: Phase | None = None  # the watched session's phase
         self.watched: str | None = None
+        self.waiting_for: str | None = None  # asked for (``&w=`` or the list), not in session yet
         self._unsubscribe: Callable[[], None] | None = None
         self.renderer: SceneRenderer | None = None
         self._table: Any = None
@@ -211,6 +220,8 @@ class MonitorClient:
         pids = tuple(s.participant_id for s in active)
         if self.watched is not None and self.watched not in pids:
             self.watch(NOBODY)  # they finished or left: nothing more to draw
+        if self.waiting_for is not None and board.session(self.waiting_for) is not None:
+            self.watch(self.waiting_for)  # they arrived (or came back)
         if (text, pids) == self._shown:
             return
         self._shown = (text, pids)
@@ -236,8 +247,9 @@ class MonitorClient:
         self._drawn = (None, None)
         self.renderer.set_bodies_visible(False)
         session = self.app.board.session(pid) if pid != NOBODY else None
+        self.waiting_for = None
         if session is None:
-            self._watching.content = "Watching nobody."
+            self._watching.content = self._not_watching(pid)
             if self._dropdown.value != NOBODY:
                 self._dropdown.value = NOBODY
             self.client.flush()
@@ -253,6 +265,19 @@ class MonitorClient:
         self._watching.content = f"Watching **{pid}**."
         self._shown = ("", ())  # the next board writes the watched line
         log.info("monitor: connection %s watches %s", self.client.client_id, pid)
+
+    def _not_watching(self, pid: str) -> str:
+        """The watch line for ``pid`` without a session here: nobody, one not in session yet
+        (followed once they are), or an ID this study does not have."""
+        if pid == NOBODY:
+            return "Watching nobody."
+        if not PID_RE.fullmatch(pid) or not (self.app.board.registry.store.dir(pid)).is_dir():
+            return f"**No participant {html.escape(pid)}** in this study: watching nobody."
+        self.waiting_for = pid
+        return (
+            f"Waiting for **{pid}**: not playing here now; their game shows as soon as their "
+            "page is open."
+        )
 
     def _listener(self, pid: str, kind: str, payload: object) -> None:
         """The watched session's threads (the game loop for frames): store and return."""
