@@ -96,11 +96,13 @@ def test_rules_exclude_episodes_and_participants_with_reasons(data):
     kinds = {e.pid: (e.kind, e.reason) for e in ds.excluded}
     assert kinds["P002"] == (
         "quality",
-        "11 episodes aborted by the page (blurred 11), more than the protocol's 10",
+        "11 episodes aborted by the page (blurred 11), more than the protocol's 10 "
+        "([quality] max_aborted_episodes = 10)",
     )
     assert kinds["P003"] == (
         "quality",
-        "3 of 10 episodes left out by the quality rules, more than the protocol's 20%",
+        "3 of 10 episodes left out by the quality rules, more than the protocol's 20% "
+        "([quality] max_excluded_pct = 20)",
     )
     assert kinds["P004"][0] == "abandoned" and "break_limit: 1201.5 > 1200.0 s" in kinds["P004"][1]
     p1 = ds.included[0]
@@ -108,8 +110,8 @@ def test_rules_exclude_episodes_and_participants_with_reasons(data):
     assert success_pct(p1, "emp") == 100.0 and success_pct(p1, "noemp") == 0.0
     left = {(e.condition, e.episode): e.excluded for e in ds.excluded_episodes}
     assert left == {
-        ("emp", 2): "page drew 5.0 frames/s, fewer than 20",
-        ("noemp", 2): "round trip p95 400 ms, more than 250 ms",
+        ("emp", 2): "page drew 5.0 frames/s, fewer than 20 ([quality] min_fps = 20)",
+        ("noemp", 2): "round trip p95 400 ms, more than 250 ms ([quality] max_rtt_p95_ms = 250)",
     }
     rows = _read_csv(out / "excluded_episodes.csv")
     assert sorted((r["participant"], r["condition"], r["episode"]) for r in rows) == [
@@ -123,7 +125,10 @@ def test_rules_exclude_episodes_and_participants_with_reasons(data):
     assert t3["emp"]["mean_success_pct"] == "100.00"
     report = (out / "report.md").read_text()
     assert "## Excluded episodes" in report
-    assert "| emp | 2 |" in report and "| page drew 5.0 frames/s, fewer than 20 |" in report
+    assert (
+        "| emp | 2 |" in report
+        and "| page drew 5.0 frames/s, fewer than 20 ([quality] min_fps = 20) |" in report
+    )
     assert "| P002 | quality |" in report and "| P004 | abandoned |" in report
 
 

@@ -5,7 +5,9 @@ disconnects), from the event log alone.
 An episode a rule leaves out stays in the data and in ``episodes.csv`` with its reason; it
 counts in no success rate. A rule whose measurement an episode lacks (no page measured it:
 bots, recordings made before the page reported) does not apply to it. Only aborts the
-participant's page caused (``server.aborts.PAGE_REASONS``) count against a participant.
+participant's page caused (``server.aborts.PAGE_REASONS``) count against a participant. Every
+reason ends with the rule that made it, as the protocol names it (``rule("min_fps")``:
+"[quality] min_fps = 20"), so an exclusion line says which rule to look up.
 """
 
 from __future__ import annotations
@@ -22,13 +24,24 @@ if TYPE_CHECKING:
     from study_server.analysis.load import Episode
 
 
+def rule(rules: QualityRules, key: str) -> str:
+    """The rule ``key`` as the protocol writes it, with its value: "[quality] min_fps = 20"."""
+    return f"[quality] {key} = {getattr(rules, key):g}"
+
+
 def episode_exclusion(ep: Episode, rules: QualityRules) -> str:
     """Why ``rules`` leave ``ep`` out ("" = counted)."""
     why = []
     if ep.fps is not None and ep.fps < rules.min_fps:
-        why.append(f"page drew {ep.fps:.1f} frames/s, fewer than {rules.min_fps:g}")
+        why.append(
+            f"page drew {ep.fps:.1f} frames/s, fewer than {rules.min_fps:g} "
+            f"({rule(rules, 'min_fps')})"
+        )
     if ep.rtt_p95_ms is not None and ep.rtt_p95_ms > rules.max_rtt_p95_ms:
-        why.append(f"round trip p95 {ep.rtt_p95_ms:.0f} ms, more than {rules.max_rtt_p95_ms:g} ms")
+        why.append(
+            f"round trip p95 {ep.rtt_p95_ms:.0f} ms, more than {rules.max_rtt_p95_ms:g} ms "
+            f"({rule(rules, 'max_rtt_p95_ms')})"
+        )
     return "; ".join(why)
 
 
@@ -75,12 +88,12 @@ def participant_exclusion(
         by = ", ".join(f"{r} {n}" for r, n in conn.aborted.items() if r in PAGE_REASONS)
         return (
             f"{conn.page_aborts} episodes aborted by the page ({by}), more than the protocol's "
-            f"{rules.max_aborted_episodes}"
+            f"{rules.max_aborted_episodes} ({rule(rules, 'max_aborted_episodes')})"
         )
     left_out = [e for e in episodes if e.excluded]
     if episodes and 100 * len(left_out) / len(episodes) > rules.max_excluded_pct:
         return (
             f"{len(left_out)} of {len(episodes)} episodes left out by the quality rules, more "
-            f"than the protocol's {rules.max_excluded_pct:g}%"
+            f"than the protocol's {rules.max_excluded_pct:g}% ({rule(rules, 'max_excluded_pct')})"
         )
     return None
