@@ -29,7 +29,7 @@ def _commands() -> dict[str, type]:
     from study_server.server.lock import LockConfig
     from study_server.server.verify import VerifyConfig
     from study_server.serving.nginx import DeployNginx
-    from study_server.web.app import ServeConfig
+    from study_server.web.serve import ServeConfig
 
     return {
         "analyze": AnalyzeConfig,

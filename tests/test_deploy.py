@@ -39,7 +39,7 @@ from helpers import (
 
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
-from study_server.web.app import ServeConfig
+from study_server.web.serve import ServeConfig
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"

@@ -45,7 +45,7 @@ def test_bad_trusted_proxies_are_refused_with_the_reason():
 
 
 def test_workers_get_the_trusted_proxies_too():
-    from study_server.web.app import ServeConfig
+    from study_server.web.serve import ServeConfig
 
     cfg = ServeConfig(data=Path("d"), workers=2,
                       limits=GateLimits(trusted_proxy=("10.0.0.1", "10.2.0.0/16")))  # fmt: skip

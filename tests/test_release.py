@@ -193,7 +193,7 @@ def test_participants_an_earlier_run_left_unfinished_are_watched(tmp_path):
 
 @pytest.mark.parametrize("value", ["0", "-1", "nan"])
 def test_serve_refuses_a_release_time_that_is_not_positive(value, tmp_path):
-    from study_server.web.app import ServeConfig
+    from study_server.web.serve import ServeConfig
 
     cfg = ServeConfig(data=tmp_path / "participants", port=0, release_after_s=float(value))
     with pytest.raises(SystemExit, match="release-after-s"):

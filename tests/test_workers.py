@@ -63,7 +63,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_child_args_pass_every_option_but_the_workers():
-    from study_server.web.app import ServeConfig
+    from study_server.web.serve import ServeConfig
 
     cfg = ServeConfig(data=Path("d"), port=9000, allow_outside_paths=True, workers=3)
     args = child_args(cfg, 9005)

@@ -1,5 +1,6 @@
 """A participant's page without a browser: viser's websocket protocol spoken by the `websockets`
-client with viser's own message classes (``viser._messages``), sending what ``keys.js`` sends.
+client with viser's own message classes (``viser_internals.messages``), sending what
+``keys.js`` sends.
 
 The server's frames are decoded as viser's client does (two little-endian sizes, the
 zstd-compressed msgpack of ``{"messages": [...]}``, then raw buffers, which we never need); ours
@@ -25,13 +26,13 @@ import msgspec
 import viser
 import websockets
 import zstandard
-from viser import _messages  # the wire's message classes (viser is pinned exactly)
 from websockets.asyncio.client import ClientConnection
 from websockets.asyncio.client import connect as ws_connect
 from websockets.typing import Origin, Subprotocol
 
 from study_server.lander.keys import KEY_LEFT
 from study_server.web.scene import CAMERA_Z, CENTER, fit_fov
+from study_server.web.viser_internals import messages as _messages
 
 SUBPROTOCOL = Subprotocol(f"viser-v{viser.__version__}")  # viser refuses any other version
 _ATTACH = re.compile(r"__aveKeys\.attach\((\{.*?\})\);")

@@ -27,7 +27,7 @@ def busy_ports(host: str, ports: list[int]) -> None:
 def entry_links(cfg: Any, host_id: str) -> str:
     """The lines naming the study's one address and its open link (``cfg``: a ServeConfig),
     whatever the number of workers: the platform gets one link."""
-    from study_server.web.app import open_link_url
+    from study_server.web.serve import open_link_url
 
     base = (cfg.base_url or f"http://{cfg.host}:{cfg.port}").rstrip("/") + "/"
     lines = f"Open {base}?p=<token> (the link `study-server participant new` prints).\n"

@@ -26,15 +26,11 @@ server's opening handshake (websockets' ``process_request``) and in its message 
 Every refusal is one log line (the peer, never a code) and counted in ``Gate.refused``; a flood
 of one kind is logged at most once a second, with the number left out.
 
-viser 1.1.1 (pinned exactly) builds that server inside ``WebsockServer._background_worker``
-(``viser/infra/_infra.py``) with ``max_size=50 MiB`` and its own ``process_request``, and takes
-neither from its caller. ``Gate.installed`` swaps ``websockets.asyncio.server.serve`` for the few
-milliseconds ``ViserServer()`` takes to start it (its constructor returns once the server
-listens; a lock keeps two apps from swapping at once) and fails loudly if viser did not call it.
-The message rate is metered by the connection's ``recv`` (viser's consumer awaits it for each
-message), replaced on the connection at the handshake. Closing a connection from the app reads
-viser's ``_live_connections`` (the raw connection of a
-client id), as ``keys.py`` reads other pinned internals.
+viser takes neither a handshake hook nor a message limit from its caller: ``Gate.installed``
+gives them to the server ``ViserServer()`` starts, the message rate is metered by the
+connection's ``recv``, replaced at the handshake, and a connection is closed from the app through
+its raw connection; each of these is a function of ``web/viser_internals.py``, which says which
+internal of the pinned viser it relies on.
 """
 
 from __future__ import annotations
@@ -53,12 +49,12 @@ from typing import Any
 from urllib.parse import urlsplit
 
 import viser
-import websockets.asyncio.server as ws_server
 from websockets.asyncio.server import ServerConnection
 from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
 
 from study_server.serving.proxy import client_address, parse_trusted
+from study_server.web.viser_internals import live_connection, websockets_serve_wrapped, wrap_receive
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +62,6 @@ LOCAL_NAMES = ("localhost", "127.0.0.1", "::1")
 WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 DEFAULT_PORTS = {"http": 80, "https": 443, "ws": 80, "wss": 443}
 LOG_EVERY_S = 1.0  # at most one refusal line per kind and second (the rest are counted)
-_SERVE_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -223,7 +218,6 @@ class Gate:
         self._peers: dict[str, Bucket] = {}  # address -> its new-connection budget
         self._watching: set[asyncio.Task] = set()
         self._lock = threading.Lock()
-        self._hooked = 0
         self._logged: dict[str, tuple[float, int]] = {}  # kind -> (last line, left out since)
 
     @property
@@ -234,25 +228,13 @@ class Gate:
     @contextlib.contextmanager
     def installed(self) -> Iterator[None]:
         """Wrap the body (``viser.ViserServer(...)``): its websockets server gets the gate."""
-        original = ws_server.serve
 
-        def serve(handler: Any, *args: Any, **kwargs: Any) -> Any:
-            self._hooked += 1
+        def adjust(kwargs: dict[str, Any]) -> None:
             kwargs["max_size"] = self.max_bytes
             kwargs["process_request"] = self._process_request(kwargs.get("process_request"))
-            return original(handler, *args, **kwargs)
 
-        with _SERVE_LOCK:
-            ws_server.serve = serve  # type: ignore[misc,assignment]
-            try:
-                yield
-            finally:
-                ws_server.serve = original  # type: ignore[misc]
-        if not self._hooked:
-            raise RuntimeError(
-                "viser did not build its server through websockets.asyncio.server.serve: the "
-                "gate is not installed (viser is pinned; see study_server/web/gate.py)"
-            )
+        with websockets_serve_wrapped(adjust):
+            yield
 
     def bind(self, server: viser.ViserServer) -> None:
         self._server = server
@@ -302,7 +284,7 @@ class Gate:
         task = connection.loop.create_task(self._watch(connection, peer))
         self._watching.add(task)  # the loop keeps only a weak reference to a task
         task.add_done_callback(self._watching.discard)
-        connection.recv = self._metered(connection, peer)  # type: ignore[method-assign]
+        wrap_receive(connection, lambda recv: self._metered(connection, peer, recv))
         return None
 
     def _may_connect(self, peer: str) -> bool:
@@ -315,9 +297,8 @@ class Gate:
             bucket = self._peers.setdefault(peer, Bucket(per_min / 60.0, per_min))
             return bucket.take()
 
-    def _metered(self, connection: ServerConnection, peer: str) -> Callable:
+    def _metered(self, connection: ServerConnection, peer: str, recv: Callable) -> Callable:
         """``connection.recv`` with a token bucket: ``max_messages_per_s``, 2 s of burst."""
-        recv = connection.recv
         rate = float(self.limits.max_messages_per_s)
         bucket = Bucket(rate, 2 * rate)
 
@@ -363,8 +344,7 @@ class Gate:
         with self._lock:
             conn = self._by_client.get(client_id)
         if conn is None and self._server is not None:
-            # The raw connection of a client id (viser internals, pinned).
-            conn = self._server._websock_server._live_connections.get(client_id)
+            conn = live_connection(self._server, client_id)
             if conn is not None:
                 with self._lock:
                     self._by_client[client_id] = conn

@@ -1,7 +1,7 @@
 """Server side of the browser key bridge (the browser side is ``web_assets/keys.js``).
 
 viser 1.1.1 has no key-event API. Each client gets a hidden, client-scoped text input; the server
-queues ``keys.js`` to that one client as a ``RunJavascriptMessage`` together with the input's
+runs ``keys.js`` in that one client's page (``viser_internals.run_js``) together with the input's
 uuid, and the page then writes JSON payloads into the input with
 ``window.__viserMutable.sendMessage(GuiUpdateMessage)``. The input's ``on_update`` callback is
 ``async`` so viser runs it on its event loop, in arrival order (plain callbacks go to a thread
@@ -21,12 +21,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import viser
-from viser import _messages  # internal: RunJavascriptMessage (viser is pinned exactly)
 
 from study_server.lander.keys import ALL_KEYS, KEY_CODES
 from study_server.paths import WEB_ASSETS
 from study_server.server.device import DeviceReport
 from study_server.web.page_reports import parse_device_report, parse_query
+from study_server.web.viser_internals import gui_uuid, run_js
+
+__all__ = ["BadPayload", "KeyBridge", "KeyMessage", "parse", "parse_payload", "run_js"]
 
 log = logging.getLogger(__name__)
 
@@ -206,12 +208,6 @@ def _keys_js() -> str:
     return KEYS_JS.read_text(encoding="utf-8")
 
 
-def run_js(client: viser.ClientHandle, source: str) -> None:
-    """Run ``source`` in this one client's page (viser internals, pinned)."""
-    client._websock_connection.queue_message(_messages.RunJavascriptMessage(source=source))
-    client.flush()
-
-
 class KeyBridge:
     """The key channel of one connected client.
 
@@ -230,7 +226,7 @@ class KeyBridge:
         # Hidden: never drawn, but its uuid is a valid target for the page's GuiUpdateMessages.
         self._input = client.gui.add_text("keys", "", visible=False)
         self._input.on_update(self._on_update)
-        self.uuid = self._input._impl.uuid  # internal, pinned viser
+        self.uuid = gui_uuid(self._input)
         # The key bits travel with the attach call: keys.js defines none of its own.
         cfg = json.dumps({"uuid": self.uuid, "bits": KEY_CODES})
         attach = f"window.__aveKeys.attach({cfg});"

@@ -34,7 +34,6 @@ import hmac
 import html
 import json
 import logging
-import queue
 import secrets
 import threading
 from collections.abc import Callable, Sequence
@@ -47,9 +46,10 @@ from study_server.server.live_status import ParticipantStatus, StatusBoard
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase
 from study_server.server.storage import PID_RE
-from study_server.web.app import PAGE_JS
-from study_server.web.keys import run_js
+from study_server.web.client import PAGE_JS
+from study_server.web.connection_worker import IDLE_WAIT_S, ConnectionWorker
 from study_server.web.scene import SceneRenderer, configure_client, configure_server, fit_fov
+from study_server.web.viser_internals import gui_uuid, run_js
 
 log = logging.getLogger(__name__)
 
@@ -127,9 +127,14 @@ class MonitorClient:
         self.authorized = False
         self.refused = False
         self._answered = False
-        self._tasks: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
-        self._wake = threading.Event()
-        self._closed = threading.Event()
+        # The participant app's worker (web/connection_worker.py): started by the first task (the
+        # key's check), so a page that never sends its key costs no thread.
+        self.worker = ConnectionWorker(
+            f"monitor-client-{client.client_id}",
+            f"monitor: connection {client.client_id}",
+            idle=self._draw_latest,
+            wait_s=lambda: DRAW_EVERY_S if self.watched is not None else IDLE_WAIT_S,
+        )
         # The watched session's latest frame and terrain, only ever replaced by the listener
         # (one attribute store each: no lock on the game loop's side); the worker draws one when
         # it is not the one it drew last.
@@ -148,19 +153,14 @@ class MonitorClient:
         self._gate = client.gui.add_text("key", "", visible=False)
         self._gate.on_update(self._on_gate)
         self._notice = client.gui.add_markdown(CHECKING_TEXT)
-        uuid = self._gate._impl.uuid  # internal, pinned viser (as keys.py)
+        uuid = gui_uuid(self._gate)
         # The participant page's chrome too: the tab's title, viser's software-WebGL notice closed.
         chrome = f"\nwindow.__avePage.configure({json.dumps({'title': TITLE})});"
         run_js(client, PAGE_JS.read_text(encoding="utf-8") + chrome)
         run_js(client, MONITOR_JS.read_text(encoding="utf-8") + f"({json.dumps(uuid)});")
-        self._thread = threading.Thread(
-            target=self._run, name=f"monitor-client-{client.client_id}", daemon=True
-        )
-        self._thread.start()
 
     def post(self, fn: Callable[[], None]) -> None:
-        self._tasks.put(fn)
-        self._wake.set()
+        self.worker.post(fn)
 
     async def _on_gate(self, event: viser.GuiEvent) -> None:
         """viser's event loop: the page's one message; checked on the worker."""
@@ -292,23 +292,6 @@ class MonitorClient:
         # No wake-up: waking the worker would hand it the GIL on the game loop's time (tens of
         # microseconds a frame); it looks for a new frame DRAW_EVERY_S by itself.
 
-    def _run(self) -> None:
-        while not self._closed.is_set():
-            self._wake.wait(DRAW_EVERY_S if self.watched is not None else 0.5)
-            self._wake.clear()
-            try:
-                while True:
-                    try:
-                        task = self._tasks.get_nowait()
-                    except queue.Empty:
-                        break
-                    task()
-                    if self._closed.is_set():
-                        return
-                self._draw_latest()
-            except Exception:  # one bad update must not kill this page
-                log.exception("monitor: connection %s: worker task failed", self.client.client_id)
-
     def _draw_latest(self) -> None:
         if self.renderer is None or self.watched is None:
             return
@@ -344,9 +327,8 @@ class MonitorClient:
                 self._unsubscribe()
                 self._unsubscribe = None
             self.watched = None
-            self._closed.set()
 
-        self.post(stop)
+        self.worker.close(last=stop)
 
 
 class MonitorApp:
@@ -416,6 +398,6 @@ class MonitorApp:
         for c in clients:
             c.close()
         for c in clients:
-            c._thread.join(timeout=5.0)
+            c.worker.join(timeout=5.0)
         self._ticker.join(timeout=5.0)
         self.server.stop()

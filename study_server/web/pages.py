@@ -4,7 +4,7 @@ Every page but the game is a viser modal (centred, and the page cannot close it:
 removes it); the HUD (block, copilot label, episode k of n, the participant ID) lives in the
 control panel, docked beside the play area (``app.py``). Pages never decide anything: they show
 what the session's view says and forward the participant's clicks to a ``Controller``. All
-methods run on the client's worker thread (see ``app.py``); viser's callbacks only ``post`` work
+methods run on the client's worker thread (see ``client.py``); viser's callbacks only ``post`` work
 there, so GUI changes never race.
 
 The survey's scales are rows of buttons drawn as HTML (viser has no row of buttons that shows a
@@ -32,6 +32,7 @@ from study_server.web.device_pages import DevicePages, screened_out_text
 from study_server.web.keys import run_js
 from study_server.web.recruit import arrival_page
 from study_server.web.survey_scale import likert_html, missing_items
+from study_server.web.viser_internals import gui_uuid
 
 OUTCOME_TEXT = {
     "success": "Landed",
@@ -351,7 +352,7 @@ class Pages:
         self._handles.append(box)
         send = (
             "window.__aveSurvey = function (item, value) { window.__viserMutable.sendMessage("
-            f'{{type: "GuiUpdateMessage", uuid: {json.dumps(box._impl.uuid)}, updates: {{value: '
+            f'{{type: "GuiUpdateMessage", uuid: {json.dumps(gui_uuid(box))}, updates: {{value: '
             "JSON.stringify({item: item, value: value, n: performance.now()})}}); };"
         )  # the nonce: viser drops a value equal to the last one (the same answer twice)
         run_js(self.client, send)

@@ -35,9 +35,9 @@ from gymnasium.envs.box2d.lunar_lander import (
     SIDE_ENGINE_AWAY,
     SIDE_ENGINE_HEIGHT,
 )
-from viser import _messages  # internal, pinned viser (set_pose)
 
 from study_server.lander.env import H, W
+from study_server.web.viser_internals import queue_pose
 
 CAMERA_Z = 80.0  # m: far enough that the perspective is negligible
 MIN_FOV = 0.19  # rad: shows 15.2 m vertically from CAMERA_Z, the world's 13.33 m with a margin
@@ -108,13 +108,7 @@ def set_pose(
     """``node.position = position`` and ``node.wxyz = wxyz`` (None: unchanged), queueing the
     messages viser's setters queue, without their ``np.allclose`` check: the caller sends only
     what changed (tests/test_scene.py compares the two paths' messages)."""
-    impl = node._impl
-    if position is not None:
-        impl.position[:] = position
-        impl.api._queue_scene_message(_messages.SetPositionMessage(impl.name, position))
-    if wxyz is not None:
-        impl.wxyz[:] = wxyz
-        impl.api._queue_scene_message(_messages.SetOrientationMessage(impl.name, wxyz))
+    queue_pose(node, position, wxyz)
 
 
 def moved(sent: tuple[float, float, float] | None, now: tuple[float, float, float]) -> bool:
