@@ -9,6 +9,8 @@ never leaves a damaged file in place of a good one.
   size checked, optionally read back (``check``), then renamed over the target and the folder
   fsynced; a reader sees the old file or the whole new one. On any failure the temp file is
   removed and the old file stays as it was.
+- ``atomic_write_json``: ``atomic_write_bytes`` of an object as indented, key-sorted UTF-8 JSON
+  (numpy scalars and arrays, paths, sets and tuples allowed): every JSON file of the project.
 - ``append_synced``: one record appended to an open log and fsynced; on failure the log is cut
   back to where it was, so it never ends in half a record written by this process.
 - ``free_bytes`` / ``free_space_problem``: what ``serve`` and ``participant new`` check against
@@ -19,11 +21,15 @@ from __future__ import annotations
 
 import contextlib
 import errno as errno_codes
+import json
 import os
 import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 
 class WriteFailed(OSError):
@@ -146,3 +152,25 @@ def free_space_problem(folder: str | os.PathLike, min_free_mb: float) -> str | N
         f"{min_free_mb:g} (about one whole session's recordings): free some space or use "
         "another data folder"
     )
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    if isinstance(o, (set, frozenset, tuple)):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def dumps(obj: Any, **kw) -> str:
+    """JSON with numpy scalars/arrays and Paths allowed (what the recorder is handed)."""
+    return json.dumps(obj, default=_json_default, ensure_ascii=False, **kw)
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    """``atomic_write_bytes`` of ``obj`` as indented, key-sorted UTF-8 JSON."""
+    atomic_write_bytes(path, (dumps(obj, indent=2, sort_keys=True) + "\n").encode("utf-8"))

@@ -4,9 +4,15 @@ fed lists of event dicts, with no session, no thread and no disk. The end-to-end
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 from study_server.server.aborts import REASONS
+from study_server.server.idle import idle_past_limits
 from study_server.server.plan import Slot
-from study_server.server.session import Phase
+from study_server.server.protocol import load_protocol
+from study_server.server.session import TRANSITIONS, Event, Phase
 from study_server.server.session.limits import limit_passed
 from study_server.server.session.reading import read_log
 from study_server.server.session.texts import ABORT_WHY
@@ -19,6 +25,7 @@ PLAN = (
     Slot(3, 1, 2, 2, 60, "emp", "A"),
 )
 T0 = 1_800_000_000.0
+REPO = Path(__file__).resolve().parents[1]
 
 
 def log(*rows: tuple) -> list[dict]:
@@ -135,3 +142,35 @@ def test_the_break_limit_is_judged_before_the_session_limit():
 
 def test_every_abort_reason_has_a_sentence_for_the_participant():
     assert set(ABORT_WHY) == set(REASONS)
+
+
+def test_a_screened_out_participant_is_never_idle_by_the_log_either(tmp_path):
+    """One rule for "abandoned": a live session never abandons a screened-out participant
+    (TRANSITIONS), and the log's judge of a participant who is not live agrees."""
+    protocol = load_protocol(REPO / "protocols" / "smoke.toml", check_files=False)
+    events = log((0, "created", {}), phase(1, "device_check"), phase(2, "screened_out"))
+    later = T0 + 10 * protocol.max_session_s
+    assert not idle_past_limits(events, protocol, later)
+    assert (Phase.SCREENED_OUT, Event.ABANDON) not in TRANSITIONS
+    unfinished = log((0, "created", {}), phase(1, "device_check"))
+    assert idle_past_limits(unfinished, protocol, later)  # the same log before its verdict is
+
+
+def test_the_pure_rooms_import_without_the_runtime():
+    """storage (assignment) and idle read logs through session.reading: that must not load the
+    game loop, torch or rerun (it once made every ``participant new`` import them all)."""
+    code = (
+        "import sys, study_server.server.storage, study_server.server.idle\n"
+        "heavy = [m for m in ('torch', 'rerun', 'study_server.server.session.core')"
+        " if m in sys.modules]\n"
+        "assert not heavy, heavy\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_the_package_exports_what_it_names():
+    import study_server.server.session as package
+
+    assert sorted(package.__all__) == sorted(package._WHERE)
+    for name in package.__all__:
+        assert getattr(package, name) is not None

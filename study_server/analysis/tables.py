@@ -77,8 +77,9 @@ class Roles:
     @classmethod
     def of(cls, protocol: Protocol) -> Roles:
         names = protocol.condition_names
-        emp = [c for c in names if protocol.conditions[c].c_emp > 0]
-        base = [c for c in names if protocol.conditions[c].c_emp == 0]
+        # The sweep's and the copilot's own rule for a condition with the bonus (one definition).
+        emp = [c for c in names if protocol.control(c).uses_bonus]
+        base = [c for c in names if not protocol.control(c).uses_bonus]
         if len(emp) == 1 and len(base) == 1:
             return cls(emp[0], base[0])
         return cls(names[0], names[1])  # no c_emp contrast: file order (documented in report)

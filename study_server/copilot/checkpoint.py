@@ -18,12 +18,12 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any
 
 import torch
 
 from study_server.copilot.network import DuelingQNet
 from study_server.provenance import atomic_write_bytes, portable_command, sha256_bytes
+from study_server.writes import atomic_write_json  # imported from here too (manifests)
 
 FORMAT = "study_server.qnet/1"
 LEARNER_FORMAT = "study_server.learner/1"
@@ -31,10 +31,6 @@ LEARNER_FORMAT = "study_server.learner/1"
 
 def manifest_path(path: str | os.PathLike) -> Path:
     return Path(path).with_suffix(".json")
-
-
-def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
 def qnet_bytes(net: DuelingQNet, meta: dict | None = None) -> bytes:

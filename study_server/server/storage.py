@@ -48,9 +48,14 @@ import numpy as np
 from study_server.platform.marks import marked_status
 from study_server.provenance import code_version
 from study_server.server import recruitment_ids
-from study_server.server.idle import idle_past_limits
 from study_server.server.protocol import Protocol
-from study_server.writes import append_synced, atomic_write_bytes, fsync_dir
+from study_server.writes import (  # atomic_write_json, dumps: imported from here too
+    append_synced,
+    atomic_write_bytes,
+    atomic_write_json,
+    dumps,
+    fsync_dir,
+)
 
 log = logging.getLogger(__name__)
 
@@ -87,28 +92,6 @@ def inside(pdir: str | Path, rel: str | Path) -> Path:
     if not path.is_relative_to(root) or path == root:
         raise OutsideFolder(f"{rel}: not inside the participant folder {pdir}")
     return Path(pdir) / rel
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    if isinstance(o, (set, frozenset, tuple)):
-        return list(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def dumps(obj: Any, **kw) -> str:
-    """JSON with numpy scalars/arrays and Paths allowed (what the recorder is handed)."""
-    return json.dumps(obj, default=_json_default, ensure_ascii=False, **kw)
-
-
-def atomic_write_json(path: str | Path, obj: Any) -> None:
-    """``atomic_write_bytes`` of ``obj`` as indented JSON."""
-    atomic_write_bytes(path, (dumps(obj, indent=2, sort_keys=True) + "\n").encode("utf-8"))
 
 
 # ---------------------------------------------------------------- the event log
@@ -734,6 +717,9 @@ class ParticipantStore:
         (``idle.idle_past_limits``): what balanced assignment counts them as."""
         events = self.events(pid)
         status = participant_status(self.dir(pid), events)
+        # Here, not at the top: idle reads the log through session/, which imports this module.
+        from study_server.server.idle import idle_past_limits
+
         if status not in NOT_IN_PROGRESS and idle_past_limits(events, protocol, now):
             return "idle"
         return status

@@ -74,20 +74,52 @@ cut off is run again before the next start. A session the registry let go (``rel
 or no page for a while; never while ``busy``) comes back the same way, its break's length kept.
 """
 
-from study_server.server.game_loop import Frame
-from study_server.server.session.core import Session
-from study_server.server.session.phases import ENDED, TRANSITIONS, Event, Phase
-from study_server.server.session.texts import (
-    ABANDONED_TEXT,
-    FAULT_TEXT,
-    FINETUNE_FAILED_TEXT,
-    RECORDING_FAILED_TEXT,
-    SCREENED_OUT_TEXT,
-    WITHDRAWN_TEXT,
-)
-from study_server.server.session.view import SessionView, Terrain
+from importlib import import_module
+from typing import TYPE_CHECKING
 
-__all__ = [
+if TYPE_CHECKING:
+    from study_server.server.game_loop import Frame
+    from study_server.server.session.core import Session
+    from study_server.server.session.phases import ENDED, TRANSITIONS, Event, Phase
+    from study_server.server.session.texts import (
+        ABANDONED_TEXT,
+        FAULT_TEXT,
+        FINETUNE_FAILED_TEXT,
+        RECORDING_FAILED_TEXT,
+        SCREENED_OUT_TEXT,
+        WITHDRAWN_TEXT,
+    )
+    from study_server.server.session.view import SessionView, Terrain
+
+# Name -> the module that defines it. Loaded on first use, so that the pure rooms (phases,
+# reading, limits) import without the runtime (the game loop, torch, rerun): storage and idle
+# read logs through them.
+_WHERE = {
+    "Frame": "study_server.server.game_loop",
+    "Session": f"{__name__}.core",
+    **dict.fromkeys(("ENDED", "TRANSITIONS", "Event", "Phase"), f"{__name__}.phases"),
+    **dict.fromkeys(
+        (
+            "ABANDONED_TEXT",
+            "FAULT_TEXT",
+            "FINETUNE_FAILED_TEXT",
+            "RECORDING_FAILED_TEXT",
+            "SCREENED_OUT_TEXT",
+            "WITHDRAWN_TEXT",
+        ),
+        f"{__name__}.texts",
+    ),
+    **dict.fromkeys(("SessionView", "Terrain"), f"{__name__}.view"),
+}
+
+
+def __getattr__(name: str) -> object:
+    if name in _WHERE:
+        return getattr(import_module(_WHERE[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = [  # = _WHERE's names
     "ABANDONED_TEXT",
     "ENDED",
     "FAULT_TEXT",
