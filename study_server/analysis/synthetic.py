@@ -5,7 +5,8 @@ Two kinds, never hand-edited files:
 - ``run_bots``: real scripted participants (``study-server bot``'s code path: Session, game loop,
   copilot fine-tuning, recorder) on a copy of a protocol.
 - ``write_participant``: a participant created by ``ParticipantStore`` whose episodes are written
-  through the real ``Recorder`` with outcomes chosen by the caller, and whose survey is written in
+  through the real ``Recorder`` with outcomes chosen by the caller (every event checked against
+  the log's vocabulary, ``event_log``, before it is written), and whose survey is written in
   the session's ``survey.json`` format. Effects are then known exactly, which is what the
   statistics tests need (bots' outcomes are whatever the pilots achieve). Their made-up falling
   paths have no physical poses, so these episodes carry neither pose nor scene: they read like
@@ -22,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from study_server.event_log import Kind, check_event
 from study_server.paths import PROJECT
 from study_server.server.protocol import Protocol, load_protocol
 from study_server.server.storage import ParticipantRecord, ParticipantStore
@@ -176,7 +178,7 @@ def write_participant(
             "seed": seed,
             "copilot_sha256": None,
         }
-        rec.event("episode_start", episode_key=key, max_steps=slot.max_steps, **info)
+        _event(rec, Kind.EPISODE_START, episode_key=key, max_steps=slot.max_steps, **info)
         for st in _falling_steps(n, seed, _pad_obs(seed)):
             rec.log_step(key, st)
         summary = {
@@ -187,10 +189,13 @@ def write_participant(
             "copilot_return": 0.0,
             **(measured(cond, slot.episode) if measured else {}),
         }
+        misfits = check_event({"type": Kind.EPISODE_END, "episode_key": key, **summary})
+        if misfits:
+            raise ValueError(f"synthetic episode_end: {'; '.join(str(m) for m in misfits)}")
         rec.end_episode(key, summary, {})
         played += 1
     for kind, fields in events:
-        rec.event(kind, **fields)
+        _event(rec, Kind(kind), **fields)
     if stop_after is None:
         phase.go("survey", "last_episode_end")
         if survey is not None:
@@ -202,13 +207,22 @@ def write_participant(
             for k, v in (comparison or {}).items():
                 answers[k] = scale[k] + 1 - int(v) if record.comparison_reversed else int(v)
             _write_survey(pdir, protocol, record, answers)
-            rec.event("survey", answers=answers)
+            _event(rec, Kind.SURVEY, answers=answers)
             phase.go("debrief", "submit_survey")
             phase.go("done", "finish_debrief")
     if withdraw:
-        rec.event("withdrawn", reason="asked to stop")
+        _event(rec, Kind.WITHDRAWN, reason="asked to stop")
     rec.close()
     return record
+
+
+def _event(rec, kind: Kind, **fields) -> None:
+    """One event, in the log's vocabulary (``event_log``) or not at all: this writer makes up
+    its participants, so it must not make up their format too."""
+    misfits = check_event({"type": kind, **fields})
+    if misfits:
+        raise ValueError(f"synthetic {kind} event: {'; '.join(str(m) for m in misfits)}")
+    rec.event(kind.value, **fields)
 
 
 class _Phases:
@@ -216,7 +230,7 @@ class _Phases:
         self.rec, self.prev = rec, None
 
     def go(self, phase: str, by: str) -> None:
-        self.rec.event("phase", phase=phase, prev=self.prev, by=by)
+        _event(self.rec, Kind.PHASE, phase=phase, prev=self.prev, by=by)
         self.prev = phase
 
 

@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from study_server.event_log import Kind
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session
 from study_server.server.storage import PID_RE
@@ -88,33 +89,33 @@ class LogTally:
     last_t: float | None = None  # unix time of the last event
 
     def add(self, e: dict) -> None:
-        kind = e.get("type")
+        kind = e.get("type")  # the log's vocabulary: event_log
         t = e.get("t")
         if isinstance(t, int | float) and not isinstance(t, bool):
             self.last_t = float(t)
-        if kind == "phase":
+        if kind == Kind.PHASE:
             self.phase = str(e.get("phase"))
-        elif kind == "browser_connected":
+        elif kind == Kind.BROWSER_CONNECTED:
             self.page = True
-        elif kind == "browser_detached":
+        elif kind == Kind.BROWSER_DETACHED:
             self.page = False
             if e.get("reason") == "disconnected":
                 self.disconnects += 1
-        elif kind == "episode_aborted":
+        elif kind == Kind.EPISODE_ABORTED:
             self.aborted += 1
-        elif kind == "episode_end":
+        elif kind == Kind.EPISODE_END:
             self.episodes += 1
             self.last_outcome = e.get("outcome")
             self.fps = _number(e.get("fps"), self.fps)
             self.rtt_ms = _number(e.get("rtt_median_ms"), self.rtt_ms)
-        elif kind == "browser_rtt":
+        elif kind == Kind.BROWSER_RTT:
             self.rtt_ms = _number(e.get("rtt_ms"), self.rtt_ms)
-        elif kind == "finetune":
+        elif kind == Kind.FINETUNE:
             self.finetunes += 1
             self.finetune_failed = False
             seconds = _number(e.get("seconds"), 0.0)
             self.last_finetune = f"{e.get('updates')} updates in {seconds:.1f} s"
-        elif kind == "error":
+        elif kind == Kind.ERROR:
             self.errors += 1
             self.last_error = str(e.get("message", ""))[:200]
             if e.get("where") == "finetune":

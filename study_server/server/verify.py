@@ -6,6 +6,7 @@ Per folder (``docs/data-format.md`` has what each file is):
   ``survey.json``, ``withdrawn.json`` (and the data folder's ``assignments.json``) parse;
 - ``events.jsonl`` exists (unless the participant withdrew with their data deleted), every line
   parses, it starts with ``created`` and ``seq`` counts 0, 1, 2, ... without a gap or repeat;
+  every event is of a kind, with fields and types, that ``event_log`` names;
 - every ``episode_end`` has its ``rrd/<key>.rrd`` with the sha256 the event records and its
   ``transitions/<key>.npz`` with one row per step; every copilot episode has its ``finetune``
   event, whose checkpoint and learner state have the sha256s it records;
@@ -31,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from study_server.copilot.episode import PER_EPISODE
+from study_server.event_log import check_event
 from study_server.paths import DATA
 from study_server.provenance import sha256_file
 from study_server.server import recruitment_ids
@@ -183,6 +185,12 @@ def _check_log(pdir: Path, pid: str, deleted: set[str], problem) -> list[dict]:
         problem(EVENTS, text)
     if len(bad) > MAX_SEQ_PROBLEMS:
         problem(EVENTS, f"{len(bad) - MAX_SEQ_PROBLEMS} more seq problems")
+    # Not written by this project's code (event_log names all it writes): reported, kept.
+    misfits = [str(m) for e in events for m in check_event(e)]
+    for text in misfits[:MAX_SEQ_PROBLEMS]:
+        problem(EVENTS, text)
+    if len(misfits) > MAX_SEQ_PROBLEMS:
+        problem(EVENTS, f"{len(misfits) - MAX_SEQ_PROBLEMS} more events the format does not name")
     return events
 
 

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from contextlib import ExitStack
 from pathlib import Path
 
+from study_server.event_log import Kind
 from study_server.provenance import code_version
 from study_server.server.aborts import abort_rank
 from study_server.server.bonus_pool import BonusPool
@@ -119,7 +120,7 @@ class Session(SessionJobs):
             # The server that runs this session, which may be newer than the one that created
             # the participant (participant.json's code_version).
             self.recorder.event(
-                "session_open", code_version=code_version(), lock_sha256=lock_sha256
+                Kind.SESSION_OPEN, code_version=code_version(), lock_sha256=lock_sha256
             )
             self._runner = EpisodeRunner(
                 self.pdir, record, protocol, self.recorder, clock=self.clock, keys=self.keys,
@@ -162,7 +163,7 @@ class Session(SessionJobs):
         with self._lock:
             if self._phase != Phase.DEVICE_CHECK or self._withdraw_if_marked():
                 return False
-            self.recorder.event("device_check", **result)
+            self.recorder.event(Kind.DEVICE_CHECK, **result)
             if result.get("passed"):
                 return self._fire(Event.PASS_DEVICE_CHECK)
             self._fire(Event.SCREEN_OUT)
@@ -263,7 +264,7 @@ class Session(SessionJobs):
                 return False
             item, value = check_answer(self.survey_items, item_id, value)
             try:
-                self.recorder.event("survey_answer", item=item, value=value)
+                self.recorder.event(Kind.SURVEY_ANSWER, item=item, value=value)
             except WriteFailed as e:
                 self._recording_failed(e, "answer_survey")
                 return False
@@ -279,7 +280,7 @@ class Session(SessionJobs):
             clean = check_answers(self.survey_items, answers)
             try:
                 write_survey(self.pdir, self.protocol, self.record, clean, self.survey_items)
-                self.recorder.event("survey", answers=clean)
+                self.recorder.event(Kind.SURVEY, answers=clean)
             except WriteFailed as e:
                 self._recording_failed(e, "submit_survey")
                 return False
@@ -324,7 +325,7 @@ class Session(SessionJobs):
                 if self._phase == Phase.BREAK:
                     extra["break_s"] = round(self.clock.now() - self._break_since, 3)
                 self.recorder.event(
-                    "released", reason=reason, phase=self._phase.value, **extra,
+                    Kind.RELEASED, reason=reason, phase=self._phase.value, **extra,
                     last_seen=self._seen_for_log(),
                 )  # fmt: skip
         self.close()
@@ -382,7 +383,7 @@ class Session(SessionJobs):
         # and the phase changes only once it is (a refused write leaves it as the log has it).
         prev = self._phase
         self.recorder.event(
-            "phase", phase=phase.value, prev=prev.value, by=by, last_seen=self._seen_for_log()
+            Kind.PHASE, phase=phase.value, prev=prev.value, by=by, last_seen=self._seen_for_log()
         )
         self._phase = phase
         if phase not in (Phase.BREAK, Phase.PLAYING):
@@ -399,7 +400,7 @@ class Session(SessionJobs):
             marker = read_withdrawal(self.pdir)
             if marker is None:
                 return False
-            self.recorder.event("withdrawn", reason=marker.get("reason", ""), by="experimenter")
+            self.recorder.event(Kind.WITHDRAWN, reason=marker.get("reason", ""), by="experimenter")
             self._ready, self._training = False, False
             self._fire(Event.WITHDRAW)
             # Nothing more will be recorded: let go of the participant now (a deletion waits for

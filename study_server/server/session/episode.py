@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from study_server.event_log import Kind
 from study_server.lander.env import PAD_Y, AveLunarLander
 from study_server.server.bonus_pool import BonusPool
 from study_server.server.condition_copilot import ConditionCopilot, PendingFinetune
@@ -174,7 +175,7 @@ class EpisodeRunner:
             "start_pose": list(read_pose(prep.env)),
         }
         stop, timing = begin()
-        self.recorder.event("episode_start", max_steps=slot.max_steps, **world, **info, **timing)
+        self.recorder.event(Kind.EPISODE_START, max_steps=slot.max_steps, **world, **info, **timing)
         self.keys.reset(derive_seed(self.record.seeds["pilot"], slot.block, slot.episode))
         emp_seed = derive_seed(self.record.seeds["empowerment"], slot.block, slot.episode)
         setup = EpisodeSetup(
@@ -221,7 +222,7 @@ class EpisodeRunner:
         """An attempt stopped before its end: recorded, its steps kept aside by the recorder; it
         feeds no copilot and counts in no outcome."""
         self.recorder.event(
-            "episode_aborted", reason=reason, steps=a.steps, **a.info, **a.quality,
+            Kind.EPISODE_ABORTED, reason=reason, steps=a.steps, **a.info, **a.quality,
             last_seen=last_seen,
         )  # fmt: skip
         self.recorder.abort_episode(a.info["episode_key"])
@@ -230,7 +231,7 @@ class EpisodeRunner:
         """An attempt the previous server started and never finished: recorded as aborted."""
         fields = {k: start[k] for k in ("block", "condition", "label", "episode", "attempt")}
         self.recorder.event(
-            "episode_aborted", reason="server_restart", episode_key=start["episode_key"],
+            Kind.EPISODE_ABORTED, reason="server_restart", episode_key=start["episode_key"],
             seed=start.get("seed"), copilot_sha256=start.get("copilot_sha256"), **fields,
         )  # fmt: skip
 
@@ -247,13 +248,13 @@ class EpisodeRunner:
             log.exception("%s: fine-tune of %s failed", self.record.id, p.episode_key)
             cc.discard()
             self.recorder.event(
-                "error", where="finetune", message=last_line(e), condition=p.condition,
+                Kind.ERROR, where="finetune", message=last_line(e), condition=p.condition,
                 episode_key=p.episode_key,
                 recovery=f"goes on with the last good checkpoint {cc.checkpoint.name} "
                 f"(sha256 {cc.expected_sha256 or 'of the protocol checkpoint'})",
             )  # fmt: skip
             return FinetuneFailed(last_line(e))
-        self.recorder.event("finetune", **fields)
+        self.recorder.event(Kind.FINETUNE, **fields)
         return Finetuned(fields)
 
     def discard(self) -> None:

@@ -14,6 +14,7 @@ import threading
 import time
 from collections.abc import Callable
 
+from study_server.event_log import Kind
 from study_server.server.aborts import ABORT_RANK, abort_rank
 from study_server.server.condition_copilot import PendingFinetune
 from study_server.server.game_loop import EpisodeResult
@@ -54,7 +55,7 @@ class SessionJobs:
             self._heartbeat_at = time.monotonic()
             with self._lock:
                 if self._phase not in ENDED:
-                    self.recorder.event("heartbeat", last_seen=self._seen_for_log())
+                    self.recorder.event(Kind.HEARTBEAT, last_seen=self._seen_for_log())
 
     def end_if_over_limits(self) -> bool:
         """End the session as ABANDONED now if it is past the protocol's limits (the worker
@@ -75,7 +76,7 @@ class SessionJobs:
                 return False
             reason, limit, took = passed
             self.recorder.event(
-                "abandoned", reason=reason, limit_s=limit, elapsed_s=round(took, 1),
+                Kind.ABANDONED, reason=reason, limit_s=limit, elapsed_s=round(took, 1),
                 phase=self._phase.value, last_seen=self._seen_for_log(),
             )  # fmt: skip
             log.info(
@@ -96,7 +97,7 @@ class SessionJobs:
         cannot go on (``SessionView.failed``)."""
         log.error("%s: worker job %s failed", self.participant_id, where, exc_info=e)
         self.error = e
-        self.recorder.event("error", where=where, message=last_line(e))
+        self.recorder.event(Kind.ERROR, where=where, message=last_line(e))
         with self._lock:
             self._fault = last_line(e)
             self._emit_view()
@@ -114,7 +115,7 @@ class SessionJobs:
             try:
                 free_mb = round(free_bytes(self.pdir) / 1e6, 3)
                 self.recorder.event(
-                    "recording_failed", where=where, message=str(e), free_mb=free_mb
+                    Kind.RECORDING_FAILED, where=where, message=str(e), free_mb=free_mb
                 )
             except (OSError, ValueError) as again:  # the log is refused too: the page still says
                 log.error("%s: recording_failed not recorded: %s", self.participant_id, again)
@@ -271,7 +272,7 @@ class SessionJobs:
         self._phase = state.phase
         phase = state.resumed_phase
         self.recorder.event(
-            "resumed", phase=phase.value, recorded_phase=state.phase.value, next_index=self._pos,
+            Kind.RESUMED, phase=phase.value, recorded_phase=state.phase.value, next_index=self._pos,
             attempt=self._attempt,
         )  # fmt: skip
         if phase != state.phase:
