@@ -1,9 +1,11 @@
-"""How long a participant has left, roughly: what the break page tells them.
+"""How much play a participant has left, roughly: what the break page tells them.
 
 The estimate is the participant's own pace so far (the median time from one episode's end to the
 next, over their last episodes, so one long rest or a server restart does not swing it) times the
-episodes left, plus the survey. Before any pace is known (the first two episodes), each episode
-counts as half its time limit plus a short rest.
+episodes left. Before any pace is known (the first two episodes), each episode counts as half its
+time limit, from the protocol, plus the pause and a short rest. The survey is not timed here: a
+guessed allowance per item (15 s once) said "about 4 minutes left" at the smoke protocol's last
+break with 35 s to go, so the page names the number of questions instead.
 """
 
 from __future__ import annotations
@@ -17,17 +19,14 @@ from study_server.server.plan import Slot
 
 PACE_WINDOW = 10  # intervals between episode ends the pace is the median of
 FIRST_GUESS_REST_S = 4.0  # a break before the pace is known: reading, the pause, a key press
-SURVEY_S_PER_ITEM = 15.0  # reading and answering one Likert item
 
 
-def time_left_s(
-    end_times: Sequence[float], remaining: Sequence[Slot], pause_s: float, survey_items: int
-) -> float:
-    """Seconds the ``remaining`` episodes and the survey will roughly take, given the wall times
-    (s) at which the participant's episodes so far ended."""
+def time_left_s(end_times: Sequence[float], remaining: Sequence[Slot], pause_s: float) -> float:
+    """Seconds the ``remaining`` episodes will roughly take, given the wall times (s) at which the
+    participant's episodes so far ended."""
     gaps = [b - a for a, b in pairwise(end_times[-PACE_WINDOW - 1 :])]
     if gaps:
         episodes = len(remaining) * median(gaps)
     else:
         episodes = sum(s.max_steps / HZ / 2 + pause_s + FIRST_GUESS_REST_S for s in remaining)
-    return episodes + survey_items * SURVEY_S_PER_ITEM
+    return episodes

@@ -61,14 +61,21 @@ def id_line(participant_id: str) -> str:
     )
 
 
-def time_left_text(seconds: float) -> str:
-    """ "about 25 minutes left": rough on purpose (rounded to 5 minutes above 10)."""
+def time_left_text(seconds: float, questions: int = 0) -> str:
+    """ "about 25 minutes of play left, then 16 short questions": rough on purpose (rounded to 5
+    minutes above 10); the questions are counted, not timed (study_server/server/progress.py)."""
     minutes = seconds / 60
-    if minutes < 1.5:
-        return "about a minute left"
-    if minutes < 10:
-        return f"about {round(minutes)} minutes left"
-    return f"about {5 * round(minutes / 5)} minutes left"
+    if minutes < 0.75:
+        play = "under a minute of play left"
+    elif minutes < 1.5:
+        play = "about a minute of play left"
+    elif minutes < 10:
+        play = f"about {round(minutes)} minutes of play left"
+    else:
+        play = f"about {5 * round(minutes / 5)} minutes of play left"
+    if questions:
+        return f"{play}, then {questions} short question{'s' if questions != 1 else ''}"
+    return play
 
 
 class Controller(Protocol):
@@ -332,7 +339,11 @@ class Pages:
         if view.episode == 1 and view.copilot_label:
             self._md(f"A new block starts: you now fly with copilot **{view.copilot_label}**.")
         if view.plan_episodes:
-            left = f" &middot; {time_left_text(view.time_left_s)}" if view.time_left_s else ""
+            left = (
+                f" &middot; {time_left_text(view.time_left_s, view.questions_left)}"
+                if view.time_left_s
+                else ""
+            )
             self._md(f"_Episode {view.plan_episode} of {view.plan_episodes} in all{left}._")
         if view.message:  # a notice from the session (e.g. a fine-tune that failed)
             self._md(f"_{view.message}_")

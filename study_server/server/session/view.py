@@ -35,7 +35,8 @@ class SessionView:
     last_outcome_block: str | None = None  # the block title of the episode ``last_outcome`` ended
     plan_episode: int = 0  # 1-based over the whole session: the next (BREAK) or current episode
     plan_episodes: int = 0  # episodes in the whole session
-    time_left_s: float | None = None  # BREAK: roughly how long the rest of the session takes
+    time_left_s: float | None = None  # BREAK: roughly how long the episodes left take (s)
+    questions_left: int = 0  # BREAK: the survey's items, still to come after those episodes
     break_left_s: float | None = None  # BREAK: seconds until max_break_s ends it as abandoned
     max_break_s: float | None = None  # BREAK: the protocol's limit (the page warns before it)
 
@@ -82,7 +83,7 @@ def session_view(
     last_block = outcomes[-1][0] if outcomes else None
     left = None
     if phase == Phase.BREAK:
-        left = time_left_s(end_times, plan[pos:], pause_s, len(survey_items))
+        left = time_left_s(end_times, plan[pos:], pause_s)
     return SessionView(
         participant_id=participant_id,
         phase=phase,
@@ -113,6 +114,7 @@ def session_view(
         plan_episode=slot.index + 1 if slot else 0,
         plan_episodes=len(plan),
         time_left_s=left,
+        questions_left=len(survey_items) if left is not None else 0,
         break_left_s=break_left_s if phase == Phase.BREAK else None,
         max_break_s=max_break_s if phase == Phase.BREAK else None,
     )
