@@ -7,9 +7,11 @@ hidden, in a span the server starts at each episode's first frame; the server pi
 about twice a second during play and times the pong); the session opens a window at each
 episode's start (``begin``) and closes it at its end (``finish``), whose fields go into the
 ``episode_end`` or ``episode_aborted`` event. The page's last report of an episode arrives after
-its end and is not counted: ``fps`` covers the episode but for its last second at most. Every call
-is O(1) and thread-safe: reports come from viser's event loop, the window from the session's
-worker. Nothing here touches the disk.
+its end and is not counted: ``fps`` covers the episode but for its last second at most, and
+``fps_ms`` says how much page time it covers: 0 when the page reported (round trips, keys) but
+the episode ended before its first frame report, so its frame rate is unknown (not "no page").
+Every call is O(1) and thread-safe: reports come from viser's event loop, the window from the
+session's worker. Nothing here touches the disk.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 # reported during the episode: bots, or a page that sent nothing).
 FIELDS = (
     "fps",
+    "fps_ms",
     "rtt_median_ms",
     "rtt_p95_ms",
     "rtt_samples",
@@ -107,6 +110,7 @@ class PageQuality:
             fps = 1e3 * self._frames / self._frame_ms if self._frame_ms > 0 else None
             return {
                 "fps": None if fps is None else round(fps, 2),
+                "fps_ms": round(self._frame_ms, 1),  # 0: too short to measure (fps unknown)
                 "rtt_median_ms": round(float(np.median(rtt)), 3) if len(rtt) else None,
                 "rtt_p95_ms": round(float(np.percentile(rtt, 95)), 3) if len(rtt) else None,
                 "rtt_samples": len(rtt),
