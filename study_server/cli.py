@@ -20,14 +20,14 @@ def _commands() -> dict[str, type]:
     from study_server.copilot.sweep import SweepConfig
     from study_server.copilot.train import PretrainConfig
     from study_server.copilot.train_pilot import TrainPilotConfig
+    from study_server.experimenter.bot import BotConfig
+    from study_server.experimenter.commands import ExportConfig, ParticipantCommand
+    from study_server.experimenter.dry_run import DryRunConfig
+    from study_server.experimenter.lock import LockConfig
+    from study_server.experimenter.verify import VerifyConfig
     from study_server.gridworld.experiment import GridworldConfig
     from study_server.pendulum.landscape import PendulumConfig
     from study_server.platform.command import ProlificConfig
-    from study_server.server.bot import BotConfig
-    from study_server.server.commands import ExportConfig, ParticipantCommand
-    from study_server.server.dry_run import DryRunConfig
-    from study_server.server.lock import LockConfig
-    from study_server.server.verify import VerifyConfig
     from study_server.serving.nginx import DeployNginx
     from study_server.web.serve import ServeConfig
 

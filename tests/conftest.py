@@ -15,7 +15,7 @@ from helpers import full_pilot, shipped_smoke
 
 from study_server.bench.browser import chromium_missing, launch
 from study_server.copilot.full_pilot import make_pilot
-from study_server.server.bot import drive
+from study_server.experimenter.bot import drive
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.registry import SessionRegistry
 from study_server.server.storage import ParticipantStore

@@ -9,8 +9,8 @@ import json
 import shutil
 from pathlib import Path
 
+from study_server.experimenter.bot import BotConfig
 from study_server.server import recruitment_ids
-from study_server.server.bot import BotConfig
 from study_server.server.device import DeviceReport, evaluate
 from study_server.server.protocol import load_protocol
 from study_server.server.session import Session

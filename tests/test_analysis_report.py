@@ -36,8 +36,8 @@ from study_server.analysis.synthetic import (
     write_participant,
 )
 from study_server.analysis.tables import success_pct
+from study_server.experimenter.commands import export_rows
 from study_server.lander.env import AveLunarLander
-from study_server.server.commands import export_rows
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
 

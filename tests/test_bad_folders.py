@@ -16,7 +16,7 @@ import pytest
 from helpers import copy_of, full_pilot, running_app, shipped_smoke, wait_for
 
 from study_server.copilot.full_pilot import make_pilot
-from study_server.server.commands import (
+from study_server.experimenter.commands import (
     ExportConfig,
     ParticipantList,
     ParticipantNew,

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from helpers import REPO, full_pilot, smoke_protocol, wait_event
 
-from study_server.server.bot import BotConfig
-from study_server.server.commands import export_rows
+from study_server.experimenter.bot import BotConfig
+from study_server.experimenter.commands import export_rows
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events, read_rrd_steps
 from study_server.server.storage import ParticipantStore
@@ -130,7 +130,7 @@ def test_a_killed_bot_is_picked_up_by_the_next_run(tmp_path):
     fp = full_pilot(tmp_path)
     data = tmp_path / "participants"
     cmd = [
-        sys.executable, "-m", "study_server.server.bot", "--pilot", "laggy", "--protocol",
+        sys.executable, "-m", "study_server.experimenter.bot", "--pilot", "laggy", "--protocol",
         str(protocol), "--data", str(data), "--full-pilot", str(fp),
     ]  # fmt: skip
     proc = subprocess.Popen(

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from helpers import cli as run_cli
 
-from study_server.server.commands import (
+from study_server.experimenter.commands import (
     EXPORT_COLUMNS,
     ExportConfig,
     ParticipantList,

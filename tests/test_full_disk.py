@@ -64,7 +64,7 @@ RESUME = """
 import sys, numpy as np
 from study_server.copilot.full_pilot import make_pilot
 from study_server.paths import FULL_PILOT, SMOKE_PROTOCOL
-from study_server.server.bot import drive
+from study_server.experimenter.bot import drive
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.protocol import load_protocol
 from study_server.server.session import Session
@@ -191,8 +191,8 @@ def test_the_page_says_the_study_cannot_record_and_nothing_more_starts(tmp_path)
         store = ParticipantStore(data)
         _, token = store.create(protocol)
         from study_server.copilot.full_pilot import make_pilot
+        from study_server.experimenter.bot import drive
         from study_server.paths import FULL_PILOT
-        from study_server.server.bot import drive
 
         registry = SessionRegistry(store, protocol, clock_factory=AcceleratedClock)
         session = registry.get(token, keys=PilotKeys(make_pilot("laggy", FULL_PILOT, 0)))

@@ -17,10 +17,10 @@ from helpers import cli, full_pilot, smoke_protocol
 
 from study_server.analysis.report import AnalyzeConfig
 from study_server.copilot.agent import Copilot
+from study_server.experimenter.bot import BotConfig, run_bot
+from study_server.experimenter.dry_run import DryRunConfig, dry_run
+from study_server.experimenter.lock import LockConfig, differences, read_lock
 from study_server.provenance import code_version
-from study_server.server.bot import BotConfig, run_bot
-from study_server.server.dry_run import DryRunConfig, dry_run
-from study_server.server.lock import LockConfig, differences, read_lock
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 

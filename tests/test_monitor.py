@@ -25,8 +25,8 @@ import pytest
 from helpers import running_app, shipped_smoke, start_practice, wait_for
 
 from study_server.copilot.full_pilot import make_pilot
+from study_server.experimenter.bot import drive
 from study_server.paths import FULL_PILOT, SMOKE_PROTOCOL
-from study_server.server.bot import drive
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.live_status import EventTail, LogTally, StatusBoard
 from study_server.server.page_quality import PageQuality

@@ -18,8 +18,8 @@ from urllib.parse import parse_qs, urlparse
 import pytest
 from helpers import click, drive_to, running_app, wait_for
 
+from study_server.experimenter.commands import export_csv
 from study_server.server import recruitment_ids
-from study_server.server.commands import export_csv
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore

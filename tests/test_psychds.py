@@ -11,8 +11,8 @@ import io
 import json
 from pathlib import Path
 
+from study_server.experimenter.commands import EXPORT_COLUMNS, ExportConfig, export_csv
 from study_server.server import psychds
-from study_server.server.commands import EXPORT_COLUMNS, ExportConfig, export_csv
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import EventLog, ParticipantStore
 

@@ -17,14 +17,14 @@ import pytest
 from helpers import full_pilot, smoke_protocol
 
 from study_server.analysis.load import load_dataset
+from study_server.experimenter.commands import ExportConfig, ParticipantWithdraw, export_csv
+from study_server.experimenter.verify import verify_store
 from study_server.server import recruitment_ids
-from study_server.server.commands import ExportConfig, ParticipantWithdraw, export_csv
 from study_server.server.device import DeviceReport, evaluate
 from study_server.server.open_link import OpenLink
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.session import Phase, Session
 from study_server.server.storage import ParticipantScreenedOut, ParticipantStore, choose_order
-from study_server.server.verify import verify_store
 from study_server.web.keys import parse_payload
 
 REPO = Path(__file__).resolve().parents[1]
@@ -372,7 +372,7 @@ def test_a_bot_passes_the_device_check_and_the_report_counts_the_screened_out(tm
     participant is screened out; analyze includes the first, excludes the second and counts it."""
 
     from study_server.analysis.report import AnalyzeConfig, analyze
-    from study_server.server.bot import BotConfig
+    from study_server.experimenter.bot import BotConfig
 
     path = smoke_protocol(tmp_path)
     path.write_text(path.read_text(encoding="utf-8") + "\n[device]\n", encoding="utf-8")

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import pytest
 
+from study_server.experimenter.commands import ExportConfig
+from study_server.experimenter.verify import verify_store
 from study_server.server import recruitment_ids
-from study_server.server.commands import ExportConfig
 from study_server.server.open_link import OpenLink
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
-from study_server.server.verify import verify_store
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"

@@ -22,7 +22,7 @@ from helpers import (
 )
 
 from study_server.copilot.full_pilot import make_pilot
-from study_server.server.bot import drive
+from study_server.experimenter.bot import drive
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events

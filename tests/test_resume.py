@@ -18,8 +18,8 @@ import pytest
 from helpers import REPO, full_pilot, play_one, smoke_protocol, wait_event, wait_view
 
 from study_server.copilot.full_pilot import make_pilot
-from study_server.server.bot import drive
-from study_server.server.commands import export_rows
+from study_server.experimenter.bot import drive
+from study_server.experimenter.commands import export_rows
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events, read_rrd_steps
@@ -44,9 +44,10 @@ def test_sigkill_mid_episode_then_resume(tmp_path):
     protocol_path = smoke_protocol(tmp_path)
     fp = full_pilot(tmp_path)
     data = tmp_path / "participants"
-    # `python -m study_server.server.bot` is `study-server bot` without loading every other command.
+    # `python -m study_server.experimenter.bot` is `study-server bot` without loading every
+    # other command.
     cmd = [
-        sys.executable, "-m", "study_server.server.bot", "--pilot", "laggy", "--realtime",
+        sys.executable, "-m", "study_server.experimenter.bot", "--pilot", "laggy", "--realtime",
         "--protocol", str(protocol_path), "--data", str(data), "--full-pilot", str(fp),
     ]  # fmt: skip
     proc = subprocess.Popen(

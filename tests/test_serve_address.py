@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from study_server.experimenter.commands import ParticipantNew
 from study_server.server import serve_address
-from study_server.server.commands import ParticipantNew
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"

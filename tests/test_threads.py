@@ -20,7 +20,7 @@ from helpers import os_threads
 
 from study_server.analysis.synthetic import full_pilot_checkpoint, protocol_root
 from study_server.copilot.full_pilot import make_pilot
-from study_server.server.bot import BotConfig, drive, run_bot
+from study_server.experimenter.bot import BotConfig, drive, run_bot
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_rrd_steps

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from helpers import REPO, copy_of, shipped_smoke
 
+from study_server.experimenter.verify import verify_store
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
-from study_server.server.verify import verify_store
 
 
 def ends(pdir: Path) -> list[dict]:

@@ -12,7 +12,7 @@ from helpers import REPO, full_pilot, ready_to_play, smoke_protocol, wait_view
 
 from study_server.analysis.load import load_dataset
 from study_server.copilot.full_pilot import make_pilot
-from study_server.server.commands import format_participants
+from study_server.experimenter.commands import format_participants
 from study_server.server.game_loop import AcceleratedClock, PilotKeys, RealClock
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events

@@ -16,9 +16,9 @@ from study_server import paper
 from study_server.analysis import figures, simulation, tables
 from study_server.analysis.load import PRACTICE, Dataset, Participant, load_dataset
 from study_server.analysis.steps import episode_steps, episode_terrain
+from study_server.experimenter.lock import Lock, LockError, read_lock
 from study_server.paths import DATA, RESULTS, shown
 from study_server.server import texts_seen
-from study_server.server.lock import Lock, LockError, read_lock
 from study_server.server.storage import atomic_write_bytes, code_version
 
 

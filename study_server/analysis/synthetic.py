@@ -107,7 +107,7 @@ def full_pilot_checkpoint(dst: Path) -> Path:
 
 def run_bots(protocol: Path, data: Path, pilots: Sequence[tuple[str, int]], full_pilot: Path):
     """Run one bot per (pilot, seed) into ``data``, in order; returns their ``BotResult``s."""
-    from study_server.server.bot import BotConfig, run_bot
+    from study_server.experimenter.bot import BotConfig, run_bot
 
     return [
         run_bot(

@@ -26,8 +26,8 @@ import numpy as np
 from study_server.bench import Row
 from study_server.copilot.agent import Copilot
 from study_server.copilot.full_pilot import make_pilot
+from study_server.experimenter.bot import drive
 from study_server.paths import FULL_PILOT, PROJECT, SMOKE_PROTOCOL
-from study_server.server.bot import drive
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.protocol import load_protocol
 from study_server.server.registry import SessionRegistry

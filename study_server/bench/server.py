@@ -35,8 +35,8 @@ from study_server.bench import Row, summarize
 from study_server.copilot.agent import Copilot
 from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.observation import COPILOT_OBS_DIM
+from study_server.experimenter.bot import drive
 from study_server.paths import PROJECT, STUDY_PROTOCOL
-from study_server.server.bot import drive
 from study_server.server.game_loop import MAX_LAG_S, PilotKeys, RealClock
 from study_server.server.protocol import load_protocol
 from study_server.server.registry import SessionRegistry

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -46,7 +46,15 @@ from study_server.original_modes import OriginalModes
 
 if TYPE_CHECKING:  # the copilot pulls in torch; the protocol and the analysis must not
     from study_server.copilot.agent import Copilot
-    from study_server.server.bonus_pool import BonusPool
+
+
+class BonusSettler(Protocol):
+    """Where deferred bonuses are computed in another process (live play's
+    ``server.bonus_pool.BonusPool``); copilot/ names only what it calls."""
+
+    def settle(
+        self, bonus: EmpowermentBonus, env: AveLunarLander, snaps: Sequence[Snapshot]
+    ) -> list[float]: ...
 
 
 @dataclass(frozen=True)
@@ -270,7 +278,7 @@ class Episode:
     def _deferred_at(self, t: int) -> bool:
         return bool(self._deferred) and self._deferred[-1][0] == t
 
-    def settle_bonus(self, pool: BonusPool | None = None) -> int:
+    def settle_bonus(self, pool: BonusSettler | None = None) -> int:
         """Compute the deferred bonuses (``defer_bonus``) into the columns; returns how many.
 
         The same calls on the same states in the same order as ``step`` would have made them

@@ -102,7 +102,7 @@ class ProlificConfig:
                 audit.close()
 
     def _plan(self, client, store, spec, name, study, audit_path) -> Plan:
-        from study_server.server.verify import verify_participant  # reads rerun: load it late
+        from study_server.experimenter.verify import verify_participant  # reads rerun: load it late
 
         submissions = client.submissions(study)
 

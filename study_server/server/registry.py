@@ -80,8 +80,8 @@ class SessionRegistry:
         self.store = store
         self.protocol = protocol
         self.clock_factory = clock_factory
-        # The pre-registration lock ``protocol`` was checked against (lock.py), if any: recorded
-        # by every session that runs ``protocol`` itself.
+        # The pre-registration lock ``protocol`` was checked against (experimenter/lock.py), if
+        # any: recorded by every session that runs ``protocol`` itself.
         self.lock_sha256 = lock_sha256
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()

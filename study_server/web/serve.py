@@ -14,8 +14,8 @@ from typing import Annotated, Any
 
 import tyro
 
+from study_server.experimenter.lock import check_lock
 from study_server.paths import DATA, STUDY_PROTOCOL
-from study_server.server.lock import check_lock
 from study_server.server.protocol import ProtocolError, checks_help, load_protocol
 from study_server.server.recruitment import STUDY_PARAM
 from study_server.server.registry import RELEASE_AFTER_S

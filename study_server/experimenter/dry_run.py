@@ -17,9 +17,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from study_server.analysis.report import AnalyzeConfig, analyze_dataset
+from study_server.experimenter.bot import BotConfig, BotResult, run_bot
+from study_server.experimenter.lock import check_lock
 from study_server.paths import FULL_PILOT
-from study_server.server.bot import BotConfig, BotResult, run_bot
-from study_server.server.lock import check_lock
 from study_server.server.protocol import ProtocolError, load_protocol
 
 RUNS = Path("runs") / "dry-run"

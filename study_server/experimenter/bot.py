@@ -239,7 +239,7 @@ def _resume(
     return None
 
 
-if __name__ == "__main__":  # `python -m study_server.server.bot` = `study-server bot`
+if __name__ == "__main__":  # `python -m study_server.experimenter.bot` = `study-server bot`
     import tyro
 
     tyro.cli(BotConfig).run()
