@@ -69,9 +69,10 @@ _ATTEMPT = {
 }
 # The scene of an episode as it started (also in its .rrd).
 _SCENE = {"terrain": LIST, "flag_x": LIST, "pad_y": NUM, "pad_chunk": INT, "start_pose": LIST}
-# What the page measured during an episode (``page_quality.FIELDS``); null when it did not.
+# What the page measured during an episode (= ``page_quality.FIELDS``); null when it did not.
 _PAGE = {
     "fps": maybe(NUM),
+    "fps_ms": maybe(NUM),
     "rtt_median_ms": maybe(NUM),
     "rtt_p95_ms": maybe(NUM),
     "rtt_samples": maybe(INT),

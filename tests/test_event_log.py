@@ -117,3 +117,11 @@ def test_the_synthetic_writer_writes_the_same_format_or_nothing(tmp_path):
     with pytest.raises(ValueError, match="unknown field 'mood'"):
         write_participant(store, protocol, outcomes, None, stop_after=1,
                           events=[("heartbeat", {"mood": "good"})])  # fmt: skip
+
+
+def test_the_page_measurements_are_the_page_quality_fields():
+    """episode_end and a live episode_aborted carry what PageQuality measured, all of it."""
+    from study_server.server.page_quality import FIELDS
+
+    assert set(FIELDS) <= set(EVENTS[Kind.EPISODE_END])
+    assert set(FIELDS) <= set(EVENTS[Kind.EPISODE_ABORTED])
