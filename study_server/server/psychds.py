@@ -47,6 +47,8 @@ COLUMNS = {
     "episode_key": "Episode key, b<block>e<episode>a<attempt>: names its recording files",
     "seed": "The environment's seed for the episode",
     "fps": "Frames per second the participant's page drew during the episode",
+    "fps_ms": "Milliseconds of page time the frame rate covers; 0 when the page reported but "
+    "the episode ended before its first frame report (frame rate unknown)",
     "rtt_median_ms": "Median round-trip time page to server during the episode (ms)",
     "rtt_p95_ms": "95th percentile of those round-trip times (ms)",
     "rtt_samples": "How many round trips were timed",
