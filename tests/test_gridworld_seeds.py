@@ -8,7 +8,7 @@ import subprocess
 import sys
 
 import pytest
-from test_session import REPO
+from helpers import REPO
 
 from study_server.analysis.stats import wilson
 

@@ -49,6 +49,7 @@ def test_full_pilots_page_and_its_render_from_the_csv(tmp_path):
     assert page.read_text() == text
 
 
+@pytest.mark.slow
 def test_full_pilots_page_is_rendered_from_its_committed_csv(tmp_path):
     """The committed page of the original's per-seed full pilots is, byte for byte, what
     `--render` makes of its committed CSV and the committed pilots' manifests."""

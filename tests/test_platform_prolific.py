@@ -277,6 +277,7 @@ def test_the_token_goes_only_to_https_or_loopback_and_is_never_shown(tmp_path):
     assert "s3cret" not in repr(client) and "s3cret" not in str(vars(client).get("base"))
 
 
+@pytest.mark.slow
 def test_the_cli_has_no_token_option():
     out = subprocess.run(
         [sys.executable, "-m", "study_server.cli", "prolific", "--help"],

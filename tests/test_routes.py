@@ -51,6 +51,7 @@ def test_deploy_nginx_writes_a_route_per_process_and_no_placeholder():
     assert "error_log /var/log/nginx/study.error.log crit;" in text
 
 
+@pytest.mark.slow
 def test_deploy_nginx_refuses_a_bad_host_in_one_line(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "study_server.cli", "deploy-nginx", "--server-name", "x.org",

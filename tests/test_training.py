@@ -344,6 +344,7 @@ def test_manifests_record_a_command_without_this_machines_paths():
     assert portable_command(["/opt/elsewhere/run.py"]) == ["run.py"]
 
 
+@pytest.mark.slow
 def test_portable_manifests_rewrites_only_the_command(tmp_path):
     import json
     import subprocess

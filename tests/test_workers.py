@@ -132,6 +132,7 @@ def test_workers_route_each_participant_and_stop_on_sigterm(tmp_path):
             proc.wait(10)
 
 
+@pytest.mark.slow
 def test_workers_must_be_positive(tmp_path):
     cmd = [sys.executable, "-m", "study_server.cli", "serve", "--protocol", str(SMOKE),
            "--data", str(tmp_path), "--workers", "0"]  # fmt: skip

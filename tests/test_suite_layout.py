@@ -1,0 +1,35 @@
+"""The suite's own layout: what the tests share is in helpers.py and conftest.py, and no test
+module imports another (a test module's helpers imported elsewhere drag its tests' imports and
+fixtures along, and a rename breaks modules that never meant to depend on it)."""
+
+from __future__ import annotations
+
+import ast
+
+from helpers import REPO
+
+TESTS = REPO / "tests"
+
+
+def _imported_modules(path) -> set[str]:
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_no_test_module_imports_another():
+    offenders = {
+        path.name: sorted(m for m in _imported_modules(path) if m.startswith("test_"))
+        for path in sorted(TESTS.glob("*.py"))
+    }
+    assert {k: v for k, v in offenders.items() if v} == {}
+    # Subprocess scripts inside tests count too: a module's source that imports a test module.
+    for path in sorted(TESTS.glob("*.py")):
+        for line in path.read_text(encoding="utf-8").splitlines():
+            stripped = line.strip()
+            assert not stripped.startswith(("from test_", "import test_")), (path.name, line)
