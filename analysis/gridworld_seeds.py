@@ -73,7 +73,10 @@ def table(rows: list[dict], scenario: str) -> str:
         k, n = c["successes"], c["trials"]
         low, high = wilson(k, n)
         paper = c["paper_success_pct"]
-        inside = "-" if paper == "" else ("yes" if low <= float(paper) <= high else "no")
+        # On the interval as printed: Wilson's bound at k = n is 100 less a rounding error.
+        shown_low, shown_high = round(low, 1), round(high, 1)
+        inside = "-" if paper == "" else (
+            "yes" if shown_low <= float(paper) <= shown_high else "no")  # fmt: skip
         steps = f"{c['steps'] / k:.2f}" if k else "-"
         lines.append(
             f"| {c['assistant']} | {c['goal_set']} | {100 * k / n:.1f} ({low:.1f}-{high:.1f}) "

@@ -62,3 +62,19 @@ def test_the_committed_page_is_regenerated_by_its_command(tmp_path):
     subprocess.run([sys.executable, *args[1:]], cwd=REPO, check=True, stdout=subprocess.DEVNULL)
     assert out.read_text().partition("\nMade by `")[0] == head
     assert reading.startswith("\n## Reading (hand-written"), reading[:80]
+
+
+def test_a_papers_100_beside_a_pooled_100_lies_inside():
+    """Wilson's top at k = n = 300 is 100 less a rounding error; the page compares the interval
+    as it prints it (before, 100.0 (98.7-100.0) said the paper's 100 was outside)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gs", REPO / "analysis/gridworld_seeds.py")
+    gs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gs)
+    row = {"scenario": "corner", "assistant": "Oracle", "goal_set": "NG", "trials": 300,
+           "successes": 300, "steps": 1500.0, "per_seed": ["100"] * 3,
+           "paper_success_pct": "100", "paper_mean_steps": "4.1"}  # fmt: skip
+    assert "| 100.0 (98.7-100.0) | 100, 100, 100 | 5.00 | 100 | yes | 4.1 |" in gs.table(
+        [row], "corner"
+    )
