@@ -8,8 +8,9 @@ Per folder (``docs/data-format.md`` has what each file is):
   parses, it starts with ``created`` and ``seq`` counts 0, 1, 2, ... without a gap or repeat;
   every event is of a kind, with fields and types, that ``event_log`` names;
 - every ``episode_end`` has its ``rrd/<key>.rrd`` with the sha256 the event records and its
-  ``transitions/<key>.npz`` with one row per step; every copilot episode has its ``finetune``
-  event, whose checkpoint and learner state have the sha256s it records;
+  ``transitions/<key>.npz`` with one row per step, and every such file has its ``episode_end``;
+  every copilot episode has its ``finetune`` event, whose checkpoint and learner state have the
+  sha256s it records;
 - ``session.rrd`` reads back (rerun's reader, as the analysis reads it) and holds exactly the
   episodes of the log with their step counts;
 - a log missing or empty while recordings exist (the server refuses that participant).
@@ -237,6 +238,14 @@ def _check_episodes(pdir: Path, events: list[dict], problem) -> None:
                 err = _npz_error(path, e.get("steps"))
                 if err:
                     problem(e["transitions"], err)
+    # Recordings the log does not end (it was cut, or restored from an older backup): kept, and
+    # reported for as long as they are there (a replay never writes over them).
+    ended = {e.get("episode_key") for e in events if e.get("type") == "episode_end"}
+    for folder, suffix in (("rrd", ".rrd"), ("transitions", ".npz")):
+        for path in sorted((pdir / folder).glob(f"*{suffix}")):
+            if path.name.removesuffix(suffix) not in ended:
+                why = "no episode_end in events.jsonl ends its episode (a log cut or restored?)"
+                problem(f"{folder}/{path.name}", why)
 
 
 def _check_finetunes(pdir: Path, events: list[dict], problem) -> None:

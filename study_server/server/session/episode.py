@@ -257,6 +257,15 @@ class EpisodeRunner:
         self.recorder.event(Kind.FINETUNE, **fields)
         return Finetuned(fields)
 
+    def recorded(self, key: str) -> bool:
+        """Whether any file of the attempt ``key`` is on disk (its recording or journal, its
+        transitions, a checkpoint fine-tuned on it): such a key is never written again."""
+        return (
+            any((self.pdir / "rrd").glob(f"{key}.*"))
+            or (self.pdir / "transitions" / f"{key}.npz").exists()
+            or any((self.pdir / "checkpoints").glob(f"*_{key}.*"))
+        )
+
     def discard(self) -> None:
         """Free the copilots' weights and replay buffers (the session is let go of)."""
         for cc in self.copilots.values():

@@ -261,6 +261,12 @@ class SessionJobs:
         for start in state.unfinished:  # the previous server died mid-episode
             self._runner.record_unfinished(start)
         self._pos, self._attempt = state.pos, state.attempt
+        # A log cut short (or restored from an older backup) may no longer end an attempt whose
+        # files are on disk: the replay takes the next free number, never those files' key.
+        while self._pos < len(self.plan) and self._runner.recorded(
+            self.plan[self._pos].key(self._attempt)
+        ):
+            self._attempt += 1
         self._outcomes, self._end_times = list(state.outcomes), list(state.end_times)
         self._last_outcome, self._restart_reason = state.last_outcome, state.restart_reason
         pending = None
