@@ -1,18 +1,24 @@
 """The monitor's connections, against the real ``MonitorApp`` (its own viser server in this
 process) and real websocket clients speaking viser's protocol (``bench.page_client``): a page
-that never sends its key costs no thread (the participant app's worker, shared)."""
+that never sends its key costs no thread (the participant app's worker, shared), and the
+monitor's port has the participant port's gate (web/gate.py)."""
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
+import logging
 import re
 import threading
 import time
 from typing import Any
 
 import pytest
+import websockets
 from helpers import shipped_smoke
+from websockets.exceptions import InvalidStatus
+from websockets.frames import CloseCode
 
 from study_server.bench.page_client import PageClient
 from study_server.server.registry import SessionRegistry
@@ -87,3 +93,33 @@ def test_a_monitor_page_that_never_sends_its_key_gets_no_thread(monitor):
             await c.close()
 
     asyncio.run(main())
+
+
+def test_the_monitor_port_has_the_participant_ports_gate(monitor, caplog):
+    """Before: the monitor's viser server had no gate: a page of any origin could connect, a
+    40 MB message was read whole (a participant's p99 went from 20 to 67 ms) and every wrong
+    key was one log line. Now: the Origin check, the size limit and counted log lines."""
+    caplog.set_level(logging.WARNING, logger="study_server.web.gate")
+
+    async def main():
+        url = monitor.url().split("?")[0]
+        with pytest.raises(InvalidStatus) as refused:
+            await MonitorPage(url, None, origin="https://evil.example").connect()
+        assert refused.value.response.status_code == 403
+        big = await MonitorPage(url, None).connect()
+        with contextlib.suppress(websockets.ConnectionClosed):
+            await big.ws.send(b"\0" * (1 << 20))  # 1 MiB: over the 64 KiB limit
+        await asyncio.wait_for(big.closed.wait(), 20)
+        assert big.ws.protocol.close_rcvd.code == CloseCode.MESSAGE_TOO_BIG
+        for _ in range(6):  # six pages with a wrong key: one line
+            c = await MonitorPage(url, None).connect()
+            await asyncio.wait_for(c.attached.wait(), 20)
+            await c.send_key("not the key")
+            await until(lambda c=c: any(m.refused for m in monitor.clients.values()), 20)
+            await c.close()
+        await until(lambda: monitor.refusals == 6, 20, "six refusals")
+
+    asyncio.run(main())
+    assert monitor.gate.refused["origin"] == 1 and monitor.gate.refused["oversize"] == 1
+    lines = [r.getMessage() for r in caplog.records if "wrong key" in r.getMessage()]
+    assert len(lines) == 1, lines

@@ -290,12 +290,12 @@ class ClientApp:
             self.pages.show_unavailable()
             return None
         if session is None:
-            # One line per refusal, never the code itself (it may be someone's valid token).
-            log.warning(
-                "client %s: %s", self.client.client_id,
-                f"link code not recognised ({len(token)} characters)" if token else "no link code",
-            )  # fmt: skip
-            if token and self.app.gate.wrong_code(self.client.client_id):
+            # Never the code itself (it may be someone's valid token); counted per address and
+            # interval, as a flood of wrong codes would flood the log (gate.note).
+            gate, cid = self.app.gate, self.client.client_id
+            if not token:
+                gate.note("no_code", cid, "no link code")
+            elif gate.wrong_code(cid, f"link code not recognised ({len(token)} characters)"):
                 return "Too many wrong codes. Please open your link again."  # closed
             if self.pages.page != "code":
                 self.pages.show_code_entry(token)
@@ -440,7 +440,7 @@ class ClientApp:
             return "Please type the access code from your link."
         known = self.app.store.by_token(code) is not None
         if not known and PID_RE.match(code.upper()):
-            self.app.gate.wrong_code(self.client.client_id)
+            self.app.gate.wrong_code(self.client.client_id, "a participant ID typed as the code")
             return (
                 f"{code.upper()} is your participant ID (the one you quote), not the access "
                 "code. The access code is the long code at the end of your link, after ?p=."

@@ -11,20 +11,27 @@ server's opening handshake (websockets' ``process_request``) and in its message 
   no browser (a script can forge any value), so it is let through;
 - one address may open at most ``max_connects_per_min`` websockets a minute (429 beyond);
 - at most ``max_unauthenticated`` websockets may be open at once without having presented a
-  valid participant code, and ``max_unauthenticated_per_address`` of them from one address; a
-  new one beyond either is refused (503) at the handshake, before viser builds a client (or the
-  app a worker thread) for it. A page counts until its code is accepted (``admitted``), so a
-  participant typing their code counts too. One without a valid code after
-  ``max_unauthenticated_s`` is closed (1008; a page's viser client then reconnects on its own),
-  so idle sockets held open cannot keep every participant out for longer than that;
+  valid code, and ``max_unauthenticated_per_address`` of them from one address. A new one
+  beyond either takes the room of the oldest idle one (open ``IDLE_AFTER_S`` without a code,
+  from the address holding the most; it is closed, 1008), so idle sockets held open never
+  refuse a participant with a valid link; only when every one of them opened within
+  ``IDLE_AFTER_S`` (a burst, or an address whose socket was just closed so, reopening it at
+  once) is the new one refused (503) at the handshake, before viser builds a client (or the app
+  a worker thread) for it. A page counts until its code is accepted (``admitted``). One
+  without a valid code after ``max_unauthenticated_s`` is closed (1008; a page's viser client
+  then reconnects on its own);
 - a message larger than ``max_message_kb`` closes its connection (1009) as soon as its header
   arrives: nothing of it is read, so it cannot stall the event loop every page shares;
 - a connection sending more than ``max_messages_per_s`` messages a second (over any 2 s) is
   closed (1008): each message costs viser's event loop, which every page's game shares;
+- every frame is checked before viser reads it (``web/page_frames.py``: only the camera and
+  GUI updates our pages send, every field checked); another is dropped and counted;
 - a connection presenting ``max_token_tries`` wrong codes is closed (``wrong_code``).
 
-Every refusal is one log line (the peer, never a code) and counted in ``Gate.refused``; a flood
-of one kind is logged at most once a second, with the number left out.
+The monitor's port (``web/monitor.py``) has its own gate with the same limits, a page's key
+counting as its code. Every refusal is counted in ``Gate.refused`` and logged with the peer,
+never a code, through ``web/log_budget.py``: at most one line per kind and client a minute
+(and five clients), the rest summarised, so a flood cannot flood the log.
 
 viser takes neither a handshake hook nor a message limit from its caller: ``Gate.installed``
 gives them to the server ``ViserServer()`` starts, the message rate is metered by the
@@ -38,15 +45,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import http
-import ipaddress
 import logging
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from typing import Any
-from urllib.parse import urlsplit
 
 import viser
 from websockets.asyncio.server import ServerConnection
@@ -54,171 +58,51 @@ from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
 
 from study_server.serving.proxy import client_address, parse_trusted
+from study_server.web import page_frames
+from study_server.web.gate_rules import (
+    Bucket,
+    GateLimits,
+    OriginPolicy,
+    check_serve_address,
+    exposure,
+    is_loopback,
+)
+from study_server.web.log_budget import LogBudget
 from study_server.web.viser_internals import live_connection, websockets_serve_wrapped, wrap_receive
 
 log = logging.getLogger(__name__)
 
-LOCAL_NAMES = ("localhost", "127.0.0.1", "::1")
-WILDCARD_HOSTS = ("0.0.0.0", "::", "")
-DEFAULT_PORTS = {"http": 80, "https": 443, "ws": 80, "wss": 443}
-LOG_EVERY_S = 1.0  # at most one refusal line per kind and second (the rest are counted)
+# Re-exported: the app, `serve` and the tests take the rules from the gate.
+# A page presents its link's code within about a second of its handshake: one open this long
+# without a valid code is idle, and the oldest idle one gives its room to a new page.
+IDLE_AFTER_S = 3.0
 
-
-@dataclass(frozen=True)
-class GateLimits:
-    """What a browser connection may do before it is refused or closed (`serve` settings)."""
-
-    max_message_kb: int = 64
-    """Largest websocket message a page may send, in KiB; a larger one closes its connection at
-    once, unread (the page's largest, its hello, is under 1 KiB; viser's own limit is 50 MiB)."""
-    max_unauthenticated: int = 32
-    """Websockets open at once without a valid participant code (a page counts until its code is
-    accepted); beyond it a new one is refused at the handshake, before anything is built for it."""
-    max_unauthenticated_per_address: int = 8
-    """Of those, how many one address may hold (behind the TLS proxy: its X-Forwarded-For; this
-    machine's own pages are not limited), so one client cannot take them all; a lab room behind
-    one NAT holds a page in this state only until its link's code arrives, milliseconds."""
-    max_unauthenticated_s: float = 120.0
-    """Seconds a websocket may stay open without a valid participant code; then it is closed (the
-    page's viser client reconnects by itself, so a participant typing a code just gets a fresh
-    connection). Without it, idle sockets held at the cap would lock every participant out."""
-    max_token_tries: int = 10
-    """Wrong participant codes (in the link or typed) one connection may present; then it is
-    closed (a reload opens a new one, which counts against max_unauthenticated meanwhile)."""
-    max_messages_per_s: int = 100
-    """Websocket messages a page may send per second, over any 2 s; beyond it the connection is
-    closed. A page sends a few (a key change, a report a second, two pongs a second in play);
-    each costs the event loop every page shares, so a flood would slow the others' games."""
-
-    max_connects_per_min: int = 20
-    """New websockets one address may open per minute, as many at once; beyond it a new one is
-    refused at the handshake. A page opens one per load or reconnect (behind the TLS proxy the
-    address is its X-Forwarded-For; this machine's own pages are not limited); each costs the
-    event loop a new client's setup."""
-
-    trusted_proxy: tuple[str, ...] = ()
-    """Proxies whose X-Forwarded-For is believed (addresses or CIDRs: the front's, when nginx
-    runs on another machine; serving/proxy.py), so the limits above count each participant's
-    own address; this machine's loopback is always trusted. From anyone else the header is
-    ignored."""
-
-    def __post_init__(self) -> None:
-        for name in ("max_message_kb", "max_unauthenticated", "max_unauthenticated_per_address",
-                     "max_token_tries", "max_messages_per_s", "max_connects_per_min",
-                     "max_unauthenticated_s"):  # fmt: skip
-            value = getattr(self, name)
-            if not value >= 1 or value == float("inf"):  # NaN fails too
-                raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 1")
-        parse_trusted(self.trusted_proxy)  # ValueError naming a bad one
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
-
-
-def exposure(host: str, base_url: str | None) -> str | None:
-    """The one warning ``serve`` prints at start, or None: serving beyond this machine without
-    TLS in front (a base URL starting with https:// says a TLS proxy is in front)."""
-    if is_loopback(host) or (base_url or "").lower().startswith("https://"):
-        return None
-    return (
-        f"warning: serving on {host or 'every interface'} beyond this machine over plain http "
-        "and ws://: anyone on the network can read the traffic, participant codes included; "
-        "on anything but a closed lab network put TLS in front (docs/deployment.md) and give "
-        "--base-url https://..."
-    )
-
-
-def check_serve_address(host: str, base_url: str | None) -> None:
-    """ValueError for a start the gate cannot serve: every interface without --base-url would
-    refuse every other machine's page (their origin is an address we cannot know)."""
-    if host in WILDCARD_HOSTS and not base_url:
-        raise ValueError(
-            f"--host {host or '(every interface)'} needs --base-url, the address participants "
-            "open (as in `participant new --base-url`): a page's origin is checked against it"
-        )
-    if base_url is not None:
-        parts = urlsplit(base_url)
-        if parts.scheme not in ("http", "https") or not parts.hostname:
-            raise ValueError(f"--base-url {base_url!r}: not an http:// or https:// address")
-
-
-def _origin(url: str) -> tuple[str, str, int] | None:
-    try:
-        parts = urlsplit(url.strip())
-        scheme, name, port = parts.scheme.lower(), (parts.hostname or "").lower(), parts.port
-    except ValueError:  # a port that is not a number
-        return None
-    if scheme not in DEFAULT_PORTS or not name:
-        return None
-    return scheme, name, port if port is not None else DEFAULT_PORTS[scheme]
-
-
-class OriginPolicy:
-    """The origins whose pages may open a websocket (see the module docstring)."""
-
-    def __init__(self, host: str, base_url: str | None):
-        self.base = _origin(base_url) if base_url else None
-        self.host = host.strip("[]").lower()
-
-    def allows(self, origin: str | None, port: int) -> bool:
-        if origin is None:  # no browser sends none; a script can send any (see module doc)
-            return True
-        got = _origin(origin)
-        if got is None:
-            return False
-        scheme, name, got_port = got
-        if self.base is not None and got == self.base:
-            return True
-        names = LOCAL_NAMES if self.host in WILDCARD_HOSTS else (*LOCAL_NAMES, self.host)
-        return scheme in ("http", "https") and name in names and got_port == port
-
-
-class Bucket:
-    """A token bucket: ``rate`` takes a second on average, ``burst`` at once."""
-
-    def __init__(self, rate: float, burst: float):
-        self.rate, self.burst = rate, burst
-        self.tokens, self.at = burst, time.monotonic()
-
-    def take(self) -> bool:
-        now = time.monotonic()
-        self.tokens = min(self.burst, self.tokens + (now - self.at) * self.rate)
-        self.at = now
-        if self.tokens < 1.0:
-            return False
-        self.tokens -= 1.0
-        return True
-
-    def idle(self) -> bool:
-        """Full again: it can be forgotten (a new one is the same)."""
-        return self.tokens + (time.monotonic() - self.at) * self.rate >= self.burst
+__all__ = ["Gate", "GateLimits", "OriginPolicy", "check_serve_address", "exposure", "is_loopback"]
 
 
 class Gate:
     """The server's door: the handshake hook (origin, connections per address, the cap on those
-    without a valid code), the message size and rate limits and the wrong-code limit;
-    ``refused`` counts every refusal by kind."""
+    without a valid code), the message size and rate limits, the check of every frame and the
+    wrong-code limit; ``refused`` counts every refusal by kind, ``budget`` bounds their lines."""
 
-    def __init__(self, limits: GateLimits, policy: OriginPolicy):
+    def __init__(self, limits: GateLimits, policy: OriginPolicy, name: str = "participant"):
         self.limits = limits
         self.policy = policy
+        self.name = name  # which port's gate, in its log lines ("participant", "monitor")
         self.trusted = parse_trusted(limits.trusted_proxy)
         self.refused: Counter[str] = Counter()
+        self.budget = LogBudget(log)
         self.port = 0  # the port served (set once viser listens)
         self._server: viser.ViserServer | None = None
-        self._pending: dict[ServerConnection, str] = {}  # open, no valid code yet -> its peer
+        # Open without a valid code yet -> (its peer, when it opened); every open one -> peer.
+        self._pending: dict[ServerConnection, tuple[str, float]] = {}
+        self._peer_of: dict[ServerConnection, str] = {}
+        self._evicted: dict[str, float] = {}  # address -> when one of its sockets was last closed
         self._by_client: dict[int, ServerConnection] = {}
         self._tries: Counter[int] = Counter()
         self._peers: dict[str, Bucket] = {}  # address -> its new-connection budget
         self._watching: set[asyncio.Task] = set()
         self._lock = threading.Lock()
-        self._logged: dict[str, tuple[float, int]] = {}  # kind -> (last line, left out since)
 
     @property
     def max_bytes(self) -> int:
@@ -256,36 +140,74 @@ class Gate:
         origin = request.headers.get("Origin")
         if not self.policy.allows(origin, self.port):
             shown = origin if origin is None or len(origin) <= 100 else origin[:100] + "..."
-            self._refuse("origin", f"websocket from {peer} refused: origin {shown!r} is not "
-                         "the study's address (serve --base-url)")  # fmt: skip
+            self._refuse("origin", peer, f"websocket from {peer} refused: origin {shown!r} is "
+                         "not this server's address (serve --base-url)")  # fmt: skip
             return connection.respond(http.HTTPStatus.FORBIDDEN, "Origin not allowed.\n")
         if not self._may_connect(peer):
-            self._refuse("rate", f"websocket from {peer} refused: more than "
+            self._refuse("rate", peer, f"websocket from {peer} refused: more than "
                          f"{self.limits.max_connects_per_min} a minute from this address "
                          "(serve --max-connects-per-min)")  # fmt: skip
             return connection.respond(http.HTTPStatus.TOO_MANY_REQUESTS, "Too many connections.\n")
-        per_address = self.limits.max_unauthenticated_per_address
+        now = time.monotonic()
         with self._lock:
-            full = len(self._pending) >= self.limits.max_unauthenticated
-            mine = not is_loopback(peer) and (
-                sum(p == peer for p in self._pending.values()) >= per_address
-            )
-            if not (full or mine):
-                self._pending[connection] = peer
-        if full or mine:
-            if full:
-                why = (f"already {self.limits.max_unauthenticated} open without a valid "
-                       "participant code (serve --max-unauthenticated)")  # fmt: skip
-            else:
-                why = (f"this address already holds {per_address} without a valid participant "
-                       "code (serve --max-unauthenticated-per-address)")  # fmt: skip
-            self._refuse("capacity", f"websocket from {peer} refused: {why}")
+            victim, full = self._room(peer, now)
+            if full is None:
+                if victim is not None:
+                    victim_peer, opened = self._pending.pop(victim)
+                    self._evicted[victim_peer] = now
+                    if len(self._evicted) > 10_000:
+                        self._evicted = {a: t for a, t in self._evicted.items()
+                                         if now - t < IDLE_AFTER_S}  # fmt: skip
+                self._pending[connection] = (peer, now)
+                self._peer_of[connection] = peer
+        if full is not None:
+            self._refuse("capacity", peer, f"websocket from {peer} refused: {full}")
             return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "Server busy.\n")
-        task = connection.loop.create_task(self._watch(connection, peer))
-        self._watching.add(task)  # the loop keeps only a weak reference to a task
-        task.add_done_callback(self._watching.discard)
+        if victim is not None:
+            self._refuse("evicted", victim_peer, f"websocket from {victim_peer} closed: no valid "
+                         f"code after {now - opened:.0f} s, and a new page needed its room "
+                         "(serve --max-unauthenticated)")  # fmt: skip
+            self._spawn(connection, victim.close(CloseCode.POLICY_VIOLATION, "Room needed."))
+        self._spawn(connection, self._watch(connection, peer))
         wrap_receive(connection, lambda recv: self._metered(connection, peer, recv))
         return None
+
+    def _room(self, peer: str, now: float) -> tuple[ServerConnection | None, str | None]:
+        """Room for a new connection from ``peer``: (the idle one to close for it, or None; None,
+        or why there is none). Under the lock. An address that just lost a socket so may not
+        take another's room for IDLE_AFTER_S: a client reopening each socket as soon as it is
+        closed would otherwise close its other idle ones in turn, and hold only young ones."""
+        per_address = self.limits.max_unauthenticated_per_address
+        may_evict = now - self._evicted.get(peer, -IDLE_AFTER_S) >= IDLE_AFTER_S
+        if not is_loopback(peer):
+            mine = [c for c, (p, _) in self._pending.items() if p == peer]
+            if len(mine) >= per_address:
+                victim = self._oldest_idle(mine, now) if may_evict else None
+                if victim is None:
+                    return None, (f"this address already holds {per_address} without a valid "
+                                  "code (serve --max-unauthenticated-per-address)")  # fmt: skip
+                return victim, None
+        if len(self._pending) < self.limits.max_unauthenticated:
+            return None, None
+        # Full: the address holding the most gives up its oldest idle one first.
+        holders = Counter(p for p, _ in self._pending.values()) if may_evict else Counter()
+        for holder, _ in holders.most_common():
+            victim = self._oldest_idle([c for c, (p, _) in self._pending.items() if p == holder],
+                                       now)  # fmt: skip
+            if victim is not None:
+                return victim, None
+        cap = self.limits.max_unauthenticated
+        return None, (f"already {cap} opened in the last {IDLE_AFTER_S:g} s without a valid "
+                      "code (serve --max-unauthenticated)")  # fmt: skip
+
+    def _oldest_idle(self, connections: list[ServerConnection], now: float) -> Any:
+        idle = [c for c in connections if now - self._pending[c][1] >= IDLE_AFTER_S]
+        return min(idle, key=lambda c: self._pending[c][1]) if idle else None
+
+    def _spawn(self, connection: ServerConnection, coro: Any) -> None:
+        task = connection.loop.create_task(coro)
+        self._watching.add(task)  # the loop keeps only a weak reference to a task
+        task.add_done_callback(self._watching.discard)
 
     def _may_connect(self, peer: str) -> bool:
         if is_loopback(peer):  # this machine's own browser (a proxy's clients come with XFF)
@@ -298,15 +220,22 @@ class Gate:
             return bucket.take()
 
     def _metered(self, connection: ServerConnection, peer: str, recv: Callable) -> Callable:
-        """``connection.recv`` with a token bucket: ``max_messages_per_s``, 2 s of burst."""
+        """``connection.recv`` with a token bucket (``max_messages_per_s``, 2 s of burst) that
+        hands viser only the frames our pages send (``page_frames``: the rest are dropped)."""
         rate = float(self.limits.max_messages_per_s)
         bucket = Bucket(rate, 2 * rate)
 
         async def metered(*args: Any, **kwargs: Any) -> Any:
-            message = await recv(*args, **kwargs)
-            if bucket.take():
-                return message
-            self._refuse("flood", f"websocket from {peer} closed: more than "
+            while True:
+                message = await recv(*args, **kwargs)
+                if not bucket.take():
+                    break
+                why = page_frames.check(message)
+                if why is None:
+                    return message
+                self._refuse("frame", peer, f"websocket from {peer}: a frame dropped unread "
+                             f"({why})")  # fmt: skip
+            self._refuse("flood", peer, f"websocket from {peer} closed: more than "
                          f"{rate:g} messages a second (serve --max-messages-per-s)")  # fmt: skip
             await connection.close(CloseCode.POLICY_VIOLATION, "Too many messages.")
             while True:  # what arrived before the close goes unread until recv raises
@@ -324,19 +253,20 @@ class Gate:
             with self._lock:
                 idle = connection in self._pending
             if idle:
-                self._refuse("idle", f"websocket from {peer} closed: no valid participant code "
+                self._refuse("idle", peer, f"websocket from {peer} closed: no valid code "
                              f"within {limit:g} s (serve --max-unauthenticated-s)")  # fmt: skip
-                await connection.close(CloseCode.POLICY_VIOLATION, "No participant code in time.")
+                await connection.close(CloseCode.POLICY_VIOLATION, "No valid code in time.")
             await connection.wait_closed()
         with self._lock:
             self._pending.pop(connection, None)
+            self._peer_of.pop(connection, None)
             for cid, conn in list(self._by_client.items()):
                 if conn is connection:
                     del self._by_client[cid]
                     self._tries.pop(cid, None)
         sent = connection.protocol.close_sent
         if sent is not None and sent.code == CloseCode.MESSAGE_TOO_BIG:
-            self._refuse("oversize", f"websocket from {peer} closed: a message over "
+            self._refuse("oversize", peer, f"websocket from {peer} closed: a message over "
                          f"{self.limits.max_message_kb} KiB (serve --max-message-kb)")  # fmt: skip
 
     # ---- what the app tells us (any thread) ----
@@ -350,23 +280,37 @@ class Gate:
                     self._by_client[client_id] = conn
         return conn
 
+    def peer(self, client_id: int) -> str:
+        """The address of a client's connection ("?" once it is gone)."""
+        conn = self._connection(client_id)
+        with self._lock:
+            return self._peer_of.get(conn, "?")  # type: ignore[arg-type]
+
+    def note(self, kind: str, client_id: int, line: str) -> None:
+        """A log line about a client that its own doing can repeat (counted: ``budget``)."""
+        peer = self.peer(client_id)
+        self.budget.note(kind, peer, f"{self.name} client {client_id} ({peer}): {line}")
+
     def admitted(self, client_id: int) -> None:
-        """The client presented a valid participant code: it no longer counts against the cap."""
+        """The client presented a valid code: it no longer counts against the cap."""
         conn = self._connection(client_id)
         with self._lock:
             self._pending.pop(conn, None)  # type: ignore[arg-type]
 
-    def wrong_code(self, client_id: int) -> bool:
-        """The client presented a wrong code; True when that was its last try (it is closed)."""
+    def wrong_code(self, client_id: int, what: str = "a wrong code") -> bool:
+        """The client presented a wrong code (``what`` says how, never the code); True when that
+        was its last try (it is closed)."""
         with self._lock:
             self._tries[client_id] += 1
             tries = self._tries[client_id]
+        self.note("wrong_code", client_id, what)
         if tries < self.limits.max_token_tries:
             return False
         conn = self._connection(client_id)
         if tries == self.limits.max_token_tries:
-            self._refuse("token_tries", f"client {client_id} closed: {tries} wrong participant "
-                         "codes (serve --max-token-tries)")  # fmt: skip
+            peer = self.peer(client_id)
+            self._refuse("token_tries", peer, f"{self.name} client {client_id} ({peer}) closed: "
+                         f"{tries} wrong participant codes (serve --max-token-tries)")  # fmt: skip
         if conn is not None:
             reason = "Too many wrong participant codes."
             asyncio.run_coroutine_threadsafe(
@@ -374,17 +318,10 @@ class Gate:
             )
         return True
 
-    def _refuse(self, kind: str, line: str) -> None:
+    def _refuse(self, kind: str, peer: str, line: str) -> None:
         with self._lock:
             self.refused[kind] += 1
-            last, left_out = self._logged.get(kind, (0.0, 0))
-            now = time.monotonic()
-            if now - last < LOG_EVERY_S:
-                self._logged[kind] = (last, left_out + 1)
-                return
-            self._logged[kind] = (now, 0)
-        more = f" ({left_out} more like it not logged)" if left_out else ""
-        log.warning("%s%s", line, more)
+        self.budget.note(kind, peer, f"{self.name} port: {line}")
 
 
 class _NoRejectionLines(logging.Filter):

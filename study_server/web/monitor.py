@@ -48,6 +48,7 @@ from study_server.server.session import Phase
 from study_server.server.storage import PID_RE
 from study_server.web.client import PAGE_JS
 from study_server.web.connection_worker import IDLE_WAIT_S, ConnectionWorker
+from study_server.web.gate import Gate, GateLimits, OriginPolicy
 from study_server.web.scene import SceneRenderer, configure_client, configure_server, fit_fov
 from study_server.web.viser_internals import gui_uuid, run_js
 
@@ -184,9 +185,10 @@ class MonitorClient:
             with self.app._lock:
                 self.app.refusals += 1
             self._notice.content = REFUSED_TEXT
-            log.warning("monitor: connection %s refused (no or wrong key)", self.client.client_id)
+            self.app.gate.note("wrong_key", self.client.client_id, "refused: no or a wrong key")
             return
         self.authorized = True
+        self.app.gate.admitted(self.client.client_id)
         self._notice.remove()
         gui = self.client.gui
         self._dropdown = gui.add_dropdown("Watch", options=(NOBODY,), initial_value=NOBODY)
@@ -342,12 +344,20 @@ class MonitorApp:
         *,
         secret: str | None = None,
         refresh_s: float = REFRESH_S,
+        limits: GateLimits | None = None,
     ):
         self.secret = secret or new_secret()
         self.board = StatusBoard(registry)
         self.refresh_s = refresh_s
         self.board.refresh()
-        self.server = viser.ViserServer(host=host, port=port, label=TITLE, verbose=False)
+        # The participant port's gate (web/gate.py): the size, rate and connection limits, the
+        # Origin check (this machine's own pages and --monitor-host's); a page "admitted" once
+        # its key matched. Its refusals cost this event loop only a handshake, so hostile
+        # connections cannot take the GIL from the game loops for long.
+        self.gate = Gate(limits or GateLimits(), OriginPolicy(host, None), name="monitor")
+        with self.gate.installed():
+            self.server = viser.ViserServer(host=host, port=port, label=TITLE, verbose=False)
+        self.gate.bind(self.server)
         configure_server(self.server, PANEL_WIDTH_PX, "large")
         self.clients: dict[int, MonitorClient] = {}
         self.refusals = 0  # connections refused for no or a wrong key (each logged once)

@@ -148,7 +148,9 @@ class ServeConfig:
             if self.monitor_port is not None:
                 from study_server.web.monitor import MonitorApp
 
-                monitor = MonitorApp(app.registry, self.monitor_host, self.monitor_port)
+                monitor = MonitorApp(
+                    app.registry, self.monitor_host, self.monitor_port, limits=self.limits
+                )
                 print(f"Monitor, for the experimenter only: {monitor.url()}", flush=True)
             stop.wait()
         finally:
