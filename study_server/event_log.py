@@ -36,6 +36,7 @@ class Kind(StrEnum):
     RECORDING_FAILED = "recording_failed"
     WITHDRAWN = "withdrawn"
     ABANDONED = "abandoned"
+    TIMED_OUT = "timed_out"
     RELEASED = "released"
     DEVICE_CHECK = "device_check"
     COMPLETION_REDIRECT = "completion_redirect"
@@ -150,13 +151,10 @@ EVENTS: dict[Kind, Mapping[str, tuple[type, ...]]] = {
     },
     Kind.RECORDING_FAILED: {"where": STR, "message": STR, "free_mb": maybe(NUM)},
     Kind.WITHDRAWN: {"reason": STR, "by": STR},
-    Kind.ABANDONED: {
-        "reason": STR,
-        "limit_s": NUM,
-        "elapsed_s": NUM,
-        "phase": STR,
-        **_SEEN,
-    },
+    **dict.fromkeys(
+        (Kind.ABANDONED, Kind.TIMED_OUT),
+        {"reason": STR, "limit_s": NUM, "elapsed_s": NUM, "phase": STR, **_SEEN},
+    ),
     Kind.RELEASED: {"reason": STR, "phase": STR, "break_s": NUM, **_SEEN},
     Kind.DEVICE_CHECK: {
         "passed": BOOL,

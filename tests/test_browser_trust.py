@@ -21,7 +21,8 @@ from helpers import click, open_session, running_app, shipped_smoke, wait_for
 from study_server.analysis.load import episodes_from_events
 from study_server.experimenter.commands import export_rows
 from study_server.server.recorder import read_events
-from study_server.server.session import ABANDONED_TEXT
+from study_server.server.recruitment import RecruitmentSpec
+from study_server.server.session import ABANDONED_TEXT, TIMED_OUT_TEXT
 from study_server.server.storage import ParticipantStore, SessionLock, participant_status
 
 pytestmark = pytest.mark.browser
@@ -322,3 +323,29 @@ def test_idle_break_past_the_limit_is_abandoned(protocol, page, tmp_path):
         page.reload()  # the link now only says the session ended
         page.get_by_text("left idle for too long").wait_for(timeout=60_000)
     assert events_of(pdir, "phase")[-1]["phase"] == "abandoned"
+
+
+def test_a_session_past_the_maximum_time_times_out_with_its_page_and_code(protocol, page, tmp_path):
+    spec = RecruitmentSpec(
+        "prolific", "PROLIFIC_PID", ("STUDY_ID", "SESSION_ID"), r"[0-9a-f]{24}",
+        "https://app.prolific.com/submissions/complete?cc={code}",
+        {"completion": "C1A2B3C4", "timed_out": "TIMEOUT1"},
+    )  # fmt: skip
+    proto = dataclasses.replace(protocol, max_session_s=3.0, recruitment=spec)
+    data = tmp_path / "participants"
+    store = ParticipantStore(data)
+    record, token = store.create(proto)
+    pdir = data / record.id
+    with running_app(proto, data) as app:
+        page.goto(app.url(token))  # the session times out in consent, 3 s after it was built
+        page.get_by_text("maximum time has passed").wait_for(timeout=60_000)
+        page.get_by_text("TIMEOUT1").wait_for(timeout=10_000)  # the platform's code for it
+        assert TIMED_OUT_TEXT.split("**")[1] in page.content()
+        (ev,) = events_of(pdir, "timed_out")
+        assert ev["reason"] == "session_limit" and ev["elapsed_s"] >= 3.0
+        SessionLock(pdir).release()
+        page.reload()  # the link now only says the session timed out, with the code
+        page.get_by_text("maximum time has passed").wait_for(timeout=60_000)
+        page.get_by_text("TIMEOUT1").wait_for(timeout=10_000)
+    assert events_of(pdir, "phase")[-1]["phase"] == "timed_out"
+    assert participant_status(pdir, read_events(pdir)) == "timed_out"

@@ -86,8 +86,8 @@ def test_every_sentence_of_a_code_line_starts_with_a_capital(tmp_path):
 
     path = tmp_path / "protocols" / "c.toml"
     path.parent.mkdir()
-    codes = "".join(f'{k}_code = "{k[:4].upper()}1"\n' for k in ("screened_out", "withdrawn",
-                                                                 "abandoned"))  # fmt: skip
+    kinds = ("screened_out", "withdrawn", "abandoned", "timed_out")
+    codes = "".join(f'{k}_code = "{k[:4].upper()}1"\n' for k in kinds)
     path.write_text(
         SMOKE.read_text(encoding="utf-8") + RECRUITMENT
         + 'completion_url = "https://app.prolific.com/submissions/complete?cc={code}"\n' + codes,

@@ -160,11 +160,17 @@ def test_protocol_limits_and_quality_rules(tmp_path):
     text += "\n[quality]\nmin_fps = 30\nmax_aborted_episodes = 3\n"
     p = load_protocol(make_repo(tmp_path / "ok", text))
     assert (p.max_break_s, p.max_session_s) == (600.0, 7200.0)
+    assert p.estimated_session_s is None and load_protocol(REAL).estimated_session_s is None
+    text = edited("pause_s = ", "max_session_s = 7200\nestimated_session_s = 2700\npause_s = ")
+    assert load_protocol(make_repo(tmp_path / "est", text)).estimated_session_s == 2700.0
     assert p.quality == QualityRules(min_fps=30.0, max_aborted_episodes=3)
     bad = {
         "max_break_s = 0.5\npause_s = ": "max_break_s: must be in [1, inf], got 0.5",
         "max_break_s = 1.0\npause_s = 2.0\n#": "max_break_s: must be longer than pause_s (2)",
         "max_session_s = nan\npause_s = ": "max_session_s: must be a finite number",
+        "max_session_s = 3600\nestimated_session_s = 4000\npause_s = ": (
+            "estimated_session_s: must be in [1, 3600], got 4000"
+        ),
     }
     for i, (new, message) in enumerate(bad.items()):
         path = make_repo(tmp_path / f"bad{i}", edited("pause_s = ", new))

@@ -39,6 +39,7 @@ completion_code = "C1A2B3C4"
 screened_out_code = "SCREEN01"
 withdrawn_code = "WITHDR01"
 abandoned_code = "ABAND001"
+timed_out_code = "TIMEOUT1"
 """
 
 
@@ -404,7 +405,8 @@ def test_each_terminal_page_shows_its_code_and_only_the_completion_is_a_redirect
 
     spec = load(tmp_path, RECRUITMENT).recruitment
     for page, code in [("done", "C1A2B3C4"), ("screened_out", "SCREEN01"),
-                       ("withdrawn", "WITHDR01"), ("abandoned", "ABAND001")]:  # fmt: skip
+                       ("withdrawn", "WITHDR01"), ("abandoned", "ABAND001"),
+                       ("timed_out", "TIMEOUT1")]:  # fmt: skip
         text = code_text(spec, page)
         assert f"**{code}**" in text and f"complete?cc={code})" in text, text
         assert ("taken back there" in text) == (page == "done")

@@ -44,10 +44,10 @@ def test_transition_table_is_one_path_from_consent_to_done():
     for event in (Event.SUBMIT_SURVEY, Event.FINISH_DEBRIEF):
         phase = TRANSITIONS[(phase, event)]
     assert phase == Phase.DONE
-    # Only a withdrawal leaves DONE; it ends any phase but PLAYING and the three ends; an abandon
-    # ends any phase but PLAYING and DONE; nothing leaves WITHDRAWN, ABANDONED or SCREENED_OUT.
+    # Only a withdrawal leaves DONE; it ends any phase but PLAYING and the four ends; an abandon
+    # or a time-out ends any phase but PLAYING and DONE; nothing leaves an end.
     assert [e for p, e in TRANSITIONS if p == Phase.DONE] == [Event.WITHDRAW]
-    ends = {Phase.WITHDRAWN, Phase.ABANDONED, Phase.SCREENED_OUT}
+    ends = {Phase.WITHDRAWN, Phase.ABANDONED, Phase.TIMED_OUT, Phase.SCREENED_OUT}
     assert set(ENDED) == ends
     withdrawable = {p for p, e in TRANSITIONS if e == Event.WITHDRAW}
     assert withdrawable == set(Phase) - {Phase.PLAYING} - ends
@@ -55,6 +55,8 @@ def test_transition_table_is_one_path_from_consent_to_done():
     abandonable = {p for p, e in TRANSITIONS if e == Event.ABANDON}
     assert abandonable == withdrawable - {Phase.DONE}
     assert all(TRANSITIONS[(p, Event.ABANDON)] == Phase.ABANDONED for p in abandonable)
+    assert {p for p, e in TRANSITIONS if e == Event.TIME_OUT} == abandonable
+    assert all(TRANSITIONS[(p, Event.TIME_OUT)] == Phase.TIMED_OUT for p in abandonable)
     assert not any(p in ends for p, _ in TRANSITIONS)
     # The device check (with the protocol's [device]) leads to consent or ends the session.
     assert TRANSITIONS[(Phase.DEVICE_CHECK, Event.PASS_DEVICE_CHECK)] == Phase.CONSENT

@@ -1,7 +1,7 @@
 """Session rules for data one can trust, without a browser (the session's own API, as the page
 calls it; the real-browser versions are in test_browser_trust.py): an aborted episode is
 replayed and feeds nothing, a break starts only after its page was reported on screen, idle
-sessions end as abandoned, last_seen reaches the log.
+sessions end as abandoned (a break) or timed out (the session), last_seen reaches the log.
 """
 
 from __future__ import annotations
@@ -11,16 +11,20 @@ import time
 import pytest
 from helpers import new_session, play_one, ready_to_play, wait_view
 
+from study_server.analysis.load import load_dataset
 from study_server.server.game_loop import RealClock
+from study_server.server.live_status import StatusBoard
 from study_server.server.page_quality import FIELDS
 from study_server.server.recorder import read_events
 from study_server.server.registry import SessionRegistry
-from study_server.server.session import ABANDONED_TEXT, Phase
+from study_server.server.session import ABANDONED_TEXT, TIMED_OUT_TEXT, Phase
 from study_server.server.session import limits as session_limits
+from study_server.server.session.reading import read_log
 from study_server.server.session.texts import restart_text
 from study_server.server.storage import (
     ParticipantAbandoned,
     ParticipantStore,
+    ParticipantTimedOut,
     SessionLock,
     choose_order,
     participant_status,
@@ -122,35 +126,49 @@ def test_a_break_starts_only_after_its_page_was_on_screen(tmp_path):
 
 
 @pytest.mark.parametrize(
-    ("limit", "reason", "phase"),
-    [("max_break_s = 1.0", "break_limit", "break"), ("max_session_s = 1.0", "session_limit", "")],
-)
-def test_idle_past_a_limit_ends_as_abandoned(tmp_path, limit, reason, phase):
+    ("limit", "reason", "phase", "end", "text", "refused"),
+    [
+        ("max_break_s = 1.0", "break_limit", "break", Phase.ABANDONED, ABANDONED_TEXT,
+         ParticipantAbandoned),
+        ("max_session_s = 1.0", "session_limit", "", Phase.TIMED_OUT, TIMED_OUT_TEXT,
+         ParticipantTimedOut),
+    ],
+)  # fmt: skip
+def test_idle_past_a_limit_ends_the_session(tmp_path, limit, reason, phase, end, text, refused):
+    """A break past max_break_s ends as abandoned; a session past max_session_s (the study's
+    maximum time) as timed_out, in the log, the status, the page and after a restart."""
     s = new_session(tmp_path, clock=RealClock, **{"pause_s = 0.1": f"pause_s = 0.1\n{limit}"})
     store = ParticipantStore(s.pdir.parent)
     try:
         if phase == "break":
             s.accept_consent()
             s.finish_instructions()
-        v = wait_view(s, lambda v: v.phase == Phase.ABANDONED, timeout=15, page=False)
-        assert v.message == ABANDONED_TEXT and not v.can_start
-        (ev,) = events_of(s.pdir, "abandoned")
+        v = wait_view(s, lambda v: v.phase == end, timeout=15, page=False)
+        assert v.message == text and not v.can_start
+        (ev,) = events_of(s.pdir, end.value)
         assert ev["reason"] == reason and ev["limit_s"] == 1.0 and ev["elapsed_s"] >= 1.0
         assert ev["phase"] == (phase or "consent")
+        assert events_of(s.pdir, "phase")[-1]["phase"] == end.value
         s.wait_idle(10)
         SessionLock(s.pdir).release()  # the participant was let go
         assert not s.accept_consent() and not s.break_shown() and not s.press_start()
-        assert participant_status(s.pdir, read_events(s.pdir)) == "abandoned"
-        assert store.status(s.participant_id) == "abandoned"
+        assert participant_status(s.pdir, read_events(s.pdir)) == end.value
+        assert store.status(s.participant_id) == end.value
+        assert read_log(read_events(s.pdir), (), time.time()).status == end.value
     finally:
         s.close()
-    # No session is built for them again.
+    # No session is built for them again, also by a new server reading events.jsonl.
     registry = SessionRegistry(store, s.protocol)
-    with pytest.raises(ParticipantAbandoned):
+    with pytest.raises(refused):
         registry.session_for(s.record)
+    # The monitor lists them as ended today; analyze excludes them with the limit.
+    active, today = StatusBoard(registry).refresh()
+    assert not active and [(t.participant_id, t.phase) for t in today] == [(s.participant_id, end)]
+    (excluded,) = load_dataset(store.root).excluded
+    assert excluded.kind == end.value and "> 1.0 s" in excluded.reason
     # Counterbalancing ignores them as it ignores a withdrawn participant: they never complete.
     for number in (3, 4):
-        for status in ("abandoned", "withdrawn"):
+        for status in (end.value, "withdrawn"):
             others = [(s.record.order, status)]
             assert choose_order(s.protocol, number, others) == choose_order(s.protocol, number, [])
 

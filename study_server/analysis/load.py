@@ -225,6 +225,10 @@ def load_participant(pdir: Path, read_steps: bool = True) -> Participant:
         why = "; ".join(str(r) for r in ev.get("reasons") or [])
         why = f" ({why})" if why else ""
         raise _Excluded("screened_out", f"screened out by the device check{why}")
+    ended = next((e for e in reversed(events) if e.get("type") == "timed_out"), None)
+    if status == "timed_out" and ended is not None:  # here, past max_session_s
+        why = f" ({ended.get('elapsed_s')} > {ended.get('limit_s')} s)"
+        raise _Excluded("timed_out", f"past the study's maximum time{why}" + _progress(episodes))
     if status in ("returned", "timed_out"):  # the recruiting platform ended them (platform.json)
         what = "returned their submission" if status == "returned" else "timed out"
         raise _Excluded(status, f"{what} on the recruiting platform" + _progress(episodes))

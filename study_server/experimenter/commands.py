@@ -243,7 +243,7 @@ RECRUITMENT_COLUMNS = ("study", "recruiting_id", "participant", "status", "creat
 
 def recruitment_ids_csv(data: Path) -> str:
     """``recruitment.json`` as CSV, each participant's status beside it ("done" = to be paid
-    the completion; "screened_out", "withdrawn", "abandoned" or a phase otherwise)."""
+    the completion; "screened_out", "withdrawn", "abandoned", "timed_out" or a phase otherwise)."""
     store = ParticipantStore(data)
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(RECRUITMENT_COLUMNS), lineterminator="\n")

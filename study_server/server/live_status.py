@@ -33,7 +33,7 @@ from study_server.server.session import Phase, Session
 from study_server.server.storage import PID_RE
 
 # Phases after which a participant moves to today's list.
-FINISHED = (Phase.DONE, Phase.WITHDRAWN, Phase.ABANDONED, Phase.SCREENED_OUT)
+FINISHED = (Phase.DONE, Phase.WITHDRAWN, Phase.ABANDONED, Phase.TIMED_OUT, Phase.SCREENED_OUT)
 
 
 class EventTail:

@@ -11,7 +11,8 @@ with the platform's codes; without it the study has no open link and only the pe
     completion_code = "C1A2B3C4"       # the finished participant is sent to completion_url
     screened_out_code = "S9X8Y7Z6"     # optional: shown to whoever the device check screens out
     withdrawn_code = "W1W2W3W4"        # optional: shown once the experimenter withdrew them
-    abandoned_code = "A1A2A3A4"        # optional: shown once the session was abandoned
+    abandoned_code = "A1A2A3A4"        # optional: shown once a break passed max_break_s
+    timed_out_code = "T1T2T3T4"        # optional: shown once the session passed max_session_s
     screen_out = "return_request"      # how `study-server prolific` screens out (SCREEN_OUT)
     # id_param / params: only to name other URL parameters than the platform's ("custom")
 
@@ -48,7 +49,7 @@ PARAM_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,39}")
 VALUE_RE = re.compile(r"[A-Za-z0-9_.:-]{1,128}")
 CODE_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 STUDY_PARAM = "study"  # /?study=<protocol name>: the open link of the protocol served
-CODE_KINDS = ("completion", "screened_out", "withdrawn", "abandoned")
+CODE_KINDS = ("completion", "screened_out", "withdrawn", "abandoned", "timed_out")
 # How a participant the device check screened out is ended on the platform: "in_study" where the
 # workspace has Prolific's in-study screening (the submission is completed with screened_out_code,
 # set up there with the screen-out action), otherwise "return_request" (they are asked to return).

@@ -7,10 +7,10 @@ the first ``get`` rebuilds the participant's ``Session`` from disk (``Session`` 
 
 A study of hundreds runs in flat memory: a session (its copilots, replay buffers, worker and
 recorder threads: about 110 MB and two threads) is released ``ENDED_GRACE_S`` after it has ended
-(done, withdrawn, abandoned) or once no page has followed it for ``release_after_s``, and never
-while ``busy`` (an episode in play, a fine-tune, any job of its worker), so nothing is lost; the
-next ``get`` rebuilds it from disk as after a restart. One thread (``session-release``) looks
-once a second.
+(done, withdrawn, abandoned, timed out) or once no page has followed it for ``release_after_s``,
+and never while ``busy`` (an episode in play, a fine-tune, any job of its worker), so nothing
+is lost; the next ``get`` rebuilds it from disk as after a restart. One thread
+(``session-release``) looks once a second.
 
 A participant let go unfinished (released mid-break, or left so by a server that stopped) whose
 page never comes back would otherwise stay unfinished in the log for ever: nothing live checks
@@ -18,8 +18,8 @@ their limits. The registry keeps them as dormant (``watch_unfinished`` finds tho
 runs, ``serve`` calls it at start) and reads a dormant log every ``DORMANT_CHECK_S``; once
 ``store.assignment_status`` calls them idle (``idle.idle_past_limits``: a live session would
 have ended them), it builds their session,
-which resumes, finds the limit passed and records them as abandoned with the whole break's or
-session's length (as it would have live), and is let go as ended.
+which resumes, finds the limit passed and records them as abandoned with the whole break's
+length or as timed out with the session's (as it would have live), and is let go as ended.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ from study_server.server.storage import (
     ParticipantRecord,
     ParticipantScreenedOut,
     ParticipantStore,
+    ParticipantTimedOut,
     ParticipantWithdrawn,
     check_event_log,
 )
@@ -179,7 +180,8 @@ class SessionRegistry:
 
     def session_for(self, record: ParticipantRecord, *, keys: KeySource | None = None) -> Session:
         """The live Session of ``record``; raises ``ParticipantWithdrawn`` for a withdrawn one,
-        ``ParticipantAbandoned`` for one whose session was abandoned, ``ParticipantScreenedOut``
+        ``ParticipantAbandoned`` for one whose session was abandoned (``ParticipantTimedOut``,
+        a subclass, for one past the maximum time), ``ParticipantScreenedOut``
         for one the device check screened out.
 
         A withdrawn participant's live session is forgotten once it has ended by itself (it ends
@@ -190,6 +192,9 @@ class SessionRegistry:
             if live is not None and live.view().phase in ENDED:
                 self.drop(record.id)
             raise ParticipantWithdrawn(f"{record.id} has withdrawn")
+        if live is not None and live.view().phase == Phase.TIMED_OUT:
+            self.drop(record.id)
+            raise ParticipantTimedOut(f"{record.id}'s session timed out")
         if live is not None and live.view().phase == Phase.ABANDONED:
             self.drop(record.id)  # it has let go of the participant; nothing more is recorded
             raise ParticipantAbandoned(f"{record.id}'s session was abandoned")
@@ -253,7 +258,7 @@ class SessionRegistry:
 
     def wake_past_limits(self, now: float | None = None) -> list[str]:
         """Build the session of each dormant participant whose log is past the protocol's
-        limits (it records them as abandoned itself); returns their ids."""
+        limits (it records them as abandoned or timed out itself); returns their ids."""
         now = time.monotonic() if now is None else now
         with self._lock:
             due = [pid for pid, at in self._dormant.items() if at <= now]
@@ -279,7 +284,7 @@ class SessionRegistry:
                 self._woken.add(pid)
             try:
                 if self.session_for(record).end_if_over_limits():
-                    log.info("%s: away past the protocol's limits: recorded as abandoned", pid)
+                    log.info("%s: away past the protocol's limits: recorded as ended", pid)
                 woken.append(pid)
             except Exception:  # abandoned or withdrawn meanwhile, a missing log: nothing to end
                 log.exception("%s: could not wake the session of a participant away", pid)

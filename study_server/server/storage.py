@@ -194,6 +194,11 @@ class ParticipantAbandoned(RuntimeError):
     built for them again."""
 
 
+class ParticipantTimedOut(ParticipantAbandoned):
+    """The participant's session ended as timed out (past the protocol's ``max_session_s``): no
+    session is built for them again."""
+
+
 class ParticipantScreenedOut(RuntimeError):
     """The device check screened the participant out: no session is built for them again."""
 
@@ -436,8 +441,8 @@ def choose_order(
     """The condition order for participant ``number`` given ``others`` as (order, status).
 
     Balanced on those finished (status "done") and those still in progress together: the order
-    fewer of them have wins (withdrawn, abandoned, screened-out and idle ones are given back:
-    they will never complete); a tie goes to the order with fewer completions, and a remaining
+    fewer of them have wins (withdrawn, abandoned, timed-out, screened-out and idle ones are given
+    back: they will never complete); a tie goes to the order with fewer completions, and a remaining
     tie alternates with (protocol seed + number). Counting completions only overshot under a
     launch: after one completion every new arrival got the other order (issue 27).
     """

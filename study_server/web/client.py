@@ -48,6 +48,7 @@ from study_server.server.storage import (
     ParticipantAbandoned,
     ParticipantBusy,
     ParticipantScreenedOut,
+    ParticipantTimedOut,
     ParticipantWithdrawn,
 )
 from study_server.server.survey import SurveyError
@@ -73,10 +74,12 @@ PAGE_JS = WEB_ASSETS / "page.js"
 # Why a page gets no session -> the page that says so, and whether it is an error line for the
 # experimenter: another process records this participant (busy), their log is gone and their
 # recordings would be overwritten, the disk refuses their log (full?). Nothing is recorded for
-# a withdrawn or abandoned participant: the page says why.
+# a withdrawn, abandoned or timed-out participant: the page says why (ParticipantTimedOut is a
+# ParticipantAbandoned: it comes first).
 NO_SESSION_PAGES: tuple[tuple[type[Exception], str, bool], ...] = (
     (ParticipantScreenedOut, "show_screened_out", False),
     (ParticipantWithdrawn, "show_withdrawn", False),
+    (ParticipantTimedOut, "show_timed_out", False),
     (ParticipantAbandoned, "show_abandoned", False),
     (ParticipantBusy, "show_unavailable", True),
     (EventLogMissing, "show_refused", True),

@@ -25,6 +25,7 @@ from study_server.server.protocol import SurveyItem
 from study_server.server.session import (
     ABANDONED_TEXT,
     RECORDING_FAILED_TEXT,
+    TIMED_OUT_TEXT,
     WITHDRAWN_TEXT,
 )
 from study_server.web import break_warning
@@ -225,6 +226,9 @@ class Pages:
     def show_abandoned(self) -> None:
         self._notice("abandoned", "Session ended", ABANDONED_TEXT)
 
+    def show_timed_out(self) -> None:
+        self._notice("timed_out", "Session ended", TIMED_OUT_TEXT)
+
     def show_screened_out(self) -> None:
         self._notice("screened_out", "Thank you", screened_out_text(self.device.verdict))
 
@@ -289,7 +293,7 @@ class Pages:
             if build is None:
                 self._open(phase, "Lunar Lander study")
                 self._md(view.message)
-                if code := self.code_text(phase):  # withdrawn, abandoned, screened out
+                if code := self.code_text(phase):  # withdrawn, abandoned, timed out, screened out
                     self._md(code)
             else:
                 build(view)

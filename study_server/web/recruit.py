@@ -55,6 +55,7 @@ KIND_WORDS = {
     "screened_out": "code",
     "withdrawn": "code",
     "abandoned": "code",
+    "timed_out": "code",
 }
 # The code shown on each terminal page (a phase, or the page shown for one).
 PHASE_CODES = {
@@ -62,6 +63,7 @@ PHASE_CODES = {
     "screened_out": "screened_out",
     "withdrawn": "withdrawn",
     "abandoned": "abandoned",
+    "timed_out": "timed_out",
 }
 
 

@@ -123,7 +123,7 @@ class ServeConfig:
         # Its imports take a second or two: not at the first participant's first episode end.
         threading.Thread(target=app.bonus_pool.start, name="bonus-child", daemon=True).start()
         app.registry.freeze_gc_when_warm()
-        # Participants an earlier run left unfinished: ended as abandoned once past the limits.
+        # Participants an earlier run left unfinished: ended (abandoned, timed out) past the limits.
         threading.Thread(
             target=app.registry.watch_unfinished, name="watch-unfinished", daemon=True
         ).start()

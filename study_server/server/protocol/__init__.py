@@ -21,7 +21,8 @@ File layout (see ``protocols/ave_lunar_lander.toml`` for the full study)::
     counterbalance = "abba"            # AB / BA orders, balanced on finished + in progress
     pause_s = 1.5                      # minimum break between episodes (from the page showing it)
     max_break_s = 1200                 # optional: a longer break ends the session as abandoned
-    max_session_s = 14400              # optional: so does a longer whole session
+    max_session_s = 14400              # optional: the maximum time; a longer session times out
+    estimated_session_s = 2700         # optional: the estimated time, at most max_session_s
     min_free_mb = 250                  # optional: serve refuses to start with less free space
 
     [texts]                            # Markdown; {max_break}, {max_session}, {practice_episodes},

@@ -102,6 +102,9 @@ def load_protocol(
     if max_break_s <= pause_s:
         raise top.fail("max_break_s", f"must be longer than pause_s ({fmt(pause_s)})")
     max_session_s = top.number("max_session_s", lo=1.0, default=Protocol.max_session_s)
+    estimated_session_s = None
+    if top.get("estimated_session_s", float, default=None) is not None:
+        estimated_session_s = top.number("estimated_session_s", lo=1.0, hi=max_session_s)
     min_free_mb = top.number("min_free_mb", 0.0, MAX_MIN_FREE_MB, default=Protocol.min_free_mb)
     counterbalance = top.get("counterbalance", str)
     if counterbalance not in COUNTERBALANCE:
@@ -224,6 +227,7 @@ def load_protocol(
         text_paths=text_paths,
         max_break_s=max_break_s,
         max_session_s=max_session_s,
+        estimated_session_s=estimated_session_s,
         min_free_mb=min_free_mb,
         quality=quality,
         title=title,

@@ -123,7 +123,11 @@ class Protocol:
     """The file each of ``texts`` was read from, by key (a missing one with ``check_files``
     off is left out)."""
     max_break_s: float = 1200.0  # a break longer than this ends the session as abandoned
-    max_session_s: float = 14400.0  # so does a session longer than this (from consent, wall time)
+    max_session_s: float = 14400.0
+    """The study's maximum time (from consent, wall time): a longer session ends as timed_out.
+    No longer than the recruiting platform's maximum time allowed (Prolific's)."""
+    estimated_session_s: float | None = None
+    """The study's estimated time (what the platform is told); at most ``max_session_s``."""
     min_free_mb: float = 250.0
     """Free space (MB) the data folder must have: ``serve`` refuses to start and ``participant
     new`` warns below it. The default is about one whole ave_lunar_lander session, every episode

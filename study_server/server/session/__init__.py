@@ -40,11 +40,12 @@ the steps flown and what the page measured, its steps are kept aside by the reco
 (``rrd/<key>.aborted.jsonl``), it feeds no copilot and counts in no outcome, and the same
 planned episode is played again as attempt + 1 with the same seed; the break page says why.
 
-Limits: a break longer than the protocol's ``max_break_s``, or a session longer than
-``max_session_s`` (wall time since consent, across server restarts), ends it as ABANDONED
-(recorded, the participant's lock released, the page says so), checked within a second while
-idle. ``seen()`` (any message from the page) keeps ``last_seen`` in memory; it is written with
-the phase and episode events and, while idle, at most once a minute in a ``heartbeat`` event.
+Limits: a break longer than the protocol's ``max_break_s`` ends it as ABANDONED, a session
+longer than ``max_session_s`` (the study's maximum time: wall time since consent, across server
+restarts) as TIMED_OUT (recorded, the participant's lock released, the page says so), checked
+within a second while idle. ``seen()`` (any message from the page) keeps ``last_seen`` in
+memory; it is written with the phase and episode events and, while idle, at most once a minute
+in a ``heartbeat`` event.
 
 In SURVEY every answer is recorded as it is given (``answer_survey``: a ``survey_answer`` event)
 and the view carries the answers so far, so a reloaded page (or a session rebuilt after a server
@@ -87,6 +88,7 @@ if TYPE_CHECKING:
         FINETUNE_FAILED_TEXT,
         RECORDING_FAILED_TEXT,
         SCREENED_OUT_TEXT,
+        TIMED_OUT_TEXT,
         WITHDRAWN_TEXT,
     )
     from study_server.server.session.view import SessionView, Terrain
@@ -105,6 +107,7 @@ _WHERE = {
             "FINETUNE_FAILED_TEXT",
             "RECORDING_FAILED_TEXT",
             "SCREENED_OUT_TEXT",
+            "TIMED_OUT_TEXT",
             "WITHDRAWN_TEXT",
         ),
         f"{__name__}.texts",
@@ -126,6 +129,7 @@ __all__ = [  # = _WHERE's names
     "FINETUNE_FAILED_TEXT",
     "RECORDING_FAILED_TEXT",
     "SCREENED_OUT_TEXT",
+    "TIMED_OUT_TEXT",
     "TRANSITIONS",
     "WITHDRAWN_TEXT",
     "Event",

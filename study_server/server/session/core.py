@@ -36,6 +36,7 @@ from study_server.server.storage import (
     ParticipantAbandoned,
     ParticipantRecord,
     ParticipantScreenedOut,
+    ParticipantTimedOut,
     ParticipantWithdrawn,
     SessionLock,
     read_withdrawal,
@@ -111,6 +112,8 @@ class Session(SessionJobs):
             self._session_lock = SessionLock(self.pdir)  # one live session per participant
             undo.callback(self._session_lock.release)
             events = read_events(self.pdir)  # before the recorder appends anything
+            if last_phase(events) == Phase.TIMED_OUT:
+                raise ParticipantTimedOut(f"{record.id}'s session timed out")
             if last_phase(events) == Phase.ABANDONED:
                 raise ParticipantAbandoned(f"{record.id}'s session was abandoned")
             if last_phase(events) == Phase.SCREENED_OUT:

@@ -58,13 +58,14 @@ class SessionJobs:
                     self.recorder.event(Kind.HEARTBEAT, last_seen=self._seen_for_log())
 
     def end_if_over_limits(self) -> bool:
-        """End the session as ABANDONED now if it is past the protocol's limits (the worker
-        checks once a second while idle; the registry asks at once when it wakes a session
-        for this); True if it is."""
+        """End the session now if it is past the protocol's limits (the worker checks once a
+        second while idle; the registry asks at once when it wakes a session for this); True if
+        it is."""
         return self._abandon_if_over()
 
     def _abandon_if_over(self) -> bool:
-        """End the session as ABANDONED past ``max_break_s`` or ``max_session_s``; True if so."""
+        """End the session as ABANDONED past ``max_break_s``, as TIMED_OUT past
+        ``max_session_s`` (the study's maximum time); True if so."""
         with self._lock:
             if (self._phase, Event.ABANDON) not in TRANSITIONS:
                 return False
@@ -75,15 +76,18 @@ class SessionJobs:
             if passed is None:
                 return False
             reason, limit, took = passed
+            kind, event = (
+                (Kind.TIMED_OUT, Event.TIME_OUT)
+                if reason == "session_limit"
+                else (Kind.ABANDONED, Event.ABANDON)
+            )
             self.recorder.event(
-                Kind.ABANDONED, reason=reason, limit_s=limit, elapsed_s=round(took, 1),
+                kind, reason=reason, limit_s=limit, elapsed_s=round(took, 1),
                 phase=self._phase.value, last_seen=self._seen_for_log(),
             )  # fmt: skip
-            log.info(
-                "%s: abandoned (%s: %.0f s > %.0f s)", self.participant_id, reason, took, limit
-            )
+            log.info("%s: %s (%s: %.0f s > %.0f s)", self.participant_id, kind, reason, took, limit)
             self._ready, self._training = False, False
-            self._fire(Event.ABANDON)
+            self._fire(event)
             self._submit("_release", self._release)  # nothing more is recorded: let go
             return True
 

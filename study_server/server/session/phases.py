@@ -11,9 +11,11 @@ returns False and nothing changes)::
     PLAYING --last_episode_end--> SURVEY       (the last episode of the last block)
     PLAYING --abort_episode--> BREAK           (the page went away: the attempt is replayed)
     SURVEY --submit_survey--> DEBRIEF --finish_debrief--> DONE
-    any phase but PLAYING, ABANDONED and SCREENED_OUT --withdraw--> WITHDRAWN   (terminal)
-    any phase but PLAYING, DONE and SCREENED_OUT --abandon--> ABANDONED   (terminal: idle past a
-    limit)
+    any phase but PLAYING and the ended ones --withdraw--> WITHDRAWN   (terminal)
+    any phase but PLAYING, DONE and the ended ones --abandon--> ABANDONED   (terminal: a break
+    past max_break_s)
+    the same phases --time_out--> TIMED_OUT   (terminal: the session past max_session_s, the
+    study's maximum time)
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ class Phase(StrEnum):
     DEBRIEF = "debrief"
     DONE = "done"
     WITHDRAWN = "withdrawn"  # the experimenter withdrew the participant (storage: withdraw)
-    ABANDONED = "abandoned"  # idle past the protocol's max_break_s or max_session_s
+    ABANDONED = "abandoned"  # a break past the protocol's max_break_s
+    TIMED_OUT = "timed_out"  # the session past the protocol's max_session_s (its maximum time)
     SCREENED_OUT = "screened_out"  # the device check found the device below the thresholds
 
 
@@ -48,10 +51,11 @@ class Event(StrEnum):
     WITHDRAW = "withdraw"
     ABORT_EPISODE = "abort_episode"
     ABANDON = "abandon"
+    TIME_OUT = "time_out"
 
 
 # Phases after which the session records nothing more.
-ENDED = (Phase.WITHDRAWN, Phase.ABANDONED, Phase.SCREENED_OUT)
+ENDED = (Phase.WITHDRAWN, Phase.ABANDONED, Phase.TIMED_OUT, Phase.SCREENED_OUT)
 # Phases in which a participant will never go on: finished, or ended. No session is built for
 # the last two again; a withdrawn participant's session only says so.
 FINISHED_OR_ENDED = (Phase.DONE, *ENDED)
@@ -74,12 +78,13 @@ TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
     **{
         (phase, Event.WITHDRAW): Phase.WITHDRAWN
         for phase in Phase
-        if phase not in (Phase.PLAYING, Phase.WITHDRAWN, Phase.ABANDONED, Phase.SCREENED_OUT)
+        if phase not in (Phase.PLAYING, *ENDED)
     },
-    # Idle past a limit; never mid-episode (the episode ends first) and never after the end.
+    # Past a limit; never mid-episode (the episode ends first) and never after the end.
     **{
-        (phase, Event.ABANDON): Phase.ABANDONED
+        (phase, event): end
         for phase in Phase
         if phase not in (Phase.PLAYING, Phase.DONE, *ENDED)
+        for event, end in ((Event.ABANDON, Phase.ABANDONED), (Event.TIME_OUT, Phase.TIMED_OUT))
     },
 }

@@ -33,6 +33,10 @@ ABANDONED_TEXT = (
     "**This session has ended** because it was left idle for too long. What you did so far is "
     "saved. Please contact the experimenter; you can close this page."
 )
+TIMED_OUT_TEXT = (
+    "**This session has ended** because the study's maximum time has passed. What you did so "
+    "far is saved. Please contact the experimenter; you can close this page."
+)
 DONE_TEXT = "**Thank you!** The session is complete; you may close this page."
 
 # Abort reason (``aborts.REASONS``) -> how the break page says it.
@@ -96,6 +100,8 @@ def message(
         return WITHDRAWN_TEXT
     if phase == Phase.ABANDONED:
         return ABANDONED_TEXT
+    if phase == Phase.TIMED_OUT:
+        return TIMED_OUT_TEXT
     if phase == Phase.SCREENED_OUT:
         return SCREENED_OUT_TEXT
     if phase == Phase.BREAK and restart_reason is not None:
