@@ -28,6 +28,7 @@ def _commands() -> dict[str, type]:
     from study_server.gridworld.experiment import GridworldConfig
     from study_server.pendulum.landscape import PendulumConfig
     from study_server.platform.command import ProlificConfig
+    from study_server.serving.front import FrontConfig
     from study_server.serving.nginx import DeployNginx
     from study_server.web.serve import ServeConfig
 
@@ -49,6 +50,7 @@ def _commands() -> dict[str, type]:
         "lock": LockConfig,
         "dry-run": DryRunConfig,
         "deploy-nginx": DeployNginx,
+        "front": FrontConfig,
         "prolific": ProlificConfig,
     }
 

@@ -36,6 +36,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
 from study_server.server.storage import ParticipantStore
+from study_server.serving.shard import mark_host
 
 _why_not = nginx_missing() or netns_missing()
 pytestmark = [
@@ -46,17 +47,22 @@ pytestmark = [
 
 
 @contextlib.contextmanager
-def serve_on(host: Host, data: Path, port: int, public: str, *extra: str) -> Iterator[Path]:
-    """`serve` inside ``host``'s namespace on its address; yields its log file."""
+def serve_on(
+    host: Host, data: Path, port: int, public: str, *extra: str, wait: int | None = None
+) -> Iterator[Path]:
+    """`serve` inside ``host``'s namespace on its address, ready once ``wait`` (default
+    ``port``) listens; yields its log file."""
     log = data.parent / f"serve-{host.netns}.log"
-    argv = [sys.executable, "-m", "study_server.cli", "serve", "--protocol", str(SMOKE),
+    if "--protocol" not in extra:
+        extra = ("--protocol", str(SMOKE), *extra)
+    argv = [sys.executable, "-m", "study_server.cli", "serve",
             "--data", str(data), "--host", host.address, "--port", str(port),
             "--base-url", public, *extra]  # fmt: skip
     with open(log, "wb") as out:
         proc = host.popen(argv, stdout=out, stderr=subprocess.STDOUT)
     try:
         wait_for(
-            lambda: proc.poll() is not None or listening(port, host.address),
+            lambda: proc.poll() is not None or listening(wait or port, host.address),
             180,
             f"serve on {host.address}",
         )
@@ -118,13 +124,16 @@ def test_hosts_behind_one_front_by_path_prefix(new_page, tmp_path):
         conf, public, https = front_site(tmp_path, hosts, port, f"{a.address}:{port}")
         stores, tokens = [], []
         for name in "ab":
+            mark_host(tmp_path / f"data-{name}", name)  # as serve --host-id does at start
             store = ParticipantStore(tmp_path / f"data-{name}")
             stores.append(store)
             tokens.append(store.create(protocol))
-        log_a = stack.enter_context(
-            serve_on(a, tmp_path / "data-a", port, public, "--trusted-proxy", a.gateway)
-        )
-        serving_b = serve_on(b, tmp_path / "data-b", port, public)
+        log_a = stack.enter_context(serve_on(
+            a, tmp_path / "data-a", port, public, "--host-id", "a", "--trusted-proxy",
+            a.gateway, wait=port + 1,
+        ))  # fmt: skip
+        serving_b = serve_on(b, tmp_path / "data-b", port, public, "--host-id", "b",
+                             wait=port + 1)  # fmt: skip
         log_b = serving_b.__enter__()
         try:
             stack.enter_context(running_nginx(tmp_path, conf, (https,)))
@@ -166,3 +175,104 @@ def test_hosts_behind_one_front_by_path_prefix(new_page, tmp_path):
     for name, text in logs.items():
         for secret in (tokens[0][1], tokens[1][1], recruiting_id):
             assert secret not in text, f"{secret} in nginx's {name}"
+
+
+MAX_WAIT_S = 60
+RECRUITMENT = """
+[recruitment]
+platform = "prolific"
+completion_url = "https://complete.example/done?cc={code}"
+completion_code = "C1A2B3C4"
+screened_out_code = "SCREEN01"
+"""
+
+
+def open_protocol(tmp_path: Path) -> Path:
+    """The smoke protocol with an open link, its texts and copilots where it looks for them."""
+    (tmp_path / "protocols").mkdir()
+    path = tmp_path / "protocols" / "open.toml"
+    path.write_text(SMOKE.read_text(encoding="utf-8") + RECRUITMENT, encoding="utf-8")
+    for folder in ("web_assets", "checkpoints"):
+        (tmp_path / folder).symlink_to(SMOKE.parents[1] / folder)
+    return path
+
+
+@contextlib.contextmanager
+def front_on(tmp_path: Path, port: int, protocol: Path, hosts: list[str]) -> Iterator[None]:
+    """`study-server front` on loopback, as the recipe runs it beside nginx."""
+    argv = [sys.executable, "-m", "study_server.cli", "front", "--port", str(port),
+            "--protocol", str(protocol), "--allow-outside-paths", "--max-wait-s", str(MAX_WAIT_S),
+            "--retry-s", "1", "--hosts", *hosts]  # fmt: skip
+    with open(tmp_path / "front.log", "wb") as out:
+        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        wait_for(lambda: proc.poll() is not None or listening(port), 120, "the front")
+        assert proc.poll() is None, (tmp_path / "front.log").read_text()
+        yield
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def test_the_open_link_spreads_arrivals_over_hosts_and_waits_when_full(new_page, tmp_path):
+    """Two hosts of one place each behind the front: the first open-link arrival goes to host
+    a, the second to b (a is full), the third waits on a page that says so and starts on b
+    once b's participant is withdrawn; the first ID arriving again (another browser) gets its
+    own participant on a back; an arrival that waits past --max-wait-s gets the platform's
+    screened-out code. Each host numbers its own participants (P001, P10002)."""
+    protocol = open_protocol(tmp_path)
+    port, front_port = free_port(), free_port()
+    ids = [f"5f0c3a9d2e7b4c1a8f6e0d{n:02d}" for n in range(5)]
+
+    def link(n: int) -> str:
+        return (f"{public}/?study=smoke&PROLIFIC_PID={ids[n]}&STUDY_ID=s1"
+                f"&SESSION_ID=x{n}")  # fmt: skip
+
+    with network_hosts(2) as hosts, contextlib.ExitStack() as stack:
+        conf, public, https = front_site(tmp_path, hosts, port, f"127.0.0.1:{front_port}")
+        data = {h: tmp_path / f"data-{h}" for h in "ab"}
+        for name, h in zip("ab", hosts, strict=True):
+            stack.enter_context(serve_on(
+                h, data[name], port, public, "--host-id", name, "--max-concurrent", "1",
+                "--trusted-proxy", h.gateway, "--protocol", str(protocol),
+                "--allow-outside-paths", wait=port + 1,
+            ))  # fmt: skip
+        entries = [f"{n}={h.address}:{port}" for n, h in zip("ab", hosts, strict=True)]
+        stack.enter_context(front_on(tmp_path, front_port, protocol, entries))
+        stack.enter_context(running_nginx(tmp_path, conf, (https,)))
+        stores = {h: ParticipantStore(d) for h, d in data.items()}
+
+        def arrive(n: int, host: str | None):
+            page = new_page(ignore_https_errors=True)  # the test's own certificate
+            page.goto(link(n))
+            if host is not None:
+                page.get_by_role("button", name="I agree").wait_for(timeout=120_000)
+                assert urllib.parse.urlsplit(page.url).path == f"/s/{host}1/", page.url
+            return page
+
+        arrive(0, "a")
+        wait_for(lambda: len(stores["a"].list()) == 1, 30, "host a's participant")
+        arrive(1, "b")
+        wait_for(lambda: len(stores["b"].list()) == 1, 30, "host b's participant")
+        waiting = arrive(2, None)
+        waiting.get_by_text("Every place in the study is taken right now").wait_for()
+        # A place frees on b (its participant withdrawn): the waiting arrival starts there.
+        out = subprocess.run(
+            [sys.executable, "-m", "study_server.cli", "participant", "withdraw", "--data",
+             str(data["b"]), "--id", "P10002"], capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert out.returncode == 0, out.stdout + out.stderr
+        waiting.get_by_role("button", name="I agree").wait_for(timeout=240_000)
+        assert urllib.parse.urlsplit(waiting.url).path == "/s/b1/"
+        # The same recruiting ID again, in another browser: their own participant, on a.
+        arrive(0, "a")
+        assert len(stores["a"].list()) == 1
+        # Both full again: a fourth waits, and past the longest wait gets the code.
+        late = arrive(3, None)
+        late.get_by_text("Every place in the study is taken right now").wait_for()
+        late.get_by_text("No place became free in time").wait_for(timeout=2 * MAX_WAIT_S * 1e3)
+        assert "SCREEN01" in late.content()
+    assert [r.id for r in stores["a"].list()] == ["P001"]
+    assert [r.id for r in stores["b"].list()] == ["P10002", "P10003"]
+    log = (tmp_path / "access.log").read_text()
+    assert all(i not in log for i in ids)

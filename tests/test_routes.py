@@ -28,7 +28,7 @@ def test_processes_of_hosts_are_named_by_host_and_number():
 def test_bad_host_lists_are_refused_with_the_reason():
     with pytest.raises(ValueError, match="NAME=ADDRESS"):
         parse_host("10.0.0.2")
-    with pytest.raises(ValueError, match="lower-case letters"):
+    with pytest.raises(ValueError, match="one lower-case letter"):
         parse_host("A1=10.0.0.2")
     with pytest.raises(ValueError, match="a name of its own"):
         processes([("a", "10.0.0.2"), ("a", "10.0.0.3")], 1, 8080)

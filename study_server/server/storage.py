@@ -49,6 +49,7 @@ from study_server.platform.marks import marked_status
 from study_server.provenance import code_version
 from study_server.server import recruitment_ids
 from study_server.server.protocol import Protocol
+from study_server.serving.shard import next_number
 from study_server.writes import (  # atomic_write_json, dumps: imported from here too
     append_synced,
     atomic_write_bytes,
@@ -539,7 +540,8 @@ class ParticipantStore:
         """
         with self._locked():
             numbers = self._numbers()
-            number = (numbers[-1] + 1) if numbers else 1
+            # A host's shard numbers in its own block (serving/shard.py): IDs never collide.
+            number = next_number(self.root, numbers)
             pid = f"P{number:03d}"
             mine = [r for r in self.list() if r.protocol_name == protocol.name]
             now = time.time()

@@ -12,15 +12,26 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from study_server.paths import PROJECT
-from study_server.serving.routes import DEFAULT_HOST_ID, Process, parse_host, processes
+from study_server.serving.routes import (
+    DEFAULT_HOST_ID,
+    Process,
+    host_entries,
+    parse_host,
+    processes,
+)
 
 TEMPLATE = PROJECT / "deploy" / "nginx-study.conf"
 
 
-def locations(procs: list[Process]) -> str:
+def locations(procs: list[Process], entries: list[Process] = ()) -> str:
     """Two routes per process: its pages under ``/s/<name>/`` and its websocket at
-    ``/s/<name>`` (viser's client drops the trailing slash); both lose the prefix on the way."""
-    out = []
+    ``/s/<name>`` (viser's client drops the trailing slash); both lose the prefix on the way.
+    A host's entry gets its path exactly, ``/s/<host>/`` (its answers to the front, on other
+    paths, are never routed from outside)."""
+    out = [
+        f"    location = {e.prefix} {{\n        proxy_pass http://{e.address}/;\n    }}\n"
+        for e in entries
+    ]
     for p in procs:
         out.append(
             f"    location {p.prefix} {{\n        proxy_pass http://{p.address}/;\n    }}\n"
@@ -54,7 +65,8 @@ class DeployNginx:
     without --workers), else `study-server front` on this machine."""
     hosts: tuple[str, ...] = ()
     """The study's hosts, NAME=ADDRESS each (a=10.0.0.2 b=10.0.0.3; NAME is that host's serve
-    --host-id); default one host, a, at the entry's address."""
+    --host-id, and --entry is then `study-server front`); default one host at the entry's
+    address."""
     workers: int = 1
     """serve --workers on each host: its processes listen on the ports after --port."""
     port: int = 8080
@@ -80,7 +92,9 @@ class DeployNginx:
         return [(DEFAULT_HOST_ID, self.entry.rsplit(":", 1)[0])]
 
     def render(self) -> str:
-        procs = processes(self.host_list(), self.workers, self.port)
+        hosts, several = self.host_list(), bool(self.hosts)
+        procs = processes(hosts, self.workers, self.port, several)
+        entries = host_entries(hosts, self.port) if several else []
         live = f"/etc/letsencrypt/live/{self.server_name}"
         return fill(
             TEMPLATE.read_text(encoding="utf-8"),
@@ -94,7 +108,7 @@ class DeployNginx:
                 "ACCESS_LOG": self.access_log,
                 "ERROR_LOG": self.error_log,
                 "ENTRY": self.entry,
-                "PROCESSES": locations(procs),
+                "PROCESSES": locations(procs, entries),
             },
         )
 

@@ -15,14 +15,14 @@ import urllib.parse
 from dataclasses import dataclass
 
 PREFIX = "/s/"  # every serving process's path starts here
-HOST_ID_RE = re.compile(r"^[a-z]{1,8}$")
+HOST_ID_RE = re.compile(r"^[a-z]$")  # its participant numbers follow from it (shard.py)
 DEFAULT_HOST_ID = "a"
 
 
 def check_host_id(host_id: str) -> str:
     """The id, or ValueError with the one-line reason."""
     if not HOST_ID_RE.match(host_id):
-        raise ValueError(f"--host-id {host_id!r}: 1 to 8 lower-case letters (a, b, ...)")
+        raise ValueError(f"--host-id {host_id!r}: one lower-case letter (a, b, ...)")
     return host_id
 
 
@@ -70,14 +70,18 @@ def netloc(address: str, port: int) -> str:
     return f"[{address}]:{port}" if ":" in address else f"{address}:{port}"
 
 
-def processes(hosts: list[tuple[str, str]], workers: int, port: int) -> list[Process]:
+def processes(
+    hosts: list[tuple[str, str]], workers: int, port: int, several: bool = False
+) -> list[Process]:
     """Every serving process of ``hosts`` (name, address), each running ``serve --port port
-    --workers workers``: one process at ``port`` itself, else ``workers`` at the ports after."""
+    --workers workers``: one process at ``port`` itself (a single machine's ``--workers 1``),
+    else ``workers`` at the ports after it; ``several``: hosts of a study served from several
+    machines (``--host-id``), whose entry is always at ``port``."""
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     out = []
     for host_id, address in hosts:
-        if workers == 1:
+        if workers == 1 and not several:
             out.append(Process(process_name(host_id, 0), netloc(address, port)))
         else:
             out += [
@@ -88,3 +92,9 @@ def processes(hosts: list[tuple[str, str]], workers: int, port: int) -> list[Pro
     if len(set(names)) != len(names):
         raise ValueError("--hosts: every host needs a name of its own")
     return out
+
+
+def host_entries(hosts: list[tuple[str, str]], port: int) -> list[Process]:
+    """Each host's entry (``serve --host-id``'s ``--port``), reached at ``/s/<host>/``: a
+    participant's own link made on that host (``participant new --base-url .../s/b/``)."""
+    return [Process(host_id, netloc(address, port)) for host_id, address in hosts]

@@ -21,6 +21,7 @@ from study_server.server.recruitment import STUDY_PARAM
 from study_server.server.registry import RELEASE_AFTER_S
 from study_server.server.serve_address import record as record_serve_address
 from study_server.server.storage import ParticipantStore
+from study_server.serving.host import HostOptions
 from study_server.web.app import StudyApp
 from study_server.web.gate import GateLimits, check_serve_address, exposure
 from study_server.web.stop_signal import StopSignal
@@ -83,6 +84,7 @@ class ServeConfig:
     participants in any minute; more are asked to try again (one log line each)."""
     open_link_max: int = 1000
     """... and at most this many in all for the study (then it says the study is full)."""
+    shard: Annotated[HostOptions, tyro.conf.OmitArgPrefixes] = HostOptions()
 
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -100,7 +102,7 @@ class ServeConfig:
         low = free_space_problem(self.data, protocol.min_free_mb)
         if low is not None:  # every session would stop mid-way with recording_failed
             raise SystemExit(f"error: {low}")
-        if self.workers != 1:
+        if self.workers != 1 or self.shard.host_id is not None:  # a host of several: its entry
             from study_server.web.workers import serve_workers
 
             if self.workers < 1:

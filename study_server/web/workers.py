@@ -14,9 +14,11 @@ be opened now (``storage.SessionLock``: one live session per participant, across
 
 Stopping: SIGTERM or SIGINT (Ctrl-C) is passed to every worker, which closes its sessions as a
 single ``serve`` does; a worker still running ``STOP_S`` later is killed. Every worker also gets
-SIGTERM from the kernel if this process dies without stopping them (``PR_SET_PDEATHSIG``), and a
-worker that exits on its own stops the others and this process with an error (a service manager
-then restarts the whole; every session resumes from its folder).
+SIGTERM from the kernel if this process dies without stopping them (``PR_SET_PDEATHSIG``). A
+worker that exits on its own is restarted on its port and the others go on
+(``serving/restarts.py``: its participants' pages reconnect and resume); one that keeps dying
+stops the others and this process with an error (a service manager then restarts the whole;
+every session resumes from its folder).
 
 Behind nginx (``--base-url``, the public address) the entry sends each page to its worker's
 path on that address, ``/s/a<n>/`` (``serving/routes.py``), which nginx routes to the worker's
@@ -43,7 +45,15 @@ from typing import Any
 
 from study_server.server.serve_address import record as record_serve_address
 from study_server.server.storage import ParticipantStore
-from study_server.serving.entry import busy_ports, entry_links
+from study_server.serving.entry import (
+    HostAnswers,
+    busy_ports,
+    entry_links,
+    host_answers,
+    mark_shard,
+)
+from study_server.serving.host import ENTRY_ONLY, LOAD_PATH, WHERE_PATH
+from study_server.serving.restarts import restart_or_give_up
 from study_server.serving.routes import DEFAULT_HOST_ID, process_url
 from study_server.web.stop_signal import StopSignal
 
@@ -78,6 +88,8 @@ def child_args(cfg: Any, port: int) -> list[str]:
         else:
             values[f.name] = value
     values.pop("workers")
+    for name in ENTRY_ONLY:  # the entry's own (serving/host.py): a worker is one process
+        values.pop(name)
     values["port"] = port
     # --base-url stays the public address: behind the front each worker is a path on it
     # (serving/routes.py), so its pages' origin is the front's.
@@ -118,19 +130,34 @@ class Worker:
 
     def __init__(self, index: int, argv: list[str], port: int | None = None):
         self.index = index
+        self.argv = argv
+        # Behind the front the port is fixed (nginx routes to it); else read from its output.
+        self.port: int | None = port
+        self.listening = threading.Event()
+        self.participants: set[str] = set()
+        self.restarts: list[float] = []  # when it was restarted (serving/restarts.py)
+        self._spawn()
+
+    def _spawn(self) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "study_server.cli", *argv],
+            [sys.executable, "-m", "study_server.cli", *self.argv],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
             # Its own process group: a Ctrl-C in the terminal reaches only this process, which
             # passes one SIGTERM on (a second signal would cut the worker's own stop short).
             start_new_session=True, preexec_fn=_die_with_parent,
         )  # fmt: skip
-        # Behind the front the port is fixed (nginx routes to it); else read from its output.
-        self.port: int | None = port
-        self.listening = threading.Event()
-        self.participants: set[str] = set()
-        self._thread = threading.Thread(target=self._relay, name=f"worker-{index}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._relay, name=f"worker-{self.index}", daemon=True
+        )
         self._thread.start()
+
+    def restart(self) -> None:
+        """The same worker again (its index, port and participants), in a new process: its
+        participants' pages reconnect by themselves and resume where they were."""
+        self.restarts.append(time.monotonic())
+        if self.port is not None and "--port" in self.argv:  # the port it had, for its pages
+            self.argv[self.argv.index("--port") + 1] = str(self.port)
+        self._spawn()
 
     def _relay(self) -> None:
         """The worker's output, line by line, prefixed; the port from its "Open ..." line."""
@@ -192,18 +219,33 @@ def worker_location(host: str, port: int, query: str) -> str:
 
 
 def _handler(
-    router: Router, default_host: str, base_url: str | None = None
+    router: Router,
+    default_host: str,
+    base_url: str | None = None,
+    answers: HostAnswers | None = None,
 ) -> type[http.server.BaseHTTPRequestHandler]:
+    host_id = answers.load.host_id if answers is not None else DEFAULT_HOST_ID
+
     class Redirect(http.server.BaseHTTPRequestHandler):
         def do_GET(self) -> None:  # noqa: N802 (http.server's name)
             url = urllib.parse.urlsplit(self.path)
+            if answers is not None and url.path in (LOAD_PATH, WHERE_PATH):  # the front asks
+                status, body = answers.answer(url.path, url.query)
+                self.send_response(status)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+                return
             if url.path != "/":
                 self.send_error(404)
                 return
             token = urllib.parse.parse_qs(url.query).get("p", [""])[0][:200]
             worker = router.worker_for(token.strip())
+            if answers is not None:
+                answers.load.arriving(url.query, answers.id_param)
             if base_url:  # behind the front (nginx): the worker's path prefix on it
-                where = process_url(base_url, DEFAULT_HOST_ID, worker.index, url.query)
+                where = process_url(base_url, host_id, worker.index, url.query)
             else:
                 host = _request_host(self.headers.get("Host"), default_host)
                 where = worker_location(host, worker.port, url.query)
@@ -229,6 +271,7 @@ def serve_workers(cfg: Any) -> None:
         (cfg.host, cfg.port), http.server.BaseHTTPRequestHandler
     )
     serving = False
+    mark_shard(cfg)  # a host of several: its data folder is its shard (serving/shard.py)
     try:
         # Started together (each imports torch and viser for seconds). Behind the front each
         # port is named in nginx's configuration (`deploy-nginx`): a busy one is an error;
@@ -248,8 +291,9 @@ def serve_workers(cfg: Any) -> None:
                     raise SystemExit(
                         f"error: serve worker {w.index} did not start (see its output)"
                     )
+        store = ParticipantStore(cfg.data)
         httpd.RequestHandlerClass = _handler(
-            Router(ParticipantStore(cfg.data), workers), cfg.host, cfg.base_url
+            Router(store, workers), cfg.host, cfg.base_url, host_answers(cfg, store)
         )
         threading.Thread(target=httpd.serve_forever, name="entry", daemon=True).start()
         serving = True
@@ -259,17 +303,15 @@ def serve_workers(cfg: Any) -> None:
         pids = ", ".join(str(w.proc.pid) for w in workers)
         print(
             f"study-server: {cfg.workers} workers on ports {listed} (pids {pids}).\n"
-            + entry_links(cfg, DEFAULT_HOST_ID)
+            + entry_links(cfg)
             + "Each participant is sent on to one worker. Ctrl-C stops.",
             flush=True,
         )
         while not stop.requested:
             time.sleep(StopSignal.POLL_S)
-            gone = [w for w in workers if w.proc.poll() is not None]
-            if gone:
-                raise SystemExit(
-                    f"error: serve worker {gone[0].index} exited with {gone[0].proc.returncode}"
-                )
+            for w in workers:  # a dead worker is restarted; the others never notice
+                if w.proc.poll() is not None:
+                    restart_or_give_up(w)
     finally:
         if serving:
             httpd.shutdown()

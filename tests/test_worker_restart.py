@@ -1,0 +1,93 @@
+"""A serving process that dies takes only its own participants down (serving/restarts.py).
+
+The real `serve --workers 2` on loopback, a real browser page on each worker: SIGKILL of one
+worker ended the entry (exit 1 in 1.8 s) and with it every worker and every page. Now the dead
+worker is restarted on its port, its participant's page reconnects by itself and resumes where
+it was, and the other participant's page and session never notice.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+import urllib.parse
+from pathlib import Path
+
+import pytest
+
+from study_server.bench.browser import click, smoke_protocol, wait_for
+from study_server.bench.load import free_port
+from study_server.server.recorder import read_events
+from study_server.server.storage import ParticipantStore
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "protocols" / "smoke.toml"
+
+
+def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp_path):
+    protocol = smoke_protocol()
+    data = tmp_path / "data"
+    store = ParticipantStore(data)
+    people = [store.create(protocol) for _ in range(2)]
+    port = free_port()
+    log = tmp_path / "serve.log"
+    cmd = [sys.executable, "-m", "study_server.cli", "serve", "--protocol", str(SMOKE),
+           "--data", str(data), "--port", str(port), "--workers", "2"]  # fmt: skip
+    with open(log, "w") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        ready = wait_for(
+            lambda: re.search(r"2 workers on ports (\d+), (\d+) \(pids (\d+), (\d+)\)",
+                              log.read_text()) or proc.poll() is not None,  # fmt: skip
+            300, "both workers",
+        )  # fmt: skip
+        assert proc.poll() is None, log.read_text()[-3000:]
+        pid_of = {
+            int(ready.group(1)): int(ready.group(3)),
+            int(ready.group(2)): int(ready.group(4)),
+        }
+        pages, worker_port = [], []
+        for _, token in people:
+            page = new_page()
+            page.goto(f"http://127.0.0.1:{port}/?p={token}")
+            page.get_by_role("button", name="I agree").wait_for(timeout=120_000)
+            click(page, "I agree")
+            page.get_by_role("button", name="Start practice").wait_for(timeout=60_000)
+            pages.append(page)
+            worker_port.append(urllib.parse.urlsplit(page.url).port)
+        assert sorted(worker_port) == sorted(pid_of)  # one participant on each worker
+        (victim, _), (other, _) = people
+        t0 = time.monotonic()
+        os.kill(pid_of[worker_port[0]], signal.SIGKILL)
+        wait_for(lambda: "restarted (pid" in log.read_text() or proc.poll() is not None, 60,
+                 "the restart")  # fmt: skip
+        assert proc.poll() is None, log.read_text()[-3000:]  # the entry goes on
+
+        # The dead worker's page reconnects by itself and shows where its participant was.
+        def reconnected() -> bool:
+            events = read_events(store.dir(victim.id))
+            return sum(e["type"] == "browser_connected" for e in events) >= 2
+
+        wait_for(reconnected, 240, "the killed worker's page to reconnect")
+        pages[0].get_by_role("button", name="Start practice").wait_for(timeout=60_000)
+        took = time.monotonic() - t0
+        assert store.status(victim.id) == "instructions"
+        # The other participant's page never noticed: one connection, never detached.
+        events = read_events(store.dir(other.id))
+        assert sum(e["type"] == "browser_connected" for e in events) == 1, events
+        assert not any(e["type"] == "browser_detached" for e in events), events
+        pages[1].get_by_role("button", name="Start practice").wait_for(timeout=10_000)
+        print(f"killed worker's page back at its place {took:.1f} s after SIGKILL")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
