@@ -7,14 +7,14 @@ import random
 from collections import Counter
 
 import pytest
+from helpers import shipped_smoke
 
-from study_server.bench.browser import smoke_protocol
 from study_server.server.storage import ParticipantStore
 from study_server.serving.shard import first_number, host_of, mark_host
 
 
 def test_each_host_numbers_in_its_own_block(tmp_path):
-    protocol = smoke_protocol()
+    protocol = shipped_smoke()
     stores = {}
     for host in "abc":
         mark_host(tmp_path / host, host)
@@ -38,7 +38,7 @@ def test_a_folder_of_another_host_is_refused(tmp_path):
 def test_orders_stay_balanced_across_hosts(tmp_path, hosts):
     """Arrivals spread over the hosts in any interleaving: the orders' counts over the whole
     study differ by at most the number of hosts; filled in turn, by at most one."""
-    protocol = smoke_protocol()
+    protocol = shipped_smoke()
     names = "abc"[:hosts]
     for turn_by_turn in (True, False):
         stores = []

@@ -15,23 +15,18 @@ import subprocess
 import sys
 import time
 import urllib.parse
-from pathlib import Path
 
 import pytest
+from helpers import SMOKE, click, free_port, shipped_smoke, wait_for
 
-from study_server.bench.browser import click, smoke_protocol, wait_for
-from study_server.bench.load import free_port
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
-
 
 def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp_path):
-    protocol = smoke_protocol()
+    protocol = shipped_smoke()
     data = tmp_path / "data"
     store = ParticipantStore(data)
     people = [store.create(protocol) for _ in range(2)]
