@@ -244,7 +244,7 @@ def test_the_open_link_spreads_arrivals_over_hosts_and_waits_when_full(new_page,
 
         def arrive(n: int, host: str | None):
             page = new_page(ignore_https_errors=True)  # the test's own certificate
-            page.goto(link(n))
+            page.goto(link(n), timeout=180_000)  # a loaded machine: 40 s seen
             if host is not None:
                 page.get_by_role("button", name="I agree").wait_for(timeout=120_000)
                 assert urllib.parse.urlsplit(page.url).path == f"/s/{host}1/", page.url
