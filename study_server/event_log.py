@@ -175,6 +175,7 @@ EVENTS: dict[Kind, Mapping[str, tuple[type, ...]]] = {
         "touch_points": maybe(INT),
         "coarse_pointer": maybe(BOOL),
         "rules": DICT,
+        "by": maybe(STR),  # "bot": a scripted participant passed it with no page to measure
     },
     Kind.COMPLETION_REDIRECT: {},
     Kind.HEARTBEAT: {**_SEEN},
