@@ -24,7 +24,7 @@ import numpy as np
 
 from study_server.lander.env import H, W
 from study_server.lander.geometry import body_outlines, flag_strips, leg_outlines
-from study_server.server.storage import dumps
+from study_server.writes import dumps
 
 APPLICATION_ID = "study-server"
 OBS_NAMES = ("x", "y", "vx", "vy", "angle", "angular_velocity", "leg_left", "leg_right", "pad_x")

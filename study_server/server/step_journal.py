@@ -19,8 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from study_server.server.rrd_format import StepRecord, step_json
-from study_server.server.storage import dumps, inside
-from study_server.writes import WriteFailed, failed, fsync_dir
+from study_server.server.storage import inside
+from study_server.writes import WriteFailed, dumps, failed, fsync_dir
 
 
 def set_aside_partials(pdir: Path, rrd_dir: Path, transitions_dir: Path) -> list[str]:

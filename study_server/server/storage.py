@@ -31,13 +31,11 @@ import hashlib
 import hmac
 import json
 import logging
-import os
 import re
 import secrets
 import shutil
 import threading
 import time
-from collections import Counter
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -48,13 +46,17 @@ import numpy as np
 from study_server.platform.marks import marked_status
 from study_server.provenance import code_version
 from study_server.server import recruitment_ids
+from study_server.server.assignment import (  # imported from here too
+    NOT_IN_PROGRESS,
+    choose_comparison_reversed,
+    choose_order,
+)
+from study_server.server.event_file import EventLog, read_jsonl  # imported from here too
 from study_server.server.protocol import Protocol
 from study_server.serving.shard import next_number
 from study_server.writes import (  # atomic_write_json, dumps: imported from here too
-    append_synced,
     atomic_write_bytes,
     atomic_write_json,
-    dumps,
     fsync_dir,
 )
 
@@ -70,12 +72,7 @@ SESSION_LOCK = ".session.lock"
 # and withdrawn.json (when, why, what was deleted) stay: neither says anything about the person.
 PARTICIPANT_DATA = (EVENTS, "session.rrd", "survey.json", "rrd", "transitions", "checkpoints")
 SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
-# Statuses that will never complete, or have: not counted as in progress by assignment. "idle":
-# unfinished and away past the protocol's limits (idle.py; assignment only, never recorded).
 # "returned", "timed_out": the recruiting platform ended them (platform/marks.py).
-NOT_IN_PROGRESS = (
-    "done", "withdrawn", "abandoned", "screened_out", "idle", "returned", "timed_out"
-)  # fmt: skip
 
 
 # ---------------------------------------------------------------- atomic writes
@@ -96,90 +93,6 @@ def inside(pdir: str | Path, rel: str | Path) -> Path:
 
 
 # ---------------------------------------------------------------- the event log
-
-
-def read_jsonl(path: str | Path) -> tuple[list[dict], list[str]]:
-    """(records, warnings) of a JSON-lines file. A torn last line is skipped with a warning.
-
-    A malformed line that is not the last one is also skipped and reported (it cannot come from
-    our writer, which fsyncs whole lines; it means someone edited the file).
-    """
-    path = Path(path)
-    if not path.exists():
-        return [], []
-    raw = path.read_bytes()
-    lines = raw.split(b"\n")
-    out: list[dict] = []
-    warnings: list[str] = []
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        last = i == len(lines) - 1  # no trailing newline: the write was cut short
-        try:
-            obj = json.loads(line)
-            if not isinstance(obj, dict):
-                raise ValueError("not an object")
-        except ValueError as e:
-            what = "torn last line" if last else f"malformed line {i + 1}"
-            warnings.append(f"{path}: {what} ignored ({len(line)} bytes): {e}")
-            continue
-        if last:
-            # A complete JSON object but no newline: the newline was lost, the record was not.
-            warnings.append(f"{path}: last line has no newline (kept)")
-        out.append(obj)
-    for w in warnings:
-        log.warning(w)
-    return out, warnings
-
-
-class EventLog:
-    """Append-only JSON-lines log; each ``append`` is one line written and fsynced.
-
-    Thread-safe. ``seq`` continues from the last record on disk, so a resumed session keeps one
-    gap-free numbering. If the file ends in a torn line (the process died mid-write), a newline
-    is added first so the next record starts on its own line.
-    """
-
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        self._lock = threading.Lock()
-        records, self.warnings = read_jsonl(self.path)
-        self._seq = max((int(r.get("seq", -1)) for r in records), default=-1) + 1
-        new = not self.path.exists()
-        # Held open for the session; unbuffered, so a refused write is never retried later.
-        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
-        try:
-            if os.fstat(self._fd).st_size > 0:
-                with open(self.path, "rb") as f:
-                    f.seek(-1, os.SEEK_END)
-                    if f.read(1) != b"\n":
-                        append_synced(self._fd, b"\n", self.path)
-            if new:
-                fsync_dir(self.path.parent)
-        except BaseException:
-            self.close()
-            raise
-
-    def append(self, type: str, **fields: Any) -> dict:
-        """Write ``{"t", "seq", "type", **fields}`` as one fsynced line and return it.
-
-        ``WriteFailed`` when the disk refuses it: the log then ends where it did before."""
-        with self._lock:
-            if self._fd is None:
-                raise ValueError(f"{self.path}: the log is closed")  # as a closed file says
-            rec = {"t": time.time(), "seq": self._seq, "type": type, **fields}
-            append_synced(self._fd, (dumps(rec) + "\n").encode("utf-8"), self.path)
-            self._seq += 1
-            return rec
-
-    def close(self) -> None:
-        with self._lock:
-            if self._fd is not None:
-                os.close(self._fd)
-                self._fd = None
-
-
-# ---------------------------------------------------------------- one participant's lock
 
 
 class ParticipantBusy(RuntimeError):
@@ -434,51 +347,6 @@ def check_event_log(pdir: str | Path) -> None:
     problem = event_log_problem(pdir)
     if problem is not None:
         raise EventLogMissing(str(problem))
-
-
-def choose_order(
-    protocol: Protocol, number: int, others: list[tuple[tuple[str, ...], str]]
-) -> tuple[str, ...]:
-    """The condition order for participant ``number`` given ``others`` as (order, status).
-
-    Balanced on those finished (status "done") and those still in progress together: the order
-    fewer of them have wins (withdrawn, abandoned, timed-out, screened-out and idle ones are given
-    back: they will never complete); a tie goes to the order with fewer completions, and a remaining
-    tie alternates with (protocol seed + number). Counting completions only overshot under a
-    launch: after one completion every new arrival got the other order (issue 27).
-    """
-    orders = protocol.orders()
-    done = Counter(o for o, s in others if s == "done")
-    running = Counter(o for o, s in others if s not in NOT_IN_PROGRESS)
-    key = {o: (done[o] + running[o], done[o]) for o in orders}
-    best = min(key.values())
-    tied = [o for o in orders if key[o] == best]
-    return tied[(protocol.seed + number) % len(tied)]
-
-
-def choose_comparison_reversed(
-    protocol: Protocol,
-    number: int,
-    order: tuple[str, ...],
-    others: list[tuple[tuple[str, ...], bool, str]],
-) -> bool:
-    """Whether participant ``number`` (given ``order``) reads the comparison items reversed;
-    ``others`` are (order, reversed, status) of the protocol's other participants.
-
-    Balanced within each order (so direction and order are crossed), as ``choose_order`` is:
-    fewer finished and in progress together, then fewer finished; a remaining tie alternates with
-    (protocol seed + number // 2), so two consecutive participants (who get different orders)
-    also get different directions. Always False when the protocol does not counterbalance.
-    """
-    if not protocol.counterbalance_comparison:
-        return False
-    same = [(r, s) for o, r, s in others if o == order]
-    done = Counter(r for r, s in same if s == "done")
-    running = Counter(r for r, s in same if s not in NOT_IN_PROGRESS)
-    key = {r: (done[r] + running[r], done[r]) for r in (False, True)}
-    best = min(key.values())
-    tied = [r for r in (False, True) if key[r] == best]
-    return tied[(protocol.seed + number // 2) % len(tied)]
 
 
 class ParticipantStore:
