@@ -9,6 +9,7 @@ never from one another; nothing here is a test. The fixtures are in conftest.py.
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import contextlib
 import os
@@ -420,3 +421,14 @@ def running_nginx(
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+async def until(pred, timeout: float = 20.0, what: str = "condition"):
+    """``wait_for`` for asyncio tests: polls ``pred`` every 20 ms without blocking the loop."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        await asyncio.sleep(0.02)
+    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")

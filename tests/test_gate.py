@@ -16,7 +16,7 @@ import time
 
 import pytest
 import websockets
-from helpers import running_app, shipped_smoke
+from helpers import running_app, shipped_smoke, until
 from websockets.exceptions import InvalidStatus
 from websockets.frames import CloseCode
 
@@ -30,16 +30,6 @@ from study_server.web.gate import GateLimits, OriginPolicy, check_serve_address,
 @pytest.fixture(scope="module")
 def protocol():
     return shipped_smoke()
-
-
-async def until(pred, timeout: float = 20.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        await asyncio.sleep(0.02)
-    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 async def to_first_episode(c: PageClient) -> None:

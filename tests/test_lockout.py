@@ -13,7 +13,7 @@ import time
 
 import msgspec
 import pytest
-from helpers import shipped_smoke
+from helpers import shipped_smoke, until
 from websockets.asyncio.client import connect as ws_connect
 from websockets.exceptions import InvalidStatus
 
@@ -37,16 +37,6 @@ def gate_app(protocol, data, **limits):
         yield app
     finally:
         app.stop()
-
-
-async def until(pred, timeout: float = 20.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        await asyncio.sleep(0.02)
-    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 async def hold_idle(url: str, n: int, stop: asyncio.Event, forwarded_for: str | None = None):

@@ -11,12 +11,11 @@ import json
 import logging
 import re
 import threading
-import time
 from typing import Any
 
 import pytest
 import websockets
-from helpers import shipped_smoke
+from helpers import shipped_smoke, until
 from websockets.exceptions import InvalidStatus
 from websockets.frames import CloseCode
 
@@ -47,16 +46,6 @@ class MonitorPage(PageClient):
 
     async def send_key(self, key: str, watch: str = "") -> None:
         await self.send_value(json.dumps({"k": key, "w": watch}))
-
-
-async def until(pred, timeout: float = 20.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        await asyncio.sleep(0.02)
-    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 def _monitor_threads() -> int:
