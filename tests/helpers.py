@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import http.client
 import os
 import pwd
 import shutil
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from prometheus_client.parser import text_string_to_metric_families
 
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import save_qnet
@@ -432,3 +434,31 @@ async def until(pred, timeout: float = 20.0, what: str = "condition"):
             return value
         await asyncio.sleep(0.02)
     raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+# ---------------------------------------------------------------- a Prometheus endpoint
+
+
+def scrape(port: int, path: str = "/metrics") -> tuple[int, str]:
+    """(status, text) of a Prometheus endpoint on loopback (serve --metrics-port)."""
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    try:
+        conn.request("GET", path)
+        resp = conn.getresponse()
+        return resp.status, resp.read().decode()
+    finally:
+        conn.close()
+
+
+def samples(text: str) -> dict[tuple[str, tuple], float]:
+    """(sample name, sorted labels) -> value of one scrape."""
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(text)
+        for s in family.samples
+    }
+
+
+def value(s: dict, name: str, **labels: str) -> float:
+    """One sample of ``samples``'s result (0 when absent, as a counter not yet counted)."""
+    return s.get((name, tuple(sorted(labels.items()))), 0.0)

@@ -17,7 +17,7 @@ import time
 import urllib.parse
 
 import pytest
-from helpers import SMOKE, click, free_port, shipped_smoke, wait_for
+from helpers import SMOKE, click, free_port, samples, scrape, shipped_smoke, value, wait_for
 
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
@@ -30,10 +30,11 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
     data = tmp_path / "data"
     store = ParticipantStore(data)
     people = [store.create(protocol) for _ in range(2)]
-    port = free_port()
+    port, mport = free_port(), free_port()
     log = tmp_path / "serve.log"
     cmd = [sys.executable, "-m", "study_server.cli", "serve", "--protocol", str(SMOKE),
-           "--data", str(data), "--port", str(port), "--workers", "2"]  # fmt: skip
+           "--data", str(data), "--port", str(port), "--workers", "2",
+           "--metrics-port", str(mport)]  # fmt: skip
     with open(log, "w") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
     try:
@@ -78,6 +79,17 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
         assert sum(e["type"] == "browser_connected" for e in events) == 1, events
         assert not any(e["type"] == "browser_detached" for e in events), events
         pages[1].get_by_role("button", name="Start practice").wait_for(timeout=10_000)
+        # The entry's Prometheus endpoint counts the restart; each worker answers on its own
+        # port after it (serving/metrics_endpoint.py), the restarted one again.
+        killed = worker_port[0] - port - 1
+        entry = samples(scrape(mport)[1])
+        assert value(entry, "study_server_worker_restarts_total", worker=str(killed)) == 1
+        assert value(entry, "study_server_worker_restarts_total", worker=str(1 - killed)) == 0
+        assert value(entry, "study_server_worker_up", worker="0") == 1
+        assert value(entry, "study_server_process_info", role="entry", host="", protocol="smoke")
+        for i in (0, 1):
+            worker = samples(scrape(mport + 1 + i)[1])
+            assert value(worker, "study_server_participants", phase="instructions") == 1
         print(f"killed worker's page back at its place {took:.1f} s after SIGKILL")
     finally:
         proc.send_signal(signal.SIGTERM)

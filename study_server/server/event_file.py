@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from study_server.server import metrics
 from study_server.writes import append_synced, dumps, fsync_dir
 
 log = logging.getLogger(__name__)
@@ -89,7 +90,8 @@ class EventLog:
             rec = {"t": time.time(), "seq": self._seq, "type": type, **fields}
             append_synced(self._fd, (dumps(rec) + "\n").encode("utf-8"), self.path)
             self._seq += 1
-            return rec
+        metrics.event_written(type, fields)  # what is on disk, counted (server/metrics.py)
+        return rec
 
     def close(self) -> None:
         with self._lock:

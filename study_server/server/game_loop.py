@@ -60,6 +60,7 @@ from study_server.lander.empowerment import EmpowermentBonus
 from study_server.lander.env import NOOP, AveLunarLander
 from study_server.lander.keys import ALL_KEYS, action_to_mask
 from study_server.lander.pilots import KeyboardPilot, Pilot
+from study_server.server import metrics
 from study_server.server.recorder import Recorder, StepRecord
 
 if TYPE_CHECKING:
@@ -298,10 +299,13 @@ def run_episode(setup: EpisodeSetup, clock: Clock, stop: threading.Event) -> Epi
             break
         now = clock.now()
         lag = now - deadline
+        was_late = MAX_LAG_S >= lag > period
         if lag > MAX_LAG_S:
             t0, reanchors = now - k * period, reanchors + 1
-        elif lag > period:
+        elif was_late:
             late += 1
+        if clock.realtime:  # the Prometheus endpoint's loop rate (server/metrics.py)
+            metrics.step(now - step_times[-1] if step_times else None, was_late)
         step_times.append(now)
 
         ks = setup.keys.read(episode.obs)  # exactly once per step

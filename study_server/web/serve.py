@@ -22,6 +22,7 @@ from study_server.server.registry import RELEASE_AFTER_S
 from study_server.server.serve_address import record as record_serve_address
 from study_server.server.storage import ParticipantStore
 from study_server.serving.host import HostOptions
+from study_server.serving.metrics_endpoint import MetricsOptions
 from study_server.web.app import StudyApp
 from study_server.web.gate import GateLimits, check_serve_address, exposure
 from study_server.web.stop_signal import StopSignal
@@ -85,6 +86,7 @@ class ServeConfig:
     open_link_max: int = 1000
     """... and at most this many in all for the study (then it says the study is full)."""
     shard: Annotated[HostOptions, tyro.conf.OmitArgPrefixes] = HostOptions()
+    metrics: Annotated[MetricsOptions, tyro.conf.OmitArgPrefixes] = MetricsOptions()
 
     def run(self) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -111,6 +113,10 @@ class ServeConfig:
                 raise SystemExit("error: --monitor-port does not work with --workers yet")
             serve_workers(self)
             return
+        from study_server.serving import metrics_endpoint
+
+        # Before the app: a busy metrics port stops the start in one line, as a busy --port.
+        endpoint = metrics_endpoint.start(self.metrics, "serve", self.data, protocol.name)
         store = ParticipantStore(self.data)
         for problem in store.problems():  # they are left out; everyone else is served
             print(f"warning: {problem}", flush=True)
@@ -145,6 +151,9 @@ class ServeConfig:
             + "Ctrl-C stops.",
             flush=True,
         )
+        if endpoint is not None:
+            endpoint.add(metrics_endpoint.app_figures(app))
+            print(endpoint.announce(), flush=True)
         monitor = None
         try:
             if self.monitor_port is not None:
@@ -161,3 +170,5 @@ class ServeConfig:
             finally:
                 if monitor is not None:
                     monitor.stop()
+                if endpoint is not None:
+                    endpoint.stop()

@@ -43,8 +43,10 @@ import urllib.parse
 from pathlib import Path
 from typing import Any
 
+from study_server.server.protocol import load_protocol
 from study_server.server.serve_address import record as record_serve_address
 from study_server.server.storage import ParticipantStore
+from study_server.serving import metrics_endpoint
 from study_server.serving.entry import (
     HostAnswers,
     busy_ports,
@@ -91,6 +93,8 @@ def child_args(cfg: Any, port: int) -> list[str]:
     for name in ENTRY_ONLY:  # the entry's own (serving/host.py): a worker is one process
         values.pop(name)
     values["port"] = port
+    if values.get("metrics_port") is not None:  # each its own, at its --port's offset
+        values["metrics_port"] += port - cfg.port
     # --base-url stays the public address: behind the front each worker is a path on it
     # (serving/routes.py), so its pages' origin is the front's.
     for name, value in values.items():
@@ -272,6 +276,8 @@ def serve_workers(cfg: Any) -> None:
     )
     serving = False
     mark_shard(cfg)  # a host of several: its data folder is its shard (serving/shard.py)
+    study = load_protocol(cfg.protocol, allow_outside=cfg.allow_outside_paths).name
+    endpoint = metrics_endpoint.start(cfg.metrics, "entry", cfg.data, study)
     try:
         # Started together (each imports torch and viser for seconds). Behind the front each
         # port is named in nginx's configuration (`deploy-nginx`): a busy one is an error;
@@ -292,9 +298,12 @@ def serve_workers(cfg: Any) -> None:
                         f"error: serve worker {w.index} did not start (see its output)"
                     )
         store = ParticipantStore(cfg.data)
-        httpd.RequestHandlerClass = _handler(
-            Router(store, workers), cfg.host, cfg.base_url, host_answers(cfg, store)
-        )
+        answers = host_answers(cfg, store)
+        router = Router(store, workers)
+        httpd.RequestHandlerClass = _handler(router, cfg.host, cfg.base_url, answers)
+        if endpoint is not None:
+            load = answers.load if answers is not None else None
+            endpoint.add(metrics_endpoint.entry_figures(workers, load))
         threading.Thread(target=httpd.serve_forever, name="entry", daemon=True).start()
         serving = True
         # After the workers' own records: participant new's links name the entry, not a worker.
@@ -304,6 +313,7 @@ def serve_workers(cfg: Any) -> None:
         print(
             f"study-server: {cfg.workers} workers on ports {listed} (pids {pids}).\n"
             + entry_links(cfg)
+            + (endpoint.announce() + " (the workers' after it)\n" if endpoint else "")
             + "Each participant is sent on to one worker. Ctrl-C stops.",
             flush=True,
         )
@@ -317,3 +327,5 @@ def serve_workers(cfg: Any) -> None:
             httpd.shutdown()
         httpd.server_close()
         stop_all(workers)
+        if endpoint is not None:
+            endpoint.stop()
