@@ -14,7 +14,8 @@ never leaves a damaged file in place of a good one.
 - ``append_synced``: one record appended to an open log and fsynced; on failure the log is cut
   back to where it was, so it never ends in half a record written by this process.
 - ``free_bytes`` / ``free_space_problem``: what ``serve`` and ``participant new`` check against
-  the protocol's ``min_free_mb`` before anyone takes part.
+  the protocol's ``min_free_mb`` before anyone takes part; ``write_problem``: that, and a real
+  write, which is what a session stopped by a refused write waits for before it goes on.
 """
 
 from __future__ import annotations
@@ -152,6 +153,27 @@ def free_space_problem(folder: str | os.PathLike, min_free_mb: float) -> str | N
         f"{min_free_mb:g} (about one whole session's recordings): free some space or use "
         "another data folder"
     )
+
+
+WRITE_CHECK_BYTES = 64 * 1024  # a real write, as a checkpoint's or a recording's first blocks
+
+
+def write_problem(folder: str | os.PathLike, min_free_mb: float) -> str | None:
+    """One line when ``folder`` would refuse the next recordings: less than ``min_free_mb`` MB
+    free (``free_space_problem``), or a write of ``WRITE_CHECK_BYTES`` refused (read-only, gone,
+    a quota); None when both pass. The check file is removed again."""
+    low = free_space_problem(folder, min_free_mb)
+    if low is not None:
+        return low
+    probe = Path(folder) / ".write-check"
+    try:
+        atomic_write_bytes(probe, b"\0" * WRITE_CHECK_BYTES)
+    except WriteFailed as e:
+        return str(e)
+    finally:
+        with contextlib.suppress(OSError):
+            probe.unlink()
+    return None
 
 
 def _json_default(o: Any) -> Any:

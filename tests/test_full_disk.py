@@ -8,6 +8,7 @@ that a hang fails the test instead of freezing it.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import os
@@ -18,8 +19,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import cli, free_port
+from helpers import cli, free_port, running_app, until
 
+from study_server.bench.page_client import PageClient
 from study_server.paths import PROJECT, SMOKE_PROTOCOL
 from study_server.server import recorder, rerun_internals
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
@@ -219,6 +221,61 @@ def test_the_page_says_the_study_cannot_record_and_nothing_more_starts(tmp_path)
             closer.join(120)
         assert not closer.is_alive(), "closing the session hung"
         assert_good_files_intact(data / "P001")
+
+
+@pytest.mark.slow
+def test_the_page_goes_on_by_itself_once_the_disk_takes_writes_again(tmp_path):
+    """A real page (viser's protocol over a websocket) plays through a running app whose data
+    folder fills up mid-episode: it shows that the study cannot record; once the disk is grown it
+    goes back to the participant's break, without a reload or a restart, replays the episode cut
+    off and plays on to the survey. The unfixed server kept the stopped session (a restart was
+    needed)."""
+    protocol = load_protocol(SMOKE_PROTOCOL)
+    with tmpfs(tmp_path / "disk", "8m") as data, running_app(protocol, data) as app:
+        store = app.store
+        record, token = store.create(protocol)
+
+        async def main() -> None:
+            c = await PageClient(app.url(), token).connect()
+            await until(lambda: c.attached.is_set(), 30, "the page to attach")
+            await c.click("I agree")
+            await c.click("Start practice")
+            stop = asyncio.Event()
+            player = asyncio.create_task(c.play(stop, keys_every_s=0.05))
+            try:
+                # The disk fills during the first copilot episode: it cannot be recorded.
+                await until(lambda: (c.segment or "").startswith("b1e01"), 60, "a copilot block")
+                fill(data, 4096)
+                stopped = await until(
+                    lambda: (s := app.registry.get(token)).view().failed and s, 120, "a full disk"
+                )
+                assert stopped.view().message == RECORDING_FAILED_TEXT
+                await asyncio.sleep(2.0)  # still full: the session stays stopped
+                assert app.registry.get(token) is stopped
+                subprocess.run(["mount", "-o", "remount,size=300m", str(data)], check=True)
+                # The page follows the session built again, which plays on to the survey.
+                await until(lambda: app.registry.get(token) is not stopped, 30, "recovery")
+                await until(
+                    lambda: app.registry.get(token).view().phase == "survey", 120, "the survey"
+                )
+                page = lambda: getattr(app.client_for(record.id), "pages", None)  # noqa: E731
+                await until(lambda: page() and page().page == "survey", 30, "the survey page")
+            finally:
+                stop.set()
+                await player
+                await c.close()
+
+        asyncio.run(main())
+        events = assert_good_files_intact(data / record.id)
+    failed = [e for e in events if e["type"] == "recording_failed"]
+    assert len(failed) == 1, failed
+    released = [e for e in events if e["type"] == "released"]
+    assert [e["reason"] for e in released] == ["recovered"], released
+    ends = [e["episode_key"] for e in events if e["type"] == "episode_end"]
+    assert len(ends) == 6 and len(set(ends)) == 6, ends
+    cut = [(e["episode_key"], e["reason"]) for e in events if e["type"] == "episode_aborted"]
+    assert cut == [("b1e01a1", "recording_failed")], cut  # and replayed as attempt 2
+    assert "b1e01a2" in ends
 
 
 @pytest.mark.slow

@@ -10,7 +10,7 @@ the server's are not, and the analysis counts only the former against a particip
 from __future__ import annotations
 
 PAGE_REASONS = ("detached", "reloaded", "taken_over", "hidden", "blurred")
-SERVER_REASONS = ("closed", "server_restart")
+SERVER_REASONS = ("closed", "server_restart", "recording_failed")
 REASONS = (*PAGE_REASONS, *SERVER_REASONS)
 
 # How telling a page's reason is: a later, higher one replaces an earlier one (a page being

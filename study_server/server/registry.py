@@ -10,7 +10,10 @@ recorder threads: about 110 MB and two threads) is released ``ENDED_GRACE_S`` af
 (done, withdrawn, abandoned, timed out) or once no page has followed it for ``release_after_s``,
 and never while ``busy`` (an episode in play, a fine-tune, any job of its worker), so nothing
 is lost; the next ``get`` rebuilds it from disk as after a restart. One thread
-(``session-release``) looks once a second.
+(``session-release``) looks once a second. A session a refused write stopped (a full disk) is
+released as ``recovered`` as soon as its folder takes writes again (``Session.write_problem``),
+and its page follows the session built again from its log: the participant goes on where the
+recording stopped, with no restart and nothing recorded lost.
 
 A participant let go unfinished (released mid-break, or left so by a server that stopped) whose
 page never comes back would otherwise stay unfinished in the log for ever: nothing live checks
@@ -75,7 +78,7 @@ class SessionRegistry:
         clock_factory: Callable[[], Clock] = RealClock,
         lock_sha256: str | None = None,
         release_after_s: float | None = RELEASE_AFTER_S,
-        on_release: Callable[[str, Session], None] | None = None,
+        on_release: Callable[[str, Session, str], None] | None = None,
         bonus_pool: BonusPool | None = None,
     ):
         self.store = store
@@ -86,8 +89,9 @@ class SessionRegistry:
         self.lock_sha256 = lock_sha256
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
-        # None: only ended sessions are released. ``on_release(participant_id, session)`` is
-        # called just before a session is released (the web app lets go of a page showing it).
+        # None: only ended sessions are released. ``on_release(participant_id, session, why)``
+        # is called just before a session is released (the web app lets go of a page showing
+        # it, or, ``why == "recovered"``, attaches it to the session built again).
         self.release_after_s = release_after_s
         self.on_release = on_release
         # Every session's deferred bonuses go to this child process (serve's; None: each
@@ -343,9 +347,11 @@ class SessionRegistry:
         for pid, session, why in due:
             try:
                 if self.on_release is not None:
-                    self.on_release(pid, session)
+                    self.on_release(pid, session, why)
                 session.release(why)
                 log.info("%s: session released (%s)", pid, why)
+                if why == "recovered":
+                    log.warning("%s: the disk takes writes again: the session goes on", pid)
                 if why == "unattended" and pid not in self._woken:
                     with self._lock:
                         self._dormant.setdefault(pid, now + DORMANT_CHECK_S)
@@ -362,6 +368,8 @@ class SessionRegistry:
         if session.view().phase in (Phase.DONE, *ENDED):
             ended = self._ended_at.setdefault(pid, now)
             return "ended" if now - ended >= ENDED_GRACE_S else None
+        if session.recording_stopped and session.write_problem() is None:
+            return "recovered"  # its page follows the session built again (``on_release``)
         since_get_s = now - self._touched.get(pid, now)
         after = self.release_after_s
         if after is not None and min(session.unattended_s(), since_get_s) >= after:

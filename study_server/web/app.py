@@ -111,11 +111,11 @@ class StudyApp:
             why = "reloaded" if client.reloaded else "taken_over"
             old.post(lambda: old.detach(show_elsewhere=True, abort=why))
 
-    def _released(self, participant_id: str, session: Session) -> None:
+    def _released(self, participant_id: str, session: Session, why: str) -> None:
         with self._lock:
             owner = self._owner.pop(participant_id, None)
         if owner is not None:
-            owner.post(lambda: owner.let_go(session))
+            owner.post(lambda: owner.let_go(session, follow=why == "recovered"))
 
     def client_for(self, participant_id: str) -> ClientApp | None:
         with self._lock:

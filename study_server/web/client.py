@@ -454,14 +454,19 @@ class ClientApp:
             self.bridge.remember_token(code)
         return self._attach(code)
 
-    def let_go(self, session: Session) -> None:
+    def let_go(self, session: Session, follow: bool = False) -> None:
         """The registry released ``session`` (it ended): stop following it, leave the page as it
-        is (a reload rebuilds the session from disk)."""
+        is (a reload rebuilds the session from disk). ``follow``: it was stopped by a refused
+        write and the disk takes writes again: show the session built again from the log (the
+        registry lets it be built once this one is closed), as a reload would."""
         if self.session is session:
             if self._unsubscribe is not None:
                 self._unsubscribe()
                 self._unsubscribe = None
             self.session = None
+            if follow:
+                self._phase, self._confirming, self._shown = None, 0, (0, float("inf"))
+                self._attach(self.token, record=session.record)
 
     def start_device_check(self) -> None:
         self.device.start()

@@ -309,9 +309,12 @@ class Session(SessionJobs):
 
     @property
     def busy(self) -> bool:
-        """An episode in play, a fine-tune, or any worker job queued or running."""
+        """An episode in play, a fine-tune, or any worker job queued or running. A session
+        stopped by a refused write mid-episode stays in PLAYING with nothing running."""
         with self._lock:
-            return self._worker.pending > 0 or self._phase == Phase.PLAYING
+            if self._worker.pending > 0:
+                return True
+            return self._phase == Phase.PLAYING and not self.recording_stopped
 
     def unattended_s(self) -> float:
         """Seconds since the last listener (a page, a bot) unsubscribed; 0 while one listens."""
@@ -327,10 +330,13 @@ class Session(SessionJobs):
                 extra = {}
                 if self._phase == Phase.BREAK:
                     extra["break_s"] = round(self.clock.now() - self._break_since, 3)
-                self.recorder.event(
-                    Kind.RELEASED, reason=reason, phase=self._phase.value, **extra,
-                    last_seen=self._seen_for_log(),
-                )  # fmt: skip
+                try:
+                    self.recorder.event(
+                        Kind.RELEASED, reason=reason, phase=self._phase.value, **extra,
+                        last_seen=self._seen_for_log(),
+                    )  # fmt: skip
+                except WriteFailed as e:  # a full disk: let go all the same (the lock too)
+                    log.warning("%s: released unrecorded: %s", self.participant_id, e)
         self.close()
         # A page may hold this object a while longer (and its threads' cycles wait for the
         # garbage collector): the big parts go now, the copilots' replay buffers first.

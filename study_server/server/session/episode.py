@@ -227,11 +227,12 @@ class EpisodeRunner:
         )  # fmt: skip
         self.recorder.abort_episode(a.info["episode_key"])
 
-    def record_unfinished(self, start: dict) -> None:
-        """An attempt the previous server started and never finished: recorded as aborted."""
+    def record_unfinished(self, start: dict, reason: str) -> None:
+        """An attempt the previous session started and never finished (``reading.cut_reason``
+        says why): recorded as aborted."""
         fields = {k: start[k] for k in ("block", "condition", "label", "episode", "attempt")}
         self.recorder.event(
-            Kind.EPISODE_ABORTED, reason="server_restart", episode_key=start["episode_key"],
+            Kind.EPISODE_ABORTED, reason=reason, episode_key=start["episode_key"],
             seed=start.get("seed"), copilot_sha256=start.get("copilot_sha256"), **fields,
         )  # fmt: skip
 

@@ -21,10 +21,10 @@ from study_server.server.game_loop import EpisodeResult
 from study_server.server.session import limits  # HEARTBEAT_S read at each use (tests shorten it)
 from study_server.server.session.episode import Aborted, FinetuneFailed, last_line
 from study_server.server.session.phases import ENDED, TRANSITIONS, Event, Phase
-from study_server.server.session.reading import read_log
+from study_server.server.session.reading import cut_reason, read_log
 from study_server.server.session.texts import RECORDING_FAILED_TEXT
 from study_server.server.survey import draft_answers
-from study_server.writes import WriteFailed, free_bytes
+from study_server.writes import WriteFailed, free_bytes, write_problem
 
 log = logging.getLogger("study_server.server.session")
 
@@ -124,6 +124,18 @@ class SessionJobs:
             except (OSError, ValueError) as again:  # the log is refused too: the page still says
                 log.error("%s: recording_failed not recorded: %s", self.participant_id, again)
             self._emit_view()
+
+    @property
+    def recording_stopped(self) -> bool:
+        """The disk refused a write: nothing more is recorded or played (``_recording_failed``)."""
+        return self._fault is not None and self._fault_text == RECORDING_FAILED_TEXT
+
+    def write_problem(self) -> str | None:
+        """Why the participant's folder would refuse the next recordings (``writes``
+        ``write_problem``: under the protocol's ``min_free_mb``, or a real write refused), or
+        None. The registry asks a session stopped by a refused write, and once the answer is
+        None builds it again from its log, which goes on where the recording stopped."""
+        return write_problem(self.pdir, self.protocol.min_free_mb)
 
     # ------------------------------------------------------------ breaks
 
@@ -263,7 +275,7 @@ class SessionJobs:
         if state.started_wall is not None:
             self._started_wall = state.started_wall
         for start in state.unfinished:  # the previous server died mid-episode
-            self._runner.record_unfinished(start)
+            self._runner.record_unfinished(start, cut_reason(events, start))
         self._pos, self._attempt = state.pos, state.attempt
         # A log cut short (or restored from an older backup) may no longer end an attempt whose
         # files are on disk: the replay takes the next free number, never those files' key.

@@ -34,6 +34,18 @@ def last_phase(events: Sequence[dict]) -> Phase | None:
     return phase
 
 
+def cut_reason(events: Sequence[dict], start: dict) -> str:
+    """Why the attempt of ``start`` (an unfinished ``episode_start`` of ``events``) never ended:
+    ``recording_failed`` when its session stopped on a refused write (a full disk: the attempt
+    could not be recorded), else ``server_restart`` (its server died)."""
+    for e in events[next(i for i, e in enumerate(events) if e is start) + 1 :]:
+        if e.get("type") == "session_open":
+            break
+        if e.get("type") == "recording_failed":
+            return "recording_failed"
+    return "server_restart"
+
+
 @dataclass(frozen=True)
 class LogState:
     """Where a participant's log leaves them (see ``read_log``)."""
@@ -48,7 +60,7 @@ class LogState:
     end_times: tuple[float, ...] = ()  # unix time of each episode_end that has one
     last_outcome: str | None = None  # what the break shows (None after a cut-off attempt)
     restart_reason: str | None = None  # why the last attempt did not end (None: it did)
-    unfinished: tuple[dict, ...] = ()  # episode_start events with no end: the server died
+    unfinished: tuple[dict, ...] = ()  # episode_start events with no end (``cut_reason``)
     carried_break_s: float = 0.0  # released mid-break: the break's length so far + time away
 
     @property
@@ -110,7 +122,7 @@ def read_log(events: Sequence[dict], plan: Sequence[Slot], now: float) -> LogSta
         attempt = max(tried, default=0) + 1
     # The last attempt was cut off (here or by the previous server): the break says so.
     episodes = [e for e in events if e.get("type") in EPISODE_EVENTS]
-    restart_reason = "server_restart" if unfinished else None
+    restart_reason = cut_reason(events, unfinished[-1]) if unfinished else None
     if episodes and episodes[-1]["type"] == "episode_aborted":
         restart_reason = str(episodes[-1].get("reason"))
     last_outcome = ends[-1]["outcome"] if ends else None

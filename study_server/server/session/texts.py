@@ -23,10 +23,11 @@ FAULT_TEXT = (
     "**Something went wrong on our side.** What you did so far is saved. Please tell the "
     "experimenter; you can close this page."
 )
-# The disk refused a write (full?): nothing more can be recorded, so nothing more is played.
+# The disk refused a write (full?): nothing more can be recorded, so nothing more is played
+# until it takes writes again (registry.py: the session is then built again from its log).
 RECORDING_FAILED_TEXT = (
     "**The study cannot record right now.** What you did so far is saved. Please tell the "
-    "experimenter; you can close this page."
+    "experimenter; this page goes on by itself as soon as the study can record again."
 )
 FINETUNE_FAILED_TEXT = "The copilot could not learn from your last episode; it flies on as before."
 ABANDONED_TEXT = (
@@ -48,6 +49,7 @@ ABORT_WHY = {
     "blurred": "another window came to the front",
     "closed": "the server stopped",
     "server_restart": "the server restarted",
+    "recording_failed": "the study could not record it",
 }
 
 
