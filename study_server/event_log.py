@@ -46,6 +46,17 @@ class Kind(StrEnum):
     BROWSER_RTT = "browser_rtt"
 
 
+# Phases older servers recorded that this one reads as another. "debrief" was entered once the
+# survey was written (survey.json and the ``survey`` event come first), and a participant who
+# closed the page there never reached "done": they had finished all the same (issue 27).
+PHASES_READ_AS = {"debrief": "done"}
+
+
+def phase_read(name: str) -> str:
+    """The phase a ``phase`` event's ``phase`` field means today (``PHASES_READ_AS``)."""
+    return PHASES_READ_AS.get(name, name)
+
+
 # JSON types, as ``json.loads`` gives them. A number may be written as an int or a float.
 STR, INT, BOOL, LIST, DICT = (str,), (int,), (bool,), (list,), (dict,)
 NUM = (int, float)
@@ -177,7 +188,7 @@ EVENTS: dict[Kind, Mapping[str, tuple[type, ...]]] = {
         "rules": DICT,
         "by": maybe(STR),  # "bot": a scripted participant passed it with no page to measure
     },
-    Kind.COMPLETION_REDIRECT: {},
+    Kind.COMPLETION_REDIRECT: {},  # only in older logs: the page no longer waits for a click
     Kind.HEARTBEAT: {**_SEEN},
     Kind.BROWSER_CONNECTED: {
         "client": INT,

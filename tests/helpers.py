@@ -198,7 +198,7 @@ def play_one(session: Session) -> None:
 def drive_to(session: Session, phase: str, timeout: float = 120.0, page: bool = True) -> None:
     """Through the session's own calls, as a participant would, until it is in ``phase``:
     consent, instructions, every episode (started once it can be), a survey answered 4 to every
-    item, the debrief. ``page``: also report each break as drawn (leave it False when a real
+    item (which is done). ``page``: also report each break as drawn (leave it False when a real
     page is attached and reports it itself)."""
     deadline = time.monotonic() + timeout
     while (v := session.view()).phase != phase:
@@ -214,8 +214,6 @@ def drive_to(session: Session, phase: str, timeout: float = 120.0, page: bool = 
             session.press_start()
         elif v.phase == Phase.SURVEY:
             session.submit_survey({it.id: 4 for it in v.survey})
-        elif v.phase == Phase.DEBRIEF:
-            session.finish_debrief()
         time.sleep(0.005)
 
 

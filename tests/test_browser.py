@@ -123,8 +123,6 @@ def test_full_session_through_the_browser(protocol, page, tmp_path):
         answer_group(page, len(items) - 1, answers[items[-1].id])
         time.sleep(0.3)
         click(page, "Submit answers")
-        wait_for(lambda: session.view().phase == "debrief", 20, "the debrief")
-        click(page, "Finish")
         wait_for(lambda: session.view().phase == "done", 20, "the end")
         page.get_by_text("Thank you").first.wait_for()
 

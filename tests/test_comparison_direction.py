@@ -57,7 +57,7 @@ def test_both_comparison_directions_are_analysed_as_favouring_emp(tmp_path):
             drive_to(session, "survey")
             answers = _answer(session, record, favour)
             assert session.submit_survey(answers)
-            assert session.finish_debrief()
+            assert session.view().phase == "done"
     finally:
         registry.close_all()
 

@@ -123,7 +123,6 @@ def test_a_session_through_nginx_with_tls(new_page, tmp_path):
             answer_group(page, n, 1 + n % 7)
         time.sleep(0.3)
         click(page, "Submit answers")
-        click(page, "Finish")
         page.get_by_text("Thank you").first.wait_for(timeout=30_000)
 
     # The server's record of it, read back after both stopped.

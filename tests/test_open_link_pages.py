@@ -2,8 +2,8 @@
 playwright) against the real in-process server: an arrival from the recruiting platform creates
 P001 and the page's address becomes their own link; the same ID again resumes them; a link
 without the ID says so; the device check passes at 1280 x 720 and screens out (with the
-platform's code) a participant without a keyboard; the completion redirect comes
-after the session's last record. The recruiting ID never reaches events.jsonl or an export.
+platform's code) a participant without a keyboard; the survey submitted is the end, with the
+platform's code on the page at once. The recruiting ID never reaches events.jsonl or an export.
 
 ``STUDY_SCREENSHOTS=1`` also writes the device check's pages to docs/screenshots/
 (``test_screenshots_of_the_device_check``).
@@ -16,7 +16,7 @@ from pathlib import Path
 from urllib.parse import parse_qs, urlparse
 
 import pytest
-from helpers import click, drive_to, running_app, wait_for
+from helpers import answer_group, click, drive_to, running_app, wait_for
 
 from study_server.experimenter.commands import export_csv
 from study_server.server import recruitment_ids
@@ -187,33 +187,57 @@ def test_screenshots_of_the_device_check(new_page, tmp_path, screenshot):
     assert ParticipantStore(data).status("P001") == "screened_out"
 
 
-def test_completion_redirect_comes_after_the_last_record(page, tmp_path):
-    protocol = protocol_with(tmp_path, RECRUITMENT)
+def test_a_participant_who_closes_the_page_after_the_survey_has_finished_with_the_code(
+    new_page, tmp_path
+):
+    """Issue 27: the survey submitted on the page is the end. The page shows the debrief, the ID
+    and the platform's code and link at once, goes nowhere by itself, and a participant who
+    closes it there is done: ``analyze`` counts them complete. Their own link shows the same
+    page again, whose button takes them back to the platform."""
+    from study_server.analysis.report import AnalyzeConfig, analyze
+
+    # A software-rendered page draws too few frames for the default quality rules: off here.
+    lax = "\n[quality]\nmin_fps = 0.0\nmax_rtt_p95_ms = 1e9\nmax_excluded_pct = 100.0\n"
+    protocol = protocol_with(tmp_path, RECRUITMENT + lax)
     data = tmp_path / "participants"
     store = ParticipantStore(data)
-    seen: list[list[str]] = []
-
-    def platform(route) -> None:  # the platform's page, and what was on disk when it was asked
-        seen.append([e["type"] for e in read_events(store.dir("P001"))])
-        route.fulfill(status=200, content_type="text/html", body="<p>Submission complete</p>")
-
-    page.route(f"{DONE_URL}*", platform)
+    page = new_page(1280, 800)
     with running_app(protocol, data) as app:
         page.goto(study_link(app, PROLIFIC_PID=PID))
         page.get_by_role("button", name="I agree").wait_for(timeout=60_000)
         session = wait_for(lambda: app.client_for("P001"), 30, "the page to attach").session
-        drive_to(session, "debrief", 180.0)
-        click(page, "Finish")
-        page.get_by_text("C1A2B3C4").first.wait_for(timeout=30_000)  # shown in case of a block
-        # (playwright's own wait: the route's handler runs only while playwright waits)
-        page.wait_for_url(lambda url: url.startswith(DONE_URL), timeout=30_000)
-        assert parse_qs(urlparse(page.url).query) == {"cc": ["C1A2B3C4"]}
-        page.get_by_text("Submission complete").wait_for()
-    # (`released`: the server let the ended session go from memory, after a grace for this.)
-    assert len(seen) == 1 and seen[0][-1] == "completion_redirect", seen
-    # Every fine-tune was recorded before it (the last one runs while the survey is answered).
+        drive_to(session, "survey", 180.0, page=False)
+        page.get_by_text("Questionnaire").first.wait_for(timeout=30_000)
+        for n in range(len(session.view().survey)):
+            answer_group(page, n, 1 + n % 7)
+        time.sleep(0.3)  # the last answer recorded before the submit
+        click(page, "Submit answers")
+        page.get_by_text("C1A2B3C4").first.wait_for(timeout=30_000)
+        text = modal_text(page)
+        assert "Here is what it was about" in text and "P001" in text  # the debrief, the ID
+        assert "Finish" not in text
+        link = page.get_by_role("link", name="Return to Prolific")
+        assert link.get_attribute("href") == f"{DONE_URL}?cc=C1A2B3C4"
+        assert store.status("P001") == "done"  # before any click
+        token = own_token(page)
+        time.sleep(2.0)
+        assert page.url.startswith(app.url()), page.url  # no redirect away from the debrief
+        page.close()  # the participant closes the page here
+
+        again = new_page(1280, 800)
+        again.route(f"{DONE_URL}*", lambda route: route.fulfill(
+            status=200, content_type="text/html", body="<p>Submission complete</p>"
+        ))  # fmt: skip
+        again.goto(app.url(token))
+        again.get_by_text("C1A2B3C4").first.wait_for(timeout=60_000)
+        click(again, "Return to Prolific")
+        again.wait_for_url(lambda url: url.startswith(DONE_URL), timeout=30_000)
+        assert parse_qs(urlparse(again.url).query) == {"cc": ["C1A2B3C4"]}
     events = read_events(store.dir("P001"))
-    redirect = next(e["seq"] for e in events if e["type"] == "completion_redirect")
-    assert all(e["seq"] < redirect for e in events if e["type"] in ("finetune", "phase"))
+    assert [e["phase"] for e in events if e["type"] == "phase"][-2:] == ["survey", "done"]
     assert store.status("P001") == "done"
     no_recruiting_id_outside_the_mapping(data)
+    out = tmp_path / "report"
+    analyze(AnalyzeConfig(out=out, data=data, simulation=tmp_path / "none.csv"))
+    text = (out / "report.md").read_text(encoding="utf-8")
+    assert "- Included: P001." in text, text

@@ -138,7 +138,7 @@ def test_survey_answers_survive_a_reload_highlighted_with_the_scale_beside(
             answer(page, n, answers[it.id])
         wait_for(lambda: highlighted(page, items) == answers, 20, "every answer highlighted")
         click(page, "Submit answers")
-        wait_for(lambda: session.view().phase == "debrief", 20, "the debrief")
+        wait_for(lambda: session.view().phase == "done", 20, "the end")
         page.get_by_text(record.id).first.wait_for()  # the ID the debrief asks them to quote
     survey = json.loads((store.dir(record.id) / "survey.json").read_text())
     assert survey["answers"] == answers
@@ -147,7 +147,7 @@ def test_survey_answers_survive_a_reload_highlighted_with_the_scale_beside(
 def answer_favouring_emp(page, session, record, want: dict[str, int]) -> None:
     """Answer the survey on the page as a person who favours the empowerment copilot by
     ``want`` would, reading each comparison item as it is shown (the copilot named first is the
-    one a high answer favours), submit, and finish."""
+    one a high answer favours), and submit, which finishes."""
     items = session.view().survey
     page.get_by_text("Questionnaire").first.wait_for(timeout=30_000)
     shown = modal_text(page)
@@ -165,8 +165,6 @@ def answer_favouring_emp(page, session, record, want: dict[str, int]) -> None:
         answer(page, n, answers[it.id])
     wait_for(lambda: highlighted(page, items) == answers, 20, "every answer highlighted")
     click(page, "Submit answers")
-    wait_for(lambda: session.view().phase == "debrief", 20, "the debrief")
-    click(page, "Finish")
     wait_for(lambda: session.view().phase == "done", 20, "the end")
 
 
@@ -476,5 +474,6 @@ def test_screenshots_of_each_step(protocol, new_page, tmp_path, screenshot):
             answer(page, n, 4)
         wait_for(lambda: len(highlighted(page, items)) == len(items), 10, "every answer")
         click(page, "Submit answers")
-        page.get_by_role("button", name="Finish").wait_for(timeout=20_000)
+        page.get_by_text("Your participant ID is").first.wait_for(timeout=20_000)
+        assert session.view().phase == "done"  # the debrief is the end: nothing more to click
         shot("08_debrief")

@@ -409,7 +409,7 @@ def test_each_terminal_page_shows_its_code_and_only_the_completion_is_a_redirect
                        ("timed_out", "TIMEOUT1")]:  # fmt: skip
         text = code_text(spec, page)
         assert f"**{code}**" in text and f"complete?cc={code})" in text, text
-        assert ("taken back there" in text) == (page == "done")
+        assert "[Return to Prolific](" in text and "taken back" not in text  # no auto redirect
     assert code_text(spec, "consent") == "" and code_text(None, "done") == ""
     custom = load(
         tmp_path, '[recruitment]\nplatform = "custom"\nid_param = "uid"\ncompletion_code = "D1"\n'

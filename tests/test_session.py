@@ -41,7 +41,7 @@ def test_transition_table_is_one_path_from_consent_to_done():
         seen.append(phase)
     assert TRANSITIONS[(Phase.PLAYING, Event.EPISODE_END)] == Phase.BREAK
     phase = TRANSITIONS[(Phase.PLAYING, Event.LAST_EPISODE_END)]
-    for event in (Event.SUBMIT_SURVEY, Event.FINISH_DEBRIEF):
+    for event in (Event.SUBMIT_SURVEY,):
         phase = TRANSITIONS[(phase, event)]
     assert phase == Phase.DONE
     # Only a withdrawal leaves DONE; it ends any phase but PLAYING and the four ends; an abandon
@@ -75,7 +75,6 @@ def test_out_of_order_events_are_refused(tmp_path):
         assert not s.press_start()
         assert not s.finish_instructions()
         assert not s.submit_survey({})
-        assert not s.finish_debrief()
         assert s.view().phase == Phase.CONSENT
         assert s.accept_consent()
         assert not s.accept_consent()  # a double click is harmless
@@ -85,7 +84,7 @@ def test_out_of_order_events_are_refused(tmp_path):
         v = wait_view(s, lambda v: v.can_start)
         assert (v.phase, v.block_index, v.block_title, v.episode) == (Phase.BREAK, 0, "Practice", 1)
         assert v.copilot_label is None and v.last_outcome is None
-        assert not s.accept_consent() and not s.finish_debrief()
+        assert not s.accept_consent() and not s.submit_survey({})
         phases = [e["phase"] for e in read_events(s.pdir) if e["type"] == "phase"]
         assert phases == ["consent", "instructions", "break"]
     finally:
@@ -193,9 +192,9 @@ def test_survey_must_be_complete_and_in_range(tmp_path):
             s.submit_survey({**answers, "prefer": 8})
         assert s.view().phase == Phase.SURVEY
         assert s.submit_survey(answers)
-        assert s.view().phase == Phase.DEBRIEF
+        # The survey on disk is the end: nothing more to click (issue 27).
+        assert s.view().phase == Phase.DONE
         assert (s.pdir / "survey.json").exists()
-        assert s.finish_debrief() and s.view().phase == Phase.DONE
     finally:
         s.close()
 

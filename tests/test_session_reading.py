@@ -10,12 +10,14 @@ from pathlib import Path
 
 from study_server.server.aborts import REASONS
 from study_server.server.idle import idle_past_limits
+from study_server.server.live_status import LogTally
 from study_server.server.plan import Slot
 from study_server.server.protocol import load_protocol
 from study_server.server.session import TRANSITIONS, Event, Phase
 from study_server.server.session.limits import limit_passed
 from study_server.server.session.reading import read_log
 from study_server.server.session.texts import ABORT_WHY
+from study_server.server.storage import status_from_events
 
 # Practice (2 solo episodes), then one block of 2 with copilot "A".
 PLAN = (
@@ -132,6 +134,27 @@ def test_status_and_limits_of_a_participant_who_is_not_live():
         s = read_log(ended, PLAN, T0)
         assert s.status == final
         assert not s.over_limits(ses, brk, T0 + 10 * ses)  # finished or ended: never idle
+
+
+def test_a_survey_on_disk_is_finished_and_an_older_logs_debrief_reads_as_done():
+    """Submitting the survey ends the session (issue 27): the machine goes SURVEY -> DONE, and a
+    log an older server left in "debrief" (entered once the survey was written, then the page
+    closed before its Finish button) reads as done, for resume, the store and the monitor."""
+    assert TRANSITIONS[(Phase.SURVEY, Event.SUBMIT_SURVEY)] == Phase.DONE
+    assert "debrief" not in {p.value for p in Phase}
+    survey = (5, "survey", {"answers": {"A.control": 4}})
+    for old in (True, False):
+        rows = [*into_break(), phase(4, "survey", "break"), survey]
+        rows.append(phase(6, "debrief", "survey") if old else phase(6, "done", "survey"))
+        events = log(*rows)
+        s = read_log(events, PLAN, T0)
+        assert (s.phase, s.status, s.resumed_phase) == (Phase.DONE, "done", Phase.DONE)
+        assert not s.over_limits(3600.0, 600.0, T0 + 1e6)  # never counted as idle or abandoned
+        assert status_from_events(events) == "done"
+        tally = LogTally()
+        for e in events:
+            tally.add(e)
+        assert tally.phase == "done"  # the monitor's "Today" row
 
 
 def test_the_break_limit_is_judged_before_the_session_limit():

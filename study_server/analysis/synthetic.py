@@ -208,8 +208,7 @@ def write_participant(
                 answers[k] = scale[k] + 1 - int(v) if record.comparison_reversed else int(v)
             _write_survey(pdir, protocol, record, answers)
             _event(rec, Kind.SURVEY, answers=answers)
-            phase.go("debrief", "submit_survey")
-            phase.go("done", "finish_debrief")
+            phase.go("done", "submit_survey")
     if withdraw:
         _event(rec, Kind.WITHDRAWN, reason="asked to stop")
     rec.close()

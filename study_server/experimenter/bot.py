@@ -6,7 +6,7 @@ the web app does, and then uses only what the browser uses: ``accept_consent``,
 ``finish_instructions``, ``break_shown`` at each break (as the page reports it on screen),
 ``press_start`` once the view says ``can_start``, keys through the ``set_keys`` path
 (``PilotKeys``: the scripted pilot's action -> key mask), survey answers (seeded random Likert
-values) and ``finish_debrief``. So a bot run exercises the real
+values), which end it. So a bot run exercises the real
 session, game loop, copilot, fine-tuning and recorder, and leaves the same files a person would.
 
 By default the clock is accelerated (no sleeping: a smoke protocol takes seconds); ``--realtime``
@@ -125,8 +125,6 @@ def drive(
                 acted = session.press_start()
             elif v.phase == Phase.SURVEY:
                 acted = session.submit_survey(survey_answers(v.survey, rng))
-            elif v.phase == Phase.DEBRIEF:
-                acted = session.finish_debrief()
             elif v.phase == Phase.DONE:
                 return
             if stop is not None and stop.is_set():

@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from study_server.event_log import Kind
+from study_server.event_log import Kind, phase_read
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session
 from study_server.server.storage import PID_RE
@@ -94,7 +94,7 @@ class LogTally:
         if isinstance(t, int | float) and not isinstance(t, bool):
             self.last_t = float(t)
         if kind == Kind.PHASE:
-            self.phase = str(e.get("phase"))
+            self.phase = phase_read(str(e.get("phase")))
         elif kind == Kind.BROWSER_CONNECTED:
             self.page = True
         elif kind == Kind.BROWSER_DETACHED:

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from study_server.event_log import phase_read
 from study_server.platform.marks import marked_status
 from study_server.provenance import code_version
 from study_server.server import recruitment_ids
@@ -272,7 +273,7 @@ def status_from_events(events: list[dict]) -> str:
     status = "new"
     for e in events:
         if e.get("type") == "phase" and isinstance(e.get("phase"), str):
-            status = e["phase"]
+            status = phase_read(e["phase"])  # an older log's "debrief" is "done"
         elif e.get("type") == "withdrawn":
             return "withdrawn"
     return status

@@ -7,7 +7,7 @@ the ``SessionRegistry`` by the token in the link, ``?p=<token>``) is the authori
 page asks the session's view and resumes wherever the participant was. With the protocol's
 ``[recruitment]`` table the study's open link (``?study=<name>&PROLIFIC_PID=...``, the hello's URL
 parameters) finds or creates the participant instead (``server/open_link.py``; ``web/recruit.py``
-has its pages, the platform's codes and the completion redirect); with ``[device]`` the page is
+has its pages, the platform's codes and the done page's way back); with ``[device]`` the page is
 checked before consent (``web/device_check.py``).
 
 Threads, and what each may do:
@@ -126,9 +126,9 @@ class ClientApp:
         client.camera.on_update(self._on_camera)
         self.pages = Pages(client, self, self.post)
         self.pages.code_text = lambda page: recruit.code_text(self._recruitment(), page)
+        self.pages.return_button = lambda: recruit.return_button(self._recruitment())
         self.pages.show_connecting()
         self.device = DeviceCheck(self)
-        self._completed = False  # the completion redirect was sent
         self.bridge = KeyBridge(client, self._on_key)
 
     # ---- called from other threads: trivial ----
@@ -331,9 +331,6 @@ class ClientApp:
             if entering:
                 self.bridge.ping()  # one round trip per break: cheap, and the page is idle
         self.pages.show(view)
-        if view.phase == Phase.DONE and not self._completed:
-            self._completed = True
-            self.post(self._complete)
         if view.phase == Phase.BREAK and view.break_id != self._confirming:
             # After the page's GUI messages: the page answers once it has drawn them.
             self._confirming = view.break_id
@@ -434,9 +431,12 @@ class ClientApp:
             return "Please answer every question. Still unanswered: " + ", ".join(nums) + "."
         return None
 
-    def finish_debrief(self) -> None:
-        if self.session is not None:
-            self.session.finish_debrief()
+    def return_to_platform(self) -> None:
+        # Nothing to record: the session was done (and said so) as the survey was submitted;
+        # the button may come long after the session was let go from memory.
+        back = recruit.return_button(self._recruitment())
+        if back is not None:
+            recruit.redirect(self.client, back[1])
 
     def submit_code(self, code: str) -> str | None:
         if not code:
@@ -473,20 +473,6 @@ class ClientApp:
 
     def no_keyboard(self) -> None:
         self.device.no_keyboard()
-
-    def _complete(self) -> None:
-        """The session is done: once its worker has written its last record (a fine-tune may
-        still be running), send the page to the platform's completion address."""
-        session, spec = self.session, self._recruitment()
-        url = spec.url("completion") if spec is not None else None
-        if session is None or url is None:
-            return
-        if not session.wait_idle(timeout=60.0):
-            log.warning("client %s: %s still busy: no redirect (the page shows the code)",
-                        self.client.client_id, session.participant_id)  # fmt: skip
-            return
-        self._record("completion_redirect")  # fsynced before the page leaves
-        recruit.redirect(self.client, url)
 
     @property
     def closed(self) -> bool:

@@ -86,7 +86,7 @@ class Controller(Protocol):
     def finish_instructions(self) -> None: ...
     def answer_survey(self, item_id: str, value: int) -> str | None: ...  # error text or None
     def submit_survey(self, answers: dict[str, int]) -> str | None: ...  # error text or None
-    def finish_debrief(self) -> None: ...
+    def return_to_platform(self) -> None: ...  # the done page's button
     def submit_code(self, code: str) -> str | None: ...  # error text or None
     def start_device_check(self) -> None: ...
     def no_keyboard(self) -> None: ...
@@ -143,6 +143,8 @@ class Pages:
         # The recruiting platform's code for a terminal page ("done", "withdrawn", ...), as
         # Markdown ("" = none): set by the app from the protocol's [recruitment] table.
         self.code_text: Callable[[str], str] = lambda page: ""
+        # The done page's button back to the platform, (label, address), or None: none.
+        self.return_button: Callable[[], tuple[str, str] | None] = lambda: None
         self.device = DevicePages(self)  # the device check's pages
 
     # ---- plumbing ----
@@ -419,17 +421,17 @@ class Pages:
             self._error.content = f"**{err}**"
             self.client.flush()
 
-    def _build_debrief(self, view: Any) -> None:
-        self._open("debrief", "Thank you")
+    def _build_done(self, view: Any) -> None:
+        # Reached as the survey is submitted: the debrief, the ID and the platform's code at
+        # once, so a participant who closes the page here has all of it (nothing waits for a
+        # click: the button only takes them back sooner).
+        self._open("done", "Thank you")
         self._md(view.message)
         self._md(id_line(view.participant_id))
-        self._button("Finish", self.controller.finish_debrief)
-
-    def _build_done(self, view: Any) -> None:
-        self._open("done", "Thank you")
-        self._md(view.message or "You have finished the study. You can close this tab now.")
         if code := self.code_text("done"):
             self._md(code)
+        if (back := self.return_button()) is not None:
+            self._button(back[0], self.controller.return_to_platform)
 
     def remove(self) -> None:
         self._clear()

@@ -1,7 +1,7 @@
 """The open link on the page: what a participant reads when the link cannot take them in, the
-recruiting platform's codes on the last page, and the redirect to the platform once the session
-is complete (``server/open_link.py`` finds or creates the participant; ``server/recruitment.py``
-holds the protocol's ``[recruitment]`` table)."""
+recruiting platform's codes on the last pages, and the done page's way back to the platform
+(``server/open_link.py`` finds or creates the participant; ``server/recruitment.py`` holds the
+protocol's ``[recruitment]`` table)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ from study_server.server.recruitment import RecruitmentSpec
 from study_server.web.keys import run_js
 
 PLATFORM_NAMES = {"prolific": "Prolific", "custom": ""}
-REDIRECT_DELAY_MS = 3000  # the completion page is readable (code included) before it goes
 # The page each refused arrival shows (Arrival.kind), as (title, text); {id_param} is filled in.
 ARRIVAL_PAGES = {
     "closed": (
@@ -82,15 +81,21 @@ def code_text(spec: RecruitmentSpec | None, page: str) -> str:
     text = f"Your {KIND_WORDS[kind]} for {name} is **{code}**."
     url = spec.url(kind)
     if url is not None:
-        # Every sentence starts with a capital (issue 27: "[return to ..." began one in lower case).
-        if kind == "completion":
-            text += f" You are taken back there in a moment; if not, [return to {name}]({url})"
-        else:
-            text += f" [Return to {name}]({url})"
-        text += " or enter the code there."
+        # No automatic redirect: the done page's debrief stays readable, and a participant who
+        # closes it has the code (issue 27). Every sentence starts with a capital.
+        text += f" [Return to {name}]({url}) or enter the code there."
     else:
         text += f" Please enter it on {name}."
     return text
+
+
+def return_button(spec: RecruitmentSpec | None) -> tuple[str, str] | None:
+    """(label, address) of the done page's button back to the platform; None without a
+    completion URL."""
+    url = spec.url("completion") if spec is not None else None
+    if url is None:
+        return None
+    return f"Return to {PLATFORM_NAMES.get(spec.platform) or 'the recruiting site'}", url
 
 
 def remember_arrival(client: Any, cookie: str) -> None:
@@ -108,7 +113,6 @@ def remember_own_link(client: Any, token: str) -> None:
     run_js(client, f"window.history.replaceState(null, '', '?p=' + {json.dumps(token)});")
 
 
-def redirect(client: Any, url: str, delay_ms: int = REDIRECT_DELAY_MS) -> None:
-    """Send the page to ``url`` after ``delay_ms`` (the code stays readable meanwhile)."""
-    go = f"window.location.assign({json.dumps(url)});"
-    run_js(client, f"setTimeout(function () {{ {go} }}, {int(delay_ms)});")
+def redirect(client: Any, url: str) -> None:
+    """Send the page to ``url`` (the done page's button: the participant asked for it)."""
+    run_js(client, f"window.location.assign({json.dumps(url)});")

@@ -275,7 +275,9 @@ class Session(SessionJobs):
             return True
 
     def submit_survey(self, answers: dict[str, int]) -> bool:
-        """SURVEY -> DEBRIEF with every item answered; raises SurveyError naming what is wrong."""
+        """SURVEY -> DONE with every item answered (survey.json, then the ``survey`` event, then
+        the phase: a participant whose survey is on disk has finished, whatever the page does
+        next); raises SurveyError naming what is wrong."""
         with self._lock:
             if self._phase != Phase.SURVEY:
                 log.debug("%s: survey ignored in %s", self.participant_id, self._phase)
@@ -288,9 +290,6 @@ class Session(SessionJobs):
                 self._recording_failed(e, "submit_survey")
                 return False
             return self._fire(Event.SUBMIT_SURVEY)
-
-    def finish_debrief(self) -> bool:
-        return self._fire(Event.FINISH_DEBRIEF)
 
     def add_listener(self, fn: Callable[[str, object], None]) -> Callable[[], None]:
         """Subscribe to ("view", SessionView), ("frame", Frame), ("terrain", Terrain)."""

@@ -10,7 +10,8 @@ returns False and nothing changes)::
     PLAYING --episode_end--> BREAK             (more episodes to play)
     PLAYING --last_episode_end--> SURVEY       (the last episode of the last block)
     PLAYING --abort_episode--> BREAK           (the page went away: the attempt is replayed)
-    SURVEY --submit_survey--> DEBRIEF --finish_debrief--> DONE
+    SURVEY --submit_survey--> DONE             (the survey on disk: finished; the done page
+                                               shows the debrief and the platform's code)
     any phase but PLAYING and the ended ones --withdraw--> WITHDRAWN   (terminal)
     any phase but PLAYING, DONE and the ended ones --abandon--> ABANDONED   (terminal: a break
     past max_break_s)
@@ -30,8 +31,7 @@ class Phase(StrEnum):
     BREAK = "break"  # between episodes (also before the first one of each block)
     PLAYING = "playing"
     SURVEY = "survey"
-    DEBRIEF = "debrief"
-    DONE = "done"
+    DONE = "done"  # the survey is on disk: finished (the page shows the debrief and the code)
     WITHDRAWN = "withdrawn"  # the experimenter withdrew the participant (storage: withdraw)
     ABANDONED = "abandoned"  # a break past the protocol's max_break_s
     TIMED_OUT = "timed_out"  # the session past the protocol's max_session_s (its maximum time)
@@ -47,7 +47,6 @@ class Event(StrEnum):
     EPISODE_END = "episode_end"
     LAST_EPISODE_END = "last_episode_end"
     SUBMIT_SURVEY = "submit_survey"
-    FINISH_DEBRIEF = "finish_debrief"
     WITHDRAW = "withdraw"
     ABORT_EPISODE = "abort_episode"
     ABANDON = "abandon"
@@ -71,8 +70,7 @@ TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
     (Phase.PLAYING, Event.EPISODE_END): Phase.BREAK,
     (Phase.PLAYING, Event.LAST_EPISODE_END): Phase.SURVEY,
     (Phase.PLAYING, Event.ABORT_EPISODE): Phase.BREAK,
-    (Phase.SURVEY, Event.SUBMIT_SURVEY): Phase.DEBRIEF,
-    (Phase.DEBRIEF, Event.FINISH_DEBRIEF): Phase.DONE,
+    (Phase.SURVEY, Event.SUBMIT_SURVEY): Phase.DONE,
     # From anywhere but mid-episode (the episode ends first, so its data stays whole); from DONE
     # too: a participant may withdraw after finishing.
     **{

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from study_server.event_log import phase_read
 from study_server.server.plan import Slot
 from study_server.server.session.limits import limit_passed
 from study_server.server.session.phases import BREAK_PHASES, FINISHED_OR_ENDED, Phase
@@ -26,11 +27,12 @@ def is_time(t: object) -> bool:
 
 
 def last_phase(events: Sequence[dict]) -> Phase | None:
-    """The phase the log last entered (None: none yet, a new participant)."""
+    """The phase the log last entered (None: none yet, a new participant); an older log's
+    "debrief" (the survey written) is DONE (``event_log.phase_read``)."""
     phase = None
     for e in events:
         if e.get("type") == "phase":
-            phase = Phase(e["phase"])
+            phase = Phase(phase_read(e["phase"]))
     return phase
 
 

@@ -38,7 +38,10 @@ TIMED_OUT_TEXT = (
     "**This session has ended** because the study's maximum time has passed. What you did so "
     "far is saved. Please contact the experimenter; you can close this page."
 )
-DONE_TEXT = "**Thank you!** The session is complete; you may close this page."
+# The done page, reached as the survey is submitted, shows the protocol's debrief (this only
+# when it has none): nothing more is asked of the participant (issue 27: a "Finish" button after
+# the debrief lost those who closed the page there).
+DONE_TEXT = "**Thank you!** Your answers are saved: the study is complete; you may close this page."
 
 # Abort reason (``aborts.REASONS``) -> how the break page says it.
 ABORT_WHY = {
@@ -92,12 +95,10 @@ def message(
         return protocol_texts.get("consent", "")
     if phase == Phase.INSTRUCTIONS:
         return protocol_texts.get("instructions", "")
-    if phase == Phase.DEBRIEF:
-        return protocol_texts.get("debrief", "")
     if phase == Phase.SURVEY:
         return survey_prompt(survey_items)
     if phase == Phase.DONE:
-        return DONE_TEXT
+        return protocol_texts.get("debrief") or DONE_TEXT
     if phase == Phase.WITHDRAWN:
         return WITHDRAWN_TEXT
     if phase == Phase.ABANDONED:
