@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,12 +27,12 @@ from study_server.analysis.quality import (
 from study_server.provenance import sha256_file
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 from study_server.server.storage import (
-    PID_RE,
     ParticipantRecord,
     participant_status,
     read_jsonl,
     read_withdrawal,
 )
+from study_server.serving.shards import as_folders, participant_folders
 
 PRACTICE = "practice"  # the condition name of the solo practice block in the tidy rows
 
@@ -119,7 +120,7 @@ class Exclusion:
 
 @dataclass
 class Dataset:
-    root: Path
+    roots: tuple[Path, ...]  # the data folders read (several: the hosts' shards)
     protocol: Protocol | None  # the protocol the included participants ran (None: nobody)
     included: list[Participant]
     excluded: list[Exclusion]
@@ -138,30 +139,26 @@ class _Excluded(Exception):
         self.kind, self.reason = kind, reason
 
 
-def participant_dirs(root: Path) -> list[Path]:
-    """Every ``P<digits>`` folder under ``root``, by number."""
-    if not root.is_dir():
-        return []
-    dirs = [p for p in root.iterdir() if p.is_dir() and PID_RE.match(p.name)]
-    return sorted(dirs, key=lambda p: int(p.name[1:]))
-
-
 def load_dataset(
-    root: str | Path, protocol_sha256: str | None = None, read_steps: bool = True
+    root: str | Path | Sequence[str | Path],
+    protocol_sha256: str | None = None,
+    read_steps: bool = True,
 ) -> Dataset:
-    """All participants under ``root``; ``protocol_sha256`` picks which protocol to analyse.
+    """All participants under ``root`` (a folder, or several hosts' shards read as one study:
+    ``serving.shards.ShardCollision`` when an ID is in two of them); ``protocol_sha256`` picks
+    which protocol to analyse.
 
     By default the protocol most complete participants ran is analysed (ties: the smallest
     hash), and participants of any other protocol are excluded with a reason saying so.
     ``read_steps=False`` skips reading every recording back (faster; then a corrupt .rrd is not
     detected).
     """
-    root = Path(root)
+    folders = as_folders(root)
     good: list[Participant] = []
     excluded: list[Exclusion] = []
     warnings: list[str] = []
     connections: list[Connection] = []
-    for pdir in participant_dirs(root):
+    for pdir in participant_folders(folders):
         try:
             good.append(load_participant(pdir, read_steps=read_steps))
         except _Excluded as e:
@@ -193,7 +190,7 @@ def load_dataset(
             )
     excluded.sort(key=lambda e: int(e.pid[1:]))
     protocol = included[0].protocol if included else None
-    return Dataset(root, protocol, included, excluded, warnings, connections)
+    return Dataset(folders, protocol, included, excluded, warnings, connections)
 
 
 def load_participant(pdir: Path, read_steps: bool = True) -> Participant:

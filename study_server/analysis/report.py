@@ -1,4 +1,5 @@
-"""``study-server analyze``: every user-study result of the paper from a ``participants/`` folder.
+"""``study-server analyze``: every user-study result of the paper from a ``participants/`` folder
+(or several: the hosts' shards of a study served from several machines, read as one).
 
 Writes, under ``--out``: ``report.md`` (tables, figure links, exclusions, exact inputs), one CSV
 per table (byte-identical on rerun over the same data: fixed formatting, sorted rows, no
@@ -9,8 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 from study_server import paper
 from study_server.analysis import figures, simulation, tables
@@ -20,6 +23,8 @@ from study_server.experimenter.lock import Lock, LockError, read_lock
 from study_server.paths import DATA, RESULTS, shown
 from study_server.server import texts_seen
 from study_server.server.storage import atomic_write_bytes, code_version
+from study_server.serving.shards import HELP as DATA_HELP
+from study_server.serving.shards import as_folders, check_folders
 
 
 @dataclass
@@ -28,8 +33,7 @@ class AnalyzeConfig:
 
     out: Path
     """Output folder (e.g. reports/pilot1): report.md, *.csv, figures/."""
-    data: Path = DATA
-    """Folder holding all participants' data."""
+    data: Annotated[tuple[Path, ...], tyro.conf.arg(help=DATA_HELP)] = (DATA,)
     protocol_sha256: str | None = None
     """Analyse participants of this protocol (default: the one most included participants ran)."""
     simulation: Path = RESULTS / "simulation.csv"
@@ -49,7 +53,12 @@ class AnalyzeConfig:
     dry_run: bool = False
     """Mark report.md as a dry run of scripted participants (`study-server dry-run`)."""
 
+    def __post_init__(self) -> None:
+        self.data = as_folders(self.data)
+
     def run(self) -> Path:
+        if len(self.data) != 1:  # none, or an ID in two shards: nothing is written
+            check_folders(self.data)
         try:
             path, ds = analyze_dataset(self)
         except LockError as e:
@@ -280,7 +289,9 @@ def _header_md(ds: Dataset, cfg: AnalyzeConfig) -> list[str]:
     found = len(ds.included) + len(ds.excluded)
     inputs = [
         "## Inputs",
-        f"- Data folder: `{shown(cfg.data)}` ({found} participant folders; "
+        f"- Data folder{'s' if len(cfg.data) > 1 else ''}: "
+        + ", ".join(f"`{shown(d)}`" for d in as_folders(cfg.data))
+        + f" ({found} participant folders; "
         f"{len(ds.included)} included, {len(ds.excluded)} excluded).",
         "- Included: " + (", ".join(p.pid for p in ds.included) or "none") + ".",
     ]

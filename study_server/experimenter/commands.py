@@ -6,7 +6,9 @@ and prints its id and secret link; nothing identifying is asked for or stored.
 ``export`` writes one CSV row per ``episode_end`` event of every participant (aborted attempts
 are never rows), with what the participant's page measured during it and the protocol it ran.
 Each of them names, one line each on stderr, any participant folder it had to leave out
-(``ParticipantStore.problems``) and goes on with everyone else.
+(``ParticipantStore.problems``) and goes on with everyone else. ``participant list`` and
+``export`` read several data folders as one study (``--data a/ b/``: the hosts' shards,
+serving/shards.py), refusing an ID found in two of them.
 """
 
 from __future__ import annotations
@@ -29,12 +31,18 @@ from study_server.server.serve_address import link_base
 from study_server.server.storage import (
     FolderProblem,
     ParticipantBusy,
+    ParticipantRecord,
     ParticipantStore,
     atomic_write_bytes,
     event_log_problem,
     read_jsonl,
 )
+from study_server.serving.shards import HELP as DATA_HELP
+from study_server.serving.shards import as_folders, check_folders, participant_folders
 from study_server.writes import WriteFailed, free_space_problem
+
+# --data: one folder, or several hosts' shards read as one study (serving/shards.py)
+Folders = Annotated[tuple[Path, ...], tyro.conf.arg(help=DATA_HELP)]
 
 EXPORT_COLUMNS = (
     "participant",
@@ -118,25 +126,29 @@ class ParticipantNew:
 class ParticipantList:
     """List participants: id, condition order, status, episodes done, created."""
 
-    data: Path = DATA
-    """Folder holding all participants' data."""
+    data: Folders = (DATA,)
+
+    def __post_init__(self) -> None:
+        self.data = as_folders(self.data)
 
     def run(self) -> None:
-        print(format_participants(self.data))
-        warn_problems(ParticipantStore(self.data).problems())
+        folders = check_folders(self.data) if len(self.data) != 1 else self.data
+        print(format_participants(folders))
+        for root in folders:
+            warn_problems(ParticipantStore(root).problems())
 
 
-def format_participants(data: Path) -> str:
+def format_participants(data: Path | tuple[Path, ...]) -> str:
     """The ``participant list`` table (Markdown-style, one row per participant whose record can
     be read; ``ParticipantStore.problems`` names the others). A participant refused a session
     because their event log is gone (``event_log_problem``) has the status ``refused``."""
-    store = ParticipantStore(data)
     rows = [
         "| id | order | status | episodes | created | protocol | texts (sha256) |",
         "|---|---|---|---|---|---|---|",
     ]
-    records = store.list()
-    for rec in records:
+    records = []
+    for store, rec in _records(data):
+        records.append(rec)
         events, _ = read_jsonl(store.dir(rec.id) / "events.jsonl")
         done = sum(1 for e in events if e.get("type") == "episode_end")
         total = _total_episodes(store.dir(rec.id) / "protocol.toml")
@@ -149,6 +161,16 @@ def format_participants(data: Path) -> str:
             f"| {rec.created} | {rec.protocol_name} | {texts_seen.short(rec.texts_sha256)} |"
         )
     return "\n".join(rows + [f"\nnote: {line}" for line in texts_seen.changes(records)])
+
+
+def _records(data: Path | tuple[Path, ...]) -> list[tuple[ParticipantStore, ParticipantRecord]]:
+    """Every readable participant of the folders ``data``, by number, with their folder's store
+    (``ShardCollision`` when an ID is in two of them)."""
+    folders = as_folders(data)
+    if len(folders) > 1:
+        participant_folders(folders)
+    out = [(store, rec) for store in map(ParticipantStore, folders) for rec in store.list()]
+    return sorted(out, key=lambda pair: int(pair[1].id[1:]))
 
 
 def _total_episodes(protocol_copy: Path) -> str:
@@ -215,11 +237,10 @@ class ParticipantCommand:
         self.cmd.run()
 
 
-def export_rows(data: Path) -> list[dict]:
+def export_rows(data: Path | tuple[Path, ...]) -> list[dict]:
     """One dict per episode_end event: participants by number, then in event order."""
-    store = ParticipantStore(data)
     rows = []
-    for rec in store.list():
+    for store, rec in _records(data):
         events, _ = read_jsonl(store.dir(rec.id) / "events.jsonl")
         for e in sorted(events, key=_seq):
             if e.get("type") != "episode_end":
@@ -241,23 +262,25 @@ def _seq(event: dict) -> int:
 RECRUITMENT_COLUMNS = ("study", "recruiting_id", "participant", "status", "created", "params")
 
 
-def recruitment_ids_csv(data: Path) -> str:
-    """``recruitment.json`` as CSV, each participant's status beside it ("done" = to be paid
-    the completion; "screened_out", "withdrawn", "abandoned", "timed_out" or a phase otherwise)."""
-    store = ParticipantStore(data)
+def recruitment_ids_csv(data: Path | tuple[Path, ...]) -> str:
+    """``recruitment.json`` as CSV (of every folder in ``data``), each participant's status
+    beside it ("done" = to be paid the completion; "screened_out", "withdrawn", "abandoned",
+    "timed_out" or a phase otherwise)."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(RECRUITMENT_COLUMNS), lineterminator="\n")
     w.writeheader()
-    for row in recruitment_ids.rows(data):
-        try:
-            status = store.status(row["participant"])
-        except (OSError, ValueError):
-            status = "?"
-        w.writerow({**row, "status": status})
+    for root in as_folders(data):
+        store = ParticipantStore(root)
+        for row in recruitment_ids.rows(root):
+            try:
+                status = store.status(row["participant"])
+            except (OSError, ValueError):
+                status = "?"
+            w.writerow({**row, "status": status})
     return buf.getvalue()
 
 
-def export_csv(data: Path) -> str:
+def export_csv(data: Path | tuple[Path, ...]) -> str:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(EXPORT_COLUMNS), lineterminator="\n")
     w.writeheader()
@@ -276,16 +299,21 @@ class ExportConfig:
     format: Literal["csv", "psych-ds"] = "csv"
     """csv: one file; psych-ds: a Psych-DS dataset (dataset_description.json describing every
     column, data/study-<protocol>_data.csv), checked against the specification's rules."""
-    data: Path = DATA
-    """Folder holding all participants' data."""
+    data: Folders = (DATA,)
     recruitment_ids: Path | None = None
     """Also write recruiting ID -> participant (with status) as CSV, for paying people through
     the recruiting platform. Personal data: keep the file only as long as payment needs it."""
 
+    def __post_init__(self) -> None:
+        self.data = as_folders(self.data)
+
     def run(self) -> None:
         if self.out is None and self.recruitment_ids is None:
             raise SystemExit("error: nothing to write: give --out and/or --recruitment-ids")
-        warn_problems(ParticipantStore(self.data).problems())
+        if len(self.data) != 1:  # none, or an ID in two shards: nothing is written
+            check_folders(self.data)
+        for root in self.data:
+            warn_problems(ParticipantStore(root).problems())
         if self.recruitment_ids is not None:
             try:
                 text = recruitment_ids_csv(self.data)

@@ -26,11 +26,12 @@ import json
 import logging
 import warnings
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 
 from study_server.copilot.episode import PER_EPISODE
 from study_server.event_log import check_event
@@ -49,6 +50,8 @@ from study_server.server.storage import (
     event_log_problem,
     read_jsonl,
 )
+from study_server.serving.shards import HELP as DATA_HELP
+from study_server.serving.shards import as_folders, check_folders, shown
 
 MAX_SEQ_PROBLEMS = 3  # sequence problems named per log (the rest are counted in one more line)
 
@@ -58,20 +61,28 @@ class VerifyConfig:
     """Check every participant folder (records, event log, recordings, checkpoints, sha256s);
     prints one line per problem and exits with status 1 when there is any."""
 
-    data: Path = DATA
-    """Folder holding all participants' data."""
+    data: Annotated[tuple[Path, ...], tyro.conf.arg(help=DATA_HELP)] = (DATA,)
+
+    def __post_init__(self) -> None:
+        self.data = as_folders(self.data)
 
     def run(self) -> None:
         # Every finding is one of our lines: the readers' own warnings would only repeat them.
         logging.basicConfig(level=logging.ERROR)
         warnings.simplefilter("ignore")
-        if not self.data.is_dir():
-            raise SystemExit(f"error: {self.data}: no such folder")
-        problems, n = verify_store(self.data)
+        check_folders(self.data)  # each there, no ID in two (the hosts' shards)
+        problems: list[FolderProblem] = []
+        n = 0
+        for root in self.data:
+            found, count = verify_store(root)
+            n += count
+            if len(self.data) > 1:  # the folder's own files: which folder
+                found = [replace(p, folder=p.folder or str(root)) for p in found]
+            problems += found
         for p in problems:
             print(p)
         print(
-            f"verify: {n} participant folder{'' if n == 1 else 's'} in {self.data}, "
+            f"verify: {n} participant folder{'' if n == 1 else 's'} in {shown(self.data)}, "
             f"{len(problems)} problem{'' if len(problems) == 1 else 's'}"
         )
         if problems:
