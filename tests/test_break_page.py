@@ -48,3 +48,48 @@ def test_the_break_page_warns_before_the_break_limit_ends_the_session(page, tmp_
         assert shown_after < MAX_BREAK_S - 2, shown_after
         assert shown_after > MAX_BREAK_S - warn_s(MAX_BREAK_S) - 5, shown_after
         wait_for(lambda: store.status("P001") == "abandoned", 60, "the break limit")
+
+
+def test_a_copilot_still_loading_is_named_on_the_break_page_and_the_monitor_row(page, tmp_path):
+    """Issue 27: the first copilot block's copilot is loaded at its break, and its learner waits
+    for the C++ pass while the server's warm-up still builds it (~80 s the first time on a
+    machine; here the build's own lock is held for as long). Meanwhile the break page says so,
+    "Press Space to start" is not shown and Space is ignored, and the monitor's row says
+    "copilot loading"; once loaded, both say the episode can start."""
+    from study_server.copilot import native
+    from study_server.server.live_status import StatusBoard
+    from study_server.web.monitor import table_html
+
+    protocol = load_protocol(SMOKE, root=REPO)
+    data = tmp_path / "participants"
+    _, token = ParticipantStore(data).create(protocol)
+    with running_app(protocol, data) as app:
+        page.goto(app.url(token))
+        click(page, "I agree", 90)
+        click(page, "Start practice", 90)
+        session = wait_for(lambda: app.client_for("P001"), 30, "the page to attach").session
+        board = StatusBoard(app.registry)
+
+        def row():
+            (r,), _ = board.refresh()
+            return r
+
+        with native._lock:  # the build in progress, as the warm-up holds it
+            while (v := session.view()).phase != "break" or v.block_index != 1:
+                if v.phase == "break" and v.can_start:
+                    page.keyboard.press("Space")  # the practice episodes
+                time.sleep(0.05)
+            wait_for(lambda: session.view().loading, 30, "the copilot loading")
+            page.get_by_text("is getting ready").first.wait_for(timeout=30_000)
+            text = page.locator(".mantine-Modal-content").last.inner_text()
+            assert f"Copilot {v.copilot_label} is getting ready" in text, text
+            assert "Press Space" not in text
+            assert row().start == "copilot loading"
+            assert ">copilot loading</td>" in table_html([row()], "Active", "active")
+            page.keyboard.press("Space")
+            time.sleep(1.0)
+            assert session.view().phase == "break" and not session.view().can_start
+        wait_for(lambda: session.view().can_start, 60, "the copilot loaded")
+        page.get_by_text("Press Space to start").first.wait_for(timeout=30_000)
+        assert "is getting ready" not in page.locator(".mantine-Modal-content").last.inner_text()
+        assert row().start == "ready"

@@ -146,6 +146,9 @@ class ParticipantStatus:
     disconnects: int = 0
     aborted: int = 0
     finetune: str = ""  # "running", "failed", the last one's figures, "" = none yet
+    # BREAK: whether a start key would start the next episode ("ready") or what it waits for
+    # ("copilot loading", "fine-tune running", "pause"); "" outside a live break.
+    start: str = ""
     errors: int = 0
     last_error: str = ""
     failed: bool = False  # a worker job failed: the participant's page says the session stops
@@ -175,6 +178,14 @@ def status_of(session: Session | None, pid: str, tally: LogTally, now: float) ->
         finetune = "failed"
     else:
         finetune = tally.last_finetune
+    start = ""
+    if v.phase == Phase.BREAK and not v.failed:
+        if v.loading:
+            start = "copilot loading"
+        elif v.training:
+            start = "fine-tune running"
+        else:
+            start = "ready" if v.can_start else "pause"
     return ParticipantStatus(
         participant_id=pid,
         phase=v.phase.value,
@@ -189,6 +200,7 @@ def status_of(session: Session | None, pid: str, tally: LogTally, now: float) ->
         disconnects=tally.disconnects,
         aborted=tally.aborted,
         finetune=finetune,
+        start=start,
         errors=tally.errors,
         last_error=tally.last_error,
         failed=v.failed,

@@ -86,6 +86,7 @@ COLUMNS: tuple[tuple[str, Callable[[ParticipantStatus], str]], ...] = (
     ("disconnects", lambda s: str(s.disconnects)),
     ("aborted", lambda s: str(s.aborted)),
     ("fine-tune", lambda s: s.finetune),
+    ("start", lambda s: s.start),  # in a break: "ready", or what the next start waits for
     ("errors", lambda s: str(s.errors) + (f": {s.last_error}" if s.last_error else "")),
 )
 

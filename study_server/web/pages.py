@@ -108,8 +108,16 @@ def hud_text(view: Any) -> str:
 
 
 def break_status(view: Any) -> str:
+    """The break's status line: "Press Space" only while a start key starts the episode
+    (``can_start``); otherwise what it waits for."""
     if view.training:
         return "_Training the copilot... the next episode can start in a moment._"
+    if view.loading:
+        who = f"Copilot **{view.copilot_label}**" if view.copilot_label else "The copilot"
+        return (
+            f"_{who} is getting ready; this can take a minute or two. The next episode can "
+            "start once it is (keys are ignored until then)._"
+        )
     if view.can_start:
         return "### Press Space to start\n\n(an arrow key starts it, too)"
     return "_Get ready..._"

@@ -81,6 +81,7 @@ class Session(SessionJobs):
         self._attempt = 1
         self._last_outcome: str | None = None
         self._training = False
+        self._loading = False  # BREAK: the next episode's copilot is loading (see _break_job)
         self._ready = False  # BREAK: next episode prepared, fine-tune done, pause elapsed
         self._prepared: Prepared | None = None
         self._terrain: Terrain | None = None
@@ -201,6 +202,7 @@ class Session(SessionJobs):
                 self._phase != Phase.BREAK
                 or not self._ready
                 or self._training
+                or self._loading
                 or self._fault is not None
                 or (break_id is not None and break_id != self._break_id)
                 or (slot is not None and slot.episode == 1 and not deliberate)
@@ -429,7 +431,7 @@ class Session(SessionJobs):
             n_blocks=len(self.record.order), protocol_texts=self.protocol.texts,
             pause_s=self.protocol.pause_s, survey_items=self.survey_items, draft=self._draft,
             outcomes=self._outcomes, end_times=self._end_times, last_outcome=self._last_outcome,
-            training=self._training, ready=self._ready,
+            training=self._training, ready=self._ready, loading=self._loading,
             fault_text=self._fault_text if self._fault is not None else None,
             break_id=self._break_id, shown=self._shown_at is not None,
             restart_reason=self._restart_reason, finetune_failed=self._finetune_failed,

@@ -162,10 +162,25 @@ class SessionJobs:
                 self._emit_view()
         if slot is None:
             return
-        prep = self._runner.prepare(slot, attempt)
+        # A copilot not in memory yet is loaded now: weights, replay, and its learner, which
+        # waits for the C++ pass while the server's warm-up still builds it (~80 s the first
+        # time on a machine). The page and the monitor say so meanwhile (issue 27).
+        loading = slot.condition is not None and not self._copilots[slot.condition].loaded
+        if loading:
+            with self._lock:
+                self._loading = True
+                self._emit_view()
+        try:
+            prep = self._runner.prepare(slot, attempt)
+        finally:
+            if loading:
+                with self._lock:
+                    self._loading = False
         with self._lock:
             self._prepared = prep
             self._terrain = prep.terrain
+            if loading:
+                self._emit_view()
         self._emit("terrain", prep.terrain)
         self._emit_frame(self._runner.start_frame(prep))
 

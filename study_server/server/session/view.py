@@ -24,8 +24,8 @@ class SessionView:
     episode: int  # 1-based within the block: the next one (BREAK) or the current one (PLAYING)
     episodes_in_block: int
     last_outcome: str | None
-    training: bool
-    can_start: bool
+    training: bool  # BREAK: the copilot's fine-tune runs (a start is ignored)
+    can_start: bool  # BREAK: a start key starts the next episode now (else it is ignored)
     message: str  # the page's text; in BREAK and PLAYING only a notice (the page draws the rest)
     survey: tuple[SurveyItem, ...] = ()
     failed: bool = False  # the server failed this session: the page shows ``message`` alone
@@ -39,6 +39,7 @@ class SessionView:
     questions_left: int = 0  # BREAK: the survey's items, still to come after those episodes
     break_left_s: float | None = None  # BREAK: seconds until max_break_s ends it as abandoned
     max_break_s: float | None = None  # BREAK: the protocol's limit (the page warns before it)
+    loading: bool = False  # BREAK: the next episode's copilot is loading (a start is ignored)
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,7 @@ def session_view(
     last_outcome: str | None,
     training: bool,
     ready: bool,
+    loading: bool = False,
     fault_text: str | None,
     break_id: int,
     shown: bool,
@@ -94,7 +96,11 @@ def session_view(
         episodes_in_block=slot.episodes if slot else 0,
         last_outcome=last_outcome,
         training=training and phase == Phase.BREAK,
-        can_start=phase == Phase.BREAK and ready and not training and fault_text is None,
+        can_start=phase == Phase.BREAK
+        and ready
+        and not training
+        and not loading
+        and fault_text is None,
         message=texts.message(
             phase,
             protocol_texts,
@@ -117,4 +123,5 @@ def session_view(
         questions_left=len(survey_items) if left is not None else 0,
         break_left_s=break_left_s if phase == Phase.BREAK else None,
         max_break_s=max_break_s if phase == Phase.BREAK else None,
+        loading=loading and phase == Phase.BREAK,
     )
