@@ -279,6 +279,39 @@ def test_the_page_goes_on_by_itself_once_the_disk_takes_writes_again(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_page_the_disk_kept_out_opens_by_itself_once_it_takes_writes(tmp_path):
+    """The disk refuses every write (read-only) when the participant's page comes: their log
+    refuses the session's first line, so the page says the study cannot record; once it takes
+    writes again the page opens the session by itself (consent). The unfixed page stayed until
+    it was reloaded."""
+    protocol = load_protocol(SMOKE_PROTOCOL)
+    with tmpfs(tmp_path / "disk", "2m") as data, running_app(protocol, data) as app:
+        record, token = app.store.create(protocol)
+        subprocess.run(["mount", "-o", "remount,ro", str(data)], check=True)
+
+        def pages() -> list[str]:
+            return [c.pages.page for c in list(app.clients.values())]
+
+        async def main() -> None:
+            c = await PageClient(app.url(), token).connect()
+            try:
+                await until(lambda: "cannot_record" in pages(), 60, "the cannot-record page")
+                await asyncio.sleep(3.0)  # tried again meanwhile: still refused
+                assert pages() == ["cannot_record"]
+                subprocess.run(["mount", "-o", "remount,rw", str(data)], check=True)
+                await until(lambda: "consent" in pages(), 30, "the consent page")
+                await c.click("I agree")
+                await until(lambda: "instructions" in pages(), 30, "the instructions")
+            finally:
+                await c.close()
+
+        asyncio.run(main())
+        events, warnings = read_events_checked(data / record.id)
+    phases = [e["phase"] for e in events if e["type"] == "phase"]
+    assert not warnings and phases == ["consent", "instructions"], events
+
+
+@pytest.mark.slow
 def test_serve_refuses_and_participant_new_warns_below_min_free_mb(tmp_path):
     floor_mb = Protocol.min_free_mb
     with tmpfs(tmp_path / "disk", f"{int(floor_mb) + 20}m") as disk:

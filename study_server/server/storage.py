@@ -58,6 +58,7 @@ from study_server.serving.shard import next_number
 from study_server.writes import (  # atomic_write_json, dumps: imported from here too
     atomic_write_bytes,
     atomic_write_json,
+    failed,
     fsync_dir,
 )
 
@@ -150,7 +151,10 @@ class SessionLock:
 
     def __init__(self, pdir: str | Path, wait_s: float = 0.0):
         self.path = Path(pdir) / SESSION_LOCK
-        self._f = open(self.path, "a+")  # noqa: SIM115 (held for the session's life)
+        try:  # a read-only or full disk: the one-line WriteFailed every refused write raises
+            self._f = open(self.path, "a+")  # noqa: SIM115 (held for the session's life)
+        except OSError as e:
+            raise failed(self.path, e) from e
         deadline = time.monotonic() + wait_s
         while True:
             try:

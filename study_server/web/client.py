@@ -67,6 +67,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 PING_EVERY_S = 0.5  # round trips measured during play (one RunJavascript each: cheap)
+RETRY_ATTACH_S = 2.0  # a session the disk refused to open is tried again this often
 # "page" states that end an episode in play, and the episode_aborted reason each gives
 # ("leaving": pagehide, the page is being closed, reloaded or navigated away: it detaches).
 ABORTING_STATES = {"hidden": "hidden", "blurred": "blurred", "leaving": "detached"}
@@ -115,6 +116,9 @@ class ClientApp:
         self._held_before_shown = 0  # keys held when it did, and held ever since
         self._hidden = self._blurred = self._leaving = False
         self._next_ping = 0.0
+        # (when, token, record): the session could not be opened, the disk refusing its log;
+        # tried again then, until it opens (a full disk grown, space freed).
+        self._retry: tuple[float, str, Any] | None = None
 
         configure_client(client)
         run_js(
@@ -244,6 +248,10 @@ class ClientApp:
         if self._phase == Phase.PLAYING and time.monotonic() >= self._next_ping:
             self._next_ping = time.monotonic() + PING_EVERY_S
             self.bridge.ping()
+        retry = self._retry
+        if retry is not None and self.session is None and time.monotonic() >= retry[0]:
+            self._retry = None
+            self._attach(retry[1], record=retry[2], again=True)
 
     def _hello(self, msg: KeyMessage) -> None:
         if self.session is not None:
@@ -273,15 +281,20 @@ class ClientApp:
         session = self.session
         return (session.protocol if session is not None else self.app.protocol).recruitment
 
-    def _attach(self, token: str, record: Any = None) -> str | None:
+    def _attach(self, token: str, record: Any = None, again: bool = False) -> str | None:
         """Find the participant for ``token`` (or ``record``, from the open link); show them
-        where they are. Error text or None."""
+        where they are. Error text or None. ``again``: a retry after a refused write (its page
+        is up, its line was logged)."""
         try:
             if record is not None:
                 session = self.app.registry.session_for(record)
             else:
                 session = self.app.registry.get(token) if token else None
         except Exception as e:
+            if isinstance(e, WriteFailed):
+                self._retry = (time.monotonic() + RETRY_ATTACH_S, token, record)
+                if again:
+                    return None
             for kind, page, logged in NO_SESSION_PAGES:
                 if isinstance(e, kind):
                     if logged:
