@@ -28,6 +28,7 @@ def _commands() -> dict[str, type]:
     from study_server.gridworld.experiment import GridworldConfig
     from study_server.pendulum.landscape import PendulumConfig
     from study_server.platform.command import ProlificConfig
+    from study_server.serving.drain import DrainConfig
     from study_server.serving.front import FrontConfig
     from study_server.serving.nginx import DeployNginx
     from study_server.web.serve import ServeConfig
@@ -51,6 +52,7 @@ def _commands() -> dict[str, type]:
         "dry-run": DryRunConfig,
         "deploy-nginx": DeployNginx,
         "front": FrontConfig,
+        "drain": DrainConfig,
         "prolific": ProlificConfig,
     }
 

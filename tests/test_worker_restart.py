@@ -21,6 +21,7 @@ from helpers import SMOKE, click, free_port, samples, scrape, shipped_smoke, val
 
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
+from study_server.serving.drain import draining, mark
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -30,6 +31,7 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
     data = tmp_path / "data"
     store = ParticipantStore(data)
     people = [store.create(protocol) for _ in range(2)]
+    mark(data)  # drained for this restart: the start takes arrivals again
     port, mport = free_port(), free_port()
     log = tmp_path / "serve.log"
     cmd = [sys.executable, "-m", "study_server.cli", "serve", "--protocol", str(SMOKE),
@@ -58,6 +60,8 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
             pages.append(page)
             worker_port.append(urllib.parse.urlsplit(page.url).port)
         assert sorted(worker_port) == sorted(pid_of)  # one participant on each worker
+        assert not draining(data) and "was draining: this start takes" in log.read_text()
+        mark(data)  # drained again: a worker's restart is no start of serve
         (victim, _), (other, _) = people
         t0 = time.monotonic()
         os.kill(pid_of[worker_port[0]], signal.SIGKILL)
@@ -73,6 +77,7 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
         wait_for(reconnected, 240, "the killed worker's page to reconnect")
         pages[0].get_by_role("button", name="Start practice").wait_for(timeout=60_000)
         took = time.monotonic() - t0
+        assert draining(data)
         assert store.status(victim.id) == "instructions"
         # The other participant's page never noticed: one connection, never detached.
         events = read_events(store.dir(other.id))

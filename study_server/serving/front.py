@@ -7,8 +7,9 @@ each arrival it asks every host's entry (serving/host.py) at once:
 - a link's code (``?p=``) or a recruiting ID a host already holds goes back to that host
   (``/s/<host>/?...``), whichever host the front would pick now;
 - a recruiting ID that is new goes to the host with the most free places (``--max-concurrent``
-  minus its participants), and the front remembers that host for it for ``REMEMBER_S`` so a
-  second tab opened before the participant exists lands on the same host;
+  minus its participants; none on a host that drains, ``study-server drain``), and the front
+  remembers that host for it for ``REMEMBER_S`` so a second tab opened before the participant
+  exists lands on the same host;
 - when no host has a free place, the arrival waits on a page that says so and asks again every
   ``--retry-s``; a place that frees starts them; after ``--max-wait-s`` the page gives the
   platform's screened-out code (the protocol's ``[recruitment]``), or asks them to return the
@@ -105,10 +106,10 @@ class Front:
             if key in self._given:
                 return self._given[key][0]
         loads = self._all(LOAD_PATH)
-        free = {
+        free = {  # a draining host (serving/drain.py) takes nobody new
             name: got[1]["capacity"] - got[1]["live"]
             for name, got in loads.items()
-            if got is not None and got[0] == 200
+            if got is not None and got[0] == 200 and not got[1].get("draining")
         }
         with self._lock:
             if key in self._given:  # another tab of theirs was placed meanwhile

@@ -5,8 +5,9 @@ On each host ``serve --host-id b --workers N`` runs the entry of ``web/workers.p
 answers the front (``study-server front``, on the machine with nginx) on two internal paths
 that nginx never routes from outside (it routes only ``/s/b/`` exactly to the entry):
 
-- ``/_study/load``: this host's id, its participants at the moment and its capacity
-  (``--max-concurrent``), so the front sends a first arrival where there is a free place;
+- ``/_study/load``: this host's id, its participants at the moment, its capacity
+  (``--max-concurrent``) and whether it is draining (``study-server drain``), so the front
+  sends a first arrival where there is a free place, never to a host that drains;
 - ``/_study/where?p=<token>`` or ``?study=<name>&<id param>=<recruiting ID>``: 200 if this
   host's data folder holds that participant, else 404, so a link or a recruiting ID comes back
   to the host that has them, whichever host the front would pick now.
@@ -28,6 +29,7 @@ from pathlib import Path
 from study_server.server import recruitment_ids
 from study_server.server.recruitment import STUDY_PARAM
 from study_server.server.storage import NOT_IN_PROGRESS, ParticipantStore
+from study_server.serving.drain import draining
 
 HOLD_S = 300.0  # a participant with no event this long holds no place (their page is gone)
 PENDING_S = 120.0  # an open-link arrival sent on, whose participant does not exist yet
@@ -57,6 +59,21 @@ class HostOptions:
 ENTRY_ONLY = tuple(HostOptions.__dataclass_fields__)  # not passed on to the workers
 
 
+def participants_in_session(store: ParticipantStore) -> int:
+    """Participants of ``store`` holding a place: in progress, with an event in the last
+    ``HOLD_S``."""
+    now, live = time.time(), 0
+    for record in store.list():
+        events = store.dir(record.id) / "events.jsonl"
+        try:
+            recent = now - events.stat().st_mtime < HOLD_S
+        except OSError:
+            continue
+        if recent and store.status(record.id) not in NOT_IN_PROGRESS:
+            live += 1
+    return live
+
+
 class HostLoad:
     """How many participants this host's data folder has at the moment (thread-safe)."""
 
@@ -66,23 +83,11 @@ class HostLoad:
         self._lock = threading.Lock()
         self._counted = (0.0, 0)
 
-    def _live_participants(self) -> int:
-        now, live = time.time(), 0
-        for record in self.store.list():
-            events = self.store.dir(record.id) / "events.jsonl"
-            try:
-                recent = now - events.stat().st_mtime < HOLD_S
-            except OSError:
-                continue
-            if recent and self.store.status(record.id) not in NOT_IN_PROGRESS:
-                live += 1
-        return live
-
     def live(self) -> int:
         with self._lock:
             at, count = self._counted
             if time.monotonic() - at > CACHE_S:
-                count = self._live_participants()
+                count = participants_in_session(self.store)
                 self._counted = (time.monotonic(), count)
             cutoff = time.monotonic() - PENDING_S
             root = Path(self.store.root)
@@ -105,7 +110,12 @@ class HostLoad:
                 self._pending[(study, rid[:200])] = time.monotonic()
 
     def report(self) -> dict:
-        return {"host": self.host_id, "live": self.live(), "capacity": self.capacity}
+        return {
+            "host": self.host_id,
+            "live": self.live(),
+            "capacity": self.capacity,
+            "draining": draining(self.store.root),  # no new arrival (serving/drain.py)
+        }
 
 
 def knows(store: ParticipantStore, query: str, id_param: str | None) -> bool:

@@ -39,6 +39,7 @@ from prometheus_client.registry import Collector
 
 from study_server.server import metrics
 from study_server.server.metrics import PREFIX, label
+from study_server.serving.drain import draining
 
 _ERROR_LOG = metrics.ErrorLogCounter()
 
@@ -209,5 +210,9 @@ def entry_figures(workers: list[Any], load: Any | None) -> Callable[[], Iterator
             yield GaugeMetricFamily(f"{PREFIX}_host_live", taken, value=load.live())
             most = "This host's --max-concurrent"
             yield GaugeMetricFamily(f"{PREFIX}_host_capacity", most, value=load.capacity)
+            drains = "1 while the host drains (study-server drain): no new arrival"
+            yield GaugeMetricFamily(
+                f"{PREFIX}_host_draining", drains, value=int(draining(load.store.root))
+            )
 
     return read

@@ -7,6 +7,7 @@ background jobs, the links printed, the monitor (``web/monitor.py``), and the st
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -104,6 +105,13 @@ class ServeConfig:
         low = free_space_problem(self.data, protocol.min_free_mb)
         if low is not None:  # every session would stop mid-way with recording_failed
             raise SystemExit(f"error: {low}")
+        from study_server.serving.drain import unmark
+        from study_server.web.workers import WORKER_ENV
+
+        # `study-server drain` was for this restart (not a worker's: the entry restarts one
+        # that died, which must not end a drain).
+        if WORKER_ENV not in os.environ and unmark(self.data):
+            print(f"{self.data} was draining: this start takes arrivals again", flush=True)
         if self.workers != 1 or self.shard.host_id is not None:  # a host of several: its entry
             from study_server.web.workers import serve_workers
 

@@ -33,6 +33,7 @@ import ctypes
 import dataclasses
 import http.server
 import logging
+import os
 import re
 import signal
 import subprocess
@@ -61,6 +62,7 @@ from study_server.web.stop_signal import StopSignal
 
 log = logging.getLogger(__name__)
 
+WORKER_ENV = "STUDY_SERVER_WORKER"  # set in a worker's environment: it is one, not a start
 STOP_S = 20.0  # a worker still running this long after SIGTERM is killed
 START_S = 180.0  # longest a worker may take to listen (imports torch and viser)
 _OPEN = re.compile(r"Open (https?://[^\s/]+?)(?::(\d+))?/")
@@ -149,6 +151,7 @@ class Worker:
             # Its own process group: a Ctrl-C in the terminal reaches only this process, which
             # passes one SIGTERM on (a second signal would cut the worker's own stop short).
             start_new_session=True, preexec_fn=_die_with_parent,
+            env={**os.environ, WORKER_ENV: str(self.index)},
         )  # fmt: skip
         self._thread = threading.Thread(
             target=self._relay, name=f"worker-{self.index}", daemon=True
