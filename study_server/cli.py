@@ -31,6 +31,7 @@ def _commands() -> dict[str, type]:
     from study_server.serving.drain import DrainConfig
     from study_server.serving.front import FrontConfig
     from study_server.serving.nginx import DeployNginx
+    from study_server.serving.study_status import StatusConfig
     from study_server.web.serve import ServeConfig
 
     return {
@@ -53,6 +54,7 @@ def _commands() -> dict[str, type]:
         "deploy-nginx": DeployNginx,
         "front": FrontConfig,
         "drain": DrainConfig,
+        "status": StatusConfig,
         "prolific": ProlificConfig,
     }
 

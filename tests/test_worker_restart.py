@@ -22,6 +22,7 @@ from helpers import SMOKE, click, free_port, samples, scrape, shipped_smoke, val
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 from study_server.serving.drain import draining, mark
+from study_server.serving.study_status import StatusConfig
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -95,6 +96,14 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
         for i in (0, 1):
             worker = samples(scrape(mport + 1 + i)[1])
             assert value(worker, "study_server_participants", phase="instructions") == 1
+        # `study-server status`: the entry and the workers it names, in one table.
+        rows = StatusConfig(hosts=(f"a=127.0.0.1:{mport}",), interval_s=0.5).rows()
+        roles = ("entry", "serve", "serve")
+        assert [(r.process, r.role, r.up) for r in rows] == [
+            *((f"127.0.0.1:{mport + i}", role, True) for i, role in enumerate(roles)),
+            ("all", "total", True),
+        ]
+        assert rows[-1].participants == 2 and rows[-1].restarts == 1
         print(f"killed worker's page back at its place {took:.1f} s after SIGKILL")
     finally:
         proc.send_signal(signal.SIGTERM)
