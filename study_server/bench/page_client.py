@@ -90,9 +90,11 @@ class PageClient:
         forwarded_for: str | None = None,
         size: tuple[int, int] = (1600, 900),
         ua: str = "study-server page_client",
+        query: dict[str, str] | None = None,
     ):
         self.url = url
         self.token = token  # None: never say hello (an idle page)
+        self.query = query  # the page's URL parameters (the open link's), sent in its hello
         self.origin = origin
         self.answer_pings = answer_pings
         self.confirm_breaks = confirm_breaks
@@ -176,8 +178,10 @@ class PageClient:
                 self.attached.set()
                 if self.token is not None:
                     width, height = self.size
+                    extra = {"q": self.query} if self.query is not None else {}
                     self.later(self.send("hello", token=self.token, nav="navigate",
-                                         width=width, height=height, ua=self.ua))  # fmt: skip
+                                         width=width, height=height, ua=self.ua,
+                                         **extra))  # fmt: skip
             for p in _PING.finditer(source):
                 self.pings += 1
                 if self.answer_pings:

@@ -15,9 +15,11 @@ in the first arrival's browser (only its sha256 is kept, in ``recruitment.json``
 gets the page saying the session is open elsewhere (``elsewhere``), logged once per participant
 and never with the ID. Their own ``?p=<token>`` link keeps working as ever.
 
-Creation is limited so that a scripted flood can fill neither the disk nor the counterbalancing:
-at most ``per_minute`` new participants in any minute and ``max_participants`` in all from the
-open link of this study; each refusal is one line in the server's log (never the ID).
+Creation is limited so that a scripted flood can fill neither the disk nor the counterbalancing,
+and one source cannot starve the rest: at most ``per_minute`` new participants in any minute,
+``per_address`` in any hour from one client address, and ``max_participants`` in all from the
+open link of this study, counted in the data folder for every process serving it
+(``open_link_limits``); each refusal is one line in the server's log (never the ID).
 
 ``recruitment.json`` missing while participants came through the open link (their ``created``
 events say so: ``recruitment_ids.RecruitmentFileMissing``) stops the open link: every arrival
@@ -33,11 +35,11 @@ import logging
 import secrets
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from study_server.server import recruitment_ids
+from study_server.server import open_link_limits, recruitment_ids
+from study_server.server.open_link_limits import CreationLimits
 from study_server.server.protocol import Protocol
 from study_server.server.recruitment import STUDY_PARAM, VALUE_RE
 from study_server.server.recruitment_ids import RECRUITMENT_IDS as RECRUITMENT
@@ -75,14 +77,13 @@ class OpenLink:
         *,
         per_minute: int = 20,
         max_participants: int = 1000,
-        clock: Callable[[], float] = time.monotonic,
+        per_address: int = 5,
+        clock: Callable[[], float] = time.time,  # wall clock: shared by the study's processes
     ):
         self.store = store
         self.protocol = protocol
-        self.per_minute = per_minute
-        self.max_participants = max_participants
+        self.limits = CreationLimits(per_minute, per_address, max_participants)
         self._clock = clock
-        self._created: deque[float] = deque()  # creation times in the last minute
         self._lock = threading.Lock()
         self._stopped = False  # recruitment.json found missing (logged once)
         self._refused: set[str] = set()  # participants whose refused resumption was logged
@@ -91,10 +92,13 @@ class OpenLink:
     def open(self) -> bool:
         return self.protocol.recruitment is not None
 
-    def arrive(self, query: dict[str, str | None], cookie: str = "") -> Arrival:
+    def arrive(
+        self, query: dict[str, str | None], cookie: str = "", address: str | None = None
+    ) -> Arrival:
         """The participant for the page's URL parameters ``query`` (``page_reports.parse_query``:
         length-capped; None for a value over-long or given twice); ``cookie``: the page's
-        ``COOKIE``, if it has one."""
+        ``COOKIE``, if it has one; ``address``: the client's (behind a trusted proxy, the one it
+        forwarded for), which a new participant counts against; None: not limited by address."""
         spec = self.protocol.recruitment
         if spec is None or query.get(STUDY_PARAM, "") not in (self.protocol.name, None):
             log.warning("open link: no open link for the study named in this address")
@@ -137,22 +141,17 @@ class OpenLink:
             except (recruitment_ids.RecruitmentFileUnreadable, RecordUnreadable, OSError) as e:
                 log.error("open link: %s", e)
                 return Arrival("unavailable")
-            if total >= self.max_participants:
+            if total >= self.limits.max_participants:
                 log.warning(
                     "open link: refused a new participant: %d created from the open link, the "
-                    "limit is %d (serve --open-link-max)", total, self.max_participants,
+                    "limit is %d (serve --open-link-max)", total, self.limits.max_participants,
                 )  # fmt: skip
                 return Arrival("full")
             now = self._clock()
-            while self._created and now - self._created[0] >= 60.0:
-                self._created.popleft()
-            if len(self._created) >= self.per_minute:
-                log.warning(
-                    "open link: refused a new participant: %d created in the last minute, the "
-                    "limit is %d (serve --open-link-per-minute)", len(self._created),
-                    self.per_minute,
-                )  # fmt: skip
-                return Arrival("busy")
+            refused = open_link_limits.refusal(self.store.root, study, address, self.limits, now)
+            if refused is not None:
+                log.warning("open link: refused a new participant: %s", refused[1])
+                return Arrival(refused[0])
             # The file exists before the first open-link participant: from then on, its absence
             # is damage (read_ids), never taken as an empty study.
             recruitment_ids.ensure_file(self.store.root)
@@ -160,7 +159,10 @@ class OpenLink:
             record, token = self.store.create(self.protocol, created_by=by)
             secret = secrets.token_urlsafe(24)
             recruitment_ids.add(self.store.root, study, rid, record.id, params, _sha256(secret))
-            self._created.append(now)
+            try:
+                open_link_limits.note_created(self.store.root, study, address, now)
+            except OSError as e:  # they exist and are mapped: only this count is lost
+                log.error("open link: creation not counted: %s", e)
         log.info("open link: created %s", record.id)
         return Arrival("created", record, token, cookie=secret)
 

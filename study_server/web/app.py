@@ -46,6 +46,7 @@ class StudyApp:
         release_after_s: float | None = RELEASE_AFTER_S,
         open_link_per_minute: int = 20,
         open_link_max: int = 1000,
+        open_link_per_address: int = 5,
     ):
         self.protocol = protocol
         self.store = store
@@ -58,8 +59,9 @@ class StudyApp:
             on_release=self._released, bonus_pool=self.bonus_pool,
         )  # fmt: skip
         self.open_link = OpenLink(
-            store, protocol, per_minute=open_link_per_minute, max_participants=open_link_max
-        )
+            store, protocol, per_minute=open_link_per_minute, max_participants=open_link_max,
+            per_address=open_link_per_address,
+        )  # fmt: skip
         # Who may connect and how much they may send: web/gate.py.
         self.gate = Gate(limits or GateLimits(), OriginPolicy(host, base_url))
         with self.gate.installed():

@@ -55,6 +55,7 @@ from study_server.server.survey import SurveyError
 from study_server.web import recruit
 from study_server.web.connection_worker import ConnectionWorker
 from study_server.web.device_check import DeviceCheck
+from study_server.web.gate_rules import is_loopback
 from study_server.web.keys import KeyBridge, KeyMessage
 from study_server.web.pages import Pages
 from study_server.web.scene import SceneRenderer, configure_client, fit_fov
@@ -268,7 +269,8 @@ class ClientApp:
     def _arrive(self, query: dict[str, str | None], cookie: str = "") -> None:
         """The open link (``?study=...``): the participant its recruiting ID names, created on
         the first arrival (their page's address then becomes their own link)."""
-        arrival = self.app.open_link.arrive(query, cookie)
+        peer = self.app.gate.peer(self.client.client_id)  # X-Forwarded-For from trusted proxies
+        arrival = self.app.open_link.arrive(query, cookie, None if is_loopback(peer) else peer)
         if arrival.record is None:
             self.pages.show_arrival(arrival.kind, arrival.id_param)
             return

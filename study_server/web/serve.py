@@ -86,6 +86,11 @@ class ServeConfig:
     participants in any minute; more are asked to try again (one log line each)."""
     open_link_max: int = 1000
     """... and at most this many in all for the study (then it says the study is full)."""
+    open_link_per_address: int = 5
+    """... and at most this many in any hour from one client address (behind the TLS proxy, the
+    X-Forwarded-For one; this machine's own pages are not limited), so that one source cannot
+    starve the rest. All three hold for the whole study: every process serving the data folder
+    counts them there."""
     shard: Annotated[HostOptions, tyro.conf.OmitArgPrefixes] = HostOptions()
     metrics: Annotated[MetricsOptions, tyro.conf.OmitArgPrefixes] = MetricsOptions()
 
@@ -132,6 +137,7 @@ class ServeConfig:
             protocol, store, self.host, self.port, lock_sha256=lock.sha256 if lock else None,
             limits=self.limits, base_url=self.base_url, release_after_s=self.release_after_s,
             open_link_per_minute=self.open_link_per_minute, open_link_max=self.open_link_max,
+            open_link_per_address=self.open_link_per_address,
         )  # fmt: skip
         # First thing once the app exists: a stop that comes during the rest of the start (a
         # service manager's, right after it) closes the sessions too.
