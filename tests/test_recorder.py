@@ -31,6 +31,7 @@ from study_server.server.recorder import (
     read_rrd_steps,
     read_rrd_world,
 )
+from study_server.server.rrd_format import INTERVAL_ENTITY, read_rrd_views
 from study_server.server.storage import ParticipantStore, read_jsonl
 
 REPO = Path(__file__).resolve().parents[1]
@@ -131,23 +132,6 @@ def test_episodes_read_back_exactly(participant):
     assert leftovers == []
 
 
-def _views(reader) -> dict[str, tuple[str, str, str]]:
-    """The recording's default blueprint: {view name: (class, origin, contents query)}."""
-    (entry,) = reader.blueprints()
-    df = reader.stream(store=entry).collect().reader("blueprint", contents="/view/**").to_pandas()
-    parts: dict[str, dict[str, str]] = {}
-    for col in df.columns:
-        if col.startswith("/view/"):
-            view, field = col.split("/")[2].split(":")[0], col.rsplit(":", 1)[1]
-            vals = [v for v in df[col] if v is not None]
-            if vals:
-                parts.setdefault(view, {})[field] = str(vals[0][0])
-    return {
-        v["display_name"]: (v["class_identifier"], v["space_origin"], v.get("query", ""))
-        for v in parts.values()
-    }
-
-
 def test_static_metadata_and_blueprint_are_in_the_recording(participant):
     import rerun as rr
 
@@ -157,15 +141,27 @@ def test_static_metadata_and_blueprint_are_in_the_recording(participant):
         reader = rr.chunk.RrdReader(path)
         (entry,) = reader.recordings()
         assert (entry.application_id, entry.recording_id) == ("study-server", rec.id)
-        views = _views(reader)
+        views = read_rrd_views(path)
         # The game in 2D (origin "/" so that /world's y-flip applies) beside the time series.
         assert views["game"] == ("2D", "/", "/world/**")
         for name, origin in (
             ("observation", "/obs"),
             ("actions", "/action"),
             ("reward", "/reward"),
+            ("step interval (ms)", "/step_interval"),
         ):
             assert views[name][:2] == ("TimeSeries", origin)
+        # Active, not only the default: a viewer that streams the file (the web viewer) has
+        # made its automatic layout before a default blueprint arrives, and keeps it.
+        printed = subprocess.run(
+            [str(Path(sys.executable).with_name("rerun")), "rrd", "print", str(path)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        ).stdout
+        activations = re.findall(r"BlueprintActivationCommand\(.*\)", printed)
+        assert len(activations) == 1, printed[-2000:]
+        assert activations[0].endswith("make_active: true, make_default: true)")
     meta = reader.stream().collect().reader(None, contents="/meta").to_pandas()
     assert meta["/meta:participant_id"][0].tolist() == [rec.id]
     assert meta["/meta:order"][0].tolist() == list(rec.order)
@@ -194,6 +190,16 @@ def test_scene_pose_and_2d_geometry_read_back(participant):
         np.testing.assert_array_equal(got, [st.pose for st in steps])
 
     store_ = rr.chunk.RrdReader(path).stream().collect()
+    # The timing panel's series: ms since the episode's previous step, not epoch values.
+    col = store_.reader("step", contents=INTERVAL_ENTITY).to_pandas()[
+        f"{INTERVAL_ENTITY}:Scalars:scalars"
+    ]
+    got = np.array([v[0] for v in col])
+    want = np.concatenate(
+        [np.diff([st.server_t for st in s], prepend=np.nan) * 1000 for s in played.values()]
+    )
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+    assert np.isnan(got[[0, 9]]).all() and np.allclose(got[~np.isnan(got)], 20.0, atol=1e-3)
     static = store_.reader(None, contents="/world").to_pandas()
     assert static["/world:Transform3D:scale"][0].tolist()[0].tolist() == [1.0, -1.0, 1.0]
     scene = store_.reader("step", contents="/world/**").to_pandas()

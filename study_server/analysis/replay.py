@@ -1,9 +1,12 @@
-"""``study-server replay P003 [--episode 7] [--png]``: look at one recorded session.
+"""``study-server replay P003 [--episode 7] [--png | --web]``: look at one recorded session.
 
 Without ``--png`` it opens the recording in the rerun viewer (the recording embeds the
 recorder's default blueprint): the whole ``session.rrd``, or with ``--episode`` that episode's
 own ``rrd/<key>.rrd``. When no viewer can be started (no ``rerun`` executable, no display, the
 spawn fails) it prints the exact command to run on a machine that has one.
+
+``--web`` serves the same recording over rerun's web viewer with the stored layout active
+(``web_replay.py``), for an analyst's browser on another machine, and prints its URL.
 
 ``--png`` draws a filmstrip of the episode headless (matplotlib Agg) from the per-step data in
 the recording: lander and legs at each snapshot up to the pose after the last step, on the
@@ -25,7 +28,7 @@ from typing import Annotated
 
 import tyro
 
-from study_server.analysis import figures
+from study_server.analysis import figures, web_replay
 from study_server.analysis.load import Episode, SessionFiles, load_session
 from study_server.analysis.steps import StepsError, episode_steps, episode_terrain
 from study_server.paths import DATA, REPORTS
@@ -55,6 +58,17 @@ class ReplayConfig:
     """Only list the participant's episodes with their numbers."""
     spawn: bool = True
     """Try to start the viewer (--no-spawn: only print the command)."""
+    web: bool = False
+    """Serve the recording over rerun's web viewer (until Ctrl-C) and print its URL, instead of
+    starting a viewer here."""
+    host: str = "127.0.0.1"
+    """With --web: the address of this machine that the analyst's browser uses (a name or an IP;
+    the recording's server listens on it; 0.0.0.0: on every interface)."""
+    port: int = web_replay.WEB_PORT
+    """With --web: the web viewer's port (rerun serves its page there on every interface)."""
+    grpc_port: int = web_replay.GRPC_PORT
+    """With --web: the port of the server that holds the recording (the browser connects to it
+    too)."""
 
     def run(self) -> int:
         if not PID_RE.fullmatch(self.participant):  # an id, never a path (../elsewhere/P777)
@@ -77,6 +91,11 @@ class ReplayConfig:
             write_filmstrip(session, ep, out, self.frames)
             print(out)
             return 0
+        if self.web:
+            rrd = recording_path(session, ep)
+            if not rrd.is_file():
+                raise SystemExit(f"error: {rrd} does not exist (no finished episode recorded yet?)")
+            return web_replay.run(rrd, self.host, self.port, self.grpc_port)
         return open_viewer(session, ep, self.spawn)
 
 
@@ -132,8 +151,13 @@ def write_filmstrip(s: SessionFiles, ep: Episode, out: Path, frames: int) -> Pat
     return figures.filmstrip(path, frames, title, out)
 
 
+def recording_path(s: SessionFiles, ep: Episode | None) -> Path:
+    """The episode's recording, or without one the whole session's."""
+    return _episode_rrd(s, ep) if ep is not None else s.dir / "session.rrd"
+
+
 def viewer_command(s: SessionFiles, ep: Episode | None) -> list[str]:
-    rrd = _episode_rrd(s, ep) if ep is not None else s.dir / "session.rrd"
+    rrd = recording_path(s, ep)
     # Every recording embeds the recorder's default blueprint; a saved .rbl beside the data (a
     # layout someone tuned in the viewer) is passed as well when there is one.
     rbl = sorted(s.dir.glob("*.rbl"))

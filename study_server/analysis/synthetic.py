@@ -11,7 +11,9 @@ Two kinds, never hand-edited files:
   statistics tests need (bots' outcomes are whatever the pilots achieve). Their made-up falling
   paths have no physical poses, so these episodes carry neither pose nor scene: they read like
   recordings made before those were recorded, which keeps the analysis' fallback (terrain
-  rebuilt from the env seed) tested; bots' recordings have both.
+  rebuilt from the env seed) tested; bots' recordings have both. ``scene=True`` records each
+  episode's scene (the env's terrain, pad and flags at its seed) for what needs one to look at,
+  still without poses.
 """
 
 from __future__ import annotations
@@ -137,6 +139,7 @@ def write_participant(
     withdraw: bool = False,
     measured: Callable[[str, int], Mapping[str, float]] | None = None,
     events: Sequence[tuple[str, dict]] = (),
+    scene: bool = False,
 ) -> ParticipantRecord:
     """A participant with the given episode ``outcomes`` per condition (``"practice"`` too).
 
@@ -146,7 +149,8 @@ def write_participant(
     stops after ``stop_after`` episodes (then no survey), or with a ``withdrawn`` event.
     Episode lengths: ``steps_of[outcome]`` (default 40 for a success, 30 otherwise).
     ``measured(condition, episode)``: what the page measured, added to that ``episode_end``;
-    ``events``: (type, fields) written after the episodes (aborts, browser events, ...).
+    ``events``: (type, fields) written after the episodes (aborts, browser events, ...);
+    ``scene``: each episode's scene in its ``episode_start`` and recording, as the session's.
     """
     from study_server.server.plan import derive_seed, episode_plan
     from study_server.server.recorder import Recorder
@@ -178,7 +182,15 @@ def write_participant(
             "seed": seed,
             "copilot_sha256": None,
         }
-        _event(rec, Kind.EPISODE_START, episode_key=key, max_steps=slot.max_steps, **info)
+        world = _scene(seed) if scene else None
+        _event(
+            rec,
+            Kind.EPISODE_START,
+            episode_key=key,
+            max_steps=slot.max_steps,
+            **info,
+            **(world or {}),
+        )
         for st in _falling_steps(n, seed, _pad_obs(seed)):
             rec.log_step(key, st)
         summary = {
@@ -192,7 +204,7 @@ def write_participant(
         misfits = check_event({"type": Kind.EPISODE_END, "episode_key": key, **summary})
         if misfits:
             raise ValueError(f"synthetic episode_end: {'; '.join(str(m) for m in misfits)}")
-        rec.end_episode(key, summary, {})
+        rec.end_episode(key, summary, {}, world)
         played += 1
     for kind, fields in events:
         _event(rec, Kind(kind), **fields)
@@ -231,6 +243,24 @@ class _Phases:
     def go(self, phase: str, by: str) -> None:
         _event(self.rec, Kind.PHASE, phase=phase, prev=self.prev, by=by)
         self.prev = phase
+
+
+def _scene(env_seed: int) -> dict:
+    """The episode's scene as the session records it (``session/episode.py``)."""
+    from study_server.lander.env import PAD_Y, AveLunarLander
+    from study_server.server.game_loop import read_pose
+
+    env = AveLunarLander(solo=False)
+    env.reset(seed=int(env_seed))
+    world = {
+        "terrain": [[float(x), float(y)] for x, y in env.terrain],
+        "flag_x": [float(env.helipad_x1), float(env.helipad_x2)],
+        "pad_y": float(PAD_Y),
+        "pad_chunk": int(env.pad_chunk),
+        "start_pose": list(read_pose(env)),
+    }
+    env.close()
+    return world
 
 
 def _pad_obs(env_seed: int) -> float:

@@ -52,10 +52,10 @@ def chromium_missing() -> str | None:
     return None
 
 
-def launch(playwright) -> object:
+def launch(playwright, extra_args: tuple[str, ...] = ()) -> object:
     """Debian's Chromium (never a downloaded one), headless."""
     return playwright.chromium.launch(
-        executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+        executable_path=str(CHROMIUM), headless=True, args=[*CHROMIUM_ARGS, *extra_args]
     )
 
 

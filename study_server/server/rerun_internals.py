@@ -7,7 +7,8 @@ pyproject.toml and constraints.txt): each workaround in one place, for the next 
   sink) and written by ``writes.atomic_write_bytes``. Built as rerun 0.41's ``save`` builds its
   blueprint (``create_in_memory_blueprint``), plus the disconnect that frees the blueprint stream
   once the sink has taken it (else it references itself through its sink and keeps two OS
-  threads for good).
+  threads for good), and activated as well as made the default (``save`` only makes it the
+  default, which the web viewer never showed).
 - Threads (``release_streams``): rerun never drops a Python-made ``RecordingStream`` on its own
   (rerun issue #2116: it is only disconnected and parked, with its batcher and sink threads).
   Both leaks cost two OS threads per stream, about 50 per bot participant; the release gives
@@ -45,7 +46,10 @@ def sink_with_blueprint(stream, application_id: str = APPLICATION_ID):
     storage = bindings.memory_recording(recording=bp.to_native())
     native = stream.to_native()
     sink = bindings.binary_stream(recording=native)
-    bindings.send_blueprint(storage, make_active=False, make_default=True, recording=native)
+    # make_active: a viewer that receives the file as a stream (the web viewer through a gRPC
+    # proxy) has drawn its automatic layout from the recording's first messages before the
+    # blueprint arrives; a blueprint that is only the default would then never be shown.
+    bindings.send_blueprint(storage, make_active=True, make_default=True, recording=native)
     bp.disconnect()
     return sink
 

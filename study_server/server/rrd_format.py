@@ -1,16 +1,16 @@
 """The rerun recordings' layout, written and read here only (``docs/data-format.md``).
 
 Entity paths ``/meta`` (static), ``/episode``, ``/obs``, ``/pose``, ``/action``, ``/reward``,
-``/emp_bonus``, ``/timing``, and the game in 2D under ``/world`` (``terrain``, ``pad``, ``flags``
-at each episode's first step; ``lander`` and ``legs`` at every step); timelines ``step`` (global
-step counter over the participant's episodes), ``episode`` (0-based ordinal of the episode among
-the participant's completed episodes), ``episode_step`` (the step within the episode) and
-``server_time``. One episode is one recording (``send_episode`` into a stream that
-``log_meta`` began); ``session.rrd`` is the episodes' chunks in order. The readers
-(``read_rrd``, ``read_rrd_steps``, ``read_rrd_world``) give back what was sent, older recordings
-(no pose, no scene) included; ``check_rrd`` is the test a file must pass before it replaces one.
-Also here: ``StepRecord``, one step as recorded, and its JSON line in the partial-episode
-journal (``step_json``).
+``/emp_bonus``, ``/timing``, ``/step_interval`` (for the viewer), and the game in 2D under
+``/world`` (``terrain``, ``pad``, ``flags`` at each episode's first step; ``lander`` and ``legs``
+at every step); timelines ``step`` (global step counter over the participant's episodes),
+``episode`` (0-based ordinal of the episode among the participant's completed episodes),
+``episode_step`` (the step within the episode) and ``server_time``. One episode is one recording
+(``send_episode`` into a stream that ``log_meta`` began); ``session.rrd`` is the episodes' chunks
+in order. The readers (``read_rrd``, ``read_rrd_steps``, ``read_rrd_world``, ``read_rrd_views``)
+give back what was sent, older recordings (no pose, no scene) included; ``check_rrd`` is the
+test a file must pass before it replaces one. Also here: ``StepRecord``, one step as recorded,
+and its JSON line in the partial-episode journal (``step_json``).
 """
 
 from __future__ import annotations
@@ -45,6 +45,9 @@ SERIES = (
     ("/emp_bonus", ("emp_bonus",)),
     ("/timing", TIMING_NAMES),
 )
+# Derived for the viewer's timing panel only (the readers recompute it from /timing's server_t):
+# ms since the previous step of the episode on the server's clock, NaN at the first step.
+INTERVAL_ENTITY, INTERVAL_NAMES = "/step_interval", ("step_ms",)
 # Colours of the 2D view (those of the page, web/scene.py).
 WORLD_STYLE = {
     "/world/terrain": ((215, 215, 215), 0.04),
@@ -115,7 +118,9 @@ def blueprint():
                     rrb.TimeSeriesView(origin="/reward", name="reward"),
                     rrb.TimeSeriesView(origin="/emp_bonus", name="empowerment bonus"),
                 ),
-                row_shares=[2, 1, 1],
+                # Intervals, not /timing's epoch values (which make a flat line at 1.7e9).
+                rrb.TimeSeriesView(origin=INTERVAL_ENTITY, name="step interval (ms)"),
+                row_shares=[2, 1, 1, 1],
             ),
             column_shares=[1, 1],
         ),
@@ -145,7 +150,7 @@ def log_meta(s, record, protocol) -> None:
         ),
         static=True,
     )
-    for entity, names in SERIES:
+    for entity, names in (*SERIES, (INTERVAL_ENTITY, INTERVAL_NAMES)):
         s.log(entity, rr.SeriesLines(names=list(names)), static=True)
     # World metres, y up; rerun's 2D views draw y down, so the view (origin "/") flips it.
     s.log("/world", rr.Transform3D(translation=[0.0, H, 0.0], scale=[1.0, -1.0, 1.0]), static=True)
@@ -207,6 +212,7 @@ def send_episode(
         "/timing": np.array(
             [(st.frame_seq, st.client_ms, st.server_t) for st in steps], dtype=np.float64
         ),
+        INTERVAL_ENTITY: np.diff(server_t, prepend=np.nan).reshape(-1, 1) * 1000.0,
     }
     for entity, arr in cols.items():
         width = arr.shape[1]
@@ -257,6 +263,37 @@ def check_rrd(path: Path) -> None:
     reader.store()  # raises without the footer (no warnings filter: that would be process-wide)
     if not reader.recordings():
         raise ValueError("no recording in it")
+
+
+def read_rrd_views(path: str | Path) -> dict[str, tuple[str, str, str]]:
+    """The views of the blueprint(s) in a recording or a ``.rbl`` (what a viewer saved as its
+    active layout): {view name: (kind, e.g. ``2D``, origin, contents query)}."""
+    import rerun as rr
+
+    reader = rr.chunk.RrdReader(path)
+    fields: dict[str, dict[str, str]] = {}
+    for entry in reader.blueprints():
+        for chunk in reader.stream(store=entry):
+            parts = chunk.entity_path.split("/")  # "", "view", id[, "ViewContents"]
+            if len(parts) < 3 or parts[1] != "view":
+                continue
+            batch = chunk.to_record_batch()
+            for name in batch.schema.names:
+                values = [v for v in batch.column(name).to_pylist() if v]
+                if values and name.rsplit(":", 1)[-1] in _VIEW_FIELDS:
+                    fields.setdefault(parts[2], {})[name.rsplit(":", 1)[-1]] = str(values[-1][0])
+    return {
+        f["display_name"]: (
+            f.get("class_identifier", ""),
+            f.get("space_origin", ""),
+            f.get("query", ""),
+        )
+        for f in fields.values()
+        if "display_name" in f
+    }
+
+
+_VIEW_FIELDS = ("display_name", "class_identifier", "space_origin", "query")
 
 
 def read_rrd_steps(path: str | Path):
