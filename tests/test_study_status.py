@@ -47,6 +47,7 @@ def test_two_hosts_one_table_with_the_loop_measured_between_scrapes():
         ("a", "serve", True), ("b", "serve", True), ("c", "-", False), ("study", "total", False)
     ]  # fmt: skip
     assert 22.0 < rows[0].p99_ms <= 25.0 and rows[0].cpu is not None and rows[0].rss_mb > 0
+    assert rows[0].hz == pytest.approx(40.0)  # steps over the time they took: 1 / 25 ms
     text = table(rows)
     assert text.splitlines()[0].startswith("| host | process | role | up | in session |")
     assert f"| c | 127.0.0.1:{dead} | - | NO |" in text

@@ -6,12 +6,12 @@ Given each host's entry endpoint (``a=10.0.0.2:9100``, or a single ``serve``'s),
 finds the entry's workers there (``study_server_worker_up{worker="i"}``: worker ``i`` answers at
 the entry's port + 1 + i), scrapes them all twice ``--interval-s`` apart and prints one row per
 process, one per host (its totals, its places as the front counts them, whether it drains) and
-one for the study: participants in session and playing, open pages, the loop rate per playing
-participant and the p99 step interval over the interval, aborts and errors since the process
-started, restarts, CPU and memory. A process that does not answer is a row saying so. It reads
-what Prometheus would (no code, no ID is there), so it runs anywhere the endpoints are reachable
-(the analyst's machine over an ssh tunnel, the front); the participant-level view of one process
-stays its own monitor (``serve --monitor-port``).
+one for the study: participants in session and playing, open pages, the loop rate of a playing
+session (50 Hz: on time) and the p99 step interval over the interval, aborts and errors since
+the process started, restarts, CPU and memory. A process that does not answer is a row saying
+so. It reads what Prometheus would (no code, no ID is there), so it runs anywhere the endpoints
+are reachable (the analyst's machine over an ssh tunnel, the front); the participant-level view
+of one process stays its own monitor (``serve --monitor-port``).
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ class Row:
     participants: float = 0
     playing: float = 0
     pages: float = 0
-    hz: float | None = None  # loop rate per playing participant
+    hz: float | None = None  # loop rate of a playing session (steps per second)
     p99_ms: float | None = None
     aborts: float = 0
     errors: float = 0
@@ -105,9 +105,13 @@ def process_row(host: str, address: str, a: Samples | None, b: Samples | None, d
     row.participants = total(b, "study_server_participants")
     row.playing = total(b, "study_server_participants", phase="playing")
     row.pages = total(b, "study_server_pages")
-    steps = total(b, "study_server_steps_total") - total(a, "study_server_steps_total")
-    if row.playing and dt > 0:
-        row.hz = steps / dt / row.playing
+    # Steps over the time they took: the loop rate of a session while it plays, however many
+    # played when (the same as PromQL's rate(_count) / rate(_sum)).
+    name = "study_server_step_interval_seconds"
+    steps = total(b, f"{name}_count") - total(a, f"{name}_count")
+    spent = total(b, f"{name}_sum") - total(a, f"{name}_sum")
+    if steps > 0 and spent > 0:
+        row.hz = steps / spent
     p99 = p99_between(a, b)
     row.p99_ms = None if p99 is None else p99 * 1e3
     row.aborts = total(b, "study_server_episodes_aborted_total")
@@ -147,9 +151,8 @@ def summed(host: str, rows: list[Row]) -> Row:
         out.rss_mb += r.rss_mb
         out.places = out.places or r.places
     out.cpu = sum(r.cpu or 0 for r in rows)
-    playing = [r for r in rows if r.hz is not None]
-    if playing:
-        out.hz = sum(r.hz * r.playing for r in playing) / sum(r.playing for r in playing)
+    rates = [r.hz for r in rows if r.hz is not None]
+    out.hz = min(rates) if rates else None  # the slowest process's: what someone plays at
     p99s = [r.p99_ms for r in rows if r.p99_ms is not None]
     out.p99_ms = max(p99s) if p99s else None  # the worst process's: what someone plays at
     return out
