@@ -40,6 +40,7 @@ screenshots: $(STAMP)
 	bash scripts/ensure-chromium.sh
 	STUDY_SCREENSHOTS=1 $(VENV)/bin/pytest tests/test_participant_pages.py \
 		tests/test_open_link_pages.py tests/test_monitor.py -k screenshots
+	STUDY_SCREENSHOTS=1 $(VENV)/bin/pytest tests/test_replay_web.py -k stored_layout
 
 clean-venv:
 	rm -rf $(VENV)

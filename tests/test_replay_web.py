@@ -10,6 +10,7 @@ orientation from the pixels of the pad and flags.
 from __future__ import annotations
 
 import io
+import socket
 import subprocess
 import sys
 import time
@@ -19,12 +20,13 @@ import numpy as np
 import pytest
 from helpers import free_port
 
+from study_server.analysis.replay import ReplayConfig
 from study_server.analysis.synthetic import protocol_root, write_participant
 from study_server.server.protocol import load_protocol
 from study_server.server.rrd_format import read_rrd_views
 from study_server.server.storage import ParticipantStore
 
-pytestmark = [pytest.mark.browser, pytest.mark.slow]
+pytestmark = pytest.mark.slow  # the participant's folder: ~10 s on a loaded machine
 
 # Rerun's viewer on a software rasteriser, on a loaded 2-core machine: the wasm takes ~15 s to
 # start, the recording a few more to arrive and be drawn.
@@ -37,9 +39,8 @@ ACTIVE_BLUEPRINT_JS = """() => {
 
 
 @pytest.fixture(scope="module")
-def served(tmp_path_factory):
-    """P001 (one practice and one copilot episode, with their scenes) served by `replay --web`
-    on free ports; (the URL it printed, the participant's folder)."""
+def participant(tmp_path_factory):
+    """P001: one practice and one copilot episode, with their scenes; (data folder, id)."""
     tmp = tmp_path_factory.mktemp("replay_web")
     protocol = load_protocol(
         protocol_root(tmp / "repo", practice_episodes=1, block_episodes=1, trained=False)
@@ -47,9 +48,16 @@ def served(tmp_path_factory):
     store = ParticipantStore(tmp / "participants")
     outcomes = {"practice": ["crash"], "emp": ["success"], "noemp": ["crash"]}
     rec = write_participant(store, protocol, outcomes, None, stop_after=2, scene=True)
+    return store.root, rec.id
+
+
+@pytest.fixture(scope="module")
+def served(participant):
+    """P001 served by `replay --web` on free ports; (the URL it printed, its folder)."""
+    data, pid = participant
     web, grpc = free_port(), free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "study_server.cli", "replay", rec.id, "--data", str(store.root)]
+        [sys.executable, "-m", "study_server.cli", "replay", pid, "--data", str(data)]
         + ["--web", "--port", str(web), "--grpc-port", str(grpc)],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -62,7 +70,7 @@ def served(tmp_path_factory):
             if line.strip().startswith("http://"):
                 break
         assert lines and lines[-1].strip().startswith("http://"), "".join(lines)
-        yield lines[-1].strip(), store.dir(rec.id)
+        yield lines[-1].strip(), data / pid
     finally:
         proc.terminate()
         proc.wait(timeout=30)
@@ -102,7 +110,10 @@ def _yellow(png: bytes) -> np.ndarray:
     return found + [TOP_BAR_PX, 0]
 
 
-def test_the_web_viewer_opens_the_stored_layout_upright(served, webgl_browser, tmp_path):
+@pytest.mark.browser
+def test_the_web_viewer_opens_the_stored_layout_upright(
+    served, webgl_browser, tmp_path, screenshot
+):
     url, pdir = served
     page = webgl_browser.new_context(viewport={"width": 960, "height": 600}).new_page()
     t0 = time.monotonic()
@@ -130,3 +141,23 @@ def test_the_web_viewer_opens_the_stored_layout_upright(served, webgl_browser, t
     below = int((pixels[:, 0] > pad_row + 4).sum())
     assert above > 20 and below < above / 4, (pad_row, above, below)
     print(f"layout active after {active_s:.0f} s, drawn after {time.monotonic() - t0:.0f} s")
+    screenshot(page, "replay_web")  # what the analyst sees (make screenshots: docs/screenshots/)
+
+
+def test_an_address_or_port_it_cannot_listen_on_is_one_line(participant):
+    # Checked before either of rerun's servers starts (rerun itself panics on a taken port).
+    data, pid = participant
+    with socket.socket() as taken:
+        taken.bind(("0.0.0.0", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cases = [
+            ({"port": port}, f"error: cannot listen on 0.0.0.0:{port} (the web viewer, --port)"),
+            ({"grpc_port": port}, f"error: cannot listen on 127.0.0.1:{port} (the recording's"),
+            ({"host": "192.0.2.1"}, "error: cannot listen on 192.0.2.1:"),  # not this machine's
+            ({"host": "no-such-host.invalid"}, "error: --host 'no-such-host.invalid' is no"),
+        ]
+        for options, message in cases:
+            with pytest.raises(SystemExit) as e:
+                ReplayConfig(pid, data=data, web=True, **options).run()
+            assert str(e.value).startswith(message) and "\n" not in str(e.value), e.value
