@@ -228,11 +228,15 @@ def copy_of(study, tmp_path: Path) -> ParticipantStore:
 
 
 @contextlib.contextmanager
-def running_app(protocol: Protocol, data: Path) -> Iterator[object]:
-    """A StudyApp on a free loopback port, stopped (sessions closed) on exit."""
+def running_app(protocol: Protocol, data: Path, **limits: object) -> Iterator[object]:
+    """A StudyApp on a free loopback port, stopped (sessions closed) on exit; ``limits``: its
+    gate's (``GateLimits`` fields), the defaults without."""
     from study_server.web.app import StudyApp
+    from study_server.web.gate import GateLimits
 
-    app = StudyApp(protocol, ParticipantStore(data), host="127.0.0.1", port=0)
+    app = StudyApp(
+        protocol, ParticipantStore(data), host="127.0.0.1", port=0, limits=GateLimits(**limits)
+    )
     try:
         yield app
     finally:

@@ -8,7 +8,10 @@
 //
 // Payloads: {k: "hello", token, nav, q, seq, t, ...}  on attach (who is this browser: ?p=<token>;
 //                                                nav: how the page was loaded, e.g. "reload";
-//                                                q: the URL's other parameters, for the open link)
+//                                                q: the URL's other parameters, for the open link;
+//                                                long: the token was longer than any code and is
+//                                                cut; stopped: this page reached the wrong-code
+//                                                limit before the reconnect, see stop)
 //           {k: "keys", mask, seq, t, te}       on every change of the held mask
 //           {k: "start", seq, t, te}            Space / Enter pressed (break screen)
 //           {k: "pong", seq, t, sent}           answer to a server ping (round-trip time)
@@ -246,6 +249,9 @@
       state.mask = 0;
       const search = new URLSearchParams(window.location.search);
       const token = search.get("p") || "";
+      // No access code is this long (keys.py MAX_TOKEN_CHARS): sent whole, the hello would be
+      // over the server's payload bound and dropped, and the page would wait for ever.
+      const long = token.length > 200;
       // The open link's parameters (?study=...&PROLIFIC_PID=...); the server checks and caps them.
       const q = {};
       let n = 0;
@@ -257,7 +263,9 @@
       const hello = function (triesLeft) {
         const sent = send({
           k: "hello",
-          token: token,
+          token: long ? "" : token,
+          long: long,
+          stopped: window.__aveStopped === true,
           q: q,
           // The open link's cookie, set at this browser's first arrival (server/open_link.py):
           // what lets this browser, and no other, resume through the open link.
@@ -303,6 +311,11 @@
     // "game" (a break or an episode: the keys fly) or "text" (the keys scroll the page).
     mode: function (mode) {
       state.mode = mode === "game" ? "game" : "text";
+    },
+    // The server is closing this connection after too many wrong codes: every hello of this
+    // page's later connections says so (the server shows why), until the page is loaded anew.
+    stop: function () {
+      window.__aveStopped = true;
     },
     // After a typed participant code is accepted, keep it in the URL so a reload resumes.
     remember: function (token) {

@@ -9,7 +9,11 @@ the server's are not, and the analysis counts only the former against a particip
 
 from __future__ import annotations
 
-PAGE_REASONS = ("detached", "reloaded", "taken_over", "hidden", "blurred")
+PAGE_REASONS = (
+    "detached", "reloaded", "taken_over", "hidden", "blurred",
+    # The gate closed the page's connection: over serve --max-messages-per-s, --max-message-kb.
+    "too_many_messages", "message_too_big",
+)  # fmt: skip
 SERVER_REASONS = ("closed", "server_restart", "recording_failed")
 REASONS = (*PAGE_REASONS, *SERVER_REASONS)
 

@@ -55,11 +55,12 @@ from study_server.server.survey import SurveyError
 from study_server.web import recruit
 from study_server.web.connection_worker import ConnectionWorker
 from study_server.web.device_check import DeviceCheck
+from study_server.web.gate import closed_as
 from study_server.web.gate_rules import is_loopback
 from study_server.web.keys import KeyBridge, KeyMessage
-from study_server.web.pages import Pages
+from study_server.web.pages import LONG_CODE_TEXT, Pages
 from study_server.web.scene import SceneRenderer, configure_client, fit_fov
-from study_server.web.viser_internals import run_js
+from study_server.web.viser_internals import live_connection, run_js
 from study_server.writes import WriteFailed
 
 if TYPE_CHECKING:
@@ -135,6 +136,9 @@ class ClientApp:
         self.pages.show_connecting()
         self.device = DeviceCheck(self)
         self.bridge = KeyBridge(client, self._on_key)
+        # Its websocket, read when it goes: the gate may have closed it (``gate.closed_as``).
+        self._conn = live_connection(app.server, client.client_id)
+        app.gate.on_close(self._conn, lambda why: self.post(lambda: self._gate_closed(why)))
 
     # ---- called from other threads: trivial ----
     def post(self, fn: Callable[[], None]) -> None:
@@ -261,10 +265,31 @@ class ClientApp:
         if "nav" in self._hello_info:  # how the page was loaded: "navigate", "reload", ...
             self._hello_info["navigation"] = self._hello_info.pop("nav")
         self.reloaded = self._hello_info.get("navigation") == "reload"
+        if msg.stopped:  # this page reached the wrong-code limit before its reconnect
+            self.pages.show_too_many_codes()
+            return
+        if msg.long_token:  # no access code is this long: the link was damaged (issue 27)
+            cid = self.client.client_id
+            if not self.app.gate.wrong_code(cid, "link code too long", self._stop_page):
+                self.pages.show_code_entry("(cut)", LONG_CODE_TEXT)
+            return
         if not msg.token and STUDY_PARAM in msg.query:
             self._arrive(msg.query, msg.cookie)
         else:
             self._attach(msg.token)
+
+    def _gate_closed(self, why: str) -> None:
+        """The gate is closing this page's connection (``why``: ``gate.closed_as``'s words):
+        the episode in play stops now, under that reason."""
+        if self.session is not None and not self.app.stopping:
+            self.session.abort_episode(why)
+
+    def _stop_page(self) -> None:
+        """The wrong-code limit: the page says why before the gate closes its connection, and
+        its reconnects say it again (``KeyBridge.stop``) instead of asking for a code."""
+        self.pages.show_too_many_codes()
+        self.bridge.stop()
+        self.client.flush()
 
     def _arrive(self, query: dict[str, str | None], cookie: str = "") -> None:
         """The open link (``?study=...``): the participant its recruiting ID names, created on
@@ -313,7 +338,9 @@ class ClientApp:
             gate, cid = self.app.gate, self.client.client_id
             if not token:
                 gate.note("no_code", cid, "no link code")
-            elif gate.wrong_code(cid, f"link code not recognised ({len(token)} characters)"):
+            elif gate.wrong_code(
+                cid, f"link code not recognised ({len(token)} characters)", self._stop_page
+            ):
                 return "Too many wrong codes. Please open your link again."  # closed
             if self.pages.page != "code":
                 self.pages.show_code_entry(token)
@@ -399,6 +426,7 @@ class ClientApp:
             )
             self.session.quality.disconnect()
             if not self.app.stopping:  # a server stop is the session's own "closed"
+                abort = abort or closed_as(self._conn)  # the gate's limits, named
                 abort = abort or ("taken_over" if show_elsewhere else "detached")
                 self.session.abort_episode(abort)
             log.info(

@@ -26,7 +26,10 @@ server's opening handshake (websockets' ``process_request``) and in its message 
   closed (1008): each message costs viser's event loop, which every page's game shares;
 - every frame is checked before viser reads it (``web/page_frames.py``: only the camera and
   GUI updates our pages send, every field checked); another is dropped and counted;
-- a connection presenting ``max_token_tries`` wrong codes is closed (``wrong_code``).
+- a connection presenting ``max_token_tries`` wrong codes is closed (``wrong_code``), a second
+  after the page was told why (its ``last_words``).
+An episode in play when the gate closes its page for what it sent stops at once under that
+reason (``on_close``; ``closed_as`` reads it back from the connection).
 
 The monitor's port (``web/monitor.py``) has its own gate with the same limits, a page's key
 counting as its code. Every refusal is counted in ``Gate.refused`` and logged with the peer,
@@ -76,6 +79,11 @@ log = logging.getLogger(__name__)
 # A page presents its link's code within about a second of its handshake: one open this long
 # without a valid code is idle, and the oldest idle one gives its room to a new page.
 IDLE_AFTER_S = 3.0
+# The close reasons the page's connection gets (``closed_as`` reads the first back).
+FLOOD_REASON = "Too many messages."
+TOKEN_TRIES_REASON = "Too many wrong participant codes."
+# At the wrong-code limit, how long the page has to receive why before its connection closes.
+LAST_WORDS_S = 1.0
 
 __all__ = ["Gate", "GateLimits", "OriginPolicy", "check_serve_address", "exposure", "is_loopback"]
 
@@ -100,6 +108,8 @@ class Gate:
         self._evicted: dict[str, float] = {}  # address -> when one of its sockets was last closed
         self._by_client: dict[int, ServerConnection] = {}
         self._tries: Counter[int] = Counter()
+        # Connection -> what to tell when the gate closes it for what it sent (``on_close``).
+        self._close_hooks: dict[ServerConnection, Callable[[str], None]] = {}
         self._peers: dict[str, Bucket] = {}  # address -> its new-connection budget
         self._watching: set[asyncio.Task] = set()
         self._lock = threading.Lock()
@@ -237,7 +247,11 @@ class Gate:
                              f"({why})")  # fmt: skip
             self._refuse("flood", peer, f"websocket from {peer} closed: more than "
                          f"{rate:g} messages a second (serve --max-messages-per-s)")  # fmt: skip
-            await connection.close(CloseCode.POLICY_VIOLATION, "Too many messages.")
+            with self._lock:
+                hook = self._close_hooks.get(connection)
+            if hook is not None:  # now: a flooding page may take 10 s to answer the close
+                hook("too_many_messages")
+            await connection.close(CloseCode.POLICY_VIOLATION, FLOOD_REASON)
             while True:  # what arrived before the close goes unread until recv raises
                 await recv(*args, **kwargs)  # ConnectionClosed, which viser lets go
 
@@ -260,6 +274,7 @@ class Gate:
         with self._lock:
             self._pending.pop(connection, None)
             self._peer_of.pop(connection, None)
+            self._close_hooks.pop(connection, None)
             for cid, conn in list(self._by_client.items()):
                 if conn is connection:
                     del self._by_client[cid]
@@ -291,15 +306,29 @@ class Gate:
         peer = self.peer(client_id)
         self.budget.note(kind, peer, f"{self.name} client {client_id} ({peer}): {line}")
 
+    def on_close(self, conn: ServerConnection | None, hook: Callable[[str], None]) -> None:
+        """Call ``hook(why)`` (on the event loop: it must be trivial) when the gate closes
+        ``conn`` for what it sent, at that moment (``closed_as``'s words), not when its close
+        handshake ends."""
+        if conn is not None:
+            with self._lock:
+                self._close_hooks[conn] = hook
+
     def admitted(self, client_id: int) -> None:
         """The client presented a valid code: it no longer counts against the cap."""
         conn = self._connection(client_id)
         with self._lock:
             self._pending.pop(conn, None)  # type: ignore[arg-type]
 
-    def wrong_code(self, client_id: int, what: str = "a wrong code") -> bool:
+    def wrong_code(
+        self,
+        client_id: int,
+        what: str = "a wrong code",
+        last_words: Callable[[], None] | None = None,
+    ) -> bool:
         """The client presented a wrong code (``what`` says how, never the code); True when that
-        was its last try (it is closed)."""
+        was its last try (it is closed). ``last_words``: called first at the limit, so that the
+        page says why (its connection is closed ``LAST_WORDS_S`` later, once that has gone)."""
         with self._lock:
             self._tries[client_id] += 1
             tries = self._tries[client_id]
@@ -311,17 +340,34 @@ class Gate:
             peer = self.peer(client_id)
             self._refuse("token_tries", peer, f"{self.name} client {client_id} ({peer}) closed: "
                          f"{tries} wrong participant codes (serve --max-token-tries)")  # fmt: skip
+        if tries == self.limits.max_token_tries and last_words is not None:
+            last_words()
         if conn is not None:
-            reason = "Too many wrong participant codes."
-            asyncio.run_coroutine_threadsafe(
-                conn.close(CloseCode.POLICY_VIOLATION, reason), conn.loop
-            )
+            asyncio.run_coroutine_threadsafe(_close_after(conn, TOKEN_TRIES_REASON), conn.loop)
         return True
 
     def _refuse(self, kind: str, peer: str, line: str) -> None:
         with self._lock:
             self.refused[kind] += 1
         self.budget.note(kind, peer, f"{self.name} port: {line}")
+
+
+async def _close_after(conn: ServerConnection, reason: str) -> None:
+    await asyncio.sleep(LAST_WORDS_S)
+    await conn.close(CloseCode.POLICY_VIOLATION, reason)
+
+
+def closed_as(conn: ServerConnection | None) -> str | None:
+    """Why the gate closed ``conn``: "too_many_messages" (``max_messages_per_s``),
+    "message_too_big" (``max_message_kb``), or None (it did not, or not yet)."""
+    sent = conn.protocol.close_sent if conn is not None else None
+    if sent is None:
+        return None
+    if sent.code == CloseCode.MESSAGE_TOO_BIG:
+        return "message_too_big"
+    if sent.code == CloseCode.POLICY_VIOLATION and sent.reason == FLOOD_REASON:
+        return "too_many_messages"
+    return None
 
 
 class _NoRejectionLines(logging.Filter):

@@ -96,6 +96,8 @@ class KeyMessage:
     segment: str = ""  # "stats": the span the server named (an episode key, "" between them)
     query: dict[str, str | None] = field(default_factory=dict)  # "hello": the URL parameters
     cookie: str = ""  # "hello": the open link's cookie of this browser (open_link.COOKIE), or ""
+    long_token: bool = False  # "hello": the link's code was longer than MAX_TOKEN_CHARS (cut)
+    stopped: bool = False  # "hello": the page reached the wrong-code limit before (bridge.stop)
     device: DeviceReport | None = None  # "device": what the device check measured
 
 
@@ -148,6 +150,10 @@ def parse(value: object, server_ms: float) -> KeyMessage:
         if not isinstance(cookie, str) or len(cookie) > MAX_TOKEN_CHARS:
             raise BadPayload(f"ck: not a string of at most {MAX_TOKEN_CHARS} characters")
         fields["cookie"] = cookie
+        for name, key in (("long_token", "long"), ("stopped", "stopped")):
+            if not isinstance(data.get(key, False), bool):
+                raise BadPayload(f"{key}: not true or false")
+            fields[name] = data.get(key, False)
     elif kind == "pong":
         fields["sent_ms"] = _ms(data, "sent")
     elif kind == "shown":
@@ -271,6 +277,11 @@ class KeyBridge:
                 self._pings.remove(sent_ms)
                 return True
             return False
+
+    def stop(self) -> None:
+        """This page reached the wrong-code limit: its reconnects say so in their hello
+        (``KeyMessage.stopped``) until it is loaded anew."""
+        run_js(self.client, "window.__aveKeys && window.__aveKeys.stop();")
 
     def remember_token(self, token: str) -> None:
         """Put a typed participant code into the page's URL (?p=...) so a reload resumes."""

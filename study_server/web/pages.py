@@ -48,6 +48,17 @@ KEY_HELP = (
 )
 
 
+# Under the access-code box when the link's code is longer than any (keys.MAX_TOKEN_CHARS).
+LONG_CODE_TEXT = (
+    "The code in this link is longer than any access code: part of the link may have been "
+    "pasted twice or changed."
+)
+TOO_MANY_CODES_TEXT = (
+    "**This page no longer accepts codes:** too many codes in a row were not recognised. "
+    "Please open the link you were given again, exactly as you received it (the whole link, "
+    "copied in one piece). If it still does not work, contact the experimenter."
+)
+
 GAME_PAGES = ("break", "playing")  # the pages where the arrow keys and Space fly (keys.js)
 
 
@@ -266,6 +277,11 @@ class Pages:
             "to keep everything you have done so far safe, nothing more is recorded until the "
             "experimenter has looked into it. Please contact the experimenter.",
         )
+
+    def show_too_many_codes(self) -> None:
+        """The wrong-code limit (``Gate.wrong_code``): shown before the connection is closed,
+        and again by every reconnect of this page."""
+        self._notice("too_many_codes", "Link not recognised", TOO_MANY_CODES_TEXT)
 
     def show_elsewhere(self) -> None:
         self._notice(

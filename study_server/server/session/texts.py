@@ -50,6 +50,11 @@ ABORT_WHY = {
     "taken_over": "the study was opened in another window",
     "hidden": "the page was hidden",
     "blurred": "another window came to the front",
+    "too_many_messages": (
+        "your browser sent more messages than the server accepts, so it closed the connection; "
+        "a browser extension or a key held down by something else can do this"
+    ),
+    "message_too_big": "your browser sent a message larger than the server accepts",
     "closed": "the server stopped",
     "server_restart": "the server restarted",
     "recording_failed": "the study could not record it",
