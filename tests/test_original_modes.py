@@ -20,9 +20,9 @@ from study_server.analysis.simulation import SimulationRow, best_copilots, csv_b
 from study_server.copilot.agent import Copilot
 from study_server.copilot.dqn import DQNConfig
 from study_server.copilot.episode import ControlSpec, Episode
-from study_server.copilot.sweep import code_inputs, training_inputs
 from study_server.copilot.sweep_grid import GridError, load_grid, parse_grid
 from study_server.copilot.train import PretrainConfig, control_spec, run_copilot_episode
+from study_server.copilot.training_key import code_inputs, training_inputs
 from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig, _dropped
 from study_server.lander.env import N_ACTIONS, AveLunarLander
 from study_server.lander.in_place import InPlaceBonus
@@ -472,7 +472,8 @@ def test_live_play_runs_the_original_modes_as_training_does():
 def test_a_training_finished_under_another_stem_is_found_by_its_key(tmp_path):
     """The ablation's sweep trains under sweep's names; simulate, pointed at the same folder,
     evaluates those trainings instead of training them again under its own names."""
-    from study_server.copilot.sweep import plan, run_trainings
+    from study_server.copilot.sweep import run_trainings
+    from study_server.copilot.training_key import plan
 
     cfg = PretrainConfig(
         pilot="noop", c_emp=0.001, episodes=1, max_steps=20, quiet=True,

@@ -16,9 +16,9 @@ from study_server.copilot.dqn import DQNConfig
 from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.observation import OBS_DIM
 from study_server.copilot.step_selection import StepRewardSelection
-from study_server.copilot.sweep import code_inputs, training_inputs
 from study_server.copilot.sweep_grid import GridError, load_grid, parse_grid
 from study_server.copilot.train import PretrainConfig, control_spec, run_copilot_episode
+from study_server.copilot.training_key import code_inputs, training_inputs
 from study_server.lander.env import N_ACTIONS, AveLunarLander
 from study_server.lander.pilots import NoisyPilot
 from study_server.original_modes import OriginalModes

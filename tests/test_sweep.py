@@ -18,20 +18,18 @@ from pathlib import Path
 import pytest
 
 from study_server.analysis.synthetic import full_pilot_checkpoint
-from study_server.copilot.sweep import (
+from study_server.copilot.sweep import SweepConfig, run_trainings, train_one
+from study_server.copilot.sweep_grid import GridError, load_grid, parse_grid
+from study_server.copilot.train import PretrainConfig
+from study_server.copilot.training_key import (
     NOT_IN_KEY,
-    SweepConfig,
     cache_key,
     code_inputs,
     finished,
     plan,
     resume_path,
-    run_trainings,
-    train_one,
     training_inputs,
 )
-from study_server.copilot.sweep_grid import GridError, load_grid, parse_grid
-from study_server.copilot.train import PretrainConfig
 from study_server.original_modes import OriginalModes
 from study_server.provenance import sha256_file
 

@@ -29,7 +29,7 @@ from study_server.analysis.simulation import CONDITIONS, SimulationRow, Simulati
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import command_line
 from study_server.copilot.full_pilot import make_pilot
-from study_server.copilot.sweep import parallel_map, plan, run_trainings
+from study_server.copilot.sweep import parallel_map, run_trainings
 from study_server.copilot.sweep_grid import per_seed
 from study_server.copilot.train import (
     DEFAULT_ALPHA,
@@ -37,6 +37,7 @@ from study_server.copilot.train import (
     evaluate_with_copilot,
     set_threads,
 )
+from study_server.copilot.training_key import plan
 from study_server.original_modes import OriginalModes
 from study_server.paths import FULL_PILOT, RESULTS, shown
 from study_server.provenance import atomic_write_bytes, sha256_file, startup_git_version
