@@ -13,7 +13,6 @@ from study_server.lander.empowerment import (
     EmpowermentConfig,
     estimate,
     is_settled,
-    naive_bonus,
     rollout_final_positions,
 )
 from study_server.lander.env import (
@@ -28,6 +27,7 @@ from study_server.lander.env import (
     W,
     apply_engines,
 )
+from study_server.lander.naive_bonus import naive_bonus
 
 
 def _play(seed: int, bonus: EmpowermentBonus | None, max_steps: int = 150, landing: bool = False):

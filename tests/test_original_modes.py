@@ -23,7 +23,8 @@ from study_server.copilot.episode import ControlSpec, Episode
 from study_server.copilot.sweep_grid import GridError, load_grid, parse_grid
 from study_server.copilot.train import PretrainConfig, control_spec, run_copilot_episode
 from study_server.copilot.training_key import code_inputs, training_inputs
-from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig, _dropped
+from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
+from study_server.lander.empowerment_report import dropped
 from study_server.lander.env import N_ACTIONS, AveLunarLander
 from study_server.lander.in_place import InPlaceBonus
 from study_server.lander.pilots import LaggyPilot, NoopPilot
@@ -98,7 +99,7 @@ def _on_pad(seed: int) -> tuple[AveLunarLander, AveLunarLander]:
     """Twin envs with the lander dropped 30 cm above the pad's centre, legs settled."""
     a, b = _twins(seed, [1] * 20)
     for env in (a, b):
-        env.restore(_dropped(env.snapshot(), 2.0 * env.pad_chunk))
+        env.restore(dropped(env.snapshot(), 2.0 * env.pad_chunk))
     return a, b
 
 

@@ -26,7 +26,6 @@ from study_server.lander.empowerment import (
     EmpowermentBonus,
     EmpowermentConfig,
     is_settled,
-    naive_bonus,
 )
 from study_server.lander.env import (
     CHUNK_X,
@@ -43,6 +42,7 @@ from study_server.lander.env import (
     Snapshot,
     W,
 )
+from study_server.lander.naive_bonus import naive_bonus
 
 SECTION = "sim"
 

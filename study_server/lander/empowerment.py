@@ -20,7 +20,8 @@ The pooled variance of the 2N numbers decomposes as
 ``pooled = (var_x + var_y) / 2 + ((mean_x - mean_y) / 2) ** 2`` (derived in ``docs/paper.md``):
 the second term measures where the lander is (its x against its height), not how far it can get.
 Measured on the same rollouts from every state of 10 random-play and 10 noop episodes
-(``python -m study_server.lander.empowerment``: N=10, T=5, seeds 0..9; ``docs/empowerment.md``):
+(``python -m study_server.lander.empowerment_report``: N=10, T=5, seeds 0..9;
+``docs/empowerment.md``):
 
 | play   | states | pooled: median (p10..p90) | trace: median (p10..p90)   | pooled / trace |
 |--------|--------|---------------------------|----------------------------|----------------|
@@ -41,7 +42,7 @@ read, so an episode is bit-identical with and without the bonus. The shadow is r
 env's terrain changes (a reset to a new terrain): it is cached under ``(pad_chunk, terrain)``.
 Box2D's joint and contact warm-start impulses (and which contacts exist) cannot be set from
 Python, so a shadow rollout follows the real env's continuation under the same actions and
-dispersion closely, not bit for bit. Measured (``python -m study_server.lander.empowerment``,
+dispersion closely, not bit for bit. Measured (``python -m study_server.lander.empowerment_report``,
 metres, 464 rollouts of random, falling and landing play): in flight identical in most cases,
 p90 1e-6, max 7e-6; with a leg on the ground median 4e-7, p90 2e-5, max 5e-3; ending in a crash
 or off screen (both stop there) median 0, max 9e-3. In contact the physics itself depends that
@@ -86,7 +87,7 @@ within T steps; a lander cannot fall asleep within T steps of a rollout (Box2D w
 timeout is not physical. A rollout from a state that is already over (``game_over`` or off
 screen) takes no step at all.
 
-## Naive approach (``naive_bonus``), for the benchmark only
+## Naive approach (``lander/naive_bonus.py``), for the benchmark only
 The original code rolled out on the live env through gymnasium's ``step`` and restored it in
 place (``naive_bonus(step="gymnasium")``; ``step="env"`` uses our leaner env step instead). That
 is FLAWED: it draws the game's RNG, and in-place restore cannot reset Box2D's hidden contact and
@@ -95,14 +96,12 @@ warm-start state, so every bonus perturbs the real game. It is kept only to meas
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from gymnasium.envs.box2d.lunar_lander import LunarLander as GymnasiumLunarLander
 
 from study_server.lander.env import (
     LEG_DOWN,
@@ -116,7 +115,6 @@ from study_server.lander.env import (
     H,
     Snapshot,
     W,
-    action_to_engines,
     apply_engines,
 )
 
@@ -361,183 +359,3 @@ def _rollouts(
         p = lander.position
         out.append(((p.x - _X0) / _X_HALF, (p.y - _Y0) / _Y_HALF))
     return out
-
-
-class _GymnasiumStepOnLiveWorld(GymnasiumLunarLander):
-    """gymnasium's own ``LunarLander.step`` (continuous engines) acting on the game's live world.
-
-    This is how the original code stepped its rollouts: a copy of gymnasium's continuous
-    LunarLander, engines commanded with the (main, side) pair of each discrete action. Bodies,
-    world, RNG and the crash flag are the game env's, so the cost measured is gymnasium's step on
-    the same states. It skips ``LunarLander.__init__`` on purpose: that would build a world of its
-    own.
-    """
-
-    def __init__(self, env: AveLunarLander):
-        self._env = env
-        self.continuous, self.enable_wind, self.render_mode = True, False, None
-        self.particles, self.prev_shaping, self.helipad_y = [], None, PAD_Y
-
-    world = property(lambda self: self._env.world)
-    lander = property(lambda self: self._env.lander)
-    legs = property(lambda self: self._env.legs)
-    np_random = property(lambda self: self._env.np_random)
-    game_over = property(
-        lambda self: self._env.game_over, lambda self, v: setattr(self._env, "game_over", v)
-    )
-
-
-_ENGINES = [np.array(action_to_engines(a), dtype=np.float64) for a in range(N_ACTIONS)]
-
-
-def naive_bonus(
-    env: AveLunarLander,
-    config: EmpowermentConfig,
-    rng: np.random.Generator,
-    step: Literal["gymnasium", "env"] = "gymnasium",
-) -> float:
-    """FLAWED ORIGINAL APPROACH, for the benchmark only: roll out on the live env and restore it.
-
-    Rollouts run on the game's own world, then the bodies (and the step counters) are restored in
-    place, as the original code did. ``step="gymnasium"`` steps with gymnasium's own
-    ``LunarLander.step`` (the original's code path); ``step="env"`` with our leaner
-    ``AveLunarLander.step``. Either draws the env's RNG for the engine dispersion and leaves
-    Box2D's hidden contact and warm-start state changed, so the game does not continue as it
-    would have: never use it to train or play.
-    """
-    snap = env.snapshot()
-    counters = (env.steps, env._landed_steps, env._prev_shaping)
-    if step == "gymnasium":
-        stock = _GymnasiumStepOnLiveWorld(env)
-
-        def do(a: int):
-            return stock.step(_ENGINES[a])
-    else:
-        do = env.step
-    final = np.empty((config.n_rollouts, 2))
-    for i in range(config.n_rollouts):
-        env.restore(snap)
-        env.steps, env._landed_steps, env._prev_shaping = counters
-        for _ in range(config.horizon):
-            obs, _, terminated, truncated, _ = do(int(rng.integers(N_ACTIONS)))
-            if terminated or truncated or abs(obs[0]) >= 1.0:
-                break
-        final[i] = obs[:2]
-    env.restore(snap)
-    env.steps, env._landed_steps, env._prev_shaping = counters
-    return estimate(final, config.estimator)
-
-
-def _seeds(seed: int, episodes: int) -> str:
-    return f"seeds {seed}..{seed + episodes - 1}"
-
-
-def _magnitudes(episodes: int = 10, seed: int = 0) -> None:
-    """Print pooled vs trace on the same rollouts from the states of random and noop play."""
-    config = EmpowermentConfig()
-    seeds = _seeds(seed, episodes)
-    print(f"N={config.n_rollouts} T={config.horizon}; {episodes} episodes per play, {seeds}")
-    print("both estimators on the same rollouts from every state")
-    header = ("play", "states", "pooled median (p10..p90)", "trace median (p10..p90)")
-    header += ("pooled / trace, median", "position term / pooled, median")
-    print("| " + " | ".join(header) + " |")
-    print("|---|---|---|---|---|---|")
-    for play in ("random", "noop"):
-        bonus = EmpowermentBonus(config, seed)
-        pilot = np.random.default_rng(seed)
-        rows = []
-        for ep in range(episodes):
-            env = AveLunarLander()
-            env.reset(seed=seed + ep)
-            done = False
-            while not done:
-                p = bonus.final_positions(env)
-                pooled, trace = estimate(p, "pooled"), estimate(p, "trace")
-                position_term = ((p[:, 0].mean() - p[:, 1].mean()) / 2) ** 2
-                if not math.isclose(pooled, trace / 2 + position_term, rel_tol=1e-9):
-                    raise AssertionError("the decomposition of the pooled variance failed")
-                rows.append((pooled, trace, position_term))
-                action = int(pilot.integers(N_ACTIONS)) if play == "random" else 1
-                _, _, terminated, truncated, _ = env.step(action)
-                done = terminated or truncated
-        pooled, trace, position_term = np.array(rows).T
-        flying = trace > 0  # a rollout set from a finished state has no spread
-
-        def q(a: np.ndarray) -> str:
-            lo, med, hi = np.percentile(a, [10, 50, 90])
-            return f"{med:.2g} ({lo:.2g}..{hi:.2g})"
-
-        ratio = np.median(pooled[flying] / trace[flying])
-        share = np.median(position_term / pooled)
-        cells = (play, str(len(rows)), q(pooled), q(trace), f"{ratio:.2g}", f"{100 * share:.3f}%")
-        print("| " + " | ".join(cells) + " |")
-
-
-def _agreement(episodes: int = 10, seed: int = 0) -> None:
-    """Print how far shadow rollouts land from the real continuation (same actions, dispersion).
-
-    Three kinds of play in chunks of T steps: random actions; noops with a random action one time
-    in five (falls onto the terrain); the same from a lander put 30 cm above the pad (touches
-    down, slides, lands). Before each chunk a shadow rollout (warm, as in play) predicts where the
-    chunk's actions take the lander; the real env then takes them.
-    """
-    config = EmpowermentConfig()
-    bonus = EmpowermentBonus(config, seed)
-    pilot = np.random.default_rng(seed)
-    kinds = ("flight", "leg contact", "crash or off screen")
-    errors: dict[str, list[float]] = {kind: [] for kind in kinds}
-    for play in ("random", "falling", "landing"):
-        for ep in range(episodes):
-            env = AveLunarLander()
-            env.reset(seed=seed + ep)
-            if play == "landing":
-                for _ in range(20):  # the legs swing to their joint limits first
-                    env.step(1)
-                env.restore(_dropped(env.snapshot(), 2.0 * env.pad_chunk + pilot.uniform(-2, 2)))
-            done = False
-            while not done:
-                bonus(env)
-                snap = env.snapshot()
-                actions = pilot.integers(N_ACTIONS, size=(1, config.horizon))
-                if play != "random":
-                    actions[pilot.random(actions.shape) < 0.8] = 1
-                g = copy.deepcopy(env.np_random)  # the env's next dispersion numbers
-                dispersion = np.array([[g.uniform(-1.0, 1.0, size=2) / SCALE for _ in actions[0]]])
-                x, y = rollout_final_positions(bonus.shadow_for(env), snap, actions, dispersion)[0]
-                touched, outcome = any(snap.leg_contacts), None
-                for a in actions[0]:
-                    _, _, terminated, truncated, info = env.step(int(a))
-                    touched = touched or any(env.snapshot().leg_contacts)
-                    done, outcome = terminated or truncated, info["outcome"]
-                    if done:
-                        break
-                if outcome in ("success", "asleep_off_pad", "timeout"):
-                    continue  # the game stops here, a rollout goes on (see the module docstring)
-                p = env.lander.position
-                error = max(abs(x * _X_HALF + _X0 - p.x), abs(y * _Y_HALF + _Y0 - p.y))
-                errors[kinds[2] if done else kinds[1] if touched else kinds[0]].append(error)
-    seeds = _seeds(seed, episodes)
-    print(f"shadow vs real continuation (metres), 3 x {episodes} episodes, {seeds}")
-    print("| rollouts | n | median | p90 | max |")
-    print("|---|---|---|---|---|")
-    for kind, e in errors.items():
-        med, p90, top = np.median(e), np.percentile(e, 90), np.max(e)
-        print(f"| {kind} | {len(e)} | {med:.1g} | {p90:.1g} | {top:.1g} |")
-
-
-def _dropped(snap: Snapshot, x: float) -> Snapshot:
-    """``snap``'s three bodies moved together to 30 cm above landing height at ``x``, at rest."""
-    dx = x - snap.lander.position[0]
-    dy = PAD_Y + LEG_DOWN / SCALE + 0.3 - snap.lander.position[1]
-
-    def moved(b):
-        position = (b.position[0] + dx, b.position[1] + dy)
-        return replace(b, position=position, linear_velocity=(0.0, 0.0), angular_velocity=0.0)
-
-    lander = replace(moved(snap.lander), angle=0.0)
-    return replace(snap, lander=lander, legs=(moved(snap.legs[0]), moved(snap.legs[1])))
-
-
-if __name__ == "__main__":
-    _magnitudes()
-    _agreement()
