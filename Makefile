@@ -3,6 +3,12 @@
 VENV  := .venv
 PY    := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
+# Test processes (pytest-xdist). Most tests wait on servers, browsers and subprocesses rather than
+# compute, so more processes than the machine's two cores shorten the run; the tests of a module
+# with a module fixture (a browser, a played study) stay in one process (--dist loadgroup, marked
+# in tests/conftest.py), which makes it once.
+TEST_WORKERS ?= 4
+PYTEST := $(VENV)/bin/pytest -n $(TEST_WORKERS) --dist loadgroup
 
 .PHONY: serve test test-fast lint bench screenshots clean-venv
 
@@ -23,13 +29,13 @@ test: $(STAMP)
 	bash scripts/ensure-nginx.sh
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(VENV)/bin/pytest
+	$(PYTEST)
 
 # Everything not marked `browser` or `slow`: a few minutes, for while you work.
 test-fast: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(VENV)/bin/pytest -m "not browser and not slow"
+	$(PYTEST) -m "not browser and not slow"
 
 bench: $(STAMP)
 	$(VENV)/bin/study-server bench

@@ -30,9 +30,20 @@ def pytest_sessionstart(session):
     native.load()
 
 
+# Module fixtures that play whole studies (a minute or more each on this machine's two cores).
+PLAYED_STUDIES = {"study", "data", "written", "bots", "locked_study"}
+
+
 def pytest_collection_modifyitems(config, items):
     """Every test marked ``browser`` is skipped, with the reason, where Debian's chromium is
-    missing: the mark alone says it, whether or not the test uses the ``browser`` fixture."""
+    missing: the mark alone says it, whether or not the test uses the ``browser`` fixture.
+
+    Under pytest-xdist (``make test``: ``--dist loadgroup``) the tests of a module that uses one
+    of the ``PLAYED_STUDIES`` run in one process, which plays it once; every other test goes to
+    whichever process is free (a browser takes a second or two to start in each)."""
+    for item in items:
+        if PLAYED_STUDIES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     missing = chromium_missing()
     if missing is None:
         return

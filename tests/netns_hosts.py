@@ -35,6 +35,13 @@ def _tag() -> str:
     return f"ss{os.getpid() % 100000}"
 
 
+def _subnet() -> int:
+    """The third byte of this process's 169.254.x.0/24: distinct for each of up to five parallel
+    test workers (pytest-xdist's PYTEST_XDIST_WORKER=gw<n>), which share the root namespace."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw")
+    return 16 + 40 * (int(worker) % 5 if worker.isdigit() else 0) + os.getpid() % 40
+
+
 def netns_missing() -> str | None:
     """Why test hosts cannot be made here, or None (a throw-away namespace is tried)."""
     if not os.path.exists(IP):
@@ -67,7 +74,7 @@ class Host:
 @contextlib.contextmanager
 def network_hosts(n: int) -> Iterator[list[Host]]:
     """``n`` hosts (n <= 60), deleted on exit with every link they had."""
-    tag, net = _tag(), 16 + os.getpid() % 200
+    tag, net = _tag(), _subnet()
     made: list[str] = []
     hosts = []
     try:
