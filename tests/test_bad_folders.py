@@ -24,14 +24,11 @@ from study_server.experimenter.commands import (
     format_participants,
 )
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
+from study_server.server.participant_folder import EventLogMissing, ParticipantWithdrawn
 from study_server.server.recorder import read_events
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase
-from study_server.server.storage import (
-    EventLogMissing,
-    ParticipantWithdrawn,
-    choose_order,
-)
+from study_server.server.storage import choose_order
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "protocols" / "smoke.toml"

@@ -1,6 +1,6 @@
 """Paths built from names (condition names, episode keys, paths recorded in events.jsonl) stay
-inside the participant's folder: ``storage.inside`` on real files, and the recorder refusing to
-write an episode whose key leads out."""
+inside the participant's folder: ``participant_folder.inside`` on real files, and the recorder
+refusing to write an episode whose key leads out."""
 
 from __future__ import annotations
 
@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from study_server.server.condition_copilot import ConditionCopilot
+from study_server.server.participant_folder import OutsideFolder, inside
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import Recorder, StepRecord
-from study_server.server.storage import OutsideFolder, ParticipantStore, inside
+from study_server.server.storage import ParticipantStore
 
 SMOKE = Path(__file__).resolve().parents[1] / "protocols" / "smoke.toml"
 

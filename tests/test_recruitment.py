@@ -22,9 +22,10 @@ from study_server.experimenter.verify import verify_store
 from study_server.server import recruitment_ids
 from study_server.server.device import DeviceReport, evaluate
 from study_server.server.open_link import OpenLink
+from study_server.server.participant_folder import ParticipantScreenedOut
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.session import Phase, Session
-from study_server.server.storage import ParticipantScreenedOut, ParticipantStore, choose_order
+from study_server.server.storage import ParticipantStore, choose_order
 from study_server.web.keys import parse_payload
 
 REPO = Path(__file__).resolve().parents[1]

@@ -15,6 +15,7 @@ from study_server.analysis.load import load_dataset
 from study_server.server.game_loop import RealClock
 from study_server.server.live_status import StatusBoard
 from study_server.server.page_quality import FIELDS
+from study_server.server.participant_folder import ParticipantAbandoned, ParticipantTimedOut
 from study_server.server.recorder import read_events
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import ABANDONED_TEXT, TIMED_OUT_TEXT, Phase
@@ -22,9 +23,7 @@ from study_server.server.session import limits as session_limits
 from study_server.server.session.reading import read_log
 from study_server.server.session.texts import restart_text
 from study_server.server.storage import (
-    ParticipantAbandoned,
     ParticipantStore,
-    ParticipantTimedOut,
     SessionLock,
     choose_order,
     participant_status,

@@ -14,16 +14,12 @@ from study_server.analysis.load import load_dataset
 from study_server.copilot.full_pilot import make_pilot
 from study_server.experimenter.commands import format_participants
 from study_server.server.game_loop import AcceleratedClock, PilotKeys, RealClock
+from study_server.server.participant_folder import ParticipantBusy, ParticipantWithdrawn
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import WITHDRAWN_TEXT, Phase
-from study_server.server.storage import (
-    ParticipantBusy,
-    ParticipantStore,
-    ParticipantWithdrawn,
-    SessionLock,
-)
+from study_server.server.storage import ParticipantStore, SessionLock
 
 
 def live(tmp_path, clock=AcceleratedClock):

@@ -35,16 +35,15 @@ import numpy as np
 from study_server.copilot.full_pilot import make_pilot
 from study_server.paths import DATA, FULL_PILOT, SMOKE_PROTOCOL
 from study_server.server.game_loop import AcceleratedClock, PilotKeys, RealClock
+from study_server.server.participant_folder import (
+    ParticipantAbandoned,
+    ParticipantBusy,
+    ParticipantWithdrawn,
+)
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session
-from study_server.server.storage import (
-    NOT_IN_PROGRESS,
-    ParticipantAbandoned,
-    ParticipantBusy,
-    ParticipantStore,
-    ParticipantWithdrawn,
-)
+from study_server.server.storage import NOT_IN_PROGRESS, ParticipantStore
 from study_server.writes import WriteFailed
 
 log = logging.getLogger(__name__)

@@ -25,13 +25,13 @@ import tyro
 from study_server.paths import DATA, STUDY_PROTOCOL
 from study_server.server import recruitment_ids, texts_seen
 from study_server.server.page_quality import FIELDS as PAGE_FIELDS
+from study_server.server.participant_folder import ParticipantBusy
+from study_server.server.participant_record import ParticipantRecord
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.recruitment_ids import RecruitmentFileUnreadable
 from study_server.server.serve_address import link_base
 from study_server.server.storage import (
     FolderProblem,
-    ParticipantBusy,
-    ParticipantRecord,
     ParticipantStore,
     atomic_write_bytes,
     event_log_problem,

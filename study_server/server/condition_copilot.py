@@ -20,8 +20,8 @@ import numpy as np
 
 from study_server.copilot.agent import Copilot
 from study_server.copilot.episode import ControlSpec, transitions
+from study_server.server.participant_folder import inside
 from study_server.server.protocol import ConditionSpec
-from study_server.server.storage import inside
 
 Arrays = dict[str, np.ndarray]
 

@@ -60,6 +60,7 @@ from typing import Any
 import numpy as np
 
 from study_server.server import rerun_internals, rrd_format
+from study_server.server.participant_folder import inside
 from study_server.server.protocol import Protocol
 from study_server.server.rerun_internals import GATE
 from study_server.server.rrd_format import (
@@ -73,13 +74,7 @@ from study_server.server.rrd_format import (
     read_rrd_world,
 )
 from study_server.server.step_journal import StepJournal, set_aside_partials
-from study_server.server.storage import (
-    EVENTS,
-    EventLog,
-    ParticipantRecord,
-    inside,
-    read_jsonl,
-)
+from study_server.server.storage import EVENTS, EventLog, ParticipantRecord, read_jsonl
 from study_server.writes import WriteFailed, atomic_write_bytes, failed
 
 log = logging.getLogger(__name__)

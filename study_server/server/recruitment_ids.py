@@ -35,11 +35,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from study_server.provenance import atomic_write_bytes
+from study_server.server.participant_folder import EVENTS
 
 RECRUITMENT_IDS = "recruitment.json"
 FORMAT = 1
 OPEN_LINK = "open link"  # the ``created_by.command`` of a participant the open link created
-EVENTS = "events.jsonl"  # storage.EVENTS (storage imports this module)
 
 
 class RecruitmentFileUnreadable(ValueError):

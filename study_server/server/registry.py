@@ -39,18 +39,16 @@ import torch
 from study_server.copilot import native
 from study_server.server.bonus_pool import BonusPool
 from study_server.server.game_loop import Clock, KeySource, RealClock
-from study_server.server.protocol import Protocol, ProtocolError, load_protocol
-from study_server.server.session import ENDED, Phase, Session
-from study_server.server.storage import (
-    NOT_IN_PROGRESS,
+from study_server.server.participant_folder import (
     ParticipantAbandoned,
-    ParticipantRecord,
     ParticipantScreenedOut,
-    ParticipantStore,
     ParticipantTimedOut,
     ParticipantWithdrawn,
     check_event_log,
 )
+from study_server.server.protocol import Protocol, ProtocolError, load_protocol
+from study_server.server.session import ENDED, Phase, Session
+from study_server.server.storage import NOT_IN_PROGRESS, ParticipantRecord, ParticipantStore
 
 log = logging.getLogger(__name__)
 

@@ -18,8 +18,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from study_server.server.participant_folder import inside
 from study_server.server.rrd_format import StepRecord, step_json
-from study_server.server.storage import inside
 from study_server.writes import WriteFailed, dumps, failed, fsync_dir
 
 

@@ -27,21 +27,15 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import hmac
 import json
 import logging
-import re
 import secrets
 import shutil
 import threading
 import time
-from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
-
-import numpy as np
 
 from study_server.event_log import phase_read
 from study_server.platform.marks import marked_status
@@ -53,223 +47,37 @@ from study_server.server.assignment import (  # imported from here too
     choose_order,
 )
 from study_server.server.event_file import EventLog, read_jsonl  # imported from here too
+from study_server.server.participant_folder import (  # imported from here too
+    EVENTS,
+    PARTICIPANT_DATA,
+    RECORD,
+    WITHDRAWN,
+    FolderProblem,
+    RecordUnreadable,
+    SessionLock,
+    event_log_problem,
+)
+from study_server.server.participant_record import (  # imported from here too
+    PID_RE,
+    ParticipantRecord,
+    hash_token,
+    participant_seeds,
+    texts_sha256,
+)
 from study_server.server.protocol import Protocol
 from study_server.serving.shard import next_number
 from study_server.writes import (  # atomic_write_json, dumps: imported from here too
     atomic_write_bytes,
     atomic_write_json,
-    failed,
     fsync_dir,
 )
 
 log = logging.getLogger(__name__)
 
-PID_RE = re.compile(r"^P(\d{3,})$")
-SEED_NAMES = ("env", "pilot", "copilot", "empowerment")
-EVENTS = "events.jsonl"
-RECORD = "participant.json"
-WITHDRAWN = "withdrawn.json"
-SESSION_LOCK = ".session.lock"
-# What a withdrawal with data deletion removes; participant.json (the order, for counterbalancing)
-# and withdrawn.json (when, why, what was deleted) stay: neither says anything about the person.
-PARTICIPANT_DATA = (EVENTS, "session.rrd", "survey.json", "rrd", "transitions", "checkpoints")
-SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 # "returned", "timed_out": the recruiting platform ended them (platform/marks.py).
 
 
-# ---------------------------------------------------------------- atomic writes
-
-
-class OutsideFolder(ValueError):
-    """A path built from names (a condition, an episode key) would leave the participant folder."""
-
-
-def inside(pdir: str | Path, rel: str | Path) -> Path:
-    """``pdir / rel``, refused unless it stays inside ``pdir``: names that build paths come from
-    files (protocols, logs) and must never write elsewhere."""
-    root = Path(pdir).resolve()
-    path = (root / rel).resolve()
-    if not path.is_relative_to(root) or path == root:
-        raise OutsideFolder(f"{rel}: not inside the participant folder {pdir}")
-    return Path(pdir) / rel
-
-
-# ---------------------------------------------------------------- the event log
-
-
-class ParticipantBusy(RuntimeError):
-    """Another live session (this process or another server) holds the participant."""
-
-
-class ParticipantWithdrawn(RuntimeError):
-    """The participant is withdrawn: no session is built for them again."""
-
-
-class ParticipantAbandoned(RuntimeError):
-    """The participant's session ended as abandoned (idle past a protocol limit): no session is
-    built for them again."""
-
-
-class ParticipantTimedOut(ParticipantAbandoned):
-    """The participant's session ended as timed out (past the protocol's ``max_session_s``): no
-    session is built for them again."""
-
-
-class ParticipantScreenedOut(RuntimeError):
-    """The device check screened the participant out: no session is built for them again."""
-
-
-class EventLogMissing(RuntimeError):
-    """The participant's event log is missing or empty but their folder holds recordings: no
-    session is built (it would start at consent and overwrite them) until the experimenter acts."""
-
-
-class RecordUnreadable(ValueError):
-    """``participant.json`` exists but is not a valid participant record."""
-
-
-@dataclass(frozen=True)
-class FolderProblem:
-    """One thing wrong in the participants' folder, printed as one line: folder, file, problem."""
-
-    folder: str  # "P003" ("" for a file of the data folder itself)
-    file: str  # "participant.json", "events.jsonl", ... ("" for the folder itself)
-    problem: str
-
-    def __str__(self) -> str:
-        where = "/".join(part for part in (self.folder, self.file) if part)
-        return f"{where}: {self.problem}"
-
-
-class SessionLock:
-    """An exclusive ``flock`` on ``<participant>/.session.lock`` while a Session is live.
-
-    Two servers on one data folder can then never both record the same participant, and a
-    withdrawal that deletes data knows no server is writing it. The OS drops the lock when the
-    holder dies, so a crash never leaves a participant locked.
-    """
-
-    def __init__(self, pdir: str | Path, wait_s: float = 0.0):
-        self.path = Path(pdir) / SESSION_LOCK
-        try:  # a read-only or full disk: the one-line WriteFailed every refused write raises
-            self._f = open(self.path, "a+")  # noqa: SIM115 (held for the session's life)
-        except OSError as e:
-            raise failed(self.path, e) from e
-        deadline = time.monotonic() + wait_s
-        while True:
-            try:
-                fcntl.flock(self._f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-                return
-            except BlockingIOError:
-                if time.monotonic() >= deadline:
-                    break
-                time.sleep(0.05)
-        self._f.close()
-        raise ParticipantBusy(f"{Path(pdir).name} is being recorded by a live session")
-
-    def release(self) -> None:
-        if not self._f.closed:
-            fcntl.flock(self._f.fileno(), fcntl.LOCK_UN)
-            self._f.close()
-
-
 # ---------------------------------------------------------------- participants
-
-
-@dataclass(frozen=True)
-class ParticipantRecord:
-    """What ``participant.json`` holds; written once at creation, never changed."""
-
-    id: str
-    token_sha256: str
-    order: tuple[str, ...]
-    labels: dict[str, str]
-    seeds: dict[str, int]
-    protocol_sha256: str
-    protocol_name: str
-    code_version: str
-    created: str
-    # The comparison items are shown with their two copilots swapped (Protocol.survey_items);
-    # records written before this field existed read as False (the wording as written).
-    comparison_reversed: bool = False
-    # sha256 of each text the participant reads (consent, instructions, debrief) as the protocol
-    # held it at their creation: a text edited mid-study shows in `participant list` and the
-    # report. Records written before this field existed read as {}.
-    texts_sha256: dict[str, str] = field(default_factory=dict)
-
-    @property
-    def number(self) -> int:
-        """The participant's number: 7 for ``P007``."""
-        return int(self.id[1:])
-
-    def to_json(self) -> dict:
-        d = asdict(self)
-        d["order"] = list(self.order)
-        return d
-
-    @classmethod
-    def from_json(cls, d: Any) -> ParticipantRecord:
-        """The record in ``d``; ``ValueError`` naming the first field missing or malformed (so a
-        damaged file is reported, never half-used: its token hash and order decide who is who)."""
-        if not isinstance(d, dict):
-            raise ValueError(f"not a JSON object but {type(d).__name__}")
-
-        def get(name: str, kind: type, ok: Any = None) -> Any:
-            if name not in d:
-                raise ValueError(f"no field {name!r}")
-            v = d[name]
-            if not isinstance(v, kind) or isinstance(v, bool) or (ok is not None and not ok(v)):
-                raise ValueError(f"field {name!r} is malformed: {_short(v)}")
-            return v
-
-        order = get("order", list, lambda v: v and all(isinstance(c, str) for c in v))
-        labels = get("labels", dict, lambda v: all(isinstance(x, str) for x in v.values()))
-        if not set(order) <= set(labels):
-            raise ValueError(f"field 'labels' lacks {sorted(set(order) - set(labels))}")
-        seeds = get("seeds", dict, lambda v: all(isinstance(x, int) for x in v.values()))
-        reversed_ = d.get("comparison_reversed", False)
-        if not isinstance(reversed_, bool):
-            raise ValueError(f"field 'comparison_reversed' is malformed: {_short(reversed_)}")
-        texts = d.get("texts_sha256", {})
-        if not isinstance(texts, dict) or not all(
-            isinstance(k, str) and isinstance(v, str) and SHA256_RE.match(v)
-            for k, v in texts.items()
-        ):
-            raise ValueError(f"field 'texts_sha256' is malformed: {_short(texts)}")
-        return cls(
-            id=get("id", str, PID_RE.match),
-            token_sha256=get("token_sha256", str, SHA256_RE.match),
-            order=tuple(order),
-            labels=dict(labels),
-            seeds={k: int(v) for k, v in seeds.items()},
-            protocol_sha256=get("protocol_sha256", str, SHA256_RE.match),
-            protocol_name=get("protocol_name", str),
-            code_version=get("code_version", str),
-            created=get("created", str),
-            comparison_reversed=reversed_,
-            texts_sha256=dict(texts),
-        )
-
-
-def texts_sha256(protocol: Protocol) -> dict[str, str]:
-    """sha256 of each of the protocol's texts (consent, instructions, debrief) as written."""
-    return {k: hashlib.sha256(t.encode("utf-8")).hexdigest() for k, t in protocol.texts.items()}
-
-
-def _short(v: Any, n: int = 40) -> str:
-    text = repr(v)
-    return text if len(text) <= n else text[: n - 3] + "..."
-
-
-def hash_token(token: str) -> str:
-    return hashlib.sha256(token.encode("utf-8")).hexdigest()
-
-
-def participant_seeds(protocol_seed: int, number: int) -> dict[str, int]:
-    """Independent 32-bit seeds for each random stream, from the protocol seed and the number."""
-    ss = np.random.SeedSequence(entropy=protocol_seed, spawn_key=(number,))
-    values = ss.generate_state(len(SEED_NAMES), dtype=np.uint32)
-    return {name: int(v) for name, v in zip(SEED_NAMES, values, strict=True)}
 
 
 def status_from_events(events: list[dict]) -> str:
@@ -302,56 +110,6 @@ def participant_status(pdir: str | Path, events: list[dict]) -> str:
     if read_withdrawal(pdir) is not None:
         return "withdrawn"
     return marked_status(pdir) or status_from_events(events)
-
-
-def recorded_data(pdir: str | Path) -> list[str]:
-    """The names of ``PARTICIPANT_DATA`` other than the log that hold something in ``pdir``."""
-    out = []
-    for name in PARTICIPANT_DATA[1:]:
-        path = Path(pdir) / name
-        if (path.is_dir() and any(path.iterdir())) or (path.is_file() and path.stat().st_size):
-            out.append(name)
-    return out
-
-
-def event_log_problem(pdir: str | Path, events: list[dict] | None = None) -> FolderProblem | None:
-    """The problem when ``pdir``'s event log is missing or holds no event while the folder holds
-    recordings (``recorded_data``); None otherwise. ``events``: the log, if already read.
-
-    Such a participant would look new, start at consent and overwrite their recordings,
-    transitions and checkpoints, so no session is built for them (``check_event_log``).
-    """
-    pdir = Path(pdir)
-    path = pdir / EVENTS
-    if events is None:
-        events = read_jsonl(path)[0] if path.is_file() else []
-    if events:
-        return None
-    data = recorded_data(pdir)
-    if not data:
-        return None
-    if not path.exists():
-        state = "missing"
-    elif path.stat().st_size == 0:
-        state = "empty"
-    else:
-        state = "holds no readable event"
-    return FolderProblem(
-        pdir.name,
-        EVENTS,
-        f"{state}, but the folder holds {', '.join(data)}: their link is refused (a restart at "
-        f"consent would overwrite those) until {EVENTS} is restored from a backup, they are "
-        f"withdrawn (participant withdraw --id {pdir.name} [--delete-data]) or those files are "
-        "moved out of the folder to start over",
-    )
-
-
-def check_event_log(pdir: str | Path) -> None:
-    """Raise ``EventLogMissing`` when ``event_log_problem`` finds one; called before a Session
-    is built for the participant."""
-    problem = event_log_problem(pdir)
-    if problem is not None:
-        raise EventLogMissing(str(problem))
 
 
 class ParticipantStore:

@@ -40,10 +40,7 @@ from typing import TYPE_CHECKING, Any
 import viser
 
 from study_server.paths import WEB_ASSETS
-from study_server.server.recruitment import STUDY_PARAM
-from study_server.server.session import ENDED, Phase, Session
-from study_server.server.storage import (
-    PID_RE,
+from study_server.server.participant_folder import (
     EventLogMissing,
     ParticipantAbandoned,
     ParticipantBusy,
@@ -51,6 +48,9 @@ from study_server.server.storage import (
     ParticipantTimedOut,
     ParticipantWithdrawn,
 )
+from study_server.server.recruitment import STUDY_PARAM
+from study_server.server.session import ENDED, Phase, Session
+from study_server.server.storage import PID_RE
 from study_server.server.survey import SurveyError
 from study_server.web import recruit
 from study_server.web.connection_worker import ConnectionWorker

@@ -10,7 +10,8 @@ was given the first time they came (the one with the fewest participants then), 
 second tab lands on the same worker, where the participant's session lives. A link without a
 known token goes to the worker with the fewest participants, whose page asks for the access code;
 a participant who types it there while their session lives on another worker is told it cannot
-be opened now (``storage.SessionLock``: one live session per participant, across processes).
+be opened now (``participant_folder.SessionLock``: one live session per participant, across
+processes).
 
 Stopping: SIGTERM or SIGINT (Ctrl-C) is passed to every worker, which closes its sessions as a
 single ``serve`` does; a worker still running ``STOP_S`` later is killed. Every worker also gets

@@ -22,6 +22,12 @@ from study_server.server.aborts import abort_rank
 from study_server.server.bonus_pool import BonusPool
 from study_server.server.game_loop import Clock, Frame, KeySource, LatestKeys, RealClock
 from study_server.server.page_quality import PageQuality
+from study_server.server.participant_folder import (
+    ParticipantAbandoned,
+    ParticipantScreenedOut,
+    ParticipantTimedOut,
+    ParticipantWithdrawn,
+)
 from study_server.server.plan import Slot, episode_plan
 from study_server.server.protocol import Protocol
 from study_server.server.recorder import Recorder, read_events
@@ -32,15 +38,7 @@ from study_server.server.session.reading import last_phase
 from study_server.server.session.texts import FAULT_TEXT
 from study_server.server.session.view import SessionView, Terrain, session_view
 from study_server.server.session.worker import Worker
-from study_server.server.storage import (
-    ParticipantAbandoned,
-    ParticipantRecord,
-    ParticipantScreenedOut,
-    ParticipantTimedOut,
-    ParticipantWithdrawn,
-    SessionLock,
-    read_withdrawal,
-)
+from study_server.server.storage import ParticipantRecord, SessionLock, read_withdrawal
 from study_server.server.survey import check_answer, check_answers, write_survey
 from study_server.writes import WriteFailed
 

@@ -33,11 +33,12 @@ from study_server.server.game_loop import (
     run_episode,
 )
 from study_server.server.page_quality import PageQuality
+from study_server.server.participant_folder import inside
 from study_server.server.plan import Slot, derive_seed
 from study_server.server.protocol import Protocol
 from study_server.server.recorder import Recorder
 from study_server.server.session.view import Terrain
-from study_server.server.storage import ParticipantRecord, inside
+from study_server.server.storage import ParticipantRecord
 from study_server.writes import WriteFailed
 
 log = logging.getLogger(__name__)
