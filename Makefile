@@ -46,6 +46,9 @@ screenshots: $(STAMP)
 	bash scripts/ensure-chromium.sh
 	STUDY_SCREENSHOTS=1 $(VENV)/bin/pytest tests/test_participant_pages.py \
 		tests/test_open_link_pages.py tests/test_monitor.py -k screenshots
+	STUDY_SCREENSHOTS=1 $(VENV)/bin/pytest tests/test_refused_pages.py \
+		tests/test_break_page.py::test_a_copilot_still_loading_is_named_on_the_break_page_and_the_monitor_row \
+		tests/test_open_link_pages.py::test_a_participant_who_closes_the_page_after_the_survey_has_finished_with_the_code
 	STUDY_SCREENSHOTS=1 $(VENV)/bin/pytest tests/test_replay_web.py -k stored_layout
 
 clean-venv:

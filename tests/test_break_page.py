@@ -50,7 +50,9 @@ def test_the_break_page_warns_before_the_break_limit_ends_the_session(page, tmp_
         wait_for(lambda: store.status("P001") == "abandoned", 60, "the break limit")
 
 
-def test_a_copilot_still_loading_is_named_on_the_break_page_and_the_monitor_row(page, tmp_path):
+def test_a_copilot_still_loading_is_named_on_the_break_page_and_the_monitor_row(
+    new_page, tmp_path, screenshot
+):
     """Issue 27: the first copilot block's copilot is loaded at its break, and its learner waits
     for the C++ pass while the server's warm-up still builds it (~80 s the first time on a
     machine; here the build's own lock is held for as long). Meanwhile the break page says so,
@@ -63,6 +65,7 @@ def test_a_copilot_still_loading_is_named_on_the_break_page_and_the_monitor_row(
     protocol = load_protocol(SMOKE, root=REPO)
     data = tmp_path / "participants"
     _, token = ParticipantStore(data).create(protocol)
+    page = new_page(1280, 800)
     with running_app(protocol, data) as app:
         page.goto(app.url(token))
         click(page, "I agree", 90)
@@ -84,6 +87,7 @@ def test_a_copilot_still_loading_is_named_on_the_break_page_and_the_monitor_row(
             text = page.locator(".mantine-Modal-content").last.inner_text()
             assert f"Copilot {v.copilot_label} is getting ready" in text, text
             assert "Press Space" not in text
+            screenshot(page, "06_copilot_loading")
             assert row().start == "copilot loading"
             assert ">copilot loading</td>" in table_html([row()], "Active", "active")
             page.keyboard.press("Space")

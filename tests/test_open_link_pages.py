@@ -188,7 +188,7 @@ def test_screenshots_of_the_device_check(new_page, tmp_path, screenshot):
 
 
 def test_a_participant_who_closes_the_page_after_the_survey_has_finished_with_the_code(
-    new_page, tmp_path
+    new_page, tmp_path, screenshot
 ):
     """Issue 27: the survey submitted on the page is the end. The page shows the debrief, the ID
     and the platform's code and link at once, goes nowhere by itself, and a participant who
@@ -219,6 +219,7 @@ def test_a_participant_who_closes_the_page_after_the_survey_has_finished_with_th
         link = page.get_by_role("link", name="Return to Prolific")
         assert link.get_attribute("href") == f"{DONE_URL}?cc=C1A2B3C4"
         assert store.status("P001") == "done"  # before any click
+        screenshot(page, "09_done_with_the_code")
         token = own_token(page)
         time.sleep(2.0)
         assert page.url.startswith(app.url()), page.url  # no redirect away from the debrief

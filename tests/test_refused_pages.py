@@ -29,7 +29,8 @@ def modal_text(page) -> str:
     return page.locator(".mantine-Modal-content").last.inner_text()
 
 
-def test_a_code_longer_than_any_gets_the_access_code_page(protocol, page, tmp_path):
+def test_a_code_longer_than_any_gets_the_access_code_page(protocol, new_page, tmp_path, screenshot):
+    page = new_page(1280, 800)
     data = tmp_path / "participants"
     ParticipantStore(data).create(protocol)
     assert 5000 > MAX_TOKEN_CHARS
@@ -38,10 +39,14 @@ def test_a_code_longer_than_any_gets_the_access_code_page(protocol, page, tmp_pa
         page.get_by_text("longer than any access code").first.wait_for(timeout=60_000)
         text = modal_text(page)
         assert "Access code needed" in text and "Connecting" not in text
+        screenshot(page, "refused_code_too_long")
         assert app.gate.refused["token_tries"] == 0  # one wrong try of ten
 
 
-def test_the_wrong_code_limit_says_why_and_its_reconnects_say_it_again(protocol, page, tmp_path):
+def test_the_wrong_code_limit_says_why_and_its_reconnects_say_it_again(
+    protocol, new_page, tmp_path, screenshot
+):
+    page = new_page(1280, 800)
     data = tmp_path / "participants"
     ParticipantStore(data).create(protocol)
     with running_app(protocol, data, max_token_tries=3) as app:
@@ -59,6 +64,7 @@ def test_the_wrong_code_limit_says_why_and_its_reconnects_say_it_again(protocol,
         time.sleep(2.0)
         text = modal_text(page)
         assert "no longer accepts codes" in text and "Access code needed" not in text, text
+        screenshot(page, "refused_too_many_codes")
         assert app.gate.refused["token_tries"] == 1  # the reconnect tried no code
 
 
@@ -66,8 +72,9 @@ FLOOD_JS = """(n) => { for (let i = 0; i < n; i++) window.__aveKeys.send({k: "po
 
 
 def test_an_episode_closed_by_the_message_rate_limit_is_recorded_and_explained_so(
-    protocol, page, tmp_path
+    protocol, new_page, tmp_path, screenshot
 ):
+    page = new_page(1280, 800)
     long = dataclasses.replace(
         protocol, practice=dataclasses.replace(protocol.practice, max_steps=3000)
     )
@@ -84,5 +91,6 @@ def test_an_episode_closed_by_the_message_rate_limit_is_recorded_and_explained_s
         text = modal_text(page)
         assert "more messages than the server accepts" in text, text
         assert "the page was closed" not in text
+        screenshot(page, "refused_too_many_messages")
     aborted = [e for e in read_events(store.dir(record.id)) if e["type"] == "episode_aborted"]
     assert [e["reason"] for e in aborted] == ["too_many_messages"]
