@@ -7,11 +7,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
-import re
 import threading
-from typing import Any
 
 import pytest
 import websockets
@@ -19,33 +16,15 @@ from helpers import shipped_smoke, until
 from websockets.exceptions import InvalidStatus
 from websockets.frames import CloseCode
 
-from study_server.bench.page_client import PageClient
+from study_server.bench.page_client import MonitorPage
 from study_server.server.registry import SessionRegistry
 from study_server.server.storage import ParticipantStore
 from study_server.web.monitor import MonitorApp
-
-_UUID = re.compile(r'\}\)\s*\("([^"]+)"\);\s*$')  # monitor.js's closing call with the key's input
 
 
 @pytest.fixture(scope="module")
 def protocol():
     return shipped_smoke()
-
-
-class MonitorPage(PageClient):
-    """A monitor page without a browser: learns the hidden key input's uuid from monitor.js
-    (``attached``) and sends what it sends, once, with ``send_key``."""
-
-    def _on(self, m: dict[str, Any]) -> None:
-        super()._on(m)
-        if m.get("type") == "RunJavascriptMessage":
-            found = _UUID.search(m["source"])
-            if found is not None:
-                self.uuid = found.group(1)
-                self.attached.set()
-
-    async def send_key(self, key: str, watch: str = "") -> None:
-        await self.send_value(json.dumps({"k": key, "w": watch}))
 
 
 def _monitor_threads() -> int:

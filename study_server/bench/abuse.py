@@ -1,4 +1,5 @@
-"""Bench section ``abuse``: do two participants keep their 50 Hz while a third client misbehaves?
+"""Bench section ``abuse``: do two participants keep their 50 Hz while a third client misbehaves,
+on the participant port or on the experimenter's monitor port?
 
 The real server (``StudyApp``, in this process, real clock) serves two scripted participants
 over real websockets (``page_client.PageClient`` in a child process: hello, consent,
@@ -11,6 +12,13 @@ without abuse, then one per kind of abuse from another child process, then all a
 - ``pongs``: a participant's own page sending forged pongs as fast as the server reads them;
 - ``tokens``: connections trying wrong participant codes until closed, then again;
 - ``idle``: 300 websockets opened and held without a code (most refused at the handshake).
+
+The same process serves the monitor (``MonitorApp`` on the same registry, as ``serve
+--monitor-port`` runs it: its own viser server and event loop, the game loops' GIL), and after
+each participant-port window comes the same abuse on the monitor's port (``MONITOR_KINDS``):
+``big`` as above, ``flood`` (one connection's messages as fast as the server reads them, then
+again once it is closed), ``keys`` (wrong monitor keys, one per connection, reconnecting) and
+``idle`` (300 connections without a key), then all four at once.
 
 The abuser comes from a remote address through the TLS proxy (an X-Forwarded-For header from
 this machine), a new one per window; the players from this machine.
@@ -37,13 +45,14 @@ import numpy as np
 import torch
 
 from study_server.bench import Row, summarize
-from study_server.bench.page_client import PageClient
+from study_server.bench.page_client import MonitorPage, PageClient, camera_message, encode
 from study_server.bench.server import bench_protocol
 from study_server.server.game_loop import RealClock
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
 
 KINDS = ("big", "pongs", "tokens", "idle")
+MONITOR_KINDS = ("big", "flood", "keys", "idle")  # the same abuse, as the monitor's port takes it
 BIG_BYTES = 40 << 20
 IDLE_CONNECTIONS = 300
 # The abuser is a remote address behind the TLS proxy, a new one per window (documentation
@@ -60,6 +69,7 @@ def measure(cfg) -> list[Row]:
 
 def run(tmp: Path, seconds: float) -> list[Row]:
     from study_server.web.app import StudyApp
+    from study_server.web.monitor import MonitorApp
 
     protocol = load_protocol(bench_protocol(tmp))
     store = ParticipantStore(tmp / "participants")
@@ -68,18 +78,26 @@ def run(tmp: Path, seconds: float) -> list[Row]:
     level = quiet.level
     quiet.setLevel(logging.ERROR)  # thousands of refusals: counted below, not printed
     app = StudyApp(protocol, store, host="127.0.0.1", port=0)
+    monitor = MonitorApp(app.registry, port=0)  # as serve --monitor-port: same process
     players = _child("players", app.url(), tokens[0], tokens[1])
     windows: list[tuple[str, float, float, dict]] = []
+    plan = [("participant", "none")]
+    for kind, mkind in zip((*KINDS, "all"), (*MONITOR_KINDS, "all"), strict=True):
+        plan += [("participant", kind), ("monitor", mkind)]
     try:
         sessions = [_wait(lambda t=t: app.registry.get(t), 120) for t in tokens[:2]]
         _wait(lambda: all((s.view().block_index or 0) >= 1 for s in sessions), 180)
-        for i, kind in enumerate(("none", *KINDS, "all")):
+        for i, (port, kind) in enumerate(plan):
             abuser = None
+            gate = app.gate if port == "participant" else monitor.gate
             if kind != "none":
                 far = FAR.format(i)
-                abuser = _child("abuser", app.url(), tokens[2], kind, str(seconds + 1.0), far)
+                # The monitor's address without its key (?k=): an outsider does not have it.
+                url = app.url() if port == "participant" else monitor.url().split("?")[0]
+                role = "abuser" if port == "participant" else "monitor_abuser"
+                abuser = _child(role, url, tokens[2], kind, str(seconds + 1.0), far)
                 time.sleep(0.5)  # under way
-            refused = dict(app.gate.refused)
+            refused = dict(gate.refused)
             t0 = RealClock().now()
             time.sleep(seconds)
             t1 = RealClock().now()
@@ -87,23 +105,25 @@ def run(tmp: Path, seconds: float) -> list[Row]:
             if abuser is not None:
                 out, _ = abuser.communicate(timeout=120)
                 got = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
-            got["refused"] = {k: v - refused.get(k, 0) for k, v in app.gate.refused.items()}
-            windows.append((kind, t0, t1, got))
+            got["refused"] = {k: v - refused.get(k, 0) for k, v in gate.refused.items()}
+            windows.append((port, kind, t0, t1, got))
     finally:
         players.kill()
         players.wait()
+        monitor.stop()
         app.stop()  # closes the sessions: their last episodes join loop_stats
         quiet.setLevel(level)
     load = os.getloadavg()[0]
     rows = []
-    for kind, t0, t1, got in windows:
+    for port, kind, t0, t1, got in windows:
         intervals = []
         for s in sessions:
             for r in s.loop_stats:
                 st = r.step_times[(r.step_times >= t0) & (r.step_times < t1)]
                 intervals.append(np.diff(st))
         iv = np.concatenate(intervals) if intervals else np.zeros(0)
-        who = "no abuse" if kind == "none" else f"abuse: {kind}"
+        on = "abuse" if port == "participant" else "abuse on the monitor"
+        who = "no abuse" if kind == "none" else f"{on}: {kind}"
         hz = len(iv) / float(iv.sum()) if len(iv) else float("nan")
         note = f"{len(iv)} intervals, {int((iv > 0.04).sum())} > 40 ms; " + _what(got)
         if kind == "none":
@@ -159,7 +179,7 @@ async def _abuser(url: str, token: str, kind: str, seconds: float, far: str) -> 
         while time.monotonic() < end:
             try:
                 c = await PageClient(url, None, forwarded_for=far).connect()
-                await c.ws.send(blob)
+                await asyncio.wait_for(c.ws.send(blob), 10)
                 await asyncio.wait_for(c.closed.wait(), 10)
             except Exception:
                 await asyncio.sleep(0.05)  # refused at the handshake, or closed mid-send
@@ -202,10 +222,69 @@ async def _abuser(url: str, token: str, kind: str, seconds: float, far: str) -> 
     return got
 
 
+async def _monitor_abuser(url: str, kind: str, seconds: float, far: str) -> dict[str, int]:
+    """The same abuse on the monitor's port, by someone without its key."""
+    end = time.monotonic() + seconds
+    got = dict.fromkeys(("big", "flood", "keys", "idle", "idle_refused"), 0)
+
+    async def big() -> None:
+        blob = b"\0" * BIG_BYTES
+        while time.monotonic() < end:
+            try:
+                c = await MonitorPage(url, None, forwarded_for=far).connect()
+                await asyncio.wait_for(c.ws.send(blob), 10)
+                await asyncio.wait_for(c.closed.wait(), 10)
+            except Exception:
+                await asyncio.sleep(0.05)
+            got["big"] += 1
+
+    async def flood() -> None:
+        frame = encode(camera_message(1600, 900))  # a frame any page sends
+        while time.monotonic() < end:
+            try:
+                c = await MonitorPage(url, None, forwarded_for=far).connect()
+                while time.monotonic() < end and not c.closed.is_set():
+                    await c.ws.send(frame)
+                    got["flood"] += 1
+            except Exception:
+                await asyncio.sleep(0.05)
+
+    async def keys() -> None:
+        while time.monotonic() < end:
+            try:
+                c = await MonitorPage(url, None, forwarded_for=far).connect()
+                await asyncio.wait_for(c.attached.wait(), 10)
+                await c.send_key(f"wrong-{random.random()}")
+                got["keys"] += 1
+                await asyncio.wait_for(c.closed.wait(), 2)
+            except Exception:
+                await asyncio.sleep(0.05)
+
+    async def idle() -> None:
+        held = []
+        for _ in range(IDLE_CONNECTIONS):
+            if time.monotonic() > end:
+                break
+            try:
+                held.append(await MonitorPage(url, None, forwarded_for=far).connect())
+                got["idle"] += 1
+            except Exception:
+                got["idle_refused"] += 1
+        await asyncio.sleep(max(0.0, end - time.monotonic()))
+
+    jobs = {"big": big, "flood": flood, "keys": keys, "idle": idle}
+    chosen = MONITOR_KINDS if kind == "all" else (kind,)
+    await asyncio.gather(*(jobs[k]() for k in chosen), return_exceptions=True)
+    return got
+
+
 def main(argv: list[str]) -> None:
     role, url, *rest = argv
     if role == "players":
         asyncio.run(_players(url, *rest))
+    elif role == "monitor_abuser":
+        _, kind, seconds, far = rest
+        print(json.dumps(asyncio.run(_monitor_abuser(url, kind, float(seconds), far))), flush=True)
     else:
         token, kind, seconds, far = rest
         print(json.dumps(asyncio.run(_abuser(url, token, kind, float(seconds), far))), flush=True)

@@ -10,7 +10,9 @@ From the server's ``RunJavascriptMessage``s the client learns the hidden key inp
 an episode key while one plays, "" in a break); from the scene's pose messages, the lander's
 pose. The one client of the wire: ``wsclient.WsParticipant`` (the ``load`` bench's participants)
 is a ``PageClient``, and ``tests/test_gate.py`` and the bench's ``abuse`` section use it for
-scripted participants and for clients that send what no page would.
+scripted participants and for clients that send what no page would; ``MonitorPage`` is the
+experimenter's monitor page (``tests/test_monitor_gate.py``, the ``abuse`` section's monitor
+abuser).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ _ATTACH = re.compile(r"__aveKeys\.attach\((\{.*?\})\);")
 _PING = re.compile(r"__aveKeys\.ping\(([0-9.]+)\)")
 _CONFIRM = re.compile(r"__aveKeys\.confirmShown\((\d+),")
 _SEGMENT = re.compile(r"__aveKeys\.segment\((\"[^\"]*\")\)")
+_MONITOR_KEY = re.compile(r'\}\)\s*\("([^"]+)"\);\s*$')  # monitor.js's closing call: its input
 LANDER = "/lander"  # the scene node whose pose the page draws (web/scene.py)
 
 
@@ -245,3 +248,20 @@ class PageClient:
             await self.ws.close()
         if self._reader is not None:
             await self._reader
+
+
+class MonitorPage(PageClient):
+    """The experimenter's monitor page (``web/monitor.py``) without a browser: learns the hidden
+    key input's uuid from monitor.js (``attached``) and sends what it sends, once, with
+    ``send_key``."""
+
+    def _on(self, m: dict[str, Any]) -> None:
+        super()._on(m)
+        if m.get("type") == "RunJavascriptMessage":
+            found = _MONITOR_KEY.search(m["source"])
+            if found is not None:
+                self.uuid = found.group(1)
+                self.attached.set()
+
+    async def send_key(self, key: str, watch: str = "") -> None:
+        await self.send_value(json.dumps({"k": key, "w": watch}))
