@@ -80,7 +80,10 @@ def run(tmp: Path, seconds: float) -> list[Row]:
     app = StudyApp(protocol, store, host="127.0.0.1", port=0)
     monitor = MonitorApp(app.registry, port=0)  # as serve --monitor-port: same process
     players = _child("players", app.url(), tokens[0], tokens[1])
-    windows: list[tuple[str, float, float, dict]] = []
+    windows: list[tuple[str, str, float, float, dict]] = []
+    # Every episode's timing, kept after each window: a session keeps only its last 50, and
+    # short episodes (a crash in 2 s) would drop the first windows' before the end.
+    played: dict[int, object] = {}
     plan = [("participant", "none")]
     for kind, mkind in zip((*KINDS, "all"), (*MONITOR_KINDS, "all"), strict=True):
         plan += [("participant", kind), ("monitor", mkind)]
@@ -107,21 +110,22 @@ def run(tmp: Path, seconds: float) -> list[Row]:
                 got = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
             got["refused"] = {k: v - refused.get(k, 0) for k, v in gate.refused.items()}
             windows.append((port, kind, t0, t1, got))
+            _keep(played, sessions)
     finally:
         players.kill()
         players.wait()
         monitor.stop()
         app.stop()  # closes the sessions: their last episodes join loop_stats
         quiet.setLevel(level)
+    _keep(played, sessions)
     load = os.getloadavg()[0]
     rows = []
     for port, kind, t0, t1, got in windows:
-        intervals = []
-        for s in sessions:
-            for r in s.loop_stats:
-                st = r.step_times[(r.step_times >= t0) & (r.step_times < t1)]
-                intervals.append(np.diff(st))
-        iv = np.concatenate(intervals) if intervals else np.zeros(0)
+        intervals = [np.zeros(0)]
+        for r in played.values():
+            st = r.step_times[(r.step_times >= t0) & (r.step_times < t1)]
+            intervals.append(np.diff(st))
+        iv = np.concatenate(intervals)
         on = "abuse" if port == "participant" else "abuse on the monitor"
         who = "no abuse" if kind == "none" else f"{on}: {kind}"
         hz = len(iv) / float(iv.sum()) if len(iv) else float("nan")
@@ -129,8 +133,15 @@ def run(tmp: Path, seconds: float) -> list[Row]:
         if kind == "none":
             note += f"; load average {load:.1f} on {os.cpu_count()} cores"
         rows.append(Row("abuse", f"2 participants' loop rate, {who}", "Hz", hz, None, note))
-        rows.append(summarize("abuse", f"2 participants' step interval, {who}", iv))
+        name = f"2 participants' step interval, {who}"
+        rows.append(summarize("abuse", name, iv) if len(iv) else Row("abuse", name, "ms", np.nan))
     return rows
+
+
+def _keep(played: dict[int, object], sessions: list) -> None:
+    for s in sessions:
+        for r in s.loop_stats:
+            played[id(r)] = r
 
 
 def _what(got: dict) -> str:
