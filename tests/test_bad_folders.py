@@ -13,7 +13,7 @@ import hashlib
 from pathlib import Path
 
 import pytest
-from helpers import copy_of, full_pilot, running_app, shipped_smoke, wait_for
+from helpers import SMOKE, copy_of, full_pilot, running_app, shipped_smoke, wait_for
 
 from study_server.copilot.full_pilot import make_pilot
 from study_server.experimenter.commands import (
@@ -29,9 +29,6 @@ from study_server.server.recorder import read_events
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase
 from study_server.server.storage import choose_order
-
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 
 # Ways participant.json gets damaged: cut short, overwritten, valid JSON of the wrong shape.
 BAD_RECORDS = {

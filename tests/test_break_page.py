@@ -5,10 +5,9 @@ nothing until the session had ended as abandoned."""
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import pytest
-from helpers import click, running_app, wait_for
+from helpers import REPO, SMOKE, click, running_app, wait_for
 
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
@@ -16,8 +15,6 @@ from study_server.web.break_warning import warn_s
 
 pytestmark = pytest.mark.browser
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 MAX_BREAK_S = 24.0
 
 

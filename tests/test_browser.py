@@ -13,14 +13,13 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import answer_group, click, open_session, running_app, shipped_smoke, wait_for
+from helpers import REPO, answer_group, click, open_session, running_app, shipped_smoke, wait_for
 
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore, SessionLock
 
 pytestmark = pytest.mark.browser
 
-REPO = Path(__file__).resolve().parents[1]
 ARTIFACTS = REPO / "tests" / "artifacts"
 
 

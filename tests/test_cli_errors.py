@@ -6,17 +6,13 @@ from __future__ import annotations
 
 import shutil
 import subprocess
-from pathlib import Path
 
 import pytest
-from helpers import cli
+from helpers import REPO, SMOKE, cli
 
 from study_server.analysis.replay import ReplayConfig
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
-
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 
 
 def one_line_error(res: subprocess.CompletedProcess) -> str:

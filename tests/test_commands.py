@@ -5,10 +5,10 @@ from __future__ import annotations
 import csv
 import re
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import REPO, SMOKE
 from helpers import cli as run_cli
 
 from study_server.experimenter.commands import (
@@ -22,8 +22,6 @@ from study_server.server.protocol import load_protocol
 from study_server.server.recorder import Recorder, StepRecord
 from study_server.server.storage import ParticipantStore
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 LINK = re.compile(r"^(P\d{3}) (http://lab:8080/\?p=([A-Za-z0-9_-]{20,}))$")
 
 

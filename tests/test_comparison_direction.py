@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path
 
 import pytest
-from helpers import drive_to
+from helpers import REPO, SMOKE, drive_to
 
 from study_server.analysis.report import AnalyzeConfig, analyze
 from study_server.copilot.full_pilot import make_pilot
@@ -22,8 +21,6 @@ from study_server.server.protocol import load_protocol, reverse_slots
 from study_server.server.registry import SessionRegistry
 from study_server.server.storage import ParticipantStore, choose_comparison_reversed
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 FULL_PILOT = REPO / "checkpoints" / "full_pilot.pt"
 # How much each participant favours the empowerment copilot, per comparison item (1..7).
 FAVOUR_EMP = [{"prefer": 6, "more_successful": 7}, {"prefer": 5, "more_successful": 3}]

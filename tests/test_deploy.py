@@ -25,6 +25,7 @@ from pathlib import Path
 
 import pytest
 from helpers import (
+    SMOKE,
     answer_group,
     click,
     free_port,
@@ -40,10 +41,6 @@ from helpers import (
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 from study_server.web.serve import ServeConfig
-
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
-
 
 pytestmark = [
     pytest.mark.browser,

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import click, running_app, wait_for
+from helpers import REPO, SMOKE, click, running_app, wait_for
 
 from study_server.server.device import MEASURE_S, SLOW_TRIES, verdict
 from study_server.server.game_loop import HZ
@@ -21,8 +21,6 @@ from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 # The README's round trip and viewport. No bar on frames: a software-rendered page on a loaded
 # 2-core test machine draws a few frames a second (1.5 to 25 measured with the scene moving).
 README_DEVICE = "\n[device]\nmin_fps = 0\nmax_rtt_p95_ms = 150\nmin_viewport = [1024, 640]\n"

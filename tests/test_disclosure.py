@@ -6,14 +6,13 @@ fails here until the consent text names it or the table says why nothing of it i
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import pytest
+from helpers import REPO
 
 from study_server.server.disclosure import ALWAYS_NAMED, PAGE_FIELDS, PAGE_SCRIPTS
 from study_server.server.protocol import load_protocol
 
-REPO = Path(__file__).resolve().parents[1]
 # A page message: an object literal whose first field is its kind (``k: "..."``), sent as it is
 # or returned by a helper; to the statement's end (a regex inside one holds "})").
 MESSAGE = re.compile(r"\{\s*k\s*:\s*\"\w+\"(.*?)\}\s*\)?;", re.S)

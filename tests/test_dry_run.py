@@ -9,10 +9,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from helpers import cli
+from helpers import REPO, SMOKE, cli
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 FULL_PILOT = REPO / "checkpoints" / "full_pilot.pt"
 
 

@@ -11,11 +11,11 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import REPO
 
 from study_server.copilot.agent import Copilot
 from study_server.copilot.dqn import DQNConfig
@@ -32,7 +32,6 @@ from study_server.server.recorder import Recorder, read_rrd_steps
 from study_server.server.storage import ParticipantStore
 
 torch.set_num_threads(1)
-REPO = Path(__file__).resolve().parents[1]
 FULL_PILOT = REPO / "checkpoints" / "full_pilot.pt"
 COPILOT = REPO / "checkpoints" / "copilot_laggy_emp.pt"
 SPEC = ControlSpec(alpha=0.7, c_emp=0.001, empowerment=EmpowermentConfig())

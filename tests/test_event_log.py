@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 import pytest
+from helpers import REPO
 
 from study_server.analysis.synthetic import (
     full_pilot_checkpoint,
@@ -19,7 +20,6 @@ from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 
-REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "data-format.md"
 
 

@@ -13,7 +13,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from helpers import cli, full_pilot, smoke_protocol
+from helpers import REPO, cli, full_pilot, smoke_protocol
 
 from study_server.analysis.report import AnalyzeConfig
 from study_server.copilot.agent import Copilot
@@ -23,8 +23,6 @@ from study_server.experimenter.lock import LockConfig, differences, read_lock
 from study_server.provenance import code_version
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def study(tmp: Path) -> Path:

@@ -4,15 +4,13 @@ condition's copilot is rewarded with the bonus."""
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
+from helpers import REPO
 
 from study_server.copilot.checkpoint import manifest_path, save_qnet
 from study_server.copilot.network import DuelingQNet
 from study_server.server.storage import atomic_write_json
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def test_a_manifest_is_written_like_every_other_json_file(tmp_path):

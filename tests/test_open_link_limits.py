@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from helpers import until
+from helpers import SMOKE, until
 
 from study_server.bench.page_client import PageClient
 from study_server.paths import PROJECT
@@ -27,7 +27,6 @@ from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
 from study_server.web.app import StudyApp
 
-SMOKE = PROJECT / "protocols" / "smoke.toml"
 RECRUITMENT = '\n[recruitment]\nplatform = "prolific"\ncompletion_code = "C1A2B3C4"\n'
 FLOODER, NEWCOMER = "203.0.113.7", "198.51.100.9"  # documentation addresses (RFC 5737)
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from urllib.parse import parse_qs, urlparse
 
 import pytest
-from helpers import answer_group, click, drive_to, running_app, wait_for
+from helpers import REPO, SMOKE, answer_group, click, drive_to, running_app, wait_for
 
 from study_server.experimenter.commands import export_csv
 from study_server.server import recruitment_ids
@@ -26,8 +26,6 @@ from study_server.server.storage import ParticipantStore
 
 pytestmark = pytest.mark.browser
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 PID = "5f3c1a2b9d8e7f6a5b4c3d2e"
 DONE_URL = "https://complete.example/done"
 RECRUITMENT = f"""

@@ -11,15 +11,13 @@ import re
 from pathlib import Path
 
 import pytest
-from helpers import running_app
+from helpers import REPO, SMOKE, running_app
 
 from study_server.server.open_link import OpenLink
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
 from study_server.web.keys import parse_payload
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 PID_A = "5f3c1a2b9d8e7f6a5b4c3d2e"
 PID_B = "0123456789abcdef01234567"
 RECRUITMENT = '\n[recruitment]\nplatform = "prolific"\ncompletion_code = "C1A2B3C4"\n'

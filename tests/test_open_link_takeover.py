@@ -10,15 +10,13 @@ import logging
 from pathlib import Path
 
 import pytest
-from helpers import click, running_app, wait_for
+from helpers import REPO, SMOKE, click, running_app, wait_for
 
 from study_server.server import recruitment_ids
 from study_server.server.open_link import OpenLink
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 PID = "5f3c1a2b9d8e7f6a5b4c3d2e"
 RECRUITMENT = """
 [recruitment]

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import REPO
 
 from study_server.analysis.simulation import SimulationRow, best_copilots, csv_bytes, read_rows
 from study_server.copilot.agent import Copilot
@@ -32,7 +33,6 @@ from study_server.original_modes import OriginalModes
 from study_server.server.protocol import ProtocolError, load_protocol
 
 torch.set_num_threads(1)
-REPO = Path(__file__).resolve().parents[1]
 CONFIG = EmpowermentConfig()
 
 

@@ -5,11 +5,11 @@ the arm with every switch on (analysis/sweeps/original-all.toml)."""
 from __future__ import annotations
 
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import REPO
 
 from study_server.copilot.agent import Copilot
 from study_server.copilot.dqn import DQNConfig
@@ -25,7 +25,6 @@ from study_server.original_modes import OriginalModes
 from study_server.paths import FULL_PILOT
 
 torch.set_num_threads(1)
-REPO = Path(__file__).resolve().parents[1]
 ALL_ON = OriginalModes(
     rollouts="in_place_original", pilot_queries_per_step=2, timeouts="terminal",
     history_reset=False, full_pilot_epsilon=0.02, selection="mean_step_reward",

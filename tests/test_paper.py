@@ -6,13 +6,11 @@ import dataclasses
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from helpers import REPO
 
 from study_server import paper
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow

@@ -16,11 +16,10 @@ import io
 import json
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import click, drive_to, open_session, running_app, shipped_smoke, wait_for
+from helpers import REPO, click, drive_to, open_session, running_app, shipped_smoke, wait_for
 
 from study_server.lander.env import H, W
 from study_server.server.recorder import read_events
@@ -29,7 +28,6 @@ from study_server.web.scene import CAMERA_Z, CENTER
 
 pytestmark = pytest.mark.browser
 
-REPO = Path(__file__).resolve().parents[1]
 MARKER_RGB = (128, 102, 230)  # the lander's colour (web/scene.py LANDER), the marker's too
 
 

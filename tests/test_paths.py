@@ -8,14 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import SMOKE
 
 from study_server.server.condition_copilot import ConditionCopilot
 from study_server.server.participant_folder import OutsideFolder, inside
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import Recorder, StepRecord
 from study_server.server.storage import ParticipantStore
-
-SMOKE = Path(__file__).resolve().parents[1] / "protocols" / "smoke.toml"
 
 
 def test_inside_keeps_names_in_the_folder(tmp_path):

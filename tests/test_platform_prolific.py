@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import REPO
 from platform_study import (
     STUDY,
     TOKEN,
@@ -42,7 +43,6 @@ from study_server.platform.prolific import ProlificClient, check_api_url
 from study_server.platform.token import TokenProblem, read_token
 from study_server.server.storage import ParticipantStore
 
-REPO = Path(__file__).resolve().parents[1]
 S1, S2, S3, S4 = (submission_id(i) for i in range(1, 5))
 
 

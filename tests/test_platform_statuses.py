@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from helpers import REPO, SMOKE
 
 from study_server.analysis.load import load_dataset
 from study_server.platform.bonus import money
@@ -16,8 +17,6 @@ from study_server.platform.marks import PLATFORM_MARK, marked_status, write_mark
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.storage import ParticipantStore, choose_order
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 RECRUITMENT = """
 [recruitment]
 platform = "prolific"

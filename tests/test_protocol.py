@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import COPILOTS, REAL, edited, make_repo
+from helpers import COPILOTS, REAL, REPO, SMOKE, edited, make_repo
 
 from study_server.copilot.checkpoint import save_qnet
 from study_server.copilot.network import DuelingQNet
@@ -18,9 +18,6 @@ from study_server.copilot.observation import COPILOT_OBS_DIM
 from study_server.lander.env import N_ACTIONS
 from study_server.server import protocol as P
 from study_server.server.protocol import ProtocolError, load_protocol
-
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 
 
 def test_real_protocol_is_the_papers_study():

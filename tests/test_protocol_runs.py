@@ -10,14 +10,12 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import REAL, REPO, SMOKE
 
 from study_server.server import protocol as P
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.storage import ParticipantStore
 
-REPO = Path(__file__).resolve().parents[1]
-REAL = REPO / "protocols" / "ave_lunar_lander.toml"
-SMOKE = REPO / "protocols" / "smoke.toml"
 PREFER = "I preferred the assistance from copilot {emp} to copilot {noemp}."
 
 

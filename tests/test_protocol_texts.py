@@ -8,12 +8,10 @@ import shutil
 from pathlib import Path
 
 import pytest
+from helpers import REAL, REPO
 
 from study_server.server.protocol import ProtocolError, load_protocol
 from study_server.server.protocol.text_slots import TEXT_SLOTS, duration_text
-
-REPO = Path(__file__).resolve().parents[1]
-REAL = REPO / "protocols" / "ave_lunar_lander.toml"
 
 
 def repo_with(tmp_path: Path, old: str = "", new: str = "", instructions: str | None = None):

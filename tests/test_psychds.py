@@ -11,12 +11,12 @@ import io
 import json
 from pathlib import Path
 
+from helpers import REPO
+
 from study_server.experimenter.commands import EXPORT_COLUMNS, ExportConfig, export_csv
 from study_server.server import psychds
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import EventLog, ParticipantStore
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def study(tmp_path: Path) -> Path:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import make_steps
+from helpers import REPO, SMOKE, make_steps
 
 from study_server.lander.env import AveLunarLander
 from study_server.lander.geometry import body_outlines, flag_strips, leg_outlines
@@ -33,9 +33,6 @@ from study_server.server.recorder import (
 )
 from study_server.server.rrd_format import INTERVAL_ENTITY, read_rrd_views
 from study_server.server.storage import ParticipantStore, read_jsonl
-
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 
 
 def make_world(seed: int) -> dict:

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import full_pilot, smoke_protocol
+from helpers import REPO, SMOKE, full_pilot, smoke_protocol
 
 from study_server.analysis.load import load_dataset
 from study_server.experimenter.commands import ExportConfig, ParticipantWithdraw, export_csv
@@ -28,8 +28,6 @@ from study_server.server.session import Phase, Session
 from study_server.server.storage import ParticipantStore, choose_order
 from study_server.web.keys import parse_payload
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 PID_A = "5f3c1a2b9d8e7f6a5b4c3d2e"  # the form of a Prolific ID (24 hex digits)
 PID_B = "0123456789abcdef01234567"
 RECRUITMENT = """

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import json
 import logging
-from pathlib import Path
 
 import pytest
+from helpers import REPO, SMOKE
 
 from study_server.experimenter.commands import ExportConfig
 from study_server.experimenter.verify import verify_store
@@ -18,8 +18,6 @@ from study_server.server.open_link import OpenLink
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 PID_A = "5f3c1a2b9d8e7f6a5b4c3d2e"
 PID_B = "0123456789abcdef01234567"
 RECRUITMENT = """

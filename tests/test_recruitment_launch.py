@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import threading
 from collections import Counter
-from pathlib import Path
+
+from helpers import REPO, SMOKE
 
 from study_server.server.open_link import OpenLink
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import EVENTS, NOT_IN_PROGRESS, EventLog, ParticipantStore
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 RECRUITMENT = '\n[recruitment]\nplatform = "prolific"\ncompletion_code = "C1A2B3C4"\n'
 
 

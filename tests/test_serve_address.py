@@ -12,12 +12,10 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from helpers import REPO, SMOKE
 
 from study_server.experimenter.commands import ParticipantNew
 from study_server.server import serve_address
-
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 
 
 def new(data: Path, capsys, **kw) -> tuple[str, str]:

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from pathlib import Path
+
+from helpers import REPO
 
 from study_server.server.aborts import REASONS
 from study_server.server.idle import idle_past_limits
@@ -27,7 +28,6 @@ PLAN = (
     Slot(3, 1, 2, 2, 60, "emp", "A"),
 )
 T0 = 1_800_000_000.0
-REPO = Path(__file__).resolve().parents[1]
 
 
 def log(*rows: tuple) -> list[dict]:

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
+from helpers import REPO
 
 from study_server.analysis import simulation
 from study_server.analysis.simulation import SimulationRun, read_rows
 from study_server.analysis.tables import Table
 
-REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "docs" / "results"
 
 

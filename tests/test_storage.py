@@ -9,9 +9,9 @@ import subprocess
 import sys
 import textwrap
 import time
-from pathlib import Path
 
 import pytest
+from helpers import REPO, SMOKE
 
 from study_server.server.idle import idle_past_limits
 from study_server.server.protocol import load_protocol
@@ -27,8 +27,6 @@ from study_server.server.storage import (
     read_jsonl,
 )
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 AB, BA = ("emp", "noemp"), ("noemp", "emp")
 
 

@@ -33,3 +33,18 @@ def test_no_test_module_imports_another():
         for line in path.read_text(encoding="utf-8").splitlines():
             stripped = line.strip()
             assert not stripped.startswith(("from test_", "import test_")), (path.name, line)
+
+
+def test_the_project_paths_the_tests_share_are_defined_once():
+    """REPO, SMOKE and REAL are helpers.py's: a module with its own copy of a path (39 had
+    ``REPO = Path(__file__).resolve().parents[1]``) goes on pointing at the old place after a
+    move."""
+    shared = ("REPO", "SMOKE", "REAL")
+    own = {}
+    for path in sorted(TESTS.glob("test_*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node in tree.body:
+            if isinstance(node, ast.Assign):
+                names = [t.id for t in node.targets if isinstance(t, ast.Name)]
+                own.update({f"{path.name}: {n}": 1 for n in names if n in shared})
+    assert sorted(own) == []

@@ -16,6 +16,7 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 import pytest
+from helpers import REPO
 
 from study_server.analysis.synthetic import full_pilot_checkpoint
 from study_server.copilot.sweep import SweepConfig, run_trainings, train_one
@@ -33,7 +34,6 @@ from study_server.copilot.training_key import (
 from study_server.original_modes import OriginalModes
 from study_server.provenance import sha256_file
 
-REPO = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "study_server.cli"]
 TINY = {"episodes": 3, "learning_starts": 100, "max_steps": 200, "quiet": True}
 

@@ -7,15 +7,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-from pathlib import Path
+
+from helpers import REPO, SMOKE
 
 from study_server.analysis.report import texts_md
 from study_server.experimenter.commands import format_participants
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantRecord, ParticipantStore
-
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 
 
 def test_a_consent_edited_mid_study_shows_in_the_list_and_the_report(tmp_path):

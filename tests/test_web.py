@@ -16,11 +16,10 @@ import subprocess
 import sys
 import time
 import urllib.request
-from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import click, open_session, running_app, shipped_smoke, wait_for
+from helpers import REPO, click, open_session, running_app, shipped_smoke, wait_for
 
 from study_server.lander.env import OUTCOMES, AveLunarLander, H, W
 from study_server.lander.keys import (
@@ -36,8 +35,6 @@ from study_server.server.storage import ParticipantStore
 from study_server.web.keys import KEYS_JS, parse_payload
 from study_server.web.pages import OUTCOME_TEXT, hud_text, missing_items, outcome_text
 from study_server.web.scene import CAMERA_Z, MIN_FOV, fit_fov, ground_mesh, quat_z
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ import urllib.parse
 from pathlib import Path
 
 import pytest
-from helpers import free_port
+from helpers import SMOKE, free_port
 
 from study_server.bench.wsclient import WsParticipant
 from study_server.server.protocol import load_protocol
@@ -29,8 +29,6 @@ from study_server.server.storage import ParticipantStore
 from study_server.serving.routes import process_url
 from study_server.web.workers import STOP_S, _request_host, child_args, worker_location
 
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "protocols" / "smoke.toml"
 START_S = 300.0  # two workers importing torch and viser on a loaded machine
 
 
