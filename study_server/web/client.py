@@ -58,7 +58,8 @@ from study_server.web.device_check import DeviceCheck
 from study_server.web.gate import closed_as
 from study_server.web.gate_rules import is_loopback
 from study_server.web.keys import KeyBridge, KeyMessage
-from study_server.web.pages import LONG_CODE_TEXT, Pages
+from study_server.web.notice_pages import LONG_CODE_TEXT
+from study_server.web.pages import Pages
 from study_server.web.scene import SceneRenderer, configure_client, fit_fov
 from study_server.web.viser_internals import live_connection, run_js
 from study_server.writes import WriteFailed
