@@ -27,7 +27,8 @@ from stat_oracles import paired_ttest_textbook
 from study_server.analysis import stats as st
 from study_server.analysis.load import load_dataset
 from study_server.analysis.replay import ReplayConfig, load_session, open_viewer, pick_episode
-from study_server.analysis.report import AnalyzeConfig, analyze, episode_path
+from study_server.analysis.report import AnalyzeConfig, analyze
+from study_server.analysis.report_figures import episode_path
 from study_server.analysis.steps import episode_steps, episode_terrain, terrain_for_seed
 from study_server.analysis.synthetic import (
     full_pilot_checkpoint,

@@ -17,7 +17,8 @@ import pytest
 import torch
 from helpers import REPO
 
-from study_server.analysis.simulation import SimulationRow, best_copilots, csv_bytes, read_rows
+from study_server.analysis.simulation import SimulationRow, csv_bytes, read_rows
+from study_server.analysis.simulation_page import best_copilots
 from study_server.copilot.agent import Copilot
 from study_server.copilot.dqn import DQNConfig
 from study_server.copilot.episode import ControlSpec, Episode

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from helpers import REPO
 
-from study_server.analysis import simulation
+from study_server.analysis import simulation, simulation_page
 from study_server.analysis.simulation import SimulationRun, read_rows
 from study_server.analysis.tables import Table
 
@@ -38,13 +38,13 @@ def test_summary_is_in_the_papers_pilot_order_with_its_numbers():
             ("full", "none", 0, 60.0),
         ]
     ]
-    table = simulation.summary_table(rows)
+    table = simulation_page.summary_table(rows)
     keys = [(r["pilot"], r["condition"]) for r in table.rows]
     # Full, Laggy, Noisy as in the paper's Table 2, then ours; a cell without our data is kept
     # where the paper has a number, and dropped where neither has one (Full with a copilot).
     assert keys[:4] == [("full", "none"), ("laggy", "none"), ("laggy", "noemp"), ("laggy", "emp")]
     assert keys[-1] == ("mine", "none") and ("full", "emp") not in keys
-    md = simulation.success_markdown(table)
+    md = simulation_page.success_markdown(table)
     assert "| laggy | — (paper 11.9) | — (paper 38.4) | 30.0 ± 14.1 (paper 37.3) |" in md
     assert "| mine | 50.0 |  |  |" in md
 
@@ -62,7 +62,7 @@ def test_a_csv_that_is_not_simulates_gets_a_one_line_error(tmp_path):
         read_rows(bad)
     bad.write_text("pilot,condition,seed,episodes,success_pct\nlaggy,none,0,100,5.0\n")
     with pytest.raises(SystemExit, match=r"results.run.json: not a `study-server simulate` run"):
-        simulation.page_of(tmp_path / "results.csv")
+        simulation_page.page_of(tmp_path / "results.csv")
 
 
 def test_table_rows_must_have_exactly_its_columns():

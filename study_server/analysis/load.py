@@ -34,6 +34,8 @@ from study_server.server.storage import (
 )
 from study_server.serving.shards import as_folders, participant_folders
 
+# What the page measured during an episode, as its episode_end event holds it (Episode fields).
+MEASURED = ("fps", "rtt_median_ms", "rtt_p95_ms", "key_messages", "hidden_ms", "disconnects")
 PRACTICE = "practice"  # the condition name of the solo practice block in the tidy rows
 
 
@@ -318,7 +320,7 @@ def episodes_from_events(pid: str, events: list[dict], record: ParticipantRecord
             cond = record.order[block - 1] if 0 < block <= len(record.order) else "?"
         ret = e.get("return")
         seed = e.get("seed")
-        measured = {k: _number(e.get(k)) for k in _MEASURED}
+        measured = {k: _number(e.get(k)) for k in MEASURED}
         ep = Episode(
             pid=pid,
             block=block,
@@ -339,7 +341,6 @@ def episodes_from_events(pid: str, events: list[dict], record: ParticipantRecord
 
 
 # Episode fields from the page's measurements (episode_end fields of the same names).
-_MEASURED = ("fps", "rtt_median_ms", "rtt_p95_ms", "key_messages", "hidden_ms", "disconnects")
 
 
 def _number(v: object) -> float | int | None:

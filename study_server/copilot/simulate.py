@@ -24,7 +24,7 @@ from typing import Literal
 
 import numpy as np
 
-from study_server.analysis import simulation
+from study_server.analysis import simulation, simulation_page
 from study_server.analysis.simulation import CONDITIONS, SimulationRow, SimulationRun
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import command_line
@@ -307,6 +307,6 @@ class SimulateConfig:
         )
         atomic_write_bytes(csv_path, simulation.csv_bytes(rows))
         atomic_write_bytes(simulation.run_path(csv_path), run.json_bytes())
-        text = simulation.page_of(csv_path)
+        text = simulation_page.page_of(csv_path)
         atomic_write_bytes(out, text.encode())
         print(text)
