@@ -24,6 +24,7 @@ from study_server.analysis.quality import (
     connection,
     participant_exclusion,
 )
+from study_server.event_log import Kind
 from study_server.provenance import sha256_file
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
 from study_server.server.storage import (
@@ -97,14 +98,16 @@ class Participant:
     def session_code_versions(self) -> tuple[str, ...]:
         """The code versions of the servers that ran this participant's sessions, in order (from
         ``session_open`` events; older folders have none: then the version that created them)."""
-        versions = [e["code_version"] for e in self.events if e.get("type") == "session_open"]
+        versions = [e["code_version"] for e in self.events if e.get("type") == Kind.SESSION_OPEN]
         return tuple(dict.fromkeys(versions)) or (self.record.code_version,)
 
     @property
     def session_locks(self) -> tuple[str | None, ...]:
         """The sha256 of the pre-registration lock each of this participant's sessions ran
         under, in order (from ``session_open`` events; None: a session under no lock)."""
-        return tuple(e.get("lock_sha256") for e in self.events if e.get("type") == "session_open")
+        return tuple(
+            e.get("lock_sha256") for e in self.events if e.get("type") == Kind.SESSION_OPEN
+        )
 
     def rrd_for(self, key: str) -> Path:
         """The recording holding episode ``key``'s steps (session.rrd unless it lacked them)."""
@@ -212,19 +215,19 @@ def load_participant(pdir: Path, read_steps: bool = True) -> Participant:
 
     if status == "withdrawn":
         why = (marker or {}).get("reason") or next(
-            (e.get("reason") for e in events if e.get("type") == "withdrawn"), None
+            (e.get("reason") for e in events if e.get("type") == Kind.WITHDRAWN), None
         )
         raise _Excluded("withdrawn", "withdrew" + (f": {why}" if why else "") + _progress(episodes))
     if status == "abandoned":
-        ev = next((e for e in reversed(events) if e.get("type") == "abandoned"), {})
+        ev = next((e for e in reversed(events) if e.get("type") == Kind.ABANDONED), {})
         why = f" ({ev.get('reason')}: {ev.get('elapsed_s')} > {ev.get('limit_s')} s)" if ev else ""
         raise _Excluded("abandoned", f"session abandoned{why}" + _progress(episodes))
     if status == "screened_out":  # never a participant of the study: the device fell short
-        ev = next((e for e in reversed(events) if e.get("type") == "device_check"), {})
+        ev = next((e for e in reversed(events) if e.get("type") == Kind.DEVICE_CHECK), {})
         why = "; ".join(str(r) for r in ev.get("reasons") or [])
         why = f" ({why})" if why else ""
         raise _Excluded("screened_out", f"screened out by the device check{why}")
-    ended = next((e for e in reversed(events) if e.get("type") == "timed_out"), None)
+    ended = next((e for e in reversed(events) if e.get("type") == Kind.TIMED_OUT), None)
     if status == "timed_out" and ended is not None:  # here, past max_session_s
         why = f" ({ended.get('elapsed_s')} > {ended.get('limit_s')} s)"
         raise _Excluded("timed_out", f"past the study's maximum time{why}" + _progress(episodes))
@@ -309,7 +312,7 @@ def episodes_from_events(pid: str, events: list[dict], record: ParticipantRecord
     by_slot: dict[tuple[int, int], Episode] = {}
     label_to_cond = {v: k for k, v in record.labels.items()}
     for e in events:
-        if e.get("type") != "episode_end":
+        if e.get("type") != Kind.EPISODE_END:
             continue
         block = int(e["block"])
         cond = e.get("condition") or (PRACTICE if block == 0 else None)
@@ -429,7 +432,7 @@ def _check_recording(
         counts = episode_step_counts(rrd)
     except StepsError as e:
         raise _Excluded("corrupt", f"session.rrd unreadable: {e}") from None
-    ends = {e.get("episode_key"): e for e in events if e.get("type") == "episode_end"}
+    ends = {e.get("episode_key"): e for e in events if e.get("type") == Kind.EPISODE_END}
     sources: dict[str, Path] = {}
     warnings: list[str] = []
     for ep in episodes:
@@ -486,7 +489,7 @@ def load_session(pdir: Path) -> SessionFiles:
     episodes = episodes_from_events(pdir.name, events, record)
     # Play order = order of the episode_end events (the rrd's `episode` timeline).
     order = {
-        e.get("episode_key"): i for i, e in enumerate(events) if e.get("type") == "episode_end"
+        e.get("episode_key"): i for i, e in enumerate(events) if e.get("type") == Kind.EPISODE_END
     }
     episodes.sort(key=lambda ep: order.get(ep.key, len(order)))
     status = participant_status(pdir, events)

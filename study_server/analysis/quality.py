@@ -17,6 +17,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from study_server.event_log import Kind
 from study_server.server.aborts import PAGE_REASONS
 from study_server.server.protocol import QualityRules
 
@@ -70,7 +71,7 @@ def connection(pid: str, events: list[dict]) -> Connection:
     def count(kind: str, key: str, value: str) -> int:
         return sum(1 for e in events if e.get("type") == kind and e.get(key) == value)
 
-    aborted = Counter(str(e.get("reason")) for e in events if e.get("type") == "episode_aborted")
+    aborted = Counter(str(e.get("reason")) for e in events if e.get("type") == Kind.EPISODE_ABORTED)
     return Connection(
         pid,
         dict(sorted(aborted.items())),

@@ -31,6 +31,7 @@ import tyro
 from study_server.analysis import figures, web_replay
 from study_server.analysis.load import Episode, SessionFiles, load_session
 from study_server.analysis.steps import StepsError, episode_steps, episode_terrain
+from study_server.event_log import Kind
 from study_server.paths import DATA, REPORTS
 from study_server.server.storage import PID_RE
 
@@ -125,7 +126,11 @@ def pick_episode(s: SessionFiles, which: str) -> Episode:
 def _episode_rrd(s: SessionFiles, ep: Episode) -> Path:
     """The episode's own recording if present (written before its episode_end), else session."""
     end = next(
-        (e for e in s.events if e.get("type") == "episode_end" and e.get("episode_key") == ep.key),
+        (
+            e
+            for e in s.events
+            if e.get("type") == Kind.EPISODE_END and e.get("episode_key") == ep.key
+        ),
         {},
     )
     own = s.dir / end["rrd"] if end.get("rrd") else None

@@ -48,6 +48,7 @@ import numpy as np
 from study_server.bench import Row
 from study_server.bench.server import bench_protocol
 from study_server.copilot.full_pilot import make_pilot
+from study_server.event_log import Kind
 from study_server.experimenter.bot import drive
 from study_server.paths import FULL_PILOT
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
@@ -192,7 +193,7 @@ def step_times(pdir: Path) -> list[np.ndarray]:
     """Each recorded episode's (completed or aborted) per-step ``server_t``."""
     out = []
     for e in read_events(pdir):
-        if e.get("type") == "episode_end" and e.get("transitions"):
+        if e.get("type") == Kind.EPISODE_END and e.get("transitions"):
             with np.load(pdir / e["transitions"]) as z:
                 out.append(np.asarray(z["server_t"], dtype=np.float64))
     for p in sorted((pdir / "rrd").glob("*.aborted.jsonl")):
@@ -236,7 +237,7 @@ def play_history(store: ParticipantStore, protocol, tokens: list[str], seed: int
     for token in tokens:
         rec = store.by_token(token)
         assert rec is not None
-        done = sum(e.get("type") == "episode_end" for e in read_events(store.dir(rec.id)))
+        done = sum(e.get("type") == Kind.EPISODE_END for e in read_events(store.dir(rec.id)))
         if done != practice:
             raise RuntimeError(f"{rec.id}: {done} history episodes, not {practice}")
 
@@ -308,7 +309,7 @@ def run_load(
         late += sum(
             int(e.get("late_steps", 0))
             for e in read_events(pdir)
-            if e.get("type") == "episode_end" and t_start <= float(e["t"]) <= t_end
+            if e.get("type") == Kind.EPISODE_END and t_start <= float(e["t"]) <= t_end
         )
     return LoadResult(
         n=n,

@@ -33,6 +33,7 @@ from typing import Literal
 import numpy as np
 
 from study_server.copilot.full_pilot import make_pilot
+from study_server.event_log import Kind
 from study_server.paths import DATA, FULL_PILOT, SMOKE_PROTOCOL
 from study_server.server.game_loop import AcceleratedClock, PilotKeys, RealClock
 from study_server.server.participant_folder import (
@@ -224,7 +225,7 @@ def _resume(
         if record.protocol_sha256 != protocol.sha256:
             continue
         events = store.events(record.id)
-        created = next((e for e in events if e.get("type") == "created"), {})
+        created = next((e for e in events if e.get("type") == Kind.CREATED), {})
         if created.get("created_by") != mark:
             continue
         if store.assignment_status(record.id, protocol) in NOT_IN_PROGRESS:

@@ -22,6 +22,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from study_server.event_log import Kind
 from study_server.paths import DATA, STUDY_PROTOCOL
 from study_server.server import recruitment_ids, texts_seen
 from study_server.server.page_quality import FIELDS as PAGE_FIELDS
@@ -150,7 +151,7 @@ def format_participants(data: Path | tuple[Path, ...]) -> str:
     for store, rec in _records(data):
         records.append(rec)
         events, _ = read_jsonl(store.dir(rec.id) / "events.jsonl")
-        done = sum(1 for e in events if e.get("type") == "episode_end")
+        done = sum(1 for e in events if e.get("type") == Kind.EPISODE_END)
         total = _total_episodes(store.dir(rec.id) / "protocol.toml")
         order = " -> ".join(f"{c} ({rec.labels[c]})" for c in rec.order)
         status = store.status(rec.id)
@@ -243,7 +244,7 @@ def export_rows(data: Path | tuple[Path, ...]) -> list[dict]:
     for store, rec in _records(data):
         events, _ = read_jsonl(store.dir(rec.id) / "events.jsonl")
         for e in sorted(events, key=_seq):
-            if e.get("type") != "episode_end":
+            if e.get("type") != Kind.EPISODE_END:
                 continue
             row = {k: e.get(k) for k in EXPORT_COLUMNS}
             row["participant"] = rec.id

@@ -34,7 +34,7 @@ import numpy as np
 import tyro
 
 from study_server.copilot.episode import PER_EPISODE
-from study_server.event_log import check_event
+from study_server.event_log import Kind, check_event
 from study_server.paths import DATA
 from study_server.provenance import sha256_file
 from study_server.server import recruitment_ids
@@ -178,7 +178,7 @@ def _check_log(pdir: Path, pid: str, deleted: set[str], problem) -> list[dict]:
             problem(EVENTS, "empty")
         return events
     first = events[0]
-    if first.get("type") != "created" or first.get("participant") != pid:
+    if first.get("type") != Kind.CREATED or first.get("participant") != pid:
         problem(EVENTS, f"does not start with the created event of {pid}")
     bad = []
     prev = -1
@@ -231,7 +231,7 @@ def _check_file(pdir: Path, rel: Any, sha256: Any, what: str, problem) -> Path |
 
 def _check_episodes(pdir: Path, events: list[dict], problem) -> None:
     for e in events:
-        if e.get("type") != "episode_end":
+        if e.get("type") != Kind.EPISODE_END:
             continue
         key = e.get("episode_key")
         what = f"episode_end {key}"
@@ -251,7 +251,7 @@ def _check_episodes(pdir: Path, events: list[dict], problem) -> None:
                     problem(e["transitions"], err)
     # Recordings the log does not end (it was cut, or restored from an older backup): kept, and
     # reported for as long as they are there (a replay never writes over them).
-    ended = {e.get("episode_key") for e in events if e.get("type") == "episode_end"}
+    ended = {e.get("episode_key") for e in events if e.get("type") == Kind.EPISODE_END}
     for folder, suffix in (("rrd", ".rrd"), ("transitions", ".npz")):
         for path in sorted((pdir / folder).glob(f"*{suffix}")):
             if path.name.removesuffix(suffix) not in ended:
@@ -262,7 +262,7 @@ def _check_episodes(pdir: Path, events: list[dict], problem) -> None:
 def _check_finetunes(pdir: Path, events: list[dict], problem) -> None:
     tuned = set()
     for e in events:
-        if e.get("type") != "finetune":
+        if e.get("type") != Kind.FINETUNE:
             continue
         key = e.get("episode_key")
         tuned.add(key)
@@ -272,7 +272,7 @@ def _check_finetunes(pdir: Path, events: list[dict], problem) -> None:
             else:
                 problem(EVENTS, f"finetune {key}: no {field}")
     for e in events:
-        if e.get("type") == "episode_end" and e.get("condition") and e.get("episode_key"):
+        if e.get("type") == Kind.EPISODE_END and e.get("condition") and e.get("episode_key"):
             if e["episode_key"] not in tuned:
                 problem(
                     EVENTS,
@@ -285,7 +285,7 @@ def _check_finetunes(pdir: Path, events: list[dict], problem) -> None:
 def _check_session_rrd(pdir: Path, events: list[dict], problem) -> None:
     from study_server.server.recorder import read_rrd_steps
 
-    ends = [e for e in events if e.get("type") == "episode_end" and "rrd" in e]
+    ends = [e for e in events if e.get("type") == Kind.EPISODE_END and "rrd" in e]
     path = pdir / "session.rrd"
     if not path.is_file():
         if ends:
@@ -317,7 +317,7 @@ def _check_session_rrd(pdir: Path, events: list[dict], problem) -> None:
 
 def _check_survey(pdir: Path, events: list[dict], problem) -> None:
     path = pdir / "survey.json"
-    submitted = [e for e in events if e.get("type") == "survey"]
+    submitted = [e for e in events if e.get("type") == Kind.SURVEY]
     if not path.exists():
         if submitted:
             problem(path.name, "missing (events.jsonl records a survey)")

@@ -17,6 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from study_server.event_log import Kind
+
 LANDING = "success"  # the env's outcome of a landing (lander/env.py)
 # The most a rule may pay one participant: a typo (100 for 1.00) must not empty the account.
 MAX_BONUS = 100.0
@@ -40,7 +42,7 @@ class BonusRule:
         counted = [
             e
             for e in events
-            if e.get("type") == "episode_end" and (self.practice or e.get("block") != 0)
+            if e.get("type") == Kind.EPISODE_END and (self.practice or e.get("block") != 0)
         ]
         landings = sum(1 for e in counted if e.get("outcome") == LANDING)
         return {

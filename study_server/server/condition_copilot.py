@@ -20,6 +20,7 @@ import numpy as np
 
 from study_server.copilot.agent import Copilot
 from study_server.copilot.episode import ControlSpec, transitions
+from study_server.event_log import Kind
 from study_server.server.participant_folder import inside
 from study_server.server.protocol import ConditionSpec
 
@@ -125,25 +126,27 @@ class ConditionCopilot:
                 continue
             # The weights it has now: those of its latest fine-tune, or those its latest episode
             # ran with; a checkpoint file changed since then is refused at load.
-            if e.get("type") == "finetune":
+            if e.get("type") == Kind.FINETUNE:
                 self.checkpoint = inside(self.pdir, e["checkpoint"])
                 self.expected_sha256 = e["checkpoint_sha256"]
                 # Folders written before learner states existed resume with a fresh Adam.
                 learner = e.get("learner_state")
                 self.learner = inside(self.pdir, learner) if learner else None
                 self.learner_sha256 = e.get("learner_state_sha256")
-            elif e.get("type") == "episode_start":
+            elif e.get("type") == Kind.EPISODE_START:
                 self.expected_sha256 = e.get("copilot_sha256")
         if not self.spec.finetune:
             return None
         played = [
-            e for e in events if e.get("type") == "episode_end" and e.get("condition") == self.name
+            e
+            for e in events
+            if e.get("type") == Kind.EPISODE_END and e.get("condition") == self.name
         ]
         self.fed = [e["episode_key"] for e in played]
         tuned = {
             e["episode_key"]
             for e in events
-            if e.get("type") == "finetune" and e.get("condition") == self.name
+            if e.get("type") == Kind.FINETUNE and e.get("condition") == self.name
         }
         if played and played[-1]["episode_key"] not in tuned:
             last = played[-1]

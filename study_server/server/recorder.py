@@ -59,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from study_server.event_log import Kind
 from study_server.server import rerun_internals, rrd_format
 from study_server.server.participant_folder import inside
 from study_server.server.protocol import Protocol
@@ -154,7 +155,7 @@ class Recorder:
             d.mkdir(parents=True, exist_ok=True)
         self._events = EventLog(self.pdir / EVENTS)
         past, _ = read_jsonl(self.pdir / EVENTS)
-        ends = [e for e in past if e.get("type") == "episode_end" and e.get("rrd")]
+        ends = [e for e in past if e.get("type") == Kind.EPISODE_END and e.get("rrd")]
         # Completed episodes in order; session.rrd is always rebuilt from exactly these.
         self._episodes: list[str] = [e["rrd"] for e in ends]
         self._next_step = max(

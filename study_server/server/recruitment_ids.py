@@ -34,6 +34,7 @@ import re
 from datetime import UTC, datetime
 from pathlib import Path
 
+from study_server.event_log import Kind
 from study_server.provenance import atomic_write_bytes
 from study_server.server.participant_folder import EVENTS
 
@@ -68,7 +69,7 @@ def came_through_open_link(pdir: Path) -> bool:
             first = json.loads(f.readline(1 << 16))
     except (OSError, ValueError):
         return False  # no log or a damaged one: verify names that on its own
-    if not isinstance(first, dict) or first.get("type") != "created":
+    if not isinstance(first, dict) or first.get("type") != Kind.CREATED:
         return False
     by = first.get("created_by")
     return isinstance(by, dict) and by.get("command") == OPEN_LINK

@@ -37,7 +37,7 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
-from study_server.event_log import phase_read
+from study_server.event_log import Kind, phase_read
 from study_server.platform.marks import marked_status
 from study_server.provenance import code_version
 from study_server.server import recruitment_ids
@@ -84,9 +84,9 @@ def status_from_events(events: list[dict]) -> str:
     """ "new" (only created), the last phase entered ("consent" ... "done"), or "withdrawn"."""
     status = "new"
     for e in events:
-        if e.get("type") == "phase" and isinstance(e.get("phase"), str):
+        if e.get("type") == Kind.PHASE and isinstance(e.get("phase"), str):
             status = phase_read(e["phase"])  # an older log's "debrief" is "done"
-        elif e.get("type") == "withdrawn":
+        elif e.get("type") == Kind.WITHDRAWN:
             return "withdrawn"
     return status
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from pathlib import Path
 
+from study_server.event_log import Kind
 from study_server.server.protocol import Protocol, SurveyItem
 from study_server.server.storage import ParticipantRecord, atomic_write_json
 
@@ -75,9 +76,9 @@ def draft_answers(events: list[dict], items: tuple[SurveyItem, ...]) -> dict[str
     entered; the latest per item), as a reload or a resumed session shows them again."""
     draft: dict[str, int] = {}
     for e in events:
-        if e.get("type") == "phase" and e.get("phase") == "survey":
+        if e.get("type") == Kind.PHASE and e.get("phase") == "survey":
             draft = {}
-        elif e.get("type") == "survey_answer":
+        elif e.get("type") == Kind.SURVEY_ANSWER:
             try:
                 item, value = check_answer(items, e.get("item"), e.get("value"))
             except SurveyError:

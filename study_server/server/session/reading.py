@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from study_server.event_log import phase_read
+from study_server.event_log import Kind, phase_read
 from study_server.server.plan import Slot
 from study_server.server.session.limits import limit_passed
 from study_server.server.session.phases import BREAK_PHASES, FINISHED_OR_ENDED, Phase
@@ -31,7 +31,7 @@ def last_phase(events: Sequence[dict]) -> Phase | None:
     "debrief" (the survey written) is DONE (``event_log.phase_read``)."""
     phase = None
     for e in events:
-        if e.get("type") == "phase":
+        if e.get("type") == Kind.PHASE:
             phase = Phase(phase_read(e["phase"]))
     return phase
 
@@ -41,9 +41,9 @@ def cut_reason(events: Sequence[dict], start: dict) -> str:
     ``recording_failed`` when its session stopped on a refused write (a full disk: the attempt
     could not be recorded), else ``server_restart`` (its server died)."""
     for e in events[next(i for i, e in enumerate(events) if e is start) + 1 :]:
-        if e.get("type") == "session_open":
+        if e.get("type") == Kind.SESSION_OPEN:
             break
-        if e.get("type") == "recording_failed":
+        if e.get("type") == Kind.RECORDING_FAILED:
             return "recording_failed"
     return "server_restart"
 
@@ -98,7 +98,7 @@ class LogState:
 def read_log(events: Sequence[dict], plan: Sequence[Slot], now: float) -> LogState:
     """Where ``events`` (a participant's log, in order) leave a session over ``plan``.
     ``now``: unix time (a break released earlier counts the time since as break)."""
-    phases = [e for e in events if e.get("type") == "phase" and is_time(e.get("t"))]
+    phases = [e for e in events if e.get("type") == Kind.PHASE and is_time(e.get("t"))]
     timed = [e["t"] for e in events if is_time(e.get("t"))]
     base = LogState(
         phase=last_phase(events),
@@ -107,8 +107,8 @@ def read_log(events: Sequence[dict], plan: Sequence[Slot], now: float) -> LogSta
     )
     if base.phase is None:
         return base
-    ends = [e for e in events if e.get("type") == "episode_end"]
-    starts = [e for e in events if e.get("type") == "episode_start"]
+    ends = [e for e in events if e.get("type") == Kind.EPISODE_END]
+    starts = [e for e in events if e.get("type") == Kind.EPISODE_START]
     closed = {e["episode_key"] for e in events if e.get("type") in EPISODE_EVENTS[1:]}
     unfinished = tuple(e for e in starts if e["episode_key"] not in closed)
     done_slots = {(e["block"], e["episode"]) for e in ends}
@@ -125,12 +125,12 @@ def read_log(events: Sequence[dict], plan: Sequence[Slot], now: float) -> LogSta
     # The last attempt was cut off (here or by the previous server): the break says so.
     episodes = [e for e in events if e.get("type") in EPISODE_EVENTS]
     restart_reason = cut_reason(events, unfinished[-1]) if unfinished else None
-    if episodes and episodes[-1]["type"] == "episode_aborted":
+    if episodes and episodes[-1]["type"] == Kind.EPISODE_ABORTED:
         restart_reason = str(episodes[-1].get("reason"))
     last_outcome = ends[-1]["outcome"] if ends else None
     carried = 0.0
     last = events[-1]
-    if last.get("type") == "released" and last.get("phase") == Phase.BREAK:
+    if last.get("type") == Kind.RELEASED and last.get("phase") == Phase.BREAK:
         # Let go mid-break (``Session.release``): the break limit counts the time away too.
         away = now - last["t"] if is_time(last.get("t")) else 0.0
         before = last.get("break_s")
