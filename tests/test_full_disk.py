@@ -279,6 +279,46 @@ def test_the_page_goes_on_by_itself_once_the_disk_takes_writes_again(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_folder_that_still_refuses_is_tried_again_less_and_less_often(tmp_path):
+    """The data folder takes the check's write but the participant's transitions/ refuses every
+    write (immutable): each session built again stops again at its episode's end. Each next try
+    waits twice as long (1, 2, 4 s, ...); the unfixed registry rebuilt it every second."""
+    protocol = load_protocol(SMOKE_PROTOCOL)
+    with tmpfs(tmp_path / "disk", "300m") as data, running_app(protocol, data) as app:
+        record, token = app.store.create(protocol)
+        refusing = data / record.id / "transitions"
+
+        def stops() -> list[dict]:
+            return [e for e in read_events_checked(data / record.id)[0]
+                    if e["type"] in ("recording_failed", "released")]  # fmt: skip
+
+        async def main() -> None:
+            c = await PageClient(app.url(), token).connect()
+            await until(lambda: c.attached.is_set(), 30, "the page to attach")
+            await c.click("I agree")
+            await c.click("Start practice")
+            stop = asyncio.Event()
+            player = asyncio.create_task(c.play(stop, keys_every_s=0.05))
+            try:
+                await until(lambda: (c.segment or "").startswith("b0e01"), 60, "an episode")
+                subprocess.run(["chattr", "+i", str(refusing)], check=True)
+                await until(lambda: len(stops()) >= 7, 120, "four stops, three tries between")
+            finally:
+                subprocess.run(["chattr", "-i", str(refusing)], check=False)
+                stop.set()
+                await player
+                await c.close()
+
+        asyncio.run(main())
+        events = stops()
+    kinds = [e["type"] for e in events]
+    assert kinds[:7] == ["recording_failed", "released"] * 3 + ["recording_failed"], kinds
+    assert all(e["reason"] == "recovered" for e in events if e["type"] == "released")
+    waits = [events[i + 1]["t"] - events[i]["t"] for i in (0, 2, 4)]
+    assert all(w >= 2**n * 0.9 for n, w in enumerate(waits)) and waits[2] > waits[0], waits
+
+
+@pytest.mark.slow
 def test_a_page_the_disk_kept_out_opens_by_itself_once_it_takes_writes(tmp_path):
     """The disk refuses every write (read-only) when the participant's page comes: their log
     refuses the session's first line, so the page says the study cannot record; once it takes

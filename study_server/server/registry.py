@@ -62,6 +62,8 @@ _RELEASE_POLL_S = 1.0
 # Longest a page opening a link waits for ``gc.freeze`` (``freeze_gc_when_warm``).
 FREEZE_WAIT_S = 60.0
 WARM_UP_IMPORTS_S = 30.0  # the longest close_all waits for the warm-up's imports
+RECOVER_FIRST_S = 1.0  # a session a refused write stopped is checked again after this, then x2
+RECOVER_MAX_S = 600.0
 DORMANT_CHECK_S = 10.0  # how often a dormant participant's log is read (see the docstring)
 
 
@@ -97,6 +99,10 @@ class SessionRegistry:
         self.bonus_pool = bonus_pool
         self._touched: dict[str, float] = {}  # participant id -> last get (monotonic)
         self._ended_at: dict[str, float] = {}  # participant id -> first seen ended (monotonic)
+        # participant id -> first seen stopped by a refused write (monotonic); how often this
+        # process built them again after one (each time it waits twice as long: RECOVER_FIRST_S).
+        self._stopped_at: dict[str, float] = {}
+        self._recovered: dict[str, int] = {}
         self._releasing: dict[str, threading.Event] = {}  # set once that session is closed
         self._closing = threading.Event()
         self._releaser: threading.Thread | None = None  # started with the first session
@@ -324,6 +330,7 @@ class SessionRegistry:
             session = self._sessions.pop(participant_id, None)
             self._touched.pop(participant_id, None)
             self._ended_at.pop(participant_id, None)
+            self._stopped_at.pop(participant_id, None)
         if session is not None:
             session.close()
 
@@ -341,6 +348,7 @@ class SessionRegistry:
                 del self._sessions[pid]
                 self._touched.pop(pid, None)
                 self._ended_at.pop(pid, None)
+                self._stopped_at.pop(pid, None)
                 self._releasing[pid] = threading.Event()
         for pid, session, why in due:
             try:
@@ -366,8 +374,15 @@ class SessionRegistry:
         if session.view().phase in (Phase.DONE, *ENDED):
             ended = self._ended_at.setdefault(pid, now)
             return "ended" if now - ended >= ENDED_GRACE_S else None
-        if session.recording_stopped and session.write_problem() is None:
-            return "recovered"  # its page follows the session built again (``on_release``)
+        if session.recording_stopped:
+            # A disk that takes the check's write but still refuses the session's (a folder of
+            # theirs unwritable) would otherwise rebuild it every second: each time waits twice
+            # as long, up to RECOVER_MAX_S.
+            since = self._stopped_at.setdefault(pid, now)
+            wait = min(RECOVER_MAX_S, RECOVER_FIRST_S * 2 ** self._recovered.get(pid, 0))
+            if now - since >= wait and session.write_problem() is None:
+                self._recovered[pid] = self._recovered.get(pid, 0) + 1
+                return "recovered"  # its page follows the session built again (``on_release``)
         since_get_s = now - self._touched.get(pid, now)
         after = self.release_after_s
         if after is not None and min(session.unattended_s(), since_get_s) >= after:

@@ -27,13 +27,16 @@ def set_aside_partials(pdir: Path, rrd_dir: Path, transitions_dir: Path) -> list
     """At a recorder's start: every journal left by a process that died mid-episode becomes
     ``.aborted.jsonl`` (their episode keys, in order), and half-written temp files go."""
     keys = []
-    for p in sorted(rrd_dir.glob("*.partial.jsonl")):
-        key = p.name.removesuffix(".partial.jsonl")
-        os.replace(p, rrd_dir / f"{key}.aborted.jsonl")
-        keys.append(key)
-    for d in (pdir, rrd_dir, transitions_dir):
-        for p in d.glob(".*.tmp"):  # a half-written temp file is never data
-            p.unlink(missing_ok=True)
+    try:  # a folder that refuses (read-only, immutable): the one-line WriteFailed, no session
+        for p in sorted(rrd_dir.glob("*.partial.jsonl")):
+            key = p.name.removesuffix(".partial.jsonl")
+            os.replace(p, rrd_dir / f"{key}.aborted.jsonl")
+            keys.append(key)
+        for d in (pdir, rrd_dir, transitions_dir):
+            for p in d.glob(".*.tmp"):  # a half-written temp file is never data
+                p.unlink(missing_ok=True)
+    except OSError as e:
+        raise failed(e.filename or rrd_dir, e) from e
     if keys:
         fsync_dir(rrd_dir)
     return keys
