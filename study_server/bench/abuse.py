@@ -267,7 +267,7 @@ async def _monitor_abuser(url: str, kind: str, seconds: float, far: str) -> dict
                 await asyncio.wait_for(c.attached.wait(), 10)
                 await c.send_key(f"wrong-{random.random()}")
                 got["keys"] += 1
-                await asyncio.wait_for(c.closed.wait(), 2)
+                await c.ws.close()  # and the next one at once (one try per connection)
             except Exception:
                 await asyncio.sleep(0.05)
 
