@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from helpers import full_pilot, shipped_smoke
 
-from study_server.bench.browser import chromium_missing, launch
+from study_server.clients.browser import chromium_missing, launch
 from study_server.copilot.full_pilot import make_pilot
 from study_server.experimenter.bot import drive
 from study_server.server.game_loop import AcceleratedClock, PilotKeys

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from helpers import cli, free_port, running_app, until
 
-from study_server.bench.page_client import PageClient
+from study_server.clients.page_client import PageClient
 from study_server.paths import PROJECT, SMOKE_PROTOCOL
 from study_server.server import recorder, rerun_internals
 from study_server.server.game_loop import AcceleratedClock, PilotKeys

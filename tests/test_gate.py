@@ -1,5 +1,5 @@
 """Bad input from a browser, against the real viser server in-process and real websocket clients
-speaking viser's protocol (study_server.bench.page_client): a page message that does not fit is
+speaking viser's protocol (study_server.clients.page_client): a page message that does not fit is
 dropped and the episode ends normally; a pong flood writes a bounded number of event lines; an
 oversize message closes only its own connection; connections without a valid code are capped;
 wrong codes close the connection after a few tries; a page from another origin is refused."""
@@ -20,7 +20,7 @@ from helpers import running_app, shipped_smoke, until
 from websockets.exceptions import InvalidStatus
 from websockets.frames import CloseCode
 
-from study_server.bench.page_client import PageClient
+from study_server.clients.page_client import PageClient
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 from study_server.web.app import StudyApp

@@ -1,5 +1,5 @@
 """Nobody can lock the others out (issue 31), against the real viser server in-process and real
-websocket clients (``bench.page_client``), hostile ones included: loopback only, bounded loops
+websocket clients (``clients.page_client``), hostile ones included: loopback only, bounded loops
 that stop by themselves. Idle sockets held at the cap give their room to a participant with a
 valid link; a page message that does not fit (a camera with no height, a frame that is no
 message) is dropped before viser reads it; the log stays bounded under wrong codes and garbage."""
@@ -17,7 +17,7 @@ from helpers import shipped_smoke, until
 from websockets.asyncio.client import connect as ws_connect
 from websockets.exceptions import InvalidStatus
 
-from study_server.bench.page_client import SUBPROTOCOL, PageClient, camera_message, ws_url
+from study_server.clients.page_client import SUBPROTOCOL, PageClient, camera_message, ws_url
 from study_server.server.storage import ParticipantStore
 from study_server.web.app import StudyApp
 from study_server.web.gate import IDLE_AFTER_S, GateLimits

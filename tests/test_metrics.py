@@ -1,11 +1,11 @@
 """The Prometheus endpoint of a serving process (serving/metrics_endpoint.py, server/metrics.py).
 
 A real StudyApp on loopback with its endpoint, a participant's page without a browser
-(``bench.wsclient``: viser's protocol, a scripted pilot) playing through consent, the practice
-and a copilot episode, and the endpoint scraped over HTTP as Prometheus does: the loop's steps
-and intervals, the participants in play, the fine-tune and the aborted attempt move; the scrape
-never holds the participant's code or ID. `serve --workers 2 --metrics-port` is run for real in
-tests/test_worker_restart.py (a worker's restart counted by the entry's endpoint).
+(``clients.ws_participant``: viser's protocol, a scripted pilot) playing through consent, the
+practice and a copilot episode, and the endpoint scraped over HTTP as Prometheus does: the loop's
+steps and intervals, the participants in play, the fine-tune and the aborted attempt move; the
+scrape never holds the participant's code or ID. `serve --workers 2 --metrics-port` is run for real
+in tests/test_worker_restart.py (a worker's restart counted by the entry's endpoint).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from helpers import (
     wait_for,
 )
 
-from study_server.bench.wsclient import WsParticipant
+from study_server.clients.ws_participant import WsParticipant
 from study_server.server import metrics
 from study_server.server.protocol import load_protocol
 from study_server.serving.metrics_endpoint import MetricsEndpoint, MetricsOptions, app_figures

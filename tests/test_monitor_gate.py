@@ -1,5 +1,5 @@
 """The monitor's connections, against the real ``MonitorApp`` (its own viser server in this
-process) and real websocket clients speaking viser's protocol (``bench.page_client``): a page
+process) and real websocket clients speaking viser's protocol (``clients.page_client``): a page
 that never sends its key costs no thread (the participant app's worker, shared), and the
 monitor's port has the participant port's gate (web/gate.py)."""
 
@@ -16,7 +16,7 @@ from helpers import shipped_smoke, until
 from websockets.exceptions import InvalidStatus
 from websockets.frames import CloseCode
 
-from study_server.bench.page_client import MonitorPage
+from study_server.clients.page_client import MonitorPage
 from study_server.server.registry import SessionRegistry
 from study_server.server.storage import ParticipantStore
 from study_server.web.monitor import MonitorApp

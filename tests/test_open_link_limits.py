@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from helpers import SMOKE, until
 
-from study_server.bench.page_client import PageClient
+from study_server.clients.page_client import PageClient
 from study_server.paths import PROJECT
 from study_server.server.open_link import OpenLink
 from study_server.server.open_link_limits import RECENT

@@ -81,7 +81,7 @@ def webgl_browser():
     """Chromium that draws WebGL in software (rerun's viewer needs it; the pages do not)."""
     from playwright.sync_api import sync_playwright
 
-    from study_server.bench.browser import launch
+    from study_server.clients.browser import launch
 
     with sync_playwright() as pw:
         b = launch(pw, extra_args=("--enable-unsafe-swiftshader",))

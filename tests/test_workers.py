@@ -1,9 +1,9 @@
 """`serve --workers N` (web/workers.py): the real server processes, real websocket pages.
 
-A participant's link on the entry port is sent to one worker, always the same one, newcomers to
-the least loaded; the page (``bench.wsclient``: viser's protocol as the browser speaks it) then
-attaches to its session on that worker; SIGTERM stops the entry and every worker within the
-timeout (a worker that does not stop is killed).
+A participant's link on the entry port is sent to one worker, always the same one, newcomers to the
+least loaded; the page (``clients.ws_participant``: viser's protocol as the browser speaks it) then
+attaches to its session on that worker; SIGTERM stops the entry and every worker within the timeout
+(a worker that does not stop is killed).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 from helpers import SMOKE, free_port
 
-from study_server.bench.wsclient import WsParticipant
+from study_server.clients.ws_participant import WsParticipant
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore

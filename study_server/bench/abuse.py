@@ -45,8 +45,8 @@ import numpy as np
 import torch
 
 from study_server.bench import Row, summarize
-from study_server.bench.page_client import MonitorPage, PageClient, camera_message, encode
 from study_server.bench.server import bench_protocol
+from study_server.clients.page_client import MonitorPage, PageClient, camera_message, encode
 from study_server.server.game_loop import RealClock
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore

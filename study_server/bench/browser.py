@@ -3,11 +3,10 @@
 The page stamps each key event with ``performance.timeOrigin + performance.now()`` (ms since the
 epoch) and the server stamps its receipt in the key callback with ``time.time()``: same machine,
 same clock, so the difference is the whole path (browser event -> keys.js -> viser websocket ->
-server event loop). The participant is in a practice episode meanwhile, so the page renders the
-game at 50 Hz as in the study. Also here: launching Debian's Chromium (the one definition, which
-the browser tests' fixture uses too) and the steps this measurement's participant takes to a
-practice episode (the tests have their own, in tests/helpers.py: the bench is not a test
-library).
+server event loop). The participant is in a practice episode meanwhile, so the page renders the game
+at 50 Hz as in the study. Also here: the steps this measurement's participant takes to a practice
+episode (the tests have their own, in tests/helpers.py: the bench is not a test library); Chromium
+itself is launched by ``clients/browser.py``.
 """
 
 from __future__ import annotations
@@ -22,41 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from study_server.bench import Row
+from study_server.clients.browser import chromium_missing, launch
 from study_server.paths import PROJECT
 from study_server.server.protocol import Protocol, load_protocol
 from study_server.server.storage import ParticipantStore
 
 REPO = PROJECT
 SMOKE = REPO / "protocols" / "smoke.toml"
-CHROMIUM = Path("/usr/bin/chromium")
-# Headless, no GPU, loopback only: nothing may download or phone home.
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
-
-
-def chromium_missing() -> str | None:
-    """Why the browser parts cannot run here, or None."""
-    if not CHROMIUM.exists():
-        return f"{CHROMIUM} not found (apt-get install chromium)"
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        return "the playwright package is not installed"
-    return None
-
-
-def launch(playwright, extra_args: tuple[str, ...] = ()) -> object:
-    """Debian's Chromium (never a downloaded one), headless."""
-    return playwright.chromium.launch(
-        executable_path=str(CHROMIUM), headless=True, args=[*CHROMIUM_ARGS, *extra_args]
-    )
 
 
 @contextlib.contextmanager

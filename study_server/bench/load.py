@@ -3,7 +3,7 @@
 For each N (1, 4, 8, 12 by default) the section creates N participants on the ``server``
 section's bench protocol (long blocks of 500-step episodes, the empowerment bonus on in both
 conditions, a fine-tune after every episode), starts ``study-server serve`` as its own process
-on that folder, and starts the N pages in one other process (``bench.wsclient``: websocket
+on that folder, and starts the N pages in one other process (``clients.ws_participant``: websocket
 clients speaking viser's protocol as the page does, a scripted pilot pressing keys at 50 Hz, no
 rendering), so the server's figures are the server's alone. Once every page plays a copilot
 block it measures for ``seconds``, then stops the server with SIGTERM (as a service manager does).
@@ -265,7 +265,7 @@ def run_load(
     try:
         wait_for_port(port, server, SERVER_START_S)
         sampler = ProcessSampler(server.pid)
-        client_cmd = [sys.executable, "-m", "study_server.bench.wsclient",
+        client_cmd = [sys.executable, "-m", "study_server.clients.ws_participant",
                       "--url", f"http://127.0.0.1:{port}/", "--seconds", str(seconds),
                       "--timeout", str(SERVER_START_S)]  # fmt: skip
         for t in tokens:

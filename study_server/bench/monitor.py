@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from study_server.bench import Row, summarize
-from study_server.bench.browser import chromium_missing, launch, wait_for
+from study_server.bench.browser import wait_for
 from study_server.bench.server import run_sessions
+from study_server.clients.browser import chromium_missing, launch
 from study_server.server.registry import SessionRegistry
 
 SESSIONS = 4

@@ -2,17 +2,16 @@
 client with viser's own message classes (``viser_internals.messages``), sending what
 ``keys.js`` sends.
 
-The server's frames are decoded as viser's client does (two little-endian sizes, the
-zstd-compressed msgpack of ``{"messages": [...]}``, then raw buffers, which we never need); ours
-are a message's ``as_serializable_dict`` in msgpack, as the client's ``sendMessage`` packs them.
-From the server's ``RunJavascriptMessage``s the client learns the hidden key input's uuid
-(``attach``), answers pings, confirms break pages and follows the measurement span (``segment``:
-an episode key while one plays, "" in a break); from the scene's pose messages, the lander's
-pose. The one client of the wire: ``wsclient.WsParticipant`` (the ``load`` bench's participants)
-is a ``PageClient``, and ``tests/test_gate.py`` and the bench's ``abuse`` section use it for
-scripted participants and for clients that send what no page would; ``MonitorPage`` is the
-experimenter's monitor page (``tests/test_monitor_gate.py``, the ``abuse`` section's monitor
-abuser).
+The server's frames are decoded as viser's client does (two little-endian sizes, the zstd-compressed
+msgpack of ``{"messages": [...]}``, then raw buffers, which we never need); ours are a message's
+``as_serializable_dict`` in msgpack, as the client's ``sendMessage`` packs them. From the server's
+``RunJavascriptMessage``s the client learns the hidden key input's uuid (``attach``), answers pings,
+confirms break pages and follows the measurement span (``segment``: an episode key while one plays,
+"" in a break); from the scene's pose messages, the lander's pose. The one client of the wire:
+``ws_participant.WsParticipant`` (the ``load`` bench's participants) is a ``PageClient``, and
+``tests/test_gate.py`` and the bench's ``abuse`` section use it for scripted participants and for
+clients that send what no page would; ``MonitorPage`` is the experimenter's monitor page
+(``tests/test_monitor_gate.py``, the ``abuse`` section's monitor abuser).
 """
 
 from __future__ import annotations

@@ -10,11 +10,11 @@ the lander's pose in the scene updates.
 
 The link is opened first as a browser would (``follow_link``: the entry port of ``serve
 --workers`` redirects it to the participant's worker). It plays episode after episode until
-told to stop; the survey is not filled in. ``python -m
-study_server.bench.wsclient --url URL --token T [--token T2 ...] --seconds S`` runs several in one
-process (the ``load`` bench runs it beside the server, so the server's figures are its own) and
-prints one JSON line when all are playing (``{"all_playing": unix time}``) and one at the end
-(``{"end": unix time, "participants": [per-participant counts]}``).
+told to stop; the survey is not filled in. ``python -m study_server.clients.ws_participant --url URL
+--token T [--token T2 ...] --seconds S`` runs several in one process (the ``load`` bench runs it
+beside the server, so the server's figures are its own) and prints one JSON line when all are
+playing (``{"all_playing": unix time}``) and one at the end (``{"end": unix time, "participants":
+[per-participant counts]}``).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import urllib.parse
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from study_server.bench.page_client import LANDER, PageClient, now_ms
+from study_server.clients.page_client import LANDER, PageClient, now_ms
 from study_server.lander.keys import KEY_LEFT, KEY_RIGHT, KEY_UP
 
 HZ = 50.0
