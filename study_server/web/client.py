@@ -40,29 +40,19 @@ from typing import TYPE_CHECKING, Any
 import viser
 
 from study_server.paths import WEB_ASSETS
-from study_server.server.participant_folder import (
-    EventLogMissing,
-    ParticipantAbandoned,
-    ParticipantBusy,
-    ParticipantScreenedOut,
-    ParticipantTimedOut,
-    ParticipantWithdrawn,
-)
 from study_server.server.recruitment import STUDY_PARAM
 from study_server.server.session import ENDED, Phase, Session
-from study_server.server.storage import PID_RE
 from study_server.server.survey import SurveyError
 from study_server.web import recruit
 from study_server.web.connection_worker import ConnectionWorker
 from study_server.web.device_check import DeviceCheck
 from study_server.web.gate import closed_as
-from study_server.web.gate_rules import is_loopback
 from study_server.web.keys import KeyBridge, KeyMessage
 from study_server.web.notice_pages import LONG_CODE_TEXT
 from study_server.web.pages import Pages
 from study_server.web.scene import SceneRenderer, configure_client, fit_fov
+from study_server.web.session_attach import SessionAttach
 from study_server.web.viser_internals import live_connection, run_js
-from study_server.writes import WriteFailed
 
 if TYPE_CHECKING:
     from study_server.web.app import StudyApp
@@ -70,28 +60,13 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 PING_EVERY_S = 0.5  # round trips measured during play (one RunJavascript each: cheap)
-RETRY_ATTACH_S = 2.0  # a session the disk refused to open is tried again this often
 # "page" states that end an episode in play, and the episode_aborted reason each gives
 # ("leaving": pagehide, the page is being closed, reloaded or navigated away: it detaches).
 ABORTING_STATES = {"hidden": "hidden", "blurred": "blurred", "leaving": "detached"}
 PAGE_JS = WEB_ASSETS / "page.js"
-# Why a page gets no session -> the page that says so, and whether it is an error line for the
-# experimenter: another process records this participant (busy), their log is gone and their
-# recordings would be overwritten, the disk refuses their log (full?). Nothing is recorded for
-# a withdrawn, abandoned or timed-out participant: the page says why (ParticipantTimedOut is a
-# ParticipantAbandoned: it comes first).
-NO_SESSION_PAGES: tuple[tuple[type[Exception], str, bool], ...] = (
-    (ParticipantScreenedOut, "show_screened_out", False),
-    (ParticipantWithdrawn, "show_withdrawn", False),
-    (ParticipantTimedOut, "show_timed_out", False),
-    (ParticipantAbandoned, "show_abandoned", False),
-    (ParticipantBusy, "show_unavailable", True),
-    (EventLogMissing, "show_refused", True),
-    (WriteFailed, "show_cannot_record", True),
-)
 
 
-class ClientApp:
+class ClientApp(SessionAttach):
     """One connected browser: its key bridge, renderer, pages and worker thread."""
 
     def __init__(self, app: StudyApp, client: viser.ClientHandle):
@@ -292,73 +267,6 @@ class ClientApp:
         self.bridge.stop()
         self.client.flush()
 
-    def _arrive(self, query: dict[str, str | None], cookie: str = "") -> None:
-        """The open link (``?study=...``): the participant its recruiting ID names, created on
-        the first arrival (their page's address then becomes their own link)."""
-        peer = self.app.gate.peer(self.client.client_id)  # X-Forwarded-For from trusted proxies
-        arrival = self.app.open_link.arrive(query, cookie, None if is_loopback(peer) else peer)
-        if arrival.record is None:
-            self.pages.show_arrival(arrival.kind, arrival.id_param)
-            return
-        if arrival.kind == "created":
-            recruit.remember_arrival(self.client, arrival.cookie)
-            recruit.remember_own_link(self.client, arrival.token)
-        self._attach("", record=arrival.record)
-
-    def _recruitment(self) -> Any:
-        session = self.session
-        return (session.protocol if session is not None else self.app.protocol).recruitment
-
-    def _attach(self, token: str, record: Any = None, again: bool = False) -> str | None:
-        """Find the participant for ``token`` (or ``record``, from the open link); show them
-        where they are. Error text or None. ``again``: a retry after a refused write (its page
-        is up, its line was logged)."""
-        try:
-            if record is not None:
-                session = self.app.registry.session_for(record)
-            else:
-                session = self.app.registry.get(token) if token else None
-        except Exception as e:
-            if isinstance(e, WriteFailed):
-                self._retry = (time.monotonic() + RETRY_ATTACH_S, token, record)
-                if again:
-                    return None
-            for kind, page, logged in NO_SESSION_PAGES:
-                if isinstance(e, kind):
-                    if logged:
-                        log.error("client %s: %s", self.client.client_id, e)
-                    getattr(self.pages, page)()
-                    return None
-            # A folder the session cannot be built from: only this page fails.
-            log.exception("client %s: no session could be built", self.client.client_id)
-            self.pages.show_unavailable()
-            return None
-        if session is None:
-            # Never the code itself (it may be someone's valid token); counted per address and
-            # interval, as a flood of wrong codes would flood the log (gate.note).
-            gate, cid = self.app.gate, self.client.client_id
-            if not token:
-                gate.note("no_code", cid, "no link code")
-            elif gate.wrong_code(
-                cid, f"link code not recognised ({len(token)} characters)", self._stop_page
-            ):
-                return "Too many wrong codes. Please open your link again."  # closed
-            if self.pages.page != "code":
-                self.pages.show_code_entry(token)
-            return "This code is not recognised. Please check it and try again."
-        self.app.gate.admitted(self.client.client_id)
-        self.token = token
-        self.app.claim(session.participant_id, self)
-        self.session = session
-        self._record("browser_connected", client=self.client.client_id, **self._hello_info)
-        self._unsubscribe = session.add_listener(self._listener)
-        terrain = session.terrain()
-        if terrain is not None:
-            self._terrain(terrain)
-        self._show(session.view())
-        log.info("client %s: participant %s", self.client.client_id, session.participant_id)
-        return None
-
     def _show(self, view: Any) -> None:
         if self.session is None:
             return
@@ -481,36 +389,6 @@ class ClientApp:
         back = recruit.return_button(self._recruitment())
         if back is not None:
             recruit.redirect(self.client, back[1])
-
-    def submit_code(self, code: str) -> str | None:
-        if not code:
-            return "Please type the access code from your link."
-        known = self.app.store.by_token(code) is not None
-        if not known and PID_RE.match(code.upper()):
-            self.app.gate.wrong_code(self.client.client_id, "a participant ID typed as the code")
-            return (
-                f"{code.upper()} is your participant ID (the one you quote), not the access "
-                "code. The access code is the long code at the end of your link, after ?p=."
-            )
-        # The URL learns the code before the next page is drawn, so a reload as soon as that page
-        # shows resumes it; an unknown code never reaches the URL.
-        if known:
-            self.bridge.remember_token(code)
-        return self._attach(code)
-
-    def let_go(self, session: Session, follow: bool = False) -> None:
-        """The registry released ``session`` (it ended): stop following it, leave the page as it
-        is (a reload rebuilds the session from disk). ``follow``: it was stopped by a refused
-        write and the disk takes writes again: show the session built again from the log (the
-        registry lets it be built once this one is closed), as a reload would."""
-        if self.session is session:
-            if self._unsubscribe is not None:
-                self._unsubscribe()
-                self._unsubscribe = None
-            self.session = None
-            if follow:
-                self._phase, self._confirming, self._shown = None, 0, (0, float("inf"))
-                self._attach(self.token, record=session.record)
 
     def start_device_check(self) -> None:
         self.device.start()
