@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 # with a module fixture (a browser, a played study) stay in one process (--dist loadgroup, marked
 # in tests/conftest.py), which makes it once.
 TEST_WORKERS ?= 4
-PYTEST := $(VENV)/bin/pytest -n $(TEST_WORKERS) --dist loadgroup
+PYTEST := $(VENV)/bin/pytest -n $(TEST_WORKERS) --dist loadgroup --durations=25
 
 .PHONY: serve test test-fast lint bench screenshots clean-venv
 

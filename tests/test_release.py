@@ -52,8 +52,11 @@ def test_sessions_are_released_when_done_threads_and_sessions_back_to_baseline(t
             done.append(session)
     finally:
         registry.close_all()
-    # The same threads after every participant (the registry's release thread among them).
-    assert python_threads == [python_threads[0]] * 3, [t.name for t in threading.enumerate()]
+    # No more threads after every participant (the registry's release thread among them): a
+    # leak grows the count with each one; a thread another test left ending may still count at
+    # the first (under pytest-xdist the tests before this one differ).
+    threads = [t.name for t in threading.enumerate()]
+    assert python_threads[2] <= python_threads[1] <= python_threads[0], (python_threads, threads)
     assert os_counts[2] <= os_counts[0] + 1, os_counts  # one may be ending as we count
     for s in done:
         events = read_events(store.dir(s.participant_id))

@@ -27,6 +27,8 @@ PAGE_FIELDS: dict[str, tuple[str | None, str]] = {
     "token": (None, "the participant's own link code: only checked, never stored (a hash is)"),
     "q": (None, "the link's parameters: the recruiting IDs go only to recruitment.json"),
     "ck": (None, "the open link's cookie: only checked, never stored (a hash is)"),
+    "long": (None, "the link's code was too long to be one and was cut: only the page shown"),
+    "stopped": (None, "this page reached the wrong-code limit: only the page shown again"),
     "nav": ("reload", "how the page was loaded: opened, reloaded (browser_connected)"),
     "width": ("window size", "the page's viewport (browser_connected, device_check)"),
     "height": ("window size", "the page's viewport"),
