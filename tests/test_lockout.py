@@ -158,7 +158,7 @@ def test_a_camera_with_no_height_is_dropped_and_the_next_one_connects(protocol, 
 
 def test_the_log_stays_bounded_under_wrong_codes_and_garbage_frames(protocol, tmp_path, caplog):
     """Before: one line per wrong code (1,810 lines in 12 s) and a full viser traceback per
-    garbage frame; now each kind is counted per client and interval (web/log_budget.py)."""
+    garbage frame; now each kind is counted per client and interval (log_budget.py)."""
     data = tmp_path / "participants"
     ParticipantStore(data).create(protocol)
     caplog.set_level(logging.INFO)

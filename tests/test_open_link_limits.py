@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -78,6 +80,23 @@ def test_one_address_flooding_does_not_keep_a_newcomer_from_another_out(tmp_path
     text = (data / RECENT).read_text()
     assert FLOODER not in text and NEWCOMER not in text and rid(0) not in text
     assert len({e["by"] for e in json.loads(text)["created"]}) == 2
+
+
+def test_refused_arrivals_repeated_at_will_write_a_bounded_log(tmp_path, caplog):
+    """A source repeating what the open link refuses (fake IDs past the limits, a broken link, a
+    study that is not open here) wrote one line each: 200 arrivals, 200 lines. Now a few lines
+    per kind and address a minute, the rest counted for the next summary."""
+    protocol = load_protocol(open_protocol(tmp_path), root=PROJECT)
+    link = OpenLink(ParticipantStore(tmp_path / "participants"), protocol, per_address=2)
+    caplog.set_level(logging.INFO, logger="study_server.server.open_link")
+    kinds = Counter()
+    for n in range(200):
+        kinds[link.arrive({"study": "smoke", "PROLIFIC_PID": rid(n)}, "", FLOODER).kind] += 1
+        kinds[link.arrive({"study": "smoke", "PROLIFIC_PID": "x"}, "", FLOODER).kind] += 1
+        kinds[link.arrive({"study": "other", "PROLIFIC_PID": rid(n)}, "", FLOODER).kind] += 1
+    assert kinds == {"created": 2, "busy": 198, "bad_id": 200, "closed": 200}, kinds
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) <= 2 + 3, lines  # the two created, one line for each kind refused
 
 
 ARRIVALS = """

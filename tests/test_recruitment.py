@@ -232,7 +232,8 @@ def test_creation_is_rate_limited_per_minute_and_capped_in_all(tmp_path, caplog)
     assert [link.arrive(query(r)).kind for r in ids[3:7]] == ["created", "created", "full", "full"]
     assert len(store.list()) == 5
     refusals = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
-    assert len(refusals) == 3 and all(r.count("\n") == 0 for r in refusals)
+    # One line per kind and source a minute (the second "full" is counted for the summary).
+    assert len(refusals) == 2 and all(r.count("\n") == 0 for r in refusals)
     assert not any(rid in r for rid in ids for r in refusals)  # never the ID itself
 
 

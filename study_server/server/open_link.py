@@ -38,6 +38,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from study_server.log_budget import LogBudget
 from study_server.server import open_link_limits, recruitment_ids
 from study_server.server.open_link_limits import CreationLimits
 from study_server.server.protocol import Protocol
@@ -86,6 +87,9 @@ class OpenLink:
         self._clock = clock
         self._lock = threading.Lock()
         self._stopped = False  # recruitment.json found missing (logged once)
+        # Refusals a source can repeat at will (fake IDs, broken links): at most a few lines per
+        # kind a minute, the rest summarised, as the gate's lines are.
+        self._lines = LogBudget(log)
         self._refused: set[str] = set()  # participants whose refused resumption was logged
 
     @property
@@ -99,15 +103,18 @@ class OpenLink:
         length-capped; None for a value over-long or given twice); ``cookie``: the page's
         ``COOKIE``, if it has one; ``address``: the client's (behind a trusted proxy, the one it
         forwarded for), which a new participant counts against; None: not limited by address."""
+        who = address or "this machine"  # whom the log's budget counts the lines of
         spec = self.protocol.recruitment
         if spec is None or query.get(STUDY_PARAM, "") not in (self.protocol.name, None):
-            log.warning("open link: no open link for the study named in this address")
+            self._lines.note(
+                "closed", who, "open link: no open link for the study named in this address"
+            )
             return Arrival("closed")
         # Every parameter of the open link's own whole and once, or the link is incomplete: a
         # payment parameter dropped, or one of two IDs taken, would be silently wrong.
         problem = link_problem(query, spec.id_param, spec.params, spec.valid_id)
         if problem is not None:
-            log.warning("open link: %s", problem)
+            self._lines.note("link_problem", who, f"open link: {problem}")
             return Arrival("bad_id", id_param=spec.id_param)
         rid = query[spec.id_param] or ""
         params = {k: v for k in spec.params if (v := query.get(k)) is not None}
@@ -142,15 +149,17 @@ class OpenLink:
                 log.error("open link: %s", e)
                 return Arrival("unavailable")
             if total >= self.limits.max_participants:
-                log.warning(
-                    "open link: refused a new participant: %d created from the open link, the "
-                    "limit is %d (serve --open-link-max)", total, self.limits.max_participants,
-                )  # fmt: skip
+                self._lines.note("full", who, (
+                    f"open link: refused a new participant: {total} created from the open link, "
+                    f"the limit is {self.limits.max_participants} (serve --open-link-max)"
+                ))  # fmt: skip
                 return Arrival("full")
             now = self._clock()
             refused = open_link_limits.refusal(self.store.root, study, address, self.limits, now)
             if refused is not None:
-                log.warning("open link: refused a new participant: %s", refused[1])
+                self._lines.note(
+                    refused[0], who, f"open link: refused a new participant: {refused[1]}"
+                )
                 return Arrival(refused[0])
             # The file exists before the first open-link participant: from then on, its absence
             # is damage (read_ids), never taken as an empty study.

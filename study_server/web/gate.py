@@ -33,7 +33,7 @@ reason (``on_close``; ``closed_as`` reads it back from the connection).
 
 The monitor's port (``web/monitor.py``) has its own gate with the same limits, a page's key
 counting as its code. Every refusal is counted in ``Gate.refused`` and logged with the peer,
-never a code, through ``web/log_budget.py``: at most one line per kind and client a minute
+never a code, through ``log_budget.py``: at most one line per kind and client a minute
 (and five clients), the rest summarised, so a flood cannot flood the log.
 
 viser takes neither a handshake hook nor a message limit from its caller: ``Gate.installed``
@@ -60,6 +60,7 @@ from websockets.asyncio.server import ServerConnection
 from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
 
+from study_server.log_budget import LogBudget
 from study_server.serving.proxy import client_address, parse_trusted
 from study_server.web import page_frames
 from study_server.web.gate_rules import (
@@ -70,7 +71,6 @@ from study_server.web.gate_rules import (
     exposure,
     is_loopback,
 )
-from study_server.web.log_budget import LogBudget
 from study_server.web.viser_internals import live_connection, websockets_serve_wrapped, wrap_receive
 
 log = logging.getLogger(__name__)
