@@ -112,8 +112,10 @@ class SessionAttach:
             return "This code is not recognised. Please check it and try again."
         self.app.gate.admitted(self.client.client_id)
         self.token = token
-        self.app.claim(session.participant_id, self)
+        # The session first: once claimed, this page is what app.client_for gives the others
+        # (a test saw it claimed with no session yet, under load).
         self.session = session
+        self.app.claim(session.participant_id, self)
         self._record("browser_connected", client=self.client.client_id, **self._hello_info)
         self._unsubscribe = session.add_listener(self._listener)
         terrain = session.terrain()
