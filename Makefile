@@ -23,13 +23,14 @@ serve: $(STAMP)
 	$(VENV)/bin/study-server serve
 
 # The whole suite: the fast tier, the real-browser tests (`browser`) and the trainings and
-# subprocess studies (`slow`).
+# subprocess studies (`slow`), in parallel; then, alone, the verdicts on timing (`quiet`).
 test: $(STAMP)
 	bash scripts/ensure-chromium.sh
 	bash scripts/ensure-nginx.sh
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(PYTEST)
+	$(PYTEST) -m "not quiet"
+	$(VENV)/bin/pytest -m quiet
 
 # Everything not marked `browser` or `slow`: a few minutes, for while you work.
 test-fast: $(STAMP)

@@ -464,3 +464,19 @@ def samples(text: str) -> dict[tuple[str, tuple], float]:
 def value(s: dict, name: str, **labels: str) -> float:
     """One sample of ``samples``'s result (0 when absent, as a counter not yet counted)."""
     return s.get((name, tuple(sorted(labels.items()))), 0.0)
+
+
+def machine_busy(seconds: float = 1.0) -> float:
+    """The share of all cores busy over the next ``seconds`` (``/proc/stat``), now: unlike the
+    load average, it does not still count the minute before (make test's parallel phase)."""
+
+    def sample() -> tuple[int, int]:
+        with open("/proc/stat", encoding="ascii") as f:
+            values = [int(v) for v in f.readline().split()[1:]]
+        idle = values[3] + values[4]  # idle + iowait
+        return sum(values) - idle, sum(values)
+
+    busy0, total0 = sample()
+    time.sleep(seconds)
+    busy1, total1 = sample()
+    return (busy1 - busy0) / max(total1 - total0, 1)

@@ -8,12 +8,11 @@ asking for confirmation. Every verdict names its reason on the page and in its e
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
 import pytest
-from helpers import REPO, SMOKE, click, running_app, wait_for
+from helpers import REPO, SMOKE, click, machine_busy, running_app, wait_for
 
 from study_server.server.device import MEASURE_S, SLOW_TRIES, verdict
 from study_server.server.game_loop import HZ
@@ -64,16 +63,16 @@ def test_only_what_cannot_change_is_final():
 
 
 @pytest.mark.browser
+@pytest.mark.quiet
 def test_a_settled_page_passes_the_readme_round_trip_while_drawing_the_scene(page, tmp_path):
     """Before: the pings ran while the page loaded (p95 597 ms at 1280 x 800: screened out).
     A machine this starved answers a still page's pings in 0.2 to 2.5 s (measured at load 17
     on 2 cores, page drawing 1.5 frames/s): no study could run on it, so no verdict here."""
     assert "max_rtt_p95_ms = 150" in (REPO / "README.md").read_text(encoding="utf-8")
-    load = os.getloadavg()[0]
-    if load > 2 * (os.cpu_count() or 1):
-        pytest.skip(
-            f"load average {load:.1f} on {os.cpu_count()} cores: round trips not this page's"
-        )
+    # Marked quiet: make test runs it after the parallel phase, alone.
+    busy = machine_busy()
+    if busy > 0.5:
+        pytest.skip(f"{100 * busy:.0f}% of the cores busy: round trips not this page's")
     protocol = protocol_with(tmp_path, README_DEVICE)
     data = tmp_path / "participants"
     store = ParticipantStore(data)
