@@ -5,8 +5,8 @@ PY    := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 # Test processes (pytest-xdist). Most tests wait on servers, browsers and subprocesses rather than
 # compute, so more processes than the machine's two cores shorten the run; the tests of a module
-# with a module fixture (a browser, a played study) stay in one process (--dist loadgroup, marked
-# in tests/conftest.py), which makes it once.
+# with a played-study fixture stay in one process (--dist loadgroup, marked in tests/conftest.py),
+# which plays it once.
 TEST_WORKERS ?= 4
 PYTEST := $(VENV)/bin/pytest -n $(TEST_WORKERS) --dist loadgroup --durations=25
 
