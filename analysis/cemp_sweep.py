@@ -17,14 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
-from study_server.analysis.simulation import (
+from study_server.evaluation.simulation import (
     SimulationRow,
     mean_sd,
     mean_sd_text,
     read_rows,
     row_manifest,
 )
-from study_server.analysis.stats import paired_ttest
+from study_server.evaluation.stats import paired_ttest
 from study_server.provenance import atomic_write_bytes
 
 REPO = Path(__file__).resolve().parent.parent

@@ -18,7 +18,7 @@ import argparse
 import csv
 from pathlib import Path
 
-from study_server.analysis.stats import wilson
+from study_server.evaluation.stats import wilson
 from study_server.paths import shown
 from study_server.provenance import atomic_write_bytes
 

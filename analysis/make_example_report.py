@@ -16,9 +16,9 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from study_server.analysis.replay import ReplayConfig
-from study_server.analysis.report import AnalyzeConfig, analyze
-from study_server.analysis.synthetic import REPO, full_pilot_checkpoint, protocol_root, run_bots
+from study_server.evaluation.replay import ReplayConfig
+from study_server.evaluation.report import AnalyzeConfig, analyze
+from study_server.evaluation.synthetic import REPO, full_pilot_checkpoint, protocol_root, run_bots
 
 # smoke.toml's shape with blocks long enough to land: practice 5, 15 episodes per copilot, the
 # study's 500-step cap. About 30 s per bot on a 2-core machine.

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from study_server import paper
-from study_server.analysis.stats import wilson
 from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.sweep import parallel_map
 from study_server.copilot.train import DEFAULT_ALPHA, evaluate_with_copilot, set_threads
+from study_server.evaluation.stats import wilson
 from study_server.original_modes import OriginalModes
 from study_server.paths import FULL_PILOT, RESULTS
 from study_server.provenance import atomic_write_bytes, sha256_file

@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from study_server import paper
-from study_server.analysis.stats import wilson
 from study_server.copilot import simulate
 from study_server.copilot.sweep import parallel_map
+from study_server.evaluation.stats import wilson
 from study_server.original_modes import OriginalModes
 from study_server.paths import FULL_PILOT, shown
 from study_server.provenance import atomic_write_bytes, sha256_file

@@ -18,7 +18,7 @@ which the script checks by checkpoint sha256. Two outcomes per copilot, side by 
   `train_landing_last_100`).
 
 Every contrast is a mean of per-seed differences in percentage points with its 95 % Student t
-interval (`study_server.analysis.stats.paired_interval`). The copilots' manifests are read beside
+interval (`study_server.evaluation.stats.paired_interval`). The copilots' manifests are read beside
 their checkpoints or, in a clone without the checkpoints, from `--manifests` (default: the
 `original-copilots/` folder beside `--out`), for the trainings' wall time. With `--grid` (the
 sweep's grid file), the page also names the grid's sets of switches that have no simulate run on
@@ -26,7 +26,7 @@ it yet, so a page made while the sweep is still going says what it waits for.
 
 Below the contrasts, how strong each evaluation contrast is (its paired t p-value, that p
 adjusted by Holm over the page's family of evaluation contrasts, the exact sign-flip p-value and
-the effect detectable with 80 % power: `study_server.analysis.paired_tests`), and what the page
+the effect detectable with 80 % power: `study_server.evaluation.paired_tests`), and what the page
 does not test: every switch on in no arm, and the differences from the original that are not
 switches (`original_vs_fixed_scope.py`, made from the page's own arms).
 """
@@ -40,13 +40,14 @@ from pathlib import Path
 import numpy as np
 from original_vs_fixed_scope import not_tested, varied
 
-from study_server.analysis.paired_tests import (
+from study_server.copilot.sweep_grid import GridError, load_grid
+from study_server.evaluation.paired_tests import (
     detectable_effect,
     holm,
     sign_flip_floor,
     sign_flip_p,
 )
-from study_server.analysis.simulation import (
+from study_server.evaluation.simulation import (
     SimulationRow,
     SimulationRun,
     mean_sd,
@@ -55,8 +56,7 @@ from study_server.analysis.simulation import (
     row_manifest,
     run_path,
 )
-from study_server.analysis.stats import PairedInterval, fmt_p, paired_interval, paired_ttest
-from study_server.copilot.sweep_grid import GridError, load_grid
+from study_server.evaluation.stats import PairedInterval, fmt_p, paired_interval, paired_ttest
 from study_server.original_modes import ROLLOUTS, OriginalModes
 from study_server.paper import SIMULATION
 from study_server.paths import shown

@@ -13,13 +13,13 @@ from study_server.provenance import startup_git_version
 
 def _commands() -> dict[str, type]:
     # Imported here so `study-server --help` stays the only place that loads every command.
-    from study_server.analysis.replay import ReplayConfig
-    from study_server.analysis.report import AnalyzeConfig
     from study_server.bench import BenchConfig
     from study_server.copilot.simulate import SimulateConfig
     from study_server.copilot.sweep import SweepConfig
     from study_server.copilot.train import PretrainConfig
     from study_server.copilot.train_pilot import TrainPilotConfig
+    from study_server.evaluation.replay import ReplayConfig
+    from study_server.evaluation.report import AnalyzeConfig
     from study_server.experimenter.bot import BotConfig
     from study_server.experimenter.commands import ExportConfig, ParticipantCommand
     from study_server.experimenter.dry_run import DryRunConfig

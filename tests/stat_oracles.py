@@ -1,4 +1,4 @@
-"""Textbook twins of the study statistics (``study_server.analysis.stats``), for the tests only.
+"""Textbook twins of the study statistics (``study_server.evaluation.stats``), for the tests only.
 
 Each computes the same number as its scipy-based counterpart from the formula in any statistics
 text, sharing no distribution code with it, so a test can check one against the other.
@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import special
 
-from study_server.analysis.stats import (
+from study_server.evaluation.stats import (
     Alpha,
     PairedInterval,
     PairedTTest,

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 
-from study_server.analysis.load import load_dataset
-from study_server.analysis.report import AnalyzeConfig, analyze
-from study_server.analysis.synthetic import protocol_root, write_participant
-from study_server.analysis.tables import success_pct
+from study_server.evaluation.load import load_dataset
+from study_server.evaluation.report import AnalyzeConfig, analyze
+from study_server.evaluation.synthetic import protocol_root, write_participant
+from study_server.evaluation.tables import success_pct
 from study_server.experimenter.commands import export_rows
 from study_server.paths import RESULTS
 from study_server.server.protocol import load_protocol

@@ -24,19 +24,19 @@ from matplotlib import image as mpimg
 from scipy import stats
 from stat_oracles import paired_ttest_textbook
 
-from study_server.analysis import stats as st
-from study_server.analysis.load import load_dataset
-from study_server.analysis.replay import ReplayConfig, load_session, open_viewer, pick_episode
-from study_server.analysis.report import AnalyzeConfig, analyze
-from study_server.analysis.report_figures import episode_path
-from study_server.analysis.steps import episode_steps, episode_terrain, terrain_for_seed
-from study_server.analysis.synthetic import (
+from study_server.evaluation import stats as st
+from study_server.evaluation.load import load_dataset
+from study_server.evaluation.replay import ReplayConfig, load_session, open_viewer, pick_episode
+from study_server.evaluation.report import AnalyzeConfig, analyze
+from study_server.evaluation.report_figures import episode_path
+from study_server.evaluation.steps import episode_steps, episode_terrain, terrain_for_seed
+from study_server.evaluation.synthetic import (
     full_pilot_checkpoint,
     protocol_root,
     run_bots,
     write_participant,
 )
-from study_server.analysis.tables import success_pct
+from study_server.evaluation.tables import success_pct
 from study_server.experimenter.commands import export_rows
 from study_server.lander.env import AveLunarLander
 from study_server.server.protocol import load_protocol

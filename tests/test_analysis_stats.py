@@ -9,7 +9,7 @@ import pytest
 from scipy import stats
 from stat_oracles import cronbach_alpha_textbook, paired_interval_textbook, paired_ttest_textbook
 
-from study_server.analysis.stats import (
+from study_server.evaluation.stats import (
     bonferroni,
     cronbach_alpha,
     fmt,

@@ -110,7 +110,7 @@ def test_bot_summary_names_the_outcomes_per_block(bots):
 def test_the_analysis_names_the_code_that_ran_the_sessions(bots):
     """Each session records the server's code version when it opens (``session_open``), and
     the report's inputs name those versions, not only the one that created the participant."""
-    from study_server.analysis.load import load_dataset
+    from study_server.evaluation.load import load_dataset
     from study_server.provenance import code_version
 
     data, _, results, _ = bots

@@ -18,7 +18,7 @@ import time
 import pytest
 from helpers import click, open_session, running_app, shipped_smoke, wait_for
 
-from study_server.analysis.load import episodes_from_events
+from study_server.evaluation.load import episodes_from_events
 from study_server.experimenter.commands import export_rows
 from study_server.server.recorder import read_events
 from study_server.server.recruitment import RecruitmentSpec

@@ -10,7 +10,7 @@ import subprocess
 import pytest
 from helpers import REPO, SMOKE, cli
 
-from study_server.analysis.replay import ReplayConfig
+from study_server.evaluation.replay import ReplayConfig
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
 

@@ -14,8 +14,8 @@ import json
 import pytest
 from helpers import REPO, SMOKE, drive_to
 
-from study_server.analysis.report import AnalyzeConfig, analyze
 from study_server.copilot.full_pilot import make_pilot
+from study_server.evaluation.report import AnalyzeConfig, analyze
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.protocol import load_protocol, reverse_slots
 from study_server.server.registry import SessionRegistry

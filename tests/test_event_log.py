@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from helpers import REPO
 
-from study_server.analysis.synthetic import (
+from study_server.evaluation.synthetic import (
     full_pilot_checkpoint,
     protocol_root,
     run_bots,

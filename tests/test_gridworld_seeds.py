@@ -10,7 +10,7 @@ import sys
 import pytest
 from helpers import REPO
 
-from study_server.analysis.stats import wilson
+from study_server.evaluation.stats import wilson
 
 CLI = [sys.executable, "-m", "study_server.cli"]
 

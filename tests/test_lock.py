@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 from helpers import REPO, cli, full_pilot, smoke_protocol
 
-from study_server.analysis.report import AnalyzeConfig
 from study_server.copilot.agent import Copilot
+from study_server.evaluation.report import AnalyzeConfig
 from study_server.experimenter.bot import BotConfig, run_bot
 from study_server.experimenter.dry_run import DryRunConfig, dry_run
 from study_server.experimenter.lock import LockConfig, differences, read_lock

@@ -192,7 +192,7 @@ def test_a_participant_who_closes_the_page_after_the_survey_has_finished_with_th
     and the platform's code and link at once, goes nowhere by itself, and a participant who
     closes it there is done: ``analyze`` counts them complete. Their own link shows the same
     page again, whose button takes them back to the platform."""
-    from study_server.analysis.report import AnalyzeConfig, analyze
+    from study_server.evaluation.report import AnalyzeConfig, analyze
 
     # A software-rendered page draws too few frames for the default quality rules: off here.
     lax = "\n[quality]\nmin_fps = 0.0\nmax_rtt_p95_ms = 1e9\nmax_excluded_pct = 100.0\n"

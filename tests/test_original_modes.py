@@ -17,14 +17,14 @@ import pytest
 import torch
 from helpers import REPO
 
-from study_server.analysis.simulation import SimulationRow, csv_bytes, read_rows
-from study_server.analysis.simulation_page import best_copilots
 from study_server.copilot.agent import Copilot
 from study_server.copilot.dqn import DQNConfig
 from study_server.copilot.episode import ControlSpec, Episode
 from study_server.copilot.sweep_grid import GridError, load_grid, parse_grid
 from study_server.copilot.train import PretrainConfig, control_spec, run_copilot_episode
 from study_server.copilot.training_key import code_inputs, training_inputs
+from study_server.evaluation.simulation import SimulationRow, csv_bytes, read_rows
+from study_server.evaluation.simulation_page import best_copilots
 from study_server.lander.empowerment import EmpowermentBonus, EmpowermentConfig
 from study_server.lander.empowerment_report import dropped
 from study_server.lander.env import N_ACTIONS, AveLunarLander

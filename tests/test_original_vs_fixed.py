@@ -15,7 +15,7 @@ import pytest
 from helpers import REPO
 from scipy import stats
 
-from study_server.analysis.simulation import SimulationRow, SimulationRun, csv_bytes, run_path
+from study_server.evaluation.simulation import SimulationRow, SimulationRun, csv_bytes, run_path
 from study_server.original_modes import OriginalModes
 
 SEEDS = [0, 1, 2, 3, 4, 5]

@@ -1,4 +1,4 @@
-"""study_server/analysis/paired_tests.py against independent computations."""
+"""study_server/evaluation/paired_tests.py against independent computations."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from study_server.analysis.paired_tests import (
+from study_server.evaluation.paired_tests import (
     detectable_effect,
     holm,
     sign_flip_floor,

@@ -19,8 +19,8 @@ def test_analysis_and_the_papers_numbers_load_without_torch():
     # of simulate's table, which the analysis shares.
     code = (
         "import sys\n"
-        "import study_server.paper, study_server.analysis.report\n"
-        "import study_server.analysis.simulation\n"
+        "import study_server.paper, study_server.evaluation.report\n"
+        "import study_server.evaluation.simulation\n"
         "assert 'torch' not in sys.modules, sorted(m for m in sys.modules if 'torch' in m)\n"
     )
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True)

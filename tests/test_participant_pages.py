@@ -173,7 +173,7 @@ def test_both_comparison_directions_through_the_page_are_analysed_as_favouring_e
     analyze maps both to "favours emp" with the means they meant. (A software-rendered headless
     page draws too few frames for the default quality rules: this copy of the smoke protocol
     turns them off, the survey is what is tested.)"""
-    from study_server.analysis.report import AnalyzeConfig, analyze
+    from study_server.evaluation.report import AnalyzeConfig, analyze
     from study_server.server.protocol import load_protocol
 
     lax = tmp_path / "smoke_any_quality.toml"

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from helpers import REPO, SMOKE
 
-from study_server.analysis.load import load_dataset
+from study_server.evaluation.load import load_dataset
 from study_server.platform.bonus import money
 from study_server.platform.marks import PLATFORM_MARK, marked_status, write_mark
 from study_server.server.protocol import ProtocolError, load_protocol

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from helpers import REPO, SMOKE, full_pilot, smoke_protocol
 
-from study_server.analysis.load import load_dataset
+from study_server.evaluation.load import load_dataset
 from study_server.experimenter.commands import ExportConfig, ParticipantWithdraw, export_csv
 from study_server.experimenter.verify import verify_store
 from study_server.server import recruitment_ids
@@ -372,7 +372,7 @@ def test_a_bot_passes_the_device_check_and_the_report_counts_the_screened_out(tm
     """A scripted participant (no page to measure) records a bot's pass and completes; a second
     participant is screened out; analyze includes the first, excludes the second and counts it."""
 
-    from study_server.analysis.report import AnalyzeConfig, analyze
+    from study_server.evaluation.report import AnalyzeConfig, analyze
     from study_server.experimenter.bot import BotConfig
 
     path = smoke_protocol(tmp_path)

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from helpers import free_port
 
-from study_server.analysis.replay import ReplayConfig
-from study_server.analysis.synthetic import protocol_root, write_participant
+from study_server.evaluation.replay import ReplayConfig
+from study_server.evaluation.synthetic import protocol_root, write_participant
 from study_server.server.protocol import load_protocol
 from study_server.server.rrd_format import read_rrd_views
 from study_server.server.storage import ParticipantStore

@@ -39,8 +39,8 @@ def test_cemp_sweep_page_is_regenerated_from_the_committed_runs(tmp_path):
 def test_simulate_pages_are_rendered_from_their_csv_and_run_record():
     """Each committed `study-server simulate` page is, byte for byte, what the one renderer makes
     of its committed CSV and run record (the hand-written reading below it aside)."""
-    from study_server.analysis.simulation import run_path
-    from study_server.analysis.simulation_page import page_of
+    from study_server.evaluation.simulation import run_path
+    from study_server.evaluation.simulation_page import page_of
 
     csvs = sorted(
         p for p in [*RESULTS.glob("simulation*.csv"), *RESULTS.glob("original-*.csv")]

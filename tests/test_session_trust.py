@@ -11,7 +11,7 @@ import time
 import pytest
 from helpers import new_session, play_one, ready_to_play, wait_view
 
-from study_server.analysis.load import load_dataset
+from study_server.evaluation.load import load_dataset
 from study_server.server.game_loop import RealClock
 from study_server.server.live_status import StatusBoard
 from study_server.server.page_quality import FIELDS

@@ -11,7 +11,7 @@ import shutil
 import pytest
 from helpers import copy_of, shipped_smoke
 
-from study_server.analysis.report import AnalyzeConfig
+from study_server.evaluation.report import AnalyzeConfig
 from study_server.experimenter.bot import BotConfig
 from study_server.experimenter.commands import ExportConfig, ParticipantList
 from study_server.experimenter.verify import VerifyConfig

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 from helpers import REPO
 
-from study_server.analysis import simulation, simulation_page
-from study_server.analysis.simulation import SimulationRun, read_rows
-from study_server.analysis.tables import Table
+from study_server.evaluation import simulation, simulation_page
+from study_server.evaluation.simulation import SimulationRun, read_rows
+from study_server.evaluation.tables import Table
 
 RESULTS = REPO / "docs" / "results"
 

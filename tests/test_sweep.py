@@ -18,7 +18,6 @@ from pathlib import Path
 import pytest
 from helpers import REPO
 
-from study_server.analysis.synthetic import full_pilot_checkpoint
 from study_server.copilot.sweep import SweepConfig, run_trainings, train_one
 from study_server.copilot.sweep_grid import GridError, load_grid, parse_grid
 from study_server.copilot.train import PretrainConfig
@@ -31,6 +30,7 @@ from study_server.copilot.training_key import (
     resume_path,
     training_inputs,
 )
+from study_server.evaluation.synthetic import full_pilot_checkpoint
 from study_server.original_modes import OriginalModes
 from study_server.provenance import sha256_file
 

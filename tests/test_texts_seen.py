@@ -10,7 +10,7 @@ import json
 
 from helpers import REPO, SMOKE
 
-from study_server.analysis.report import texts_md
+from study_server.evaluation.report import texts_md
 from study_server.experimenter.commands import format_participants
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantRecord, ParticipantStore

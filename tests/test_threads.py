@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from helpers import os_threads
 
-from study_server.analysis.synthetic import full_pilot_checkpoint, protocol_root
 from study_server.copilot.full_pilot import make_pilot
+from study_server.evaluation.synthetic import full_pilot_checkpoint, protocol_root
 from study_server.experimenter.bot import BotConfig, drive, run_bot
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.protocol import load_protocol

@@ -135,9 +135,9 @@ def test_copilot_pretraining_loop_learns_and_terminal_is_not_bootstrapped():
 
 @pytest.mark.slow
 def test_simulate_tiny(tmp_path, capsys):
-    from study_server.analysis.simulation import SimulationRun
-    from study_server.analysis.simulation_page import page_of
     from study_server.copilot.simulate import SimulateConfig
+    from study_server.evaluation.simulation import SimulationRun
+    from study_server.evaluation.simulation_page import page_of
 
     full = Path(__file__).resolve().parents[1] / "checkpoints" / "full_pilot.pt"
     if not full.exists():

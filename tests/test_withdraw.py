@@ -10,8 +10,8 @@ import sys
 import pytest
 from helpers import REPO, full_pilot, ready_to_play, smoke_protocol, wait_view
 
-from study_server.analysis.load import load_dataset
 from study_server.copilot.full_pilot import make_pilot
+from study_server.evaluation.load import load_dataset
 from study_server.experimenter.commands import format_participants
 from study_server.server.game_loop import AcceleratedClock, PilotKeys, RealClock
 from study_server.server.participant_folder import ParticipantBusy, ParticipantWithdrawn

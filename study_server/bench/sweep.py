@@ -17,11 +17,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from study_server.analysis.synthetic import full_pilot_checkpoint
 from study_server.bench import Row
 from study_server.copilot.sweep import default_workers, run_trainings
 from study_server.copilot.train import PretrainConfig
 from study_server.copilot.training_key import plan
+from study_server.evaluation.synthetic import full_pilot_checkpoint
 
 SECTION = "sweep"
 

@@ -10,7 +10,7 @@ command, another simulate sharing its no-emp twins, or ``study-server sweep``) i
 interrupted run goes on where it stopped. The evaluations run in parallel too, one cell (pilot,
 condition, seed) per task; the results are the same as one after another (one torch thread per
 process). Writes the data (a CSV row per pilot, condition and seed; a run record beside it) and
-the page ``study_server.analysis.simulation`` renders from those two files: the table beside the
+the page ``study_server.evaluation.simulation`` renders from those two files: the table beside the
 paper's numbers, how episodes ended, and the full pilot's own success (its skill sets every
 number in the table).
 """
@@ -24,8 +24,6 @@ from typing import Literal
 
 import numpy as np
 
-from study_server.analysis import simulation, simulation_page
-from study_server.analysis.simulation import CONDITIONS, SimulationRow, SimulationRun
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import command_line
 from study_server.copilot.full_pilot import make_pilot
@@ -38,6 +36,8 @@ from study_server.copilot.train import (
     set_threads,
 )
 from study_server.copilot.training_key import plan
+from study_server.evaluation import simulation, simulation_page
+from study_server.evaluation.simulation import CONDITIONS, SimulationRow, SimulationRun
 from study_server.original_modes import OriginalModes
 from study_server.paths import FULL_PILOT, RESULTS, shown
 from study_server.provenance import atomic_write_bytes, sha256_file, startup_git_version

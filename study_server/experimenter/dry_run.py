@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
-from study_server.analysis.report import AnalyzeConfig, analyze_dataset
+from study_server.evaluation.report import AnalyzeConfig, analyze_dataset
 from study_server.experimenter.bot import BotConfig, BotResult, run_bot
 from study_server.experimenter.lock import check_lock
 from study_server.paths import FULL_PILOT

@@ -1,4 +1,6 @@
-"""Analysis of recorded sessions: ``study-server analyze`` (report.py) and ``replay``.
+"""The evaluation of recorded sessions and simulations: ``study-server analyze`` (report.py),
+``replay`` and ``simulate``'s data; the top-level ``analysis/`` holds the scripts that ran it for
+the committed results pages.
 
 ``load`` reads participant folders into tidy rows with named exclusions, ``stats`` has the tests
 the paper uses, ``tables`` builds Tables 3 and 4 and the rest, ``simulation`` reads

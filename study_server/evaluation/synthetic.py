@@ -265,7 +265,7 @@ def _scene(env_seed: int) -> dict:
 
 def _pad_obs(env_seed: int) -> float:
     """Observation index 8 of the episode with this env seed (as the real game records it)."""
-    from study_server.analysis.steps import terrain_for_seed
+    from study_server.evaluation.steps import terrain_for_seed
     from study_server.lander.env import W
 
     x1, x2 = terrain_for_seed(env_seed).flags

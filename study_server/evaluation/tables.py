@@ -14,8 +14,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from study_server import paper
-from study_server.analysis.load import MEASURED, PRACTICE, Dataset, Episode, Participant
-from study_server.analysis.stats import (
+from study_server.evaluation.load import MEASURED, PRACTICE, Dataset, Episode, Participant
+from study_server.evaluation.stats import (
     fmt,
     fmt_p,
     paired_ttest,

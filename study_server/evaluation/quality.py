@@ -22,7 +22,7 @@ from study_server.server.aborts import PAGE_REASONS
 from study_server.server.protocol import QualityRules
 
 if TYPE_CHECKING:
-    from study_server.analysis.load import Episode
+    from study_server.evaluation.load import Episode
 
 
 def rule(rules: QualityRules, key: str) -> str:

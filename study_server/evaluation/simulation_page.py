@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from study_server import paper
-from study_server.analysis.simulation import (
+from study_server.evaluation.simulation import (
     CONDITION_TITLES,
     CONDITIONS,
     OUTCOME_COLUMNS,
@@ -23,8 +23,8 @@ from study_server.analysis.simulation import (
     read_rows,
     run_path,
 )
-from study_server.analysis.stats import fmt
-from study_server.analysis.tables import Row, Table
+from study_server.evaluation.stats import fmt
+from study_server.evaluation.tables import Row, Table
 from study_server.original_modes import OriginalModes
 
 

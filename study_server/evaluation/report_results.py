@@ -6,8 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from study_server import paper
-from study_server.analysis import simulation_page, tables
-from study_server.analysis.load import PRACTICE, Dataset
+from study_server.evaluation import simulation_page, tables
+from study_server.evaluation.load import PRACTICE, Dataset
 
 
 def quality_md(ds: Dataset, left_out: tables.Table) -> list[str]:

@@ -6,8 +6,8 @@ items turned so that a high answer favours the treatment. Rows are formatted str
 from __future__ import annotations
 
 from study_server import paper
-from study_server.analysis.load import Dataset
-from study_server.analysis.stats import (
+from study_server.evaluation.load import Dataset
+from study_server.evaluation.stats import (
     bonferroni,
     cronbach_alpha,
     fmt,
@@ -15,7 +15,7 @@ from study_server.analysis.stats import (
     paired_ttest,
     summarize,
 )
-from study_server.analysis.tables import Roles, Row, Table
+from study_server.evaluation.tables import Roles, Row, Table
 from study_server.server.protocol import slots
 
 

@@ -14,7 +14,7 @@ from typing import Annotated
 
 import tyro
 
-from study_server.analysis import (
+from study_server.evaluation import (
     report_figures,
     report_results,
     simulation,
@@ -22,7 +22,7 @@ from study_server.analysis import (
     survey_tables,
     tables,
 )
-from study_server.analysis.load import Dataset, Participant, load_dataset
+from study_server.evaluation.load import Dataset, Participant, load_dataset
 from study_server.experimenter.lock import Lock, LockError, read_lock
 from study_server.paths import DATA, RESULTS, shown
 from study_server.server import texts_seen

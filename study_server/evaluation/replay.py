@@ -28,9 +28,9 @@ from typing import Annotated
 
 import tyro
 
-from study_server.analysis import figures, web_replay
-from study_server.analysis.load import Episode, SessionFiles, load_session
-from study_server.analysis.steps import StepsError, episode_steps, episode_terrain
+from study_server.evaluation import figures, web_replay
+from study_server.evaluation.load import Episode, SessionFiles, load_session
+from study_server.evaluation.steps import StepsError, episode_steps, episode_terrain
 from study_server.event_log import Kind
 from study_server.paths import DATA, REPORTS
 from study_server.server.storage import PID_RE

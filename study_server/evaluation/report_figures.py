@@ -8,12 +8,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from study_server.analysis import figures, survey_tables, tables
-from study_server.analysis.load import PRACTICE, Dataset, Participant
-from study_server.analysis.steps import episode_steps, episode_terrain
+from study_server.evaluation import figures, survey_tables, tables
+from study_server.evaluation.load import PRACTICE, Dataset, Participant
+from study_server.evaluation.steps import episode_steps, episode_terrain
 
 if TYPE_CHECKING:  # report.py imports this module
-    from study_server.analysis.report import AnalyzeConfig
+    from study_server.evaluation.report import AnalyzeConfig
 
 
 def condition_names(roles: tables.Roles, ds: Dataset) -> dict[str, str]:

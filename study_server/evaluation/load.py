@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from study_server.analysis.quality import (
+from study_server.evaluation.quality import (
     Connection,
     apply_rules,
     connection,
@@ -426,7 +426,7 @@ def _check_recording(
     episodes are read from their own file, with a warning; an episode in neither file is
     corruption.
     """
-    from study_server.analysis.steps import StepsError, episode_step_counts
+    from study_server.evaluation.steps import StepsError, episode_step_counts
 
     try:
         counts = episode_step_counts(rrd)

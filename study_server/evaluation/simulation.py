@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from study_server.analysis.stats import fmt
+from study_server.evaluation.stats import fmt
 from study_server.paths import PROJECT
 
 # The copilot conditions of a row: the pilot alone, a copilot trained without the bonus, with it.
