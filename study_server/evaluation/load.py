@@ -24,6 +24,7 @@ from study_server.evaluation.quality import (
     connection,
     participant_exclusion,
 )
+from study_server.evaluation.steps import StepsError, episode_sources
 from study_server.event_log import Kind
 from study_server.provenance import sha256_file
 from study_server.server.protocol import Protocol, ProtocolError, load_protocol
@@ -244,7 +245,10 @@ def load_participant(pdir: Path, read_steps: bool = True) -> Participant:
         raise _Excluded("corrupt", "session.rrd missing")
     sources: dict[str, Path] = {}
     if read_steps:
-        sources, more = _check_recording(pdir, rrd, episodes, events)
+        try:
+            sources, more = episode_sources(pdir, rrd, episodes, events)
+        except StepsError as e:
+            raise _Excluded("corrupt", str(e)) from None
         warnings = warnings + more
     episodes = apply_rules(episodes, protocol.quality)
     problem = participant_exclusion(episodes, connection(pid, events), protocol.quality)
@@ -415,82 +419,10 @@ def _survey(pdir: Path, protocol: Protocol, record: ParticipantRecord) -> dict[s
     return out
 
 
-def _check_recording(
-    pdir: Path, rrd: Path, episodes: list[Episode], events: list[dict]
-) -> tuple[dict[str, Path], list[str]]:
-    """Where each episode's steps are, checking their count against the event log.
-
-    ``session.rrd`` is rebuilt at each block's end and when the session closes; a server killed
-    before that rebuild leaves it short of that block's episodes while each ``rrd/<key>.rrd``
-    (written before the ``episode_end`` event, its sha256 in the event) is complete. Such
-    episodes are read from their own file, with a warning; an episode in neither file is
-    corruption.
-    """
-    from study_server.evaluation.steps import StepsError, episode_step_counts
-
+def read_record_and_events(pdir: Path) -> tuple[ParticipantRecord, list[dict]]:
+    """A folder's record and event log, with none of the analysis's completeness checks (for
+    ``replay``); ``ValueError`` with the reason when either cannot be read."""
     try:
-        counts = episode_step_counts(rrd)
-    except StepsError as e:
-        raise _Excluded("corrupt", f"session.rrd unreadable: {e}") from None
-    ends = {e.get("episode_key"): e for e in events if e.get("type") == Kind.EPISODE_END}
-    sources: dict[str, Path] = {}
-    warnings: list[str] = []
-    for ep in episodes:
-        where = f"episode {ep.key} (block {ep.block} episode {ep.episode})"
-        if ep.key is None:
-            raise _Excluded(
-                "corrupt",
-                f"episode_end of block {ep.block} episode {ep.episode} has no episode_key",
-            )
-        got, src = counts.get(ep.key), rrd
-        if got is None:
-            rel = ends.get(ep.key, {}).get("rrd")
-            own = pdir / rel if rel else None
-            if own is None or not own.is_file():
-                raise _Excluded("corrupt", f"no recorded steps of {where}")
-            if sha256_file(own) != ends[ep.key].get("rrd_sha256"):
-                raise _Excluded("corrupt", f"{rel}: sha256 differs from its episode_end event")
-            try:
-                got = episode_step_counts(own).get(ep.key)
-            except StepsError as e:
-                raise _Excluded("corrupt", f"{rel} unreadable: {e}") from None
-            src = own
-            warnings.append(f"session.rrd lacks {where} (not rebuilt?); read from {rel}")
-        if got != ep.steps:
-            raise _Excluded(
-                "corrupt", f"{src.name} has {got} steps of {where}, events.jsonl says {ep.steps}"
-            )
-        sources[ep.key] = src
-    return sources, warnings
-
-
-@dataclass
-class SessionFiles:
-    """A participant's record and finished episodes, complete or not (for ``replay``)."""
-
-    pid: str
-    dir: Path
-    record: ParticipantRecord
-    status: str
-    events: list[dict]
-    episodes: list[Episode]  # play order
-
-
-def load_session(pdir: Path) -> SessionFiles:
-    """Read one participant folder without the completeness checks of the analysis.
-
-    Raises ``ValueError`` with the reason when the record or the event log cannot be read.
-    """
-    try:
-        record = _record(pdir)
-        events, _ = _events(pdir)
+        return _record(pdir), _events(pdir)[0]
     except _Excluded as e:
         raise ValueError(f"{pdir.name}: {e.reason}") from None
-    episodes = episodes_from_events(pdir.name, events, record)
-    # Play order = order of the episode_end events (the rrd's `episode` timeline).
-    order = {
-        e.get("episode_key"): i for i, e in enumerate(events) if e.get("type") == Kind.EPISODE_END
-    }
-    episodes.sort(key=lambda ep: order.get(ep.key, len(order)))
-    status = participant_status(pdir, events)
-    return SessionFiles(pdir.name, pdir, record, status, events, episodes)

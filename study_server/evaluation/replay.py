@@ -29,13 +29,41 @@ from typing import Annotated
 import tyro
 
 from study_server.evaluation import figures, web_replay
-from study_server.evaluation.load import Episode, SessionFiles, load_session
+from study_server.evaluation.load import Episode, episodes_from_events, read_record_and_events
 from study_server.evaluation.steps import StepsError, episode_steps, episode_terrain
 from study_server.event_log import Kind
 from study_server.paths import DATA, REPORTS
-from study_server.server.storage import PID_RE
+from study_server.server.storage import PID_RE, ParticipantRecord, participant_status
 
 SPAWN_GRACE_S = 3.0  # a viewer that dies within this long (no GPU, no display) did not open
+
+
+@dataclass
+class SessionFiles:
+    """A participant's record and finished episodes, complete or not (for ``replay``)."""
+
+    pid: str
+    dir: Path
+    record: ParticipantRecord
+    status: str
+    events: list[dict]
+    episodes: list[Episode]  # play order
+
+
+def load_session(pdir: Path) -> SessionFiles:
+    """Read one participant folder without the completeness checks of the analysis.
+
+    Raises ``ValueError`` with the reason when the record or the event log cannot be read.
+    """
+    record, events = read_record_and_events(pdir)
+    episodes = episodes_from_events(pdir.name, events, record)
+    # Play order = order of the episode_end events (the rrd's `episode` timeline).
+    order = {
+        e.get("episode_key"): i for i, e in enumerate(events) if e.get("type") == Kind.EPISODE_END
+    }
+    episodes.sort(key=lambda ep: order.get(ep.key, len(order)))
+    status = participant_status(pdir, events)
+    return SessionFiles(pdir.name, pdir, record, status, events, episodes)
 
 
 @dataclass

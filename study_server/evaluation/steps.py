@@ -16,12 +16,19 @@ from __future__ import annotations
 
 import functools
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from study_server.event_log import Kind
 from study_server.lander.env import PAD_Y, SCALE, AveLunarLander, H, W
+from study_server.provenance import sha256_file
+
+if TYPE_CHECKING:  # load.py reads this module: only the type, no import circle
+    from study_server.evaluation.load import Episode
 
 LEG_DOWN_M = 18 / SCALE  # gymnasium's LEG_DOWN: obs y is measured from PAD_Y + LEG_DOWN / SCALE
 
@@ -191,3 +198,47 @@ def terrain_matches(terrain: TerrainInfo, pad_x_obs: float) -> bool:
     """Whether the rebuilt terrain's pad is where the recorded observation says it was."""
     centre_m = (terrain.flags[0] + terrain.flags[1]) / 2
     return abs((centre_m - W / 2) / (W / 2) - pad_x_obs) < 1e-4
+
+
+def episode_sources(
+    pdir: Path, rrd: Path, episodes: Sequence[Episode], events: list[dict]
+) -> tuple[dict[str, Path], list[str]]:
+    """Where each episode's steps are, checking their count against the event log.
+
+    ``session.rrd`` is rebuilt at each block's end and when the session closes; a server killed
+    before that rebuild leaves it short of that block's episodes while each ``rrd/<key>.rrd``
+    (written before the ``episode_end`` event, its sha256 in the event) is complete. Such
+    episodes are read from their own file, with a warning; an episode in neither file is
+    corruption: ``StepsError`` with the reason.
+    """
+    try:
+        counts = episode_step_counts(rrd)
+    except StepsError as e:
+        raise StepsError(f"session.rrd unreadable: {e}") from None
+    ends = {e.get("episode_key"): e for e in events if e.get("type") == Kind.EPISODE_END}
+    sources: dict[str, Path] = {}
+    warnings: list[str] = []
+    for ep in episodes:
+        where = f"episode {ep.key} (block {ep.block} episode {ep.episode})"
+        if ep.key is None:
+            raise StepsError(
+                f"episode_end of block {ep.block} episode {ep.episode} has no episode_key",
+            )
+        got, src = counts.get(ep.key), rrd
+        if got is None:
+            rel = ends.get(ep.key, {}).get("rrd")
+            own = pdir / rel if rel else None
+            if own is None or not own.is_file():
+                raise StepsError(f"no recorded steps of {where}")
+            if sha256_file(own) != ends[ep.key].get("rrd_sha256"):
+                raise StepsError(f"{rel}: sha256 differs from its episode_end event")
+            try:
+                got = episode_step_counts(own).get(ep.key)
+            except StepsError as e:
+                raise StepsError(f"{rel} unreadable: {e}") from None
+            src = own
+            warnings.append(f"session.rrd lacks {where} (not rebuilt?); read from {rel}")
+        if got != ep.steps:
+            raise StepsError(f"{src.name} has {got} steps of {where}, events.jsonl says {ep.steps}")
+        sources[ep.key] = src
+    return sources, warnings
