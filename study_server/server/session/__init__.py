@@ -5,7 +5,8 @@ participant reads), ``view`` (the view model, a pure function of the state), ``r
 reading of ``events.jsonl``: where a participant stands), ``limits`` (the protocol's limits),
 ``episode`` (the runner: prepares, plays and fine-tunes, and returns what happened), ``worker``
 (the one worker thread, named jobs), and ``Session`` itself (``core``: public calls, lock,
-listeners, firing, close; ``jobs``: breaks, episodes, limits and resume as the worker runs them).
+listeners, firing; ``lifetime``: busy, release, close, a withdrawal; ``jobs``: breaks, episodes,
+limits and resume as the worker runs them).
 
 The phases and the one table of moves between them: ``phases.py``.
 
