@@ -37,12 +37,11 @@ from study_server.lander.env import (
     TIME_STEP,
     VELOCITY_ITERATIONS,
     AveLunarLander,
-    BodyState,
     H,
-    Snapshot,
     W,
 )
 from study_server.lander.naive_bonus import naive_bonus
+from study_server.lander.snapshot import BodyState, Snapshot
 
 SECTION = "sim"
 

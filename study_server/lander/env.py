@@ -95,7 +95,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import Box2D
@@ -112,17 +111,19 @@ from gymnasium.envs.box2d.lunar_lander import (
     LEG_H,
     LEG_SPRING_TORQUE,
     LEG_W,
-    MAIN_ENGINE_POWER,
-    MAIN_ENGINE_Y_LOCATION,
     SCALE,
-    SIDE_ENGINE_AWAY,
-    SIDE_ENGINE_HEIGHT,
-    SIDE_ENGINE_POWER,
     VIEWPORT_H,
     VIEWPORT_W,
     ContactDetector,
 )
 from gymnasium.utils import seeding
+
+from study_server.lander.engines import MAIN_POWER as MAIN_POWER
+from study_server.lander.engines import N_ACTIONS, NOOP, apply_engines
+from study_server.lander.engines import SIDE_POWER as SIDE_POWER
+from study_server.lander.engines import THROTTLE as THROTTLE
+from study_server.lander.engines import action_to_engines as action_to_engines
+from study_server.lander.snapshot import Snapshot, body_state, set_body_state
 
 ENV_ID = "study_server/AveLunarLander-v0"
 
@@ -132,69 +133,19 @@ CHUNKS = 11
 CHUNK_X = [W / (CHUNKS - 1) * i for i in range(CHUNKS)]  # m
 PAD_Y = H / 4  # m: height of the flattened pad
 PAD_CHUNKS = range(1, 10)  # the pad centre chunk c is drawn uniformly from these
-THROTTLE = 0.75  # the discrete actions' engine command magnitude
-MAIN_POWER = (THROTTLE + 1.0) * 0.5  # 0.875: stock continuous mapping of main = +0.75
-SIDE_POWER = THROTTLE  # 0.75
 TIME_STEP = 1.0 / FPS  # s: one physics step; these three are the stock env's world.Step arguments
 VELOCITY_ITERATIONS = 6 * 30
 POSITION_ITERATIONS = 2 * 30
 SUCCESS_STEPS = 3  # success needs more than this many consecutive steps landed in the flags
-N_ACTIONS = 6
-NOOP = 1
 OBS_DIM = 9
 PAD_OBS_INDEX = 8
 TERMINAL_REWARD = 100.0
 OUTCOMES = ("success", "crash", "off_screen", "timeout", "asleep_off_pad")
 
 
-def action_to_engines(action: int) -> tuple[float, float]:
-    """(main, side) continuous engine commands of a discrete action."""
-    main = THROTTLE if action >= 3 else -THROTTLE
-    side = (-THROTTLE, 0.0, THROTTLE)[action % 3]
-    return main, side
-
-
 def pad_center_obs(chunk: int) -> float:
     """Observation index 8 for pad chunk ``chunk``: the pad centre x normalised like x."""
     return (CHUNK_X[chunk] - W / 2) / (W / 2)
-
-
-@dataclass(frozen=True)
-class BodyState:
-    """Everything Box2D lets us read and set of one body."""
-
-    position: tuple[float, float]
-    angle: float
-    linear_velocity: tuple[float, float]
-    angular_velocity: float
-    awake: bool
-
-
-@dataclass(frozen=True)
-class Snapshot:
-    """The game state the empowerment rollouts start from (lander, legs, contacts)."""
-
-    lander: BodyState
-    legs: tuple[BodyState, BodyState]
-    leg_contacts: tuple[bool, bool]
-    game_over: bool
-
-
-def _body_state(body: Any) -> BodyState:
-    p, v = body.position, body.linearVelocity
-    return BodyState(
-        (float(p[0]), float(p[1])), float(body.angle), (float(v[0]), float(v[1])),
-        float(body.angularVelocity), bool(body.awake),
-    )  # fmt: skip
-
-
-def _set_body_state(body: Any, s: BodyState) -> None:
-    # One SetTransform for position and angle: setting .position then .angle ends in the same pose
-    # but costs three times as much (rollouts restore three bodies ten times per game step).
-    body.transform = (s.position, s.angle)
-    body.linearVelocity = s.linear_velocity
-    body.angularVelocity = s.angular_velocity
-    body.awake = s.awake
 
 
 class AveLunarLander(gym.Env):
@@ -468,52 +419,16 @@ class AveLunarLander(gym.Env):
     def snapshot(self) -> Snapshot:
         """The dynamic state of the game (what a rollout needs to continue from here)."""
         return Snapshot(
-            lander=_body_state(self.lander),
-            legs=(_body_state(self.legs[0]), _body_state(self.legs[1])),
+            lander=body_state(self.lander),
+            legs=(body_state(self.legs[0]), body_state(self.legs[1])),
             leg_contacts=(bool(self.legs[0].ground_contact), bool(self.legs[1].ground_contact)),
             game_over=self.game_over,
         )
 
     def restore(self, snap: Snapshot) -> None:
         """Set the bodies of *this* world from ``snap`` (used on a shadow env, never the game)."""
-        _set_body_state(self.lander, snap.lander)
+        set_body_state(self.lander, snap.lander)
         for leg, s, contact in zip(self.legs, snap.legs, snap.leg_contacts, strict=True):
-            _set_body_state(leg, s)
+            set_body_state(leg, s)
             leg.ground_contact = contact
         self.game_over = snap.game_over
-
-
-def apply_engines(lander: Any, action: int, d0: float, d1: float) -> tuple[float, float]:
-    """Apply the impulses of a discrete action to ``lander``, as the stock continuous env does.
-
-    ``d0, d1`` are the two dispersion numbers, uniform in [-1/SCALE, 1/SCALE]. Returns the
-    (main, side) powers for the fuel cost. Shared by the env and the lean empowerment rollouts so
-    that both move the lander identically.
-    """
-    if action == NOOP:  # nothing fires: skip reading the body (rollouts take this path often)
-        return 0.0, 0.0
-    angle = lander.angle
-    tip0, tip1 = math.sin(angle), math.cos(angle)
-    side0, side1 = -tip1, tip0
-    p = lander.position
-    px, py = p.x, p.y  # unpacking the b2Vec2 itself costs twice as much
-    m_power = 0.0
-    if action >= 3:
-        m_power = MAIN_POWER
-        k = MAIN_ENGINE_Y_LOCATION / SCALE + 2 * d0
-        ox = tip0 * k + side0 * d1
-        oy = -tip1 * k - side1 * d1
-        f = MAIN_ENGINE_POWER * m_power
-        lander.ApplyLinearImpulse((-ox * f, -oy * f), (px + ox, py + oy), True)
-    s_power = 0.0
-    r = action % 3
-    if r != 1:
-        direction = -1.0 if r == 0 else 1.0
-        s_power = SIDE_POWER
-        k = 3 * d1 + direction * SIDE_ENGINE_AWAY / SCALE
-        ox = tip0 * d0 + side0 * k
-        oy = -tip1 * d0 - side1 * k
-        f = SIDE_ENGINE_POWER * s_power
-        pos = (px + ox - tip0 * 17 / SCALE, py + oy + tip1 * SIDE_ENGINE_HEIGHT / SCALE)
-        lander.ApplyLinearImpulse((-ox * f, -oy * f), pos, True)
-    return m_power, s_power
