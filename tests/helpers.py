@@ -21,13 +21,19 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import torch
 from prometheus_client.parser import text_string_to_metric_families
 
+# Re-exported: the tests take every helper from this module (the browser bench shares these).
+from study_server.clients.browser_page import click as click
+from study_server.clients.browser_page import open_session as open_session
+from study_server.clients.browser_page import running_app as running_app
+from study_server.clients.browser_page import start_practice as start_practice
+from study_server.clients.browser_page import wait_for
 from study_server.copilot.agent import Copilot
 from study_server.copilot.checkpoint import save_qnet
 from study_server.copilot.full_pilot import make_pilot
@@ -111,23 +117,6 @@ def edited(old: str, new: str) -> str:
 
 
 # ---------------------------------------------------------------- waiting
-
-
-def wait_for(
-    pred: Callable[[], object],
-    timeout: float = 30.0,
-    what: str = "condition",
-    interval: float = 0.02,
-) -> object:
-    """Poll ``pred`` until it returns something truthy, and return that; TimeoutError naming
-    ``what`` after ``timeout`` seconds."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(interval)
-    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 def wait_view(session: Session, pred, timeout: float = 60.0, page: bool = True):
@@ -225,47 +214,6 @@ def copy_of(study, tmp_path: Path) -> ParticipantStore:
 
 
 # ---------------------------------------------------------------- the app and a real page
-
-
-@contextlib.contextmanager
-def running_app(protocol: Protocol, data: Path, **limits: object) -> Iterator[object]:
-    """A StudyApp on a free loopback port, stopped (sessions closed) on exit; ``limits``: its
-    gate's (``GateLimits`` fields), the defaults without."""
-    from study_server.web.app import StudyApp
-    from study_server.web.gate import GateLimits
-
-    app = StudyApp(
-        protocol, ParticipantStore(data), host="127.0.0.1", port=0, limits=GateLimits(**limits)
-    )
-    try:
-        yield app
-    finally:
-        app.stop()
-
-
-def open_session(page, app, token: str):
-    """Open the participant's link; returns the ClientApp once it is attached to the session."""
-    page.goto(app.url(token))
-    session = app.registry.get(token)
-    return wait_for(lambda: app.client_for(session.participant_id), 60, "the page to attach")
-
-
-def click(page, name: str, timeout: float = 30.0) -> None:
-    """Click the button named exactly ``name``."""
-    page.get_by_role("button", name=name, exact=True).click(timeout=timeout * 1e3)
-
-
-def start_practice(page, app, token: str):
-    """Consent, instructions, Space: returns (client, session) with an episode playing."""
-    client = open_session(page, app, token)
-    session = client.session
-    click(page, "I agree")
-    wait_for(lambda: session.view().phase == "instructions", what="instructions")
-    click(page, "Start practice")
-    wait_for(lambda: session.view().can_start, 60, "the first episode to be ready")
-    page.keyboard.press("Space")
-    wait_for(lambda: session.view().phase == "playing", what="the episode to start")
-    return client, session
 
 
 def answer_group(page, index, value):
@@ -436,6 +384,26 @@ async def until(pred, timeout: float = 20.0, what: str = "condition"):
             return value
         await asyncio.sleep(0.02)
     raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+@contextlib.asynccontextmanager
+async def playing_page(url: str, token: str, keys_every_s: float = 0.05):
+    """A page (``PageClient``: viser's protocol over a websocket) through consent and the
+    instructions, playing every episode it is given until the block exits; yields the client."""
+    from study_server.clients.page_client import PageClient
+
+    c = await PageClient(url, token).connect()
+    await until(lambda: c.attached.is_set(), 30, "the page to attach")
+    await c.click("I agree")
+    await c.click("Start practice")
+    stop = asyncio.Event()
+    player = asyncio.create_task(c.play(stop, keys_every_s=keys_every_s))
+    try:
+        yield c
+    finally:
+        stop.set()
+        await player
+        await c.close()
 
 
 # ---------------------------------------------------------------- a Prometheus endpoint

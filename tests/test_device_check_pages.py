@@ -8,6 +8,7 @@ asking for confirmation. Every verdict names its reason on the page and in its e
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from study_server.server.storage import ParticipantStore
 # The README's round trip and viewport. No bar on frames: a software-rendered page on a loaded
 # 2-core test machine draws a few frames a second (1.5 to 25 measured with the scene moving).
 README_DEVICE = "\n[device]\nmin_fps = 0\nmax_rtt_p95_ms = 150\nmin_viewport = [1024, 640]\n"
+ANY_RTT = README_DEVICE.replace("150", "60000")  # the checks of a page's window or keyboard only
 # Blocks the page's main thread 400 ms in every 500: what a machine far too slow does.
 SLOW_PAGE = """
 setInterval(function () {
@@ -38,6 +40,19 @@ def protocol_with(tmp_path: Path, extra: str):
     path = folder / "device.toml"
     path.write_text(SMOKE.read_text(encoding="utf-8") + extra, encoding="utf-8")
     return load_protocol(path, root=REPO)
+
+
+@contextlib.contextmanager
+def at_the_check(page, tmp_path: Path, device: str = README_DEVICE):
+    """P001's link opened in ``page`` on a running app whose protocol has ``device``; yields
+    (store, app) with the page on the device check."""
+    protocol = protocol_with(tmp_path, device)
+    data = tmp_path / "participants"
+    store = ParticipantStore(data)
+    _, token = store.create(protocol)
+    with running_app(protocol, data) as app:
+        page.goto(app.url(token))
+        yield store, app
 
 
 def modal_text(page) -> str:
@@ -73,12 +88,7 @@ def test_a_settled_page_passes_the_readme_round_trip_while_drawing_the_scene(pag
     busy = machine_busy()
     if busy > 0.5:
         pytest.skip(f"{100 * busy:.0f}% of the cores busy: round trips not this page's")
-    protocol = protocol_with(tmp_path, README_DEVICE)
-    data = tmp_path / "participants"
-    store = ParticipantStore(data)
-    _, token = store.create(protocol)
-    with running_app(protocol, data) as app:
-        page.goto(app.url(token))
+    with at_the_check(page, tmp_path) as (store, app):
         press_when_asked(page)
         client = wait_for(lambda: app.client_for("P001"), 30, "the page to attach")
         # A loaded machine may be slow once: the page says so and asks again, as it would ask
@@ -101,12 +111,7 @@ def test_a_settled_page_passes_the_readme_round_trip_while_drawing_the_scene(pag
 
 @pytest.mark.browser
 def test_a_page_slowed_on_purpose_is_asked_again_then_screened_out_naming_why(page, tmp_path):
-    protocol = protocol_with(tmp_path, README_DEVICE)
-    data = tmp_path / "participants"
-    store = ParticipantStore(data)
-    _, token = store.create(protocol)
-    with running_app(protocol, data) as app:
-        page.goto(app.url(token))
+    with at_the_check(page, tmp_path) as (store, _):
         press_when_asked(page)  # the page settled, then slowed: the check's time only
         page.evaluate(SLOW_PAGE)
         page.get_by_text("check again").first.wait_for(timeout=90_000)
@@ -128,13 +133,8 @@ def test_a_page_slowed_on_purpose_is_asked_again_then_screened_out_naming_why(pa
 @pytest.mark.browser
 def test_a_small_window_is_asked_to_enlarge_and_checked_again(new_page, tmp_path):
     """Before: a final screen-out at one key press."""
-    protocol = protocol_with(tmp_path, README_DEVICE.replace("150", "60000"))
-    data = tmp_path / "participants"
-    store = ParticipantStore(data)
-    _, token = store.create(protocol)
     page = new_page(900, 600)
-    with running_app(protocol, data) as app:
-        page.goto(app.url(token))
+    with at_the_check(page, tmp_path, ANY_RTT) as (store, _):
         press_when_asked(page)
         page.get_by_text("window is too small").first.wait_for(timeout=90_000)
         text = modal_text(page)
@@ -151,12 +151,7 @@ def test_a_small_window_is_asked_to_enlarge_and_checked_again(new_page, tmp_path
 
 @pytest.mark.browser
 def test_no_keyboard_is_secondary_and_asks_for_confirmation(page, tmp_path):
-    protocol = protocol_with(tmp_path, README_DEVICE.replace("150", "60000"))
-    data = tmp_path / "participants"
-    store = ParticipantStore(data)
-    _, token = store.create(protocol)
-    with running_app(protocol, data) as app:
-        page.goto(app.url(token))
+    with at_the_check(page, tmp_path, ANY_RTT) as (store, _):
         page.get_by_text("press any key").first.wait_for(timeout=90_000)
         click(page, "I have no keyboard")
         page.get_by_text("Are you sure you have none?").first.wait_for(timeout=30_000)
@@ -173,12 +168,7 @@ def test_no_keyboard_is_secondary_and_asks_for_confirmation(page, tmp_path):
 
 @pytest.mark.browser
 def test_enter_starts_the_check_and_never_presses_the_focused_button(page, tmp_path):
-    protocol = protocol_with(tmp_path, README_DEVICE.replace("150", "60000"))
-    data = tmp_path / "participants"
-    store = ParticipantStore(data)
-    _, token = store.create(protocol)
-    with running_app(protocol, data) as app:
-        page.goto(app.url(token))
+    with at_the_check(page, tmp_path, ANY_RTT) as (store, _):
         page.get_by_text("press any key").first.wait_for(timeout=90_000)
         page.get_by_role("button", name="I have no keyboard").focus()
         time.sleep(0.5)

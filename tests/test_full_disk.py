@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import cli, free_port, running_app, until
+from helpers import cli, free_port, playing_page, running_app, until
 
 from study_server.clients.page_client import PageClient
 from study_server.paths import PROJECT, SMOKE_PROTOCOL
@@ -236,13 +236,7 @@ def test_the_page_goes_on_by_itself_once_the_disk_takes_writes_again(tmp_path):
         record, token = store.create(protocol)
 
         async def main() -> None:
-            c = await PageClient(app.url(), token).connect()
-            await until(lambda: c.attached.is_set(), 30, "the page to attach")
-            await c.click("I agree")
-            await c.click("Start practice")
-            stop = asyncio.Event()
-            player = asyncio.create_task(c.play(stop, keys_every_s=0.05))
-            try:
+            async with playing_page(app.url(), token) as c:
                 # The disk fills during the first copilot episode: it cannot be recorded.
                 await until(lambda: (c.segment or "").startswith("b1e01"), 60, "a copilot block")
                 fill(data, 4096)
@@ -260,10 +254,6 @@ def test_the_page_goes_on_by_itself_once_the_disk_takes_writes_again(tmp_path):
                 )
                 page = lambda: getattr(app.client_for(record.id), "pages", None)  # noqa: E731
                 await until(lambda: page() and page().page == "survey", 30, "the survey page")
-            finally:
-                stop.set()
-                await player
-                await c.close()
 
         asyncio.run(main())
         events = assert_good_files_intact(data / record.id)
@@ -293,21 +283,13 @@ def test_a_folder_that_still_refuses_is_tried_again_less_and_less_often(tmp_path
                     if e["type"] in ("recording_failed", "released")]  # fmt: skip
 
         async def main() -> None:
-            c = await PageClient(app.url(), token).connect()
-            await until(lambda: c.attached.is_set(), 30, "the page to attach")
-            await c.click("I agree")
-            await c.click("Start practice")
-            stop = asyncio.Event()
-            player = asyncio.create_task(c.play(stop, keys_every_s=0.05))
-            try:
+            async with playing_page(app.url(), token) as c:
                 await until(lambda: (c.segment or "").startswith("b0e01"), 60, "an episode")
                 subprocess.run(["chattr", "+i", str(refusing)], check=True)
-                await until(lambda: len(stops()) >= 7, 120, "four stops, three tries between")
-            finally:
-                subprocess.run(["chattr", "-i", str(refusing)], check=False)
-                stop.set()
-                await player
-                await c.close()
+                try:
+                    await until(lambda: len(stops()) >= 7, 120, "four stops, three tries between")
+                finally:
+                    subprocess.run(["chattr", "-i", str(refusing)], check=False)
 
         asyncio.run(main())
         events = stops()

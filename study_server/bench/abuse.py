@@ -181,20 +181,37 @@ async def _players(url: str, *tokens: str) -> None:
     await asyncio.gather(*(one(t) for t in tokens))
 
 
+async def _big(page: type, url: str, end: float, far: str, got: dict[str, int]) -> None:
+    """Over-size messages, one per connection, until ``end`` (the participants' port or the
+    monitor's: ``page`` is the client class)."""
+    blob = b"\0" * BIG_BYTES
+    while time.monotonic() < end:
+        try:
+            c = await page(url, None, forwarded_for=far).connect()
+            await asyncio.wait_for(c.ws.send(blob), 10)
+            await asyncio.wait_for(c.closed.wait(), 10)
+        except Exception:
+            await asyncio.sleep(0.05)  # refused at the handshake, or closed mid-send
+        got["big"] += 1
+
+
+async def _idle(page: type, url: str, end: float, far: str, got: dict[str, int]) -> None:
+    """Up to ``IDLE_CONNECTIONS`` connections that say nothing, held until ``end``."""
+    held = []
+    for _ in range(IDLE_CONNECTIONS):
+        if time.monotonic() > end:
+            break
+        try:
+            held.append(await page(url, None, forwarded_for=far).connect())
+            got["idle"] += 1
+        except Exception:
+            got["idle_refused"] += 1
+    await asyncio.sleep(max(0.0, end - time.monotonic()))
+
+
 async def _abuser(url: str, token: str, kind: str, seconds: float, far: str) -> dict[str, int]:
     end = time.monotonic() + seconds
     got = dict.fromkeys(("big", "pongs", "tokens", "idle", "idle_refused"), 0)
-
-    async def big() -> None:
-        blob = b"\0" * BIG_BYTES
-        while time.monotonic() < end:
-            try:
-                c = await PageClient(url, None, forwarded_for=far).connect()
-                await asyncio.wait_for(c.ws.send(blob), 10)
-                await asyncio.wait_for(c.closed.wait(), 10)
-            except Exception:
-                await asyncio.sleep(0.05)  # refused at the handshake, or closed mid-send
-            got["big"] += 1
 
     async def pongs() -> None:
         c = await PageClient(url, token, answer_pings=False, forwarded_for=far).connect()
@@ -215,19 +232,12 @@ async def _abuser(url: str, token: str, kind: str, seconds: float, far: str) -> 
             except Exception:
                 await asyncio.sleep(0.05)
 
-    async def idle() -> None:
-        held = []
-        for _ in range(IDLE_CONNECTIONS):
-            if time.monotonic() > end:
-                break
-            try:
-                held.append(await PageClient(url, None, forwarded_for=far).connect())
-                got["idle"] += 1
-            except Exception:
-                got["idle_refused"] += 1
-        await asyncio.sleep(max(0.0, end - time.monotonic()))
-
-    jobs = {"big": big, "pongs": pongs, "tokens": tokens, "idle": idle}
+    jobs = {
+        "big": lambda: _big(PageClient, url, end, far, got),
+        "pongs": pongs,
+        "tokens": tokens,
+        "idle": lambda: _idle(PageClient, url, end, far, got),
+    }
     chosen = KINDS if kind == "all" else (kind,)
     await asyncio.gather(*(jobs[k]() for k in chosen), return_exceptions=True)
     return got
@@ -237,17 +247,6 @@ async def _monitor_abuser(url: str, kind: str, seconds: float, far: str) -> dict
     """The same abuse on the monitor's port, by someone without its key."""
     end = time.monotonic() + seconds
     got = dict.fromkeys(("big", "flood", "keys", "idle", "idle_refused"), 0)
-
-    async def big() -> None:
-        blob = b"\0" * BIG_BYTES
-        while time.monotonic() < end:
-            try:
-                c = await MonitorPage(url, None, forwarded_for=far).connect()
-                await asyncio.wait_for(c.ws.send(blob), 10)
-                await asyncio.wait_for(c.closed.wait(), 10)
-            except Exception:
-                await asyncio.sleep(0.05)
-            got["big"] += 1
 
     async def flood() -> None:
         frame = encode(camera_message(1600, 900))  # a frame any page sends
@@ -271,19 +270,12 @@ async def _monitor_abuser(url: str, kind: str, seconds: float, far: str) -> dict
             except Exception:
                 await asyncio.sleep(0.05)
 
-    async def idle() -> None:
-        held = []
-        for _ in range(IDLE_CONNECTIONS):
-            if time.monotonic() > end:
-                break
-            try:
-                held.append(await MonitorPage(url, None, forwarded_for=far).connect())
-                got["idle"] += 1
-            except Exception:
-                got["idle_refused"] += 1
-        await asyncio.sleep(max(0.0, end - time.monotonic()))
-
-    jobs = {"big": big, "flood": flood, "keys": keys, "idle": idle}
+    jobs = {
+        "big": lambda: _big(MonitorPage, url, end, far, got),
+        "flood": flood,
+        "keys": keys,
+        "idle": lambda: _idle(MonitorPage, url, end, far, got),
+    }
     chosen = MONITOR_KINDS if kind == "all" else (kind,)
     await asyncio.gather(*(jobs[k]() for k in chosen), return_exceptions=True)
     return got

@@ -11,70 +11,22 @@ itself is launched by ``clients/browser.py``.
 
 from __future__ import annotations
 
-import contextlib
 import shutil
 import tempfile
 import time
-from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 
 from study_server.bench import Row
 from study_server.clients.browser import chromium_missing, launch
+from study_server.clients.browser_page import running_app, start_practice, wait_for
 from study_server.paths import PROJECT
-from study_server.server.protocol import Protocol, load_protocol
+from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
 
 REPO = PROJECT
 SMOKE = REPO / "protocols" / "smoke.toml"
-
-
-@contextlib.contextmanager
-def running_app(protocol: Protocol, data: Path) -> Iterator[object]:
-    """A StudyApp on a free loopback port, stopped (sessions closed) on exit."""
-    from study_server.web.app import StudyApp
-
-    app = StudyApp(protocol, ParticipantStore(data), host="127.0.0.1", port=0)
-    try:
-        yield app
-    finally:
-        app.stop()
-
-
-def wait_for(pred: Callable[[], object], timeout: float = 20.0, what: str = "condition") -> object:
-    """Poll ``pred`` until it returns something truthy; TimeoutError naming ``what``."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
-
-
-def open_session(page, app, token: str):
-    """Open the participant's link; returns the ClientApp once it is attached to the session."""
-    page.goto(app.url(token))
-    session = app.registry.get(token)
-    return wait_for(lambda: app.client_for(session.participant_id), 60, "the page to attach")
-
-
-def click(page, name: str, timeout: float = 30.0) -> None:
-    page.get_by_role("button", name=name, exact=True).click(timeout=timeout * 1e3)
-
-
-def start_practice(page, app, token: str):
-    """Consent, instructions, Space: returns (client, session) with an episode playing."""
-    client = open_session(page, app, token)
-    session = client.session
-    click(page, "I agree")
-    wait_for(lambda: session.view().phase == "instructions", what="instructions")
-    click(page, "Start practice")
-    wait_for(lambda: session.view().can_start, 60, "the first episode to be ready")
-    page.keyboard.press("Space")
-    wait_for(lambda: session.view().phase == "playing", what="the episode to start")
-    return client, session
 
 
 def measure_latency(n: int, workdir: Path) -> dict[str, np.ndarray]:
