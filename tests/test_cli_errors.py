@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+import sys
 
 import pytest
 from helpers import REPO, SMOKE, cli
 
+from study_server.cli import COMMANDS, command_class
 from study_server.evaluation.replay import ReplayConfig
 from study_server.server.protocol import load_protocol
 from study_server.server.storage import ParticipantStore
@@ -68,3 +70,23 @@ def test_help_names_the_command_not_the_path_it_was_started_from(tmp_path):
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("usage: study-server sweep "), res.stdout[:200]
     assert str(REPO) not in res.stdout
+
+
+def test_a_command_loads_only_its_own_module(tmp_path):
+    """`participant list` starts without torch, scipy or matplotlib: before, every command
+    imported every other command's module first (about 5 s of CPU at each start). The listing
+    of every command still names them all."""
+    probe = (
+        "import sys; from study_server.cli import main\n"
+        f"main(['participant', 'list', '--data', {str(tmp_path)!r}])\n"
+        "heavy = sorted(m for m in ('torch', 'scipy', 'matplotlib') if m in sys.modules)\n"
+        "print('loaded:', heavy)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.splitlines()[-1] == "loaded: []", res.stdout
+    listing = cli("--help", cwd=tmp_path)
+    assert listing.returncode == 0, listing.stderr
+    for name in COMMANDS:
+        assert name in listing.stdout, name
+    assert {c.__name__ for c in map(command_class, COMMANDS)} == {c for _, c in COMMANDS.values()}
