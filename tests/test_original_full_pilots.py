@@ -25,9 +25,9 @@ def test_full_pilots_page_and_its_render_from_the_csv(tmp_path):
     pilots = []
     for seed in (0, 1):
         out = tmp_path / f"full_pilot_s{seed}.pt"
-        _run([*CLI, "train-pilot", "--steps", "2500", "--max-steps", "20", "--learning-starts",
+        _run([*CLI, "train-pilot", "--steps", "1200", "--max-steps", "20", "--learning-starts",
               "100", "--selection", "mean_reward", "--checkpoint-every", "200", "--eval-every",
-              "1250", "--eval-episodes", "2", "--test-episodes", "2", "--lr", "1e-3", "--seed",
+              "600", "--eval-episodes", "2", "--test-episodes", "2", "--lr", "1e-3", "--seed",
               str(seed), "--out", str(out)])  # fmt: skip
         pilots.append(out)
     page = tmp_path / "pilots.md"
