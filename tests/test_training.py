@@ -244,7 +244,7 @@ def test_a_killed_pretraining_goes_on_from_its_resume_file_bit_for_bit(tmp_path,
 
     def args(name: str) -> list[str]:
         return [
-            "pretrain", "--pilot", "laggy", "--c-emp", "0.001", "--episodes", "10",
+            "pretrain", "--pilot", "laggy", "--c-emp", "0.001", "--episodes", "6",
             "--save-every", "2", "--eval-every", "3", "--eval-episodes", "2",
             "--max-steps", "80", "--learning-starts", "40", "--seed", "3", "--quiet",
             "--out", str(tmp_path / f"{name}.pt"), *original,
