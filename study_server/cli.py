@@ -37,6 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "front": ("study_server.serving.front", "FrontConfig"),
     "drain": ("study_server.serving.drain", "DrainConfig"),
     "status": ("study_server.serving.study_status", "StatusConfig"),
+    "monitor": ("study_server.serving.monitor_all", "MonitorConfig"),
     "prolific": ("study_server.platform.command", "ProlificConfig"),
 }
 

@@ -154,6 +154,12 @@ class ParticipantStatus:
     failed: bool = False  # a worker job failed: the participant's page says the session stops
     last_outcome: str | None = None
     last_event_t: float | None = None
+    # Which serving process holds the session (routes.process_name: "a2" is host a's second,
+    # /s/a2/), "" in a single process's own monitor; set by the monitor of several
+    # (web/monitor_remote.py), which also makes a row of each process it cannot read:
+    # participant_id "" and what is wrong in ``problem``.
+    process: str = ""
+    problem: str = ""
 
 
 def status_of(session: Session | None, pid: str, tally: LogTally, now: float) -> ParticipantStatus:
@@ -307,6 +313,10 @@ class StatusBoard:
         """The live session of an active participant (None: not active)."""
         with self._lock:
             return self._sessions.get(pid)
+
+    def knows(self, pid: str) -> bool:
+        """Whether ``pid`` is a participant of this data folder (a watch link waits for them)."""
+        return bool(PID_RE.fullmatch(pid)) and self.registry.store.dir(pid).is_dir()
 
 
 def _local_midnight(t: float) -> float:

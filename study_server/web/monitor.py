@@ -26,6 +26,11 @@ time), so the game loop never waits for the monitor. The worker looks every ``DR
 draws the latest frame, if new, with the participant page's ``SceneRenderer``: a slow monitor
 drops frames, it never queues them. The bench section ``monitor`` measures the loop's step
 interval with and without a watcher, and the listener's time per frame.
+
+Several processes: with ``serve --workers N`` the sessions live in the workers, so the monitor
+runs in the entry on a ``RemoteBoard`` (``web/monitor_remote.py``) that reads each worker's feed
+(``web/monitor_feed.py``); ``study-server monitor`` does the same with each host's entry. The page
+is the same, with the process column filled and a row for each process it cannot read.
 """
 
 from __future__ import annotations
@@ -45,10 +50,10 @@ from study_server.paths import WEB_ASSETS
 from study_server.server.live_status import ParticipantStatus, StatusBoard
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase
-from study_server.server.storage import PID_RE
 from study_server.web.client import PAGE_JS
 from study_server.web.connection_worker import IDLE_WAIT_S, ConnectionWorker
 from study_server.web.gate import Gate, GateLimits, OriginPolicy
+from study_server.web.monitor_feed import SEND_EVERY_S
 from study_server.web.scene import SceneRenderer, configure_client, configure_server, fit_fov
 from study_server.web.viser_internals import gui_uuid, run_js
 
@@ -57,9 +62,7 @@ log = logging.getLogger(__name__)
 MONITOR_JS = WEB_ASSETS / "monitor.js"
 TITLE = "Study monitor"
 REFRESH_S = 1.0
-DRAW_EVERY_S = (
-    0.02  # while watching, the worker draws the latest frame this often (the game: 50 Hz)
-)
+DRAW_EVERY_S = SEND_EVERY_S  # while watching, the worker draws the latest frame this often
 NOBODY = "nobody"
 PANEL_WIDTH_PX = 820  # the table beside the watched game
 CHECKING_TEXT = "Checking this link's key..."
@@ -69,10 +72,11 @@ REFUSED_TEXT = (
 # Columns of both tables: (heading, the cell of a row).
 COLUMNS: tuple[tuple[str, Callable[[ParticipantStatus], str]], ...] = (
     ("participant", lambda s: s.participant_id),
+    ("process", lambda s: s.process),  # the monitor of several (web/monitor_remote.py)
     (
         "phase",
         lambda s: (
-            s.phase
+            (f"{s.process}: {s.problem}" if s.problem else s.phase)
             + (" (failed)" if s.failed else "")
             + (" (released from memory until their page returns)" if s.released else "")
         ),
@@ -220,7 +224,7 @@ class MonitorClient:
         board = self.app.board
         active, today = board.active(), board.today()
         text = board_html(active, today)
-        pids = tuple(s.participant_id for s in active)
+        pids = tuple(s.participant_id for s in active if s.participant_id)
         if self.watched is not None and self.watched not in pids:
             self.watch(NOBODY)  # they finished or left: nothing more to draw
         if self.waiting_for is not None and board.session(self.waiting_for) is not None:
@@ -274,7 +278,7 @@ class MonitorClient:
         (followed once they are), or an ID this study does not have."""
         if pid == NOBODY:
             return "Watching nobody."
-        if not PID_RE.fullmatch(pid) or not (self.app.board.registry.store.dir(pid)).is_dir():
+        if not self.app.board.knows(pid):
             return f"**No participant {html.escape(pid)}** in this study: watching nobody."
         self.waiting_for = pid
         return (
@@ -339,16 +343,20 @@ class MonitorApp:
 
     def __init__(
         self,
-        registry: SessionRegistry,
+        registry: SessionRegistry | None,
         host: str = "127.0.0.1",
         port: int = 8090,
         *,
         secret: str | None = None,
         refresh_s: float = REFRESH_S,
         limits: GateLimits | None = None,
+        board: Any = None,
     ):
+        """``registry``: this process's sessions; or ``board``, a ``RemoteBoard`` of several
+        processes (web/monitor_remote.py: ``refresh``, ``active``, ``today``, ``session``,
+        ``knows``, ``stop``)."""
         self.secret = secret or new_secret()
-        self.board = StatusBoard(registry)
+        self.board = board if board is not None else StatusBoard(registry)
         self.refresh_s = refresh_s
         self.board.refresh()
         # The participant port's gate (web/gate.py): the size, rate and connection limits, the
@@ -412,3 +420,5 @@ class MonitorApp:
             c.worker.join(timeout=5.0)
         self._ticker.join(timeout=5.0)
         self.server.stop()
+        if hasattr(self.board, "stop"):
+            self.board.stop()

@@ -72,8 +72,15 @@ class ServeConfig:
     participant's phase, connection and errors, and their game live. Its link, with a secret
     drawn at each start (?k=...), is printed."""
     monitor_host: str = "127.0.0.1"
-    """Address of the monitor; any other than loopback lets other machines in (they still need
-    the link's secret)."""
+    """Address of the monitor (and of --monitor-feed-port); any other than loopback lets other
+    machines in (they still need the link's secret, or the feed's key)."""
+    monitor_feed_port: int | None = None
+    """On a host of several: also answer `study-server monitor` (on the front or the
+    experimenter's machine) on this port, at --monitor-host: this host's participants and their
+    games, for the holders of --monitor-key-file's key (docs/deployment.md)."""
+    monitor_key_file: Path | None = None
+    """The key of --monitor-feed-port, the same file `study-server monitor --key-file` reads (it
+    makes one; copy it to each host)."""
     release_after_s: float = RELEASE_AFTER_S
     """Let a participant's session go from memory once no page has shown it for this long (it is
     rebuilt from disk, where it was, when their link is opened again); ended ones go after 5 s."""
@@ -117,13 +124,14 @@ class ServeConfig:
         # that died, which must not end a drain).
         if WORKER_ENV not in os.environ and unmark(self.data):
             print(f"{self.data} was draining: this start takes arrivals again", flush=True)
+        from study_server.serving import monitor_all
+
+        monitor_all.check(self)
         if self.workers != 1 or self.shard.host_id is not None:  # a host of several: its entry
             from study_server.web.workers import serve_workers
 
             if self.workers < 1:
                 raise SystemExit(f"error: --workers must be >= 1, got {self.workers}")
-            if self.monitor_port is not None:  # it shows one process's sessions
-                raise SystemExit("error: --monitor-port does not work with --workers yet")
             serve_workers(self)
             return
         from study_server.serving import metrics_endpoint
@@ -168,8 +176,9 @@ class ServeConfig:
         if endpoint is not None:
             endpoint.add(metrics_endpoint.app_figures(app))
             print(endpoint.announce(), flush=True)
-        monitor = None
+        monitor, feeds = None, []
         try:
+            feeds = monitor_all.process_feeds(self, app.registry)
             if self.monitor_port is not None:
                 from study_server.web.monitor import MonitorApp
 
@@ -184,5 +193,7 @@ class ServeConfig:
             finally:
                 if monitor is not None:
                     monitor.stop()
+                for feed in feeds:
+                    feed.stop()
                 if endpoint is not None:
                     endpoint.stop()

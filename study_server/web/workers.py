@@ -57,8 +57,10 @@ from study_server.serving.entry import (
     mark_shard,
 )
 from study_server.serving.host import ENTRY_ONLY, LOAD_PATH, WHERE_PATH
+from study_server.serving.monitor_all import ENTRY_MONITOR, EntryMonitor, feed_key_for_workers
 from study_server.serving.restarts import restart_or_give_up
 from study_server.serving.routes import DEFAULT_HOST_ID, process_url
+from study_server.web.monitor_feed import FEED_LINE
 from study_server.web.stop_signal import StopSignal
 
 log = logging.getLogger(__name__)
@@ -93,7 +95,8 @@ def child_args(cfg: Any, port: int) -> list[str]:
         else:
             values[f.name] = value
     values.pop("workers")
-    for name in ENTRY_ONLY:  # the entry's own (serving/host.py): a worker is one process
+    # The entry's own (serving/host.py, serving/monitor_all.py): a worker is one process.
+    for name in (*ENTRY_ONLY, *ENTRY_MONITOR):
         values.pop(name)
     values["port"] = port
     if values.get("metrics_port") is not None:  # each its own, at its --port's offset
@@ -135,9 +138,13 @@ def _request_host(header: str | None, default: str) -> str:
 class Worker:
     """One ``serve`` child: its process, the port it listens on, its participants."""
 
-    def __init__(self, index: int, argv: list[str], port: int | None = None):
+    def __init__(
+        self, index: int, argv: list[str], port: int | None = None, env: dict | None = None
+    ):
         self.index = index
         self.argv = argv
+        self.env = env or {}  # more of its environment (its monitor feed's key)
+        self.feed: str | None = None  # its monitor feed's address, from its output
         # Behind the front the port is fixed (nginx routes to it); else read from its output.
         self.port: int | None = port
         self.listening = threading.Event()
@@ -152,7 +159,7 @@ class Worker:
             # Its own process group: a Ctrl-C in the terminal reaches only this process, which
             # passes one SIGTERM on (a second signal would cut the worker's own stop short).
             start_new_session=True, preexec_fn=_die_with_parent,
-            env={**os.environ, WORKER_ENV: str(self.index)},
+            env={**os.environ, **self.env, WORKER_ENV: str(self.index)},
         )  # fmt: skip
         self._thread = threading.Thread(
             target=self._relay, name=f"worker-{self.index}", daemon=True
@@ -177,6 +184,9 @@ class Worker:
                     self.port = int(match.group(2))
                 self.listening.set()
             if line.startswith("Open "):  # the entry prints the study's links, once
+                continue
+            if line.startswith(FEED_LINE):  # loopback, no key: for the entry's monitor
+                self.feed = line[len(FEED_LINE) :].strip()
                 continue
             sys.stdout.write(f"[worker {self.index}] {line}")
             sys.stdout.flush()
@@ -279,6 +289,7 @@ def serve_workers(cfg: Any) -> None:
         (cfg.host, cfg.port), http.server.BaseHTTPRequestHandler
     )
     serving = False
+    monitor: EntryMonitor | None = None
     mark_shard(cfg)  # a host of several: its data folder is its shard (serving/shard.py)
     study = load_protocol(cfg.protocol, allow_outside=cfg.allow_outside_paths).name
     endpoint = metrics_endpoint.start(cfg.metrics, "entry", cfg.data, study)
@@ -289,8 +300,10 @@ def serve_workers(cfg: Any) -> None:
         ports = [cfg.port + 1 + i for i in range(cfg.workers)]
         if cfg.base_url:
             busy_ports(cfg.host, ports)
+        env = feed_key_for_workers(cfg)  # with a monitor: each worker's feed key
         workers += [
-            Worker(i, child_args(cfg, p), p if cfg.base_url else None) for i, p in enumerate(ports)
+            Worker(i, child_args(cfg, p), p if cfg.base_url else None, env)
+            for i, p in enumerate(ports)
         ]
         deadline = time.monotonic() + START_S
         for w in workers:
@@ -308,6 +321,7 @@ def serve_workers(cfg: Any) -> None:
         if endpoint is not None:
             load = answers.load if answers is not None else None
             endpoint.add(metrics_endpoint.entry_figures(workers, load))
+        monitor = EntryMonitor(cfg, workers, store, env)
         threading.Thread(target=httpd.serve_forever, name="entry", daemon=True).start()
         serving = True
         # After the workers' own records: participant new's links name the entry, not a worker.
@@ -318,6 +332,7 @@ def serve_workers(cfg: Any) -> None:
             f"study-server: {cfg.workers} workers on ports {listed} (pids {pids}).\n"
             + entry_links(cfg)
             + (endpoint.announce() + " (the workers' after it)\n" if endpoint else "")
+            + monitor.announce()
             + "Each participant is sent on to one worker. Ctrl-C stops.",
             flush=True,
         )
@@ -327,6 +342,8 @@ def serve_workers(cfg: Any) -> None:
                 if w.proc.poll() is not None:
                     restart_or_give_up(w)
     finally:
+        if monitor is not None:
+            monitor.stop()
         if serving:
             httpd.shutdown()
         httpd.server_close()
