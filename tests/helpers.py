@@ -448,3 +448,20 @@ def machine_busy(seconds: float = 1.0) -> float:
     time.sleep(seconds)
     busy1, total1 = sample()
     return (busy1 - busy0) / max(total1 - total0, 1)
+
+
+# ---------------------------------------------------------------- the monitor's page
+
+# A row of the monitor's "In session" table as {heading: cell}, or null.
+MONITOR_CELLS = """(pid) => { const r = document.querySelector(`#active tr[data-pid="${pid}"]`);
+  if (!r) return null; const head = [...document.querySelectorAll("#active th")];
+  return Object.fromEntries(head.map((h, i) => [h.textContent, r.cells[i].textContent])); }"""
+# The watched lander as the monitor's scene holds it: [visible, x, y, z], or null.
+MONITOR_LANDER = """() => { const m = window.__viserMutable;
+  const n = m && m.nodeRefFromName['/lander'];
+  return n ? [n.visible, ...n.position.toArray()] : null; }"""
+MONITOR_LANDER_SHOWN = f"() => ({MONITOR_LANDER})() && ({MONITOR_LANDER})()[0]"
+# From now on, every lander position the monitor's scene shows (window.__landerSeen, a Set).
+MONITOR_COLLECT = f"""() => {{ window.__landerSeen = new Set(); setInterval(() => {{
+  const n = ({MONITOR_LANDER})(); if (n && n[0]) window.__landerSeen.add(n.join(","));
+}}, 10); }}"""

@@ -22,7 +22,15 @@ import urllib.request
 
 import numpy as np
 import pytest
-from helpers import running_app, shipped_smoke, start_practice, wait_for
+from helpers import (
+    MONITOR_CELLS,
+    MONITOR_LANDER,
+    MONITOR_LANDER_SHOWN,
+    running_app,
+    shipped_smoke,
+    start_practice,
+    wait_for,
+)
 
 from study_server.copilot.full_pilot import make_pilot
 from study_server.experimenter.bot import drive
@@ -194,8 +202,6 @@ def test_a_sigterm_right_after_the_start_still_stops_the_server_cleanly(tmp_path
 ROW_PHASE = """(pid) => { const r = document.querySelector(`#active tr[data-pid="${pid}"]`);
   return r ? r.dataset.phase : null; }"""
 TODAY_PHASE = ROW_PHASE.replace("#active", "#today")
-LANDER = """() => { const m = window.__viserMutable; const n = m && m.nodeRefFromName['/lander'];
-  return n ? [n.visible, ...n.position.toArray()] : null; }"""
 
 
 def _phase_shown(page, pid, phase, table=ROW_PHASE, timeout=20.0):
@@ -238,10 +244,10 @@ def test_monitor_shows_the_table_and_the_game_live(protocol, page, tmp_path):
             )
             bot.start()
             _phase_shown(page, pid, "playing")
-            page.wait_for_function(f"() => ({LANDER})() && ({LANDER})()[0]", timeout=20_000)
-            a = page.evaluate(LANDER)
+            page.wait_for_function(MONITOR_LANDER_SHOWN, timeout=20_000)
+            a = page.evaluate(MONITOR_LANDER)
             time.sleep(0.5)
-            b = page.evaluate(LANDER)
+            b = page.evaluate(MONITOR_LANDER)
             assert a[0] and b[0] and a[1:] != b[1:], "the watched lander did not move"
             assert client.renderer.frames_drawn > 10
             # The participant finishes: they move to today's list, and the watch stops.
@@ -301,25 +307,20 @@ def test_screenshots_of_the_monitor(protocol, new_page, tmp_path, screenshot):
             screenshot(page, "monitor_table", settle_s=0.2)
             page.goto(monitor.url(watch=pid))
             page.get_by_text(f"Watching {pid}: playing").first.wait_for(timeout=30_000)
-            page.wait_for_function(f"() => ({LANDER})() && ({LANDER})()[0]", timeout=20_000)
+            page.wait_for_function(MONITOR_LANDER_SHOWN, timeout=20_000)
             # The hovering pilot can still drift off the screen (one did, after 6.7 s, on a CI
             # run): then the bot starts the next episode, in flight again a moment later.
             deadline = time.monotonic() + 30
             while session.view().phase != "playing" and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert session.view().phase == "playing"
-            page.wait_for_function(f"() => ({LANDER})() && ({LANDER})()[0]", timeout=20_000)
+            page.wait_for_function(MONITOR_LANDER_SHOWN, timeout=20_000)
             screenshot(page, "monitor_watch", settle_s=0.3)
             assert page.evaluate(ROW_PHASE, pid) == "playing"
         finally:
             stop.set()
             bot.join(30)
             monitor.stop()
-
-
-CELLS = """(pid) => { const r = document.querySelector(`#active tr[data-pid="${pid}"]`);
-  if (!r) return null; const head = [...document.querySelectorAll("#active th")];
-  return Object.fromEntries(head.map((h, i) => [h.textContent, r.cells[i].textContent])); }"""
 
 
 @pytest.mark.browser
@@ -339,7 +340,7 @@ def test_monitor_shows_what_the_participants_page_measures(protocol, browser, tm
             watcher.goto(monitor.url())
 
             def measured():
-                c = watcher.evaluate(CELLS, record.id)
+                c = watcher.evaluate(MONITOR_CELLS, record.id)
                 ok = c and c["page"] == "open" and c["round trip"] and c["fps"]
                 return c if ok and c["last seen"].endswith("s ago") else None
 
@@ -348,7 +349,7 @@ def test_monitor_shows_what_the_participants_page_measures(protocol, browser, tm
             assert cells["phase"] in ("playing", "break") and cells["disconnects"] == "0"
             participant.close()
             wait_for(
-                lambda: (c := watcher.evaluate(CELLS, record.id)) and c["page"] == "-"
+                lambda: (c := watcher.evaluate(MONITOR_CELLS, record.id)) and c["page"] == "-"
                 and c["disconnects"] == "1", 30, "the disconnect",
             )  # fmt: skip
         finally:

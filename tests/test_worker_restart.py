@@ -17,8 +17,19 @@ import time
 import urllib.parse
 
 import pytest
-from helpers import SMOKE, click, free_port, samples, scrape, shipped_smoke, value, wait_for
+from helpers import (
+    MONITOR_CELLS,
+    MONITOR_COLLECT,
+    click,
+    free_port,
+    samples,
+    scrape,
+    smoke_protocol,
+    value,
+    wait_for,
+)
 
+from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 from study_server.serving.drain import draining, mark
@@ -28,16 +39,18 @@ pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 
 def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp_path):
-    protocol = shipped_smoke()
+    # Episodes long enough to watch one (a held main engine flies 2-7 s before it leaves).
+    path = smoke_protocol(tmp_path, **{"max_steps = 60": "max_steps = 500"})
+    protocol = load_protocol(path)
     data = tmp_path / "data"
     store = ParticipantStore(data)
     people = [store.create(protocol) for _ in range(2)]
     mark(data)  # drained for this restart: the start takes arrivals again
-    port, mport = free_port(), free_port()
+    port, mport, monitor_port = free_port(), free_port(), free_port()
     log = tmp_path / "serve.log"
-    cmd = [sys.executable, "-m", "study_server.cli", "serve", "--protocol", str(SMOKE),
+    cmd = [sys.executable, "-m", "study_server.cli", "serve", "--protocol", str(path),
            "--data", str(data), "--port", str(port), "--workers", "2",
-           "--metrics-port", str(mport)]  # fmt: skip
+           "--metrics-port", str(mport), "--monitor-port", str(monitor_port)]  # fmt: skip
     with open(log, "w") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
     try:
@@ -61,6 +74,15 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
             pages.append(page)
             worker_port.append(urllib.parse.urlsplit(page.url).port)
         assert sorted(worker_port) == sorted(pid_of)  # one participant on each worker
+        # The entry's monitor: both workers' participants in one table, each with its process.
+        process = [f"a{p - port}" for p in worker_port]  # worker i is a<i+1>, at port + 1 + i
+        link = re.search(r"Monitor, for the experimenter only: (http://\S+)", log.read_text())
+        monitor = new_page(1280, 800)
+        monitor.goto(link.group(1))
+        for (record, _), name in zip(people, process, strict=True):
+            wait_for(lambda r=record, n=name: (c := monitor.evaluate(MONITOR_CELLS, r.id))
+                     and c["process"] == n and c["phase"] == "instructions", 60,
+                     f"{record.id} on {name} in the monitor")  # fmt: skip
         assert not draining(data) and "was draining: this start takes" in log.read_text()
         mark(data)  # drained again: a worker's restart is no start of serve
         (victim, _), (other, _) = people
@@ -69,6 +91,9 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
         wait_for(lambda: "restarted (pid" in log.read_text() or proc.poll() is not None, 60,
                  "the restart")  # fmt: skip
         assert proc.poll() is None, log.read_text()[-3000:]  # the entry goes on
+        # Its feed is gone until it is back: the monitor says so in a row, and goes on.
+        monitor.get_by_text(f"{process[0]}: not answering").first.wait_for(timeout=30_000)
+        assert monitor.evaluate(MONITOR_CELLS, other.id)["process"] == process[1]
 
         # The dead worker's page reconnects by itself and shows where its participant was.
         def reconnected() -> bool:
@@ -105,6 +130,22 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
         ]
         assert rows[-1].participants == 2 and rows[-1].restarts == 1
         print(f"killed worker's page back at its place {took:.1f} s after SIGKILL")
+        # The restarted worker's feed is found again; then the experimenter watches the other
+        # participant, who starts their first episode: their game moves on the monitor.
+        wait_for(lambda: (c := monitor.evaluate(MONITOR_CELLS, victim.id))
+                 and c["process"] == process[0] and c["phase"] == "instructions", 60,
+                 "the restarted worker's participant in the monitor")  # fmt: skip
+        assert monitor.get_by_text("not answering").count() == 0
+        monitor.locator("input[role='combobox']:visible").first.click(timeout=10_000)
+        monitor.get_by_role("option", name=other.id).click(timeout=10_000)
+        monitor.get_by_text(f"Watching {other.id}").first.wait_for(timeout=30_000)
+        monitor.evaluate(MONITOR_COLLECT)
+        click(pages[1], "Start practice")
+        pages[1].get_by_text("Press Space to start").first.wait_for(timeout=60_000)
+        pages[1].keyboard.press("Space")
+        pages[1].keyboard.down("ArrowUp")
+        monitor.wait_for_function("() => window.__landerSeen.size >= 5", timeout=30_000)
+        pages[1].keyboard.up("ArrowUp")
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
