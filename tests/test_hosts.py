@@ -36,6 +36,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
 from study_server.server.storage import ParticipantStore
+from study_server.serving.monitor_all import MonitorConfig
 from study_server.serving.shard import mark_host
 
 _why_not = nginx_missing() or netns_missing()
@@ -97,6 +98,34 @@ def refused_origin(url: str) -> None:
     assert refused.value.response.status_code == 403
 
 
+def watch_across_hosts(board, pids: list[str], page) -> None:
+    """The front's board: each host's participant with their process (a1, b1); then host b's
+    participant starts an episode and its frames reach the front through b's entry."""
+
+    def rows():
+        board.refresh()
+        found = {s.participant_id: (s.process, s.phase) for s in board.active()}
+        return [found.get(p) for p in pids]
+
+    wait_for(lambda: rows() == [("a1", "instructions"), ("b1", "instructions")], 120,
+             "both hosts' participants in the monitor")  # fmt: skip
+    assert not [s for s in board.active() if s.problem]
+    frames = []
+    watch = board.session(pids[1])
+    unsubscribe = watch.add_listener(lambda kind, p: kind == "frame" and frames.append(p))
+    try:
+        click(page, "Start practice")
+        page.get_by_text("Press Space to start").first.wait_for(timeout=60_000)
+        wait_for(lambda: watch.terrain() is not None, 30, "the terrain at the front")
+        page.keyboard.press("Space")
+        page.keyboard.down("ArrowUp")
+        wait_for(lambda: len(frames) >= 10, 30, "host b's frames at the front")
+        page.keyboard.up("ArrowUp")
+        assert len({f.lander for f in frames}) > 1 and watch.problem == ""
+    finally:
+        unsubscribe()
+
+
 def get(url: str) -> tuple[int, str]:
     parts = urllib.parse.urlsplit(url)
     ctx = ssl.create_default_context()
@@ -114,10 +143,15 @@ def test_hosts_behind_one_front_by_path_prefix(new_page, tmp_path):
     """Two hosts, a page on each through the front: /s/a1/ reaches host a's server and its
     websocket, /s/b1/ host b's (each participant lives in their own host's data folder). Host a
     trusts the front (--trusted-proxy), so it sees the client's own address; host b does not,
-    so every client is the front to it. Then host b goes down: its page says the study is
-    restarting, and no log nginx wrote holds a code or a recruiting ID."""
+    so every client is the front to it. `study-server monitor`'s board on the front shows both
+    hosts' participants in one table and host b's game as it plays. Then host b goes down: its
+    page says the study is restarting, the monitor a row saying so, and no log nginx wrote
+    holds a code or a recruiting ID."""
     protocol = shipped_smoke()
-    port = free_port()
+    port, feed_port = free_port(), free_port()
+    key_file = tmp_path / "monitor.key"
+    monitor = MonitorConfig(hosts=(), key_file=key_file)  # makes the key: copied to the hosts
+    monitor.board().stop()
     recruiting_id = "5f0c3a9d2e7b4c1a8f6e0d29"
     with network_hosts(2) as hosts, contextlib.ExitStack() as stack:
         a, b = hosts
@@ -128,17 +162,23 @@ def test_hosts_behind_one_front_by_path_prefix(new_page, tmp_path):
             store = ParticipantStore(tmp_path / f"data-{name}")
             stores.append(store)
             tokens.append(store.create(protocol))
+        feeds = ("--monitor-feed-port", str(feed_port), "--monitor-key-file", str(key_file))
         log_a = stack.enter_context(serve_on(
             a, tmp_path / "data-a", port, public, "--host-id", "a", "--trusted-proxy",
-            a.gateway, wait=port + 1,
+            a.gateway, "--monitor-host", a.address, *feeds, wait=port + 1,
         ))  # fmt: skip
         serving_b = serve_on(b, tmp_path / "data-b", port, public, "--host-id", "b",
-                             wait=port + 1)  # fmt: skip
+                             "--monitor-host", b.address, *feeds, wait=port + 1)  # fmt: skip
+        monitor.hosts = (f"a={a.address}:{feed_port}", f"b={b.address}:{feed_port}")
+        board = monitor.board()
+        stack.callback(board.stop)
         log_b = serving_b.__enter__()
         try:
             stack.enter_context(running_nginx(tmp_path, conf, (https,)))
+            pages = []
             for prefix, store, (record, token) in zip(("a1", "b1"), stores, tokens, strict=True):
                 page = new_page(ignore_https_errors=True)  # the test's own certificate
+                pages.append(page)
                 page.goto(f"{public}/s/{prefix}/?p={token}")
                 page.get_by_role("button", name="I agree").wait_for(timeout=120_000)
                 click(page, "I agree")
@@ -151,8 +191,11 @@ def test_hosts_behind_one_front_by_path_prefix(new_page, tmp_path):
                      "host a's refusal line")  # fmt: skip
             wait_for(lambda: "origin 'https://elsewhere.example'" in log_b.read_text(), 30,
                      "host b's refusal line")  # fmt: skip
+            watch_across_hosts(board, [r.id for r, _ in tokens], pages[1])
         finally:
             serving_b.__exit__(None, None, None)
+        wait_for(lambda: any(s.process == "b" and s.problem.startswith("not answering")
+                             for s in board.refresh()[0]), 30, "host b's row")  # fmt: skip
         # Host b is down; its participant's page and the open link say so, through the front.
         for url in (f"{public}/s/b1/?p={tokens[1][1]}",
                     f"{public}/s/b1/?study=smoke&PROLIFIC_PID={recruiting_id}"):  # fmt: skip

@@ -28,6 +28,7 @@ from study_server.server.game_loop import Frame, PilotKeys
 from study_server.server.live_status import StatusBoard
 from study_server.server.registry import SessionRegistry
 from study_server.server.storage import ParticipantStore
+from study_server.web import monitor_remote
 from study_server.web.monitor import table_html
 from study_server.web.monitor_feed import FeedServer
 from study_server.web.monitor_remote import Feed, RemoteBoard, knows_in
@@ -65,7 +66,9 @@ def _row(board, pid):
     return next((s for s in board.active() if s.participant_id == pid), None)
 
 
-def test_one_board_of_every_process_and_the_game_of_anyone(tmp_path):
+def test_one_board_of_every_process_and_the_game_of_anyone(tmp_path, monkeypatch):
+    # An answer over the bound, without reading 8 MB five times a second on a loaded machine.
+    monkeypatch.setattr(monitor_remote, "MAX_ROWS_BYTES", 64 << 10)
     protocol = shipped_smoke()
     store = ParticipantStore(tmp_path)
     people = [store.create(protocol) for _ in range(2)]
@@ -75,19 +78,17 @@ def test_one_board_of_every_process_and_the_game_of_anyone(tmp_path):
     silent.bind(("127.0.0.1", 0))
     silent.listen()  # accepts, never answers
     try:
-        workers = [
-            FeedServer(StatusBoard(r), "127.0.0.1", 0, KEY, refresh=True) for r in registries
-        ]
+        workers = [FeedServer(StatusBoard(r), "127.0.0.1", 0, KEY) for r in registries]
         servers += workers
         good_row = {"participant_id": "P009", "phase": "break", "live": True}
         hostile = {
             "junk": _hostile(b"<html>not the rows</html>"),
             "rows": _hostile(json.dumps({"active": [good_row, {"participant_id": "<x>",
                              "phase": 1, "live": True}, "nonsense"], "today": []}).encode()),
-            "huge": _hostile(b'{"active": [' + b" " * (9 << 20) + b"], []}"),
+            "huge": _hostile(b'{"active": [' + b" " * (100 << 10) + b"], []}"),
         }  # fmt: skip
         servers += hostile.values()
-        wrong_key = FeedServer(StatusBoard(registries[0]), "127.0.0.1", 0, "w" * 32, refresh=True)
+        wrong_key = FeedServer(StatusBoard(registries[0]), "127.0.0.1", 0, "w" * 32)
         servers.append(wrong_key)
         feeds = [Feed(f"a{i + 1}", lambda w=w: w.address, KEY) for i, w in enumerate(workers)]
         feeds += [Feed(n, lambda s=s: _at(s), KEY) for n, s in hostile.items()]
@@ -196,7 +197,7 @@ def test_a_feed_gives_nothing_without_its_key(tmp_path, path):
     store = ParticipantStore(tmp_path)
     _, token = store.create(protocol)
     registry = SessionRegistry(store, protocol)
-    feed = FeedServer(StatusBoard(registry), "127.0.0.1", 0, KEY, refresh=True)
+    feed = FeedServer(StatusBoard(registry), "127.0.0.1", 0, KEY)
     try:
         registry.get(token)
         for headers in ({}, {"X-Monitor-Key": "k" * 31}, {"X-Monitor-Key": KEY + "x"}):

@@ -51,12 +51,12 @@ def process_feeds(cfg: Any, registry: Any) -> list[FeedServer]:
     feeds = []
     key = os.environ.get(FEED_KEY_ENV)
     if key:
-        feeds.append(FeedServer(StatusBoard(registry), "127.0.0.1", 0, key, refresh=True))
+        feeds.append(FeedServer(StatusBoard(registry), "127.0.0.1", 0, key))
         print(f"{FEED_LINE}{feeds[-1].address}", flush=True)
     if cfg.monitor_feed_port is not None:
         own = read_key(cfg.monitor_key_file)
         feeds.append(FeedServer(StatusBoard(registry), cfg.monitor_host, cfg.monitor_feed_port,
-                                own, refresh=True))  # fmt: skip
+                                own))  # fmt: skip
         print(f"Monitor feed, for study-server monitor: {feeds[-1].address}", flush=True)
     return feeds
 
@@ -121,13 +121,8 @@ class MonitorConfig:
     host: str = "127.0.0.1"
     """Address of the monitor page (loopback: open it through an ssh tunnel)."""
 
-    def run(self) -> None:
-        import logging
-
-        from study_server.web.gate import GateLimits
-        from study_server.web.monitor import MonitorApp
-
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    def board(self) -> RemoteBoard:
+        """The board of every host's feed (SystemExit with the reason for a bad --hosts)."""
         feeds = []
         for spec in self.hosts:
             try:
@@ -138,12 +133,21 @@ class MonitorConfig:
                 raise SystemExit(f"error: --hosts {spec!r}: give NAME=ADDRESS:FEED_PORT")
             feeds.append((name, address))
         key = read_key(self.key_file, create=True)
-        board = RemoteBoard([Feed(n, lambda a=a: a, key) for n, a in feeds])
+        return RemoteBoard([Feed(n, lambda a=a: a, key) for n, a in feeds])
+
+    def run(self) -> None:
+        import logging
+
+        from study_server.web.gate import GateLimits
+        from study_server.web.monitor import MonitorApp
+
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+        board = self.board()
         stop = StopSignal()
         monitor = MonitorApp(None, self.host, self.port, limits=GateLimits(), board=board)
         try:
-            print(f"Monitor of {len(feeds)} hosts, for the experimenter only: {monitor.url()}\n"
-                  "Ctrl-C stops.", flush=True)  # fmt: skip
+            print(f"Monitor of {len(board.feeds)} hosts, for the experimenter only: "
+                  f"{monitor.url()}\nCtrl-C stops.", flush=True)  # fmt: skip
             stop.wait()
         finally:
             monitor.stop()

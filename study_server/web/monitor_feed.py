@@ -96,11 +96,12 @@ def terrain_json(t: Terrain) -> dict:
 class FeedServer:
     """``board``'s rows and watch streams at ``host:port`` (0: a free one) for ``key``'s holders.
 
-    ``board``: a ``StatusBoard`` or a ``RemoteBoard`` (``active``, ``today``, ``session``);
-    ``refresh``: rebuild it at each rows request (a worker's board has no other reader)."""
+    ``board``: a ``StatusBoard`` of its own or a ``RemoteBoard`` (``refresh``, ``active``,
+    ``today``, ``session``), refreshed at each rows request: a worker's board has no other
+    reader, and a host's entry may have no monitor page that would."""
 
-    def __init__(self, board: Any, host: str, port: int, key: str, *, refresh: bool = False):
-        self.board, self.key, self.refresh = board, key, refresh
+    def __init__(self, board: Any, host: str, port: int, key: str):
+        self.board, self.key = board, key
         self._lock = threading.Lock()
         self._streams = threading.BoundedSemaphore(MAX_STREAMS)
         self._stop = threading.Event()
@@ -129,8 +130,7 @@ class FeedServer:
 
     def rows(self) -> bytes:
         with self._lock:
-            if self.refresh:
-                self.board.refresh()
+            self.board.refresh()
             active, today = self.board.active(), self.board.today()
         body = {"active": [row_json(s) for s in active], "today": [row_json(s) for s in today]}
         return json.dumps(body).encode()
