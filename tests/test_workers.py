@@ -69,6 +69,11 @@ def test_child_args_pass_every_option_but_the_workers():
     assert args[args.index("--port") + 1] == "9005"
     assert args[args.index("--data") + 1] == "d"
     assert "--allow-outside-paths" in args and "--lock" not in args
+    # The monitor is the entry's: a worker answers it on loopback only (serving/monitor_all.py).
+    cfg = ServeConfig(data=Path("d"), workers=2, monitor_port=8090, monitor_host="10.0.0.2",
+                      monitor_feed_port=8095, monitor_key_file=Path("k"))  # fmt: skip
+    args = child_args(cfg, 8081)
+    assert not [a for a in args if a.startswith("--monitor")], args
     # Behind the front every worker keeps the public address: its pages' origin is the front's.
     cfg = ServeConfig(data=Path("d"), base_url="https://study.example.org", workers=2)
     args = child_args(cfg, 8082)

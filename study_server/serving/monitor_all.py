@@ -37,6 +37,8 @@ def check(cfg: Any) -> None:
     if cfg.monitor_feed_port is not None and cfg.monitor_key_file is None:
         raise SystemExit("error: --monitor-feed-port needs --monitor-key-file (the key of the "
                          "study-server monitor that reads it)")  # fmt: skip
+    if cfg.monitor_key_file is not None:
+        read_key(cfg.monitor_key_file)  # a missing or empty file stops the start, before workers
 
 
 def feed_key_for_workers(cfg: Any) -> dict[str, str]:
@@ -146,7 +148,8 @@ class MonitorConfig:
         stop = StopSignal()
         monitor = MonitorApp(None, self.host, self.port, limits=GateLimits(), board=board)
         try:
-            print(f"Monitor of {len(board.feeds)} hosts, for the experimenter only: "
+            names = ", ".join(f.name for f in board.feeds)
+            print(f"Monitor of hosts {names}, for the experimenter only: "
                   f"{monitor.url()}\nCtrl-C stops.", flush=True)  # fmt: skip
             stop.wait()
         finally:

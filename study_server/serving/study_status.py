@@ -11,7 +11,7 @@ session (50 Hz: on time) and the p99 step interval over the interval, aborts and
 the process started, restarts, CPU and memory. A process that does not answer is a row saying
 so. It reads what Prometheus would (no code, no ID is there), so it runs anywhere the endpoints
 are reachable (the analyst's machine over an ssh tunnel, the front); the participant-level view
-of one process stays its own monitor (``serve --monitor-port``).
+is the monitor's (``serve --monitor-port``, ``study-server monitor``: serving/monitor_all.py).
 """
 
 from __future__ import annotations
