@@ -13,13 +13,13 @@ import asyncio
 import collections
 import contextlib
 import http.client
+import http.server
 import os
-import pwd
 import shutil
-import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,7 +28,13 @@ import numpy as np
 import torch
 from prometheus_client.parser import text_string_to_metric_families
 
-# Re-exported: the tests take every helper from this module (the browser bench shares these).
+# Re-exported: the tests take every helper from this module (the benches share these).
+from study_server.bench.nginx_rig import NGINX as NGINX
+from study_server.bench.nginx_rig import listening as listening
+from study_server.bench.nginx_rig import nginx_missing as nginx_missing
+from study_server.bench.nginx_rig import running_nginx as running_nginx
+from study_server.bench.nginx_rig import self_signed_certificate as self_signed_certificate
+from study_server.bench.nginx_rig import site as site
 from study_server.clients.browser_page import click as click
 from study_server.clients.browser_page import open_session as open_session
 from study_server.clients.browser_page import running_app as running_app
@@ -46,7 +52,6 @@ from study_server.server.recorder import StepRecord, read_events
 from study_server.server.registry import SessionRegistry
 from study_server.server.session import Phase, Session
 from study_server.server.storage import ParticipantStore
-from study_server.serving.nginx import DeployNginx
 
 REPO = PROJECT
 SMOKE = REPO / "protocols" / "smoke.toml"
@@ -206,6 +211,15 @@ def drive_to(session: Session, phase: str, timeout: float = 120.0, page: bool = 
         time.sleep(0.005)
 
 
+def in_session(store: ParticipantStore, protocol: Protocol) -> tuple[object, str]:
+    """A new participant whose session has begun, as their first page begins it (a real
+    Session opened and closed: its first events); (record, token). One only made, as by
+    `participant new`, has not begun."""
+    record, token = store.create(protocol)
+    Session(store.dir(record.id), record, protocol).close()
+    return record, token
+
+
 def copy_of(study, tmp_path: Path) -> ParticipantStore:
     """A copy of the ``study`` fixture's participant folders in ``tmp_path``, to damage."""
     root, _ = study
@@ -219,6 +233,34 @@ def copy_of(study, tmp_path: Path) -> ParticipantStore:
 def answer_group(page, index, value):
     """Click ``value`` in the ``index``-th survey item's 1..7 button group."""
     page.get_by_role("button", name=str(value), exact=True).nth(index).click()
+
+
+# ---------------------------------------------------------------- hosts of several, in-process
+
+
+@contextlib.contextmanager
+def host_entry(root: Path, name: str, capacity: int, id_param: str = "PROLIFIC_PID") -> Iterator:
+    """Host ``name``'s entry (web/workers.py's handler with its HostLoad) on a loopback port,
+    answering the front from its data folder, as on a machine of its own; yields (HostRef,
+    its ParticipantStore)."""
+    from study_server.serving.entry import HostAnswers
+    from study_server.serving.front import HostRef
+    from study_server.serving.host import HostLoad
+    from study_server.serving.shard import mark_host
+    from study_server.web.workers import Router, _handler
+
+    mark_host(root, name)
+    store = ParticipantStore(root)
+    answers = HostAnswers(HostLoad(store, name, capacity), id_param)
+    httpd = http.server.ThreadingHTTPServer(
+        ("127.0.0.1", 0), _handler(Router(store, []), "127.0.0.1", None, answers)
+    )
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    try:
+        yield HostRef(name, f"127.0.0.1:{httpd.server_address[1]}"), store
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
 
 
 # ---------------------------------------------------------------- processes
@@ -283,96 +325,7 @@ def make_steps(seed: int, n: int, solo: bool) -> list[StepRecord]:
 
 
 # ---------------------------------------------------------------- nginx in front
-
-NGINX = Path("/usr/sbin/nginx")
-
-
-def nginx_missing() -> str | None:
-    """Why the proxy cannot run here, or None."""
-    if not NGINX.exists():
-        return (
-            f"{NGINX} not found: `make test` installs it (scripts/ensure-nginx.sh, as root), "
-            "or apt-get install nginx"
-        )
-    if shutil.which("openssl") is None:
-        return "the openssl command is not installed (apt-get install openssl)"
-    return None
-
-
-def listening(port: int, host: str = "127.0.0.1") -> bool:
-    """Something accepts connections on ``host``:``port``."""
-    with socket.socket() as s:
-        s.settimeout(0.5)
-        return s.connect_ex((host, port)) == 0
-
-
-def site(tmp_path: Path, https: int, plain: int, cert: Path, key: Path, **options) -> str:
-    """What `study-server deploy-nginx` writes for a front on loopback ``https``/``plain``."""
-    return DeployNginx(
-        server_name="127.0.0.1",
-        public_url=f"https://127.0.0.1:{https}",
-        http_listen=f"127.0.0.1:{plain}",
-        https_listen=f"127.0.0.1:{https}",
-        cert=str(cert),
-        key=str(key),
-        access_log=str(tmp_path / "access.log"),
-        error_log=str(tmp_path / "study-error.log"),
-        **options,
-    ).render()
-
-
-def self_signed_certificate(folder: Path, ip: str = "127.0.0.1") -> tuple[Path, Path]:
-    """(cert, key) of a two-day certificate for ``ip`` (and localhost), by openssl."""
-    cert, key = folder / "cert.pem", folder / "key.pem"
-    subprocess.run(
-        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2",
-         "-keyout", str(key), "-out", str(cert), "-subj", f"/CN={ip}",
-         "-addext", f"subjectAltName=IP:{ip},DNS:localhost"],
-        check=True, capture_output=True, timeout=60,
-    )  # fmt: skip
-    return cert, key
-
-
-@contextlib.contextmanager
-def running_nginx(
-    prefix: Path, site: str, ports: tuple[int, ...], host: str = "127.0.0.1"
-) -> Iterator[None]:
-    """nginx in the foreground with ``site`` (the filled-in template) in its http block,
-    listening on ``host``'s ``ports``, and everything it writes under ``prefix``; stopped on
-    exit."""
-    (prefix / "study.conf").write_text(site)
-    # A root master hands requests to workers of the ``user`` directive (default "nobody"),
-    # which could not enter the test's private temporary folder.
-    user = f"user {pwd.getpwuid(os.geteuid()).pw_name};" if os.geteuid() == 0 else ""
-    temp = "\n".join(
-        f"    {kind}_temp_path {prefix / kind};"
-        for kind in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi")
-    )
-    conf = prefix / "nginx.conf"
-    conf.write_text(
-        f"{user}\ndaemon off;\nworker_processes 1;\npid {prefix / 'nginx.pid'};\n"
-        f"error_log {prefix / 'error.log'} info;\nevents {{ worker_connections 256; }}\n"
-        f"http {{\n{temp}\n    include {prefix / 'study.conf'};\n}}\n"
-    )
-    cmd = [str(NGINX), "-p", str(prefix), "-c", str(conf), "-e", str(prefix / "error.log")]
-    check = subprocess.run([*cmd, "-t"], capture_output=True, text=True, timeout=30)
-    assert check.returncode == 0, check.stderr
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        wait_for(
-            lambda: proc.poll() is not None or all(listening(p, host) for p in ports),
-            30,
-            "nginx to listen",
-        )
-        assert proc.poll() is None, (prefix / "error.log").read_text()
-        yield
-    finally:
-        proc.send_signal(signal.SIGQUIT)  # graceful: open connections are closed and logged
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+# (study_server/bench/nginx_rig.py: the bench's front is the tests' own)
 
 
 async def until(pred, timeout: float = 20.0, what: str = "condition"):

@@ -9,40 +9,18 @@ machines behind `study-server front`.
 from __future__ import annotations
 
 import contextlib
-import http.server
 import threading
 import urllib.parse
-from collections.abc import Iterator
 
 import pytest
-from helpers import shipped_smoke, wait_for
+from helpers import host_entry, in_session, shipped_smoke, wait_for
 
 from study_server.server.storage import ParticipantStore
 from study_server.serving.drain import DrainConfig, draining
-from study_server.serving.entry import HostAnswers
-from study_server.serving.front import Front, HostRef
-from study_server.serving.host import HostLoad
+from study_server.serving.front import Front
 from study_server.serving.shard import mark_host
-from study_server.web.workers import Router, _handler
 
 ID = "PROLIFIC_PID"
-
-
-@contextlib.contextmanager
-def host_entry(root, name: str, capacity: int) -> Iterator[tuple[HostRef, ParticipantStore]]:
-    """Host ``name``'s entry on a loopback port, answering the front from its data folder."""
-    mark_host(root, name)
-    store = ParticipantStore(root)
-    answers = HostAnswers(HostLoad(store, name, capacity), ID)
-    httpd = http.server.ThreadingHTTPServer(
-        ("127.0.0.1", 0), _handler(Router(store, []), "127.0.0.1", None, answers)
-    )
-    threading.Thread(target=httpd.serve_forever, daemon=True).start()
-    try:
-        yield HostRef(name, f"127.0.0.1:{httpd.server_address[1]}"), store
-    finally:
-        httpd.shutdown()
-        httpd.server_close()
 
 
 def arrival(n: int) -> tuple[dict, str]:
@@ -55,9 +33,9 @@ def test_a_draining_host_takes_no_new_arrival_and_finishes_its_sessions(tmp_path
     with contextlib.ExitStack() as stack:
         ref_a, a = stack.enter_context(host_entry(tmp_path / "a", "a", 3))
         ref_b, b = stack.enter_context(host_entry(tmp_path / "b", "b", 3))
-        mine, token = a.create(protocol)  # a's participant, in session
+        mine, token = in_session(a, protocol)  # a's participant, in session
         for _ in range(2):
-            b.create(protocol)
+            in_session(b, protocol)
         front = Front([ref_a, ref_b], ID, max_wait_s=60)
         assert front.place(*arrival(1)) == "a"  # a has the more free places (2 against 1)
         drain = threading.Thread(
@@ -86,7 +64,7 @@ def test_a_draining_host_takes_no_new_arrival_and_finishes_its_sessions(tmp_path
 def test_drain_gives_up_after_its_wait_and_stays_draining(tmp_path, capsys):
     mark_host(tmp_path, "b")
     store = ParticipantStore(tmp_path)
-    store.create(shipped_smoke())
+    in_session(store, shipped_smoke())
     with pytest.raises(SystemExit) as stopped:
         DrainConfig(data=tmp_path, poll_s=0.05, wait_s=0.2).run()
     assert stopped.value.code == 1 and draining(tmp_path)

@@ -1,10 +1,10 @@
 """Several hosts behind one https address, for real: network namespaces as the hosts.
 
-Each test host (tests/netns_hosts.py) is a network namespace with an address of its own and its
-own `study-server serve` on its own data folder; Debian's nginx, in this namespace, holds the
-TLS certificate (made with ``openssl`` here) and routes by path prefix with the configuration
-``study-server deploy-nginx`` writes; headless Chromium opens the pages through it. Traffic goes
-only to loopback and to these namespaces' link-local addresses.
+Each test host (study_server/bench/netns_hosts.py) is a network namespace with an address of
+its own and its own `study-server serve` on its own data folder; Debian's nginx, in this
+namespace, holds the TLS certificate (made with ``openssl`` here) and routes by path prefix
+with the configuration ``study-server deploy-nginx`` writes; headless Chromium opens the pages
+through it. Traffic goes only to loopback and to these namespaces' link-local addresses.
 """
 
 from __future__ import annotations
@@ -31,10 +31,10 @@ from helpers import (
     site,
     wait_for,
 )
-from netns_hosts import Host, netns_missing, network_hosts
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
+from study_server.bench.netns_hosts import Host, netns_missing, network_hosts
 from study_server.server.storage import ParticipantStore
 from study_server.serving.monitor_all import MonitorConfig
 from study_server.serving.shard import mark_host
@@ -126,7 +126,7 @@ def watch_across_hosts(board, pids: list[str], page) -> None:
         unsubscribe()
 
 
-def get(url: str) -> tuple[int, str]:
+def get(url: str) -> tuple[int, str, str | None]:
     parts = urllib.parse.urlsplit(url)
     ctx = ssl.create_default_context()
     ctx.check_hostname, ctx.verify_mode = False, ssl.CERT_NONE
@@ -134,7 +134,7 @@ def get(url: str) -> tuple[int, str]:
     try:
         conn.request("GET", f"{parts.path}?{parts.query}")
         resp = conn.getresponse()
-        return resp.status, resp.read().decode("utf-8", "replace")
+        return resp.status, resp.read().decode("utf-8", "replace"), resp.getheader("Location")
     finally:
         conn.close()
 
@@ -199,7 +199,7 @@ def test_hosts_behind_one_front_by_path_prefix(new_page, tmp_path):
         # Host b is down; its participant's page and the open link say so, through the front.
         for url in (f"{public}/s/b1/?p={tokens[1][1]}",
                     f"{public}/s/b1/?study=smoke&PROLIFIC_PID={recruiting_id}"):  # fmt: skip
-            status, body = get(url)
+            status, body, _ = get(url)
             assert status == 503 and "The study is restarting" in body, (status, body)
     # Each host's folder holds its own participant only; every request went through nginx.
     assert [len(s.list()) for s in stores] == [1, 1]
@@ -257,12 +257,17 @@ def front_on(tmp_path: Path, port: int, protocol: Path, hosts: list[str]) -> Ite
         proc.wait(30)
 
 
-def test_the_open_link_spreads_arrivals_over_hosts_and_waits_when_full(new_page, tmp_path):
+def test_the_open_link_spreads_arrivals_waits_when_full_and_passes_a_draining_host(
+    new_page, tmp_path
+):
     """Two hosts of one place each behind the front: the first open-link arrival goes to host
     a, the second to b (a is full), the third waits on a page that says so and starts on b
     once b's participant is withdrawn; the first ID arriving again (another browser) gets its
-    own participant on a back; an arrival that waits past --max-wait-s gets the platform's
-    screened-out code. Each host numbers its own participants (P001, P10002)."""
+    own participant on a back. Then `study-server drain --data <a's folder>`: a's participant
+    still reaches a and goes on there until their session ends, and drain exits 0 once a has
+    nobody; a new ID, though a has a free place now, waits while b is full and starts on b
+    once b frees; one more waits past --max-wait-s and gets the platform's screened-out code.
+    Each host numbers its own participants (P001, P10002)."""
     protocol = open_protocol(tmp_path)
     port, front_port = free_port(), free_port()
     ids = [f"5f0c3a9d2e7b4c1a8f6e0d{n:02d}" for n in range(5)]
@@ -300,22 +305,46 @@ def test_the_open_link_spreads_arrivals_over_hosts_and_waits_when_full(new_page,
         waiting = arrive(2, None)
         waiting.get_by_text("Every place in the study is taken right now").wait_for()
         # A place frees on b (its participant withdrawn): the waiting arrival starts there.
-        out = subprocess.run(
-            [sys.executable, "-m", "study_server.cli", "participant", "withdraw", "--data",
-             str(data["b"]), "--id", "P10002"], capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-        assert out.returncode == 0, out.stdout + out.stderr
+        stores["b"].withdraw("P10002")
         waiting.get_by_role("button", name="I agree").wait_for(timeout=240_000)
         assert urllib.parse.urlsplit(waiting.url).path == "/s/b1/"
         # The same recruiting ID again, in another browser: their own participant, on a.
-        arrive(0, "a")
+        again = arrive(0, "a")
         assert len(stores["a"].list()) == 1
-        # Both full again: a fourth waits, and past the longest wait gets the code.
-        late = arrive(3, None)
+        # Host a drained for a restart: its participant still reaches it and goes on there.
+        drain = subprocess.Popen(
+            [sys.executable, "-m", "study_server.cli", "drain", "--data", str(data["a"]),
+             "--poll-s", "0.5", "--wait-s", "300"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        try:
+            wait_for(lambda: (data["a"] / "draining.json").exists(), 60, "the drain mark")
+            status, _, where = get(link(0))  # their link again, through the front: to a
+            assert status == 302 and urllib.parse.urlsplit(where).path == "/s/a/", where
+            click(again, "I agree")  # their page, open on a, goes on
+            wait_for(lambda: stores["a"].status("P001") == "instructions", 30,
+                     "a's participant going on on a")  # fmt: skip
+            assert drain.poll() is None  # waits for them
+            stores["a"].withdraw("P001")  # their session ends
+            out, _ = drain.communicate(timeout=60)
+        finally:
+            if drain.poll() is None:
+                drain.kill()
+                drain.wait(10)
+        assert drain.returncode == 0, out
+        assert "draining, 1 participant in session" in out and "drained, nobody" in out, out
+        # a has a free place but drains: a new ID waits while b is full, then starts on b.
+        moved = arrive(3, None)
+        moved.get_by_text("Every place in the study is taken right now").wait_for()
+        stores["b"].withdraw("P10003")
+        moved.get_by_role("button", name="I agree").wait_for(timeout=240_000)
+        assert urllib.parse.urlsplit(moved.url).path == "/s/b1/"
+        # b full, a draining: one more waits, and past the longest wait gets the code.
+        late = arrive(4, None)
         late.get_by_text("Every place in the study is taken right now").wait_for()
         late.get_by_text("No place became free in time").wait_for(timeout=2 * MAX_WAIT_S * 1e3)
         assert "SCREEN01" in late.content()
     assert [r.id for r in stores["a"].list()] == ["P001"]
-    assert [r.id for r in stores["b"].list()] == ["P10002", "P10003"]
+    assert [r.id for r in stores["b"].list()] == ["P10002", "P10003", "P10004"]
     log = (tmp_path / "access.log").read_text()
     assert all(i not in log for i in ids)

@@ -5,7 +5,10 @@ and any link without a host path); nginx does the rest of the routing (``deploy-
 each arrival it asks every host's entry (serving/host.py) at once:
 
 - a link's code (``?p=``) or a recruiting ID a host already holds goes back to that host
-  (``/s/<host>/?...``), whichever host the front would pick now;
+  (``/s/<host>/?...``), whichever host the front would pick now: at once when their session has
+  begun there (a participant in session always gets back in); a personal link not yet opened
+  (``participant new``) only when that host has a free place and does not drain, else it waits
+  as below, as the open link does;
 - a recruiting ID that is new goes to the host with the most free places (``--max-concurrent``
   minus its participants; none on a host that drains, ``study-server drain``), and the front
   remembers that host for it for ``REMEMBER_S`` so a second tab opened before the participant
@@ -83,29 +86,39 @@ class Front:
         self._given: dict[bytes, tuple[str, float]] = {}  # hashed ID -> (host, when)
         self._lock = threading.Lock()
 
-    def _all(self, path: str, query: str = "") -> dict[str, tuple[int, dict] | None]:
-        futures = {h.name: self._pool.submit(_ask, h, path, query) for h in self.hosts}
+    def _all(
+        self, path: str, query: str = "", names: list[str] | None = None
+    ) -> dict[str, tuple[int, dict] | None]:
+        asked = [h for h in self.hosts if names is None or h.name in names]
+        futures = {h.name: self._pool.submit(_ask, h, path, query) for h in asked}
         return {name: f.result() for name, f in futures.items()}
 
     def _hashed(self, rid: str) -> bytes:
         return hmac.new(self._key, rid.encode("utf-8", "replace"), hashlib.sha256).digest()
 
     def place(self, params: dict[str, str], query: str) -> str | None:
-        """The host for this arrival, or None: every host is full."""
+        """The host for this arrival, or None: it waits (no host it may go to has a place)."""
         rid = params.get(self.id_param or "", "") if STUDY_PARAM in params else ""
-        if params.get("p") or rid:
+        token = params.get("p", "")
+        if token or rid:
             for name, got in self._all(WHERE_PATH, query).items():
                 if got is not None and got[0] == 200:
-                    return name
+                    if got[1].get("started", True):  # in session: always back in
+                        return name
+                    return self._choose(self._hashed(f"p:{token}" if token else rid), [name])
         if not rid:  # a code no host knows, or no code: the first host's page asks for it
             return self.hosts[0].name
-        key = self._hashed(rid)
+        return self._choose(self._hashed(rid), [h.name for h in self.hosts])
+
+    def _choose(self, key: bytes, names: list[str]) -> str | None:
+        """Of ``names``, the host with the most free places for the arrival ``key`` (the one
+        it was given already, if so), or None when none has one."""
         with self._lock:
             now = time.monotonic()
             self._given = {k: v for k, v in self._given.items() if now - v[1] < REMEMBER_S}
             if key in self._given:
                 return self._given[key][0]
-        loads = self._all(LOAD_PATH)
+        loads = self._all(LOAD_PATH, names=names)
         free = {  # a draining host (serving/drain.py) takes nobody new
             name: got[1]["capacity"] - got[1]["live"]
             for name, got in loads.items()

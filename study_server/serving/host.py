@@ -12,9 +12,13 @@ that nginx never routes from outside (it routes only ``/s/b/`` exactly to the en
   host's data folder holds that participant, else 404, so a link or a recruiting ID comes back
   to the host that has them, whichever host the front would pick now.
 
-A participant holds a place from their first page until their session ends (done, withdrawn,
-abandoned, ...) or nothing of theirs was written for ``HOLD_S``; an open-link arrival the
-entry sent on holds one for ``PENDING_S`` until their participant exists.
+A participant holds a place from their first page (their session's first event: a personal
+link made with ``participant new`` holds none until it is opened) until their session ends
+(done, withdrawn, abandoned, ...) or nothing of theirs was written for ``HOLD_S``; an arrival
+the entry sent on holds one for ``PENDING_S`` until it holds its own: an open-link arrival until
+its participant exists, a personal link until its session has started. The front lets a
+personal link that has not started in only where there is a place (``where``'s ``started``);
+one that has always gets back in.
 """
 
 from __future__ import annotations
@@ -26,9 +30,10 @@ import urllib.parse
 from dataclasses import dataclass
 from pathlib import Path
 
+from study_server.event_log import Kind
 from study_server.server import recruitment_ids
 from study_server.server.recruitment import STUDY_PARAM
-from study_server.server.storage import NOT_IN_PROGRESS, ParticipantStore
+from study_server.server.storage import NOT_IN_PROGRESS, ParticipantStore, participant_status
 from study_server.serving.drain import draining
 
 HOLD_S = 300.0  # a participant with no event this long holds no place (their page is gone)
@@ -59,9 +64,14 @@ class HostOptions:
 ENTRY_ONLY = tuple(HostOptions.__dataclass_fields__)  # not passed on to the workers
 
 
+def started(events: list[dict]) -> bool:
+    """Whether a participant's log shows a session (anything after its ``created`` event)."""
+    return any(e.get("type") != Kind.CREATED for e in events)
+
+
 def participants_in_session(store: ParticipantStore) -> int:
-    """Participants of ``store`` holding a place: in progress, with an event in the last
-    ``HOLD_S``."""
+    """Participants of ``store`` holding a place: started, in progress, with an event in the
+    last ``HOLD_S``."""
     now, live = time.time(), 0
     for record in store.list():
         events = store.dir(record.id) / "events.jsonl"
@@ -69,7 +79,10 @@ def participants_in_session(store: ParticipantStore) -> int:
             recent = now - events.stat().st_mtime < HOLD_S
         except OSError:
             continue
-        if recent and store.status(record.id) not in NOT_IN_PROGRESS:
+        if not recent:
+            continue
+        log = store.events(record.id)
+        if started(log) and participant_status(store.dir(record.id), log) not in NOT_IN_PROGRESS:
             live += 1
     return live
 
@@ -79,7 +92,8 @@ class HostLoad:
 
     def __init__(self, store: ParticipantStore, host_id: str, capacity: int):
         self.store, self.host_id, self.capacity = store, host_id, capacity
-        self._pending: dict[tuple[str, str], float] = {}  # (study, recruiting ID) -> sent at
+        # ("rid", study, recruiting ID) or ("p", participant) -> when the entry sent it on
+        self._pending: dict[tuple[str, ...], float] = {}
         self._lock = threading.Lock()
         self._counted = (0.0, 0)
 
@@ -90,24 +104,31 @@ class HostLoad:
                 count = participants_in_session(self.store)
                 self._counted = (time.monotonic(), count)
             cutoff = time.monotonic() - PENDING_S
-            root = Path(self.store.root)
             self._pending = {
-                k: t
-                for k, t in self._pending.items()
-                if t > cutoff and recruitment_ids.lookup(root, *k) is None  # not yet counted
+                k: t for k, t in self._pending.items() if t > cutoff and not self._holds(k)
             }
             return count + len(self._pending)
 
+    def _holds(self, key: tuple[str, ...]) -> bool:
+        """Whether a pending arrival holds a place of its own now (and is counted as such)."""
+        pid = key[1] if key[0] == "p" else recruitment_ids.lookup(self.store.root, *key[1:])
+        return pid is not None and started(self.store.events(pid))
+
     def arriving(self, query: str, id_param: str | None) -> None:
         """A page sent on to a worker: an open-link arrival whose participant does not exist
-        yet holds a place until it does (or for PENDING_S)."""
+        yet, or a personal link whose session has not started, holds a place until it holds
+        its own (or for PENDING_S)."""
         params = {k: v[0] for k, v in urllib.parse.parse_qs(query).items()}
+        token = params.get("p", "").strip()[:200]
         study, rid = params.get(STUDY_PARAM, ""), params.get(id_param or "", "")
-        if not (study and rid) or params.get("p"):
-            return
-        if recruitment_ids.lookup(Path(self.store.root), study, rid) is None:
+        if token:
+            record = self.store.by_token(token)
+            key: tuple[str, ...] = ("p", record.id) if record is not None else ()
+        else:
+            key = ("rid", study, rid[:200]) if study and rid else ()
+        if key and not self._holds(key):
             with self._lock:
-                self._pending[(study, rid[:200])] = time.monotonic()
+                self._pending[key] = time.monotonic()
 
     def report(self) -> dict:
         return {
@@ -118,22 +139,26 @@ class HostLoad:
         }
 
 
-def knows(store: ParticipantStore, query: str, id_param: str | None) -> bool:
-    """Whether this host holds the participant of ``query`` (a link's ``p`` or the open link's
-    study and recruiting ID)."""
+def holder(store: ParticipantStore, query: str, id_param: str | None) -> str | None:
+    """The participant of ``query`` (a link's ``p`` or the open link's study and recruiting
+    ID) if this host holds them."""
     params = {k: v[0] for k, v in urllib.parse.parse_qs(query).items()}
     token = params.get("p", "").strip()
     if token:
-        return store.by_token(token[:200]) is not None
+        record = store.by_token(token[:200])
+        return record.id if record is not None else None
     study, rid = params.get(STUDY_PARAM, ""), params.get(id_param or "", "")
     if study and rid:
-        return recruitment_ids.lookup(Path(store.root), study, rid) is not None
-    return False
+        return recruitment_ids.lookup(Path(store.root), study, rid)
+    return None
 
 
 def answer(path: str, query: str, load: HostLoad, id_param: str | None) -> tuple[int, bytes]:
     """The entry's answer to the front on ``path`` (LOAD_PATH or WHERE_PATH)."""
     if path == LOAD_PATH:
         return 200, json.dumps(load.report()).encode()
-    found = knows(load.store, query, id_param)
-    return (200 if found else 404), json.dumps({"host": load.host_id, "found": found}).encode()
+    pid = holder(load.store, query, id_param)
+    body: dict = {"host": load.host_id, "found": pid is not None}
+    if pid is not None:  # a session begun gets back in; one not yet needs a free place
+        body["started"] = started(load.store.events(pid))
+    return (200 if pid else 404), json.dumps(body).encode()

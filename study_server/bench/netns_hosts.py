@@ -1,4 +1,5 @@
-"""Test hosts: network namespaces on this machine, each with an address of its own.
+"""Hosts made on this machine for the tests and the ``hosts`` bench: network namespaces, each
+with an address of its own.
 
 ``network_hosts(n)`` makes ``n`` namespaces, each joined to this (the root) namespace by a veth
 pair: host ``i`` is ``169.254.<net>.<4i+2>`` inside, and this side of its pair is
@@ -10,7 +11,8 @@ namespace; its address is reachable from this namespace (where nginx and the bro
 from nowhere else. Everything is deleted on exit, passed or failed.
 
 Making namespaces needs CAP_SYS_ADMIN and CAP_NET_ADMIN (root, as ``make test`` runs in CI);
-``netns_missing()`` says why not where they cannot be made, and the tests skip with it.
+``netns_missing()`` says why not where they cannot be made, and the tests skip with it (the
+bench section says so and measures nothing).
 """
 
 from __future__ import annotations
