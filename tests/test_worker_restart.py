@@ -3,7 +3,8 @@
 The real `serve --workers 2` on loopback, a real browser page on each worker: SIGKILL of one
 worker ended the entry (exit 1 in 1.8 s) and with it every worker and every page. Now the dead
 worker is restarted on its port, its participant's page reconnects by itself and resumes where
-it was, and the other participant's page and session never notice.
+it was, and the other participant's page and session never notice. While it is away its page
+says that the connection was lost and their place is kept (web_assets/page.js).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from helpers import (
 
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
+from study_server.server.session.texts import CONNECTION_LOST_TEXT
 from study_server.server.storage import ParticipantStore
 from study_server.serving.drain import draining, mark
 from study_server.serving.study_status import StatusConfig
@@ -91,6 +93,11 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
         wait_for(lambda: "restarted (pid" in log.read_text() or proc.poll() is not None, 60,
                  "the restart")  # fmt: skip
         assert proc.poll() is None, log.read_text()[-3000:]  # the entry goes on
+        # Its page says so while the worker restarts (viser's own page froze in silence); the
+        # other page shows nothing of it.
+        lost = pages[0].get_by_role("alert").filter(has_text=CONNECTION_LOST_TEXT)
+        lost.wait_for(timeout=30_000)
+        assert pages[1].get_by_text(CONNECTION_LOST_TEXT).count() == 0
         # Its feed is gone until it is back: the monitor says so in a row, and goes on.
         monitor.get_by_text(f"{process[0]}: not answering").first.wait_for(timeout=30_000)
         assert monitor.evaluate(MONITOR_CELLS, other.id)["process"] == process[1]
@@ -102,6 +109,7 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
 
         wait_for(reconnected, 240, "the killed worker's page to reconnect")
         pages[0].get_by_role("button", name="Start practice").wait_for(timeout=60_000)
+        lost.wait_for(state="detached", timeout=10_000)
         took = time.monotonic() - t0
         assert draining(data)
         assert store.status(victim.id) == "instructions"
@@ -110,6 +118,7 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
         assert sum(e["type"] == "browser_connected" for e in events) == 1, events
         assert not any(e["type"] == "browser_detached" for e in events), events
         pages[1].get_by_role("button", name="Start practice").wait_for(timeout=10_000)
+        assert pages[1].get_by_text(CONNECTION_LOST_TEXT).count() == 0
         # The entry's Prometheus endpoint counts the restart; each worker answers on its own
         # port after it (serving/metrics_endpoint.py), the restarted one again.
         killed = worker_port[0] - port - 1

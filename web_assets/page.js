@@ -6,11 +6,51 @@
 // Settings, and the scene tree, where one click hid the lander for the rest of the session):
 // a participant gets no control of the page but the study's own. A style sheet hides the button
 // as soon as it is drawn, the observer hides it too (browsers without CSS :has).
+// And a notice over the page while its connection is lost (its serving process restarting,
+// serving/restarts.py): viser's client keeps the last page frozen and retries in silence. viser
+// swaps its sendMessage on every close and (re)connect, and the server calls configure() on each
+// new connection: a sendMessage other than the one of the last configure() means the
+// connection it came on is gone; the next configure() (the page's server back) takes it away.
 (function () {
   "use strict";
   if (window.__avePage) return; // a websocket reconnect re-runs this script: one observer
 
-  const state = { title: null };
+  const state = { title: null, lost: null, send: null, lostSince: null, notice: null };
+  const LOST_AFTER_MS = 1000; // a blip shorter than this shows nothing
+
+  function connectionGone() {
+    const mutable = window.__viserMutable;
+    return state.send !== null && (!mutable || mutable.sendMessage !== state.send);
+  }
+
+  function showLost(show) {
+    if (show && state.notice === null) {
+      const notice = document.createElement("div");
+      notice.id = "ave-connection-lost";
+      notice.setAttribute("role", "alert");
+      notice.style.cssText =
+        "position:fixed;inset:0;z-index:2147483647;display:flex;align-items:center;" +
+        "justify-content:center;background:rgba(255,255,255,0.92);font:1.3em sans-serif;" +
+        "padding:2em;text-align:center";
+      notice.textContent = state.lost;
+      document.body.appendChild(notice);
+      state.notice = notice;
+    } else if (!show && state.notice !== null) {
+      state.notice.remove();
+      state.notice = null;
+    }
+  }
+
+  function watchConnection() {
+    if (!state.lost || !connectionGone()) {
+      state.lostSince = null;
+      showLost(false);
+      return;
+    }
+    if (state.lostSince === null) state.lostSince = Date.now();
+    if (Date.now() - state.lostSince >= LOST_AFTER_MS) showLost(true);
+  }
+  setInterval(watchConnection, 250);
 
   function keepTitle() {
     if (state.title !== null && document.title !== state.title) document.title = state.title;
@@ -54,6 +94,10 @@
   window.__avePage = {
     configure: function (cfg) {
       state.title = cfg.title;
+      state.lost = cfg.lost || null;
+      // Called on a connection just made: the sendMessage viser gave it.
+      state.send = window.__viserMutable ? window.__viserMutable.sendMessage : null;
+      watchConnection();
       keepTitle();
       closeSoftwareGlNotice();
       removeDevControls();

@@ -42,6 +42,7 @@ import viser
 from study_server.paths import WEB_ASSETS
 from study_server.server.recruitment import STUDY_PARAM
 from study_server.server.session import ENDED, Phase, Session
+from study_server.server.session.texts import CONNECTION_LOST_TEXT
 from study_server.server.survey import SurveyError
 from study_server.web import recruit
 from study_server.web.connection_worker import ConnectionWorker
@@ -99,10 +100,11 @@ class ClientApp(SessionAttach):
         self._retry: tuple[float, str, Any] | None = None
 
         configure_client(client)
+        chrome = {"title": app.protocol.page_title, "lost": CONNECTION_LOST_TEXT}
         run_js(
             client,
             PAGE_JS.read_text(encoding="utf-8")
-            + f"\nwindow.__avePage.configure({json.dumps({'title': app.protocol.page_title})});",
+            + f"\nwindow.__avePage.configure({json.dumps(chrome)});",
         )
         self.renderer = SceneRenderer(client)
         client.camera.on_update(self._on_camera)

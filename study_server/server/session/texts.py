@@ -29,6 +29,12 @@ RECORDING_FAILED_TEXT = (
     "**The study cannot record right now.** What you did so far is saved. Please tell the "
     "experimenter; this page goes on by itself as soon as the study can record again."
 )
+# Over the page while its connection is lost (web_assets/page.js): its serving process
+# restarting (serving/restarts.py) or the network; the page resumes where it was once back.
+CONNECTION_LOST_TEXT = (
+    "The connection to the study was lost; reconnecting. Your place is kept: please keep this "
+    "page open, it goes on by itself where you were."
+)
 FINETUNE_FAILED_TEXT = "The copilot could not learn from your last episode; it flies on as before."
 ABANDONED_TEXT = (
     "**This session has ended** because it was left idle for too long. What you did so far is "
