@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SECTIONS = ("sim", "dqn", "server", "browser", "sweep", "monitor", "abuse", "long", "load")
+SECTIONS = ("sim", "dqn", "server", "browser", "sweep", "monitor", "abuse", "long", "load", "hosts")
 
 
 @dataclass
@@ -58,7 +58,8 @@ class BenchConfig:
     """Measure speed: env step, empowerment bonus, copilot, DQN update, game loop, latency."""
 
     sections: tuple[str, ...] = SECTIONS
-    """Which sections to run (sim, dqn, server, browser, sweep, monitor, abuse, long, load)."""
+    """Which sections to run (sim, dqn, server, browser, sweep, monitor, abuse, long, load,
+    hosts)."""
     quick: bool = False
     """Fewer repetitions (for smoke tests); the figures are noisier."""
     seed: int = 0
@@ -68,7 +69,8 @@ class BenchConfig:
     extra: dict[str, str] = field(default_factory=dict)
     """Section-specific options as key value pairs, e.g. --extra browser 0 (skip the real-browser
     latency), --extra long 200 (200 participants in the long-study section) or --extra load_n
-    1,4,8 load_seconds 30 load_workers 2 (bench/load.py)."""
+    1,4,8 load_seconds 30 load_workers 2 (bench/load.py) or --extra hosts_n 4 hosts_seconds 30
+    (bench/hosts.py)."""
 
     def run(self) -> None:
         rows: list[Row] = []

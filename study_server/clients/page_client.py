@@ -93,8 +93,10 @@ class PageClient:
         size: tuple[int, int] = (1600, 900),
         ua: str = "study-server page_client",
         query: dict[str, str] | None = None,
+        ssl: Any = None,
     ):
         self.url = url
+        self.ssl = ssl  # an ssl.SSLContext for a wss:// page (a front's own certificate)
         self.token = token  # None: never say hello (an idle page)
         self.query = query  # the page's URL parameters (the open link's), sent in its hello
         self.origin = origin
@@ -130,6 +132,7 @@ class PageClient:
             compression=None,
             open_timeout=open_timeout,
             additional_headers=self.headers,
+            **({"ssl": self.ssl} if self.ssl is not None else {}),
         )
         self._reader = asyncio.create_task(self._read())
         # viser makes a client of a connection (and runs the app's connect callback) on its

@@ -10,11 +10,11 @@ the lander's pose in the scene updates.
 
 The link is opened first as a browser would (``follow_link``: the entry port of ``serve
 --workers`` redirects it to the participant's worker). It plays episode after episode until
-told to stop; the survey is not filled in. ``python -m study_server.clients.ws_participant --url URL
---token T [--token T2 ...] --seconds S`` runs several in one process (the ``load`` bench runs it
-beside the server, so the server's figures are its own) and prints one JSON line when all are
-playing (``{"all_playing": unix time}``) and one at the end (``{"end": unix time, "participants":
-[per-participant counts]}``).
+told to stop; the survey is not filled in. ``python -m study_server.clients.ws_participant
+--url URL --token T [--token T2 ...] --seconds S [--cafile CERT]`` runs several in one process
+(the ``load`` and ``hosts`` benches run it beside the server, so the server's figures are its
+own) and prints one JSON line when all are playing (``{"all_playing": unix time}``) and one at
+the end (``{"end": unix time, "participants": [per-participant counts]}``).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import asyncio
 import http.client
 import json
 import re
+import ssl
 import sys
 import time
 import urllib.parse
@@ -40,20 +41,28 @@ START_EVERY_S = 0.2  # on the break page, a start key this often until the episo
 _BLOCK = re.compile(r"b(\d+)e")  # episode keys: b{block}e{episode:02d}a{attempt}
 
 
-def follow_link(url: str, token: str, hops: int = 3) -> str:
-    """Where the participant's link ``url?p=token`` ends up (the page's address, no query)."""
+def follow_link(url: str, token: str, hops: int = 4, context: ssl.SSLContext | None = None) -> str:
+    """Where the participant's link ``url?p=token`` ends up (the page's address, no query):
+    through the entry of ``serve --workers``, or a front's nginx (https) and its path
+    prefixes."""
     for _ in range(hops):
         parts = urllib.parse.urlsplit(url)
-        conn = http.client.HTTPConnection(parts.hostname, parts.port or 80, timeout=30)
+        if parts.scheme == "https":
+            conn: http.client.HTTPConnection = http.client.HTTPSConnection(
+                parts.hostname, parts.port or 443, timeout=30, context=context
+            )
+        else:
+            conn = http.client.HTTPConnection(parts.hostname, parts.port or 80, timeout=30)
+        path = parts.path or "/"
         try:
-            conn.request("GET", f"/?p={urllib.parse.quote(token)}")
+            conn.request("GET", f"{path}?p={urllib.parse.quote(token)}")
             resp = conn.getresponse()
             resp.read()
         finally:
             conn.close()
         if resp.status not in (301, 302, 303, 307, 308):
-            return f"{parts.scheme}://{parts.netloc}/"
-        url = urllib.parse.urljoin(url, resp.getheader("Location") or "/")
+            return f"{parts.scheme}://{parts.netloc}{path}"
+        url = urllib.parse.urljoin(url, resp.getheader("Location") or "/").split("?")[0]
     raise RuntimeError(f"too many redirects from {url}")
 
 
@@ -95,8 +104,14 @@ class Counts:
 class WsParticipant(PageClient):
     """One participant's page (see the module docstring). ``run`` returns when ``stop`` is set."""
 
-    def __init__(self, url: str, token: str, pilot: HoverPilot | None = None):
-        super().__init__(url, token, ua="study-server wsclient")
+    def __init__(
+        self,
+        url: str,
+        token: str,
+        pilot: HoverPilot | None = None,
+        context: ssl.SSLContext | None = None,
+    ):
+        super().__init__(url, token, ua="study-server wsclient", ssl=context)
         self.pilot = pilot or HoverPilot()
         self.counts = Counts(token_chars=len(token))
         self.playing = asyncio.Event()  # set once an episode of a copilot block began
@@ -105,7 +120,7 @@ class WsParticipant(PageClient):
 
     async def run(self, stop: asyncio.Event) -> Counts:
         # As a browser opening the link: the entry of ``serve --workers`` redirects it.
-        self.url = await asyncio.to_thread(follow_link, self.url, self.token)
+        self.url = await asyncio.to_thread(follow_link, self.url, self.token, context=self.ssl)
         await self.connect(open_timeout=30)
         try:
             await self._act(stop)
@@ -167,10 +182,16 @@ class WsParticipant(PageClient):
                     self.playing.set()
 
 
-async def run_participants(url: str, tokens: list[str], seconds: float, timeout: float) -> dict:
-    """Every token's participant at once; ``seconds`` of play once all of them are playing."""
+async def run_participants(
+    url: str, tokens: list[str], seconds: float, timeout: float, cafile: str | None = None
+) -> dict:
+    """Every token's participant at once; ``seconds`` of play once all of them are playing.
+    ``url`` may be one address or several, comma-separated: token ``i`` opens the ``i``-th
+    (round robin); ``cafile``: the certificate an https front's is signed with."""
     stop = asyncio.Event()
-    parts = [WsParticipant(url, t) for t in tokens]
+    urls = url.split(",")
+    context = ssl.create_default_context(cafile=cafile) if cafile else None
+    parts = [WsParticipant(urls[i % len(urls)], t, context=context) for i, t in enumerate(tokens)]
     tasks = [asyncio.create_task(p.run(stop)) for p in parts]
 
     async def all_playing() -> None:
@@ -206,8 +227,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--token", action="append", required=True, help="a participant's token")
     ap.add_argument("--seconds", type=float, default=20.0, help="play this long once all play")
     ap.add_argument("--timeout", type=float, default=120.0, help="longest wait for all to play")
+    ap.add_argument("--cafile", help="trust this certificate (an https front's own)")
     args = ap.parse_args(argv)
-    out = asyncio.run(run_participants(args.url, args.token, args.seconds, args.timeout))
+    out = asyncio.run(
+        run_participants(args.url, args.token, args.seconds, args.timeout, args.cafile)
+    )
     print(json.dumps(out), flush=True)
 
 
