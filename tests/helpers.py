@@ -28,13 +28,6 @@ import numpy as np
 import torch
 from prometheus_client.parser import text_string_to_metric_families
 
-# Re-exported: the tests take every helper from this module (the benches share these).
-from study_server.bench.nginx_rig import NGINX as NGINX
-from study_server.bench.nginx_rig import listening as listening
-from study_server.bench.nginx_rig import nginx_missing as nginx_missing
-from study_server.bench.nginx_rig import running_nginx as running_nginx
-from study_server.bench.nginx_rig import self_signed_certificate as self_signed_certificate
-from study_server.bench.nginx_rig import site as site
 from study_server.clients.browser_page import click as click
 from study_server.clients.browser_page import open_session as open_session
 from study_server.clients.browser_page import running_app as running_app
@@ -46,6 +39,14 @@ from study_server.copilot.full_pilot import make_pilot
 from study_server.copilot.network import DuelingQNet
 from study_server.lander.env import N_ACTIONS, OBS_DIM
 from study_server.paths import PROJECT
+
+# Re-exported: the tests take every helper from this module (the benches share these).
+from study_server.rigs.nginx_rig import NGINX as NGINX
+from study_server.rigs.nginx_rig import listening as listening
+from study_server.rigs.nginx_rig import nginx_missing as nginx_missing
+from study_server.rigs.nginx_rig import running_nginx as running_nginx
+from study_server.rigs.nginx_rig import self_signed_certificate as self_signed_certificate
+from study_server.rigs.nginx_rig import site as site
 from study_server.server.game_loop import AcceleratedClock, PilotKeys
 from study_server.server.protocol import Protocol, load_protocol
 from study_server.server.recorder import StepRecord, read_events
@@ -325,7 +326,7 @@ def make_steps(seed: int, n: int, solo: bool) -> list[StepRecord]:
 
 
 # ---------------------------------------------------------------- nginx in front
-# (study_server/bench/nginx_rig.py: the bench's front is the tests' own)
+# (study_server/rigs/nginx_rig.py: the bench's front is the tests' own)
 
 
 async def until(pred, timeout: float = 20.0, what: str = "condition"):

@@ -1,6 +1,6 @@
 """Several hosts behind one https address, for real: network namespaces as the hosts.
 
-Each test host (study_server/bench/netns_hosts.py) is a network namespace with an address of
+Each test host (study_server/rigs/netns_hosts.py) is a network namespace with an address of
 its own and its own `study-server serve` on its own data folder; Debian's nginx, in this
 namespace, holds the TLS certificate (made with ``openssl`` here) and routes by path prefix
 with the configuration ``study-server deploy-nginx`` writes; headless Chromium opens the pages
@@ -34,7 +34,7 @@ from helpers import (
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
-from study_server.bench.netns_hosts import Host, netns_missing, network_hosts
+from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts
 from study_server.server.storage import ParticipantStore
 from study_server.serving.monitor_all import MonitorConfig
 from study_server.serving.shard import mark_host

@@ -46,16 +46,16 @@ from study_server.bench.load import (
     step_times,
     stop_process,
 )
-from study_server.bench.netns_hosts import Host, netns_missing, network_hosts
-from study_server.bench.nginx_rig import (
+from study_server.bench.server import bench_protocol
+from study_server.event_log import Kind
+from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts
+from study_server.rigs.nginx_rig import (
     listening,
     nginx_missing,
     running_nginx,
     self_signed_certificate,
     site,
 )
-from study_server.bench.server import bench_protocol
-from study_server.event_log import Kind
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
