@@ -40,17 +40,13 @@ def pytest_collection_modifyitems(config, items):
 
     Under pytest-xdist (``make test``: ``--dist loadgroup``) the tests of a module that uses one
     of the ``PLAYED_STUDIES`` run in one process, which plays it once; every other test goes to
-    whichever process is free (a browser takes a second or two to start in each).
-
-    xdist hands out the groups first (the largest first), then the other tests in the order
-    given: the trainings and subprocess studies (``slow``), then the real-browser tests, then the
-    rest, so that the last minutes are short tests spread over every process rather than one
-    process finishing a long test that came last in file order (``test_training``,
-    ``test_workers``) while the others wait. The order within each tier is the files'."""
+    whichever process is free (a browser takes a second or two to start in each). The files'
+    order is kept: it mixes the tests that compute (trainings) with those that wait (servers,
+    browsers), which share the two cores better than the slow tier first (tried: 6 processes,
+    slow tests first, were 20% through the suite after 20 minutes)."""
     for item in items:
         if PLAYED_STUDIES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
-    items.sort(key=_tier)  # stable: each tier keeps the files' order
     missing = chromium_missing()
     if missing is None:
         return
@@ -58,12 +54,6 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("browser") is not None:
             item.add_marker(skip)
-
-
-def _tier(item) -> int:
-    if item.get_closest_marker("slow") is not None:
-        return 0
-    return 1 if item.get_closest_marker("browser") is not None else 2
 
 
 @pytest.fixture(scope="module")
