@@ -43,7 +43,7 @@ def pytest_collection_modifyitems(config, items):
     whichever process is free (a browser takes a second or two to start in each). The files'
     order is kept: it mixes the tests that compute (trainings) with those that wait (servers,
     browsers), which share the two cores better than the slow tier first (tried with 6 processes:
-    after 20 minutes, at load 15-18, a third of the slow tier's tests had not yet ended)."""
+    after 20 minutes, at load 15-18, a quarter of the tests had ended, four of them failed)."""
     for item in items:
         if PLAYED_STUDIES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
