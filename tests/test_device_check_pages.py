@@ -84,10 +84,14 @@ def test_a_settled_page_passes_the_readme_round_trip_while_drawing_the_scene(pag
     A machine this starved answers a still page's pings in 0.2 to 2.5 s (measured at load 17
     on 2 cores, page drawing 1.5 frames/s): no study could run on it, so no verdict here."""
     assert "max_rtt_p95_ms = 150" in (REPO / "README.md").read_text(encoding="utf-8")
-    # Marked quiet: make test runs it after the parallel phase, alone.
-    busy = machine_busy()
+    # Marked quiet: make test runs it after the parallel phase, alone. The cores can still be
+    # busy as it begins (69% at one reading in a clean-clone run, and it skipped): wait for them
+    # to settle, for up to a minute.
+    deadline = time.monotonic() + 60
+    while (busy := machine_busy()) > 0.5 and time.monotonic() < deadline:
+        pass
     if busy > 0.5:
-        pytest.skip(f"{100 * busy:.0f}% of the cores busy: round trips not this page's")
+        pytest.skip(f"{100 * busy:.0f}% of the cores busy for 60 s: round trips not this page's")
     with at_the_check(page, tmp_path) as (store, app):
         press_when_asked(page)
         client = wait_for(lambda: app.client_for("P001"), 30, "the page to attach")
