@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from study_server.server.live_status import StatusBoard
-from study_server.serving.routes import DEFAULT_HOST_ID, parse_host, process_name
+from study_server.serving.routes import DEFAULT_HOST_ID, host_ports, process_name
 from study_server.web.monitor_feed import FEED_KEY_ENV, FEED_LINE, FeedServer, new_key, read_key
 from study_server.web.monitor_remote import Feed, RemoteBoard, knows_in
 from study_server.web.stop_signal import StopSignal
@@ -125,15 +125,7 @@ class MonitorConfig:
 
     def board(self) -> RemoteBoard:
         """The board of every host's feed (SystemExit with the reason for a bad --hosts)."""
-        feeds = []
-        for spec in self.hosts:
-            try:
-                name, address = parse_host(spec)
-            except ValueError as e:
-                raise SystemExit(f"error: {e}") from None
-            if ":" not in address.rsplit("]", 1)[-1]:
-                raise SystemExit(f"error: --hosts {spec!r}: give NAME=ADDRESS:FEED_PORT")
-            feeds.append((name, address))
+        feeds = host_ports(self.hosts, "FEED_PORT")
         key = read_key(self.key_file, create=True)
         return RemoteBoard([Feed(n, lambda a=a: a, key) for n, a in feeds])
 

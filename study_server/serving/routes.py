@@ -98,3 +98,18 @@ def host_entries(hosts: list[tuple[str, str]], port: int) -> list[Process]:
     """Each host's entry (``serve --host-id``'s ``--port``), reached at ``/s/<host>/``: a
     participant's own link made on that host (``participant new --base-url .../s/b/``)."""
     return [Process(host_id, netloc(address, port)) for host_id, address in hosts]
+
+
+def host_ports(specs: list[str], port: str) -> list[tuple[str, str]]:
+    """``--hosts NAME=ADDRESS:PORT ...`` as (name, address) pairs, each address with its port
+    (``port`` names which, for the message); SystemExit with the one-line reason otherwise."""
+    pairs = []
+    for spec in specs:
+        try:
+            name, address = parse_host(spec)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
+        if ":" not in address.rsplit("]", 1)[-1]:
+            raise SystemExit(f"error: --hosts {spec!r}: give NAME=ADDRESS:{port}")
+        pairs.append((name, address))
+    return pairs

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 from prometheus_client.parser import text_string_to_metric_families
 
-from study_server.serving.routes import parse_host
+from study_server.serving.routes import host_ports
 
 Samples = dict[tuple[str, tuple], float]
 TIMEOUT_S = 3.0
@@ -193,15 +193,7 @@ class StatusConfig:
     """Print the table again after each interval until Ctrl-C."""
 
     def rows(self) -> list[Row]:
-        entries = []
-        for spec in self.hosts:
-            try:
-                name, address = parse_host(spec)
-            except ValueError as e:
-                raise SystemExit(f"error: {e}") from None
-            if ":" not in address.rsplit("]", 1)[-1]:
-                raise SystemExit(f"error: --hosts {spec!r}: give NAME=ADDRESS:METRICS_PORT")
-            entries.append((name, address))
+        entries = host_ports(self.hosts, "METRICS_PORT")
         targets = []  # (host, address)
         for name, address in entries:
             targets.append((name, address))
