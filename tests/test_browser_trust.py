@@ -218,7 +218,9 @@ def test_window_losing_focus_mid_episode_is_aborted(protocol, page, tmp_path):
 
 
 def test_reload_and_takeover_mid_episode_are_aborted(protocol, browser, tmp_path):
-    proto = shaped(protocol, practice={"max_steps": 500})
+    # Long episodes: on a loaded CI machine the takeover came more than 500 steps (10 s) after
+    # the second episode began, which had timed out by then, and there was nothing to abort.
+    proto = shaped(protocol, practice={"max_steps": 3000})
     data = tmp_path / "participants"
     record, token = ParticipantStore(data).create(proto)
     pdir = data / record.id

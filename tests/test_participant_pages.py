@@ -305,7 +305,9 @@ COVER_JS = """(pts) => pts.filter(([x, y]) => {
 def test_nothing_covers_the_play_area_and_the_tab_has_the_study_title(
     size, protocol, new_page, tmp_path
 ):
-    longer = longer_practice(protocol)
+    # Up held from the start keeps the lander flying: one left alone crashed 1.6 s in, and on a
+    # loaded CI machine the check then met the next break page's overlay fading in.
+    longer = longer_practice(protocol, max_steps=3000)
     data = tmp_path / "participants"
     _, token = ParticipantStore(data).create(longer)
     page = new_page(*size)
@@ -315,9 +317,10 @@ def test_nothing_covers_the_play_area_and_the_tab_has_the_study_title(
         drive_to(session, "break", page=False)
         wait_for(lambda: session.view().can_start, 60, "the first episode")
         time.sleep(1.5)  # the page's own notices (software GL) have shown up by now
-        page.keyboard.press("Space")
+        page.keyboard.down("ArrowUp")
         wait_for(lambda: session.view().phase == "playing", 10, "the episode")
-        page.locator(".mantine-Modal-content").last.wait_for(state="detached", timeout=10_000)
+        for part in ("content", "overlay"):  # the break page's dialog fading out
+            page.locator(f".mantine-Modal-{part}").last.wait_for(state="detached", timeout=10_000)
         r = world_rect(page)
         assert r["right"] - r["left"] > 0.5 * size[0] or r["bottom"] - r["top"] > 0.5 * size[1]
         pts = [
@@ -329,6 +332,8 @@ def test_nothing_covers_the_play_area_and_the_tab_has_the_study_title(
             for j in range(10)
         ]
         covered = page.evaluate(COVER_JS, pts)
+        assert session.view().phase == "playing", "the episode ended before the check"
+        page.keyboard.up("ArrowUp")
         assert not covered, f"{len(covered)} points of the play area covered, e.g. {covered[:3]}"
         assert page.title() == longer.page_title
 
@@ -347,7 +352,7 @@ def _marker_pixels(png: bytes, r: dict, x_m: float) -> tuple[int, int]:
 
 
 def test_a_lander_above_the_view_has_an_edge_marker_with_its_height(protocol, new_page, tmp_path):
-    longer = longer_practice(protocol)
+    longer = longer_practice(protocol, max_steps=3000)
     data = tmp_path / "participants"
     _, token = ParticipantStore(data).create(longer)
     page = new_page(1280, 800)
@@ -366,11 +371,16 @@ def test_a_lander_above_the_view_has_an_edge_marker_with_its_height(protocol, ne
             30,
             "the lander to climb out of the top of the view",
         )
-        assert session.view().phase == "playing"
-        x_m = min(max(frames[-1].lander[0], 0.5), W - 0.5)
-        png = page.screenshot()
+        # A starved software-GL page draws the server's frames late: the marker is looked for in
+        # screenshots until it shows, the lander climbing on above the view all the while.
+        deadline = time.monotonic() + 20
+        while True:
+            assert session.view().phase == "playing", "the episode ended before the marker showed"
+            x_m = min(max(frames[-1].lander[0], 0.5), W - 0.5)
+            marker, label = _marker_pixels(page.screenshot(), r, x_m)
+            if (marker > 30 and label > 30) or time.monotonic() > deadline:
+                break
         page.keyboard.up("ArrowUp")
-        marker, label = _marker_pixels(png, r, x_m)
         assert marker > 30, f"no marker at the top edge ({marker} marker-coloured pixels)"
         assert label > 30, f"no height label beside it ({label} light pixels)"
 
