@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -300,6 +301,14 @@ def test_a_resume_file_of_other_settings_is_refused(tmp_path):
                          capture_output=True, text=True, timeout=240)  # fmt: skip
     assert out.returncode == 1 and "written by a training with other settings" in out.stderr
     assert "Traceback" not in out.stderr and state.exists()
+    # The same settings and code go on from it where git cannot tell the commit (a `git status`
+    # timed out on a loaded machine, or a results file made the checkout dirty): the code is
+    # named by its source digest.
+    env = {**os.environ, "GIT_DIR": str(tmp_path / "no-git")}
+    out = subprocess.run([*CLI, *common, "--seed", "1", "--out", str(tmp_path / "c.pt")],
+                         capture_output=True, text=True, timeout=240, env=env)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "going on from episode 2" in out.stdout and not state.exists()
 
 
 @pytest.mark.slow

@@ -11,7 +11,10 @@ Resumed, the run is bit for bit the run never stopped (``tests/test_training.py`
 checkpoint bytes and the same episode records.
 
 A resume file is refused (a one-line ``ResumeMismatch``) unless it was written by a training of
-the same settings with the same code: its ``fingerprint`` is the sha256 of both.
+the same settings with the same code: its ``fingerprint`` is the sha256 of both. The code is the
+package's source digest (``provenance.source_sha256``), not the git state: a results file written
+into the checkout, or a ``git status`` that timed out on a loaded machine, once made a 510-episode
+resume file unusable although the code that ran was the same.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from pathlib import Path
 
 import torch
 
-from study_server.provenance import atomic_write_bytes, code_version
+from study_server.provenance import atomic_write_bytes, source_sha256
 
 FORMAT = 1
 _PLAIN = (int, float, bool, str, type(None))
@@ -37,7 +40,7 @@ class ResumeMismatch(SystemExit):
 
 def fingerprint(config: dict) -> str:
     """sha256 of a training's settings (JSON-able, without where it writes) and the code."""
-    text = json.dumps({"config": config, "code": code_version()}, sort_keys=True, default=str)
+    text = json.dumps({"config": config, "code": source_sha256()}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
