@@ -97,8 +97,7 @@ def page(results: dict[tuple[str, str], dict[str, int]], args, full_sha: str) ->
         "|---|---|---|---|---|---|---|",
     ]
     for (pilot, mode), counts in results.items():
-        ends = [str(counts.get(o, 0)) for o in
-                ("success", "crash", "off_screen", "timeout", "asleep_off_pad")]  # fmt: skip
+        ends = [str(counts.get(o, 0)) for o in ENDS]
         lines.append(f"| {pilot} | {mode} | " + " | ".join(ends) + " |")
     n = args.episodes
     clean = {p: 100 * results[p, "clean"].get("success", 0) / n for p in PILOTS}
@@ -158,28 +157,51 @@ def page(results: dict[tuple[str, str], dict[str, int]], args, full_sha: str) ->
     return "\n".join(lines)
 
 
-def main() -> None:
+ENDS = ("success", "crash", "off_screen", "timeout", "asleep_off_pad")
+
+
+def counts_on_page(text: str) -> dict[tuple[str, str], dict[str, int]]:
+    """The outcome counts a page of this script reports ("How the episodes ended"), per cell in
+    the page's order; ``page`` of them (with the page's arguments) is the page again."""
+    rows = text.partition("How the episodes ended (counts):")[2].partition("\n## ")[0]
+    out = {}
+    for line in rows.strip().splitlines()[2:]:
+        pilot, mode, *ends = (c.strip() for c in line.strip("|").split("|"))
+        out[pilot, mode] = {o: int(n) for o, n in zip(ENDS, ends, strict=True) if int(n)}
+    return out
+
+
+def arguments(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--out", type=Path, default=RESULTS / "original-alone.md")
     parser.add_argument("--full-pilot", type=Path, default=FULL_PILOT, help="its checkpoint")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     out = args.out.resolve()
     args.out_rel = out.relative_to(REPO) if out.is_relative_to(REPO) else out.name
     full = args.full_pilot.resolve()
     args.full_pilot_rel = str(full.relative_to(REPO) if full.is_relative_to(REPO) else full)
-    cells = [
-        Cell(pilot, mode, args.episodes, args.seed, str(full))
+    return args
+
+
+def cells_of(args: argparse.Namespace) -> list[Cell]:
+    return [
+        Cell(pilot, mode, args.episodes, args.seed, str(args.full_pilot.resolve()))
         for mode, (_, pilots) in MODES.items()
         for pilot in pilots
     ]
+
+
+def main() -> None:
+    args = arguments()
+    cells = cells_of(args)
     counts = parallel_map(run_cell, cells, args.workers)
     results = {(c.pilot, c.mode): r for c, r in zip(cells, counts, strict=True)}
     ordered = {(p, m): results[p, m] for p in PILOTS for m in MODES if (p, m) in results}
-    text = page(ordered, args, sha256_file(full))
-    atomic_write_bytes(out, text.encode())
+    text = page(ordered, args, sha256_file(args.full_pilot.resolve()))
+    atomic_write_bytes(args.out.resolve(), text.encode())
     print(text)
 
 

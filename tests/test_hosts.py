@@ -14,6 +14,7 @@ import http.client
 import ssl
 import subprocess
 import sys
+import time
 import urllib.parse
 from collections.abc import Iterator
 from pathlib import Path
@@ -36,6 +37,7 @@ from websockets.sync.client import connect as ws_connect
 
 from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts
 from study_server.server.storage import ParticipantStore
+from study_server.serving.front import WAIT_PARAM
 from study_server.serving.monitor_all import MonitorConfig
 from study_server.serving.shard import mark_host
 
@@ -290,9 +292,9 @@ def test_the_open_link_spreads_arrivals_waits_when_full_and_passes_a_draining_ho
         stack.enter_context(running_nginx(tmp_path, conf, (https,)))
         stores = {h: ParticipantStore(d) for h, d in data.items()}
 
-        def arrive(n: int, host: str | None):
+        def arrive(n: int, host: str | None, extra: str = ""):
             page = new_page(ignore_https_errors=True)  # the test's own certificate
-            page.goto(link(n), timeout=180_000)  # a loaded machine: 40 s seen
+            page.goto(link(n) + extra, timeout=180_000)  # a loaded machine: 40 s seen
             if host is not None:
                 page.get_by_role("button", name="I agree").wait_for(timeout=120_000)
                 assert urllib.parse.urlsplit(page.url).path == f"/s/{host}1/", page.url
@@ -339,8 +341,10 @@ def test_the_open_link_spreads_arrivals_waits_when_full_and_passes_a_draining_ho
         stores["b"].withdraw("P10003")
         moved.get_by_role("button", name="I agree").wait_for(timeout=240_000)
         assert urllib.parse.urlsplit(moved.url).path == "/s/b1/"
-        # b full, a draining: one more waits, and past the longest wait gets the code.
-        late = arrive(4, None)
+        # b full, a draining: one more waits, and past the longest wait gets the code. Its page
+        # has waited 40 s already by its own parameter (as if reloaded mid-wait), so the test
+        # waits 20 s, not 60, for the front's limit.
+        late = arrive(4, None, f"&{WAIT_PARAM}={time.time() - (MAX_WAIT_S - 20)}")
         late.get_by_text("Every place in the study is taken right now").wait_for()
         late.get_by_text("No place became free in time").wait_for(timeout=2 * MAX_WAIT_S * 1e3)
         assert "SCREEN01" in late.content()

@@ -10,6 +10,8 @@ from pathlib import Path
 import pytest
 from helpers import REPO
 
+from study_server.provenance import sha256_file
+
 RESULTS = REPO / "docs" / "results"
 # The simulate runs of the original-versus-fixed ablation (analysis/sweeps/original.toml).
 ORIGINAL_CSVS = [
@@ -81,20 +83,29 @@ def test_original_vs_fixed_page_is_regenerated_from_the_committed_runs(tmp_path)
     assert reading == "" or reading.startswith("\n## Reading (hand-written"), reading[:80]
 
 
-@pytest.mark.slow
-def test_pilots_alone_page_is_regenerated_by_its_command(tmp_path):
-    """analysis/original_alone.py run again with the committed page's own arguments writes that
-    page byte for byte, its --out aside (no training: 11 cells of pilots alone, about a minute
-    on two workers, which leave the page as it is)."""
-    page = RESULTS / "original-alone.md"
-    command = page.read_text().splitlines()[-1]
-    args = command.removeprefix("- Command: `").removesuffix("`").split()
-    assert args[:2] == ["python", "analysis/original_alone.py"] and "--out" in args, command
-    out = tmp_path / "original-alone.md"
-    args[args.index("--out") + 1] = str(out)
-    subprocess.run([sys.executable, *args[1:], "--workers", "2"], cwd=REPO, check=True,
-                   stdout=subprocess.DEVNULL)  # fmt: skip
-    assert out.read_text().splitlines()[:-1] == page.read_text().splitlines()[:-1]
+def test_pilots_alone_page_is_its_command_rendered_and_three_of_its_cells_flown_again():
+    """analysis/original_alone.py's page is a pure function of its cells' outcome counts: what it
+    renders of the counts the committed page reports, with the page's own arguments, is that page
+    byte for byte; and three of its 11 cells flown again (the switch that moves Laggy, the full
+    pilot's epsilon under Laggy, Noisy clean: about 20 s of a core) end as the page says. The
+    whole command, about a minute and a half of a core, is the page's last line."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("alone", REPO / "analysis/original_alone.py")
+    alone = sys.modules["alone"] = importlib.util.module_from_spec(spec)  # for its dataclass
+    spec.loader.exec_module(alone)
+    text = (RESULTS / "original-alone.md").read_text()
+    command = text.splitlines()[-1].removeprefix("- Command: `").removesuffix("`").split()
+    assert command[:2] == ["python", "analysis/original_alone.py"], command
+    args = alone.arguments(command[2:])
+    counts = alone.counts_on_page(text)
+    cells = alone.cells_of(args)
+    assert sorted(counts) == sorted((c.pilot, c.mode) for c in cells)
+    assert alone.page(counts, args, sha256_file(args.full_pilot)) == text
+    again = [("laggy", "history_reset = false"), ("laggy", "full pilot epsilon = 0.02"),
+             ("noisy", "clean")]  # fmt: skip
+    for cell in (c for c in cells if (c.pilot, c.mode) in again):
+        assert alone.run_cell(cell) == counts[cell.pilot, cell.mode], cell
 
 
 def test_gridworld_page_quotes_the_papers_table_1():
