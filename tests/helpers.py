@@ -28,9 +28,13 @@ import numpy as np
 import torch
 from prometheus_client.parser import text_string_to_metric_families
 
+from study_server.clients.browser_page import answer as answer
 from study_server.clients.browser_page import click as click
+from study_server.clients.browser_page import highlighted as highlighted
+from study_server.clients.browser_page import modal_text as modal_text
 from study_server.clients.browser_page import open_session as open_session
 from study_server.clients.browser_page import running_app as running_app
+from study_server.clients.browser_page import scroller_top as scroller_top
 from study_server.clients.browser_page import start_practice as start_practice
 from study_server.clients.browser_page import wait_for
 from study_server.copilot.agent import Copilot

@@ -151,9 +151,11 @@ def test_serve_workers_through_nginx_with_tls(new_page, tmp_path):
     cert, key = self_signed_certificate(tmp_path)
     conf = site(tmp_path, https, plain, cert, key, entry=f"127.0.0.1:{entry}", workers=2,
                 port=entry)  # fmt: skip
+    # nginx outermost, so that it stops last: stopped while the pages' websockets are open, its
+    # graceful stop waited 30 s for them.
     with (
-        serving(tmp_path, data, entry, public, workers=2),
         running_nginx(tmp_path, conf, (plain, https)),
+        serving(tmp_path, data, entry, public, workers=2),
     ):
         wait_for(lambda: listening(entry + 1) and listening(entry + 2), 300, "both workers")
         pages = {}

@@ -10,13 +10,14 @@ through it. Traffic goes only to loopback and to these namespaces' link-local ad
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import http.client
 import ssl
 import subprocess
 import sys
 import time
 import urllib.parse
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -49,12 +50,31 @@ pytestmark = [
 ]
 
 
+@dataclasses.dataclass
+class Serving:
+    """A `serve` started in a host's namespace: its log file, and a wait until it listens."""
+
+    host: Host
+    proc: subprocess.Popen
+    log: Path
+    port: int
+
+    def ready(self) -> Path:
+        wait_for(
+            lambda: self.proc.poll() is not None or listening(self.port, self.host.address),
+            180,
+            f"serve on {self.host.address}",
+        )
+        assert self.proc.poll() is None, self.log.read_text()
+        return self.log
+
+
 @contextlib.contextmanager
 def serve_on(
     host: Host, data: Path, port: int, public: str, *extra: str, wait: int | None = None
-) -> Iterator[Path]:
-    """`serve` inside ``host``'s namespace on its address, ready once ``wait`` (default
-    ``port``) listens; yields its log file."""
+) -> Iterator[Serving]:
+    """`serve` inside ``host``'s namespace on its address, started (several start at once: each
+    takes seconds of imports); ``.ready()`` waits until ``wait`` (default ``port``) listens."""
     log = data.parent / f"serve-{host.netns}.log"
     if "--protocol" not in extra:
         extra = ("--protocol", str(SMOKE), *extra)
@@ -64,13 +84,7 @@ def serve_on(
     with open(log, "wb") as out:
         proc = host.popen(argv, stdout=out, stderr=subprocess.STDOUT)
     try:
-        wait_for(
-            lambda: proc.poll() is not None or listening(wait or port, host.address),
-            180,
-            f"serve on {host.address}",
-        )
-        assert proc.poll() is None, log.read_text()
-        yield log
+        yield Serving(host, proc, log, wait or port)
     finally:
         proc.terminate()  # SIGTERM: its sessions are closed as a service manager's stop does
         try:
@@ -158,6 +172,9 @@ def test_hosts_behind_one_front_by_path_prefix(new_page, tmp_path):
     with network_hosts(2) as hosts, contextlib.ExitStack() as stack:
         a, b = hosts
         conf, public, https = front_site(tmp_path, hosts, port, f"{a.address}:{port}")
+        # nginx first, so that it stops last: stopped while the pages' websockets are open, its
+        # graceful stop waits 30 s for them.
+        stack.enter_context(running_nginx(tmp_path, conf, (https,)))
         stores, tokens = [], []
         for name in "ab":
             mark_host(tmp_path / f"data-{name}", name)  # as serve --host-id does at start
@@ -165,18 +182,18 @@ def test_hosts_behind_one_front_by_path_prefix(new_page, tmp_path):
             stores.append(store)
             tokens.append(store.create(protocol))
         feeds = ("--monitor-feed-port", str(feed_port), "--monitor-key-file", str(key_file))
-        log_a = stack.enter_context(serve_on(
+        serving_a = stack.enter_context(serve_on(
             a, tmp_path / "data-a", port, public, "--host-id", "a", "--trusted-proxy",
             a.gateway, "--monitor-host", a.address, *feeds, wait=port + 1,
         ))  # fmt: skip
         serving_b = serve_on(b, tmp_path / "data-b", port, public, "--host-id", "b",
                              "--monitor-host", b.address, *feeds, wait=port + 1)  # fmt: skip
-        monitor.hosts = (f"a={a.address}:{feed_port}", f"b={b.address}:{feed_port}")
-        board = monitor.board()
-        stack.callback(board.stop)
-        log_b = serving_b.__enter__()
+        started_b = serving_b.__enter__()
         try:
-            stack.enter_context(running_nginx(tmp_path, conf, (https,)))
+            log_a, log_b = serving_a.ready(), started_b.ready()
+            monitor.hosts = (f"a={a.address}:{feed_port}", f"b={b.address}:{feed_port}")
+            board = monitor.board()
+            stack.callback(board.stop)
             pages = []
             for prefix, store, (record, token) in zip(("a1", "b1"), stores, tokens, strict=True):
                 page = new_page(ignore_https_errors=True)  # the test's own certificate
@@ -243,17 +260,23 @@ def open_protocol(tmp_path: Path) -> Path:
 
 
 @contextlib.contextmanager
-def front_on(tmp_path: Path, port: int, protocol: Path, hosts: list[str]) -> Iterator[None]:
-    """`study-server front` on loopback, as the recipe runs it beside nginx."""
+def front_on(
+    tmp_path: Path, port: int, protocol: Path, hosts: list[str]
+) -> Iterator[Callable[[], None]]:
+    """`study-server front` on loopback, as the recipe runs it beside nginx, started; yields a
+    wait until it listens."""
     argv = [sys.executable, "-m", "study_server.cli", "front", "--port", str(port),
             "--protocol", str(protocol), "--allow-outside-paths", "--max-wait-s", str(MAX_WAIT_S),
             "--retry-s", "1", "--hosts", *hosts]  # fmt: skip
     with open(tmp_path / "front.log", "wb") as out:
         proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
-    try:
+
+    def ready() -> None:
         wait_for(lambda: proc.poll() is not None or listening(port), 120, "the front")
         assert proc.poll() is None, (tmp_path / "front.log").read_text()
-        yield
+
+    try:
+        yield ready
     finally:
         proc.terminate()
         proc.wait(30)
@@ -280,16 +303,34 @@ def test_the_open_link_spreads_arrivals_waits_when_full_and_passes_a_draining_ho
 
     with network_hosts(2) as hosts, contextlib.ExitStack() as stack:
         conf, public, https = front_site(tmp_path, hosts, port, f"127.0.0.1:{front_port}")
+        stack.enter_context(running_nginx(tmp_path, conf, (https,)))  # stops last (see above)
         data = {h: tmp_path / f"data-{h}" for h in "ab"}
-        for name, h in zip("ab", hosts, strict=True):
-            stack.enter_context(serve_on(
-                h, data[name], port, public, "--host-id", name, "--max-concurrent", "1",
-                "--trusted-proxy", h.gateway, "--protocol", str(protocol),
-                "--allow-outside-paths", wait=port + 1,
-            ))  # fmt: skip
+        servings = [
+            stack.enter_context(
+                serve_on(
+                    h,
+                    data[name],
+                    port,
+                    public,
+                    "--host-id",
+                    name,
+                    "--max-concurrent",
+                    "1",
+                    "--trusted-proxy",
+                    h.gateway,
+                    "--protocol",
+                    str(protocol),
+                    "--allow-outside-paths",
+                    wait=port + 1,
+                )
+            )  # fmt: skip
+            for name, h in zip("ab", hosts, strict=True)
+        ]
         entries = [f"{n}={h.address}:{port}" for n, h in zip("ab", hosts, strict=True)]
-        stack.enter_context(front_on(tmp_path, front_port, protocol, entries))
-        stack.enter_context(running_nginx(tmp_path, conf, (https,)))
+        front_ready = stack.enter_context(front_on(tmp_path, front_port, protocol, entries))
+        for serving in servings:
+            serving.ready()
+        front_ready()
         stores = {h: ParticipantStore(d) for h, d in data.items()}
 
         def arrive(n: int, host: str | None, extra: str = ""):

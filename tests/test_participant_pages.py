@@ -1,7 +1,7 @@
 """What a participant sees and does on the pages, in a real browser (headless Debian Chromium,
-playwright) against the real in-process server: survey answers kept over a reload and plainly
-highlighted, keyboard scrolling of text pages, their participant ID, nothing over the play area,
-an edge marker for a lander above the view, which block a result belongs to, progress.
+playwright) against the real in-process server: keyboard scrolling of text pages, their
+participant ID, nothing over the play area, an edge marker for a lander above the view, which
+block a result belongs to, progress (the survey page: test_survey_page.py).
 
 ``STUDY_SCREENSHOTS=1`` also writes docs/screenshots/*.png (what a participant sees at each step)
 from ``test_screenshots_of_each_step`` (the ``screenshot`` fixture, tests/conftest.py); without
@@ -10,19 +10,27 @@ it the pictures go to a temporary folder.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import io
-import json
 import math
 import time
 
 import numpy as np
 import pytest
-from helpers import REPO, click, drive_to, open_session, running_app, shipped_smoke, wait_for
+from helpers import (
+    answer,
+    click,
+    drive_to,
+    highlighted,
+    modal_text,
+    open_session,
+    running_app,
+    scroller_top,
+    shipped_smoke,
+    wait_for,
+)
 
 from study_server.lander.env import H, W
-from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 from study_server.web.scene import CAMERA_Z, CENTER
 
@@ -42,168 +50,6 @@ def longer_practice(protocol, max_steps: int = 500):
     return dataclasses.replace(
         protocol, practice=dataclasses.replace(protocol.practice, max_steps=max_steps)
     )
-
-
-def modal_text(page) -> str:
-    page.locator(".mantine-Modal-content").last.wait_for()
-    return page.locator(".mantine-Modal-content").last.inner_text()
-
-
-# ---------------------------------------------------------------- the survey
-
-
-def answer(page, index: int, value: int) -> None:
-    """Click ``value`` on the ``index``-th survey item's scale."""
-    page.get_by_role("button", name=str(value), exact=True).nth(index).click()
-
-
-HIGHLIGHTS_JS = """(args) => {
-  const [n, scale] = args;
-  const out = [];
-  for (let i = 0; i < n; i++) {
-    const row = [];
-    for (let v = 1; v <= scale; v++) {
-      const b = Array.from(document.querySelectorAll("button"))
-        .filter((e) => e.textContent.trim() === String(v))[i];
-      row.push(b ? [b.getAttribute("aria-pressed"), getComputedStyle(b).backgroundColor] : null);
-    }
-    out.push(row);
-  }
-  return out;
-}"""
-
-
-def highlighted(page, items) -> dict[str, int]:
-    """The answer shown as chosen for each item: the one button of its scale that is pressed and
-    filled with a colour of its own (the others are not)."""
-    rows = page.evaluate(HIGHLIGHTS_JS, [len(items), items[0].scale])
-    out = {}
-    for it, row in zip(items, rows, strict=True):
-        pressed = [v for v, cell in enumerate(row, 1) if cell and cell[0] == "true"]
-        if not pressed:
-            continue
-        assert len(pressed) == 1, f"{it.id}: several answers shown as chosen: {pressed}"
-        colours = {cell[1] for v, cell in enumerate(row, 1) if v != pressed[0]}
-        chosen = row[pressed[0] - 1][1]
-        assert chosen not in colours and "0, 0, 0, 0" not in chosen, (it.id, row)
-        out[it.id] = pressed[0]
-    return out
-
-
-def scroller_top(page) -> float:
-    return page.evaluate(
-        "() => { const m = document.querySelectorAll('.mantine-Modal-content');"
-        " return m[m.length - 1].scrollTop; }"
-    )
-
-
-def test_survey_answers_survive_a_reload_highlighted_with_the_scale_beside(
-    protocol, new_page, tmp_path
-):
-    data = tmp_path / "participants"
-    store = ParticipantStore(data)
-    record, token = store.create(protocol)
-    page = new_page(1280, 800)
-    with running_app(protocol, data) as app:
-        session = open_session(page, app, token).session
-        drive_to(session, "survey", page=False)
-        items = session.view().survey
-        page.get_by_text("Questionnaire").first.wait_for(timeout=30_000)
-        lo, hi = items[0].anchors
-        text = modal_text(page)
-        # The scale's meaning beside every item, not only once at the top.
-        assert text.count(lo) >= len(items) and text.count(hi) >= len(items), text[:400]
-
-        first = {it.id: 1 + (n * 3) % 7 for n, it in enumerate(items[:3])}
-        for n, it in enumerate(items[:3]):
-            answer(page, n, first[it.id])
-        wait_for(lambda: highlighted(page, items) == first, 10, "the answers highlighted")
-        recorded = [e for e in read_events(store.dir(record.id)) if e["type"] == "survey_answer"]
-        assert {e["item"]: e["value"] for e in recorded} == first
-
-        # The keyboard scrolls the long questionnaire.
-        page.mouse.move(5, 5)
-        top = scroller_top(page)
-        page.keyboard.press("PageDown")
-        wait_for(lambda: scroller_top(page) > top + 100, 5, "PageDown to scroll the survey")
-
-        page.reload()
-        page.get_by_text("Questionnaire").first.wait_for(timeout=60_000)
-        wait_for(lambda: highlighted(page, items) == first, 20, "the answers back after reload")
-
-        answers = {it.id: 1 + (n * 5) % 7 for n, it in enumerate(items)} | first
-        for n, it in enumerate(items[3:], 3):
-            answer(page, n, answers[it.id])
-        wait_for(lambda: highlighted(page, items) == answers, 20, "every answer highlighted")
-        click(page, "Submit answers")
-        wait_for(lambda: session.view().phase == "done", 20, "the end")
-        page.get_by_text(record.id).first.wait_for()  # the ID the debrief asks them to quote
-    survey = json.loads((store.dir(record.id) / "survey.json").read_text())
-    assert survey["answers"] == answers
-
-
-def answer_favouring_emp(page, session, record, want: dict[str, int]) -> None:
-    """Answer the survey on the page as a person who favours the empowerment copilot by
-    ``want`` would, reading each comparison item as it is shown (the copilot named first is the
-    one a high answer favours), and submit, which finishes."""
-    items = session.view().survey
-    page.get_by_text("Questionnaire").first.wait_for(timeout=30_000)
-    shown = modal_text(page)
-    cond_of = {label: cond for cond, label in record.labels.items()}
-    answers = {}
-    for it in items:
-        if it.about is not None:
-            answers[it.id] = 4
-            continue
-        assert it.text in shown, it.text
-        first = min(cond_of, key=lambda lab, t=it.text: t.find(f"copilot {lab}"))
-        v = want[it.id]
-        answers[it.id] = v if cond_of[first] == "emp" else it.scale + 1 - v
-    for n, it in enumerate(items):
-        answer(page, n, answers[it.id])
-    wait_for(lambda: highlighted(page, items) == answers, 20, "every answer highlighted")
-    click(page, "Submit answers")
-    wait_for(lambda: session.view().phase == "done", 20, "the end")
-
-
-def test_both_comparison_directions_through_the_page_are_analysed_as_favouring_emp(
-    protocol, new_page, tmp_path
-):
-    """Two participants, one per direction of the comparison items, answer on the page;
-    analyze maps both to "favours emp" with the means they meant. (A software-rendered headless
-    page draws too few frames for the default quality rules: this copy of the smoke protocol
-    turns them off, the survey is what is tested.)"""
-    from study_server.evaluation.report import AnalyzeConfig, analyze
-    from study_server.server.protocol import load_protocol
-
-    lax = tmp_path / "smoke_any_quality.toml"
-    lax.write_text(
-        protocol.text
-        + "\n[quality]\nmin_fps = 0.0\nmax_rtt_p95_ms = 1e9\nmax_excluded_pct = 100.0\n"
-    )
-    protocol = load_protocol(lax, root=REPO)
-    favour = [{"prefer": 6, "more_successful": 7}, {"prefer": 5, "more_successful": 3}]
-    data = tmp_path / "participants"
-    store = ParticipantStore(data)
-    records = []
-    with running_app(protocol, data) as app:
-        for want in favour:
-            record, token = store.create(protocol)
-            records.append(record)
-            page = new_page(1280, 800)
-            session = open_session(page, app, token).session
-            drive_to(session, "survey", page=False)
-            answer_favouring_emp(page, session, record, want)
-            page.context.close()
-    assert sorted(r.comparison_reversed for r in records) == [False, True]
-    out = tmp_path / "report"
-    analyze(AnalyzeConfig(out=out, data=data, simulation=tmp_path / "none.csv"))
-    with open(out / "table4_comparison.csv", newline="") as f:
-        rows = {r["item"]: r for r in csv.DictReader(f)}
-    for item in ("prefer", "more_successful"):
-        mean = sum(f[item] for f in favour) / len(favour)
-        assert rows[item]["favours"] == "emp" and rows[item]["n"] == "2", rows[item]
-        assert rows[item]["mean"] == f"{mean:.2f}", (item, rows[item])
 
 
 # ---------------------------------------------------------------- text pages

@@ -151,9 +151,19 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
         monitor.evaluate(MONITOR_COLLECT)
         click(pages[1], "Start practice")
         pages[1].get_by_text("Press Space to start").first.wait_for(timeout=60_000)
-        pages[1].keyboard.press("Space")
+
+        def started() -> bool:
+            # A start counts once the page has reported its break page drawn: on a loaded CI
+            # machine one Space came before that report and was (rightly) ignored.
+            if any(e["type"] == "episode_start" for e in read_events(store.dir(other.id))):
+                return True
+            pages[1].keyboard.press("Space")
+            time.sleep(0.5)
+            return False
+
+        wait_for(started, 60, "the other participant's episode to start")
         pages[1].keyboard.down("ArrowUp")
-        monitor.wait_for_function("() => window.__landerSeen.size >= 5", timeout=30_000)
+        monitor.wait_for_function("() => window.__landerSeen.size >= 5", timeout=60_000)
         pages[1].keyboard.up("ArrowUp")
     finally:
         proc.send_signal(signal.SIGTERM)

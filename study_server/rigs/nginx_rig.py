@@ -74,7 +74,11 @@ def running_nginx(
 ) -> Iterator[subprocess.Popen]:
     """nginx in the foreground with ``site`` (the filled-in template) in its http block,
     listening on ``host``'s ``ports``, and everything it writes under ``prefix``; stopped on
-    exit. RuntimeError if its configuration is refused or it does not listen within 30 s."""
+    exit. RuntimeError if its configuration is refused or it does not listen within 30 s.
+
+    Its stop is graceful (its log gets every connection), so it waits for open websockets:
+    enter it before the servers behind it, which then close them first (stopped first, it waited
+    its 30 s for the pages' websockets and was killed)."""
     (prefix / "study.conf").write_text(site)
     # A root master hands requests to workers of the ``user`` directive (default "nobody"),
     # which could not enter a private temporary folder.
