@@ -162,9 +162,19 @@ def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp
             return False
 
         wait_for(started, 60, "the other participant's episode to start")
-        pages[1].keyboard.down("ArrowUp")
-        monitor.wait_for_function("() => window.__landerSeen.size >= 5", timeout=60_000)
-        pages[1].keyboard.up("ArrowUp")
+
+        def seen_moving() -> bool:
+            # Up held flies 2-7 s before the lander leaves; a starved monitor page may not show
+            # five of its positions in that time, so the next episode is started and flown too.
+            if monitor.evaluate("() => window.__landerSeen.size") >= 5:
+                return True
+            pages[1].keyboard.press("Space")  # ignored while an episode plays
+            pages[1].keyboard.down("ArrowUp")
+            time.sleep(2)
+            pages[1].keyboard.up("ArrowUp")
+            return False
+
+        wait_for(seen_moving, 120, "five positions of the other participant's lander")
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
