@@ -38,6 +38,7 @@ MODES = {
     "full pilot epsilon = 0.02": (OriginalModes(full_pilot_epsilon=0.02), PILOTS),
 }
 DEFAULT_FULL = str(FULL_PILOT.relative_to(REPO))
+ENDS = ("success", "crash", "off_screen", "timeout", "asleep_off_pad")  # the counts table's columns
 
 
 @dataclass(frozen=True)
@@ -155,9 +156,6 @@ def page(results: dict[tuple[str, str], dict[str, int]], args, full_sha: str) ->
         "",
     ]
     return "\n".join(lines)
-
-
-ENDS = ("success", "crash", "off_screen", "timeout", "asleep_off_pad")
 
 
 def counts_on_page(text: str) -> dict[tuple[str, str], dict[str, int]]:

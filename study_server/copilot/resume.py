@@ -12,9 +12,9 @@ checkpoint bytes and the same episode records.
 
 A resume file is refused (a one-line ``ResumeMismatch``) unless it was written by a training of
 the same settings with the same code: its ``fingerprint`` is the sha256 of both. The code is the
-package's source digest (``provenance.source_sha256``), not the git state: a results file written
-into the checkout, or a ``git status`` that timed out on a loaded machine, once made a 510-episode
-resume file unusable although the code that ran was the same.
+package's source digest (``provenance.source_sha256``), not git's view of the checkout, which an
+uncommitted results file or a ``git status`` timed out on a loaded machine changes while the code
+stays the same.
 """
 
 from __future__ import annotations
