@@ -258,7 +258,9 @@ def test_screenshots_of_the_monitor(protocol, new_page, tmp_path, screenshot):
             assert session.view().phase == "playing"
             page.wait_for_function(MONITOR_LANDER_SHOWN, timeout=20_000)
             screenshot(page, "monitor_watch", settle_s=0.3)
-            assert page.evaluate(ROW_PHASE, pid) == "playing"
+            # The watch view keeps the participant's row; the episode may have ended during the
+            # screenshot of a loaded page (it once had), and the bot then flies the next one.
+            _phase_shown(page, pid, "playing")
         finally:
             stop.set()
             bot.join(30)

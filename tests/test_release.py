@@ -47,7 +47,9 @@ def test_sessions_are_released_when_done_threads_and_sessions_back_to_baseline(t
             drive(session, np.random.default_rng(i), timeout_s=120)
             wait_for(lambda: registry.live() == [], what="the done session to be released")
             wait_for(lambda s=session: not s._worker.is_alive(), what="its worker to end")
-            python_threads.append(threading.active_count())
+            # tqdm's monitor thread is the library's one for the whole process, started with
+            # the first progress bar whenever that comes (once, with the third bot): not ours.
+            python_threads.append(sum(t.name != "tqdm_monitor" for t in threading.enumerate()))
             os_counts.append(sum(os_threads().values()))
             done.append(session)
     finally:
