@@ -54,11 +54,25 @@ def rerun_threads() -> dict[str, int]:
     return {k: c for k, c in os_threads().items() if k.startswith(RERUN_THREADS)}
 
 
+def no_rerun_threads_but(start: dict[str, int], timeout: float = 20.0) -> None:
+    """Wait until no more of rerun's stream threads run than ``start`` counted (a stream that an
+    earlier test in this process closed may still be ending: under pytest-xdist the tests
+    before differ, and CI once saw one), and fail naming them if they do not go."""
+    deadline = time.monotonic() + timeout
+    while True:
+        now = rerun_threads()
+        if all(c <= start.get(k, 0) for k, c in now.items()):
+            return
+        assert time.monotonic() < deadline, (now, start)
+        time.sleep(0.05)
+
+
 @linux_only
 def test_bots_in_one_process_leave_no_threads(tmp_path):
     protocol = protocol_root(tmp_path / "repo", trained=False)
     pilot = full_pilot_checkpoint(tmp_path)
     python_start = threading.active_count()
+    rerun_start = rerun_threads()
     after = []
     for seed in range(3):
         result = run_bot(
@@ -71,7 +85,7 @@ def test_bots_in_one_process_leave_no_threads(tmp_path):
         py, n = settled(python_start, after[0] if after else None)
         assert py == python_start, [t.name for t in threading.enumerate()]
         # Nothing of rerun's per-stream machinery survives a closed recorder ...
-        assert rerun_threads() == {}
+        no_rerun_threads_but(rerun_start)
         after.append(n)
     # ... and the first bot's total (which includes the fixed pools: torch's, rerun's runtime,
     # the allocator's) is where the process stays.
@@ -88,6 +102,7 @@ def test_concurrent_sessions_finish_and_leave_no_rerun_threads(tmp_path):
     pilot = full_pilot_checkpoint(tmp_path)
     store = ParticipantStore(tmp_path / "participants")
     python_start = threading.active_count()
+    rerun_start = rerun_threads()
     faulthandler.dump_traceback_later(300, exit=True)  # a deadlock holds the GIL: no other way
     try:
         for _ in range(3):
@@ -110,7 +125,7 @@ def test_concurrent_sessions_finish_and_leave_no_rerun_threads(tmp_path):
             for s in sessions:
                 assert len(s.outcomes()) == 6
                 assert len(read_rrd_steps(store.dir(s.participant_id) / "session.rrd")) > 0
-            assert rerun_threads() == {}
+            no_rerun_threads_but(rerun_start)
         assert settled(python_start, None)[0] == python_start
     finally:
         faulthandler.cancel_dump_traceback_later()
