@@ -57,7 +57,7 @@ from study_server.evaluation.simulation import (
     run_path,
 )
 from study_server.evaluation.stats import PairedInterval, fmt_p, paired_interval, paired_ttest
-from study_server.original_modes import ROLLOUTS, OriginalModes
+from study_server.original_modes import EVERY_SWITCH, ROLLOUTS, OriginalModes
 from study_server.paper import SIMULATION
 from study_server.paths import shown
 from study_server.provenance import atomic_write_bytes
@@ -77,11 +77,16 @@ class Arm:
 
     @property
     def label(self) -> str:
-        return self.modes.label()
+        return arm_label(self.modes)
 
     def order(self) -> tuple:
         m = self.modes
         return (m.pilot_queries_per_step, ROLLOUTS.index(m.rollouts), m.timeouts, m.history_reset)
+
+
+def arm_label(modes: OriginalModes) -> str:
+    """An arm's name on the page: its changed switches, or the one name of all of them."""
+    return "every switch at once" if modes == EVERY_SWITCH else modes.label()
 
 
 def load_arm(path: Path) -> tuple[str, Arm]:
@@ -148,6 +153,12 @@ ORIGINAL_EFFECT = Contrast(
     (CLEAN, "noemp"),
     "the original's emp effect (in-place rollouts)",
 )
+ALL_EFFECT = Contrast(
+    "every switch at once: all at once emp - all at once no emp",
+    (EVERY_SWITCH, "emp"),
+    (EVERY_SWITCH, "noemp"),
+    "the emp effect with every original switch at once",
+)
 CONTRASTS = (
     ORIGINAL_EFFECT,
     Contrast("the bonus on a clean game: shadow emp - no emp", (CLEAN, "emp"), (CLEAN, "noemp"),
@@ -161,6 +172,11 @@ CONTRASTS = (
     Contrast("the double query alone: q2 no emp - no emp", (Q2, "noemp"), (CLEAN, "noemp"),
              "the double query alone (no emp copilots)"),
     Contrast("the bonus with the double query: q2 emp - q2 no emp", (Q2, "emp"), (Q2, "noemp")),
+    ALL_EFFECT,
+    Contrast("the original pipeline without the bonus: all at once no emp - no emp",
+             (EVERY_SWITCH, "noemp"), (CLEAN, "noemp"), "the original pipeline without the bonus"),
+    Contrast("the original pipeline with the bonus: all at once emp - shadow emp",
+             (EVERY_SWITCH, "emp"), (CLEAN, "emp")),
 )  # fmt: skip
 
 
@@ -285,10 +301,15 @@ def conclusion(found: dict[str, dict[str, Tested]], adjusted: dict[tuple, float 
             if c.summary and c.name in tested
         ]
         if parts:
-            effect = tested.get(ORIGINAL_EFFECT.name)
+            against = "".join(
+                _against_paper(pilot, tested[c.name].interval, whose)
+                for c, whose in ((ORIGINAL_EFFECT, "the original's emp effect's"),
+                                 (ALL_EFFECT, "the all-at-once emp effect's"))
+                if c.name in tested
+            )  # fmt: skip
             out.append(
                 f"- {pilot.capitalize()}, evaluation success, points: " + "; ".join(parts) + "."
-                + _against_paper(pilot, effect and effect.interval)
+                + against
             )  # fmt: skip
     return "\n".join(out) + "\n"
 
@@ -341,16 +362,16 @@ def tests_section(found: dict[str, dict[str, Tested]]) -> tuple[str, dict[tuple,
     return text, adjusted
 
 
-def _against_paper(pilot: str, iv: PairedInterval | None) -> str:
-    """Where the paper's Table 2 emp - no emp falls against the original's emp effect here."""
+def _against_paper(pilot: str, iv: PairedInterval, whose: str) -> str:
+    """Where the paper's Table 2 emp - no emp falls against ``whose`` interval here."""
     cell = SIMULATION.get(pilot)
-    if cell is None or cell.noemp is None or iv is None or iv.low is None:
+    if cell is None or cell.noemp is None or iv.low is None:
         return ""
     paper = cell.emp - cell.noemp
     where = "inside" if iv.low <= paper <= iv.high else "outside"
     return (
         f" The paper's Table 2 has emp - no emp {paper:+.1f} ({cell.emp} - {cell.noemp}, each the "
-        f"best copilot of its selection), {where} the original's emp effect's interval here."
+        f"best copilot of its selection), {where} {whose} interval here."
     )
 
 
@@ -372,7 +393,7 @@ def still_to_run(by_pilot: dict[str, list[Arm]], grid: Path) -> str:
     missing = []
     for pilot, modes in grid_arms(grid).items():
         have = {a.modes for a in by_pilot.get(pilot, [])}
-        labels = [m.label() for m in modes if m not in have]
+        labels = [arm_label(m) for m in modes if m not in have]
         if labels:
             missing.append(f"- {pilot.capitalize()}: " + ", ".join(f"`{x}`" for x in labels))
     if not missing:

@@ -126,7 +126,7 @@ def not_tested(
              "Switches of `OriginalModes` on in no copilot training here:", ""]  # fmt: skip
     never = {pilot: _never_on(modes) for pilot, modes in by_pilot.items()}
     common = [k for k in SWITCHES if all(k in n for n in never.values())]
-    lines += [f"- {SWITCHES[k].format(gain=gain)}." for k in common]
+    lines += [f"- {SWITCHES[k].format(gain=gain)}." for k in common] or ["- none."]
     for pilot, names in never.items():
         own = [k for k in names if k not in common]
         if own:

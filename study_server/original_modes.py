@@ -193,3 +193,17 @@ class OriginalModes:
         if not changed:
             return "clean"
         return "+".join(f"{k}={v}" for k, v in changed.items())
+
+
+EVERY_SWITCH = OriginalModes(
+    rollouts="in_place_original",
+    pilot_queries_per_step=2,
+    timeouts="terminal",
+    history_reset=False,
+    full_pilot_epsilon=0.02,
+    selection="mean_step_reward",
+    history_source="env_query",
+    budget="env_steps",
+)
+"""The original pipeline all at once (issue 29): every behaviour above as the original code ran
+it, the full pilot acting epsilon-greedy at the original's 0.02 (``docs/paper.md``, item 8)."""

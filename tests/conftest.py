@@ -130,6 +130,12 @@ def screenshot(tmp_path):
 
 
 @pytest.fixture(scope="module")
+def protocol():
+    """``protocols/smoke.toml`` as shipped (``helpers.shipped_smoke``), loaded once per module."""
+    return shipped_smoke()
+
+
+@pytest.fixture(scope="module")
 def study(tmp_path_factory):
     """One small study shared by a module's tests (copy it with ``helpers.copy_of`` before
     damaging it): P001 and P002 played to the end by noop bots, P003 created and never opened;

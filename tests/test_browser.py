@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import REPO, answer_group, click, open_session, running_app, shipped_smoke, wait_for
+from helpers import REPO, answer_group, click, open_session, running_app, wait_for
 
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore, SessionLock
@@ -21,11 +21,6 @@ from study_server.server.storage import ParticipantStore, SessionLock
 pytestmark = pytest.mark.browser
 
 ARTIFACTS = REPO / "tests" / "artifacts"
-
-
-@pytest.fixture(scope="module")
-def protocol():
-    return shipped_smoke()
 
 
 class FrameLog:

@@ -16,7 +16,7 @@ import dataclasses
 import time
 
 import pytest
-from helpers import click, open_session, running_app, shipped_smoke, wait_for
+from helpers import click, open_session, running_app, wait_for
 
 from study_server.evaluation.load import episodes_from_events
 from study_server.experimenter.commands import export_rows
@@ -58,11 +58,6 @@ def shaped(protocol, practice=None, block=None, **fields):
     if block is not None:
         fields["condition_block"] = dataclasses.replace(protocol.condition_block, **block)
     return dataclasses.replace(protocol, **fields)
-
-
-@pytest.fixture(scope="module")
-def protocol():
-    return shipped_smoke()
 
 
 def events_of(pdir, kind):

@@ -16,7 +16,7 @@ import time
 
 import pytest
 import websockets
-from helpers import running_app, shipped_smoke, until
+from helpers import running_app, until
 from websockets.exceptions import InvalidStatus
 from websockets.frames import CloseCode
 
@@ -25,11 +25,6 @@ from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 from study_server.web.app import StudyApp
 from study_server.web.gate import GateLimits, OriginPolicy, check_serve_address, exposure
-
-
-@pytest.fixture(scope="module")
-def protocol():
-    return shipped_smoke()
 
 
 async def to_first_episode(c: PageClient) -> None:

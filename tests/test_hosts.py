@@ -25,7 +25,6 @@ from helpers import (
     SMOKE,
     click,
     free_port,
-    listening,
     nginx_missing,
     running_nginx,
     self_signed_certificate,
@@ -36,7 +35,7 @@ from helpers import (
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
-from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts
+from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts, wait_listening
 from study_server.server.storage import ParticipantStore
 from study_server.serving.front import WAIT_PARAM
 from study_server.serving.monitor_all import MonitorConfig
@@ -60,12 +59,10 @@ class Serving:
     port: int
 
     def ready(self) -> Path:
-        wait_for(
-            lambda: self.proc.poll() is not None or listening(self.port, self.host.address),
-            180,
-            f"serve on {self.host.address}",
-        )
-        assert self.proc.poll() is None, self.log.read_text()
+        try:
+            wait_listening([(self.port, self.host.address)], [self.proc], 180)
+        except RuntimeError as e:
+            raise AssertionError(f"{e}\n{self.log.read_text()}") from None
         return self.log
 
 
@@ -272,8 +269,10 @@ def front_on(
         proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
 
     def ready() -> None:
-        wait_for(lambda: proc.poll() is not None or listening(port), 120, "the front")
-        assert proc.poll() is None, (tmp_path / "front.log").read_text()
+        try:
+            wait_listening([(port, "127.0.0.1")], [proc], 120)
+        except RuntimeError as e:
+            raise AssertionError(f"{e}\n{(tmp_path / 'front.log').read_text()}") from None
 
     try:
         yield ready

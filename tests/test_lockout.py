@@ -13,7 +13,7 @@ import time
 
 import msgspec
 import pytest
-from helpers import shipped_smoke, until
+from helpers import until
 from websockets.asyncio.client import connect as ws_connect
 from websockets.exceptions import InvalidStatus
 
@@ -22,11 +22,6 @@ from study_server.server.storage import ParticipantStore
 from study_server.web.app import StudyApp
 from study_server.web.gate import IDLE_AFTER_S, GateLimits
 from study_server.web.viser_internals import messages
-
-
-@pytest.fixture(scope="module")
-def protocol():
-    return shipped_smoke()
 
 
 @contextlib.contextmanager

@@ -23,7 +23,6 @@ from helpers import (
     MONITOR_LANDER,
     MONITOR_LANDER_SHOWN,
     running_app,
-    shipped_smoke,
     start_practice,
     wait_for,
 )
@@ -37,12 +36,6 @@ from study_server.server.page_quality import PageQuality
 from study_server.server.registry import SessionRegistry
 from study_server.server.storage import ParticipantStore
 from study_server.web.monitor import REFUSED_TEXT, MonitorApp, table_html
-
-
-@pytest.fixture(scope="module")
-def protocol():
-    return shipped_smoke()
-
 
 # ---------------------------------------------------------------- the board
 

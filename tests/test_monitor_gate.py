@@ -12,7 +12,7 @@ import threading
 
 import pytest
 import websockets
-from helpers import shipped_smoke, until
+from helpers import until
 from websockets.exceptions import InvalidStatus
 from websockets.frames import CloseCode
 
@@ -20,11 +20,6 @@ from study_server.clients.page_client import MonitorPage
 from study_server.server.registry import SessionRegistry
 from study_server.server.storage import ParticipantStore
 from study_server.web.monitor import MonitorApp
-
-
-@pytest.fixture(scope="module")
-def protocol():
-    return shipped_smoke()
 
 
 def _monitor_threads() -> int:

@@ -16,7 +16,7 @@ from helpers import REPO
 from scipy import stats
 
 from study_server.evaluation.simulation import SimulationRow, SimulationRun, csv_bytes, run_path
-from study_server.original_modes import OriginalModes
+from study_server.original_modes import EVERY_SWITCH, OriginalModes
 
 SEEDS = [0, 1, 2, 3, 4, 5]
 ARMS = {
@@ -29,7 +29,8 @@ ARMS = {
 pytestmark = pytest.mark.slow  # every test runs the script as a subprocess
 
 
-def _write_run(folder, name, modes, emp, noemp, counted, landed, noemp_sha):
+def _write_run(folder, name, modes, emp, noemp, counted, landed, noemp_sha,
+               full_pilot="checkpoints/full_pilot.pt"):  # fmt: skip
     rows = []
     for i, s in enumerate(SEEDS):
         for cond, success, sha in (("noemp", noemp[i], noemp_sha[i]), ("emp", emp[i], None)):
@@ -51,7 +52,7 @@ def _write_run(folder, name, modes, emp, noemp, counted, landed, noemp_sha):
     csv_path.write_bytes(csv_bytes(rows))
     run = SimulationRun(
         command="study-server simulate", commit=None, dirty=None, wall_minutes=2.0,
-        full_pilot="checkpoints/full_pilot.pt", full_pilot_sha256=None, seeds=tuple(SEEDS),
+        full_pilot=full_pilot, full_pilot_sha256=None, seeds=tuple(SEEDS),
         seed_offset=0, eval_episodes=100, max_steps=1000, c_emp=0.001, estimator="pooled",
         original=None if modes.is_clean else asdict(modes),
     )  # fmt: skip
@@ -217,3 +218,48 @@ def test_the_grids_arms_without_a_run_are_named_as_still_to_run(tmp_path):
     done = subprocess.run([*cmd, *map(str, paths)], cwd=REPO, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "Still to run" not in out.read_text()
+
+
+def test_the_all_at_once_arm_has_its_own_no_emp_copilots_and_contrasts(tmp_path):
+    """An arm with every original switch on (its own no-emp copilots, trained in that pipeline)
+    beside the clean one: its emp effect, and each of its columns against the clean pipeline's,
+    paired on seed; the paper's Noisy gap is placed against its interval too."""
+    (tmp_path / "original-copilots").mkdir()
+    rng = np.random.default_rng(1)
+    noemp, emp = rng.uniform(5, 15, size=6).round(1), rng.uniform(5, 15, size=6).round(1)
+    all_noemp = (noemp + rng.normal(2, 3, size=6)).round(1)
+    all_emp = (all_noemp + rng.normal(20, 2, size=6)).round(1)
+    landed = rng.uniform(5, 20, size=6).round(1)
+    clean_sha = [f"noemp_s{s}-sha" for s in SEEDS]
+    paths = [
+        _write_run(tmp_path, "shadow", OriginalModes(), emp, noemp, landed, landed, clean_sha),
+        _write_run(tmp_path, "all", EVERY_SWITCH, all_emp, all_noemp, landed + 3, landed,
+                   [None] * 6, "docs/results/original-full-pilots/full_pilot_s{seed}.pt"),
+    ]  # fmt: skip
+    done, out = _script(tmp_path, paths)
+    assert done.returncode == 0, done.stderr
+    page = out.read_text()
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in page.splitlines()}
+    cell = {n: line.strip("| ").split(" | ")[1] for n, line in rows.items() if " | " in line}
+    assert cell["every switch at once: all at once emp - all at once no emp"] == _interval(
+        all_emp - all_noemp
+    )
+    assert cell["the original pipeline without the bonus: all at once no emp - no emp"] == (
+        _interval(all_noemp - noemp)
+    )
+    assert cell["the original pipeline with the bonus: all at once emp - shadow emp"] == (
+        _interval(all_emp - emp)
+    )
+    assert rows["every switch at once"].strip("| ").split(" | ")[6] == "+3.0 (every seed)"
+    summary = page.split("## Summary\n")[1].split("\n## ")[0]
+    effect = _interval(all_emp - all_noemp)
+    assert f"the emp effect with every original switch at once {effect}" in summary
+    d = all_emp - all_noemp
+    half = stats.t.ppf(0.975, 5) * d.std(ddof=1) / np.sqrt(6)
+    where = "inside" if d.mean() - half <= 22.2 <= d.mean() + half else "outside"
+    assert f"selection), {where} the all-at-once emp effect's interval here." in summary
+    assert "(1 arm(s) with several at once)" in page
+    untested = page.split("## What this does not test\n")[1]
+    assert "on in no copilot training here:\n\n- none.\n" in untested
+    assert "every arm here flies" not in untested  # the all-at-once arm flies one pilot a seed
+    assert "24 copilots trained" in page  # 6 + 6 clean, 6 + 6 all at once

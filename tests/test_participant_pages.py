@@ -26,7 +26,6 @@ from helpers import (
     open_session,
     running_app,
     scroller_top,
-    shipped_smoke,
     wait_for,
 )
 
@@ -37,11 +36,6 @@ from study_server.web.scene import CAMERA_Z, CENTER
 pytestmark = pytest.mark.browser
 
 MARKER_RGB = (128, 102, 230)  # the lander's colour (web/scene.py LANDER), the marker's too
-
-
-@pytest.fixture(scope="module")
-def protocol():
-    return shipped_smoke()
 
 
 def longer_practice(protocol, max_steps: int = 500):

@@ -10,18 +10,13 @@ import dataclasses
 import time
 
 import pytest
-from helpers import click, running_app, shipped_smoke, start_practice, wait_for
+from helpers import click, running_app, start_practice, wait_for
 
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 from study_server.web.keys import MAX_TOKEN_CHARS
 
 pytestmark = pytest.mark.browser
-
-
-@pytest.fixture(scope="module")
-def protocol():
-    return shipped_smoke()
 
 
 def modal_text(page) -> str:

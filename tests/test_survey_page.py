@@ -19,7 +19,6 @@ from helpers import (
     open_session,
     running_app,
     scroller_top,
-    shipped_smoke,
     wait_for,
 )
 
@@ -27,11 +26,6 @@ from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 
 pytestmark = pytest.mark.browser
-
-
-@pytest.fixture(scope="module")
-def protocol():
-    return shipped_smoke()
 
 
 def test_survey_answers_survive_a_reload_highlighted_with_the_scale_beside(

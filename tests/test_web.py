@@ -19,7 +19,7 @@ import urllib.request
 
 import numpy as np
 import pytest
-from helpers import REPO, click, open_session, running_app, shipped_smoke, wait_for
+from helpers import REPO, click, open_session, running_app, wait_for
 
 from study_server.lander.env import OUTCOMES, AveLunarLander, H, W
 from study_server.lander.keys import (
@@ -35,12 +35,6 @@ from study_server.server.storage import ParticipantStore
 from study_server.web.keys import KEYS_JS, parse_payload
 from study_server.web.pages import OUTCOME_TEXT, hud_text, missing_items, outcome_text
 from study_server.web.scene import CAMERA_Z, MIN_FOV, fit_fov, ground_mesh, quat_z
-
-
-@pytest.fixture(scope="module")
-def protocol():
-    return shipped_smoke()
-
 
 # ---------------------------------------------------------------- key payloads
 

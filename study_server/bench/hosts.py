@@ -48,9 +48,8 @@ from study_server.bench.load import (
 )
 from study_server.bench.server import bench_protocol
 from study_server.event_log import Kind
-from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts
+from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts, wait_listening
 from study_server.rigs.nginx_rig import (
-    listening,
     nginx_missing,
     running_nginx,
     self_signed_certificate,
@@ -76,16 +75,6 @@ class Served:
     store: ParticipantStore
     proc: subprocess.Popen
     sampler: ProcessSampler | None = None
-
-
-def wait_listening(checks: list[tuple[int, str]], procs: list[subprocess.Popen]) -> None:
-    deadline = time.monotonic() + SERVER_START_S
-    while not all(listening(port, host) for port, host in checks):
-        if any(p.poll() is not None for p in procs):
-            raise RuntimeError("a server of the bench exited before listening (see its log)")
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"the hosts did not listen within {SERVER_START_S:.0f} s")
-        time.sleep(0.25)
 
 
 def one_run(hosts: list[Served], front: list[ProcessSampler], urls: str, cafile: str | None,
@@ -237,7 +226,7 @@ def measure(cfg) -> list[Row]:
         )  # fmt: skip
         stack.callback(stop_process, front)
         checks = [(port + 1, s.host.address) for s in served] + [(front_port, "127.0.0.1")]
-        wait_listening(checks, [s.proc for s in served] + [front])
+        wait_listening(checks, [s.proc for s in served] + [front], SERVER_START_S)
         names = tuple(f"{x.name}={x.host.address}" for x in served)
         conf = site(tmp, https, plain, cert, key, entry=f"127.0.0.1:{front_port}", hosts=names,
                     port=port)  # fmt: skip
