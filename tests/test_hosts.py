@@ -37,7 +37,8 @@ from websockets.sync.client import connect as ws_connect
 
 from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts, wait_listening
 from study_server.server.storage import ParticipantStore
-from study_server.serving.front import WAIT_PARAM
+from study_server.serving.front import ASK_TIMEOUT_S, WAIT_PARAM
+from study_server.serving.host import LOAD_PATH
 from study_server.serving.monitor_all import MonitorConfig
 from study_server.serving.shard import mark_host
 
@@ -137,6 +138,18 @@ def watch_across_hosts(board, pids: list[str], page) -> None:
         assert len({f.lander for f in frames}) > 1 and watch.problem == ""
     finally:
         unsubscribe()
+
+
+def answers_in_time(address: str, port: int) -> bool:
+    """The host's entry answers the front's load question within the front's limit."""
+    conn = http.client.HTTPConnection(address, port, timeout=ASK_TIMEOUT_S)
+    try:
+        conn.request("GET", LOAD_PATH)
+        return conn.getresponse().status == 200
+    except OSError:
+        return False
+    finally:
+        conn.close()
 
 
 def get(url: str) -> tuple[int, str, str | None]:
@@ -330,6 +343,10 @@ def test_the_open_link_spreads_arrivals_waits_when_full_and_passes_a_draining_ho
         for serving in servings:
             serving.ready()
         front_ready()
+        # The front leaves out a host that takes over ASK_TIMEOUT_S to answer, and a host's
+        # first answers can on a loaded machine: the first arrival would go to b (seen once).
+        wait_for(lambda: all(answers_in_time(h.address, port) for h in hosts), 60,
+                 "both hosts answering the front within its limit")  # fmt: skip
         stores = {h: ParticipantStore(d) for h, d in data.items()}
 
         def arrive(n: int, host: str | None, extra: str = ""):

@@ -22,14 +22,20 @@ def _run(args):
 
 @pytest.mark.slow
 def test_full_pilots_page_and_its_render_from_the_csv(tmp_path):
-    pilots = []
-    for seed in (0, 1):
-        out = tmp_path / f"full_pilot_s{seed}.pt"
-        _run([*CLI, "train-pilot", "--steps", "1200", "--max-steps", "20", "--learning-starts",
-              "100", "--selection", "mean_reward", "--checkpoint-every", "200", "--eval-every",
-              "600", "--eval-episodes", "2", "--test-episodes", "2", "--lr", "1e-3", "--seed",
-              str(seed), "--out", str(out)])  # fmt: skip
-        pilots.append(out)
+    pilots = [tmp_path / f"full_pilot_s{seed}.pt" for seed in (0, 1)]
+    trainings = [  # both at once: each is mostly its process's start-up
+        subprocess.Popen(
+            [*CLI, "train-pilot", "--steps", "1200", "--max-steps", "20", "--learning-starts",
+             "100", "--selection", "mean_reward", "--checkpoint-every", "200", "--eval-every",
+             "600", "--eval-episodes", "2", "--test-episodes", "2", "--lr", "1e-3", "--seed",
+             str(seed), "--out", str(out)],
+            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        )
+        for seed, out in enumerate(pilots)
+    ]  # fmt: skip
+    for proc in trainings:
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err[-3000:]
     page = tmp_path / "pilots.md"
     _run([sys.executable, "analysis/original_full_pilots.py", "--episodes", "3", "--out",
           str(page), *map(str, pilots)])  # fmt: skip
