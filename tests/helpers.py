@@ -60,6 +60,15 @@ from study_server.server.storage import ParticipantStore
 
 REPO = PROJECT
 SMOKE = REPO / "protocols" / "smoke.toml"
+DONE_URL = "https://complete.example/done"
+RECRUITMENT = f"""
+[recruitment]
+platform = "prolific"
+completion_url = "{DONE_URL}?cc={{code}}"
+completion_code = "C1A2B3C4"
+screened_out_code = "SCREEN01"
+"""
+"""An open link's ``[recruitment]`` table, to append to the smoke protocol."""
 REAL = REPO / "protocols" / "ave_lunar_lander.toml"
 COPILOTS = ("copilot_laggy_emp.pt", "copilot_laggy_noemp.pt")
 

@@ -17,19 +17,12 @@ import time
 import urllib.parse
 from collections.abc import Iterator
 
-from helpers import host_entry, in_session, smoke_protocol
+from helpers import RECRUITMENT, host_entry, in_session, smoke_protocol
 
 from study_server.server.protocol import load_protocol
 from study_server.serving.front import WAIT_PARAM, Front, _handler
 from study_server.serving.host import participants_in_session
 
-RECRUITMENT = """
-[recruitment]
-platform = "prolific"
-completion_url = "https://complete.example/done?cc={code}"
-completion_code = "C1A2B3C4"
-screened_out_code = "SCREEN01"
-"""
 MAX_WAIT_S = 60.0
 
 

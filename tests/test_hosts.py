@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pytest
 from helpers import (
+    RECRUITMENT,
     SMOKE,
     click,
     free_port,
@@ -250,13 +251,6 @@ def test_hosts_behind_one_front_by_path_prefix(new_page, tmp_path):
 
 
 MAX_WAIT_S = 60
-RECRUITMENT = """
-[recruitment]
-platform = "prolific"
-completion_url = "https://complete.example/done?cc={code}"
-completion_code = "C1A2B3C4"
-screened_out_code = "SCREEN01"
-"""
 
 
 def open_protocol(tmp_path: Path) -> Path:

@@ -16,7 +16,17 @@ from pathlib import Path
 from urllib.parse import parse_qs, urlparse
 
 import pytest
-from helpers import REPO, SMOKE, answer_group, click, drive_to, running_app, wait_for
+from helpers import (
+    DONE_URL,
+    RECRUITMENT,
+    REPO,
+    SMOKE,
+    answer_group,
+    click,
+    drive_to,
+    running_app,
+    wait_for,
+)
 
 from study_server.experimenter.commands import export_csv
 from study_server.server import recruitment_ids
@@ -27,14 +37,6 @@ from study_server.server.storage import ParticipantStore
 pytestmark = pytest.mark.browser
 
 PID = "5f3c1a2b9d8e7f6a5b4c3d2e"
-DONE_URL = "https://complete.example/done"
-RECRUITMENT = f"""
-[recruitment]
-platform = "prolific"
-completion_url = "{DONE_URL}?cc={{code}}"
-completion_code = "C1A2B3C4"
-screened_out_code = "SCREEN01"
-"""
 # No bar on frames or round trips: a software-rendered page on a loaded test machine draws a
 # few frames a second (2.6 measured at load 23) and answers in 0.3 to 0.8 s; the viewport decides
 # the verdict here, tests/test_recruitment.py tests every threshold.
