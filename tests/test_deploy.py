@@ -29,7 +29,6 @@ from helpers import (
     answer_group,
     click,
     free_port,
-    listening,
     nginx_missing,
     running_nginx,
     self_signed_certificate,
@@ -38,6 +37,7 @@ from helpers import (
     wait_for,
 )
 
+from study_server.rigs.nginx_rig import wait_listening
 from study_server.server.recorder import read_events
 from study_server.server.storage import ParticipantStore
 from study_server.web.serve import ServeConfig
@@ -53,7 +53,7 @@ def serving(
     folder: Path, data: Path, port: int, public_url: str, workers: int = 0
 ) -> Iterator[None]:
     """`study-server serve` as the recipe runs it: bound to loopback behind the proxy (with
-    ``workers``, the entry on ``port`` and its workers on the ports after it)."""
+    ``workers``, the entry on ``port`` and its workers on the ports after it), listening."""
     args = ["serve", "--host", "127.0.0.1", "--port", str(port)]
     args += ["--protocol", str(SMOKE), "--data", str(data)]
     if workers:
@@ -66,10 +66,11 @@ def serving(
             stdout=log, stderr=subprocess.STDOUT, cwd=folder,
         )  # fmt: skip
         try:
-            wait_for(
-                lambda: proc.poll() is not None or listening(port), 120, "the server to listen"
-            )
-            assert proc.poll() is None, (folder / "serve.log").read_text()
+            ports = [port + i for i in range(workers + 1)]
+            try:  # all of them: a worker that never listens shows why in the log
+                wait_listening([(p, "127.0.0.1") for p in ports], [proc], 300)
+            except (RuntimeError, TimeoutError) as e:
+                raise AssertionError(f"{e}\n{(folder / 'serve.log').read_text()}") from None
             yield
         finally:
             proc.send_signal(signal.SIGTERM)  # as a service manager stops it: sessions closed
@@ -159,7 +160,6 @@ def test_serve_workers_through_nginx_with_tls(new_page, tmp_path):
         running_nginx(tmp_path, conf, (plain, https)),
         serving(tmp_path, data, entry, public, workers=2),
     ):
-        wait_for(lambda: listening(entry + 1) and listening(entry + 2), 300, "both workers")
         pages = {}
         for record, token in ((first, token1), (second, token2)):
             page = new_page(ignore_https_errors=True)  # the test's own self-signed certificate

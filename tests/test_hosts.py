@@ -36,7 +36,8 @@ from helpers import (
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
-from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts, wait_listening
+from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts
+from study_server.rigs.nginx_rig import wait_listening
 from study_server.server.storage import ParticipantStore
 from study_server.serving.front import ASK_TIMEOUT_S, WAIT_PARAM
 from study_server.serving.host import LOAD_PATH

@@ -48,12 +48,13 @@ from study_server.bench.load import (
 )
 from study_server.bench.server import bench_protocol
 from study_server.event_log import Kind
-from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts, wait_listening
+from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts
 from study_server.rigs.nginx_rig import (
     nginx_missing,
     running_nginx,
     self_signed_certificate,
     site,
+    wait_listening,
 )
 from study_server.server.protocol import load_protocol
 from study_server.server.recorder import read_events

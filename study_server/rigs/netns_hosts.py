@@ -22,12 +22,9 @@ import os
 import shutil
 import signal
 import subprocess
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
-
-from study_server.rigs.nginx_rig import listening
 
 IP = shutil.which("ip") or "/usr/sbin/ip"
 
@@ -74,22 +71,6 @@ class Host:
     def run(self, argv: list[str], **kwargs: Any) -> subprocess.CompletedProcess:
         kwargs.setdefault("timeout", 30)
         return subprocess.run([IP, "netns", "exec", self.netns, *argv], **kwargs)
-
-
-def wait_listening(
-    checks: list[tuple[int, str]], procs: list[subprocess.Popen], timeout_s: float
-) -> None:
-    """Return once every ``(port, address)`` of ``checks`` accepts connections; a process of
-    ``procs`` that exits first, or ``timeout_s`` passing, raises (several servers start at once:
-    each takes seconds of imports)."""
-    deadline = time.monotonic() + timeout_s
-    while not all(listening(port, address) for port, address in checks):
-        exited = [p.args for p in procs if p.poll() is not None]
-        if exited:
-            raise RuntimeError(f"exited before listening (see its log): {exited[0]}")
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"not listening within {timeout_s:.0f} s: {checks}")
-        time.sleep(0.25)
 
 
 @contextlib.contextmanager

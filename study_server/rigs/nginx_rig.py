@@ -40,6 +40,22 @@ def listening(port: int, host: str = "127.0.0.1") -> bool:
         return s.connect_ex((host, port)) == 0
 
 
+def wait_listening(
+    checks: list[tuple[int, str]], procs: list[subprocess.Popen], timeout_s: float
+) -> None:
+    """Return once every ``(port, address)`` of ``checks`` accepts connections; a process of
+    ``procs`` that exits first, or ``timeout_s`` passing, raises (several servers start at once:
+    each takes seconds of imports)."""
+    deadline = time.monotonic() + timeout_s
+    while not all(listening(port, address) for port, address in checks):
+        exited = [p.args for p in procs if p.poll() is not None]
+        if exited:
+            raise RuntimeError(f"exited before listening (see its log): {exited[0]}")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"not listening within {timeout_s:.0f} s: {checks}")
+        time.sleep(0.25)
+
+
 def site(folder: Path, https: int, plain: int, cert: Path, key: Path, **options) -> str:
     """What `study-server deploy-nginx` writes for a front on loopback ``https``/``plain``,
     its two logs in ``folder``."""
