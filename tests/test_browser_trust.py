@@ -12,6 +12,7 @@ second page brought to the front, with focus emulation off).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 
@@ -87,14 +88,17 @@ def finish(session, n, timeout=60):
     wait_for(lambda: session.view().phase != "playing", timeout, "the break")
 
 
+@contextlib.contextmanager
 def flying(session, steps=10):
-    """Wait until the episode in play has flown ``steps`` steps."""
+    """Yields a wait until the episode started inside the block has flown ``steps`` steps. Its
+    frames are watched from before it starts: on a loaded machine the test's thread came back
+    after a lander's short flight had ended, and waited in vain (seen with 5 test processes)."""
     seen = []
     unsubscribe = session.add_listener(
         lambda kind, f: kind == "frame" and f.step >= steps and seen.append(f)
     )
     try:
-        wait_for(lambda: seen, 20, f"{steps} steps of play")
+        yield lambda: wait_for(lambda: seen, 20, f"{steps} steps of play")
     finally:
         unsubscribe()
 
@@ -173,8 +177,9 @@ def test_hidden_tab_mid_episode_is_aborted_and_replayed(protocol, page, tmp_path
     pdir = data / record.id
     with running_app(proto, data) as app:
         _, session = to_break(page, app, token)
-        start(page, session)
-        flying(session)
+        with flying(session) as flown:
+            start(page, session)
+            flown()
         page.evaluate(HIDE)
         wait_for(lambda: events_of(pdir, "episode_aborted"), 10, "the abort")
         # Hidden, the page does not confirm the break, so nothing can start.
@@ -200,8 +205,9 @@ def test_window_losing_focus_mid_episode_is_aborted(protocol, page, tmp_path):
         # Off after the page loaded (playwright turns it on again for each new document).
         cdp = page.context.new_cdp_session(page)
         cdp.send("Emulation.setFocusEmulationEnabled", {"enabled": False})
-        start(page, session)
-        flying(session)
+        with flying(session) as flown:
+            start(page, session)
+            flown()
         other = page.context.new_page()
         other.bring_to_front()  # another window comes to the front: a real blur
         wait_for(lambda: events_of(pdir, "episode_aborted"), 10, "the abort")
@@ -223,8 +229,9 @@ def test_reload_and_takeover_mid_episode_are_aborted(protocol, browser, tmp_path
     try:
         with running_app(proto, data) as app:
             client, session = to_break(first, app, token)
-            start(first, session)
-            flying(session)
+            with flying(session) as flown:
+                start(first, session)
+                flown()
             first.reload()
             wait_for(lambda: events_of(pdir, "episode_aborted"), 10, "the abort on reload")
             wait_for(lambda: app.client_for(record.id) not in (None, client), 60, "reload")
@@ -234,11 +241,12 @@ def test_reload_and_takeover_mid_episode_are_aborted(protocol, browser, tmp_path
             second.get_by_text("This page needs the personal link").wait_for(timeout=60_000)
             box = second.get_by_role("textbox").first
             box.fill(token)
-            start(first, session)
-            # Up held: a lander left alone crashed 1.6 s after its start, before the takeover
-            # (2.6 s after it on one CI run), and then there was no episode to abort.
-            first.keyboard.down("ArrowUp")
-            flying(session)
+            with flying(session) as flown:
+                start(first, session)
+                # Up held: a lander left alone crashed 1.6 s after its start, before the
+                # takeover (2.6 s after it on one CI run), and then there was no episode to abort.
+                first.keyboard.down("ArrowUp")
+                flown()
             click(second, "Continue")
             first.get_by_text("Opened in another window").wait_for(timeout=30_000)
             wait_for(lambda: len(events_of(pdir, "episode_aborted")) > 1, 10, "the takeover abort")
