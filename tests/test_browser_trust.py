@@ -76,10 +76,14 @@ def to_break(page, app, token):
     return client, session
 
 
-def start(page, session, timeout=60):
-    """Space once the break can start; waits for the episode to play."""
+def start(page, session, timeout=60, hold=None):
+    """Space once the break can start (or ``hold``, an arrow key pressed and held: it starts
+    the episode too, and acts from its first step); waits for the episode to play."""
     wait_for(lambda: session.view().can_start, timeout, "the episode to be startable")
-    page.keyboard.press("Space")
+    if hold is None:
+        page.keyboard.press("Space")
+    else:
+        page.keyboard.down(hold)
     wait_for(lambda: session.view().phase == "playing", 20, "the episode to start")
 
 
@@ -230,10 +234,11 @@ def test_reload_and_takeover_mid_episode_are_aborted(protocol, browser, tmp_path
         with running_app(proto, data) as app:
             client, session = to_break(first, app, token)
             with flying(session) as flown:
-                start(first, session)
+                start(first, session, hold="ArrowUp")  # as below: the flight outlasts a reload
                 flown()
             first.reload()
             wait_for(lambda: events_of(pdir, "episode_aborted"), 10, "the abort on reload")
+            first.keyboard.up("ArrowUp")  # else the next down is a repeat, which starts nothing
             wait_for(lambda: app.client_for(record.id) not in (None, client), 60, "reload")
             # Another tab, loaded beforehand (a page load outlasts a falling lander); the
             # participant's code typed there mid-episode takes the participant over.
@@ -242,10 +247,10 @@ def test_reload_and_takeover_mid_episode_are_aborted(protocol, browser, tmp_path
             box = second.get_by_role("textbox").first
             box.fill(token)
             with flying(session) as flown:
-                start(first, session)
-                # Up held: a lander left alone crashed 1.6 s after its start, before the
-                # takeover (2.6 s after it on one CI run), and then there was no episode to abort.
-                first.keyboard.down("ArrowUp")
+                # Up held from the first step: a lander left alone crashed 1.6 s after its start,
+                # before the takeover (2.6 s after it on one CI run), and then there was no
+                # episode to abort; Up pressed after the start came too late under load.
+                start(first, session, hold="ArrowUp")
                 flown()
             click(second, "Continue")
             first.get_by_text("Opened in another window").wait_for(timeout=30_000)
