@@ -26,13 +26,18 @@ from helpers import (
 )
 
 from study_server.clients.ws_participant import WsParticipant
+from study_server.lander.env import OUTCOMES
 from study_server.server import metrics
 from study_server.server.protocol import load_protocol
 from study_server.serving.metrics_endpoint import MetricsEndpoint, MetricsOptions, app_figures
 from study_server.web.serve import ServeConfig
 from study_server.web.workers import child_args
 
-SHORT = {"max_steps = 60": "max_steps = 30"}  # episodes of 0.6 s
+# Practice episodes of 0.6 s; copilot episodes of 3 s, which the hovering page outlasts, so that
+# it closes in the middle of one (with 0.6 s ones too, a loaded machine closed it after the end).
+PRACTICE, BLOCK = "alone, no copilot\nepisodes = 2\n", "participant's order\nepisodes = 2\n"
+SHORT = {f"{PRACTICE}max_steps = 60": f"{PRACTICE}max_steps = 30",
+         f"{BLOCK}max_steps = 60": f"{BLOCK}max_steps = 150"}  # fmt: skip
 
 
 def p99(s: dict) -> float:
@@ -82,8 +87,11 @@ def test_a_playing_participant_moves_the_scraped_numbers(tmp_path):
                 await task
 
             asyncio.run(play())
-            wait_for(lambda: value(samples(scrape(port)[1]), "study_server_episodes_aborted_total",
-                                   reason="detached") > 0, 30, "the aborted attempt")  # fmt: skip
+            # The counters are the process's (as in `serve`): an earlier test's count is there.
+            aborted = "study_server_episodes_aborted_total"
+            aborts = value(before, aborted, reason="detached")
+            wait_for(lambda: value(samples(scrape(port)[1]), aborted, reason="detached") > aborts,
+                     30, "the aborted attempt")  # fmt: skip
             status, text = scrape(port)
             after = samples(text)
         finally:
@@ -97,7 +105,9 @@ def test_a_playing_participant_moves_the_scraped_numbers(tmp_path):
     assert steps > 3 * 30, steps  # the practice's two episodes, a copilot one, and more
     assert moved("study_server_step_interval_seconds_count") >= steps - 10
     assert 0.015 < p99(after) < 0.25, p99(after)
-    assert moved("study_server_episodes_total", outcome="timeout") >= 3
+    # The practice's two time out (hovered); the copilot episode may end any way.
+    assert moved("study_server_episodes_total", outcome="timeout") >= 2
+    assert sum(moved("study_server_episodes_total", outcome=o) for o in OUTCOMES) >= 3
     assert moved("study_server_episodes_aborted_total", reason="detached") >= 1
     assert moved("study_server_finetune_seconds_count") >= 1
     assert value(after, "study_server_participants", phase="playing") == 0
