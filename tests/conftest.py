@@ -5,7 +5,6 @@ not a fixture is in helpers.py."""
 from __future__ import annotations
 
 import io
-import itertools
 import os
 import time
 from pathlib import Path
@@ -41,18 +40,10 @@ def pytest_collection_modifyitems(config, items):
 
     Under pytest-xdist (``make test``: ``--dist loadgroup``) the tests of a module that uses one
     of the ``PLAYED_STUDIES`` run in one process, which plays it once; every other test goes to
-    whichever process is free (a browser takes a second or two to start in each). xdist hands
-    out those groups first (it orders its units by size); then the tests marked ``long``, one
-    that computes and one that waits in turn, so that none of them is still running alone at the
-    end; then the rest in the files' order, which mixes the tests that compute (trainings) with
-    those that wait (servers, browsers): they share the two cores better than the slow tier
-    first (tried with 6 processes: after 20 minutes, at load 15-18, a quarter of the tests had
-    ended, four of them failed)."""
-    long = [item for item in items if item.get_closest_marker("long") is not None]
-    waits = [item for item in long if item.get_closest_marker("browser") is not None]
-    computes = [item for item in long if item not in waits]
-    first = [i for pair in itertools.zip_longest(computes, waits) for i in pair if i is not None]
-    items[:] = first + [item for item in items if item not in long]
+    whichever process is free (a browser takes a second or two to start in each). The files'
+    order is kept: it mixes the tests that compute (trainings) with those that wait (servers,
+    browsers), which share the two cores better than the slow tier first (tried with 6 processes:
+    after 20 minutes, at load 15-18, a quarter of the tests had ended, four of them failed)."""
     for item in items:
         if PLAYED_STUDIES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))

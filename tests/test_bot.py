@@ -120,7 +120,6 @@ def test_the_analysis_names_the_code_that_ran_the_sessions(bots):
         assert p.session_code_versions == (code_version(),)
 
 
-@pytest.mark.long
 @pytest.mark.slow
 def test_a_killed_bot_is_picked_up_by_the_next_run(tmp_path):
     """SIGKILL mid-episode leaves the bot's participant playing; the same command run again goes

@@ -87,7 +87,6 @@ def get(port: int, path: str) -> http.client.HTTPResponse:
     return conn.getresponse()
 
 
-@pytest.mark.long
 def test_a_session_through_nginx_with_tls(new_page, tmp_path):
     protocol = shipped_smoke()
     data = tmp_path / "participants"
@@ -138,7 +137,6 @@ def test_a_session_through_nginx_with_tls(new_page, tmp_path):
     assert token not in log
 
 
-@pytest.mark.long
 def test_serve_workers_through_nginx_with_tls(new_page, tmp_path):
     """docs/deployment.md's `serve --workers` recipe: `deploy-nginx --workers 2` routes each
     worker's path to its port on loopback, the entry redirects each participant to their

@@ -167,7 +167,6 @@ def get(url: str) -> tuple[int, str, str | None]:
         conn.close()
 
 
-@pytest.mark.long
 def test_hosts_behind_one_front_by_path_prefix(new_page, tmp_path):
     """Two hosts, a page on each through the front: /s/a1/ reaches host a's server and its
     websocket, /s/b1/ host b's (each participant lives in their own host's data folder). Host a
@@ -290,7 +289,6 @@ def front_on(
         proc.wait(30)
 
 
-@pytest.mark.long
 def test_the_open_link_spreads_arrivals_waits_when_full_and_passes_a_draining_host(
     new_page, tmp_path
 ):

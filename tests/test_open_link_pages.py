@@ -187,7 +187,6 @@ def test_screenshots_of_the_device_check(new_page, tmp_path, screenshot):
     assert ParticipantStore(data).status("P001") == "screened_out"
 
 
-@pytest.mark.long
 def test_a_participant_who_closes_the_page_after_the_survey_has_finished_with_the_code(
     new_page, tmp_path, screenshot
 ):

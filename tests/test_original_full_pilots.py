@@ -20,7 +20,6 @@ def _run(args):
     return done
 
 
-@pytest.mark.long
 @pytest.mark.slow
 def test_full_pilots_page_and_its_render_from_the_csv(tmp_path):
     pilots = [tmp_path / f"full_pilot_s{seed}.pt" for seed in (0, 1)]

@@ -97,7 +97,6 @@ def answer_favouring_emp(page, session, record, want: dict[str, int]) -> None:
     wait_for(lambda: session.view().phase == "done", 20, "the end")
 
 
-@pytest.mark.long
 def test_both_comparison_directions_through_the_page_are_analysed_as_favouring_emp(
     protocol, new_page, tmp_path
 ):

@@ -304,7 +304,6 @@ def test_the_committed_example_grid_and_one_line_errors_for_careless_ones(tmp_pa
         load_grid(tmp_path / "missing.toml")
 
 
-@pytest.mark.long
 @pytest.mark.slow
 def test_ray_tasks_write_the_same_manifests_as_local_workers(tmp_path, full_pilot):
     pytest.importorskip("ray", reason="Ray is not installed: pip install 'study-server[cluster]'")

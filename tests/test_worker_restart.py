@@ -40,7 +40,6 @@ from study_server.serving.study_status import StatusConfig
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 
-@pytest.mark.long
 def test_a_killed_worker_is_restarted_and_only_its_page_reconnects(new_page, tmp_path):
     # Episodes long enough to watch one (a held main engine flies 2-7 s before it leaves).
     path = smoke_protocol(tmp_path, **{"max_steps = 60": "max_steps = 500"})
