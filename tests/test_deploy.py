@@ -66,11 +66,8 @@ def serving(
             stdout=log, stderr=subprocess.STDOUT, cwd=folder,
         )  # fmt: skip
         try:
-            ports = [port + i for i in range(workers + 1)]
-            try:  # all of them: a worker that never listens shows why in the log
-                wait_listening([(p, "127.0.0.1") for p in ports], [proc], 300)
-            except (RuntimeError, TimeoutError) as e:
-                raise AssertionError(f"{e}\n{(folder / 'serve.log').read_text()}") from None
+            ports = [(port + i, "127.0.0.1") for i in range(workers + 1)]  # workers too
+            wait_listening(ports, [proc], 300, folder / "serve.log")
             yield
         finally:
             proc.send_signal(signal.SIGTERM)  # as a service manager stops it: sessions closed

@@ -39,7 +39,7 @@ from websockets.sync.client import connect as ws_connect
 from study_server.rigs.netns_hosts import Host, netns_missing, network_hosts
 from study_server.rigs.nginx_rig import wait_listening
 from study_server.server.storage import ParticipantStore
-from study_server.serving.front import ASK_TIMEOUT_S, WAIT_PARAM
+from study_server.serving.front import WAIT_PARAM, HostRef, ask
 from study_server.serving.host import LOAD_PATH
 from study_server.serving.monitor_all import MonitorConfig
 from study_server.serving.shard import mark_host
@@ -62,10 +62,7 @@ class Serving:
     port: int
 
     def ready(self) -> Path:
-        try:
-            wait_listening([(self.port, self.host.address)], [self.proc], 180)
-        except RuntimeError as e:
-            raise AssertionError(f"{e}\n{self.log.read_text()}") from None
+        wait_listening([(self.port, self.host.address)], [self.proc], 180, self.log)
         return self.log
 
 
@@ -143,15 +140,10 @@ def watch_across_hosts(board, pids: list[str], page) -> None:
 
 
 def answers_in_time(address: str, port: int) -> bool:
-    """The host's entry answers the front's load question within the front's limit."""
-    conn = http.client.HTTPConnection(address, port, timeout=ASK_TIMEOUT_S)
-    try:
-        conn.request("GET", LOAD_PATH)
-        return conn.getresponse().status == 200
-    except OSError:
-        return False
-    finally:
-        conn.close()
+    """The host's entry answers the front's load question within the front's limit, as the
+    front asks it."""
+    got = ask(HostRef("?", f"{address}:{port}"), LOAD_PATH)
+    return got is not None and got[0] == 200
 
 
 def get(url: str) -> tuple[int, str, str | None]:
@@ -277,10 +269,7 @@ def front_on(
         proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
 
     def ready() -> None:
-        try:
-            wait_listening([(port, "127.0.0.1")], [proc], 120)
-        except RuntimeError as e:
-            raise AssertionError(f"{e}\n{(tmp_path / 'front.log').read_text()}") from None
+        wait_listening([(port, "127.0.0.1")], [proc], 120, tmp_path / "front.log")
 
     try:
         yield ready

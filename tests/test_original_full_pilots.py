@@ -23,7 +23,7 @@ def _run(args):
 @pytest.mark.slow
 def test_full_pilots_page_and_its_render_from_the_csv(tmp_path):
     pilots = [tmp_path / f"full_pilot_s{seed}.pt" for seed in (0, 1)]
-    trainings = [  # both at once: each is mostly its process's start-up
+    trainings = [  # both at once: a few seconds of CPU each, on two cores
         subprocess.Popen(
             [*CLI, "train-pilot", "--steps", "1200", "--max-steps", "20", "--learning-starts",
              "100", "--selection", "mean_reward", "--checkpoint-every", "200", "--eval-every",

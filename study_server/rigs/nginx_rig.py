@@ -41,18 +41,21 @@ def listening(port: int, host: str = "127.0.0.1") -> bool:
 
 
 def wait_listening(
-    checks: list[tuple[int, str]], procs: list[subprocess.Popen], timeout_s: float
+    checks: list[tuple[int, str]],
+    procs: list[subprocess.Popen],
+    timeout_s: float,
+    log: Path | None = None,
 ) -> None:
     """Return once every ``(port, address)`` of ``checks`` accepts connections; a process of
-    ``procs`` that exits first, or ``timeout_s`` passing, raises (several servers start at once:
-    each takes seconds of imports)."""
+    ``procs`` that exits first, or ``timeout_s`` passing, raises, with ``log``'s text if given
+    (several servers start at once: each takes seconds of imports)."""
     deadline = time.monotonic() + timeout_s
     while not all(listening(port, address) for port, address in checks):
         exited = [p.args for p in procs if p.poll() is not None]
-        if exited:
-            raise RuntimeError(f"exited before listening (see its log): {exited[0]}")
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"not listening within {timeout_s:.0f} s: {checks}")
+        if exited or time.monotonic() > deadline:
+            why = (f"exited before listening: {exited[0]}" if exited
+                   else f"not listening within {timeout_s:.0f} s: {checks}")  # fmt: skip
+            raise RuntimeError(why + ("" if log is None else f"\n{log.read_text()}"))
         time.sleep(0.25)
 
 

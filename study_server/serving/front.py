@@ -61,7 +61,7 @@ class HostRef:
     address: str  # host:port of its serve entry
 
 
-def _ask(host: HostRef, path: str, query: str = "") -> tuple[int, dict] | None:
+def ask(host: HostRef, path: str, query: str = "") -> tuple[int, dict] | None:
     """(status, JSON) of the host's answer, or None when it does not answer."""
     name, _, port = host.address.rpartition(":")
     try:
@@ -90,7 +90,7 @@ class Front:
         self, path: str, query: str = "", names: list[str] | None = None
     ) -> dict[str, tuple[int, dict] | None]:
         asked = [h for h in self.hosts if names is None or h.name in names]
-        futures = {h.name: self._pool.submit(_ask, h, path, query) for h in asked}
+        futures = {h.name: self._pool.submit(ask, h, path, query) for h in asked}
         return {name: f.result() for name, f in futures.items()}
 
     def _hashed(self, rid: str) -> bytes:
