@@ -36,9 +36,13 @@ def test_the_break_page_warns_before_the_break_limit_ends_the_session(page, tmp_
         click(page, "Start practice", 90)
         session = wait_for(lambda: app.client_for("P001"), 30, "the page to attach").session
         wait_for(lambda: session.view().can_start, 60, "the first episode to be ready")
-        began = time.monotonic()
+        # Timed from the break's own start: on a loaded machine the episode became startable
+        # late in the break (the page reports it drawn first), after the warning had come.
+        left = session.view().break_left_s
+        began = time.monotonic() - (MAX_BREAK_S - left)
         warning = page.locator("#ave-break-warning")
-        assert not warning.is_visible()  # not at the start of the break
+        if left > warn_s(MAX_BREAK_S) + 2:
+            assert not warning.is_visible()  # not at the start of the break
         warning.wait_for(state="visible", timeout=60_000)
         shown_after = time.monotonic() - began
         assert "the session ends in" in warning.inner_text()
